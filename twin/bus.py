@@ -1,0 +1,118 @@
+"""Zenoh wiring shared by every verb: flags, config, and the embedded default.
+
+The embedded default (DESIGN.md): peer mode, multicast scouting off, explicit loopback
+endpoints. Without flags, the first hqm process on the machine listens on
+``tcp/127.0.0.1:7447`` and every later one connects to it (gossip scouting lets the peers
+that connect find each other), so ``hqm publish``, ``hqm twin``, ``hqm record`` and
+``hqm view --live`` started in four terminals meet with no router and no network.
+``--connect/--listen/--mode/--zenoh-config`` override it; a zenoh JSON5 file is how TLS
+and access control are configured.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import socket
+from dataclasses import dataclass, field
+from typing import Any
+
+DEFAULT_PORT = 7447
+DEFAULT_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_PORT}"
+
+
+@dataclass(frozen=True)
+class BusOptions:
+    mode: str = "peer"
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    config_file: str | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
+    g = parser.add_argument_group("zenoh")
+    g.add_argument(
+        "--mode", choices=["peer", "client", "router"], default=None, help="zenoh mode"
+    )
+    g.add_argument(
+        "--connect", action="append", default=[], metavar="ENDPOINT", help="endpoint to connect"
+    )
+    g.add_argument(
+        "--listen", action="append", default=[], metavar="ENDPOINT", help="endpoint to listen on"
+    )
+    g.add_argument(
+        "--zenoh-config", default=None, metavar="FILE", help="zenoh JSON5 config file"
+    )
+
+
+def options_from_args(args: argparse.Namespace, default_mode: str = "peer") -> BusOptions:
+    return BusOptions(
+        mode=args.mode or default_mode,
+        connect=tuple(args.connect or ()),
+        listen=tuple(args.listen or ()),
+        config_file=args.zenoh_config,
+    )
+
+
+def port_free(host: str, port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nobody listens on right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def resolve(opts: BusOptions) -> BusOptions:
+    """Fill in the embedded default when no endpoint was given."""
+    if opts.config_file or opts.connect or opts.listen:
+        return opts
+    if opts.mode == "client":
+        return BusOptions(opts.mode, (DEFAULT_ENDPOINT,), (), None, opts.extra)
+    if port_free("127.0.0.1", DEFAULT_PORT):
+        return BusOptions(opts.mode, (), (DEFAULT_ENDPOINT,), None, opts.extra)
+    return BusOptions(opts.mode, (DEFAULT_ENDPOINT,), (), None, opts.extra)
+
+
+def make_config(opts: BusOptions) -> Any:
+    import zenoh
+
+    opts = resolve(opts)
+    conf = zenoh.Config.from_file(opts.config_file) if opts.config_file else zenoh.Config()
+    if not opts.config_file or opts.mode != "peer":
+        conf.insert_json5("mode", json.dumps(opts.mode))
+    if not opts.config_file:
+        conf.insert_json5("scouting/multicast/enabled", "false")
+    if opts.connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
+    if opts.listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(opts.listen)))
+    for k, v in opts.extra.items():
+        conf.insert_json5(k, json.dumps(v))
+    return conf
+
+
+def open_session(opts: BusOptions) -> Any:
+    import zenoh
+
+    return zenoh.open(make_config(opts))
+
+
+def describe(opts: BusOptions) -> str:
+    o = resolve(opts)
+    parts = [o.mode]
+    if o.listen:
+        parts.append("listen " + ",".join(o.listen))
+    if o.connect:
+        parts.append("connect " + ",".join(o.connect))
+    if o.config_file:
+        parts.append("config " + o.config_file)
+    return "; ".join(parts)

@@ -1,0 +1,66 @@
+"""The one command on top: ``hqm <verb>``. Wires the roles together; holds no logic.
+
+Each verb lives in its own module with ``add_arguments(parser)`` and ``main(args) -> int``
+(rosbag2's shape): ``main`` turns arguments into an options object and calls the library.
+Modules are imported lazily so ``hqm --help`` stays instant.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+VERBS: dict[str, tuple[str, str]] = {
+    "run": ("twin.run", "the main job: publisher + twin + recorder (+ viewer) on zenoh"),
+    "publish": ("publishers.verb", "run the SUMO testbed (or a synthetic corridor) and publish obs"),
+    "twin": ("twin.service", "subscribe to obs, train the HQM online, publish pred/params/policy"),
+    "record": ("recorder.verb", "record every hqm/** sample to MCAP"),
+    "replay": ("replay.verb", "verify, re-run or re-publish a recording"),
+    "view": ("twin.viewer", "show a recording or a live bus in rerun"),
+    "sweep": ("publishers.sweep", "headway sweep in SUMO: average delay against Delta"),
+    "report": ("twin.report", "reproduce the paper: errors, theta, sweep, figures"),
+    "router": ("twin.router", "a zenoh router for runs across machines"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="hqm", description="hqm-twin: streaming digital twin of a "
+                                "mixed-autonomy highway bottleneck")
+    sub = p.add_subparsers(dest="verb", metavar="VERB")
+    for verb, (_mod, help_) in VERBS.items():
+        sub.add_parser(verb, help=help_, add_help=False)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    top = build_parser()
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in VERBS:
+        if argv and argv[0] not in ("-h", "--help"):
+            top.print_usage(sys.stderr)
+            print(f"hqm: unknown verb {argv[0]!r}; verbs: {', '.join(VERBS)}", file=sys.stderr)
+            return 2
+        top.print_help()
+        return 0
+    verb = argv[0]
+    mod_name, help_ = VERBS[verb]
+    try:
+        mod = importlib.import_module(mod_name)
+    except ModuleNotFoundError as e:
+        if e.name == mod_name:
+            print(f"hqm {verb}: not there yet in this build", file=sys.stderr)
+            return 2
+        raise
+    parser = argparse.ArgumentParser(prog=f"hqm {verb}", description=help_)
+    mod.add_arguments(parser)
+    args = parser.parse_args(argv[1:])
+    try:
+        return int(mod.main(args) or 0)
+    except KeyboardInterrupt:
+        print(f"hqm {verb}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

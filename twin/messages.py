@@ -1,0 +1,488 @@
+"""The message schema: every payload that crosses zenoh or lands in MCAP.
+
+One module, imported by every part. Payloads are compact JSON objects, each type with a
+version and a JSON Schema (:func:`json_schema`), so any MCAP tool decodes a recording
+without our code. Time inside a payload is the simulation step ``t`` and ``dt_s``; no
+wall-clock time ever enters a payload (that is what makes replay bit-identical).
+
+Units: counts are vehicles (``n`` and ``n_hat`` count CAVs as vehicles, not as non-CAV
+equivalents); speeds km/h; capacities veh/h; times s. Field names carry their unit.
+
+Decoding validates everything and raises one error type, :class:`MessageError`, whose
+``field`` and ``reason`` name what was wrong (missing, wrong type, NaN/inf, negative count,
+b not whole platoons, unknown version, unknown type ...).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from dataclasses import dataclass, field, fields
+from typing import Any, ClassVar
+
+SCHEMA_VERSION = 1
+SECTION_RE = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
+KINDS = ("obs", "pred", "params", "policy", "control", "status")
+
+
+class MessageError(ValueError):
+    """A payload that is not a valid message. ``field`` names the culprit, ``reason`` says why."""
+
+    def __init__(self, field: str, reason: str, kind: str | None = None) -> None:
+        self.field = field
+        self.reason = reason
+        self.kind = kind
+        where = f"{kind}." if kind else ""
+        super().__init__(f"{where}{field}: {reason}")
+
+    @property
+    def code(self) -> str:
+        """A short stable reason code for counters: e.g. ``missing``, ``nan``, ``version``."""
+        r = self.reason
+        for key, code in (
+            ("not JSON", "not_json"),
+            ("missing", "missing"),
+            ("unknown version", "version"),
+            ("unknown message type", "type"),
+            ("NaN", "nan"),
+            ("infinite", "nan"),
+            ("negative", "negative"),
+            ("whole platoons", "platoon"),
+            ("expected", "wrong_type"),
+            ("unknown field", "unknown_field"),
+        ):
+            if key in r:
+                return code
+        return "invalid"
+
+
+# --------------------------------------------------------------------------- field specs
+# kind: "int", "num", "str", "bool", "section", "num?" (number or null), "nums" (list of
+# numbers), "nums?" (list of number-or-null), "ints", "counts" (object str -> int >= 0)
+
+
+@dataclass(frozen=True)
+class _F:
+    name: str
+    kind: str
+    minimum: float | None = None
+    exclusive_minimum: float | None = None
+    maximum: float | None = None
+    enum: tuple[str, ...] | None = None
+    doc: str = ""
+
+
+_COMMON = (
+    _F("v", "int", doc="schema version"),
+    _F("type", "str", doc="message type"),
+    _F("run_id", "str", doc="the run this message belongs to (the publisher's run)"),
+    _F("section", "section", doc="section name, the <section> of hqm/<section>/<kind>"),
+    _F("seq", "int", minimum=0, doc="per-publisher, per-section sequence number"),
+    _F("t", "int", minimum=0, doc="simulation step"),
+    _F("dt_s", "num", exclusive_minimum=0, doc="step length [s]"),
+)
+
+_SPECS: dict[str, tuple[_F, ...]] = {
+    "obs": (
+        _F("a", "int", minimum=0, doc="non-CAVs that entered the section during step t [veh]"),
+        _F("b", "int", minimum=0, doc="CAVs that entered during step t [veh], whole platoons"),
+        _F("m", "int", minimum=0, doc="non-CAVs on the section at the end of step t [veh]"),
+        _F("n", "int", minimum=0, doc="CAVs on the section at the end of step t [veh]"),
+        _F("l", "int", minimum=1, doc="platoon size [veh]"),
+        _F("v_free_kmh", "num", exclusive_minimum=0, doc="current free-flow speed [km/h]"),
+        _F("L_m", "num", exclusive_minimum=0, doc="section length [m]"),
+        _F("headway_s", "num", minimum=0, doc="platoon headway the publisher applies [s]; 0=off"),
+    ),
+    "pred": (
+        _F("obs_seq", "int", minimum=0, doc="seq of the obs this answers"),
+        _F("m_hat", "num", minimum=0, doc="nowcast of m [veh]"),
+        _F("n_hat", "num", minimum=0, doc="nowcast of n [veh] (CAVs as vehicles)"),
+        _F("m", "int", minimum=0, doc="observed m [veh]"),
+        _F("n", "int", minimum=0, doc="observed n [veh]"),
+        _F("error", "num?", minimum=0, doc="|(m_hat+n_hat)-(m+n)|/(m+n); null when m+n=0"),
+        _F("cost", "num", minimum=0, doc="the trainer's cost J at theta*(t)"),
+        _F("forecast_h_s", "ints", doc="forecast horizons [s]"),
+        _F("forecast_total", "nums", doc="m+n forecast for t+H, issued at t, recent inflows held"),
+        _F("verified_total", "nums?", doc="m+n for t issued at t-H with the inflows that came"),
+    ),
+    "params": (
+        _F("obs_seq", "int", minimum=0),
+        _F("T_s", "num", exclusive_minimum=0, doc="traverse time [s]"),
+        _F("T_steps", "int", minimum=1, doc="traverse time [steps]"),
+        _F("rho", "num", minimum=0, maximum=1, doc="non-CAV priority"),
+        _F("F_veh_per_h", "num", exclusive_minimum=0, doc="bottleneck capacity [veh/h]"),
+        _F("gamma", "num", minimum=1, doc="CAV scaling factor"),
+        _F("cost", "num", minimum=0, doc="J(t; theta*)"),
+        _F("iterations", "int", minimum=0, doc="moves made by the search this step"),
+        _F("evaluations", "int", minimum=0, doc="candidate evaluations this step"),
+        _F("objective", "str", enum=("J1", "J2"), doc="stationary J1 or discounted J2"),
+        _F("mode", "str", enum=("fast", "exact"), doc="windowed or full-history cost"),
+        _F("rule", "str", enum=("paper", "work_conserving"), doc="discharge rule"),
+    ),
+    "policy": (
+        _F("obs_seq", "int", minimum=0),
+        _F("delta_star_s", "num?", minimum=0, doc="Delta* = (l/gamma)/(F-b) [s]; null if none"),
+        _F("finite", "bool", doc="false when F <= b: no finite headway clears the bottleneck"),
+        _F("reason", "str", doc="why delta_star_s is null, else empty"),
+        _F("b_veh_per_h", "num", minimum=0, doc="measured CAV inflow used [veh/h]"),
+        _F("F_veh_per_h", "num", exclusive_minimum=0),
+        _F("gamma", "num", minimum=1),
+        _F("l", "int", minimum=1),
+    ),
+    "control": (
+        _F("headway_s", "num", minimum=0, doc="headway the platoon controller must apply [s]"),
+        _F("source", "str", doc="who set it: twin or user"),
+    ),
+    "status": (
+        _F("role", "str", doc="twin, recorder, publisher"),
+        _F("sections", "int", minimum=0, doc="sections served"),
+        _F("received", "int", minimum=0, doc="samples received"),
+        _F("accepted", "int", minimum=0, doc="obs accepted and trained on"),
+        _F("rejected", "counts", doc="rejected samples by reason"),
+        _F("events", "counts", doc="handled stream events by kind (gap, restart ...)"),
+    ),
+}
+
+_INT_KINDS_BOOL_SAFE = True  # bools are not ints in our schema (JSON true is not 1)
+
+
+def _check_num(kind: str, name: str, x: Any, f: _F) -> float:
+    if isinstance(x, bool) or not isinstance(x, int | float):
+        raise MessageError(name, f"expected a number, got {type(x).__name__}", kind)
+    if isinstance(x, float):
+        if math.isnan(x):
+            raise MessageError(name, "NaN is not allowed", kind)
+        if math.isinf(x):
+            raise MessageError(name, "infinite values are not allowed", kind)
+    _check_range(kind, name, x, f)
+    return x
+
+
+def _check_range(kind: str, name: str, x: float, f: _F) -> None:
+    if f.minimum is not None and x < f.minimum:
+        what = "negative" if f.minimum == 0 else f"below {f.minimum}"
+        raise MessageError(name, f"{what} value {x!r} (must be >= {f.minimum})", kind)
+    if f.exclusive_minimum is not None and x <= f.exclusive_minimum:
+        what = "negative or zero" if f.exclusive_minimum == 0 else "too small"
+        raise MessageError(name, f"{what} value {x!r} (must be > {f.exclusive_minimum})", kind)
+    if f.maximum is not None and x > f.maximum:
+        raise MessageError(name, f"value {x!r} above the maximum {f.maximum}", kind)
+
+
+def _validate_field(kind: str, f: _F, x: Any) -> Any:
+    name, k = f.name, f.kind
+    if k == "int":
+        if isinstance(x, bool) or not isinstance(x, int):
+            if isinstance(x, float) and math.isnan(x):
+                raise MessageError(name, "NaN is not allowed", kind)
+            if isinstance(x, float) and math.isinf(x):
+                raise MessageError(name, "infinite values are not allowed", kind)
+            raise MessageError(name, f"expected an integer, got {type(x).__name__}", kind)
+        _check_range(kind, name, x, f)
+        return x
+    if k == "num":
+        return _check_num(kind, name, x, f)
+    if k == "num?":
+        return None if x is None else _check_num(kind, name, x, f)
+    if k in ("str", "section"):
+        if not isinstance(x, str):
+            raise MessageError(name, f"expected a string, got {type(x).__name__}", kind)
+        if k == "section" and not SECTION_RE.match(x):
+            raise MessageError(name, "expected 1-64 characters of [A-Za-z0-9_-]", kind)
+        if f.enum is not None and x not in f.enum:
+            raise MessageError(name, f"expected one of {list(f.enum)}, got {x!r}", kind)
+        return x
+    if k == "bool":
+        if not isinstance(x, bool):
+            raise MessageError(name, f"expected a boolean, got {type(x).__name__}", kind)
+        return x
+    if k in ("nums", "nums?", "ints"):
+        if not isinstance(x, list):
+            raise MessageError(name, f"expected a list, got {type(x).__name__}", kind)
+        out = []
+        for i, e in enumerate(x):
+            sub = _F(f"{name}[{i}]", {"nums": "num", "nums?": "num?", "ints": "int"}[k])
+            out.append(_validate_field(kind, sub, e))
+        return tuple(out)
+    if k == "counts":
+        if not isinstance(x, dict):
+            raise MessageError(name, f"expected an object, got {type(x).__name__}", kind)
+        for key, e in x.items():
+            _validate_field(kind, _F(f"{name}.{key}", "int", minimum=0), e)
+        return dict(sorted(x.items()))
+    raise AssertionError(k)  # pragma: no cover
+
+
+# --------------------------------------------------------------------------- dataclasses
+
+
+@dataclass(frozen=True)
+class Message:
+    """Fields shared by every message."""
+
+    KIND: ClassVar[str] = ""
+    run_id: str
+    section: str
+    seq: int
+    t: int
+    dt_s: float
+
+    def to_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {"v": SCHEMA_VERSION, "type": self.KIND}
+        for f in fields(self):
+            val = getattr(self, f.name)
+            d[f.name] = list(val) if isinstance(val, tuple) else val
+        return d
+
+    def encode(self) -> bytes:
+        """Compact, deterministic JSON (field order fixed, no NaN)."""
+        return json.dumps(self.to_dict(), separators=(",", ":"), allow_nan=False).encode()
+
+    def key(self, prefix: str = "hqm") -> str:
+        return f"{prefix}/{self.section}/{self.KIND}"
+
+
+@dataclass(frozen=True)
+class Obs(Message):
+    KIND: ClassVar[str] = "obs"
+    a: int
+    b: int
+    m: int
+    n: int
+    l: int
+    v_free_kmh: float
+    L_m: float
+    headway_s: float = 0.0
+
+    @property
+    def total(self) -> int:
+        return self.m + self.n
+
+    @property
+    def nominal_T_s(self) -> float:
+        """Nominal traverse time L/v(t) [s]."""
+        return self.L_m / (self.v_free_kmh / 3.6)
+
+
+@dataclass(frozen=True)
+class Pred(Message):
+    KIND: ClassVar[str] = "pred"
+    obs_seq: int
+    m_hat: float
+    n_hat: float
+    m: int
+    n: int
+    error: float | None
+    cost: float
+    forecast_h_s: tuple[int, ...] = ()
+    forecast_total: tuple[float, ...] = ()
+    verified_total: tuple[float | None, ...] = ()
+
+
+@dataclass(frozen=True)
+class Params(Message):
+    KIND: ClassVar[str] = "params"
+    obs_seq: int
+    T_s: float
+    T_steps: int
+    rho: float
+    F_veh_per_h: float
+    gamma: float
+    cost: float
+    iterations: int
+    evaluations: int
+    objective: str
+    mode: str
+    rule: str
+
+
+@dataclass(frozen=True)
+class Policy(Message):
+    KIND: ClassVar[str] = "policy"
+    obs_seq: int
+    delta_star_s: float | None
+    finite: bool
+    reason: str
+    b_veh_per_h: float
+    F_veh_per_h: float
+    gamma: float
+    l: int
+
+
+@dataclass(frozen=True)
+class Control(Message):
+    KIND: ClassVar[str] = "control"
+    headway_s: float
+    source: str = "twin"
+
+
+@dataclass(frozen=True)
+class Status(Message):
+    KIND: ClassVar[str] = "status"
+    role: str
+    sections: int
+    received: int
+    accepted: int
+    rejected: dict[str, int] = field(default_factory=dict)
+    events: dict[str, int] = field(default_factory=dict)
+
+
+TYPES: dict[str, type[Message]] = {
+    "obs": Obs,
+    "pred": Pred,
+    "params": Params,
+    "policy": Policy,
+    "control": Control,
+    "status": Status,
+}
+
+_ALL_SPECS = {kind: _COMMON + spec for kind, spec in _SPECS.items()}
+_OPTIONAL = {
+    "obs": {"headway_s"},
+    "pred": {"forecast_h_s", "forecast_total", "verified_total"},
+    "control": {"source"},
+    "status": {"rejected", "events"},
+}
+
+
+def from_dict(d: Any, expected: str | None = None) -> Message:
+    """Validate a decoded JSON object and build its message. Raises :class:`MessageError`."""
+    if not isinstance(d, dict):
+        raise MessageError("<payload>", f"expected a JSON object, got {type(d).__name__}")
+    if "v" not in d:
+        raise MessageError("v", "missing field", d.get("type") if isinstance(d, dict) else None)
+    v = d["v"]
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise MessageError("v", f"expected an integer, got {type(v).__name__}")
+    if v != SCHEMA_VERSION:
+        raise MessageError("v", f"unknown version {v} (this build reads {SCHEMA_VERSION})")
+    kind = d.get("type")
+    if kind is None:
+        raise MessageError("type", "missing field")
+    if kind not in TYPES:
+        raise MessageError("type", f"unknown message type {kind!r}")
+    if expected is not None and kind != expected:
+        raise MessageError("type", f"expected message type {expected!r}, got {kind!r}", kind)
+    specs = _ALL_SPECS[kind]
+    optional = _OPTIONAL.get(kind, set())
+    known = {f.name for f in specs}
+    for k in d:
+        if k not in known:
+            raise MessageError(k, "unknown field", kind)
+    kwargs: dict[str, Any] = {}
+    for f in specs[2:]:
+        if f.name not in d:
+            if f.name in optional:
+                continue
+            raise MessageError(f.name, "missing field", kind)
+        kwargs[f.name] = _validate_field(kind, f, d[f.name])
+    if kind == "obs":
+        if kwargs["b"] % kwargs["l"] != 0:
+            raise MessageError(
+                "b", f"{kwargs['b']} CAVs is not whole platoons of l={kwargs['l']}", kind
+            )
+    if kind == "pred":
+        nh = len(kwargs.get("forecast_h_s", ()))
+        for name in ("forecast_total", "verified_total"):
+            if name in kwargs and len(kwargs[name]) != nh:
+                raise MessageError(name, f"expected {nh} entries, one per horizon", kind)
+    return TYPES[kind](**kwargs)
+
+
+def decode(payload: bytes | bytearray | memoryview | str, expected: str | None = None) -> Message:
+    """Decode and validate one payload. Raises :class:`MessageError` naming field and reason."""
+    try:
+        d = json.loads(
+            bytes(payload) if not isinstance(payload, str) else payload,
+            parse_constant=_reject_constant,
+        )
+    except MessageError:
+        raise
+    except (ValueError, UnicodeDecodeError) as e:
+        raise MessageError("<payload>", f"not JSON: {e}") from None
+    return from_dict(d, expected)
+
+
+def _reject_constant(name: str) -> Any:
+    # json.loads accepts NaN/Infinity literals by default; a payload must never carry them.
+    raise MessageError("<payload>", f"{name} is not allowed (NaN/infinite literal)")
+
+
+# --------------------------------------------------------------------------- JSON Schema
+
+
+def _schema_of(f: _F) -> dict[str, Any]:
+    k = f.kind
+    s: dict[str, Any]
+    if k == "int":
+        s = {"type": "integer"}
+    elif k == "num":
+        s = {"type": "number"}
+    elif k == "num?":
+        s = {"type": ["number", "null"]}
+    elif k == "str":
+        s = {"type": "string"}
+    elif k == "section":
+        s = {"type": "string", "pattern": SECTION_RE.pattern}
+    elif k == "bool":
+        s = {"type": "boolean"}
+    elif k == "nums":
+        s = {"type": "array", "items": {"type": "number"}}
+    elif k == "nums?":
+        s = {"type": "array", "items": {"type": ["number", "null"]}}
+    elif k == "ints":
+        s = {"type": "array", "items": {"type": "integer"}}
+    elif k == "counts":
+        s = {"type": "object", "additionalProperties": {"type": "integer", "minimum": 0}}
+    else:  # pragma: no cover
+        raise AssertionError(k)
+    if f.minimum is not None:
+        s["minimum"] = f.minimum
+    if f.exclusive_minimum is not None:
+        s["exclusiveMinimum"] = f.exclusive_minimum
+    if f.maximum is not None:
+        s["maximum"] = f.maximum
+    if f.enum is not None:
+        s["enum"] = list(f.enum)
+    if f.doc:
+        s["description"] = f.doc
+    return s
+
+
+def json_schema(kind: str) -> dict[str, Any]:
+    """The JSON Schema (draft 2020-12) of one message type, as stored in MCAP."""
+    specs = _ALL_SPECS[kind]
+    props = {f.name: _schema_of(f) for f in specs}
+    props["v"] = {"const": SCHEMA_VERSION, "description": "schema version"}
+    props["type"] = {"const": kind, "description": "message type"}
+    required = [f.name for f in specs if f.name not in _OPTIONAL.get(kind, set())]
+    out: dict[str, Any] = {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "$id": f"hqm.{kind}.v{SCHEMA_VERSION}",
+        "title": f"hqm.{kind}",
+        "type": "object",
+        "properties": props,
+        "required": required,
+        "additionalProperties": False,
+    }
+    if kind == "obs":
+        out["description"] = "One step of a section. b is a multiple of l (whole platoons)."
+    return out
+
+
+def schema_name(kind: str) -> str:
+    """The MCAP schema name of a message type."""
+    return f"hqm.{kind}"
+
+
+def key_of(section: str, kind: str, prefix: str = "hqm") -> str:
+    return f"{prefix}/{section}/{kind}"
+
+
+def parse_key(key: str) -> tuple[str, str] | None:
+    """``hqm/<section>/<kind>`` -> (section, kind), or None for a key of another shape."""
+    parts = str(key).split("/")
+    if len(parts) != 3 or parts[2] not in KINDS:
+        return None
+    return parts[1], parts[2]
