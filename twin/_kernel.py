@@ -1,0 +1,230 @@
+"""The hot loop: HQM simulation and cost of K candidate θ over a window, compiled by numba.
+
+State is in cumulative form (see :mod:`twin.hqm`): ``D`` cumulative non-CAV departures,
+``DP`` cumulative platoon departures, ``c`` the capacity credit of waiting platoons. Inputs
+are ring buffers of the section's history, indexed by the absolute step ``k`` at
+``k % R``: ``A`` cumulative non-CAV arrivals through k, ``BP`` cumulative platoon arrivals,
+``TOT`` observed m+n. Values before step 0 are 0 (the empty road).
+
+Without numba (it is a declared dependency, but the core stays importable without it) the
+same functions run as plain Python, much slower and with identical results.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+try:  # pragma: no cover - exercised implicitly
+    from numba import njit
+
+    HAVE_NUMBA = True
+except ImportError:  # pragma: no cover
+    HAVE_NUMBA = False
+
+    def njit(*args, **kwargs):  # type: ignore[no-redef]
+        if args and callable(args[0]):
+            return args[0]
+        return lambda f: f
+
+
+OBJ_NONE = -1
+OBJ_J1 = 0  # mean of the squared error over the evaluated steps
+OBJ_J2 = 1  # sum of alpha^(t-tau) times the squared error
+
+
+@njit(cache=True, nogil=True)
+def _cum(X: np.ndarray, R: int, k: int) -> float:
+    if k < 0:
+        return 0.0
+    return X[k % R]
+
+
+@njit(cache=True, nogil=True)
+def run_one(
+    T: int,
+    rho: float,
+    F: float,
+    p: float,
+    l: float,
+    rule: int,
+    A: np.ndarray,
+    BP: np.ndarray,
+    TOT: np.ndarray,
+    R: int,
+    s0: int,
+    t: int,
+    D0: float,
+    DP0: float,
+    c0: float,
+    objective: int,
+    alpha: float,
+    mh: np.ndarray,
+    nh: np.ndarray,
+    store: bool,
+) -> tuple[float, float, float, float, float, float]:
+    """Simulate steps s0..t from the state after step s0-1; return the cost and end state.
+
+    Returns (cost, D, DP, c, m_hat(t), n_hat(t)).
+    """
+    D = D0
+    DP = DP0
+    c = c0
+    cost = 0.0
+    m = 0.0
+    nn = 0.0
+    nsteps = t - s0 + 1
+    for tau in range(s0, t + 1):
+        q = _cum(A, R, tau - T) - D
+        if q < 0.0:
+            D += q
+            q = 0.0
+        P = _cum(BP, R, tau - T) - DP
+        if P < 0.0:
+            DP += P
+            P = 0.0
+        rF = rho * F
+        if rule == 0:
+            f = min(q, rF)
+        else:
+            f = min(q, max(rF, F - p * P))
+        k = 0.0
+        if P > 0.5:
+            c += F - f
+            k = min(P, math.floor(c / p + 1e-9))
+            c -= k * p
+            if P - k < 0.5:
+                c = 0.0
+        else:
+            c = 0.0
+        D += f
+        DP += k
+        m = _cum(A, R, tau) - D
+        nn = l * (_cum(BP, R, tau) - DP)
+        if store:
+            mh[tau - s0] = m
+            nh[tau - s0] = nn
+        if objective >= 0:
+            e = m + nn - TOT[tau % R]
+            if objective == 0:
+                cost += e * e / nsteps
+            else:
+                cost += alpha ** (t - tau) * e * e
+    return cost, D, DP, c, m, nn
+
+
+@njit(cache=True, nogil=True)
+def trajectory(
+    T: int,
+    rho: float,
+    F: float,
+    p: float,
+    l: float,
+    rule: int,
+    A: np.ndarray,
+    BP: np.ndarray,
+    R: int,
+    s0: int,
+    t: int,
+    D0: float,
+    DP0: float,
+    c0: float,
+    mh: np.ndarray,
+    nh: np.ndarray,
+) -> tuple[float, float, float]:
+    """m̂, n̂ of steps s0..t into mh/nh; returns the end state (D, DP, c)."""
+    _, D, DP, c, _, _ = run_one(
+        T, rho, F, p, l, rule, A, BP, A, R, s0, t, D0, DP0, c0, -1, 1.0, mh, nh, True
+    )
+    return D, DP, c
+
+
+@njit(cache=True, nogil=True)
+def batch_cost(
+    Ts: np.ndarray,
+    rhos: np.ndarray,
+    Fs: np.ndarray,
+    ps: np.ndarray,
+    l: float,
+    rule: int,
+    A: np.ndarray,
+    BP: np.ndarray,
+    TOT: np.ndarray,
+    R: int,
+    s0: int,
+    t: int,
+    D0: float,
+    DP0: float,
+    c0: float,
+    objective: int,
+    alpha: float,
+    out: np.ndarray,
+) -> None:
+    """Cost and end state of K candidates. ``out`` has shape (K, 6): cost, D, DP, c, m̂, n̂."""
+    dummy = np.empty(0)
+    for j in range(Ts.shape[0]):
+        r = run_one(
+            Ts[j],
+            rhos[j],
+            Fs[j],
+            ps[j],
+            l,
+            rule,
+            A,
+            BP,
+            TOT,
+            R,
+            s0,
+            t,
+            D0,
+            DP0,
+            c0,
+            objective,
+            alpha,
+            dummy,
+            dummy,
+            False,
+        )
+        for i in range(6):
+            out[j, i] = r[i]
+
+
+@njit(cache=True, nogil=True)
+def batch_trajectories(
+    Ts: np.ndarray,
+    rhos: np.ndarray,
+    Fs: np.ndarray,
+    ps: np.ndarray,
+    l: float,
+    rule: int,
+    A: np.ndarray,
+    BP: np.ndarray,
+    n: int,
+    mh: np.ndarray,
+    nh: np.ndarray,
+) -> None:
+    """Whole-series m̂, n̂ of K candidates from the empty road into (K, n) arrays."""
+    for j in range(Ts.shape[0]):
+        run_one(
+            Ts[j],
+            rhos[j],
+            Fs[j],
+            ps[j],
+            l,
+            rule,
+            A,
+            BP,
+            A,
+            n,
+            0,
+            n - 1,
+            0.0,
+            0.0,
+            0.0,
+            -1,
+            1.0,
+            mh[j],
+            nh[j],
+            True,
+        )

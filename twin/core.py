@@ -1,0 +1,293 @@
+"""The twin core: one loop step, ``handle(key, payload) -> outputs``, shared by live and replay.
+
+A :class:`TwinCore` folds a stream of obs samples into per-section trainer state and returns
+the messages to publish (bytes, ready for zenoh or MCAP). It reads no clock and draws only from
+its own seeded generators, so its output stream is a pure function of the input stream, the
+config and the seed: the live twin hands it zenoh samples, replay hands it MCAP records, and
+"it replays identically" means "it ran identically".
+
+Stream rules (each counted per reason in :attr:`TwinCore.rejected` / :attr:`TwinCore.events`,
+logged once per reason with key and seq, and reported in ``status``). A rejected sample never
+changes any state.
+
+=================  ======================================================================
+not_json ...       decode errors: every :class:`~twin.messages.MessageError` code (not_json,
+                   missing, wrong_type, nan, negative, platoon, version, type, unknown_field,
+                   invalid) rejects the sample.
+bad_key            the key is not ``<prefix>/<section>/obs``.
+key_mismatch       the payload's section is not the key's.
+foreign_run        a run_id other than the section's current run, with seq > 0.
+restart (event)    a new run_id with seq = 0: the publisher restarted; the section starts afresh
+                   (new trainer from θ₀, new generator), its output seq restarts at 0.
+inconsistent       l or dt_s changed within a run.
+duplicate          seq equal to the last accepted seq.
+out_of_order       seq below the last accepted seq, or t not after the last accepted t.
+seq_gap (event)    seq jumped: counted (messages lost upstream), the obs is used.
+t_gap (event)      t jumped by g > 1: the g − 1 missing steps are filled with the mean inflow
+                   of the last minute (no platoons) and the last observed count, then the obs
+                   is used. A gap longer than ``max_gap_s`` instead re-anchors (``reanchor``
+                   event): a fresh model state at the current θ.
+=================  ======================================================================
+"""
+
+from __future__ import annotations
+
+import logging
+import zlib
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from twin.messages import (
+    Control,
+    MessageError,
+    Obs,
+    Params,
+    Policy,
+    Pred,
+    Status,
+    decode,
+    key_of,
+)
+from twin.policy import delta_star
+from twin.trainer import Trainer, TrainerConfig
+
+log = logging.getLogger("hqm.twin")
+
+
+@dataclass(frozen=True)
+class TwinConfig:
+    trainer: TrainerConfig = field(default_factory=TrainerConfig)
+    seed: int = 1
+    close_loop: bool = False
+    max_gap_s: float = 300.0
+    prefix: str = "hqm"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "trainer": self.trainer.to_dict(),
+            "seed": self.seed,
+            "close_loop": self.close_loop,
+            "max_gap_s": self.max_gap_s,
+            "prefix": self.prefix,
+        }
+
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> TwinConfig:
+        d = dict(d)
+        tr = TrainerConfig.from_dict(d.pop("trainer", {}))
+        return TwinConfig(trainer=tr, **d)
+
+
+@dataclass
+class Section:
+    name: str
+    run_id: str
+    l: int
+    dt_s: float
+    trainer: Trainer
+    last_seq: int
+    last_t: int
+    last_total: int = 0
+    out_seq: int = 0
+
+
+def section_rng(seed: int, section: str, run_id: str) -> np.random.Generator:
+    ss = np.random.SeedSequence(
+        [int(seed), zlib.crc32(section.encode()), zlib.crc32(run_id.encode())]
+    )
+    return np.random.Generator(np.random.PCG64(ss))
+
+
+class TwinCore:
+    """Per-section online trainers behind one ``handle`` call."""
+
+    def __init__(
+        self,
+        config: TwinConfig | None = None,
+        *,
+        on_reject: Callable[[str, str, Any, str], None] | None = None,
+    ) -> None:
+        self.cfg = config or TwinConfig()
+        self.sections: dict[str, Section] = {}
+        self.received = 0
+        self.accepted = 0
+        self.rejected: Counter[str] = Counter()
+        self.events: Counter[str] = Counter()
+        self._on_reject = on_reject or self._log_once
+        self._logged: set[str] = set()
+        self.last_t = 0
+
+    # ------------------------------------------------------------------ bookkeeping
+    def _log_once(self, reason: str, key: str, seq: Any, detail: str) -> None:
+        if reason not in self._logged:
+            self._logged.add(reason)
+            log.warning(
+                "rejected %s (key %s, seq %s): %s [logged once per reason]",
+                reason,
+                key,
+                seq,
+                detail,
+            )
+
+    def _reject(self, reason: str, key: str, seq: Any, detail: str) -> list[tuple[str, bytes]]:
+        self.rejected[reason] += 1
+        self._on_reject(reason, key, seq, detail)
+        return []
+
+    def _event(self, name: str, count: int = 1) -> None:
+        if name not in self._logged:
+            self._logged.add(name)
+            log.info("stream event %s [logged once per kind]", name)
+        self.events[name] += count
+
+    def _new_section(self, obs: Obs) -> Section:
+        tr = Trainer(
+            self.cfg.trainer,
+            section_rng(self.cfg.seed, obs.section, obs.run_id),
+            l=obs.l,
+            dt_s=obs.dt_s,
+        )
+        return Section(obs.section, obs.run_id, obs.l, obs.dt_s, tr, obs.seq - 1, obs.t - 1)
+
+    def status(self, name: str = "_twin", seq: int = 0) -> Status:
+        return Status(
+            run_id=name,
+            section=name,
+            seq=seq,
+            t=self.last_t,
+            dt_s=1.0,
+            role="twin",
+            sections=len(self.sections),
+            received=self.received,
+            accepted=self.accepted,
+            rejected=dict(self.rejected),
+            events=dict(self.events),
+        )
+
+    # ------------------------------------------------------------------ the step
+    def handle(self, key: str, payload: bytes) -> list[tuple[str, bytes]]:
+        """One sample in; the messages to publish out (key, payload) — possibly none."""
+        self.received += 1
+        parts = str(key).split("/")
+        if len(parts) != 3 or parts[0] != self.cfg.prefix or parts[2] != "obs":
+            return self._reject("bad_key", key, None, "expected <prefix>/<section>/obs")
+        try:
+            obs = decode(payload, expected="obs")
+        except MessageError as e:
+            return self._reject(e.code, key, None, str(e))
+        assert isinstance(obs, Obs)
+        if obs.section != parts[1]:
+            return self._reject("key_mismatch", key, obs.seq, f"payload section {obs.section!r}")
+        st = self.sections.get(obs.section)
+        if st is None:
+            st = self.sections[obs.section] = self._new_section(obs)
+            self._event("start")
+        elif obs.run_id != st.run_id:
+            if obs.seq != 0:
+                return self._reject(
+                    "foreign_run",
+                    key,
+                    obs.seq,
+                    f"run {obs.run_id!r}, section follows {st.run_id!r}",
+                )
+            st = self.sections[obs.section] = self._new_section(obs)
+            self._event("restart")
+        if obs.l != st.l or obs.dt_s != st.dt_s:
+            return self._reject("inconsistent", key, obs.seq, "l or dt_s changed within a run")
+        if obs.seq == st.last_seq:
+            return self._reject("duplicate", key, obs.seq, "seq already seen")
+        if obs.seq < st.last_seq or obs.t <= st.last_t:
+            return self._reject(
+                "out_of_order", key, obs.seq, f"after seq {st.last_seq}, t {st.last_t}"
+            )
+        if obs.seq > st.last_seq + 1:
+            self._event("seq_gap", obs.seq - st.last_seq - 1)
+        gap = obs.t - st.last_t - 1
+        if gap > 0:
+            self._fill_gap(st, gap)
+        st.last_seq, st.last_t, st.last_total = obs.seq, obs.t, obs.m + obs.n
+        self.accepted += 1
+        self.last_t = max(self.last_t, obs.t)
+        return self._train(st, obs)
+
+    def _fill_gap(self, st: Section, gap: int) -> None:
+        tr = st.trainer
+        if gap * st.dt_s > self.cfg.max_gap_s:
+            self._event("reanchor")
+            theta = tr.theta
+            cfg = replace(self.cfg.trainer, theta0=theta.as_tuple())
+            st.trainer = Trainer(cfg, tr.rng, l=st.l, dt_s=st.dt_s)
+            return
+        self._event("t_gap", gap)
+        a_bar = tr.recent_inflow()
+        for _ in range(gap):
+            tr.update(a_bar, 0, float(st.last_total), 0.0)
+
+    def _train(self, st: Section, obs: Obs) -> list[tuple[str, bytes]]:
+        r = st.trainer.update(float(obs.a), obs.b, float(obs.m), float(obs.n))
+        th = r.theta
+        total = obs.m + obs.n
+        err = abs(r.m_hat + r.n_hat - total) / total if total > 0 else None
+        seq = st.out_seq
+        st.out_seq += 1
+        common = {
+            "run_id": obs.run_id,
+            "section": obs.section,
+            "seq": seq,
+            "t": obs.t,
+            "dt_s": obs.dt_s,
+        }
+        pred = Pred(
+            **common,
+            obs_seq=obs.seq,
+            m_hat=max(0.0, r.m_hat),
+            n_hat=max(0.0, r.n_hat),
+            m=obs.m,
+            n=obs.n,
+            error=err,
+            cost=max(0.0, r.cost),
+            forecast_h_s=tuple(self.cfg.trainer.horizons_s),
+            forecast_total=tuple(max(0.0, x) for x in r.forecast_total),
+            verified_total=tuple(None if x is None else max(0.0, x) for x in r.verified_total),
+        )
+        params = Params(
+            **common,
+            obs_seq=obs.seq,
+            T_s=th.T_s,
+            T_steps=r.T_steps,
+            rho=th.rho,
+            F_veh_per_h=th.F_veh_per_h,
+            gamma=th.gamma,
+            cost=max(0.0, r.cost),
+            iterations=r.iterations,
+            evaluations=r.evaluations,
+            objective=self.cfg.trainer.objective,
+            mode=self.cfg.trainer.mode,
+            rule=self.cfg.trainer.rule,
+        )
+        hp = delta_star(obs.l, th.gamma, th.F_veh_per_h, r.b_veh_per_h)
+        policy = Policy(
+            **common,
+            obs_seq=obs.seq,
+            delta_star_s=hp.delta_star_s,
+            finite=hp.finite,
+            reason=hp.reason,
+            b_veh_per_h=r.b_veh_per_h,
+            F_veh_per_h=th.F_veh_per_h,
+            gamma=th.gamma,
+            l=obs.l,
+        )
+        p = self.cfg.prefix
+        out = [
+            (key_of(obs.section, "pred", p), pred.encode()),
+            (key_of(obs.section, "params", p), params.encode()),
+            (key_of(obs.section, "policy", p), policy.encode()),
+        ]
+        if self.cfg.close_loop and hp.delta_star_s is not None:
+            ctl = Control(**common, headway_s=hp.delta_star_s, source="twin")
+            out.append((key_of(obs.section, "control", p), ctl.encode()))
+        return out

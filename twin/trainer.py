@@ -1,0 +1,461 @@
+"""Online training of the HQM: the paper's Algorithm 1 (J₁) and its discounted variant (J₂).
+
+At every step t the search starts from θ*(t−1) (warm start), draws a set of K random
+perturbations from a passed-in ``numpy.random.Generator``, moves to the best neighbour while
+that improves the cost by at least ``eps_rel`` (relative), and stops otherwise. δ = 0 is
+always a member of the set, so a step never makes θ worse (the printed algorithm would move
+to a worse neighbour once before stopping).
+
+Cost evaluation — two modes over the same kernel:
+
+* ``exact``: every candidate re-simulates the whole history from the empty road; J₁ is the
+  mean squared error over all steps, J₂ the α-discounted sum. Per-step cost grows with t.
+  This is the reference.
+* ``fast`` (default): every candidate re-simulates only the last W steps, starting from the
+  running model's state at t−W (the nowcast state the twin itself kept at that step, in
+  cumulative form, so that a candidate with another T still conserves vehicles). For J₂, W is
+  where α^W falls to ``tail`` (0.01 → W = 459 at α = 0.99): the truncated tail weighs at most
+  ``tail`` of the sum. For J₁ the window (``window_s``) makes it a sliding-window mean: a
+  different, adaptive estimator, reported as such. Per-step cost is O(K·W): flat in t, and
+  memory per section is a fixed ring of W + T_max + H_max steps.
+
+With θ fixed, the fast mode's trajectory is the exact one bit for bit (same operations in the
+same order), and its J₂ differs from the exact J₂ by exactly the truncated tail (tested).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any
+
+import numpy as np
+
+from twin import _kernel
+from twin.hqm import NOMINAL, RULES, Theta, rule_code
+
+
+@dataclass(frozen=True)
+class TrainerConfig:
+    """Every knob of the online trainer. Defaults are the ones ``hqm run`` uses."""
+
+    objective: str = "J2"  # "J1" (stationary, paper Alg. 1) or "J2" (discounted)
+    alpha: float = 0.99  # J2 discount per step
+    mode: str = "fast"  # "fast" (windowed, flat per-step cost) or "exact" (full history)
+    tail: float = 0.01  # fast J2: window W where alpha^W <= tail
+    window_s: float = 600.0  # fast J1: sliding window
+    rule: str = "work_conserving"  # discharge rule: "paper" or "work_conserving"
+    candidates: int = 8  # perturbations per iteration (K)
+    max_iter: int = 20  # moves per step at most
+    eps_rel: float = 1e-4  # stop when the relative improvement is below this
+    p_perturb: float = 0.5  # probability that a coordinate is perturbed
+    step_T_s: float = 2.0
+    step_rho: float = 0.03
+    step_F_rel: float = 0.03
+    step_gamma: float = 0.1
+    T_min_s: float = 2.0
+    T_max_s: float = 200.0
+    rho_min: float = 0.05
+    rho_max: float = 1.0
+    F_min_veh_per_h: float = 720.0
+    F_max_veh_per_h: float = 18000.0
+    gamma_min: float = 1.0
+    gamma_max: float = 6.0
+    theta0: tuple[float, float, float, float] = NOMINAL.as_tuple()  # (T_s, rho, F, gamma)
+    horizons_s: tuple[int, ...] = (60, 300)  # forecast horizons
+    forecast_inflow_s: float = 60.0  # forecasts hold the mean inflow of this last stretch
+    b_window_s: float = 600.0  # CAV inflow b for Delta*: mean over this last stretch
+
+    def __post_init__(self) -> None:
+        errs = []
+        if self.objective not in ("J1", "J2"):
+            errs.append(f"objective must be J1 or J2, got {self.objective!r}")
+        if self.mode not in ("fast", "exact"):
+            errs.append(f"mode must be fast or exact, got {self.mode!r}")
+        if self.rule not in RULES:
+            errs.append(f"rule must be one of {RULES}, got {self.rule!r}")
+        if not 0 < self.alpha < 1:
+            errs.append(f"alpha must be in (0, 1), got {self.alpha}")
+        if not 0 < self.tail < 1:
+            errs.append(f"tail must be in (0, 1), got {self.tail}")
+        if self.candidates < 1 or self.max_iter < 0:
+            errs.append("candidates must be >= 1 and max_iter >= 0")
+        if self.window_s <= 0 or self.eps_rel < 0:
+            errs.append("window_s must be > 0 and eps_rel >= 0")
+        if not (1 <= self.T_min_s <= self.T_max_s):
+            errs.append("need 1 <= T_min_s <= T_max_s")
+        if not (0 <= self.rho_min <= self.rho_max <= 1):
+            errs.append("need 0 <= rho_min <= rho_max <= 1")
+        if not (0 < self.F_min_veh_per_h <= self.F_max_veh_per_h):
+            errs.append("need 0 < F_min_veh_per_h <= F_max_veh_per_h")
+        if not (1 <= self.gamma_min <= self.gamma_max):
+            errs.append("need 1 <= gamma_min <= gamma_max")
+        if len(self.theta0) != 4:
+            errs.append("theta0 is (T_s, rho, F_veh_per_h, gamma)")
+        if errs:
+            raise ValueError("invalid trainer config: " + "; ".join(errs))
+
+    @staticmethod
+    def paper() -> TrainerConfig:
+        """The paper's own variant: Algorithm 1 on J₁ with the printed (faithful) rule."""
+        return TrainerConfig(objective="J1", rule="paper")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["theta0"] = list(self.theta0)
+        d["horizons_s"] = list(self.horizons_s)
+        return d
+
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> TrainerConfig:
+        names = {f.name for f in fields(TrainerConfig)}
+        bad = sorted(set(d) - names)
+        if bad:
+            raise ValueError(f"unknown trainer config keys: {bad}")
+        d = dict(d)
+        if "theta0" in d:
+            d["theta0"] = tuple(float(x) for x in d["theta0"])
+        if "horizons_s" in d:
+            d["horizons_s"] = tuple(int(x) for x in d["horizons_s"])
+        return TrainerConfig(**d)
+
+    def with_set(self, assignments: list[str]) -> TrainerConfig:
+        """Apply ``key=value`` strings (``hqm replay --set``); values parsed by field type."""
+        cur = self.to_dict()
+        for a in assignments:
+            if "=" not in a:
+                raise ValueError(f"--set expects key=value, got {a!r}")
+            k, v = a.split("=", 1)
+            k = k.strip()
+            if k not in cur:
+                raise ValueError(f"unknown trainer config key {k!r}")
+            old = cur[k]
+            try:
+                if isinstance(old, list):
+                    cur[k] = [type(old[0])(x) for x in v.strip("()[] ").split(",")]
+                elif isinstance(old, bool):
+                    cur[k] = v.lower() in ("1", "true", "yes")
+                elif isinstance(old, int):
+                    cur[k] = int(v)
+                elif isinstance(old, float):
+                    cur[k] = float(v)
+                else:
+                    cur[k] = v
+            except ValueError:
+                raise ValueError(f"{k}: cannot parse {v!r} as {type(old).__name__}") from None
+        return TrainerConfig.from_dict(cur)
+
+    def window_steps(self, dt_s: float) -> int:
+        if self.objective == "J2":
+            return max(1, math.ceil(math.log(self.tail) / math.log(self.alpha)))
+        return max(1, round(self.window_s / dt_s))
+
+
+@dataclass
+class StepResult:
+    theta: Theta
+    T_steps: int
+    cost: float
+    m_hat: float
+    n_hat: float
+    iterations: int
+    evaluations: int
+    forecast_total: tuple[float, ...]
+    verified_total: tuple[float | None, ...]
+    b_veh_per_h: float
+
+
+@dataclass
+class _Ring:
+    """Fixed-size history (grows only in exact mode, which keeps everything)."""
+
+    size: int
+    cols: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for name in ("A", "BP", "TOT", "B", "D", "DP", "C", "T", "RHO", "F", "P", "a"):
+            self.cols[name] = np.zeros(self.size)
+
+    def grow(self, n: int) -> None:
+        for k, v in self.cols.items():
+            nv = np.zeros(n)
+            nv[: self.size] = v
+            self.cols[k] = nv
+        self.size = n
+
+
+class Trainer:
+    """Online trainer of one section. ``update(a, b, m, n)`` is one step (stateful map)."""
+
+    def __init__(
+        self,
+        config: TrainerConfig,
+        rng: np.random.Generator,
+        *,
+        l: int,
+        dt_s: float = 1.0,
+    ) -> None:
+        self.cfg = config
+        self.rng = rng
+        self.l = int(l)
+        self.dt_s = float(dt_s)
+        self.W = config.window_steps(dt_s)
+        self.T_max = max(1, round(config.T_max_s / dt_s))
+        self.T_min = max(1, round(config.T_min_s / dt_s))
+        self.H = tuple(max(1, round(h / dt_s)) for h in config.horizons_s)
+        self.H_max = max(self.H, default=0)
+        self.n_fc = max(1, round(config.forecast_inflow_s / dt_s))
+        self.n_b = max(1, round(config.b_window_s / dt_s))
+        need = self.W + self.T_max + self.H_max + self.n_b + self.n_fc + 8
+        size = 1 << (need - 1).bit_length()
+        self.ring = _Ring(size)
+        self.t = -1  # internal step index of the last update
+        T_s, rho, F, g = config.theta0
+        self.T = int(np.clip(round(T_s / dt_s), self.T_min, self.T_max))
+        self.rho = float(np.clip(rho, config.rho_min, config.rho_max))
+        self.F = float(np.clip(F, config.F_min_veh_per_h, config.F_max_veh_per_h))
+        self.gamma = float(np.clip(g, config.gamma_min, config.gamma_max))
+        self._obj = _kernel.OBJ_J1 if config.objective == "J1" else _kernel.OBJ_J2
+        self._rule = rule_code(config.rule)
+        self._out = np.empty((config.candidates + 1, 6))
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def theta(self) -> Theta:
+        return Theta(self.T * self.dt_s, self.rho, self.F, self.gamma)
+
+    def _i(self, k: int) -> int:
+        return k % self.ring.size
+
+    def _state_before(self, s0: int) -> tuple[float, float, float]:
+        if s0 <= 0:
+            return 0.0, 0.0, 0.0
+        c = self.ring.cols
+        i = self._i(s0 - 1)
+        return float(c["D"][i]), float(c["DP"][i]), float(c["C"][i])
+
+    def _evaluate(self, Ts, rhos, Fs, gammas, s0: int) -> np.ndarray:
+        c = self.ring.cols
+        D0, DP0, c0 = self._state_before(s0)
+        K = len(Ts)
+        out = self._out[:K] if len(self._out) >= K else np.empty((K, 6))
+        _kernel.batch_cost(
+            np.asarray(Ts, dtype=np.int64),
+            np.asarray(rhos, dtype=np.float64),
+            np.asarray(Fs, dtype=np.float64) * (self.dt_s / 3600.0),
+            self.l / np.asarray(gammas, dtype=np.float64),
+            float(self.l),
+            self._rule,
+            c["A"],
+            c["BP"],
+            c["TOT"],
+            self.ring.size,
+            s0,
+            self.t,
+            D0,
+            DP0,
+            c0,
+            self._obj,
+            self.cfg.alpha,
+            out,
+        )
+        return out
+
+    def _perturb(self, K: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        cfg, rng = self.cfg, self.rng
+        mask = rng.random((K, 4)) < cfg.p_perturb
+        none = ~mask.any(axis=1)
+        forced = rng.integers(0, 4, size=K)
+        mask[none, forced[none]] = True
+        u = rng.uniform(-1.0, 1.0, size=(K, 4))
+        step_T = max(1, round(cfg.step_T_s / self.dt_s))
+        dT = rng.integers(1, step_T + 1, size=K) * np.where(u[:, 0] >= 0, 1, -1)
+        Ts = np.clip(self.T + np.where(mask[:, 0], dT, 0), self.T_min, self.T_max)
+        rhos = np.clip(
+            self.rho + np.where(mask[:, 1], u[:, 1] * cfg.step_rho, 0.0),
+            cfg.rho_min,
+            cfg.rho_max,
+        )
+        Fs = np.clip(
+            self.F * (1.0 + np.where(mask[:, 2], u[:, 2] * cfg.step_F_rel, 0.0)),
+            cfg.F_min_veh_per_h,
+            cfg.F_max_veh_per_h,
+        )
+        gs = np.clip(
+            self.gamma + np.where(mask[:, 3], u[:, 3] * cfg.step_gamma, 0.0),
+            cfg.gamma_min,
+            cfg.gamma_max,
+        )
+        return Ts.astype(np.int64), rhos, Fs, gs
+
+    # ------------------------------------------------------------------ the step
+    def update(self, a: float, b: int, m: float, n: float) -> StepResult:
+        """Take obs (a(t), b(t), m(t), n(t)); return θ*(t), the nowcast and the forecasts."""
+        cfg = self.cfg
+        if b % self.l:
+            raise ValueError(f"b={b} is not whole platoons of l={self.l}")
+        self.t += 1
+        t = self.t
+        if cfg.mode == "exact" and t >= self.ring.size:
+            self.ring.grow(self.ring.size * 2)
+        c = self.ring.cols
+        i, ip = self._i(t), self._i(t - 1)
+        prevA = c["A"][ip] if t > 0 else 0.0
+        prevBP = c["BP"][ip] if t > 0 else 0.0
+        c["a"][i] = a
+        c["B"][i] = b // self.l
+        c["A"][i] = prevA + a
+        c["BP"][i] = prevBP + b // self.l
+        c["TOT"][i] = m + n
+        s0 = 0 if cfg.mode == "exact" else max(0, t - self.W + 1)
+
+        best = self._evaluate([self.T], [self.rho], [self.F], [self.gamma], s0)[0].copy()
+        evals, moves = 1, 0
+        for _ in range(cfg.max_iter):
+            if best[0] <= 0.0:
+                break
+            Ts, rhos, Fs, gs = self._perturb(cfg.candidates)
+            out = self._evaluate(Ts, rhos, Fs, gs, s0)
+            evals += len(Ts)
+            j = int(np.argmin(out[:, 0]))
+            if out[j, 0] <= best[0] * (1.0 - cfg.eps_rel) and out[j, 0] < best[0]:
+                self.T, self.rho, self.F, self.gamma = (
+                    int(Ts[j]),
+                    float(rhos[j]),
+                    float(Fs[j]),
+                    float(gs[j]),
+                )
+                best = out[j].copy()
+                moves += 1
+            else:
+                break
+        cost, D, DP, cc, mh, nh = (float(x) for x in best)
+        c["D"][i], c["DP"][i], c["C"][i] = D, DP, cc
+        c["T"][i], c["RHO"][i], c["F"][i], c["P"][i] = self.T, self.rho, self.F, self.gamma
+        return StepResult(
+            theta=self.theta,
+            T_steps=self.T,
+            cost=cost,
+            m_hat=mh,
+            n_hat=nh,
+            iterations=moves,
+            evaluations=evals,
+            forecast_total=self._forecasts(),
+            verified_total=self._verified(),
+            b_veh_per_h=self._b_rate(),
+        )
+
+    # ------------------------------------------------------------------ forecasts
+    def _b_rate(self) -> float:
+        c, t = self.ring.cols, self.t
+        n = min(t + 1, self.n_b)
+        lo = t - n
+        BP_lo = c["BP"][self._i(lo)] if lo >= 0 else 0.0
+        platoons = c["BP"][self._i(t)] - BP_lo
+        return float(platoons * self.l / (n * self.dt_s) * 3600.0)
+
+    def recent_inflow(self) -> float:
+        """Mean non-CAV arrivals per step over the last ``forecast_inflow_s`` (0 at the start)."""
+        c, t = self.ring.cols, self.t
+        if t < 0:
+            return 0.0
+        n = min(t + 1, self.n_fc)
+        lo = t - n
+        A_lo = c["A"][self._i(lo)] if lo >= 0 else 0.0
+        return float((c["A"][self._i(t)] - A_lo) / n)
+
+    def _forecasts(self) -> tuple[float, ...]:
+        """m̂+n̂ at t+H for each horizon, from the state at t with θ*(t), holding the mean
+        inflow of the last ``forecast_inflow_s``."""
+        if not self.H:
+            return ()
+        c, t = self.ring.cols, self.t
+        H = self.H_max
+        n = min(t + 1, self.n_fc)
+        lo = t - n
+        A_t, BP_t = c["A"][self._i(t)], c["BP"][self._i(t)]
+        a_bar = (A_t - (c["A"][self._i(lo)] if lo >= 0 else 0.0)) / n
+        b_bar = (BP_t - (c["BP"][self._i(lo)] if lo >= 0 else 0.0)) / n
+        base = t - self.T_max - 1
+        L = self.T_max + 1 + H + 1
+        A = np.empty(L)
+        BP = np.empty(L)
+        for j in range(L):
+            k = base + j
+            if k <= t:
+                A[j] = c["A"][self._i(k)] if k >= 0 else 0.0
+                BP[j] = c["BP"][self._i(k)] if k >= 0 else 0.0
+            else:
+                A[j] = A_t + (k - t) * a_bar
+                BP[j] = BP_t + math.floor((k - t) * b_bar + 1e-9)
+        mh = np.empty(H)
+        nh = np.empty(H)
+        i = self._i(t)
+        _kernel.trajectory(
+            self.T,
+            self.rho,
+            self.F * self.dt_s / 3600.0,
+            self.l / self.gamma,
+            float(self.l),
+            self._rule,
+            A,
+            BP,
+            L,
+            t + 1 - base,
+            t + H - base,
+            float(c["D"][i]),
+            float(c["DP"][i]),
+            float(c["C"][i]),
+            mh,
+            nh,
+        )
+        return tuple(float(mh[h - 1] + nh[h - 1]) for h in self.H)
+
+    def _verified(self) -> tuple[float | None, ...]:
+        """For each horizon H: m̂+n̂ at t as issued at t−H (state and θ of t−H) with the
+        inflows that then arrived. None while t < H."""
+        c, t = self.ring.cols, self.t
+        res: list[float | None] = []
+        for H in self.H:
+            if t - H < 0:
+                res.append(None)
+                continue
+            j = self._i(t - H)
+            T, rho, F, g = int(c["T"][j]), c["RHO"][j], c["F"][j], c["P"][j]
+            mh = np.empty(1)
+            D, DP, cc = float(c["D"][j]), float(c["DP"][j]), float(c["C"][j])
+            _, _, _, _, m, nn = _kernel.run_one(
+                T,
+                float(rho),
+                float(F) * self.dt_s / 3600.0,
+                self.l / float(g),
+                float(self.l),
+                self._rule,
+                c["A"],
+                c["BP"],
+                c["TOT"],
+                self.ring.size,
+                t - H + 1,
+                t,
+                D,
+                DP,
+                cc,
+                -1,
+                1.0,
+                mh,
+                mh,
+                False,
+            )
+            res.append(float(m + nn))
+        return tuple(res)
+
+    def exact_cost(self, theta: Theta) -> float:
+        """J(t; θ) over the whole history (reference), only valid while nothing wrapped."""
+        if self.t >= self.ring.size:
+            raise ValueError("history has wrapped; exact cost needs mode='exact'")
+        Ts = [theta.T_steps(self.dt_s)]
+        return float(self._evaluate(Ts, [theta.rho], [theta.F_veh_per_h], [theta.gamma], 0)[0, 0])
+
+
+def with_theta0(cfg: TrainerConfig, theta: Theta) -> TrainerConfig:
+    return replace(cfg, theta0=theta.as_tuple())
