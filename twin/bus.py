@@ -32,18 +32,14 @@ class BusOptions:
 
 def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("zenoh")
-    g.add_argument(
-        "--mode", choices=["peer", "client", "router"], default=None, help="zenoh mode"
-    )
+    g.add_argument("--mode", choices=["peer", "client", "router"], default=None, help="zenoh mode")
     g.add_argument(
         "--connect", action="append", default=[], metavar="ENDPOINT", help="endpoint to connect"
     )
     g.add_argument(
         "--listen", action="append", default=[], metavar="ENDPOINT", help="endpoint to listen on"
     )
-    g.add_argument(
-        "--zenoh-config", default=None, metavar="FILE", help="zenoh JSON5 config file"
-    )
+    g.add_argument("--zenoh-config", default=None, metavar="FILE", help="zenoh JSON5 config file")
 
 
 def options_from_args(args: argparse.Namespace, default_mode: str = "peer") -> BusOptions:

@@ -13,7 +13,10 @@ import sys
 
 VERBS: dict[str, tuple[str, str]] = {
     "run": ("twin.run", "the main job: publisher + twin + recorder (+ viewer) on zenoh"),
-    "publish": ("publishers.verb", "run the SUMO testbed (or a synthetic corridor) and publish obs"),
+    "publish": (
+        "publishers.verb",
+        "run the SUMO testbed (or a synthetic corridor) and publish obs",
+    ),
     "twin": ("twin.service", "subscribe to obs, train the HQM online, publish pred/params/policy"),
     "record": ("recorder.verb", "record every hqm/** sample to MCAP"),
     "replay": ("replay.verb", "verify, re-run or re-publish a recording"),
@@ -25,8 +28,10 @@ VERBS: dict[str, tuple[str, str]] = {
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="hqm", description="hqm-twin: streaming digital twin of a "
-                                "mixed-autonomy highway bottleneck")
+    p = argparse.ArgumentParser(
+        prog="hqm",
+        description="hqm-twin: streaming digital twin of a mixed-autonomy highway bottleneck",
+    )
     sub = p.add_subparsers(dest="verb", metavar="VERB")
     for verb, (_mod, help_) in VERBS.items():
         sub.add_parser(verb, help=help_, add_help=False)

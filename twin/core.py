@@ -35,7 +35,7 @@ from __future__ import annotations
 import logging
 import zlib
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -291,3 +291,24 @@ class TwinCore:
             ctl = Control(**common, headway_s=hp.delta_star_s, source="twin")
             out.append((key_of(obs.section, "control", p), ctl.encode()))
         return out
+
+
+def drive(
+    core: TwinCore,
+    source: Iterable[tuple[str, bytes]],
+    sink: Callable[[str, bytes], None],
+    tick: Callable[[], None] | None = None,
+) -> int:
+    """The one loop that drives the learner: ``for sample in source: sink(core.handle(...))``.
+
+    The live twin passes a zenoh subscriber as the source and zenoh puts as the sink; replay
+    passes the recorded obs and a collector. Returns the number of samples consumed.
+    """
+    n = 0
+    for key, payload in source:
+        for k, p in core.handle(key, payload):
+            sink(k, p)
+        n += 1
+        if tick is not None:
+            tick()
+    return n

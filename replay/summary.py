@@ -1,0 +1,179 @@
+"""``summary.json`` from a stream of recorded messages (DESIGN.md, CLI section).
+
+``error`` is the time-average percentage error of the total count, mean over t of
+|(m̂+n̂)−(m+n)| / (m+n) with steps where m+n = 0 left out, as a fraction. ``whole_run`` and
+``after_warmup`` (t·dt ≥ ``warmup_s``) use the nowcast the twin published in ``pred``
+(the model at t with θ*(t) on the trajectory its cost is evaluated on). ``forecast_Hs`` uses
+``pred.verified_total``: the value for t issued at t−H from the state and θ of t−H with the
+inflows that then arrived. ``persistence_Hs`` is the same error for "m+n stays as it was at
+t−H". With several sections, figures are over all their steps together, and ``sections``
+gives each one's own.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+from twin.messages import MessageError, Obs, Params, Policy, Pred, decode
+
+WARMUP_S = 400.0
+
+
+@dataclass
+class _Acc:
+    obs_total: dict[int, int] = field(default_factory=dict)
+    obs: int = 0
+    nominal_T_s: float | None = None
+    preds: list[Pred] = field(default_factory=list)
+    params: Params | None = None
+    policy: Policy | None = None
+    delta: list[float] = field(default_factory=list)
+    counts: dict[str, int] = field(default_factory=dict)
+
+
+def _mean(xs: list[float]) -> float | None:
+    return sum(xs) / len(xs) if xs else None
+
+
+def _section_figures(acc: _Acc, warmup_s: float) -> dict[str, Any]:
+    whole: list[float] = []
+    after: list[float] = []
+    fc: dict[int, list[float]] = {}
+    pers: dict[int, list[float]] = {}
+    for p in acc.preds:
+        if p.error is not None:
+            whole.append(p.error)
+            if p.t * p.dt_s >= warmup_s:
+                after.append(p.error)
+        tot = p.m + p.n
+        if tot <= 0:
+            continue
+        for h_s, v in zip(p.forecast_h_s, p.verified_total, strict=False):
+            if v is not None:
+                fc.setdefault(h_s, []).append(abs(v - tot) / tot)
+            H = round(h_s / p.dt_s)
+            past = acc.obs_total.get(p.t - H)
+            if past is not None:
+                pers.setdefault(h_s, []).append(abs(past - tot) / tot)
+    err: dict[str, Any] = {
+        "whole_run": _mean(whole),
+        "after_warmup": _mean(after),
+        "warmup_s": warmup_s,
+    }
+    for h in sorted(set(fc) | set(pers)):
+        err[f"forecast_{h}s"] = _mean(fc.get(h, []))
+        err[f"persistence_{h}s"] = _mean(pers.get(h, []))
+    return {"error": err, "n_err": len(whole), "fc": fc, "pers": pers, "whole": whole,
+            "after": after}
+
+
+def summarize(
+    messages: Iterable[tuple[str, bytes]],
+    *,
+    scenario: str | None = None,
+    duration_s: float | None = None,
+    seed: int | None = None,
+    warmup_s: float = WARMUP_S,
+) -> dict[str, Any]:
+    """Build the summary from (kind, payload) pairs in recording order."""
+    secs: dict[str, _Acc] = {}
+    counts: dict[str, int] = {}
+    undecodable = 0
+    for kind, payload in messages:
+        counts[kind] = counts.get(kind, 0) + 1
+        if kind not in ("obs", "pred", "params", "policy"):
+            continue
+        try:
+            msg = decode(payload, expected=kind)
+        except MessageError:
+            undecodable += 1
+            continue
+        acc = secs.setdefault(msg.section, _Acc())
+        acc.counts[kind] = acc.counts.get(kind, 0) + 1
+        if isinstance(msg, Obs):
+            acc.obs += 1
+            acc.obs_total[msg.t] = msg.m + msg.n
+            acc.nominal_T_s = msg.nominal_T_s
+        elif isinstance(msg, Pred):
+            acc.preds.append(msg)
+        elif isinstance(msg, Params):
+            acc.params = msg
+        elif isinstance(msg, Policy):
+            acc.policy = msg
+            if msg.delta_star_s is not None:
+                acc.delta.append(msg.delta_star_s)
+
+    per: dict[str, Any] = {}
+    whole: list[float] = []
+    after: list[float] = []
+    fc: dict[int, list[float]] = {}
+    pers: dict[int, list[float]] = {}
+    for name, acc in sorted(secs.items()):
+        f = _section_figures(acc, warmup_s)
+        whole += f["whole"]
+        after += f["after"]
+        for h, v in f["fc"].items():
+            fc.setdefault(h, []).extend(v)
+        for h, v in f["pers"].items():
+            pers.setdefault(h, []).extend(v)
+        per[name] = {"error": f["error"], **_theta_policy(acc), "messages": acc.counts}
+    err: dict[str, Any] = {"whole_run": _mean(whole), "after_warmup": _mean(after),
+                           "warmup_s": warmup_s}
+    for h in sorted(set(fc) | set(pers)):
+        err[f"forecast_{h}s"] = _mean(fc.get(h, []))
+        err[f"persistence_{h}s"] = _mean(pers.get(h, []))
+    first = secs[min(secs)] if secs else _Acc()
+    out: dict[str, Any] = {
+        "scenario": scenario,
+        "duration_s": duration_s,
+        "seed": seed,
+        "error": err,
+        **_theta_policy(first),
+        "messages": {k: counts.get(k, 0) for k in ("obs", "pred", "params", "policy")}
+        | {k: v for k, v in counts.items() if k not in ("obs", "pred", "params", "policy")},
+        "undecodable": undecodable,
+        "sections": per,
+    }
+    return out
+
+
+def _theta_policy(acc: _Acc) -> dict[str, Any]:
+    p, pol = acc.params, acc.policy
+    theta = (
+        {"T_s": p.T_s, "rho": p.rho, "F_veh_per_h": p.F_veh_per_h, "gamma": p.gamma}
+        if p
+        else {"T_s": None, "rho": None, "F_veh_per_h": None, "gamma": None}
+    )
+    d = sorted(acc.delta[len(acc.delta) // 2 :])  # second half of the run
+    spread = None
+    if d:
+        spread = {
+            "p10": d[int(0.1 * (len(d) - 1))],
+            "median": d[(len(d) - 1) // 2],
+            "p90": d[int(0.9 * (len(d) - 1))],
+        }
+    return {
+        "theta": theta,
+        "nominal_T_s": acc.nominal_T_s,
+        "delta_star_s": pol.delta_star_s if pol else None,
+        "delta_star_finite": pol.finite if pol else None,
+        "delta_star_second_half": spread,
+        "b_veh_per_h": pol.b_veh_per_h if pol else None,
+    }
+
+
+def dumps(summary: dict[str, Any]) -> str:
+    def clean(x: Any) -> Any:
+        if isinstance(x, float) and not math.isfinite(x):
+            return None
+        if isinstance(x, dict):
+            return {str(k): clean(v) for k, v in x.items()}
+        if isinstance(x, list | tuple):
+            return [clean(v) for v in x]
+        return x
+
+    return json.dumps(clean(summary), indent=2) + "\n"

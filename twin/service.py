@@ -1,0 +1,215 @@
+"""The live twin service (``hqm twin``): zenoh obs in, pred/params/policy(/control) out.
+
+One process serves any number of sections (each with its own trainer state inside one
+:class:`~twin.core.TwinCore`); several processes split the sections by key expression
+(``--key 'hqm/corridor-a-*/obs'``). The loop is :func:`twin.core.drive`, the same one replay
+uses; only the source (a zenoh subscriber) and the sink (zenoh publishers) are live here.
+
+A periodic ``status`` message (``hqm/<name>/status``, default name ``_twin``) reports samples
+received and accepted, rejections per reason and stream events. Status is the one place a
+wall clock enters (when to send it), and it is never part of replay's comparison.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import threading
+import time
+import tomllib
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from twin import bus
+from twin.core import TwinConfig, TwinCore, drive
+from twin.messages import key_of
+from twin.trainer import TrainerConfig
+
+log = logging.getLogger("hqm.twin")
+
+
+def load_trainer_config(path: str | None, sets: list[str] | None) -> TrainerConfig:
+    """A trainer config from a TOML file (``[trainer]`` table or top level) and ``k=v`` sets."""
+    cfg = TrainerConfig()
+    if path:
+        try:
+            d = tomllib.loads(Path(path).read_text())
+        except OSError as e:
+            raise SystemExit(f"hqm: cannot read trainer config {path}: {e.strerror}") from None
+        except tomllib.TOMLDecodeError as e:
+            raise SystemExit(f"hqm: {path} is not valid TOML: {e}") from None
+        try:
+            cfg = TrainerConfig.from_dict(d.get("trainer", d))
+        except (TypeError, ValueError) as e:
+            raise SystemExit(f"hqm: {path}: {e}") from None
+    if sets:
+        try:
+            cfg = cfg.with_set(sets)
+        except ValueError as e:
+            raise SystemExit(f"hqm: --set: {e}") from None
+    return cfg
+
+
+class TwinService:
+    """A TwinCore on a zenoh session, draining its own subscriber on a thread."""
+
+    def __init__(
+        self,
+        session: Any,
+        config: TwinConfig,
+        *,
+        key_expr: str = "hqm/*/obs",
+        name: str = "_twin",
+        status_interval_s: float = 1.0,
+        queue_size: int = 1 << 16,
+    ) -> None:
+        self.session = session
+        self.core = TwinCore(config)
+        self.key_expr = key_expr
+        self.name = name
+        self.status_interval_s = status_interval_s
+        self.queue_size = queue_size
+        self._pubs: dict[str, Any] = {}
+        self._sub: Any = None
+        self._thread: threading.Thread | None = None
+        self._status_seq = 0
+        self._next_status = 0.0
+        self.published = 0
+        self.error: BaseException | None = None
+
+    def _publisher(self, key: str) -> Any:
+        import zenoh
+
+        pub = self._pubs.get(key)
+        if pub is None:
+            pub = self.session.declare_publisher(
+                key,
+                reliability=zenoh.Reliability.RELIABLE,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+            )
+            self._pubs[key] = pub
+        return pub
+
+    def _sink(self, key: str, payload: bytes) -> None:
+        self._publisher(key).put(payload)
+        self.published += 1
+
+    def _source(self) -> Iterator[tuple[str, bytes]]:
+        for sample in self._sub:
+            yield str(sample.key_expr), sample.payload.to_bytes()
+
+    def _tick(self) -> None:
+        now = time.monotonic()
+        if now >= self._next_status:
+            self._next_status = now + self.status_interval_s
+            self.publish_status()
+
+    def publish_status(self) -> None:
+        st = self.core.status(self.name, self._status_seq)
+        self._status_seq += 1
+        self._publisher(key_of(self.name, "status", self.core.cfg.prefix)).put(st.encode())
+
+    def start(self) -> TwinService:
+        import zenoh
+
+        self._sub = self.session.declare_subscriber(
+            self.key_expr, zenoh.handlers.FifoChannel(self.queue_size)
+        )
+        self._thread = threading.Thread(target=self._run, name="hqm-twin", daemon=True)
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        try:
+            drive(self.core, self._source(), self._sink, self._tick)
+        except BaseException as e:  # pragma: no cover - reported by stop()
+            self.error = e
+            log.exception("twin loop failed")
+
+    def stop(self) -> dict[str, Any]:
+        if self._sub is not None:
+            self._sub.undeclare()
+            self._sub = None
+        if self._thread is not None:
+            self._thread.join(timeout=30)
+        if self.error is None:
+            self.publish_status()
+        for p in self._pubs.values():
+            p.undeclare()
+        self._pubs.clear()
+        return self.summary()
+
+    def summary(self) -> dict[str, Any]:
+        c = self.core
+        return {
+            "sections": len(c.sections),
+            "received": c.received,
+            "accepted": c.accepted,
+            "published": self.published,
+            "rejected": dict(c.rejected),
+            "events": dict(c.events),
+        }
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--key", default="hqm/*/obs", help="obs key expression to serve")
+    parser.add_argument("--config", default=None, metavar="TRAINER.toml", help="trainer config")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one trainer knob (repeatable)",
+    )
+    parser.add_argument("--seed", type=int, default=1, help="seed of the perturbation draws")
+    parser.add_argument(
+        "--close-loop",
+        action="store_true",
+        help="also publish control (the headway the publisher must apply)",
+    )
+    parser.add_argument("--name", default="_twin", help="status key hqm/<name>/status")
+    parser.add_argument("--status-interval", type=float, default=1.0, metavar="S")
+    parser.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help="stop after S wall seconds (default: until SIGINT/SIGTERM)",
+    )
+    bus.add_zenoh_args(parser)
+
+
+def main(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    tcfg = load_trainer_config(args.config, args.set)
+    cfg = TwinConfig(trainer=tcfg, seed=args.seed, close_loop=args.close_loop)
+    opts = bus.options_from_args(args)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    with bus.open_session(opts) as session:
+        svc = TwinService(
+            session, cfg, key_expr=args.key, name=args.name, status_interval_s=args.status_interval
+        ).start()
+        print(f"hqm twin: serving {args.key} on zenoh ({bus.describe(opts)}); Ctrl-C to stop")
+        t0 = time.monotonic()
+        last = -1
+        while not stop.wait(1.0):
+            if args.duration is not None and time.monotonic() - t0 >= args.duration:
+                break
+            if svc.core.accepted != last:
+                last = svc.core.accepted
+                print(
+                    f"  sections {len(svc.core.sections)}  obs {svc.core.accepted}  "
+                    f"rejected {sum(svc.core.rejected.values())}",
+                    flush=True,
+                )
+        s = svc.stop()
+    print(
+        f"hqm twin: {s['accepted']} obs from {s['sections']} sections, "
+        f"{s['published']} messages out, rejected {s['rejected'] or 'none'}, "
+        f"events {s['events'] or 'none'}, {time.monotonic() - t0:.1f} s"
+    )
+    return 0
