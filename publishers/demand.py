@@ -1,0 +1,104 @@
+"""Seeded random demand: a route file of humans and CAV platoons.
+
+Humans (non-CAVs) depart as a Poisson process at ``human_veh_per_h`` on ``hum_src``; CAV
+platoons depart as a Poisson process at ``cav_veh_per_h / l`` platoons per hour on
+``cav_src``, all ``l`` members of a platoon with the same departure time (SUMO inserts them
+one after another as room allows, spread over the lanes: a soft platoon). Randomness comes
+only from ``numpy.random.default_rng(seed)``, so a seed fixes the file byte for byte.
+
+Vehicle ids carry the class: humans ``h<i>``, CAVs ``p<k>.<j>`` (member j of platoon k).
+Both classes use Krauss car following and LC2013 with SUMO's defaults, except the CAV
+headway ``tau`` (short, in-platoon) and desired-speed spread.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from publishers.network import ROUTE_CAV, ROUTE_HUMAN
+from publishers.scenario import Scenario
+
+HUMAN_TYPE = "human"
+CAV_TYPE = "cav"
+VEH_LENGTH_M = 5.0
+MAX_SPEED_MS = 55.55
+
+
+@dataclass(frozen=True)
+class Demand:
+    human_departs: tuple[float, ...]  # departure times [s]
+    platoon_departs: tuple[float, ...]
+    platoon_size: int
+
+    @property
+    def vehicles(self) -> int:
+        return len(self.human_departs) + len(self.platoon_departs) * self.platoon_size
+
+
+def _poisson_times(rng: np.random.Generator, rate_per_s: float, horizon_s: float) -> list[float]:
+    out: list[float] = []
+    if rate_per_s <= 0:
+        return out
+    t = 0.0
+    while True:
+        t += float(rng.exponential(1.0 / rate_per_s))
+        if t >= horizon_s:
+            return out
+        out.append(round(t, 2))
+
+
+def draw(scenario: Scenario) -> Demand:
+    """The departure times of one run (pure function of the scenario and its seed)."""
+    rng = np.random.default_rng(scenario.seed)
+    d = scenario.demand
+    humans = _poisson_times(rng, d.human_veh_per_h / 3600.0, scenario.duration_s)
+    platoons = _poisson_times(rng, d.cav_veh_per_h / d.platoon_size / 3600.0, scenario.duration_s)
+    return Demand(tuple(humans), tuple(platoons), d.platoon_size)
+
+
+def route_xml(scenario: Scenario, demand: Demand) -> str:
+    h, c = scenario.human, scenario.cav
+    lines = [
+        "<routes>",
+        f'    <vType id="{HUMAN_TYPE}" vClass="passenger" carFollowModel="Krauss" '
+        f'laneChangeModel="LC2013" length="{VEH_LENGTH_M}" maxSpeed="{MAX_SPEED_MS}" '
+        f'tau="{h.tau_s}" speedDev="{h.speed_dev}" color="1,0,0"/>',
+        f'    <vType id="{CAV_TYPE}" vClass="passenger" carFollowModel="Krauss" '
+        f'laneChangeModel="LC2013" length="{VEH_LENGTH_M}" maxSpeed="{MAX_SPEED_MS}" '
+        f'tau="{c.tau_s}" speedDev="{c.speed_dev}" color="1,1,0"/>',
+        f'    <route id="r_h" edges="{" ".join(ROUTE_HUMAN)}"/>',
+        f'    <route id="r_c" edges="{" ".join(ROUTE_CAV)}"/>',
+    ]
+    events: list[tuple[float, int, str]] = []
+    for i, t in enumerate(demand.human_departs):
+        events.append(
+            (
+                t,
+                0,
+                f'    <vehicle id="h{i}" type="{HUMAN_TYPE}" route="r_h" depart="{t:.2f}" '
+                'departLane="free" departSpeed="max" departPos="base"/>',
+            )
+        )
+    for k, t in enumerate(demand.platoon_departs):
+        for j in range(demand.platoon_size):
+            events.append(
+                (
+                    t,
+                    1,
+                    f'    <vehicle id="p{k}.{j}" type="{CAV_TYPE}" route="r_c" depart="{t:.2f}" '
+                    'departLane="free" departSpeed="max" departPos="base"/>',
+                )
+            )
+    events.sort(key=lambda e: (e[0], e[1]))  # stable: platoon members stay in order
+    lines += [e[2] for e in events]
+    lines.append("</routes>")
+    return "\n".join(lines) + "\n"
+
+
+def write_routes(scenario: Scenario, path: Path) -> Demand:
+    demand = draw(scenario)
+    path.write_text(route_xml(scenario, demand))
+    return demand

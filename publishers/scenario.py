@@ -1,0 +1,380 @@
+"""Scenario files: TOML in, a frozen, validated :class:`Scenario` out.
+
+A scenario fixes everything the SUMO testbed needs: the road (lanes up/down, section
+length, bottleneck length, road before and after the section), the demand (total flow,
+CAV share, platoon size), the vehicle classes (CAV in-platoon headway), the free-flow speed
+profile, duration, seed and the platoon headway Delta. The shipped files live in
+``publishers/scenarios/`` and are loaded by name (``stationary``, ``nonstationary``); any
+other argument is read as a path.
+
+Every problem raises :class:`ScenarioError` naming the field (dotted, e.g. ``road.lanes_down``)
+and the reason: malformed TOML, unknown key, wrong type, out of range, impossible
+combinations (``lanes_down > lanes_up``, ``bottleneck_m >= length_m`` ...).
+
+Example (all keys; every key but ``section`` has the default shown)::
+
+    section = "mine"              # the <section> of hqm/<section>/<kind>
+    duration_s = 7200             # simulated time [s]
+    seed = 1                      # demand and SUMO seed
+    headway_s = 0.0               # platoon headway Delta at the bottleneck [s]; 0 = off
+
+    [road]
+    lanes_up = 3                  # lanes upstream of the bottleneck
+    lanes_down = 2                # lanes at and after the bottleneck
+    length_m = 1028.0             # section length L: entrance to end of the bottleneck
+    bottleneck_m = 100.0          # the lanes_down stretch at the end of the section
+    upstream_m = 1500.0           # road before the section (incl. the departure edges)
+    downstream_m = 500.0          # road after the section
+
+    [demand]
+    total_veh_per_h = 5000.0      # all vehicles
+    cav_share = 0.254             # fraction of CAVs (in vehicles)
+    platoon_size = 10             # l, CAVs per platoon
+
+    [cav]
+    tau_s = 0.5                   # in-platoon headway of the CAV car-following model [s]
+    speed_dev = 0.0               # CAV desired-speed spread (0 keeps platoons together)
+
+    [human]
+    tau_s = 1.0                   # SUMO defaults for passenger cars
+    speed_dev = 0.1
+
+    [speed]
+    profile_kmh = [[0, 100.0]]    # piecewise-linear (t_s, km/h) points, held beyond the ends
+
+    [sim]
+    step_s = 0.5                  # SUMO sub-step [s]
+    dt_s = 1.0                    # publish step [s]; a multiple of step_s
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import tomllib
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot be run. ``field`` names the culprit, ``reason`` says why."""
+
+    def __init__(self, field: str, reason: str, source: str | None = None) -> None:
+        self.field = field
+        self.reason = reason
+        self.source = source
+        where = f"{source}: " if source else ""
+        super().__init__(f"{where}{field}: {reason}")
+
+
+@dataclass(frozen=True)
+class Road:
+    lanes_up: int = 3
+    lanes_down: int = 2
+    length_m: float = 1028.0
+    bottleneck_m: float = 100.0
+    upstream_m: float = 1500.0
+    downstream_m: float = 500.0
+
+
+@dataclass(frozen=True)
+class Demand:
+    total_veh_per_h: float = 5000.0
+    cav_share: float = 0.254
+    platoon_size: int = 10
+
+    @property
+    def cav_veh_per_h(self) -> float:
+        return self.total_veh_per_h * self.cav_share
+
+    @property
+    def human_veh_per_h(self) -> float:
+        return self.total_veh_per_h - self.cav_veh_per_h
+
+
+@dataclass(frozen=True)
+class VClass:
+    tau_s: float = 1.0
+    speed_dev: float = 0.1
+
+
+@dataclass(frozen=True)
+class Scenario:
+    section: str
+    duration_s: float = 7200.0
+    seed: int = 1
+    headway_s: float = 0.0
+    road: Road = field(default_factory=Road)
+    demand: Demand = field(default_factory=Demand)
+    cav: VClass = field(default_factory=lambda: VClass(tau_s=0.5, speed_dev=0.0))
+    human: VClass = field(default_factory=VClass)
+    profile_kmh: tuple[tuple[float, float], ...] = ((0.0, 100.0),)
+    step_s: float = 0.5
+    dt_s: float = 1.0
+    source_text: str = field(default="", compare=False, repr=False)
+    source: str = field(default="", compare=False)
+    overrides: tuple[tuple[str, Any], ...] = ()
+
+    @property
+    def name(self) -> str:
+        return self.section
+
+    @property
+    def steps(self) -> int:
+        """Publish steps in the run."""
+        return math.floor(self.duration_s / self.dt_s + 1e-9)
+
+    @property
+    def substeps(self) -> int:
+        """SUMO steps per publish step."""
+        return round(self.dt_s / self.step_s)
+
+    def speed_kmh(self, t_s: float) -> float:
+        """Free-flow speed at simulated time ``t_s`` (piecewise linear, held at the ends)."""
+        pts = self.profile_kmh
+        if t_s <= pts[0][0]:
+            return pts[0][1]
+        for (t0, v0), (t1, v1) in itertools.pairwise(pts):
+            if t_s <= t1:
+                return v0 + (v1 - v0) * (t_s - t0) / (t1 - t0)
+        return pts[-1][1]
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d.pop("source_text")
+        d["profile_kmh"] = [list(p) for p in self.profile_kmh]
+        d["overrides"] = dict(self.overrides)
+        return d
+
+    def with_overrides(
+        self,
+        *,
+        duration_s: float | None = None,
+        seed: int | None = None,
+        headway_s: float | None = None,
+    ) -> Scenario:
+        """A copy with some top-level values replaced (validated like the file's)."""
+        changes: dict[str, Any] = {}
+        if duration_s is not None:
+            changes["duration_s"] = _num("duration_s", duration_s, gt=0)
+        if seed is not None:
+            changes["seed"] = _int("seed", seed, ge=0)
+        if headway_s is not None:
+            changes["headway_s"] = _num("headway_s", headway_s, ge=0)
+        if not changes:
+            return self
+        ov = dict(self.overrides)
+        ov.update(changes)
+        return replace(self, overrides=tuple(sorted(ov.items())), **changes)
+
+
+# --------------------------------------------------------------------------- validation
+
+
+def _int(name: str, x: Any, *, ge: int | None = None, le: int | None = None) -> int:
+    if isinstance(x, bool) or not isinstance(x, int):
+        raise ScenarioError(name, f"expected an integer, got {type(x).__name__} {x!r}")
+    if ge is not None and x < ge:
+        raise ScenarioError(name, f"out of range: {x} (must be >= {ge})")
+    if le is not None and x > le:
+        raise ScenarioError(name, f"out of range: {x} (must be <= {le})")
+    return x
+
+
+def _num(
+    name: str,
+    x: Any,
+    *,
+    ge: float | None = None,
+    gt: float | None = None,
+    le: float | None = None,
+) -> float:
+    if isinstance(x, bool) or not isinstance(x, int | float):
+        raise ScenarioError(name, f"expected a number, got {type(x).__name__} {x!r}")
+    x = float(x)
+    if not math.isfinite(x):
+        raise ScenarioError(name, f"not a finite number: {x!r}")
+    if ge is not None and x < ge:
+        raise ScenarioError(name, f"out of range: {x} (must be >= {ge})")
+    if gt is not None and x <= gt:
+        raise ScenarioError(name, f"out of range: {x} (must be > {gt})")
+    if le is not None and x > le:
+        raise ScenarioError(name, f"out of range: {x} (must be <= {le})")
+    return x
+
+
+_TOP = {"section", "duration_s", "seed", "headway_s"}
+_TABLES: dict[str, set[str]] = {
+    "road": {f for f in Road.__dataclass_fields__},
+    "demand": {f for f in Demand.__dataclass_fields__},
+    "cav": {"tau_s", "speed_dev"},
+    "human": {"tau_s", "speed_dev"},
+    "speed": {"profile_kmh"},
+    "sim": {"step_s", "dt_s"},
+}
+
+
+def _table(d: dict[str, Any], name: str) -> dict[str, Any]:
+    t = d.get(name, {})
+    if not isinstance(t, dict):
+        raise ScenarioError(name, f"expected a table [{name}], got {type(t).__name__}")
+    for k in t:
+        if k not in _TABLES[name]:
+            known = ", ".join(sorted(_TABLES[name]))
+            raise ScenarioError(f"{name}.{k}", f"unknown key (known: {known})")
+    return t
+
+
+def _profile(x: Any) -> tuple[tuple[float, float], ...]:
+    name = "speed.profile_kmh"
+    if not isinstance(x, list) or not x:
+        raise ScenarioError(name, "expected a non-empty list of [t_s, km/h] pairs")
+    pts: list[tuple[float, float]] = []
+    for i, p in enumerate(x):
+        if not isinstance(p, list) or len(p) != 2:
+            raise ScenarioError(f"{name}[{i}]", f"expected a [t_s, km/h] pair, got {p!r}")
+        t = _num(f"{name}[{i}][0]", p[0], ge=0)
+        v = _num(f"{name}[{i}][1]", p[1], gt=0, le=250)
+        if pts and t <= pts[-1][0]:
+            raise ScenarioError(f"{name}[{i}][0]", f"times must increase ({t} after {pts[-1][0]})")
+        pts.append((t, v))
+    return tuple(pts)
+
+
+def from_dict(d: dict[str, Any], *, source_text: str = "", source: str = "") -> Scenario:
+    """Validate a parsed TOML document and build its :class:`Scenario`."""
+    for k in d:
+        if k not in _TOP and k not in _TABLES:
+            known = ", ".join(sorted(_TOP | set(_TABLES)))
+            raise ScenarioError(k, f"unknown key (known: {known})")
+    if "section" not in d:
+        raise ScenarioError("section", "missing (the section name is required)")
+    section = d["section"]
+    if not isinstance(section, str):
+        raise ScenarioError("section", f"expected a string, got {type(section).__name__}")
+    from twin.messages import SECTION_RE
+
+    if not SECTION_RE.match(section):
+        raise ScenarioError("section", f"{section!r}: expected 1-64 characters of [A-Za-z0-9_-]")
+    dflt = Scenario(section=section)
+    duration = _num("duration_s", d.get("duration_s", dflt.duration_s), gt=0, le=7 * 86400)
+    seed = _int("seed", d.get("seed", dflt.seed), ge=0, le=2**31 - 1)
+    headway = _num("headway_s", d.get("headway_s", dflt.headway_s), ge=0, le=600)
+
+    r, r0 = _table(d, "road"), Road()
+    road = Road(
+        lanes_up=_int("road.lanes_up", r.get("lanes_up", r0.lanes_up), ge=1, le=8),
+        lanes_down=_int("road.lanes_down", r.get("lanes_down", r0.lanes_down), ge=1, le=8),
+        length_m=_num("road.length_m", r.get("length_m", r0.length_m), gt=0, le=50_000),
+        bottleneck_m=_num(
+            "road.bottleneck_m", r.get("bottleneck_m", r0.bottleneck_m), ge=40, le=50_000
+        ),
+        upstream_m=_num("road.upstream_m", r.get("upstream_m", r0.upstream_m), ge=600),
+        downstream_m=_num("road.downstream_m", r.get("downstream_m", r0.downstream_m), ge=100),
+    )
+    if road.lanes_down > road.lanes_up:
+        raise ScenarioError(
+            "road.lanes_down",
+            f"impossible: {road.lanes_down} lanes at the bottleneck but only "
+            f"{road.lanes_up} upstream (lanes_down must be <= lanes_up)",
+        )
+    if road.bottleneck_m > road.length_m - 50:
+        raise ScenarioError(
+            "road.bottleneck_m",
+            f"impossible: {road.bottleneck_m} m bottleneck in a {road.length_m} m section "
+            "(the section needs at least 50 m before the lane drop)",
+        )
+
+    dm, d0 = _table(d, "demand"), Demand()
+    demand = Demand(
+        total_veh_per_h=_num(
+            "demand.total_veh_per_h",
+            dm.get("total_veh_per_h", d0.total_veh_per_h),
+            ge=0,
+            le=30_000,
+        ),
+        cav_share=_num("demand.cav_share", dm.get("cav_share", d0.cav_share), ge=0, le=1),
+        platoon_size=_int(
+            "demand.platoon_size", dm.get("platoon_size", d0.platoon_size), ge=1, le=100
+        ),
+    )
+
+    def vclass(name: str, dv: VClass) -> VClass:
+        t = _table(d, name)
+        return VClass(
+            tau_s=_num(f"{name}.tau_s", t.get("tau_s", dv.tau_s), gt=0, le=10),
+            speed_dev=_num(f"{name}.speed_dev", t.get("speed_dev", dv.speed_dev), ge=0, le=1),
+        )
+
+    cav, human = vclass("cav", dflt.cav), vclass("human", dflt.human)
+    sp = _table(d, "speed")
+    profile = _profile(sp["profile_kmh"]) if "profile_kmh" in sp else dflt.profile_kmh
+    sm = _table(d, "sim")
+    step = _num("sim.step_s", sm.get("step_s", dflt.step_s), gt=0, le=10)
+    dt = _num("sim.dt_s", sm.get("dt_s", dflt.dt_s), gt=0, le=60)
+    k = dt / step
+    if abs(k - round(k)) > 1e-9 or round(k) < 1:
+        raise ScenarioError(
+            "sim.dt_s", f"impossible: publish step {dt} s is not a multiple of step_s {step} s"
+        )
+    if cav.tau_s < step:
+        raise ScenarioError(
+            "cav.tau_s",
+            f"impossible: headway {cav.tau_s} s below the SUMO step {step} s "
+            "(Krauss collides; see PAPER.md)",
+        )
+    if human.tau_s < step:
+        raise ScenarioError("human.tau_s", f"impossible: {human.tau_s} s below step_s {step} s")
+    return Scenario(
+        section=section,
+        duration_s=duration,
+        seed=seed,
+        headway_s=headway,
+        road=road,
+        demand=demand,
+        cav=cav,
+        human=human,
+        profile_kmh=profile,
+        step_s=step,
+        dt_s=dt,
+        source_text=source_text,
+        source=source,
+    )
+
+
+def shipped() -> list[str]:
+    """Names of the scenarios shipped in ``publishers/scenarios/``."""
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+
+
+def parse_scenario(text: str, source: str = "<string>") -> Scenario:
+    """Parse and validate TOML text."""
+    try:
+        d = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError("<toml>", f"malformed TOML: {e}", source) from None
+    try:
+        return from_dict(d, source_text=text, source=source)
+    except ScenarioError as e:
+        raise ScenarioError(e.field, e.reason, source) from None
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """A shipped scenario by name (``stationary``) or a TOML file by path."""
+    s = str(name_or_path)
+    p = Path(s)
+    if p.suffix != ".toml" and "/" not in s and (SCENARIO_DIR / f"{s}.toml").is_file():
+        p = SCENARIO_DIR / f"{s}.toml"
+    if not p.is_file():
+        raise ScenarioError(
+            "<scenario>",
+            f"{s!r} is neither a shipped scenario ({', '.join(shipped())}) nor a file",
+        )
+    try:
+        text = p.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        raise ScenarioError("<scenario>", f"cannot read {p}: {e}") from None
+    return parse_scenario(text, source=str(p))

@@ -1,0 +1,461 @@
+"""The SUMO testbed: one libsumo simulation of a scenario, counted per publish step.
+
+``Testbed(scenario)`` is a context manager that owns the (one per process) libsumo
+simulation: it builds the net (:mod:`publishers.network`), draws the demand
+(:mod:`publishers.demand`), starts SUMO at ``step_s`` (0.5 s) sub-steps and, per publish
+step of ``dt_s`` (1 s), returns one :class:`twin.messages.Obs`.
+
+Counting (exact bookkeeping). A vehicle is *on the section* while its front is on a lane
+of ``sec``, of the lane-drop junction's internal edges, or of ``bn`` (see
+:mod:`publishers.network`). The testbed reads those edges' vehicle lists after every
+sub-step; a vehicle is *in* at the first sub-step it is on the section and *out* at the
+first sub-step it is not any more (it went on to ``down``, or was teleported away). Step t
+covers simulated time (t·dt, (t+1)·dt]; obs.t = t starts at 0.
+
+- ``a(t)``: non-CAVs in during step t; ``m(t)``: non-CAVs on the section at its end.
+- ``n(t)``: CAVs physically on the section at the end of step t.
+- ``b(t)``: whole platoons. A platoon is counted, all ``l`` members at once, in the step
+  where its first member (whichever member enters first) enters the section. The other
+  members follow over the next seconds, so n(t) ramps up while a platoon enters.
+
+So two conservation laws hold at every step, exactly:
+
+- physical: Σa − (non-CAVs out) = m and (CAVs in) − (CAVs out) = n;
+- batched:  Σb − (CAVs out) = n + pending(t), where pending(t) ≥ 0 is the number of
+  members of already-announced platoons not yet on the section (:attr:`Testbed.pending`;
+  0 whenever no platoon is part-way in).
+
+Headway regulation (Δ > 0): when a platoon departs, its target time at the bottleneck
+(the lane drop, end of ``sec``) is ``max(own nominal arrival, leader's expected arrival + Δ)``
+where the nominal arrival is now + distance / free-flow speed and the leader is the
+platoon that departed before it (its actual passing time once it passed). Every publish
+step the guideline speed distance/(target − now) (at most the free-flow speed, at least
+1 m/s) is applied as the maximum speed of all members until they pass the lane drop;
+targets are refreshed each step with the current Δ, so a live change (``set_headway``,
+from ``control`` messages) acts on the platoons still upstream. A platoon's passing time
+is the first instant one of its members is past the lane drop, so measured head-to-head
+gaps between consecutive platoons are ≥ Δ up to the 0.5-s sub-step and the car following.
+Δ = 0 switches the regulation off (all platoons at the free-flow speed).
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+import tempfile
+from collections.abc import Iterator, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from publishers import demand as demand_mod
+from publishers.network import DROP_NODE, build_network
+from publishers.scenario import Scenario
+from twin.messages import Obs
+
+_ACTIVE: list[Testbed] = []
+QUEUE_SPEED_SHARE = 0.6  # a step "has a queue" when sec's mean speed is below 60 % of v_free
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """One vehicle's trip through the section (times are simulated seconds)."""
+
+    vid: str
+    cls: str  # "human" or "cav"
+    platoon: int  # platoon index, -1 for humans
+    t_in_s: float
+    t_out_s: float
+    t_bottleneck_s: float | None
+    travel_time_s: float
+    free_flow_s: float  # L / own desired free-flow speed at entry
+
+    @property
+    def delay_s(self) -> float:
+        return self.travel_time_s - self.free_flow_s
+
+
+def mean_delay(outcomes: Sequence[Outcome]) -> dict[str, float]:
+    """Mean delay (travel time − free-flow travel time) [s] by class and over all.
+
+    Keys ``human``, ``cav``, ``all``; NaN where a class has no vehicle.
+    """
+    out: dict[str, float] = {}
+    for cls in ("human", "cav", "all"):
+        sel = [o.delay_s for o in outcomes if cls == "all" or o.cls == cls]
+        out[cls] = sum(sel) / len(sel) if sel else math.nan
+    return out
+
+
+@dataclass
+class _Platoon:
+    k: int
+    members: list[str]
+    departed_s: float | None = None
+    nominal_s: float | None = None  # nominal arrival at the lane drop, set at departure
+    target_s: float | None = None
+    passed_s: float | None = None
+    entered: set[str] = field(default_factory=set)
+    announced: bool = False
+
+
+def _parse_vid(vid: str) -> tuple[str, int, int]:
+    if vid.startswith("p"):
+        k, j = vid[1:].split(".")
+        return "cav", int(k), int(j)
+    return "human", -1, -1
+
+
+class Testbed:
+    """One libsumo run of a scenario. Use as a context manager; ``step()`` per publish step."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        *,
+        run_id: str | None = None,
+        additional_files: Sequence[str | Path] = (),
+        sumo_args: Sequence[str] = (),
+    ) -> None:
+        self.scenario = scenario
+        self.run_id = run_id or f"{scenario.section}-s{scenario.seed}"
+        self.headway_s = float(scenario.headway_s)
+        self._additional = [str(p) for p in additional_files]
+        self._extra_args = list(sumo_args)
+        self._workdir: Path | None = None
+        self._started = False
+        self._closed = False
+        self.t = 0
+        self.L_m = 0.0
+        self.collisions = 0
+        self.teleports = 0
+        self.max_pending_insertion = 0
+        self.halting_sum = 0
+        self.halting_max = 0
+        self.queue_steps = 0
+        self.cum_in = {"human": 0, "cav": 0}
+        self.cum_out = {"human": 0, "cav": 0}
+        self.cum_a = 0
+        self.cum_b = 0
+        self._on: dict[str, float] = {}  # vid -> entry time, on the section now
+        self._passed: dict[str, float] = {}  # vid -> lane-drop passing time (on section)
+        self._ff: dict[str, float] = {}  # vid -> free-flow traverse time at entry
+        self._outcomes: list[Outcome] = []
+        self._platoons: list[_Platoon] = []
+        self._regulated: set[str] = set()
+        self._v_kmh = scenario.speed_kmh(0.0)
+
+    # ------------------------------------------------------------------ lifecycle
+    def __enter__(self) -> Testbed:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def start(self) -> None:
+        import libsumo
+
+        if self._started:
+            raise RuntimeError("this Testbed was already started")
+        if _ACTIVE or libsumo.simulation.isLoaded():
+            raise RuntimeError(
+                "a libsumo simulation is already running in this process "
+                "(libsumo allows one at a time: close the other Testbed first)"
+            )
+        sc = self.scenario
+        net = build_network(sc.road, sc.speed_kmh(0.0) / 3.6)
+        self._workdir = Path(tempfile.mkdtemp(prefix="hqm-testbed-"))
+        routes = self._workdir / "demand.rou.xml"
+        self.demand = demand_mod.write_routes(sc, routes)
+        self._platoons = [
+            _Platoon(k, [f"p{k}.{j}" for j in range(self.demand.platoon_size)])
+            for k in range(len(self.demand.platoon_departs))
+        ]
+        self.sumo_cmd = sumo_command(sc, net.net, routes, self._additional) + self._extra_args
+        libsumo.start(self.sumo_cmd)
+        _ACTIVE.append(self)
+        self._started = True
+        self._lib = libsumo
+        self._drop_edges = tuple(
+            e for e in libsumo.edge.getIDList() if e.startswith(f":{DROP_NODE}_")
+        )
+        self._bneck_edges = (*self._drop_edges, "bn")
+        self._all_lanes = tuple(libsumo.lane.getIDList())
+        internal = [libsumo.lane.getLength(f"{e}_0") for e in self._drop_edges]
+        self.L_m = round(
+            libsumo.lane.getLength("sec_0")
+            + (sum(internal) / len(internal) if internal else 0.0)
+            + libsumo.lane.getLength("bn_0"),
+            2,
+        )
+        self.sec_length_m = libsumo.lane.getLength("sec_0")
+
+    def close(self) -> None:
+        if self._started and not self._closed:
+            self._closed = True
+            try:
+                self._lib.close()
+            finally:
+                if self in _ACTIVE:
+                    _ACTIVE.remove(self)
+                if self._workdir is not None:
+                    shutil.rmtree(self._workdir, ignore_errors=True)
+
+    # ------------------------------------------------------------------ control
+    def set_headway(self, delta_s: float) -> None:
+        """Apply a platoon headway Δ [s] from now on (0 switches the regulation off)."""
+        d = float(delta_s)
+        if not math.isfinite(d) or d < 0:
+            raise ValueError(f"headway_s: expected a finite number >= 0, got {delta_s!r}")
+        self.headway_s = d
+
+    # ------------------------------------------------------------------ stepping
+    @property
+    def steps(self) -> int:
+        return self.scenario.steps
+
+    @property
+    def done(self) -> bool:
+        return self.t >= self.steps
+
+    @property
+    def pending(self) -> int:
+        """Members of announced platoons (counted in b) not yet on the section."""
+        return sum(len(p.members) - len(p.entered) for p in self._platoons if p.announced)
+
+    def __iter__(self) -> Iterator[Obs]:
+        while not self.done:
+            yield self.step()
+
+    def step(self) -> Obs:
+        """Advance one publish step and return its observation."""
+        if not self._started or self._closed:
+            raise RuntimeError("Testbed is not running (use it as a context manager)")
+        if self.done:
+            raise StopIteration("the scenario's duration is over")
+        lib = self._lib
+        sc = self.scenario
+        t = self.t
+        v_kmh = sc.speed_kmh(t * sc.dt_s)
+        if abs(v_kmh - self._v_kmh) > 1e-9:
+            v_ms = v_kmh / 3.6
+            for lane in self._all_lanes:
+                lib.lane.setMaxSpeed(lane, v_ms)
+            self._v_kmh = v_kmh
+        if self.headway_s > 0 or self._regulated:
+            self._regulate(lib.simulation.getTime())
+        a = b = 0
+        for _ in range(sc.substeps):
+            lib.simulationStep()
+            now = lib.simulation.getTime()
+            self.collisions += lib.simulation.getCollidingVehiclesNumber()
+            self.teleports += lib.simulation.getStartingTeleportNumber()
+            if self.headway_s > 0:
+                for vid in lib.simulation.getDepartedIDList():
+                    if vid[0] == "p":
+                        self._on_depart(vid, now)
+            da, db = self._count(now)
+            a += da
+            b += db
+        self.max_pending_insertion = max(
+            self.max_pending_insertion, len(lib.simulation.getPendingVehicles())
+        )
+        halting = lib.edge.getLastStepHaltingNumber("sec")
+        self.halting_sum += halting
+        self.halting_max = max(self.halting_max, halting)
+        self.queue_steps += lib.edge.getLastStepMeanSpeed("sec") < QUEUE_SPEED_SHARE * v_kmh / 3.6
+        self.cum_a += a
+        self.cum_b += b
+        m = sum(1 for v in self._on if v[0] != "p")
+        n = len(self._on) - m
+        obs = Obs(
+            run_id=self.run_id,
+            section=sc.section,
+            seq=t,
+            t=t,
+            dt_s=sc.dt_s,
+            a=a,
+            b=b,
+            m=m,
+            n=n,
+            l=sc.demand.platoon_size,
+            v_free_kmh=round(v_kmh, 6),
+            L_m=self.L_m,
+            headway_s=self.headway_s,
+        )
+        self.t += 1
+        return obs
+
+    def _count(self, now: float) -> tuple[int, int]:
+        """Update the section membership after one sub-step; return (humans in, b batch)."""
+        edge_ids = self._lib.edge.getLastStepVehicleIDs
+        current: set[str] = set(edge_ids("sec"))
+        for e in self._bneck_edges:
+            for vid in edge_ids(e):
+                current.add(vid)
+                if vid not in self._passed:
+                    self._passed[vid] = now
+                    if vid[0] == "p":
+                        self._on_pass(vid, now)
+        on = self._on
+        a = b = 0
+        for vid in [v for v in on if v not in current]:
+            t_in = on.pop(vid)
+            cls, k, _ = _parse_vid(vid)
+            self.cum_out[cls] += 1
+            self._outcomes.append(
+                Outcome(
+                    vid,
+                    cls,
+                    k,
+                    t_in,
+                    now,
+                    self._passed.pop(vid, None),
+                    now - t_in,
+                    self._ff.pop(vid, math.nan),
+                )
+            )
+        new = current.difference(on)
+        if new:
+            v_ms = self._v_kmh / 3.6
+            for vid in sorted(new):
+                on[vid] = now
+                cls, k, _ = _parse_vid(vid)
+                self.cum_in[cls] += 1
+                f = self._lib.vehicle.getSpeedFactor(vid)
+                self._ff[vid] = self.L_m / min(v_ms * f, demand_mod.MAX_SPEED_MS)
+                if cls == "human":
+                    a += 1
+                else:
+                    p = self._platoons[k]
+                    p.entered.add(vid)
+                    if not p.announced:
+                        p.announced = True
+                        b += len(p.members)
+        return a, b
+
+    # ------------------------------------------------------------------ regulation
+    def _distance(self, vid: str) -> float | None:
+        d = self._lib.vehicle.getDrivingDistance(vid, "sec", self.sec_length_m)
+        return d if d >= 0 else None
+
+    def _on_depart(self, vid: str, now: float) -> None:
+        _, k, _ = _parse_vid(vid)
+        p = self._platoons[k]
+        if p.departed_s is None:
+            p.departed_s = now
+            d = self._distance(vid)
+            v = self._v_kmh / 3.6
+            p.nominal_s = now + (d if d is not None else 0.0) / v
+            self._regulate(now, only=p)
+        elif p.target_s is not None and p.passed_s is None:
+            self._regulate(now, only=p)
+
+    def _on_pass(self, vid: str, now: float) -> None:
+        _, k, _ = _parse_vid(vid)
+        p = self._platoons[k]
+        if p.passed_s is None:
+            p.passed_s = now
+        if vid in self._regulated:
+            self._regulated.discard(vid)
+            self._lib.vehicle.setMaxSpeed(vid, demand_mod.MAX_SPEED_MS)
+
+    def _regulate(self, now: float, only: _Platoon | None = None) -> None:
+        """Refresh targets and guideline speeds of the platoons still upstream."""
+        lib = self._lib
+        delta = self.headway_s
+        v_free = self._v_kmh / 3.6
+        if delta <= 0:
+            for vid in list(self._regulated):
+                self._regulated.discard(vid)
+                lib.vehicle.setMaxSpeed(vid, demand_mod.MAX_SPEED_MS)
+            return
+        departed = set(lib.vehicle.getIDList())
+        leader_eta: float | None = None
+        for p in self._platoons:
+            if p.departed_s is None:
+                break
+            if p.passed_s is not None:
+                leader_eta, p.target_s = p.passed_s, None
+                continue
+            members = [v for v in p.members if v in departed and v not in self._passed]
+            dists = [d for d in (self._distance(v) for v in members) if d is not None]
+            d = min(dists) if dists else 0.0
+            eta_free = now + d / v_free
+            target = max(p.nominal_s or eta_free, eta_free)
+            if leader_eta is not None:
+                target = max(target, leader_eta + delta)
+            p.target_s = target
+            leader_eta = target
+            if only is not None and p is not only:
+                continue
+            left = target - now
+            v = v_free if left <= 1e-6 else min(v_free, max(1.0, d / left))
+            for vid in members:
+                lib.vehicle.setMaxSpeed(vid, v)
+                self._regulated.add(vid)
+
+    # ------------------------------------------------------------------ results
+    def outcomes(self) -> list[Outcome]:
+        """Every vehicle that has passed through the section so far."""
+        return list(self._outcomes)
+
+    def platoon_passing_times(self) -> list[float]:
+        """Lane-drop passing time of each platoon that passed it, in platoon order."""
+        return [p.passed_s for p in self._platoons if p.passed_s is not None]
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "run_id": self.run_id,
+            "scenario": self.scenario.section,
+            "seed": self.scenario.seed,
+            "steps": self.t,
+            "simulated_s": self.t * self.scenario.dt_s,
+            "L_m": self.L_m,
+            "headway_s": self.headway_s,
+            "vehicles_in": dict(self.cum_in),
+            "vehicles_out": dict(self.cum_out),
+            "on_section": len(self._on),
+            "platoons_in": sum(1 for p in self._platoons if p.announced),
+            "collisions": self.collisions,
+            "teleports": self.teleports,
+            "max_insertion_backlog": self.max_pending_insertion,
+            "queue": {
+                "halting_veh_mean": self.halting_sum / self.t if self.t else 0.0,
+                "halting_veh_max": self.halting_max,
+                "steps_with_queue_share": self.queue_steps / self.t if self.t else 0.0,
+            },
+            "mean_delay_s": mean_delay(self._outcomes),
+        }
+
+
+def outcomes_as_dicts(outcomes: Sequence[Outcome]) -> list[dict[str, Any]]:
+    return [asdict(o) for o in outcomes]
+
+
+def sumo_binary() -> str:
+    import sumo
+
+    return str(Path(sumo.SUMO_HOME) / "bin" / "sumo")
+
+
+def sumo_command(
+    scenario: Scenario, net: Path, routes: Path, additional: Sequence[str] = ()
+) -> list[str]:
+    """The SUMO command line of a scenario (also what the benchmark's bare run uses)."""
+    cmd = [
+        sumo_binary(),
+        "--net-file", str(net),
+        "--route-files", str(routes),
+        "--step-length", f"{scenario.step_s}",
+        "--seed", str(scenario.seed),
+        "--begin", "0",
+        "--no-step-log", "true",
+        "--duration-log.disable", "true",
+        "--no-warnings", "true",
+        "--xml-validation", "never",
+    ]  # fmt: skip
+    if additional:
+        cmd += ["--additional-files", ",".join(additional)]
+    return cmd
