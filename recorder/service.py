@@ -1,0 +1,334 @@
+"""The recorder service: every sample on ``hqm/**`` into an MCAP file, verbatim.
+
+``Recorder(session, path, ...)`` declares one subscriber with a large FIFO channel (a full
+FIFO blocks zenoh's receive path instead of dropping, and zenoh subscribers are RELIABLE,
+so backpressure reaches the publishers rather than losing samples) and drains it on a
+background thread into :class:`recorder.writer.McapRecorder`. A second thread ticks the
+writer so a quiet stream still gets its last chunk to disk within ``flush_interval_s``.
+
+It never decodes-and-rejects: every sample is written as it came. It only scans each
+payload for ``"seq"`` and ``"run_id"`` (a regular expression over the bytes, not a JSON
+decode) to tell, per key, a gap, a duplicate, a reordering or a restart (``run_id``
+changed) from the normal case. The first of each kind of event on a key is logged
+(``hqm.recorder`` logger, WARNING), later ones are counted; :meth:`Recorder.stop` returns
+the figures. A payload without a readable seq counts as ``no_seq`` and is recorded anyway.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+import threading
+import time
+from collections.abc import Iterable, Mapping
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from recorder.writer import (
+    DEFAULT_CHUNK_SIZE,
+    DEFAULT_FLUSH_INTERVAL_S,
+    McapRecorder,
+    RecorderError,
+)
+
+log = logging.getLogger("hqm.recorder")
+
+FIFO_CAPACITY = 1 << 18  # samples; a full FIFO blocks zenoh (backpressure), never drops
+MAX_MISSING_TRACKED = 100_000  # per key: seqs remembered to tell a late arrival from a dup
+
+_SEQ_RE = re.compile(rb'"seq"\s*:\s*(\d+)\s*[,}]')
+_RUN_RE = re.compile(rb'"run_id"\s*:\s*"((?:[^"\\]|\\.)*)"')
+
+
+def scan_seq(payload: bytes) -> tuple[bytes | None, int | None]:
+    """(run_id, seq) found in a payload, each None when absent or unreadable."""
+    m = _SEQ_RE.search(payload)
+    r = _RUN_RE.search(payload)
+    return (r.group(1) if r else None, int(m.group(1)) if m else None)
+
+
+@dataclass
+class KeyStats:
+    """What arrived on one key, and what the seq numbers say about it."""
+
+    messages: int = 0
+    bytes: int = 0
+    gaps: int = 0  # events: seq jumped forward
+    missing: int = 0  # seqs skipped by those jumps and never seen since
+    duplicates: int = 0  # a seq seen before
+    reorders: int = 0  # a skipped seq that arrived late
+    restarts: int = 0  # run_id changed (seq restarts; not a gap)
+    no_seq: int = 0  # payloads without a readable seq
+    first_seq: int | None = None
+    last_seq: int | None = None
+    run_id: str | None = None
+    _max_seq: int | None = field(default=None, repr=False)
+    _missing: set[int] = field(default_factory=set, repr=False)
+    _logged: set[str] = field(default_factory=set, repr=False)
+
+    def summary(self) -> dict[str, Any]:
+        d = asdict(self)
+        for k in ("_max_seq", "_missing", "_logged"):
+            d.pop(k)
+        return d
+
+
+class SeqTracker:
+    """Per-key gap/duplicate/reorder/restart detection from payload seq numbers."""
+
+    def __init__(self) -> None:
+        self.keys: dict[str, KeyStats] = {}
+
+    def observe(self, key: str, payload: bytes) -> str | None:
+        """Account one payload; returns the event it showed (gap, duplicate ...) or None."""
+        st = self.keys.get(key)
+        if st is None:
+            st = self.keys[key] = KeyStats()
+        st.messages += 1
+        st.bytes += len(payload)
+        run_b, seq = scan_seq(payload)
+        if seq is None:
+            st.no_seq += 1
+            return None
+        run = run_b.decode("utf-8", "replace") if run_b is not None else None
+        event = None
+        if st._max_seq is None or (run is not None and st.run_id is not None and run != st.run_id):
+            if st._max_seq is not None:
+                st.restarts += 1
+                event = "restart"
+            st.run_id = run if run is not None else st.run_id
+            st._max_seq = seq
+            st._missing.clear()
+            st.first_seq = seq if st.first_seq is None else st.first_seq
+        elif seq == st._max_seq + 1:
+            st._max_seq = seq
+        elif seq > st._max_seq + 1:
+            st.gaps += 1
+            skipped = seq - st._max_seq - 1
+            st.missing += skipped
+            if len(st._missing) + skipped <= MAX_MISSING_TRACKED:
+                st._missing.update(range(st._max_seq + 1, seq))
+            event = "gap"
+            detail = f"seq {st._max_seq} -> {seq} ({skipped} missing)"
+            st._max_seq = seq
+            self._log_once(key, st, event, detail)
+        elif seq in st._missing:
+            st._missing.discard(seq)
+            st.missing -= 1
+            st.reorders += 1
+            event = "reorder"
+            self._log_once(key, st, event, f"seq {seq} arrived after {st._max_seq}")
+        else:
+            st.duplicates += 1
+            event = "duplicate"
+            self._log_once(key, st, event, f"seq {seq} again (latest {st._max_seq})")
+        if event == "restart":
+            self._log_once(key, st, event, f"run_id changed to {run!r}, seq restarts at {seq}")
+        st.last_seq = seq
+        return event
+
+    @staticmethod
+    def _log_once(key: str, st: KeyStats, event: str, detail: str) -> None:
+        if event in st._logged:
+            return
+        st._logged.add(event)
+        log.log(
+            logging.INFO if event == "restart" else logging.WARNING,
+            "%s: %s: %s; further %ss on this key are counted, not logged",
+            key,
+            event,
+            detail,
+            event,
+        )
+
+
+def _sample_times(sample: Any, now_ns: int) -> int:
+    ts = sample.timestamp
+    if ts is None:
+        return now_ns
+    try:
+        return int(ts.get_time_as_ntp64().as_nanos())
+    except (AttributeError, ValueError, OverflowError):
+        return now_ns
+
+
+class Recorder:
+    """Subscribe to ``key_expr`` on ``session`` and record every sample to ``path``."""
+
+    def __init__(
+        self,
+        session: Any,
+        path: str | os.PathLike[str],
+        *,
+        key_expr: str = "hqm/**",
+        metadata: Mapping[str, Mapping[str, Any]] | None = None,
+        attachments: Iterable[tuple[str, bytes] | tuple[str, bytes, str]] = (),
+        chunk_size: int = DEFAULT_CHUNK_SIZE,
+        flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S,
+        fifo_capacity: int = FIFO_CAPACITY,
+    ) -> None:
+        self.session = session
+        self.path = Path(path)
+        self.key_expr = key_expr
+        self.fifo_capacity = fifo_capacity
+        self.writer = McapRecorder(
+            path,
+            metadata=metadata,
+            attachments=attachments,
+            chunk_size=chunk_size,
+            flush_interval_s=flush_interval_s,
+        )
+        self.tracker = SeqTracker()
+        self.error: str | None = None
+        self.received = 0
+        self._subscriber: Any = None
+        self._drain: threading.Thread | None = None
+        self._ticker: threading.Thread | None = None
+        self._stopping = threading.Event()
+        self._t0 = time.monotonic()
+        self._wall_s: float | None = None
+        self._summary: dict[str, Any] | None = None
+        self._lock = threading.Lock()
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> Recorder:
+        import zenoh
+
+        self._t0 = time.monotonic()
+        self._subscriber = self.session.declare_subscriber(
+            self.key_expr, zenoh.handlers.FifoChannel(self.fifo_capacity)
+        )
+        self._drain = threading.Thread(target=self._drain_loop, name="hqm-recorder", daemon=True)
+        self._ticker = threading.Thread(
+            target=self._tick_loop, name="hqm-recorder-flush", daemon=True
+        )
+        self._drain.start()
+        self._ticker.start()
+        return self
+
+    def __enter__(self) -> Recorder:
+        return self.start() if self._subscriber is None else self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def _drain_loop(self) -> None:
+        write = self.writer.write
+        observe = self.tracker.observe
+        try:
+            for sample in self._subscriber:
+                now = time.time_ns()
+                key = str(sample.key_expr)
+                payload = sample.payload.to_bytes()
+                publish = now if sample.timestamp is None else _sample_times(sample, now)
+                write(key, payload, now, publish)
+                with self._lock:
+                    observe(key, payload)
+                    self.received += 1
+        except RecorderError as e:
+            self.error = str(e)
+            log.error("recorder stopped writing: %s", e)
+        except Exception as e:  # keep the cause; the service reports it, the process goes on
+            self.error = f"{type(e).__name__}: {e}"
+            log.error("recorder drain failed: %s", self.error)
+
+    def _tick_loop(self) -> None:
+        period = self.writer.flush_interval_s / 10
+        while not self._stopping.wait(period):
+            try:
+                self.writer.tick()
+            except RecorderError as e:
+                self.error = str(e)
+                log.error("recorder cannot flush: %s", e)
+                return
+
+    # ------------------------------------------------------------------ queries
+    def counts(self) -> dict[str, int]:
+        """Samples received so far, per key."""
+        with self._lock:
+            return {k: s.messages for k, s in self.tracker.keys.items()}
+
+    def wait_for(
+        self,
+        counts: Mapping[str, int] | None = None,
+        *,
+        total: int | None = None,
+        timeout: float = 10.0,
+    ) -> bool:
+        """Block until each key in ``counts`` has that many samples (and ``total`` overall).
+
+        Returns False when ``timeout`` seconds pass first (or the recorder stops).
+        """
+        deadline = time.monotonic() + timeout
+        while True:
+            with self._lock:
+                keys = self.tracker.keys
+                ok = all(
+                    (keys[k].messages if k in keys else 0) >= n for k, n in (counts or {}).items()
+                ) and (total is None or self.received >= total)
+            if ok:
+                return True
+            left = deadline - time.monotonic()
+            if left <= 0 or self._drain is None or not self._drain.is_alive():
+                return False
+            self._stopping.wait(min(0.005, left))
+
+    # ------------------------------------------------------------------ stopping
+    def stop(self) -> dict[str, Any]:
+        """Stop receiving, drain what arrived, close the file; the summary (also kept)."""
+        if self._summary is not None:
+            return self._summary
+        if self._subscriber is not None:
+            try:
+                self._subscriber.undeclare()  # ends the drain loop once the FIFO is empty
+            except Exception as e:  # an already-closed session: nothing more will come
+                log.debug("undeclare: %s", e)
+        if self._drain is not None:
+            self._drain.join()
+        self._stopping.set()
+        if self._ticker is not None:
+            self._ticker.join()
+        self._wall_s = time.monotonic() - self._t0
+        summary = self._make_summary()
+        try:
+            self.writer.add_metadata(
+                "hqm.recorder",
+                {
+                    "key_expr": self.key_expr,
+                    "messages": summary["messages"],
+                    "gaps": summary["gaps"],
+                    "missing": summary["missing"],
+                    "duplicates": summary["duplicates"],
+                    "reorders": summary["reorders"],
+                    "restarts": summary["restarts"],
+                    "wall_s": f"{self._wall_s:.3f}",
+                },
+            )
+            self.writer.close()
+        except RecorderError as e:
+            self.error = self.error or str(e)
+        summary["chunks"] = self.writer.chunks
+        summary["file_bytes"] = self.path.stat().st_size if self.path.exists() else 0
+        summary["error"] = self.error
+        self._summary = summary
+        return summary
+
+    def _make_summary(self) -> dict[str, Any]:
+        with self._lock:
+            keys = {k: s.summary() for k, s in sorted(self.tracker.keys.items())}
+        totals = {
+            name: sum(k[name] for k in keys.values())
+            for name in ("messages", "bytes", "gaps", "missing", "duplicates", "reorders")
+        }
+        totals["restarts"] = sum(k["restarts"] for k in keys.values())
+        totals["no_seq"] = sum(k["no_seq"] for k in keys.values())
+        return {
+            "path": str(self.path),
+            "key_expr": self.key_expr,
+            **totals,
+            "keys": keys,
+            "chunks": self.writer.chunks,
+            "wall_s": self._wall_s if self._wall_s is not None else time.monotonic() - self._t0,
+        }
