@@ -67,8 +67,14 @@ def _section_figures(acc: _Acc, warmup_s: float) -> dict[str, Any]:
     for h in sorted(set(fc) | set(pers)):
         err[f"forecast_{h}s"] = _mean(fc.get(h, []))
         err[f"persistence_{h}s"] = _mean(pers.get(h, []))
-    return {"error": err, "n_err": len(whole), "fc": fc, "pers": pers, "whole": whole,
-            "after": after}
+    return {
+        "error": err,
+        "n_err": len(whole),
+        "fc": fc,
+        "pers": pers,
+        "whole": whole,
+        "after": after,
+    }
 
 
 def summarize(
@@ -121,8 +127,11 @@ def summarize(
         for h, v in f["pers"].items():
             pers.setdefault(h, []).extend(v)
         per[name] = {"error": f["error"], **_theta_policy(acc), "messages": acc.counts}
-    err: dict[str, Any] = {"whole_run": _mean(whole), "after_warmup": _mean(after),
-                           "warmup_s": warmup_s}
+    err: dict[str, Any] = {
+        "whole_run": _mean(whole),
+        "after_warmup": _mean(after),
+        "warmup_s": warmup_s,
+    }
     for h in sorted(set(fc) | set(pers)):
         err[f"forecast_{h}s"] = _mean(fc.get(h, []))
         err[f"persistence_{h}s"] = _mean(pers.get(h, []))

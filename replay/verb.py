@@ -1,0 +1,394 @@
+"""``hqm replay``: verify a recording bit for bit, re-run it with another config, re-publish it.
+
+* ``hqm replay FILE.mcap --verify`` — a fresh twin core, built from the config and seed stored
+  in the recording (``hqm.twin`` metadata), is driven by the recorded obs stream through the
+  same loop as the live twin (:func:`twin.core.drive`, no zenoh); every ``pred``, ``params``
+  and ``policy`` payload it produces is compared byte for byte with the recorded one, in order
+  per channel. Exit 0 with ``identical: N messages``, or 1 naming the first message that
+  differs (channel, t, field, both values).
+* ``hqm replay FILE.mcap --out NEW.mcap [--config TRAINER.toml | --set key=value ...]`` — a
+  what-if re-run: the same observations through another trainer config, written as a new
+  recording (obs copied verbatim with their log times, the new twin outputs stamped with the
+  log time of the obs that caused them) plus its own ``summary.json`` beside it.
+* ``hqm replay FILE.mcap --publish [--rate R | --rate max] [--start-offset S] [--topics K ...]``
+  — the recorded samples back on zenoh with their original spacing scaled by 1/R (``max``:
+  no waiting; reliable with blocking congestion control, so nothing is lost).
+
+A recording without a footer (a killed recorder, a cut copy) is read as far as it goes: replay
+says how many messages and which time range it recovered, and goes on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from replay.reader import Recording, RecordingError, open_recording
+from twin.core import TwinConfig, TwinCore, drive
+from twin.messages import MessageError, decode
+
+TWIN_KINDS = ("pred", "params", "policy")
+
+
+class ReplayError(Exception):
+    """A recording that cannot be replayed as asked (the message is for the user)."""
+
+
+def twin_config_of(rec: Recording) -> TwinConfig:
+    meta = rec.metadata.get("hqm.twin")
+    if not meta or "config" not in meta:
+        raise ReplayError(
+            f"{rec.path}: no hqm.twin metadata (twin config and seed); it was not recorded by "
+            "hqm run — pass --config/--seed to say which twin to replay"
+        )
+    try:
+        cfg = TwinConfig.from_dict(json.loads(meta["config"]))
+    except (ValueError, TypeError) as e:
+        raise ReplayError(f"{rec.path}: hqm.twin config unreadable: {e}") from None
+    return cfg
+
+
+def obs_source(rec: Recording) -> Iterator[tuple[str, bytes]]:
+    for m in rec.messages():
+        if m.kind == "obs":
+            yield m.topic, m.data
+
+
+@dataclass
+class Difference:
+    topic: str
+    index: int
+    t: Any
+    field: str
+    recorded: Any
+    replayed: Any
+
+    def describe(self) -> str:
+        return (
+            f"first difference: {self.topic} message #{self.index} (t={self.t}), field "
+            f"{self.field!r}: recorded {self.recorded!r}, replayed {self.replayed!r}"
+        )
+
+
+def _first_field_diff(a: bytes | None, b: bytes | None) -> tuple[Any, str, Any, Any]:
+    def load(x: bytes | None) -> Any:
+        if x is None:
+            return None
+        try:
+            return json.loads(x)
+        except ValueError:
+            return None
+
+    da, db = load(a), load(b)
+    t = (da or db or {}).get("t") if isinstance(da or db, dict) else None
+    if a is None or b is None:
+        return t, "<message>", None if a is None else "present", None if b is None else "present"
+    if not isinstance(da, dict) or not isinstance(db, dict):
+        return t, "<payload>", a[:80], b[:80]
+    for k in list(da) + [k for k in db if k not in da]:
+        if da.get(k, "<missing>") != db.get(k, "<missing>"):
+            return t, k, da.get(k, "<missing>"), db.get(k, "<missing>")
+    return t, "<bytes>", a[:80], b[:80]  # same JSON, other bytes (formatting)
+
+
+@dataclass
+class VerifyResult:
+    identical: bool
+    compared: int
+    difference: Difference | None
+    replayed: dict[str, int]
+    recorded: dict[str, int]
+    recovery: str
+    complete: bool
+    wall_s: float
+
+
+def verify(path: str | Path, config: TwinConfig | None = None) -> VerifyResult:
+    t0 = time.perf_counter()
+    rec = open_recording(path)
+    cfg = config or twin_config_of(rec)
+    recorded: dict[str, list[bytes]] = {}
+    for m in rec.messages():
+        if m.kind in TWIN_KINDS:
+            recorded.setdefault(m.topic, []).append(m.data)
+    replayed: dict[str, list[bytes]] = {}
+
+    def sink(k: str, p: bytes) -> None:
+        replayed.setdefault(k, []).append(p)
+
+    drive(TwinCore(cfg), obs_source(rec), sink)
+    diff: Difference | None = None
+    compared = 0
+    topics = sorted(
+        {t for t in set(recorded) | set(replayed) if t.rsplit("/", 1)[-1] in TWIN_KINDS}
+    )
+    # a recording cut by kill -9 holds fewer twin outputs than its obs make: compare what it has
+    cut = not rec.complete
+    for topic in topics:
+        r, p = recorded.get(topic, []), replayed.get(topic, [])
+        n = min(len(r), len(p)) if cut else max(len(r), len(p))
+        for i in range(n):
+            a = r[i] if i < len(r) else None
+            b = p[i] if i < len(p) else None
+            if a != b:
+                t, fld, va, vb = _first_field_diff(a, b)
+                cand = Difference(topic, i, t, fld, va, vb)
+                if diff is None or (t is not None and (diff.t is None or t < diff.t)):
+                    diff = cand
+                break
+            compared += 1
+    return VerifyResult(
+        identical=diff is None,
+        compared=compared,
+        difference=diff,
+        replayed={k: len(v) for k, v in sorted(replayed.items())},
+        recorded={k: len(v) for k, v in sorted(recorded.items())},
+        recovery=rec.recovery.describe(),
+        complete=rec.complete,
+        wall_s=time.perf_counter() - t0,
+    )
+
+
+def rerun(
+    path: str | Path, out: str | Path, config: TwinConfig, *, note: str = ""
+) -> dict[str, Any]:
+    """What-if: the recorded obs through ``config``; a new recording + summary.json."""
+    from recorder.writer import McapRecorder, versions
+    from replay.summary import dumps, summarize
+
+    rec = open_recording(path)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    meta = {k: dict(v) for k, v in rec.metadata.items() if k not in ("hqm.twin", "hqm.recorder")}
+    meta["hqm.twin"] = {
+        "config": json.dumps(config.to_dict(), sort_keys=True),
+        "seed": str(config.seed),
+    }
+    meta["hqm.versions"] = versions()
+    meta["hqm.whatif"] = {"source": str(path), "note": note}
+    core = TwinCore(config)
+    kinds: list[tuple[str, bytes]] = []
+    with McapRecorder(
+        out, metadata=meta, attachments=[(n, d, mt) for n, mt, d in rec.attachments]
+    ) as w:
+        for m in rec.messages():
+            if m.kind in TWIN_KINDS or m.kind == "control":
+                continue  # the original twin's outputs are replaced by the new ones
+            w.write(m.topic, m.data, m.log_time_ns, m.publish_time_ns)
+            kinds.append((m.kind or "", m.data))
+            if m.kind == "obs":
+                for k, p in core.handle(m.topic, m.data):
+                    w.write(k, p, m.log_time_ns, m.log_time_ns)
+                    kinds.append((k.rsplit("/", 1)[-1], p))
+    run = rec.metadata.get("hqm.run", {})
+    seed = run.get("seed")
+    summary = summarize(
+        kinds,
+        scenario=run.get("scenario"),
+        duration_s=float(run["duration_s"]) if "duration_s" in run else None,
+        seed=int(seed) if seed is not None and str(seed).lstrip("-").isdigit() else None,
+    )
+    summary["whatif_of"] = str(path)
+    summary["trainer"] = config.trainer.to_dict()
+    summary["twin"] = {
+        "rejected": dict(core.rejected),
+        "events": dict(core.events),
+        "accepted": core.accepted,
+    }
+    (out.parent / (out.stem + ".summary.json")).write_text(dumps(summary))
+    if out.name == "run.mcap" or out.parent != Path(path).parent:
+        (out.parent / "summary.json").write_text(dumps(summary))
+    return summary
+
+
+def _matches(topic: str, patterns: list[str]) -> bool:
+    if not patterns:
+        return True
+    import zenoh
+
+    k = zenoh.KeyExpr(topic)
+    return any(k.intersects(zenoh.KeyExpr(p)) for p in patterns)
+
+
+def publish(
+    session: Any,
+    path: str | Path,
+    *,
+    rate: float | None = 1.0,
+    start_offset_s: float = 0.0,
+    topics: Iterable[str] = (),
+    wait_subscribers_s: float = 5.0,
+) -> dict[str, Any]:
+    """Put the recorded samples back on ``session``; ``rate=None`` is as fast as possible."""
+    import zenoh
+
+    rec = open_recording(path)
+    pats = list(topics)
+    pubs: dict[str, Any] = {}
+    sent = 0
+    t_first: int | None = None
+    t0 = time.perf_counter()
+    for m in rec.messages():
+        if not _matches(m.topic, pats):
+            continue
+        if t_first is None:
+            t_first = m.log_time_ns
+        rel = (m.log_time_ns - t_first) / 1e9
+        if rel < start_offset_s:
+            continue
+        pub = pubs.get(m.topic)
+        if pub is None:
+            pub = session.declare_publisher(
+                m.topic,
+                reliability=zenoh.Reliability.RELIABLE,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+            )
+            pubs[m.topic] = pub
+            deadline = time.monotonic() + wait_subscribers_s
+            while not pub.matching_status.matching and time.monotonic() < deadline:
+                time.sleep(0.005)
+        if rate is not None:
+            due = (rel - start_offset_s) / rate
+            lag = due - (time.perf_counter() - t0)
+            if lag > 0:
+                time.sleep(lag)
+        pub.put(m.data)
+        sent += 1
+    for p in pubs.values():
+        p.undeclare()
+    return {
+        "sent": sent,
+        "topics": len(pubs),
+        "wall_s": time.perf_counter() - t0,
+        "recovery": rec.recovery.describe(),
+    }
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from twin import bus
+
+    parser.add_argument("file", metavar="FILE.mcap", help="the recording")
+    g = parser.add_mutually_exclusive_group(required=True)
+    g.add_argument(
+        "--verify",
+        action="store_true",
+        help="re-run the twin and compare every pred/params/policy byte for byte",
+    )
+    g.add_argument("--out", metavar="NEW.mcap", help="what-if re-run into a new recording")
+    g.add_argument("--publish", action="store_true", help="put the recording back on zenoh")
+    g.add_argument("--info", action="store_true", help="what the file holds and what was lost")
+    parser.add_argument("--config", metavar="TRAINER.toml", help="trainer config (with --out)")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one trainer knob (with --out; repeatable)",
+    )
+    parser.add_argument("--seed", type=int, default=None, help="twin seed override")
+    parser.add_argument("--rate", default="1", help="replay speed factor, or 'max'")
+    parser.add_argument("--start-offset", type=float, default=0.0, metavar="S")
+    parser.add_argument("--topics", nargs="+", default=[], metavar="KEYEXPR")
+    bus.add_zenoh_args(parser)
+
+
+def _config_for(args: argparse.Namespace, rec_path: str) -> TwinConfig:
+    from twin.service import load_trainer_config
+
+    try:
+        base = twin_config_of(open_recording(rec_path))
+    except ReplayError:
+        if not (args.config or args.set or args.seed is not None):
+            raise
+        base = TwinConfig()
+    tr = base.trainer
+    if args.config:
+        tr = load_trainer_config(args.config, None)
+    if args.set:
+        try:
+            tr = tr.with_set(args.set)
+        except ValueError as e:
+            raise ReplayError(f"--set: {e}") from None
+    seed = base.seed if args.seed is None else args.seed
+    return TwinConfig(
+        trainer=tr,
+        seed=seed,
+        close_loop=base.close_loop,
+        max_gap_s=base.max_gap_s,
+        prefix=base.prefix,
+    )
+
+
+def main(args: argparse.Namespace) -> int:
+    try:
+        if args.info:
+            rec = open_recording(args.file)
+            print(f"{args.file}: {rec.recovery.describe()}")
+            for topic, n in sorted(rec.topic_counts.items()):
+                print(f"  {topic}: {n}")
+            return 0
+        if args.verify:
+            cfg = (
+                _config_for(args, args.file)
+                if (args.config or args.set or args.seed is not None)
+                else None
+            )
+            r = verify(args.file, cfg)
+            if not r.complete:
+                print(f"{args.file}: {r.recovery}; verifying what was recovered", file=sys.stderr)
+            if r.identical:
+                print(f"identical: {r.compared} messages ({r.wall_s:.2f} s)")
+                return 0
+            assert r.difference is not None
+            print(f"differs: {r.difference.describe()} (after {r.compared} identical)")
+            return 1
+        if args.out:
+            cfg = _config_for(args, args.file)
+            s = rerun(args.file, args.out, cfg)
+            e = s["error"]
+            wr = e["whole_run"]
+            print(
+                f"what-if written to {args.out}: {s['messages'].get('pred', 0)} predictions, "
+                f"error whole run {'—' if wr is None else f'{100 * wr:.2f} %'}"
+            )
+            return 0
+        if args.publish:
+            from twin import bus
+
+            rate = None if str(args.rate).lower() == "max" else float(args.rate)
+            if rate is not None and rate <= 0:
+                raise ReplayError("--rate must be > 0 or 'max'")
+            with bus.open_session(bus.options_from_args(args)) as session:
+                s = publish(
+                    session,
+                    args.file,
+                    rate=rate,
+                    start_offset_s=args.start_offset,
+                    topics=args.topics,
+                )
+            print(
+                f"published {s['sent']} messages on {s['topics']} keys in "
+                f"{s['wall_s']:.2f} s ({s['recovery']})"
+            )
+            return 0
+    except (RecordingError, ReplayError, MessageError) as e:
+        print(f"hqm replay: {e}", file=sys.stderr)
+        return 2
+    return 2
+
+
+def decode_all(payloads: Iterable[bytes]) -> int:  # used by the benchmark
+    n = 0
+    for p in payloads:
+        try:
+            decode(p)
+            n += 1
+        except MessageError:
+            pass
+    return n

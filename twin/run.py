@@ -1,0 +1,437 @@
+"""``hqm run``: the main job — publisher + twin + recorder (+ viewer) on zenoh over loopback.
+
+Every role opens its own zenoh session in one process (embedded peer mode, no router, no
+network): the recorder's session listens on ``tcp/127.0.0.1:7447`` (or a free loopback port
+when 7447 is taken, so two runs never mix), the others connect to it. Every message goes
+through zenoh and the recorder; the run writes ``run.mcap``, ``run.rrd`` (unless
+``--no-rrd``) and ``summary.json`` to ``--out``, then checks the recording: every simulated
+step once, one pred, one params and one policy per obs, seq continuous.
+
+Before the first step, each publishing session waits until it sees every subscribing role
+(a probe subscriber per role, declared after the role's real subscriber: declarations travel
+in order, so seeing the probe means seeing the subscriber), so nothing is published into the
+void at start-up.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from twin import bus
+from twin.core import TwinConfig
+from twin.messages import key_of
+from twin.service import TwinService, load_trainer_config
+from twin.trainer import TrainerConfig
+
+log = logging.getLogger("hqm.run")
+PROBE = "hqm-probe"
+
+
+@dataclass
+class RunOptions:
+    scenario: str = "stationary"
+    duration_s: float | None = None
+    seed: int | None = None
+    out: Path = Path("runs/default")
+    trainer: TrainerConfig = field(default_factory=TrainerConfig)
+    twin_seed: int = 1
+    close_loop: bool = False
+    headway_s: float | None = None
+    rrd: bool = True
+    viewer: bool = False
+    realtime: float | None = None
+    progress: bool = True
+    bus: bus.BusOptions = field(default_factory=bus.BusOptions)
+    run_id: str | None = None
+
+
+class _Probe:
+    """A subscriber on ``hqm-probe/<role>`` that others can see (see module docstring)."""
+
+    def __init__(self, session: Any, role: str) -> None:
+        self.sub = session.declare_subscriber(f"{PROBE}/{role}", lambda _s: None)
+
+    def close(self) -> None:
+        self.sub.undeclare()
+
+
+def wait_visible(session: Any, roles: list[str], timeout: float = 15.0) -> None:
+    pubs = [session.declare_publisher(f"{PROBE}/{r}") for r in roles]
+    deadline = time.monotonic() + timeout
+    try:
+        for r, p in zip(roles, pubs, strict=True):
+            while not p.matching_status.matching:
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"zenoh: the {r} role did not appear within {timeout} s")
+                time.sleep(0.002)
+    finally:
+        for p in pubs:
+            p.undeclare()
+
+
+class LiveRerun:
+    """The viewer role inside ``hqm run``: hqm/** from zenoh into a rerun RecordingStream."""
+
+    def __init__(self, session: Any, rrd: Path | None, spawn: bool, recording_name: str) -> None:
+        import rerun as rr
+        import zenoh
+
+        from twin.viewer_sink import RerunSink
+
+        self.rec = rr.RecordingStream("hqm-twin", recording_id=recording_name)
+        if spawn:
+            self.rec.spawn(connect=True)
+            if rrd is not None:
+                # spawn and save: tee by saving through a second stream would double the
+                # work; rerun >= 0.23 lets a stream have several sinks.
+                self.rec.set_sinks(rr.FileSink(str(rrd)), rr.GrpcSink())
+        elif rrd is not None:
+            self.rec.save(str(rrd))
+        self.sink = RerunSink(self.rec, flush_interval_s=0.5)
+        self.sub = session.declare_subscriber("hqm/**", zenoh.handlers.FifoChannel(1 << 16))
+        self.thread = threading.Thread(target=self._loop, name="hqm-viewer", daemon=True)
+        self.thread.start()
+
+    def _loop(self) -> None:
+        for s in self.sub:
+            self.sink.log_payload(str(s.key_expr), s.payload.to_bytes(), time.time_ns())
+
+    def close(self) -> dict[str, Any]:
+        self.sub.undeclare()
+        self.thread.join(timeout=30)
+        self.sink.close()
+        self.rec.flush()
+        self.rec.disconnect()
+        return self.sink.stats()
+
+
+def _bus_for_run(opts: bus.BusOptions) -> tuple[bus.BusOptions, bus.BusOptions]:
+    """(listening options for the recorder's session, connecting options for the others)."""
+    if opts.config_file or opts.connect or opts.listen:
+        return opts, opts
+    port = bus.DEFAULT_PORT if bus.port_free("127.0.0.1", bus.DEFAULT_PORT) else bus.free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    return (
+        bus.BusOptions(mode="peer", listen=(ep,)),
+        bus.BusOptions(mode="peer", connect=(ep,)),
+    )
+
+
+def _progress(total: int, enabled: bool) -> Iterator[Any]:
+    if not enabled:
+        yield None
+        return
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    with Progress(
+        TextColumn("[bold]hqm run"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("steps"),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        TextColumn("{task.fields[info]}"),
+        transient=False,
+    ) as prog:
+        yield prog
+
+
+def run(opts: RunOptions, stop_event: threading.Event | None = None) -> dict[str, Any]:
+    """Run the main job; returns the summary (also written to ``out/summary.json``)."""
+    from publishers.scenario import load_scenario
+    from publishers.verb import publish
+    from recorder.service import Recorder
+    from recorder.writer import versions
+    from replay.reader import open_recording
+    from replay.summary import dumps, summarize
+
+    t_start = time.monotonic()
+    scen = load_scenario(opts.scenario)
+    overrides: dict[str, Any] = {}
+    if opts.duration_s is not None:
+        overrides["duration_s"] = opts.duration_s
+    if opts.seed is not None:
+        overrides["seed"] = opts.seed
+    if opts.headway_s is not None:
+        overrides["headway_s"] = opts.headway_s
+    if overrides:
+        scen = scen.with_overrides(**overrides)
+    out = Path(opts.out)
+    out.mkdir(parents=True, exist_ok=True)
+    mcap_path, rrd_path, summary_path = out / "run.mcap", out / "run.rrd", out / "summary.json"
+    twin_cfg = TwinConfig(trainer=opts.trainer, seed=opts.twin_seed, close_loop=opts.close_loop)
+    steps = int(round(scen.duration_s / scen.dt_s))
+    run_id = opts.run_id or f"{scen.name}-s{scen.seed}"
+    section = scen.section
+    metadata = {
+        "hqm.run": {
+            "scenario": scen.name,
+            "seed": scen.seed,
+            "duration_s": scen.duration_s,
+            "run_id": run_id,
+            "section": section,
+            "steps": steps,
+            "close_loop": opts.close_loop,
+            "command": " ".join(sys.argv),
+            "scenario_config": json.dumps(scen.to_dict(), sort_keys=True),
+        },
+        "hqm.twin": {
+            "config": json.dumps(twin_cfg.to_dict(), sort_keys=True),
+            "seed": str(twin_cfg.seed),
+        },
+        "hqm.versions": versions(),
+    }
+    attachments = [(f"scenario/{scen.name}.toml", scen.source_text.encode())]
+
+    listen, connect = _bus_for_run(opts.bus)
+    s_rec = bus.open_session(listen)
+    sessions = [s_rec]
+    roles = ["recorder", "twin"]
+    viewer: LiveRerun | None = None
+    try:
+        s_twin = bus.open_session(connect)
+        s_pub = bus.open_session(connect)
+        sessions += [s_twin, s_pub]
+        recorder = Recorder(s_rec, mcap_path, metadata=metadata, attachments=attachments).start()
+        probes = [_Probe(s_rec, "recorder")]
+        twin = TwinService(s_twin, twin_cfg).start()
+        probes.append(_Probe(s_twin, "twin"))
+        if opts.rrd or opts.viewer:
+            s_view = bus.open_session(connect)
+            sessions.append(s_view)
+            viewer = LiveRerun(
+                s_view, rrd_path if opts.rrd else None, opts.viewer, f"{run_id}-live"
+            )
+            probes.append(_Probe(s_view, "viewer"))
+            roles.append("viewer")
+        wait_visible(s_pub, roles)
+        wait_visible(s_twin, [r for r in roles if r != "twin"])
+
+        gen = _progress(steps, opts.progress)
+        prog = next(gen)
+        task = prog.add_task("run", total=steps, info="") if prog else None
+
+        def on_step(t: int) -> None:
+            if prog is not None and (t % 50 == 0 or t == steps - 1):
+                c = twin.core
+                prog.update(
+                    task, completed=t + 1, info=f"twin {c.accepted}  recorder {recorder.received}"
+                )
+
+        pub_summary = publish(
+            s_pub,
+            scen,
+            realtime=opts.realtime,
+            control=opts.close_loop,
+            progress=False,
+            run_id=run_id,
+            stop_event=stop_event,
+            on_step=on_step,
+        )
+        for _ in gen:
+            pass
+        n_obs = int(pub_summary.get("steps", steps))
+        keys = {key_of(section, k): n_obs for k in ("obs", "pred", "params", "policy")}
+        complete = recorder.wait_for(keys, timeout=60.0)
+        twin_summary = twin.stop()
+        viewer_stats = viewer.close() if viewer else None
+        viewer = None
+        rec_summary = recorder.stop()
+        for p in probes:
+            p.close()
+    finally:
+        if viewer is not None:
+            viewer.close()
+        for s in reversed(sessions):
+            s.close()
+
+    rec = open_recording(mcap_path)
+    msgs = [(m.kind or "", m.data) for m in rec.messages()]
+    summary = summarize(msgs, scenario=scen.name, duration_s=scen.duration_s, seed=scen.seed)
+    summary["wall_s"] = time.monotonic() - t_start
+    summary["run_id"] = run_id
+    summary["steps"] = n_obs
+    summary["complete"] = complete
+    summary["publisher"] = pub_summary
+    summary["twin"] = twin_summary
+    summary["recorder"] = {
+        k: rec_summary.get(k)
+        for k in (
+            "messages",
+            "bytes",
+            "gaps",
+            "missing",
+            "duplicates",
+            "reorders",
+            "file_bytes",
+            "error",
+        )
+    }
+    summary["viewer"] = viewer_stats
+    summary["files"] = {
+        "mcap": str(mcap_path),
+        "rrd": str(rrd_path) if opts.rrd else None,
+        "summary": str(summary_path),
+    }
+    summary["checks"] = _checks(summary, n_obs, rec_summary)
+    summary_path.write_text(dumps(summary))
+    return summary
+
+
+def _checks(summary: dict[str, Any], n_obs: int, rec: dict[str, Any]) -> dict[str, Any]:
+    m = summary["messages"]
+    return {
+        "every_step_once": m.get("obs") == n_obs,
+        "one_pred_params_policy_per_obs": m.get("pred")
+        == m.get("params")
+        == m.get("policy")
+        == n_obs,
+        "seq_continuous": rec.get("gaps", 1) == 0
+        and rec.get("duplicates", 1) == 0
+        and rec.get("reorders", 1) == 0,
+    }
+
+
+def print_summary(s: dict[str, Any]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    def pct(x: float | None) -> str:
+        return "—" if x is None else f"{100 * x:.2f} %"
+
+    t = Table(title=f"hqm run — {s['scenario']} seed {s['seed']}, {s['duration_s']:.0f} s")
+    t.add_column("figure")
+    t.add_column("value", justify="right")
+    e = s["error"]
+    t.add_row("error, whole run", pct(e["whole_run"]))
+    t.add_row(f"error, after {e['warmup_s']:.0f} s", pct(e["after_warmup"]))
+    for k in sorted(e):
+        if k.startswith(("forecast_", "persistence_")):
+            t.add_row(k.replace("_", " "), pct(e[k]))
+    th = s["theta"]
+    if th["T_s"] is not None:
+        t.add_row(
+            "θ: T / ρ / F / γ",
+            f"{th['T_s']:.0f} s / {th['rho']:.2f} / {th['F_veh_per_h']:.0f} veh/h / "
+            f"{th['gamma']:.2f}",
+        )
+    d = s["delta_star_s"]
+    t.add_row("Δ* (last)", "no finite headway" if d is None else f"{d:.2f} s")
+    t.add_row(
+        "messages obs / pred / params / policy",
+        " / ".join(str(s["messages"].get(k, 0)) for k in ("obs", "pred", "params", "policy")),
+    )
+    rej = s["twin"]["rejected"]
+    t.add_row("rejected by the twin", ", ".join(f"{k} {v}" for k, v in rej.items()) or "none")
+    t.add_row("checks", ", ".join(f"{k}={'ok' if v else 'FAIL'}" for k, v in s["checks"].items()))
+    p = s["publisher"]
+    for k in ("vehicles_in", "vehicles_out", "collisions", "teleports"):
+        if k in p:
+            t.add_row(k.replace("_", " "), str(p[k]))
+    t.add_row("wall time", f"{s['wall_s']:.1f} s")
+    for k, v in s["files"].items():
+        if v:
+            t.add_row(k, v)
+    Console().print(t)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scenario", default="stationary", help="shipped NAME or a TOML FILE")
+    parser.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help="simulated seconds (default: the scenario's)",
+    )
+    parser.add_argument("--seed", type=int, default=None, help="demand seed (default: scenario's)")
+    parser.add_argument(
+        "--out", default=None, metavar="DIR", help="output folder (default runs/<scenario>-s<seed>)"
+    )
+    parser.add_argument("--config", default=None, metavar="TRAINER.toml", help="trainer config")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one trainer knob (repeatable)",
+    )
+    parser.add_argument("--twin-seed", type=int, default=1, help="seed of the trainer's draws")
+    parser.add_argument(
+        "--close-loop",
+        action="store_true",
+        help="the twin's Δ* drives the publisher's headway controller",
+    )
+    parser.add_argument(
+        "--headway",
+        type=float,
+        default=None,
+        metavar="S",
+        help="fixed platoon headway Δ (default: the scenario's)",
+    )
+    parser.add_argument(
+        "--realtime",
+        type=float,
+        default=None,
+        metavar="FACTOR",
+        help="pace the simulation at FACTOR × real time (default: max speed)",
+    )
+    parser.add_argument("--viewer", action="store_true", help="open a live rerun viewer")
+    parser.add_argument("--no-rrd", action="store_true", help="do not write run.rrd")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    bus.add_zenoh_args(parser)
+
+
+def main(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    from publishers.scenario import ScenarioError, load_scenario
+
+    try:
+        scen = load_scenario(args.scenario)
+    except ScenarioError as e:
+        print(f"hqm run: {e}", file=sys.stderr)
+        return 2
+    seed = args.seed if args.seed is not None else scen.seed
+    out = Path(args.out) if args.out else Path("runs") / f"{scen.name}-s{seed}"
+    opts = RunOptions(
+        scenario=args.scenario,
+        duration_s=args.duration,
+        seed=args.seed,
+        out=out,
+        trainer=load_trainer_config(args.config, args.set),
+        twin_seed=args.twin_seed,
+        close_loop=args.close_loop,
+        headway_s=args.headway,
+        rrd=not args.no_rrd,
+        viewer=args.viewer,
+        realtime=args.realtime,
+        progress=not args.quiet,
+        bus=bus.options_from_args(args),
+    )
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        s = run(opts, stop_event=stop)
+    except ScenarioError as e:
+        print(f"hqm run: {e}", file=sys.stderr)
+        return 2
+    print_summary(s)
+    return 0 if all(s["checks"].values()) else 1
