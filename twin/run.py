@@ -177,7 +177,7 @@ def run(opts: RunOptions, stop_event: threading.Event | None = None) -> dict[str
     out.mkdir(parents=True, exist_ok=True)
     mcap_path, rrd_path, summary_path = out / "run.mcap", out / "run.rrd", out / "summary.json"
     twin_cfg = TwinConfig(trainer=opts.trainer, seed=opts.twin_seed, close_loop=opts.close_loop)
-    steps = int(round(scen.duration_s / scen.dt_s))
+    steps = round(scen.duration_s / scen.dt_s)
     run_id = opts.run_id or f"{scen.name}-s{scen.seed}"
     section = scen.section
     metadata = {
