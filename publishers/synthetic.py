@@ -1,0 +1,168 @@
+"""A synthetic corridor: N sections streamed at once from the HQM itself (``hqm publish
+--synthetic N``), for load tests and demos of many sections on one bus.
+
+Each section ``syn-0000 … syn-(N−1)`` gets its own θ (T 25–45 s, ρ 0.6–1, F 3500–4500 veh/h,
+γ 2–3.5) and demand (non-CAVs 2500–3500 veh/h Poisson, CAV platoons of 10 at 800–1400 veh/h),
+all drawn from the seed; m and n come from the HQM (work-conserving rule) with ±1 vehicle of
+rounding noise on m. The obs are ordinary obs messages — the twin cannot tell them from SUMO's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from twin import bus
+from twin.hqm import Theta, simulate
+from twin.messages import Obs, key_of
+
+
+@dataclass(frozen=True)
+class SectionSeries:
+    name: str
+    theta: Theta
+    a: np.ndarray  # int16
+    b: np.ndarray
+    m: np.ndarray
+    n: np.ndarray
+    L_m: float
+
+
+def make_corridor(n_sections: int, steps: int, seed: int, *, l: int = 10) -> list[SectionSeries]:
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n_sections):
+        th = Theta(
+            float(rng.integers(25, 46)),
+            float(rng.uniform(0.6, 1.0)),
+            float(rng.uniform(3500, 4500)),
+            float(rng.uniform(2.0, 3.5)),
+        )
+        a = rng.poisson(rng.uniform(2500, 3500) / 3600.0, steps)
+        b = (rng.random(steps) < rng.uniform(800, 1400) / 3600.0 / l).astype(np.int64) * l
+        mh, nh = simulate(th, a, b, l=l, rule="work_conserving")
+        m = np.maximum(0, np.rint(mh + rng.integers(-1, 2, steps))).astype(np.int32)
+        out.append(
+            SectionSeries(
+                f"syn-{i:04d}",
+                th,
+                a.astype(np.int32),
+                b.astype(np.int32),
+                m,
+                np.rint(nh).astype(np.int32),
+                th.T_s * 100.0 / 3.6,
+            )
+        )
+    return out
+
+
+def publish_corridor(
+    session: Any,
+    corridor: list[SectionSeries],
+    *,
+    run_id: str,
+    realtime: float | None = None,
+    stop_event: threading.Event | None = None,
+    wait_subscribers_s: float = 5.0,
+    progress: bool = False,
+) -> dict[str, Any]:
+    """Publish every section's obs, step by step; ``realtime`` paces steps at 1/FACTOR s."""
+    import zenoh
+
+    pubs = [
+        session.declare_publisher(
+            key_of(s.name, "obs"),
+            reliability=zenoh.Reliability.RELIABLE,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+        )
+        for s in corridor
+    ]
+    deadline = time.monotonic() + wait_subscribers_s
+    while pubs and not pubs[-1].matching_status.matching and time.monotonic() < deadline:
+        time.sleep(0.005)
+    steps = len(corridor[0].a) if corridor else 0
+    t0 = time.perf_counter()
+    lag_max = 0.0
+    sent = 0
+    t = 0
+    for t in range(steps):
+        if stop_event is not None and stop_event.is_set():
+            break
+        if realtime:
+            due = t / realtime
+            lag = due - (time.perf_counter() - t0)
+            if lag > 0:
+                time.sleep(lag)
+            else:
+                lag_max = max(lag_max, -lag)
+        for s, pub in zip(corridor, pubs, strict=True):
+            pub.put(
+                Obs(
+                    run_id=run_id,
+                    section=s.name,
+                    seq=t,
+                    t=t,
+                    dt_s=1.0,
+                    a=int(s.a[t]),
+                    b=int(s.b[t]),
+                    m=int(s.m[t]),
+                    n=int(s.n[t]),
+                    l=10,
+                    v_free_kmh=100.0,
+                    L_m=s.L_m,
+                ).encode()
+            )
+            sent += 1
+        if progress and t % 60 == 0:
+            print(f"  t={t}  sent {sent}", flush=True)
+    for p in pubs:
+        p.undeclare()
+    return {
+        "sections": len(corridor),
+        "steps": t + 1 if steps else 0,
+        "messages": sent,
+        "wall_s": time.perf_counter() - t0,
+        "max_lag_s": lag_max,
+    }
+
+
+def main(args: argparse.Namespace) -> int:
+    n = int(args.synthetic)
+    if n < 1:
+        print("hqm publish: --synthetic needs N >= 1", file=sys.stderr)
+        return 2
+    duration = getattr(args, "duration", None) or 600.0
+    seed = getattr(args, "seed", None)
+    seed = 1 if seed is None else int(seed)
+    run_id = getattr(args, "run_id", None) or f"synthetic-s{seed}"
+    t0 = time.perf_counter()
+    corridor = make_corridor(n, round(duration), seed)
+    print(
+        f"hqm publish: synthetic corridor of {n} sections × {round(duration)} steps "
+        f"generated in {time.perf_counter() - t0:.1f} s"
+    )
+    stop = threading.Event()
+    with bus.open_session(bus.options_from_args(args)) as session:
+        try:
+            s = publish_corridor(
+                session,
+                corridor,
+                run_id=run_id,
+                realtime=getattr(args, "realtime", None),
+                stop_event=stop,
+                progress=True,
+            )
+        except KeyboardInterrupt:
+            stop.set()
+            return 130
+    print(
+        f"hqm publish: {s['messages']} obs for {s['sections']} sections over {s['steps']} "
+        f"steps in {s['wall_s']:.1f} s (max lag behind the pace {s['max_lag_s']:.3f} s)"
+    )
+    return 0
