@@ -116,7 +116,12 @@ def netconvert_binary() -> str:
 
 def cache_dir() -> Path:
     base = os.environ.get("HQM_CACHE_DIR")
-    return Path(base) if base else Path.home() / ".cache" / "hqm-twin"
+    d = Path(base) if base else Path.home() / ".cache" / "hqm-twin"
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+    except OSError:  # read-only home: fall back to the temp dir
+        d = Path(tempfile.gettempdir()) / "hqm-twin-cache"
+    return d
 
 
 def build_network(road: Road, speed_ms: float, directory: Path | None = None) -> NetFiles:

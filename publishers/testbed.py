@@ -109,6 +109,8 @@ def _parse_vid(vid: str) -> tuple[str, int, int]:
 class Testbed:
     """One libsumo run of a scenario. Use as a context manager; ``step()`` per publish step."""
 
+    __test__ = False  # not a pytest test class, despite the name
+
     def __init__(
         self,
         scenario: Scenario,

@@ -1,0 +1,307 @@
+"""``hqm publish``: run the SUMO testbed and put one ``obs`` per step on zenoh.
+
+The library entry is :func:`publish` (``hqm run`` calls it in-process with its own
+session); :func:`main` only turns flags into a scenario and a session.
+
+- Key: ``hqm/<section>/obs``, published reliably with congestion control BLOCK, so nothing
+  is dropped at full speed. Before step 0 the publisher waits (bounded by
+  ``wait_subscribers_s``) until a subscriber matches, so one started first sees step 0.
+- As fast as possible by default; ``realtime=FACTOR`` paces one step per dt/FACTOR wall s.
+- Closed loop: with ``control=True`` it subscribes to ``hqm/<section>/control`` and applies
+  every valid ``control`` message's ``headway_s`` to the platoon controller before the next
+  step. A malformed control message (not JSON, wrong type, NaN, negative, another section
+  ...) is rejected, counted by reason and logged; the run goes on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import threading
+import time
+from collections import Counter
+from typing import Any
+
+from publishers.scenario import Scenario, ScenarioError, load_scenario
+from publishers.testbed import Testbed
+from twin.messages import Control, MessageError, decode, key_of
+
+log = logging.getLogger("publishers.verb")
+
+
+class ControlInbox:
+    """Pull-style reader of ``control`` messages for one section (validates, counts)."""
+
+    def __init__(self, session: Any, section: str) -> None:
+        self.section = section
+        self.key = key_of(section, "control")
+        self.subscriber = session.declare_subscriber(self.key)
+        self.accepted = 0
+        self.rejected: Counter[str] = Counter()
+
+    def poll(self) -> float | None:
+        """Drain pending samples; the last valid headway [s], or None if none came."""
+        latest: float | None = None
+        while True:
+            sample = self.subscriber.try_recv()
+            if sample is None:
+                return latest
+            h = self.handle(bytes(sample.payload.to_bytes()))
+            if h is not None:
+                latest = h
+
+    def handle(self, payload: bytes) -> float | None:
+        try:
+            msg = decode(payload, expected="control")
+        except MessageError as e:
+            self.rejected[e.code] += 1
+            log.warning("rejected control message on %s: %s", self.key, e)
+            return None
+        assert isinstance(msg, Control)
+        if msg.section != self.section:
+            self.rejected["section"] += 1
+            log.warning(
+                "rejected control message on %s: section: %r is not %r",
+                self.key,
+                msg.section,
+                self.section,
+            )
+            return None
+        self.accepted += 1
+        return float(msg.headway_s)
+
+    def close(self) -> None:
+        self.subscriber.undeclare()
+
+
+def wait_for_subscribers(publisher: Any, timeout_s: float) -> bool:
+    """Wait (bounded) until the publisher has a matching subscriber."""
+    deadline = time.monotonic() + max(0.0, timeout_s)
+    while True:
+        if publisher.matching_status.matching:
+            return True
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.01)
+
+
+def publish(
+    session: Any,
+    scenario: Scenario,
+    *,
+    realtime: float | None = None,
+    control: bool = True,
+    progress: bool = True,
+    run_id: str | None = None,
+    stop_event: threading.Event | None = None,
+    wait_subscribers_s: float = 3.0,
+) -> dict[str, Any]:
+    """Run the testbed of ``scenario`` and publish every obs on ``session``; the summary."""
+    import zenoh
+
+    if realtime is not None and not realtime > 0:
+        raise ValueError(f"realtime: expected a factor > 0, got {realtime!r}")
+    key = key_of(scenario.section, "obs")
+    pub = session.declare_publisher(
+        key,
+        reliability=zenoh.Reliability.RELIABLE,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+    )
+    inbox = ControlInbox(session, scenario.section) if control else None
+    matched = wait_for_subscribers(pub, wait_subscribers_s)
+    if not matched:
+        log.info("no subscriber on %s after %.1f s; publishing anyway", key, wait_subscribers_s)
+    sent = 0
+    interrupted = False
+    wall0 = time.perf_counter()
+    bar = _Progress(scenario.steps, scenario.section) if progress else None
+    try:
+        with Testbed(scenario, run_id=run_id) as tb:
+            t_start = time.monotonic()
+            while not tb.done:
+                if stop_event is not None and stop_event.is_set():
+                    interrupted = True
+                    break
+                if inbox is not None:
+                    h = inbox.poll()
+                    if h is not None and h != tb.headway_s:
+                        tb.set_headway(h)
+                obs = tb.step()
+                pub.put(obs.encode())
+                sent += 1
+                if bar is not None:
+                    bar.update(obs.t + 1, obs.m + obs.n, tb.headway_s)
+                if realtime is not None:
+                    due = t_start + (obs.t + 1) * scenario.dt_s / realtime
+                    wait = due - time.monotonic()
+                    if wait > 0:
+                        if stop_event is not None:
+                            stop_event.wait(wait)
+                        else:
+                            time.sleep(wait)
+            summary = tb.summary()
+    except KeyboardInterrupt:
+        interrupted = True
+        summary = {}
+    finally:
+        if bar is not None:
+            bar.close()
+        if inbox is not None:
+            inbox.close()
+        pub.undeclare()
+    summary.update(
+        {
+            "key": key,
+            "messages": {"obs": sent},
+            "matched_subscriber": matched,
+            "interrupted": interrupted,
+            "control": {
+                "enabled": control,
+                "accepted": inbox.accepted if inbox else 0,
+                "rejected": dict(sorted(inbox.rejected.items())) if inbox else {},
+            },
+            "wall_s": round(time.perf_counter() - wall0, 3),
+        }
+    )
+    return summary
+
+
+class _Progress:
+    """A rich progress bar, refreshed at most every 0.2 s (cheap at full speed)."""
+
+    def __init__(self, total: int, section: str) -> None:
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
+
+        self._p = Progress(
+            "[bold]{task.description}",
+            BarColumn(),
+            MofNCompleteColumn(),
+            "{task.fields[info]}",
+            TimeElapsedColumn(),
+            transient=False,
+        )
+        self._task = self._p.add_task(f"publish {section}", total=total, info="")
+        self._p.start()
+        self._last = 0.0
+
+    def update(self, done: int, on_section: int, headway_s: float) -> None:
+        now = time.monotonic()
+        if now - self._last >= 0.2:
+            self._last = now
+            info = f"m+n={on_section:4d}  Δ={headway_s:.1f}s"
+            self._p.update(self._task, completed=done, info=info)
+
+    def close(self) -> None:
+        self._p.stop()
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from twin.bus import add_zenoh_args
+
+    parser.add_argument(
+        "--scenario",
+        default="stationary",
+        metavar="NAME|FILE",
+        help="a shipped scenario (stationary, nonstationary) or a TOML file",
+    )
+    parser.add_argument("--duration", type=float, default=None, metavar="S", help="simulated s")
+    parser.add_argument("--seed", type=int, default=None, help="demand and SUMO seed")
+    parser.add_argument(
+        "--headway", type=float, default=None, metavar="S", help="platoon headway Δ [s]; 0=off"
+    )
+    parser.add_argument(
+        "--realtime",
+        type=float,
+        default=None,
+        metavar="FACTOR",
+        help="pace at FACTOR x real time (default: as fast as possible)",
+    )
+    parser.add_argument("--run-id", default=None, help="run id (default <section>-s<seed>)")
+    parser.add_argument(
+        "--no-control", action="store_true", help="ignore control messages (open loop)"
+    )
+    parser.add_argument(
+        "--wait-subscribers",
+        type=float,
+        default=3.0,
+        metavar="S",
+        help="wait up to S s for a subscriber before step 0 (default 3)",
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--synthetic",
+        type=int,
+        default=None,
+        metavar="N",
+        help="publish N synthetic sections instead of SUMO (publishers.synthetic)",
+    )
+    add_zenoh_args(parser)
+
+
+def main(args: argparse.Namespace) -> int:
+    if args.synthetic is not None:
+        try:
+            from publishers.synthetic import main as synthetic_main
+        except ModuleNotFoundError as e:
+            if e.name in ("publishers.synthetic",):
+                print("hqm publish --synthetic: publishers.synthetic is not in this build")
+                return 2
+            raise
+        return int(synthetic_main(args) or 0)
+    from rich.console import Console
+
+    from twin.bus import describe, open_session, options_from_args
+
+    console = Console(stderr=True)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        scenario = load_scenario(args.scenario).with_overrides(
+            duration_s=args.duration, seed=args.seed, headway_s=args.headway
+        )
+    except ScenarioError as e:
+        console.print(f"[red]hqm publish: bad scenario: {e}[/red]")
+        return 2
+    if args.realtime is not None and not args.realtime > 0:
+        console.print("[red]hqm publish: --realtime: expected a factor > 0[/red]")
+        return 2
+    opts = options_from_args(args)
+    console.print(
+        f"publishing [bold]{scenario.section}[/bold] ({scenario.steps} steps, seed "
+        f"{scenario.seed}, Δ={scenario.headway_s} s) on {describe(opts)}"
+    )
+    with open_session(opts) as session:
+        s = publish(
+            session,
+            scenario,
+            realtime=args.realtime,
+            control=not args.no_control,
+            progress=not args.no_progress,
+            run_id=args.run_id,
+            wait_subscribers_s=args.wait_subscribers,
+        )
+    _print_summary(console, s)
+    return 130 if s.get("interrupted") else 0
+
+
+def _print_summary(console: Any, s: dict[str, Any]) -> None:
+    from rich.table import Table
+
+    t = Table(title="hqm publish: summary", show_header=False)
+    vin, vout = s.get("vehicles_in", {}), s.get("vehicles_out", {})
+    rows = [
+        ("run", s.get("run_id", "")),
+        ("steps", s.get("steps", 0)),
+        ("vehicles in (human/cav)", f"{vin.get('human', 0)} / {vin.get('cav', 0)}"),
+        ("vehicles out (human/cav)", f"{vout.get('human', 0)} / {vout.get('cav', 0)}"),
+        ("messages (obs)", s["messages"]["obs"]),
+        ("control accepted / rejected", f"{s['control']['accepted']} / {s['control']['rejected']}"),
+        ("collisions", s.get("collisions", 0)),
+        ("teleports", s.get("teleports", 0)),
+        ("wall time", f"{s['wall_s']:.2f} s"),
+    ]
+    for k, v in rows:
+        t.add_row(k, str(v))
+    console.print(t)

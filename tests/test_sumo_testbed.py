@@ -1,0 +1,157 @@
+"""The SUMO testbed on real libsumo: exact counting, SUMO's own detector, headway regulation.
+
+Each shipped scenario runs for 10 simulated minutes (about 1-2 s of wall time each).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import sumolib
+
+from publishers.network import build_network
+from publishers.scenario import Scenario, load_scenario
+from publishers.testbed import Testbed, mean_delay
+
+DURATION_S = 600.0
+
+
+def _bn_length(sc: Scenario) -> float:
+    """The length of ``bn`` as netconvert built it (the junction takes a few metres)."""
+    net = sumolib.net.readNet(str(build_network(sc.road, sc.speed_kmh(0) / 3.6).net))
+    return float(net.getLane("bn_0").getLength())
+
+
+def _e3_file(tmp_path: Path, sc: Scenario) -> Path:
+    """An E3 (multi-entry-exit) detector over the section: sec start to bn end.
+
+    SUMO's E3 counts a vehicle in when its front passes an entry and out when its *back*
+    passes an exit; our section holds a vehicle while its *front* is on it. So the exits
+    sit one vehicle length (5 m, every vehicle) before the end of ``bn``.
+    """
+    bn_length = _bn_length(sc)
+    entries = "".join(f'<detEntry lane="sec_{i}" pos="0"/>' for i in range(sc.road.lanes_up))
+    exits = "".join(
+        f'<detExit lane="bn_{i}" pos="{bn_length - 5.0:.2f}"/>' for i in range(sc.road.lanes_down)
+    )
+    p = tmp_path / "e3.add.xml"
+    p.write_text(
+        f'<additional><entryExitDetector id="e3" period="100000" '
+        f'file="{tmp_path / "e3.out.xml"}">{entries}{exits}</entryExitDetector></additional>'
+    )
+    return p
+
+
+@pytest.mark.parametrize("name", ["stationary", "nonstationary"])
+def test_counts_conserve_match_sumo_e3_and_platoons_are_whole(name: str, tmp_path: Path) -> None:
+    import libsumo
+
+    sc = load_scenario(name).with_overrides(duration_s=DURATION_S)
+    l = sc.demand.platoon_size
+    e3 = _e3_file(tmp_path, sc)
+    cum_a = cum_b = 0
+    peak = 0
+    with Testbed(sc, additional_files=[e3]) as tb:
+        assert tb.L_m == pytest.approx(sc.road.length_m, abs=1.0)
+        assert tb.L_m / (100 / 3.6) == pytest.approx(37.0, abs=0.3)
+        bn_len = libsumo.lane.getLength("bn_0")
+        assert bn_len == pytest.approx(sc.road.bottleneck_m, abs=5)
+        for t, obs in enumerate(tb):
+            assert (obs.t, obs.seq) == (t, t)
+            assert obs.run_id == f"{name}-s{sc.seed}"
+            assert obs.b % l == 0, f"b={obs.b} at t={t} is not whole platoons"
+            assert obs.l == l and obs.headway_s == 0.0
+            assert obs.v_free_kmh == pytest.approx(sc.speed_kmh(t * sc.dt_s))
+            cum_a += obs.a
+            cum_b += obs.b
+            # physical conservation: in - out = on, per class
+            assert cum_a - tb.cum_out["human"] == obs.m
+            assert tb.cum_in["cav"] - tb.cum_out["cav"] == obs.n
+            # batched conservation: whole platoons in - out = on + members still to come
+            assert cum_b - tb.cum_out["cav"] == obs.n + tb.pending
+            assert 0 <= tb.pending
+            # SUMO's own measurement of the same stretch
+            ids = libsumo.multientryexit.getLastStepVehicleIDs("e3")
+            cav = sum(1 for v in ids if v.startswith("p"))
+            assert (len(ids) - cav, cav) == (obs.m, obs.n), f"t={t}"
+            peak = max(peak, obs.m + obs.n)
+        s = tb.summary()
+    assert s["steps"] == sc.steps == 600
+    assert s["collisions"] == 0 and s["teleports"] == 0
+    assert cum_b >= 5 * l and cum_a > 300  # the demand is really there
+    assert peak > 40
+    assert s["vehicles_in"]["human"] == cum_a
+    outcomes = tb.outcomes()
+    assert len(outcomes) == s["vehicles_out"]["human"] + s["vehicles_out"]["cav"]
+    assert all(o.travel_time_s > 0 and o.free_flow_s > 0 for o in outcomes)
+    assert all(o.t_bottleneck_s is not None for o in outcomes)
+    d = mean_delay(outcomes)
+    assert set(d) == {"human", "cav", "all"} and -5 < d["all"] < 120
+    if name == "nonstationary":
+        assert obs.v_free_kmh == pytest.approx(100 - 40 * (DURATION_S - 1) / 7200)
+
+
+def _gaps(headway_s: float) -> tuple[np.ndarray, dict]:
+    sc = load_scenario("stationary").with_overrides(duration_s=DURATION_S, headway_s=headway_s)
+    with Testbed(sc) as tb:
+        for obs in tb:
+            assert obs.headway_s == headway_s
+        passing = np.array(tb.platoon_passing_times())
+        return np.diff(passing), tb.summary()
+
+
+GAP_TOLERANCE_S = 1.0  # two sub-steps: the passing time is known to 0.5 s
+
+
+def test_headway_regulation_keeps_platoons_apart_at_the_bottleneck() -> None:
+    delta = 12.0
+    free, s0 = _gaps(0.0)
+    assert len(free) >= 8
+    assert (free < delta).any(), "unregulated platoons should come closer than Δ sometimes"
+    regulated, s1 = _gaps(delta)
+    assert len(regulated) >= 8
+    assert (regulated >= delta - GAP_TOLERANCE_S).all(), regulated
+    assert (regulated > 0).all()  # platoons pass in order
+    for s in (s0, s1):
+        assert s["collisions"] == 0 and s["teleports"] == 0
+
+
+def test_set_headway_and_one_simulation_at_a_time() -> None:
+    sc = load_scenario("stationary").with_overrides(duration_s=20)
+    with Testbed(sc, run_id="custom") as tb:
+        with pytest.raises(RuntimeError, match="already running"), Testbed(sc):
+            pass
+        first = tb.step()
+        tb.set_headway(4.5)
+        second = tb.step()
+        with pytest.raises(ValueError, match="headway_s"):
+            tb.set_headway(float("nan"))
+    assert (first.headway_s, second.headway_s) == (0.0, 4.5)
+    assert first.run_id == "custom"
+    with pytest.raises(RuntimeError, match="not running"):
+        tb.step()
+
+
+def test_other_lane_counts_lengths_and_platoon_sizes(tmp_path: Path) -> None:
+    p = tmp_path / "wide.toml"
+    p.write_text(
+        'section = "wide"\nduration_s = 300\nseed = 3\n'
+        "[road]\nlanes_up = 4\nlanes_down = 2\nlength_m = 700\nbottleneck_m = 80\n"
+        "[demand]\ntotal_veh_per_h = 4000\ncav_share = 0.3\nplatoon_size = 4\n"
+    )
+    sc = load_scenario(p)
+    e3 = _e3_file(tmp_path, sc)
+    import libsumo
+
+    with Testbed(sc, additional_files=[e3]) as tb:
+        assert tb.L_m == pytest.approx(700, abs=1.0)
+        total_b = 0
+        for obs in tb:
+            assert obs.b % 4 == 0 and obs.l == 4
+            total_b += obs.b
+            ids = libsumo.multientryexit.getLastStepVehicleIDs("e3")
+            assert len(ids) == obs.m + obs.n
+        assert total_b > 0
+        assert tb.summary()["teleports"] == 0
