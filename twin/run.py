@@ -22,7 +22,6 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -127,32 +126,6 @@ def _bus_for_run(opts: bus.BusOptions) -> tuple[bus.BusOptions, bus.BusOptions]:
     )
 
 
-def _progress(total: int, enabled: bool) -> Iterator[Any]:
-    if not enabled:
-        yield None
-        return
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
-
-    with Progress(
-        TextColumn("[bold]hqm run"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("steps"),
-        TimeElapsedColumn(),
-        TimeRemainingColumn(),
-        TextColumn("{task.fields[info]}"),
-        transient=False,
-    ) as prog:
-        yield prog
-
-
 def run(opts: RunOptions, stop_event: threading.Event | None = None) -> dict[str, Any]:
     """Run the main job; returns the summary (also written to ``out/summary.json``)."""
     from publishers.scenario import load_scenario
@@ -224,29 +197,15 @@ def run(opts: RunOptions, stop_event: threading.Event | None = None) -> dict[str
         wait_visible(s_pub, roles)
         wait_visible(s_twin, [r for r in roles if r != "twin"])
 
-        gen = _progress(steps, opts.progress)
-        prog = next(gen)
-        task = prog.add_task("run", total=steps, info="") if prog else None
-
-        def on_step(t: int) -> None:
-            if prog is not None and (t % 50 == 0 or t == steps - 1):
-                c = twin.core
-                prog.update(
-                    task, completed=t + 1, info=f"twin {c.accepted}  recorder {recorder.received}"
-                )
-
         pub_summary = publish(
             s_pub,
             scen,
             realtime=opts.realtime,
             control=opts.close_loop,
-            progress=False,
+            progress=opts.progress,
             run_id=run_id,
             stop_event=stop_event,
-            on_step=on_step,
         )
-        for _ in gen:
-            pass
         n_obs = int(pub_summary.get("steps", steps))
         keys = {key_of(section, k): n_obs for k in ("obs", "pred", "params", "policy")}
         complete = recorder.wait_for(keys, timeout=60.0)
