@@ -1,0 +1,146 @@
+"""The live twin on real zenoh: outputs per obs, and a burst of bad input changes nothing."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import zenoh
+from zenoh_util import Collector, loopback_pair, wait_matching
+
+from publishers.synthetic import make_corridor
+from twin import bus
+from twin.core import TwinConfig
+from twin.messages import Obs, Status, decode
+from twin.service import TwinService
+
+STEPS = 240
+
+
+def _obs_stream(section: str = "s1") -> list[Obs]:
+    s = make_corridor(1, STEPS, seed=7)[0]
+    return [
+        Obs(
+            run_id="run-a",
+            section=section,
+            seq=t,
+            t=t,
+            dt_s=1.0,
+            a=int(s.a[t]),
+            b=int(s.b[t]),
+            m=int(s.m[t]),
+            n=int(s.n[t]),
+            l=10,
+            v_free_kmh=100.0,
+            L_m=s.L_m,
+        )
+        for t in range(STEPS)
+    ]
+
+
+def _bad_after(o: Obs, clean: list[bytes]) -> list[tuple[str, bytes, str]]:
+    """Every kind of bad sample, as (key, payload, expected reason)."""
+    d = json.loads(o.encode())
+    k = "hqm/s1/obs"
+
+    def mut(**kw: object) -> bytes:
+        x = dict(d)
+        for name, v in kw.items():
+            if v is ...:
+                x.pop(name)
+            else:
+                x[name] = v
+        return json.dumps(x).encode()
+
+    out = [
+        (k, b"\x00\xffnot json{", "not_json"),
+        (k, mut(m=...), "missing"),
+        (k, mut(a="3"), "wrong_type"),
+        (k, mut(m=float("nan")), "nan"),  # json.dumps writes the NaN literal
+        (k, mut(n=-10), "negative"),
+        (k, mut(b=7), "platoon"),
+        (k, mut(v=99), "version"),
+        (k, mut(type="telemetry"), "type"),
+        (k, mut(extra=1), "unknown_field"),
+        (k, mut(section="s 1"), "invalid"),
+        ("hqm/s2/obs", o.encode(), "key_mismatch"),
+        (k, mut(run_id="intruder", seq=o.seq + 1), "foreign_run"),
+        (k, o.encode(), "duplicate"),
+        (k, mut(l=5, b=0), "inconsistent"),
+    ]
+    if o.seq >= 5:
+        out.append((k, clean[o.seq - 5], "out_of_order"))
+    return out
+
+
+def _run(inject: bool) -> tuple[dict[str, list[bytes]], dict[str, int], Status]:
+    listen, connect = loopback_pair()
+    with (
+        zenoh.open(bus.make_config(listen)) as s_twin,
+        zenoh.open(bus.make_config(connect)) as s_io,
+    ):
+        svc = TwinService(s_twin, TwinConfig(seed=3), status_interval_s=3600).start()
+        col = Collector(s_io, "hqm/**")
+        pub = s_io.declare_publisher(
+            "hqm/s1/obs",
+            reliability=zenoh.Reliability.RELIABLE,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+        )
+        other = s_io.declare_publisher(
+            "hqm/s2/obs",
+            reliability=zenoh.Reliability.RELIABLE,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+        )
+        wait_matching(pub)
+        wait_matching(other)
+        stream = _obs_stream()
+        clean = [o.encode() for o in stream]
+        expected: dict[str, int] = {}
+        for o in stream:
+            pub.put(o.encode())
+            if inject:
+                for key, payload, reason in _bad_after(o, clean):
+                    (other if key == "hqm/s2/obs" else pub).put(payload)
+                    expected[reason] = expected.get(reason, 0) + 1
+        assert col.wait(lambda s: sum(k.endswith("/policy") for k, _ in s) >= STEPS), (
+            "the twin did not answer every obs"
+        )
+        svc.stop()
+        n_in = STEPS + sum(expected.values())
+
+        def final_status(samples: list[tuple[str, bytes]]) -> bool:
+            return any(k.endswith("/status") and decode(p).received == n_in for k, p in samples)
+
+        assert col.wait(final_status), "no final status with every sample counted"
+        out = {kind: col.of(f"/s1/{kind}") for kind in ("pred", "params", "policy")}
+        status = next(st for p in col.of("/_twin/status") if (st := decode(p)).received == n_in)
+        assert isinstance(status, Status)
+        col.close()
+    return out, expected, status
+
+
+@pytest.fixture(scope="module")
+def clean_run() -> tuple[dict[str, list[bytes]], dict[str, int], Status]:
+    return _run(inject=False)
+
+
+def test_one_output_of_each_kind_per_obs(clean_run) -> None:
+    out, _, status = clean_run
+    for kind in ("pred", "params", "policy"):
+        assert len(out[kind]) == STEPS
+        seqs = [decode(p).seq for p in out[kind]]
+        ts = [decode(p).t for p in out[kind]]
+        assert seqs == list(range(STEPS)) and ts == list(range(STEPS))
+    assert status.accepted == STEPS and status.rejected == {}
+
+
+def test_burst_of_bad_input_changes_nothing(clean_run) -> None:
+    clean, _, _ = clean_run
+    dirty, expected, status = _run(inject=True)
+    n_bad = sum(expected.values())
+    assert n_bad >= 1000
+    for kind in ("pred", "params", "policy"):
+        assert dirty[kind] == clean[kind], f"{kind} stream changed under bad input"
+    assert status.accepted == STEPS
+    assert status.received == STEPS + n_bad
+    assert status.rejected == expected

@@ -1,0 +1,57 @@
+"""Zenoh helpers for tests: loopback peers on a free port, receive with timeouts."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+
+from twin import bus
+
+
+def loopback_pair() -> tuple[bus.BusOptions, bus.BusOptions]:
+    """(listen, connect) options on a fresh 127.0.0.1 port, multicast scouting off."""
+    ep = f"tcp/127.0.0.1:{bus.free_port()}"
+    return bus.BusOptions(listen=(ep,)), bus.BusOptions(connect=(ep,))
+
+
+class Collector:
+    """Collects every sample of a key expression (key, payload bytes) in arrival order."""
+
+    def __init__(self, session: Any, key_expr: str) -> None:
+        self.samples: list[tuple[str, bytes]] = []
+        self._cv = threading.Condition()
+        self.sub = session.declare_subscriber(key_expr, self._on)
+
+    def _on(self, s: zenoh.Sample) -> None:
+        with self._cv:
+            self.samples.append((str(s.key_expr), s.payload.to_bytes()))
+            self._cv.notify_all()
+
+    def wait(self, pred: Callable[[list[tuple[str, bytes]]], bool], timeout: float = 30.0) -> bool:
+        deadline = time.monotonic() + timeout
+        with self._cv:
+            while not pred(self.samples):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cv.wait(left)
+            return True
+
+    def of(self, suffix: str) -> list[bytes]:
+        with self._cv:
+            return [p for k, p in self.samples if k.endswith(suffix)]
+
+    def close(self) -> None:
+        self.sub.undeclare()
+
+
+def wait_matching(pub: Any, timeout: float = 10.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not pub.matching_status.matching:
+        if time.monotonic() > deadline:
+            raise TimeoutError("no matching subscriber")
+        time.sleep(0.002)
