@@ -170,6 +170,11 @@ class Recording:
         return self.recovery.messages
 
     @property
+    def chunk_offsets(self) -> list[int]:
+        """File offsets of the chunk records messages are read from, in file order."""
+        return [s.offset for s in self._segments if s.chunk]
+
+    @property
     def topics(self) -> list[str]:
         return sorted({c.topic for c in self.channels.values()})
 
@@ -544,7 +549,11 @@ def _scan(p: Path, f: BinaryIO, size: int) -> Recording:
             b.add(rec)
             if op == OP_FOOTER:
                 pos += 9 + length
-                footer = True
+                if f.read(8) == MAGIC:
+                    footer = True
+                    pos += 8
+                else:
+                    reason = f"closing magic missing after the footer at offset {pos - 9 - length}"
                 break
         elif op == OP_MESSAGE:
             body = f.read(length)
