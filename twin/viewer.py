@@ -1,0 +1,682 @@
+"""``hqm view``: show a recording or the live bus in rerun, or turn recordings into ``.rrd``.
+
+Verbs::
+
+    hqm view run.mcap [whatif.mcap ...] [--save OUT.rrd | --spawn | --connect-viewer [URL]
+                                         | --serve-web]
+    hqm view --live [--save OUT.rrd | --spawn | --connect-viewer [URL] | --serve-web]
+                    [--duration S] [--max-messages N] [zenoh flags]
+
+Library API (what ``hqm run`` uses):
+
+- :class:`~twin.viewer_sink.RerunSink` — ``RerunSink(rec).log_payload(key, payload,
+  log_time_ns)``, ``.close()``; the one place that logs (see ``twin/viewer_sink.py`` for the
+  entity paths, timelines and the default blueprint).
+- :func:`open_stream` — a :class:`ViewerStream` (``.rec``, ``.close()``) for the ``save``,
+  ``spawn``, ``connect`` and ``serve-web`` modes. Everything it starts listens on 127.0.0.1.
+- :func:`mcap_to_rrd` — one or several MCAP files to one ``.rrd``; deterministic: the
+  recording id is a hash of the files' bytes, every time comes from the file, so two
+  conversions of the same MCAP hold identical data.
+- :func:`log_recordings` — the same into any stream; :func:`run_live` — zenoh ``hqm/**`` into
+  a sink until a duration, a message count or a stop event.
+
+Viewer connect flag: zenoh's ``--connect`` is taken by the bus flags, so connecting to a
+running rerun viewer is ``--connect-viewer [URL]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import os
+import queue
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from collections import Counter
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import rerun as rr
+
+from twin import bus
+from twin.viewer_sink import RerunSink, default_blueprint
+
+__all__ = [
+    "LAYOUT_VERSION",
+    "McapSource",
+    "RerunSink",
+    "ViewerError",
+    "ViewerStream",
+    "add_arguments",
+    "deterministic_recording_id",
+    "log_recordings",
+    "main",
+    "mcap_to_rrd",
+    "open_stream",
+    "read_mcap",
+    "run_live",
+]
+
+APPLICATION_ID = "hqm-twin"
+LAYOUT_VERSION = "hqm-viewer-1"  # goes into the recording id: a new layout, a new id
+DEFAULT_VIEWER_PORT = 9876
+DEFAULT_WEB_PORT = 9090
+MODES = ("save", "spawn", "connect", "serve-web")
+
+
+class ViewerError(Exception):
+    """Bad input or a viewer that cannot be reached: a clear message, no traceback."""
+
+
+# ---------------------------------------------------------------------- reading MCAP
+
+
+@dataclass
+class McapSource:
+    """The messages of one MCAP file, in file order: ``(topic, log_time_ns, data)``.
+
+    Reads with mcap's streaming reader, so a file without a footer (a recorder that was
+    killed) yields everything up to its last complete chunk; ``complete`` says whether the
+    file ended properly and ``error`` what stopped it otherwise.
+    """
+
+    path: Path
+    complete: bool = True
+    error: str = ""
+    messages_read: int = 0
+
+    def messages(self) -> Iterator[tuple[str, int, bytes]]:
+        from mcap.exceptions import McapError
+        from mcap.reader import NonSeekingReader
+
+        self.complete, self.error, self.messages_read = True, "", 0
+        with open(self.path, "rb") as f:
+            reader = NonSeekingReader(f, validate_crcs=False)
+            try:
+                for schema, channel, message in reader.iter_messages(log_time_order=False):
+                    del schema
+                    self.messages_read += 1
+                    yield channel.topic, int(message.log_time), bytes(message.data)
+            except (McapError, EOFError, ValueError, OSError) as e:
+                self.complete = False
+                self.error = f"{type(e).__name__}: {e}"
+            except Exception as e:  # a truncated chunk can fail in the decompressor
+                self.complete = False
+                self.error = f"{type(e).__name__}: {e}"
+
+
+def read_mcap(path: str | os.PathLike[str]) -> McapSource:
+    """Open one MCAP file for :meth:`McapSource.messages`; raises :class:`ViewerError`."""
+    p = Path(path)
+    if not p.is_file():
+        raise ViewerError(f"{p}: no such file")
+    with open(p, "rb") as f:
+        magic = f.read(8)
+    if magic != b"\x89MCAP0\r\n":
+        raise ViewerError(f"{p}: not an MCAP file")
+    return McapSource(p)
+
+
+def deterministic_recording_id(paths: Sequence[str | os.PathLike[str]]) -> str:
+    """A UUID-shaped id from the files' bytes (not their names) and the layout version."""
+    h = hashlib.sha256(LAYOUT_VERSION.encode())
+    for p in paths:
+        with open(p, "rb") as f:
+            while chunk := f.read(1 << 20):
+                h.update(chunk)
+        h.update(b"\x00file\x00")
+    return str(uuid.UUID(bytes=h.digest()[:16]))
+
+
+def source_labels(paths: Sequence[str | os.PathLike[str]]) -> list[str]:
+    """Entity prefixes for several files: the stem, with parent folders until unique."""
+    ps = [Path(p) for p in paths]
+    if len(ps) <= 1:
+        return [""] * len(ps)
+    for depth in range(1, 6):
+        labels = []
+        for p in ps:
+            parts = [*p.parent.parts[-(depth - 1) :], p.stem] if depth > 1 else [p.stem]
+            labels.append("/".join(rr.escape_entity_path_part(x) for x in parts if x not in "/"))
+        if len(set(labels)) == len(labels):
+            return labels
+    return [f"{i}_{rr.escape_entity_path_part(p.stem)}" for i, p in enumerate(ps)]
+
+
+# ---------------------------------------------------------------------- streams
+
+
+@dataclass
+class ViewerStream:
+    """A recording stream and whatever it talks to. ``close()`` flushes and finishes it
+    (a saved file gets its footer); a spawned viewer keeps running, a served web viewer is
+    stopped by ``close()`` (``wait()`` first to keep serving until Ctrl-C)."""
+
+    rec: rr.RecordingStream
+    mode: str
+    url: str = ""
+    web_url: str = ""
+    path: Path | None = None
+    process: subprocess.Popen[bytes] | None = None
+    owns_process: bool = False
+
+    def wait(self) -> None:
+        """Block until the served process exits or Ctrl-C."""
+        if self.process is None:
+            return
+        try:
+            self.process.wait()
+        except KeyboardInterrupt:
+            pass
+
+    def close(self) -> None:
+        try:
+            self.rec.flush(timeout_sec=10.0)
+        finally:
+            self.rec.disconnect()
+            if self.owns_process and self.process is not None and self.process.poll() is None:
+                self.process.terminate()
+                try:
+                    self.process.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    self.process.kill()
+                    self.process.wait(timeout=10)
+
+
+def rerun_executable() -> str:
+    """The ``rerun`` CLI shipped with rerun-sdk (the venv's), else the one on PATH."""
+    try:
+        import rerun_cli
+
+        exe = Path(rerun_cli.__file__).parent / "rerun"
+        if exe.is_file():
+            return str(exe)
+    except ImportError:
+        pass
+    found = shutil.which("rerun")
+    if found is None:
+        raise ViewerError("the rerun CLI was not found (pip install rerun-sdk)")
+    return found
+
+
+def _port_open(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.settimeout(0.2)
+        return s.connect_ex(("127.0.0.1", port)) == 0
+
+
+def _start_rerun(
+    args: list[str], port: int, timeout_s: float, detach: bool
+) -> subprocess.Popen[bytes]:
+    """Start the rerun CLI and wait until it listens on 127.0.0.1:``port``. Its stderr goes
+    to an unlinked temp file (read back if it fails to start), so no pipe can fill up."""
+    with tempfile.TemporaryFile() as err:
+        proc = subprocess.Popen(
+            [rerun_executable(), *args],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=err,
+            start_new_session=detach,
+        )
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if proc.poll() is not None:
+                err.seek(0)
+                text = err.read().decode(errors="replace")
+                tail = "\n".join(text.strip().splitlines()[-5:])
+                raise ViewerError(
+                    f"rerun {' '.join(args[:2])} exited with {proc.returncode}: "
+                    f"{tail or 'no output'} (no display? try --save OUT.rrd or --serve-web)"
+                )
+            if _port_open(port):
+                return proc
+            time.sleep(0.05)
+        proc.terminate()
+        proc.wait(timeout=10)
+    raise ViewerError(f"rerun did not listen on 127.0.0.1:{port} within {timeout_s:g} s")
+
+
+def open_stream(
+    mode: str,
+    *,
+    application_id: str = APPLICATION_ID,
+    recording_id: str | None = None,
+    recording_name: str | None = None,
+    start_time_ns: int | None = None,
+    path: str | os.PathLike[str] | None = None,
+    url: str | None = None,
+    port: int | None = None,
+    web_port: int | None = None,
+    memory_limit: str = "50%",
+    server_memory_limit: str = "1GiB",
+    startup_timeout_s: float = 20.0,
+) -> ViewerStream:
+    """Make the :class:`rerun.RecordingStream` for one of the modes.
+
+    - ``save``: write ``path`` (.rrd).
+    - ``spawn``: start a native viewer listening on 127.0.0.1:``port`` (9876), or use the one
+      already listening there, with ``memory_limit`` (the viewer drops the oldest data
+      beyond it, which bounds a long live run).
+    - ``connect``: a running viewer / proxy at ``url`` (``rerun+http://127.0.0.1:9876/proxy``).
+    - ``serve-web``: start ``rerun --serve-web`` bound to 127.0.0.1 (gRPC on ``port``, the web
+      viewer on ``web_port``; ``server_memory_limit`` bounds its buffer) and log into it.
+
+    The stream sends no wall-clock properties of its own: pass ``recording_name`` and
+    ``start_time_ns`` (file conversion takes them from the file).
+    """
+    if mode not in MODES:
+        raise ViewerError(f"unknown viewer mode {mode!r}; one of {', '.join(MODES)}")
+    rec = rr.RecordingStream(
+        application_id,
+        recording_id=recording_id or str(uuid.uuid4()),
+        send_properties=False,
+    )
+    if recording_name:
+        rec.send_recording_name(recording_name)
+    if start_time_ns is not None:
+        rec.send_recording_start_time_nanos(int(start_time_ns))
+    if mode == "save":
+        if path is None:
+            raise ViewerError("save mode needs a path (.rrd)")
+        p = Path(path)
+        if p.parent and not p.parent.exists():
+            raise ViewerError(f"{p.parent}: no such directory")
+        rec.save(p)
+        return ViewerStream(rec, mode, path=p)
+    if mode == "connect":
+        target = url or f"rerun+http://127.0.0.1:{port or DEFAULT_VIEWER_PORT}/proxy"
+        rec.connect_grpc(target)
+        return ViewerStream(rec, mode, url=target)
+    if mode == "spawn":
+        p_ = port or DEFAULT_VIEWER_PORT
+        proc = None
+        if not _port_open(p_):
+            proc = _start_rerun(
+                [
+                    "--bind",
+                    "127.0.0.1",
+                    "--port",
+                    str(p_),
+                    "--memory-limit",
+                    memory_limit,
+                    "--expect-data-soon",
+                ],
+                p_,
+                startup_timeout_s,
+                detach=True,
+            )
+        target = f"rerun+http://127.0.0.1:{p_}/proxy"
+        rec.connect_grpc(target)
+        return ViewerStream(rec, mode, url=target, process=proc, owns_process=False)
+    # serve-web
+    g = port or bus.free_port()
+    w = web_port if web_port is not None else bus.free_port()
+    proc = _start_rerun(
+        [
+            "--serve-web",
+            "--bind",
+            "127.0.0.1",
+            "--port",
+            str(g),
+            "--web-viewer-port",
+            str(w),
+            "--server-memory-limit",
+            server_memory_limit,
+        ],
+        g,
+        startup_timeout_s,
+        detach=False,
+    )
+    target = f"rerun+http://127.0.0.1:{g}/proxy"
+    rec.connect_grpc(target)
+    web = f"http://127.0.0.1:{w}/?url={target}"
+    return ViewerStream(rec, mode, url=target, web_url=web, process=proc, owns_process=True)
+
+
+# ---------------------------------------------------------------------- files
+
+
+def log_recordings(
+    rec: rr.RecordingStream,
+    paths: Sequence[str | os.PathLike[str]],
+    *,
+    prefixes: Sequence[str] | None = None,
+    blueprint: bool = True,
+) -> dict[str, Any]:
+    """Log MCAP recordings into ``rec``, one entity prefix per file; each series is sent as
+    whole columns. Returns stats: per file and in total, messages read, logged per kind,
+    rejected per reason, sections, rows, whether each file was complete."""
+    sources = [read_mcap(p) for p in paths]
+    labels = list(prefixes) if prefixes is not None else source_labels(paths)
+    if len(labels) != len(sources):
+        raise ViewerError("one prefix per file")
+    per_file = []
+    all_sources: list[tuple[str, str]] = []
+    totals: dict[str, Counter[str]] = {"logged": Counter(), "rejected": Counter()}
+    messages = rows = 0
+    for src, label in zip(sources, labels, strict=True):
+        sink = RerunSink(
+            rec, prefix=label, flush_rows=1 << 20, flush_interval_s=None, blueprint=False
+        )
+        for topic, log_time_ns, data in src.messages():
+            sink.log_payload(topic, data, log_time_ns)
+        sink.close()
+        st = sink.stats()
+        st.update(
+            path=str(src.path),
+            prefix=label,
+            messages=src.messages_read,
+            complete=src.complete,
+            error=src.error,
+        )
+        per_file.append(st)
+        all_sources += [(label, s) for s in sink.sections]
+        totals["logged"].update(sink.logged)
+        totals["rejected"].update(sink.rejected)
+        messages += src.messages_read
+        rows += st["rows"]
+    if blueprint:
+        rec.send_blueprint(default_blueprint(all_sources))
+    return {
+        "files": per_file,
+        "messages": messages,
+        "logged": dict(sorted(totals["logged"].items())),
+        "rejected": dict(sorted(totals["rejected"].items())),
+        "sections": sorted({s for _, s in all_sources}),
+        "rows": rows,
+        "complete": all(f["complete"] for f in per_file),
+    }
+
+
+def _first_log_time(paths: Sequence[str | os.PathLike[str]]) -> int | None:
+    for p in paths:
+        for _topic, log_time_ns, _data in read_mcap(p).messages():
+            return log_time_ns
+    return None
+
+
+def mcap_to_rrd(
+    mcap_path: str | os.PathLike[str] | Sequence[str | os.PathLike[str]],
+    rrd_path: str | os.PathLike[str],
+    *,
+    application_id: str = APPLICATION_ID,
+    recording_name: str | None = None,
+    prefixes: Sequence[str] | None = None,
+) -> dict[str, Any]:
+    """Convert one MCAP recording (or several, side by side) to one ``.rrd`` file.
+
+    Deterministic: the recording id comes from the files' bytes, the start time from the
+    first message's log_time, every time column from the file. Returns the stats of
+    :func:`log_recordings` plus ``recording_id``, ``rrd`` and ``wall_s``.
+    """
+    t0 = time.perf_counter()
+    paths = [mcap_path] if isinstance(mcap_path, str | os.PathLike) else list(mcap_path)
+    if not paths:
+        raise ViewerError("no MCAP file given")
+    for p in paths:
+        read_mcap(p)  # clear errors before anything is written
+    rid = deterministic_recording_id(paths)
+    name = recording_name or " + ".join(Path(p).stem for p in paths)
+    stream = open_stream(
+        "save",
+        application_id=application_id,
+        recording_id=rid,
+        recording_name=name,
+        start_time_ns=_first_log_time(paths),
+        path=rrd_path,
+    )
+    try:
+        stats = log_recordings(stream.rec, paths, prefixes=prefixes)
+    finally:
+        stream.close()
+    stats.update(recording_id=rid, rrd=str(rrd_path), wall_s=time.perf_counter() - t0)
+    return stats
+
+
+# ---------------------------------------------------------------------- live
+
+
+def run_live(
+    sink: RerunSink,
+    opts: bus.BusOptions,
+    *,
+    key_expr: str = "hqm/**",
+    duration_s: float | None = None,
+    max_messages: int | None = None,
+    stop: threading.Event | None = None,
+    ready: threading.Event | None = None,
+    queue_size: int = 100_000,
+) -> dict[str, Any]:
+    """Subscribe to ``key_expr`` and log every sample into ``sink`` as it arrives, until
+    ``duration_s`` has passed, ``max_messages`` samples were handled, ``stop`` is set or
+    Ctrl-C. Samples wait in a bounded queue (``queue_size``): past it they are dropped and
+    counted as ``overflow``, so a viewer that cannot keep up never grows without bound.
+    ``ready`` is set once the subscriber is declared. Returns the sink's stats plus
+    ``received`` and ``overflow``."""
+    q: queue.Queue[tuple[str, bytes, int]] = queue.Queue(maxsize=queue_size)
+    overflow = [0]
+
+    def on_sample(sample: Any) -> None:
+        item = (str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
+        try:
+            q.put_nowait(item)
+        except queue.Full:
+            overflow[0] += 1
+
+    received = 0
+    deadline = None if duration_s is None else time.monotonic() + duration_s
+    with bus.open_session(opts) as session:
+        sub = session.declare_subscriber(key_expr, on_sample)
+        if ready is not None:
+            ready.set()
+        try:
+            while True:
+                if stop is not None and stop.is_set():
+                    break
+                if deadline is not None and time.monotonic() >= deadline:
+                    break
+                if max_messages is not None and received >= max_messages:
+                    break
+                try:
+                    key, payload, t_ns = q.get(timeout=0.05)
+                except queue.Empty:
+                    sink.tick()
+                    continue
+                received += 1
+                sink.log_payload(key, payload, t_ns)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            sub.undeclare()
+    for _ in range(overflow[0]):
+        sink.rejected["overflow"] += 1
+    sink.close()
+    st = sink.stats()
+    st.update(received=received, overflow=overflow[0])
+    return st
+
+
+# ---------------------------------------------------------------------- CLI
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("files", nargs="*", metavar="FILE.mcap", help="recordings to show")
+    parser.add_argument("--live", action="store_true", help="subscribe to hqm/** on zenoh")
+    out = parser.add_mutually_exclusive_group()
+    out.add_argument("--save", metavar="OUT.rrd", help="write a .rrd file (headless)")
+    out.add_argument("--spawn", action="store_true", help="spawn a native viewer (default)")
+    out.add_argument(
+        "--connect-viewer",
+        nargs="?",
+        const=f"rerun+http://127.0.0.1:{DEFAULT_VIEWER_PORT}/proxy",
+        metavar="URL",
+        help="log to a running viewer (default rerun+http://127.0.0.1:9876/proxy)",
+    )
+    out.add_argument(
+        "--serve-web", action="store_true", help="serve the web viewer on 127.0.0.1 until Ctrl-C"
+    )
+    parser.add_argument(
+        "--port",
+        type=int,
+        default=None,
+        help="viewer / gRPC port (spawn: 9876; serve-web: a free one)",
+    )
+    parser.add_argument(
+        "--web-port",
+        type=int,
+        default=None,
+        help="web viewer HTTP port (serve-web; default a free one)",
+    )
+    parser.add_argument(
+        "--memory-limit",
+        default="50%",
+        help="spawned viewer's memory limit; oldest data dropped beyond it",
+    )
+    parser.add_argument(
+        "--server-memory-limit",
+        default="1GiB",
+        help="serve-web buffer limit; oldest data dropped beyond it",
+    )
+    parser.add_argument("--application-id", default=APPLICATION_ID)
+    parser.add_argument("--name", default=None, help="recording name")
+    live = parser.add_argument_group("live")
+    live.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help="stop the live view after S seconds",
+    )
+    live.add_argument(
+        "--max-messages",
+        type=int,
+        default=None,
+        metavar="N",
+        help="stop the live view after N samples",
+    )
+    live.add_argument("--key-expr", default="hqm/**", help="zenoh key expression")
+    bus.add_zenoh_args(parser)
+
+
+def _mode(args: argparse.Namespace) -> str:
+    if args.save:
+        return "save"
+    if args.connect_viewer:
+        return "connect"
+    if args.serve_web:
+        return "serve-web"
+    return "spawn"
+
+
+def _summary(stats: dict[str, Any]) -> str:
+    logged = ", ".join(f"{k} {v}" for k, v in stats.get("logged", {}).items()) or "nothing"
+    rej = stats.get("rejected", {})
+    rej_s = ", ".join(f"{k} {v}" for k, v in rej.items()) if rej else "none"
+    secs = ", ".join(stats.get("sections", [])) or "-"
+    return f"sections {secs}; logged {logged}; rejected {rej_s}"
+
+
+def main(args: argparse.Namespace) -> int:
+    mode = _mode(args)
+    if args.live and args.files:
+        print("hqm view: give recordings or --live, not both", file=sys.stderr)
+        return 2
+    if not args.live and not args.files:
+        print("hqm view: give one or more FILE.mcap, or --live", file=sys.stderr)
+        return 2
+    try:
+        if args.files:
+            return _main_files(args, mode)
+        return _main_live(args, mode)
+    except ViewerError as e:
+        print(f"hqm view: {e}", file=sys.stderr)
+        return 2
+
+
+def _main_files(args: argparse.Namespace, mode: str) -> int:
+    if mode == "save":
+        st = mcap_to_rrd(
+            args.files, args.save, application_id=args.application_id, recording_name=args.name
+        )
+        print(
+            f"hqm view: {st['messages']} messages -> {args.save} in {st['wall_s']:.2f} s; "
+            + _summary(st)
+        )
+        _warn_incomplete(st)
+        return 0
+    for p in args.files:
+        read_mcap(p)
+    paths = list(args.files)
+    stream = open_stream(
+        mode,
+        application_id=args.application_id,
+        recording_id=deterministic_recording_id(paths),
+        recording_name=args.name or " + ".join(Path(p).stem for p in paths),
+        start_time_ns=_first_log_time(paths),
+        url=args.connect_viewer,
+        port=args.port,
+        web_port=args.web_port,
+        memory_limit=args.memory_limit,
+        server_memory_limit=args.server_memory_limit,
+    )
+    try:
+        st = log_recordings(stream.rec, paths)
+        stream.rec.flush(timeout_sec=10.0)
+        print(f"hqm view: {st['messages']} messages -> {stream.url}; " + _summary(st))
+        _warn_incomplete(st)
+        if mode == "serve-web":
+            print(f"hqm view: web viewer at {stream.web_url} (Ctrl-C to stop)")
+            stream.wait()
+    finally:
+        stream.close()
+    return 0
+
+
+def _warn_incomplete(st: dict[str, Any]) -> None:
+    for f in st["files"]:
+        if not f["complete"]:
+            print(
+                f"hqm view: {f['path']}: incomplete, read up to the damage ({f['error']})",
+                file=sys.stderr,
+            )
+
+
+def _main_live(args: argparse.Namespace, mode: str) -> int:
+    opts = bus.options_from_args(args)
+    stream = open_stream(
+        mode,
+        application_id=args.application_id,
+        recording_name=args.name or "live",
+        path=args.save,
+        url=args.connect_viewer,
+        port=args.port,
+        web_port=args.web_port,
+        memory_limit=args.memory_limit,
+        server_memory_limit=args.server_memory_limit,
+    )
+    where = args.save or stream.web_url or stream.url
+    print(
+        f"hqm view: live {args.key_expr} on zenoh ({bus.describe(opts)}) -> {where}",
+        file=sys.stderr,
+    )
+    try:
+        sink = RerunSink(stream.rec)
+        st = run_live(
+            sink,
+            opts,
+            key_expr=args.key_expr,
+            duration_s=args.duration,
+            max_messages=args.max_messages,
+        )
+    finally:
+        stream.close()
+    print(f"hqm view: {st['received']} samples received; " + _summary(st))
+    return 0

@@ -1,0 +1,450 @@
+"""The rerun side of the viewer: payloads in, columns of scalars out, and the default blueprint.
+
+:class:`RerunSink` is the one place that turns hqm messages into rerun data. It is fed one
+payload at a time (``log_payload``) by the live path and by file conversion alike, buffers
+rows per series and sends them with the columnar API (``send_columns``), so a live run and
+the conversion of its recording log the same entities, the same values on the same
+timelines. It never logs through rerun's module-global recording: the
+:class:`rerun.RecordingStream` is passed in.
+
+Timelines (every row carries all three):
+
+- ``sim_time`` (duration, ``t * dt_s``): the main timeline; a replay and its live run line up.
+- ``step`` (sequence, the payload's ``t``).
+- ``log_time`` (timestamp): the MCAP ``log_time`` / the live receive time. It comes from the
+  caller, never from a clock in here, so converting a file twice gives identical data.
+
+Entity paths, under ``<prefix>/<section>/`` (``prefix`` empty for a single source; one prefix
+per file when several recordings are shown together):
+
+==================================  =====================================================
+``total/observed``                  obs m+n [veh]
+``total/predicted``                 pred m_hat+n_hat [veh]
+``m/observed``, ``m/predicted``     obs m, pred m_hat [veh]
+``n/observed``, ``n/predicted``     obs n, pred n_hat [veh] (CAVs as vehicles)
+``error/step``                      pred.error (fraction; null -> a gap)
+``error/time_average``              running mean of the non-null pred.error
+``theta/T_s/learned``               params.T_s [s]
+``theta/T_s/nominal``               obs L_m / (v_free_kmh / 3.6): L/v(t) [s]
+``theta/<c>/learned``               params rho, F_veh_per_h, gamma
+``theta/<c>/paper_nominal``         the paper's nominal value (T 37 s, rho 0.5, F 3600, gamma 2)
+``theta/<c>/paper_learned``         the paper's learned value (31 s, 0.9, 4000, 3)
+``headway/delta_star``              policy.delta_star_s [s] (null: no finite headway -> a gap)
+``headway/applied``                 obs.headway_s [s]
+``headway/commanded``               control.headway_s [s]
+``rejected/<role>/<reason>``        status.rejected counts, as published
+==================================  =====================================================
+
+plus ``<prefix>/_viewer/rejected/<reason>``: the viewer's own count of payloads it could not
+decode or place (on the ``log_time`` timeline only: a payload that does not decode has no step).
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from twin import messages as M
+
+# The paper's values (PAPER.md): nominal testbed and what it learned.
+PAPER_NOMINAL: dict[str, float] = {"T_s": 37.0, "rho": 0.5, "F_veh_per_h": 3600.0, "gamma": 2.0}
+PAPER_LEARNED: dict[str, float] = {"T_s": 31.0, "rho": 0.9, "F_veh_per_h": 4000.0, "gamma": 3.0}
+THETA = ("T_s", "rho", "F_veh_per_h", "gamma")
+THETA_LABEL = {
+    "T_s": "T [s]",
+    "rho": "ρ",
+    "F_veh_per_h": "F [veh/h]",
+    "gamma": "γ",
+}
+VIEWER_ENTITY = "_viewer"
+
+TIMELINE_SIM = "sim_time"
+TIMELINE_STEP = "step"
+TIMELINE_LOG = "log_time"
+
+# name, colour, width per series (the last path parts under a section)
+_OBSERVED = (40, 40, 40)
+_PREDICTED = (230, 90, 20)
+_STYLE: dict[str, tuple[str, tuple[int, int, int], float]] = {
+    "total/observed": ("observed m+n", _OBSERVED, 1.5),
+    "total/predicted": ("predicted m̂+n̂", _PREDICTED, 1.5),
+    "m/observed": ("m observed", _OBSERVED, 1.0),
+    "m/predicted": ("m̂ predicted", _PREDICTED, 1.0),
+    "n/observed": ("n observed", _OBSERVED, 1.0),
+    "n/predicted": ("n̂ predicted", _PREDICTED, 1.0),
+    "error/step": ("error per step", (200, 60, 60), 1.0),
+    "error/time_average": ("time-averaged error", (20, 20, 160), 2.0),
+    "headway/delta_star": ("Δ* model headway", _PREDICTED, 2.0),
+    "headway/applied": ("applied headway", _OBSERVED, 1.5),
+    "headway/commanded": ("commanded headway", (60, 140, 60), 1.0),
+}
+for _c in THETA:
+    _STYLE[f"theta/{_c}/learned"] = (f"{THETA_LABEL[_c]} learned", _PREDICTED, 2.0)
+    _STYLE[f"theta/{_c}/paper_nominal"] = (f"paper nominal {PAPER_NOMINAL[_c]:g}", (120,) * 3, 1.0)
+    _STYLE[f"theta/{_c}/paper_learned"] = (
+        f"paper learned {PAPER_LEARNED[_c]:g}",
+        (60, 90, 200),
+        1.0,
+    )
+_STYLE["theta/T_s/nominal"] = ("nominal L/v(t)", _OBSERVED, 1.5)
+
+
+@dataclass
+class _Rows:
+    """Messages of one kind of one section waiting to be sent, with their log times."""
+
+    msgs: list[M.Message] = field(default_factory=list)
+    log_ns: list[int] = field(default_factory=list)
+
+
+@dataclass
+class _SectionState:
+    error_sum: float = 0.0
+    error_count: int = 0
+
+
+def section_root(prefix: str, section: str) -> str:
+    return f"{prefix.strip('/')}/{section}" if prefix.strip("/") else section
+
+
+def _f64(values: list[Any]) -> np.ndarray:
+    return np.asarray(values, dtype=np.float64)
+
+
+class RerunSink:
+    """Log hqm payloads into a passed-in :class:`rerun.RecordingStream`.
+
+    ``log_payload(key, payload, log_time_ns)`` decodes one payload (a malformed one is counted
+    under ``<prefix>/_viewer/rejected/<reason>`` and skipped, never raised) and buffers it;
+    the buffer is sent as one column per series (``send_columns``) once ``flush_rows``
+    messages are pending or ``flush_interval_s`` has passed since the last send (``None``:
+    only on ``flush``/``close``; file conversion uses that and sends each series as one
+    column). ``close()`` sends what is left and flushes the stream; it does not disconnect
+    it (the owner does). Every message of a kind gives exactly one row in each series of
+    that kind; a null (pred.error, policy.delta_star_s) gives an empty row: a gap, not a zero.
+
+    With ``blueprint=True`` the sink sends the default blueprint (:func:`default_blueprint`)
+    whenever it sees a new section, so a live viewer lays itself out as sections appear.
+    """
+
+    def __init__(
+        self,
+        rec: rr.RecordingStream,
+        *,
+        prefix: str = "",
+        flush_rows: int = 65536,
+        flush_interval_s: float | None = 0.5,
+        blueprint: bool = True,
+        key_prefix: str = "hqm",
+    ) -> None:
+        if flush_rows < 1:
+            raise ValueError("flush_rows must be >= 1")
+        if flush_interval_s is not None and flush_interval_s < 0:
+            raise ValueError("flush_interval_s must be >= 0 or None")
+        self.rec = rec
+        self.prefix = prefix.strip("/")
+        self.flush_rows = flush_rows
+        self.flush_interval_s = flush_interval_s
+        self.blueprint = blueprint
+        self.key_prefix = key_prefix
+        self._rows: dict[tuple[str, str], _Rows] = {}
+        self._rejected_rows: dict[str, list[tuple[int, int]]] = {}  # reason -> (log_ns, count)
+        self._styled: set[str] = set()
+        self._sections: dict[str, _SectionState] = {}
+        self._pending = 0
+        self._last_flush = time.monotonic()
+        self.logged: Counter[str] = Counter()  # messages logged, per kind
+        self.rejected: Counter[str] = Counter()  # the viewer's own, per reason
+        self.rows = 0  # rows sent, all series
+        self._closed = False
+
+    # ------------------------------------------------------------------ public
+    @property
+    def sections(self) -> list[str]:
+        return sorted(self._sections)
+
+    def stats(self) -> dict[str, Any]:
+        return {
+            "logged": dict(sorted(self.logged.items())),
+            "rejected": dict(sorted(self.rejected.items())),
+            "sections": self.sections,
+            "rows": self.rows,
+        }
+
+    def log_payload(
+        self, key: str, payload: bytes | bytearray | memoryview, log_time_ns: int
+    ) -> bool:
+        """Log one payload received on ``key``. Returns False if it was rejected (and counted)."""
+        if self._closed:
+            raise RuntimeError("RerunSink is closed")
+        parsed = M.parse_key(key)
+        if parsed is None or not str(key).startswith(self.key_prefix + "/"):
+            self._reject("bad_key", log_time_ns)
+            return False
+        section, kind = parsed
+        try:
+            msg = M.decode(payload, expected=kind)
+        except M.MessageError as e:
+            self._reject(e.code, log_time_ns)
+            return False
+        if msg.section != section:
+            self._reject("key_mismatch", log_time_ns)
+            return False
+        self.log_message(msg, log_time_ns)
+        return True
+
+    def log_message(self, msg: M.Message, log_time_ns: int) -> None:
+        """Log one decoded message (the payload's ``t``/``dt_s`` give the simulation time)."""
+        sec = msg.section
+        if sec not in self._sections:
+            self._sections[sec] = _SectionState()
+            if self.blueprint:
+                self.send_blueprint()
+        rows = self._rows.get((sec, msg.KIND))
+        if rows is None:
+            rows = self._rows[(sec, msg.KIND)] = _Rows()
+        rows.msgs.append(msg)
+        rows.log_ns.append(int(log_time_ns))
+        self.logged[msg.KIND] += 1
+        self._pending += 1
+        self._maybe_flush()
+
+    def tick(self) -> None:
+        """Send the buffered rows if ``flush_interval_s`` has passed (call it when idle)."""
+        self._maybe_flush()
+
+    def flush(self) -> None:
+        """Send every buffered message as one column per series."""
+        for (sec, kind), rows in self._rows.items():
+            if rows.msgs:
+                self._send_kind(sec, kind, rows)
+                rows.msgs.clear()
+                rows.log_ns.clear()
+        for reason, rej in self._rejected_rows.items():
+            if rej:
+                self._send_rejected(reason, rej)
+                rej.clear()
+        self._pending = 0
+        self._last_flush = time.monotonic()
+
+    def send_blueprint(self) -> None:
+        self.rec.send_blueprint(default_blueprint([(self.prefix, s) for s in self.sections]))
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self.flush()
+        self.rec.flush()
+        self._closed = True
+
+    # ------------------------------------------------------------------ internals
+    def _reject(self, reason: str, log_time_ns: int) -> None:
+        self.rejected[reason] += 1
+        self._rejected_rows.setdefault(reason, []).append((int(log_time_ns), self.rejected[reason]))
+        self._pending += 1
+        self._maybe_flush()
+
+    def _maybe_flush(self) -> None:
+        if self._pending >= self.flush_rows or (
+            self.flush_interval_s is not None
+            and self._pending
+            and time.monotonic() - self._last_flush >= self.flush_interval_s
+        ):
+            self.flush()
+
+    def _style(self, path: str, rel: str) -> None:
+        self._styled.add(path)
+        style = _STYLE.get(rel)
+        if style is None:  # rejected/<role>/<reason>, _viewer/rejected/<reason>
+            self.rec.log(path, rr.SeriesLines(names=rel.replace("/", " ")), static=True)
+            return
+        name, color, width = style
+        self.rec.log(path, rr.SeriesLines(names=name, colors=[color], widths=width), static=True)
+
+    def _send_rejected(self, reason: str, rej: list[tuple[int, int]]) -> None:
+        root = f"{self.prefix}/{VIEWER_ENTITY}" if self.prefix else VIEWER_ENTITY
+        path = f"{root}/rejected/{rr.escape_entity_path_part(reason)}"
+        if path not in self._styled:
+            self._style(path, f"undecodable {reason}")
+        log_ts = np.asarray([r[0] for r in rej], dtype=np.int64).astype("datetime64[ns]")
+        # log_time only: a payload that does not decode has no step
+        self.rec.send_columns(
+            path,
+            indexes=[rr.TimeColumn(TIMELINE_LOG, timestamp=log_ts)],
+            columns=rr.Scalars.columns(scalars=_f64([r[1] for r in rej])),
+        )
+        self.rows += len(rej)
+
+    def _send_kind(self, sec: str, kind: str, rows: _Rows) -> None:
+        msgs = rows.msgs
+        root = section_root(self.prefix, sec)
+        steps = np.fromiter((m.t for m in msgs), dtype=np.int64, count=len(msgs))
+        dts = np.fromiter((m.dt_s for m in msgs), dtype=np.float64, count=len(msgs))
+        sim_ns = np.rint(steps * dts * 1e9).astype(np.int64).astype("timedelta64[ns]")
+        log_ts = np.asarray(rows.log_ns, dtype=np.int64).astype("datetime64[ns]")
+        indexes = [
+            rr.TimeColumn(TIMELINE_SIM, duration=sim_ns),
+            rr.TimeColumn(TIMELINE_STEP, sequence=steps),
+            rr.TimeColumn(TIMELINE_LOG, timestamp=log_ts),
+        ]
+
+        def send(rel: str, values: np.ndarray | list[float | None]) -> None:
+            path = f"{root}/{rel}"
+            if path not in self._styled:
+                self._style(path, rel)
+            if isinstance(values, np.ndarray):
+                column = rr.Scalars.columns(scalars=values)
+            else:  # with nulls: a null is an empty row, the plot shows a gap there
+                lengths = np.fromiter(
+                    (v is not None for v in values), dtype=np.int32, count=len(values)
+                )
+                flat = _f64([v for v in values if v is not None])
+                column = rr.Scalars.columns(scalars=flat).partition(lengths)
+            self.rec.send_columns(path, indexes=indexes, columns=column)
+            self.rows += len(values)
+
+        def col(name: str) -> np.ndarray:
+            return _f64([getattr(m, name) for m in msgs])
+
+        if kind == "obs":
+            m_, n_ = col("m"), col("n")
+            send("total/observed", m_ + n_)
+            send("m/observed", m_)
+            send("n/observed", n_)
+            send("theta/T_s/nominal", col("L_m") / (col("v_free_kmh") / 3.6))
+            send("headway/applied", col("headway_s"))
+        elif kind == "pred":
+            mh, nh = col("m_hat"), col("n_hat")
+            send("total/predicted", mh + nh)
+            send("m/predicted", mh)
+            send("n/predicted", nh)
+            errors: list[float | None] = [m.error for m in msgs]  # type: ignore[attr-defined]
+            st = self._sections[sec]
+            avg: list[float | None] = []
+            for e in errors:
+                if e is not None:
+                    st.error_sum += e
+                    st.error_count += 1
+                avg.append(st.error_sum / st.error_count if st.error_count else None)
+            send("error/step", errors if None in errors else _f64(errors))
+            send("error/time_average", avg if None in avg else _f64(avg))
+        elif kind == "params":
+            for c in THETA:
+                send(f"theta/{c}/learned", col(c))
+                send(f"theta/{c}/paper_nominal", np.full(len(msgs), PAPER_NOMINAL[c]))
+                send(f"theta/{c}/paper_learned", np.full(len(msgs), PAPER_LEARNED[c]))
+        elif kind == "policy":
+            d: list[float | None] = [m.delta_star_s for m in msgs]  # type: ignore[attr-defined]
+            send("headway/delta_star", d if None in d else _f64(d))
+        elif kind == "control":
+            send("headway/commanded", col("headway_s"))
+        elif kind == "status":
+            # one series per (role, reason), a row for each status message that carries it
+            groups: dict[tuple[str, str], list[int]] = {}
+            for i, m in enumerate(msgs):
+                for reason in m.rejected:  # type: ignore[attr-defined]
+                    groups.setdefault((m.role, reason), []).append(i)  # type: ignore[attr-defined]
+            for (role, reason), idx in groups.items():
+                ix = np.asarray(idx)
+                rel = (
+                    f"rejected/{rr.escape_entity_path_part(role or 'unknown')}/"
+                    f"{rr.escape_entity_path_part(reason)}"
+                )
+                path = f"{root}/{rel}"
+                if path not in self._styled:
+                    self._style(path, rel)
+                vals = _f64([msgs[i].rejected[reason] for i in idx])  # type: ignore[attr-defined]
+                sub = [
+                    rr.TimeColumn(TIMELINE_SIM, duration=sim_ns[ix]),
+                    rr.TimeColumn(TIMELINE_STEP, sequence=steps[ix]),
+                    rr.TimeColumn(TIMELINE_LOG, timestamp=log_ts[ix]),
+                ]
+                self.rec.send_columns(path, indexes=sub, columns=rr.Scalars.columns(scalars=vals))
+                self.rows += len(idx)
+
+
+# ---------------------------------------------------------------------- blueprint
+
+
+def _paths(roots: list[str], rel: str) -> list[str]:
+    return [f"/{r}/{rel}" for r in roots]
+
+
+def section_blueprint(section: str, prefixes: Iterable[str]) -> rrb.Container:
+    """The layout of one section; with several prefixes their series share each plot."""
+    roots = [section_root(p, section) for p in prefixes]
+    total = rrb.TimeSeriesView(
+        name=f"{section}: total m+n, observed vs predicted [veh]",
+        origin="/",
+        contents=[f"+ {p}/**" for p in _paths(roots, "total")],
+    )
+    error = rrb.TimeSeriesView(
+        name=f"{section}: prediction error |Δ(m+n)|/(m+n)",
+        origin="/",
+        contents=[f"+ {p}/**" for p in _paths(roots, "error")],
+    )
+    m = rrb.TimeSeriesView(
+        name="m against m̂ [veh]", origin="/", contents=[f"+ {p}/**" for p in _paths(roots, "m")]
+    )
+    n = rrb.TimeSeriesView(
+        name="n against n̂ [veh]", origin="/", contents=[f"+ {p}/**" for p in _paths(roots, "n")]
+    )
+    theta = [
+        rrb.TimeSeriesView(
+            name=f"θ: {THETA_LABEL[c]}",
+            origin="/",
+            contents=[f"+ {p}/**" for p in _paths(roots, f"theta/{c}")],
+        )
+        for c in THETA
+    ]
+    headway = rrb.TimeSeriesView(
+        name="Δ* and applied headway [s]",
+        origin="/",
+        contents=[f"+ {p}/**" for p in _paths(roots, "headway")],
+    )
+    rejected = rrb.TimeSeriesView(
+        name="rejected messages",
+        origin="/",
+        contents=[f"+ {p}/**" for p in _paths(roots, "rejected")]
+        + [f"+ /{section_root(p, VIEWER_ENTITY)}/**" for p in prefixes],
+    )
+    return rrb.Vertical(
+        total,
+        rrb.Horizontal(error, m, n, column_shares=[2, 1, 1]),
+        rrb.Horizontal(*theta, headway, rejected, column_shares=[1, 1, 1, 1, 1.5, 1]),
+        row_shares=[3, 2, 2],
+        name=section,
+    )
+
+
+def default_blueprint(sources: Iterable[tuple[str, str]]) -> rrb.Blueprint:
+    """The first screen answers "is the twin tracking?": the total m+n plot big, the error
+    beside m and n, then θ, Δ* and rejected counts. One tab per section; ``sources`` are
+    (prefix, section) pairs, and several prefixes of one section share its plots."""
+    by_section: dict[str, list[str]] = {}
+    for prefix, section in sources:
+        lst = by_section.setdefault(section, [])
+        if prefix not in lst:
+            lst.append(prefix)
+    tabs = [section_blueprint(s, by_section[s]) for s in sorted(by_section)]
+    if not tabs:
+        root: rrb.Container = rrb.Vertical(
+            rrb.TimeSeriesView(name="waiting for hqm/**", origin="/")
+        )
+    elif len(tabs) == 1:
+        root = tabs[0]
+    else:
+        root = rrb.Tabs(*tabs)
+    return rrb.Blueprint(
+        root,
+        rrb.TimePanel(timeline=TIMELINE_SIM),
+        rrb.SelectionPanel(state="collapsed"),
+        auto_views=False,
+    )
