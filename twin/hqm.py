@@ -22,7 +22,9 @@ bottleneck discharges, then the arrivals of the step enter cell T:
   here: while platoons wait, the capacity they are left (``F − f`` each step) accumulates in
   a credit ``c``; ``k = min(P₁, ⌊c/p⌋)`` whole platoons leave and ``c −= k·p``; once no
   platoon waits the credit is dropped (capacity cannot be banked by an empty queue). With a
-  step long enough that ``F − f ≥ p`` this is exactly the paper's rule.
+  step long enough that ``F − f ≥ p`` a single waiting platoon leaves at once, as in the
+  paper's rule; unlike it, the unused remainder (< p) carries over while more platoons wait,
+  so one step may release ``f + k·p`` up to ``F`` plus that carry (tested in tests/test_hqm.py).
 
 Observation alignment: obs ``t`` (a(t), b(t) entered during step t; m(t), n(t) on the
 section at its end) is compared with the model state *after* a(t) entered cell T (the paper's

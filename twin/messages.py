@@ -49,6 +49,11 @@ class MessageError(ValueError):
             ("infinite", "nan"),
             ("negative", "negative"),
             ("whole platoons", "platoon"),
+            # value errors whose text says "expected": not a wrong type
+            ("message type", "type"),
+            ("characters of", "invalid"),
+            ("expected one of", "invalid"),
+            ("one per horizon", "invalid"),
             ("expected", "wrong_type"),
             ("unknown field", "unknown_field"),
         ):
@@ -351,7 +356,8 @@ def from_dict(d: Any, expected: str | None = None) -> Message:
     if not isinstance(d, dict):
         raise MessageError("<payload>", f"expected a JSON object, got {type(d).__name__}")
     if "v" not in d:
-        raise MessageError("v", "missing field", d.get("type") if isinstance(d, dict) else None)
+        kind = d.get("type")
+        raise MessageError("v", "missing field", kind if isinstance(kind, str) else None)
     v = d["v"]
     if isinstance(v, bool) or not isinstance(v, int):
         raise MessageError("v", f"expected an integer, got {type(v).__name__}")
@@ -360,7 +366,7 @@ def from_dict(d: Any, expected: str | None = None) -> Message:
     kind = d.get("type")
     if kind is None:
         raise MessageError("type", "missing field")
-    if kind not in TYPES:
+    if not isinstance(kind, str) or kind not in TYPES:  # a list/object is unhashable
         raise MessageError("type", f"unknown message type {kind!r}")
     if expected is not None and kind != expected:
         raise MessageError("type", f"expected message type {expected!r}, got {kind!r}", kind)
@@ -395,18 +401,13 @@ def decode(payload: bytes | bytearray | memoryview | str, expected: str | None =
     try:
         d = json.loads(
             bytes(payload) if not isinstance(payload, str) else payload,
-            parse_constant=_reject_constant,
+            # NaN/Infinity literals become floats here so that the field checks reject them
+            # naming the field (a payload must never carry them; json.loads accepts them).
+            parse_constant=float,
         )
-    except MessageError:
-        raise
-    except (ValueError, UnicodeDecodeError) as e:
+    except (ValueError, UnicodeDecodeError, RecursionError) as e:  # deep nesting: RecursionError
         raise MessageError("<payload>", f"not JSON: {e}") from None
     return from_dict(d, expected)
-
-
-def _reject_constant(name: str) -> Any:
-    # json.loads accepts NaN/Infinity literals by default; a payload must never carry them.
-    raise MessageError("<payload>", f"{name} is not allowed (NaN/infinite literal)")
 
 
 # --------------------------------------------------------------------------- JSON Schema

@@ -1,0 +1,339 @@
+"""Message schema: round trips, malformed payloads (field + code), JSON Schema parity."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from jsonschema import Draft202012Validator
+
+from twin.messages import (
+    KINDS,
+    SCHEMA_VERSION,
+    TYPES,
+    Control,
+    MessageError,
+    Obs,
+    Params,
+    Policy,
+    Pred,
+    Status,
+    decode,
+    from_dict,
+    json_schema,
+    key_of,
+    parse_key,
+    schema_name,
+)
+
+COMMON = {"run_id": "r1", "section": "s-1_A", "seq": 7, "t": 12, "dt_s": 1.0}
+
+EXAMPLES = {
+    "obs": Obs(**COMMON, a=2, b=20, m=31, n=40, l=10, v_free_kmh=100.0, L_m=860.0, headway_s=4.4),
+    "pred": Pred(
+        **COMMON,
+        obs_seq=7,
+        m_hat=30.5,
+        n_hat=40.0,
+        m=31,
+        n=40,
+        error=0.0070921985815602835,
+        cost=0.25,
+        forecast_h_s=(60, 300),
+        forecast_total=(70.1, 65.0),
+        verified_total=(None, 71.25),
+    ),
+    "params": Params(
+        **COMMON,
+        obs_seq=7,
+        T_s=31.0,
+        T_steps=31,
+        rho=0.9,
+        F_veh_per_h=4000.0,
+        gamma=3.0,
+        cost=0.25,
+        iterations=2,
+        evaluations=17,
+        objective="J2",
+        mode="fast",
+        rule="work_conserving",
+    ),
+    "policy": Policy(
+        **COMMON,
+        obs_seq=7,
+        delta_star_s=4.395604395604396,
+        finite=True,
+        reason="",
+        b_veh_per_h=1270.0,
+        F_veh_per_h=4000.0,
+        gamma=3.0,
+        l=10,
+    ),
+    "control": Control(**COMMON, headway_s=4.4, source="twin"),
+    "status": Status(
+        **COMMON,
+        role="twin",
+        sections=1,
+        received=10,
+        accepted=8,
+        rejected={"duplicate": 1, "nan": 1},
+        events={"start": 1},
+    ),
+}
+
+
+def test_examples_cover_every_kind() -> None:
+    assert set(EXAMPLES) == set(KINDS) == set(TYPES)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_round_trip(kind: str) -> None:
+    msg = EXAMPLES[kind]
+    payload = msg.encode()
+    back = decode(payload)
+    assert back == msg
+    assert type(back) is TYPES[kind]
+    assert back.encode() == payload  # byte-stable
+    assert decode(payload, expected=kind) == msg
+    assert decode(payload.decode()) == msg  # str payloads too
+    assert decode(memoryview(payload)) == msg
+    assert msg.key() == f"hqm/{msg.section}/{kind}" == key_of(msg.section, kind)
+    assert parse_key(msg.key()) == (msg.section, kind)
+    assert schema_name(kind) == f"hqm.{kind}"
+
+
+def test_encoding_is_compact_and_ordered() -> None:
+    p = EXAMPLES["control"].encode()
+    assert p == (
+        b'{"v":1,"type":"control","run_id":"r1","section":"s-1_A","seq":7,"t":12,'
+        b'"dt_s":1.0,"headway_s":4.4,"source":"twin"}'
+    )
+
+
+def test_optional_fields_default() -> None:
+    d = EXAMPLES["obs"].to_dict()
+    del d["headway_s"]
+    assert from_dict(d) == Obs(**{**EXAMPLES["obs"].__dict__, "headway_s": 0.0})
+    d = EXAMPLES["pred"].to_dict()
+    for k in ("forecast_h_s", "forecast_total", "verified_total"):
+        del d[k]
+    assert decode(json.dumps(d)).forecast_h_s == ()
+
+
+def test_encode_never_writes_nan() -> None:
+    bad = Obs(**{**EXAMPLES["obs"].__dict__, "v_free_kmh": float("nan")})
+    with pytest.raises(ValueError):
+        bad.encode()
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_encoded_validates_against_own_schema(kind: str) -> None:
+    schema = json_schema(kind)
+    Draft202012Validator.check_schema(schema)
+    v = Draft202012Validator(schema)
+    v.validate(json.loads(EXAMPLES[kind].encode()))
+    assert schema["$id"] == f"hqm.{kind}.v{SCHEMA_VERSION}"
+    # the schema knows exactly the fields the decoder knows
+    assert set(schema["properties"]) == set(EXAMPLES[kind].to_dict())
+
+
+# ----------------------------------------------------------------------------- malformed
+
+
+def _obs(**changes) -> bytes:
+    d = EXAMPLES["obs"].to_dict()
+    for k, v in changes.items():
+        if v is _DEL:
+            del d[k]
+        else:
+            d[k] = v
+    return json.dumps(d).encode()
+
+
+_DEL = object()
+
+# (id, payload, expected field, expected code)
+MALFORMED = [
+    ("missing a", _obs(a=_DEL), "a", "missing"),
+    ("missing run_id", _obs(run_id=_DEL), "run_id", "missing"),
+    ("missing v", _obs(v=_DEL), "v", "missing"),
+    ("missing type", _obs(type=_DEL), "type", "missing"),
+    ("a is a string", _obs(a="3"), "a", "wrong_type"),
+    ("a is a float", _obs(a=3.0), "a", "wrong_type"),
+    ("a is a bool", _obs(a=True), "a", "wrong_type"),
+    ("seq is null", _obs(seq=None), "seq", "wrong_type"),
+    ("dt_s is a string", _obs(dt_s="1"), "dt_s", "wrong_type"),
+    ("run_id is a number", _obs(run_id=5), "run_id", "wrong_type"),
+    ("v is a string", _obs(v="1"), "v", "wrong_type"),
+    (
+        "NaN literal",
+        _obs().replace(b'"v_free_kmh": 100.0', b'"v_free_kmh": NaN'),
+        "v_free_kmh",
+        "nan",
+    ),
+    ("Infinity literal", _obs().replace(b'"L_m": 860.0', b'"L_m": Infinity'), "L_m", "nan"),
+    ("-Infinity literal", _obs().replace(b'"L_m": 860.0', b'"L_m": -Infinity'), "L_m", "nan"),
+    ("NaN literal in an int", _obs().replace(b'"a": 2', b'"a": NaN'), "a", "nan"),
+    ("inf by overflow", _obs().replace(b'"L_m": 860.0', b'"L_m": 1e999'), "L_m", "nan"),
+    ("int inf by overflow", _obs().replace(b'"m": 31', b'"m": 1e999'), "m", "nan"),
+    ("negative a", _obs(a=-1), "a", "negative"),
+    ("negative m", _obs(m=-3), "m", "negative"),
+    ("negative seq", _obs(seq=-1), "seq", "negative"),
+    ("zero dt_s", _obs(dt_s=0.0), "dt_s", "negative"),
+    ("b not whole platoons", _obs(b=25), "b", "platoon"),
+    ("l zero", _obs(l=0), "l", "invalid"),
+    ("unknown version", _obs(v=2), "v", "version"),
+    ("version zero", _obs(v=0), "v", "version"),
+    ("unknown type", _obs(type="weather"), "type", "type"),
+    ("type not a string", _obs(type=["obs"]), "type", "type"),
+    ("type is an object", _obs(type={"k": 1}), "type", "type"),
+    ("unknown field", _obs(speed=3), "speed", "unknown_field"),
+    ("not JSON", b"{not json", "<payload>", "not_json"),
+    ("empty payload", b"", "<payload>", "not_json"),
+    ("bad utf-8", b"\xff\xfe\x00garbage", "<payload>", "not_json"),
+    ("truncated", _obs()[:-5], "<payload>", "not_json"),
+    ("deeply nested", b"[" * 100_000 + b"]" * 100_000, "<payload>", "not_json"),
+    ("JSON array", b"[1, 2]", "<payload>", "wrong_type"),
+    ("JSON number", b"3", "<payload>", "wrong_type"),
+    ("bad section name (slash)", _obs(section="a/b"), "section", "invalid"),
+    ("bad section name (empty)", _obs(section=""), "section", "invalid"),
+    ("bad section name (long)", _obs(section="x" * 65), "section", "invalid"),
+    ("bad section name (space)", _obs(section="s 1"), "section", "invalid"),
+]
+
+
+@pytest.mark.parametrize(
+    ("payload", "fld", "code"), [m[1:] for m in MALFORMED], ids=[m[0] for m in MALFORMED]
+)
+def test_malformed(payload: bytes, fld: str, code: str) -> None:
+    with pytest.raises(MessageError) as ei:
+        decode(payload)
+    e = ei.value
+    assert e.code == code, str(e)
+    assert e.field == fld, str(e)
+    assert e.reason and str(e)  # a readable message
+
+
+def test_malformed_other_kinds() -> None:
+    cases = [
+        ("params", {"rho": 1.5}, "rho", "invalid"),
+        ("params", {"objective": "J3"}, "objective", "invalid"),
+        ("params", {"mode": 3}, "mode", "wrong_type"),
+        ("policy", {"finite": 1}, "finite", "wrong_type"),
+        ("policy", {"delta_star_s": None}, None, None),  # null allowed
+        ("policy", {"delta_star_s": -1.0}, "delta_star_s", "negative"),
+        ("pred", {"forecast_total": [1.0]}, "forecast_total", "invalid"),
+        ("pred", {"forecast_total": [1.0, "x"]}, "forecast_total[1]", "wrong_type"),
+        ("pred", {"verified_total": [None, 2.0]}, None, None),
+        ("pred", {"forecast_h_s": [60, 300.5]}, "forecast_h_s[1]", "wrong_type"),
+        ("pred", {"error": None}, None, None),
+        ("status", {"rejected": {"nan": -1}}, "rejected.nan", "negative"),
+        ("status", {"events": []}, "events", "wrong_type"),
+        ("control", {"headway_s": -0.5}, "headway_s", "negative"),
+    ]
+    for kind, change, fld, code in cases:
+        d = {**EXAMPLES[kind].to_dict(), **change}
+        payload = json.dumps(d)
+        if code is None:
+            assert decode(payload).to_dict() == d
+            continue
+        with pytest.raises(MessageError) as ei:
+            decode(payload)
+        assert (ei.value.field, ei.value.code) == (fld, code), (kind, change, str(ei.value))
+
+
+def test_expected_type_mismatch() -> None:
+    with pytest.raises(MessageError) as ei:
+        decode(EXAMPLES["pred"].encode(), expected="obs")
+    assert (ei.value.field, ei.value.code) == ("type", "type")
+
+
+def test_schema_rejects_what_decoder_rejects() -> None:
+    # Every JSON-parseable malformed obs is rejected by the published schema too, except
+    # "b not whole platoons" (a cross-field rule JSON Schema cannot express) and "a is a float"
+    # (JSON Schema's "integer" admits 3.0; our decoder is stricter).
+    v = Draft202012Validator(json_schema("obs"))
+    for name, payload, _, code in MALFORMED:
+        try:
+            d = json.loads(payload, parse_constant=lambda c: float(c.replace("-", "")))
+        except (ValueError, RecursionError):
+            continue
+        if code in ("platoon", "nan") or name == "a is a float":
+            continue  # NaN/inf are not JSON at all; the schema sees only numbers
+        assert not v.is_valid(d), name
+
+
+# ----------------------------------------------------------------------------- properties
+
+finite = st.floats(0.0, 1e6, allow_nan=False, allow_infinity=False)
+sections = st.from_regex(r"\A[A-Za-z0-9_\-]{1,64}\Z")
+
+
+@st.composite
+def obs_msgs(draw):
+    l = draw(st.integers(1, 20))
+    return Obs(
+        run_id=draw(st.text(max_size=20)),
+        section=draw(sections),
+        seq=draw(st.integers(0, 2**53)),
+        t=draw(st.integers(0, 2**53)),
+        dt_s=draw(st.floats(1e-3, 10.0)),
+        a=draw(st.integers(0, 10**6)),
+        b=l * draw(st.integers(0, 1000)),
+        m=draw(st.integers(0, 10**6)),
+        n=draw(st.integers(0, 10**6)),
+        l=l,
+        v_free_kmh=draw(st.floats(1e-3, 300.0)),
+        L_m=draw(st.floats(1e-3, 1e5)),
+        headway_s=draw(finite),
+    )
+
+
+@settings(max_examples=100, deadline=None)
+@given(obs_msgs())
+def test_obs_round_trip_property(msg: Obs) -> None:
+    p = msg.encode()
+    assert decode(p, expected="obs") == msg
+    assert decode(p).encode() == p
+    Draft202012Validator(json_schema("obs")).validate(json.loads(p))
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.binary(max_size=200))
+def test_arbitrary_bytes_never_crash(payload: bytes) -> None:
+    try:
+        decode(payload)
+    except MessageError as e:
+        assert e.code in {
+            "not_json",
+            "missing",
+            "wrong_type",
+            "nan",
+            "negative",
+            "platoon",
+            "version",
+            "type",
+            "unknown_field",
+            "invalid",
+        }
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    st.recursive(
+        st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=5),
+        lambda ch: st.lists(ch, max_size=3) | st.dictionaries(st.text(max_size=5), ch, max_size=3),
+        max_leaves=10,
+    ),
+    st.sampled_from(KINDS),
+)
+def test_arbitrary_values_in_fields_never_crash(value, kind: str) -> None:
+    base = EXAMPLES[kind].to_dict()
+    for name in base:
+        d = {**base, name: value}
+        try:
+            from_dict(d)
+        except MessageError:
+            pass
