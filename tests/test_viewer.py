@@ -282,7 +282,7 @@ def test_several_recordings_side_by_side(tmp_path):
 def test_truncated_recording_converts_what_is_readable(tmp_path):
     rec = write_synthetic(tmp_path / "killed.mcap", steps=200, finish=False, chunk_size=4096)
     src = read_mcap(rec.path)
-    readable = list(src.messages())
+    readable = [(m.topic, m.log_time_ns, m.data) for m in src.messages()]
     assert src.complete is False
     assert 0 < len(readable) < len(rec.messages)
     assert readable == rec.messages[: len(readable)]

@@ -39,19 +39,19 @@ import threading
 import time
 import uuid
 from collections import Counter
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import rerun as rr
 
+from replay.reader import Recording, RecordingError, open_recording
 from twin import bus
 from twin.viewer_sink import RerunSink, default_blueprint
 
 __all__ = [
     "LAYOUT_VERSION",
-    "McapSource",
     "RerunSink",
     "ViewerError",
     "ViewerStream",
@@ -79,50 +79,14 @@ class ViewerError(Exception):
 # ---------------------------------------------------------------------- reading MCAP
 
 
-@dataclass
-class McapSource:
-    """The messages of one MCAP file, in file order: ``(topic, log_time_ns, data)``.
-
-    Reads with mcap's streaming reader, so a file without a footer (a recorder that was
-    killed) yields everything up to its last complete chunk; ``complete`` says whether the
-    file ended properly and ``error`` what stopped it otherwise.
-    """
-
-    path: Path
-    complete: bool = True
-    error: str = ""
-    messages_read: int = 0
-
-    def messages(self) -> Iterator[tuple[str, int, bytes]]:
-        from mcap.exceptions import McapError
-        from mcap.reader import NonSeekingReader
-
-        self.complete, self.error, self.messages_read = True, "", 0
-        with open(self.path, "rb") as f:
-            reader = NonSeekingReader(f, validate_crcs=False)
-            try:
-                for schema, channel, message in reader.iter_messages(log_time_order=False):
-                    del schema
-                    self.messages_read += 1
-                    yield channel.topic, int(message.log_time), bytes(message.data)
-            except (McapError, EOFError, ValueError, OSError) as e:
-                self.complete = False
-                self.error = f"{type(e).__name__}: {e}"
-            except Exception as e:  # a truncated chunk can fail in the decompressor
-                self.complete = False
-                self.error = f"{type(e).__name__}: {e}"
-
-
-def read_mcap(path: str | os.PathLike[str]) -> McapSource:
-    """Open one MCAP file for :meth:`McapSource.messages`; raises :class:`ViewerError`."""
-    p = Path(path)
-    if not p.is_file():
-        raise ViewerError(f"{p}: no such file")
-    with open(p, "rb") as f:
-        magic = f.read(8)
-    if magic != b"\x89MCAP0\r\n":
-        raise ViewerError(f"{p}: not an MCAP file")
-    return McapSource(p)
+def read_mcap(path: str | os.PathLike[str]) -> Recording:
+    """Open one recording with the project's reader (``replay.reader.open_recording``): a
+    complete file through its summary, a file without a footer (a recorder that was killed)
+    up to its last complete chunk. Raises :class:`ViewerError` with the reader's message."""
+    try:
+        return open_recording(path)
+    except RecordingError as e:
+        raise ViewerError(str(e)) from None
 
 
 def deterministic_recording_id(paths: Sequence[str | os.PathLike[str]]) -> str:
@@ -366,22 +330,24 @@ def log_recordings(
         sink = RerunSink(
             rec, prefix=label, flush_rows=1 << 20, flush_interval_s=None, blueprint=False
         )
-        for topic, log_time_ns, data in src.messages():
-            sink.log_payload(topic, data, log_time_ns)
+        read = 0
+        for m in src.messages():
+            read += 1
+            sink.log_payload(m.topic, m.data, m.log_time_ns)
         sink.close()
         st = sink.stats()
         st.update(
             path=str(src.path),
             prefix=label,
-            messages=src.messages_read,
+            messages=read,
             complete=src.complete,
-            error=src.error,
+            recovery=src.recovery.describe(),
         )
         per_file.append(st)
         all_sources += [(label, s) for s in sink.sections]
         totals["logged"].update(sink.logged)
         totals["rejected"].update(sink.rejected)
-        messages += src.messages_read
+        messages += read
         rows += st["rows"]
     if blueprint:
         rec.send_blueprint(default_blueprint(all_sources))
@@ -398,8 +364,9 @@ def log_recordings(
 
 def _first_log_time(paths: Sequence[str | os.PathLike[str]]) -> int | None:
     for p in paths:
-        for _topic, log_time_ns, _data in read_mcap(p).messages():
-            return log_time_ns
+        t = read_mcap(p).recovery.first_log_time_ns
+        if t is not None:
+            return int(t)
     return None
 
 
