@@ -45,6 +45,9 @@ def _section_figures(acc: _Acc, warmup_s: float) -> dict[str, Any]:
     fc: dict[int, list[float]] = {}
     pers: dict[int, list[float]] = {}
     for p in acc.preds:
+        for h_s in p.forecast_h_s:
+            fc.setdefault(h_s, [])
+            pers.setdefault(h_s, [])
         if p.error is not None:
             whole.append(p.error)
             if p.t * p.dt_s >= warmup_s:

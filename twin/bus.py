@@ -82,7 +82,10 @@ def make_config(opts: BusOptions) -> Any:
     import zenoh
 
     opts = resolve(opts)
-    conf = zenoh.Config.from_file(opts.config_file) if opts.config_file else zenoh.Config()
+    try:
+        conf = zenoh.Config.from_file(opts.config_file) if opts.config_file else zenoh.Config()
+    except (zenoh.ZError, OSError, ValueError) as e:
+        raise BusError(f"zenoh config {opts.config_file}: {str(e).split(' at /')[0]}") from None
     if not opts.config_file or opts.mode != "peer":
         conf.insert_json5("mode", json.dumps(opts.mode))
     if not opts.config_file:
@@ -96,10 +99,18 @@ def make_config(opts: BusOptions) -> Any:
     return conf
 
 
+class BusError(RuntimeError):
+    """Zenoh could not be set up as asked (a port in use, a bad endpoint or config file)."""
+
+
 def open_session(opts: BusOptions) -> Any:
     import zenoh
 
-    return zenoh.open(make_config(opts))
+    try:
+        return zenoh.open(make_config(opts))
+    except zenoh.ZError as e:
+        msg = str(e).split(" at /")[0]
+        raise BusError(f"zenoh: cannot open a session ({describe(opts)}): {msg}") from None
 
 
 def describe(opts: BusOptions) -> str:

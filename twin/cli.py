@@ -60,8 +60,13 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog=f"hqm {verb}", description=help_)
     mod.add_arguments(parser)
     args = parser.parse_args(argv[1:])
+    from twin.bus import BusError
+
     try:
         return int(mod.main(args) or 0)
+    except BusError as e:
+        print(f"hqm {verb}: {e}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print(f"hqm {verb}: interrupted", file=sys.stderr)
         return 130

@@ -115,8 +115,21 @@ class LiveRerun:
 
 
 def _bus_for_run(opts: bus.BusOptions) -> tuple[bus.BusOptions, bus.BusOptions]:
-    """(listening options for the recorder's session, connecting options for the others)."""
-    if opts.config_file or opts.connect or opts.listen:
+    """(options for the recorder's session, options for every other role's session).
+
+    No flags: the recorder listens on 7447 (a free loopback port if that is taken) and the
+    others connect to it. ``--listen``: the recorder listens there, the others connect to its
+    first endpoint. ``--connect`` (e.g. a router): everybody connects. ``--zenoh-config``:
+    every role uses the file, with its listen endpoints cleared for all but the recorder.
+    """
+    if opts.config_file:
+        return opts, bus.BusOptions(
+            opts.mode, opts.connect, (), opts.config_file, {"listen/endpoints": []}
+        )
+    if opts.listen:
+        first = opts.listen[0].replace("0.0.0.0", "127.0.0.1")
+        return opts, bus.BusOptions(opts.mode, (first, *opts.connect), ())
+    if opts.connect:
         return opts, opts
     port = bus.DEFAULT_PORT if bus.port_free("127.0.0.1", bus.DEFAULT_PORT) else bus.free_port()
     ep = f"tcp/127.0.0.1:{port}"

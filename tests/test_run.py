@@ -1,0 +1,134 @@
+"""``hqm run`` end to end: real libsumo, real zenoh, real MCAP and .rrd."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import jsonschema
+import pytest
+
+from replay.reader import open_recording
+from replay.verb import verify
+from twin import bus
+from twin.messages import decode
+from twin.run import RunOptions, run
+
+DURATION = 240
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp("run")
+    ep = f"tcp/127.0.0.1:{bus.free_port()}"
+    s = run(
+        RunOptions(
+            scenario="stationary",
+            duration_s=DURATION,
+            seed=2,
+            out=out,
+            progress=False,
+            bus=bus.BusOptions(listen=(ep,)),
+        )
+    )
+    return out, s
+
+
+def test_summary_has_every_field_with_sane_values(short_run) -> None:
+    out, s = short_run
+    on_disk = json.loads((out / "summary.json").read_text())
+    assert on_disk["scenario"] == "stationary" and on_disk["seed"] == 2
+    assert on_disk["duration_s"] == DURATION
+    e = on_disk["error"]
+    for k in (
+        "whole_run",
+        "after_warmup",
+        "warmup_s",
+        "forecast_60s",
+        "forecast_300s",
+        "persistence_300s",
+    ):
+        assert k in e
+    assert 0 < e["whole_run"] < 0.5
+    assert e["after_warmup"] is None  # 240 s is inside the 400-s warm-up
+    assert 0 < e["forecast_60s"] < 1.0
+    th = on_disk["theta"]
+    assert 2 <= th["T_s"] <= 200 and 0.05 <= th["rho"] <= 1
+    assert 720 <= th["F_veh_per_h"] <= 18000 and 1 <= th["gamma"] <= 6
+    assert on_disk["delta_star_s"] is None or 0 < on_disk["delta_star_s"] < 60
+    assert on_disk["messages"] == {
+        "obs": DURATION,
+        "pred": DURATION,
+        "params": DURATION,
+        "policy": DURATION,
+    } | {
+        k: v for k, v in on_disk["messages"].items() if k not in ("obs", "pred", "params", "policy")
+    }
+    assert on_disk["wall_s"] > 0
+    assert all(on_disk["checks"].values()), on_disk["checks"]
+    assert on_disk["publisher"]["collisions"] == 0 and on_disk["publisher"]["teleports"] == 0
+
+
+def test_recording_holds_every_step_once_and_validates(short_run) -> None:
+    out, _ = short_run
+    rec = open_recording(out / "run.mcap")
+    assert rec.complete
+    validators = {k: jsonschema.Draft202012Validator(s) for k, s in rec.schemas.items()}
+    by_kind: dict[str, list] = {}
+    for m in rec.messages():
+        assert m.kind is not None, m.topic
+        validators[m.kind].validate(json.loads(m.data))
+        by_kind.setdefault(m.kind, []).append(decode(m.data, expected=m.kind))
+    for kind in ("obs", "pred", "params", "policy"):
+        msgs = by_kind[kind]
+        assert [x.t for x in msgs] == list(range(DURATION)), kind
+        assert [x.seq for x in msgs] == list(range(DURATION)), kind
+    assert {x.obs_seq for x in by_kind["pred"]} == {x.seq for x in by_kind["obs"]}
+    meta = rec.metadata
+    assert meta["hqm.run"]["scenario"] == "stationary" and meta["hqm.run"]["seed"] == "2"
+    assert "config" in meta["hqm.twin"] and "sumo" in json.dumps(meta["hqm.versions"]).lower()
+    assert any(name.endswith(".toml") for name, _, _ in rec.attachments)
+
+
+def test_live_recording_replays_identically(short_run) -> None:
+    out, _ = short_run
+    r = verify(out / "run.mcap")
+    assert r.identical, r.difference and r.difference.describe()
+    assert r.compared == 3 * DURATION
+
+
+def test_rrd_written_and_verified(short_run) -> None:
+    out, s = short_run
+    rrd = out / "run.rrd"
+    assert rrd.stat().st_size > 10_000
+    p = subprocess.run(
+        [str(Path(sys.executable).parent / "rerun"), "rrd", "verify", str(rrd)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert s["viewer"]["logged"]["pred"] == DURATION
+
+
+def test_cli_bad_scenario_is_a_clear_error(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text('section = "x"\nduration_s = -5\n')
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "twin.cli",
+            "run",
+            "--scenario",
+            str(bad),
+            "--out",
+            str(tmp_path / "o"),
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert p.returncode == 2
+    assert "duration_s" in p.stderr and "Traceback" not in p.stderr
