@@ -269,8 +269,8 @@ class Testbed:
         self.queue_steps += lib.edge.getLastStepMeanSpeed("sec") < QUEUE_SPEED_SHARE * v_kmh / 3.6
         self.cum_a += a
         self.cum_b += b
-        m = sum(1 for v in self._on if v[0] != "p")
-        n = len(self._on) - m
+        m = self.cum_in["human"] - self.cum_out["human"]
+        n = self.cum_in["cav"] - self.cum_out["cav"]
         obs = Obs(
             run_id=self.run_id,
             section=sc.section,
@@ -302,7 +302,7 @@ class Testbed:
                         self._on_pass(vid, now)
         on = self._on
         a = b = 0
-        for vid in [v for v in on if v not in current]:
+        for vid in sorted(on.keys() - current):
             t_in = on.pop(vid)
             cls, k, _ = _parse_vid(vid)
             self.cum_out[cls] += 1
@@ -399,6 +399,10 @@ class Testbed:
                 self._regulated.add(vid)
 
     # ------------------------------------------------------------------ results
+    def on_section(self) -> dict[str, float]:
+        """Vehicles on the section now: id -> entry time [s] (ids ``h*`` humans, ``p*`` CAVs)."""
+        return dict(self._on)
+
     def outcomes(self) -> list[Outcome]:
         """Every vehicle that has passed through the section so far."""
         return list(self._outcomes)

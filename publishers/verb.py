@@ -183,15 +183,19 @@ class _Progress:
         self._task = self._p.add_task(f"publish {section}", total=total, info="")
         self._p.start()
         self._last = 0.0
+        self._done, self._info = 0, (0, 0.0)
 
     def update(self, done: int, on_section: int, headway_s: float) -> None:
         now = time.monotonic()
+        self._done, self._info = done, (on_section, headway_s)
         if now - self._last >= 0.2:
             self._last = now
             info = f"m+n={on_section:4d}  Δ={headway_s:.1f}s"
             self._p.update(self._task, completed=done, info=info)
 
     def close(self) -> None:
+        on, h = self._info
+        self._p.update(self._task, completed=self._done, info=f"m+n={on:4d}  Δ={h:.1f}s")
         self._p.stop()
 
 

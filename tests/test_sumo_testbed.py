@@ -67,6 +67,9 @@ def test_counts_conserve_match_sumo_e3_and_platoons_are_whole(name: str, tmp_pat
             cum_a += obs.a
             cum_b += obs.b
             # physical conservation: in - out = on, per class
+            on = tb.on_section()
+            assert sum(1 for v in on if v.startswith("h")) == obs.m
+            assert sum(1 for v in on if v.startswith("p")) == obs.n
             assert cum_a - tb.cum_out["human"] == obs.m
             assert tb.cum_in["cav"] - tb.cum_out["cav"] == obs.n
             # batched conservation: whole platoons in - out = on + members still to come
