@@ -37,7 +37,7 @@ def short_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
 
 
 def test_summary_has_every_field_with_sane_values(short_run) -> None:
-    out, s = short_run
+    out, _ = short_run
     on_disk = json.loads((out / "summary.json").read_text())
     assert on_disk["scenario"] == "stationary" and on_disk["seed"] == 2
     assert on_disk["duration_s"] == DURATION
