@@ -145,6 +145,7 @@ class Testbed:
         self._outcomes: list[Outcome] = []
         self._platoons: list[_Platoon] = []
         self._regulated: set[str] = set()
+        self._first_active = 0  # platoons before this index passed (and so did their leaders)
         self._v_kmh = scenario.speed_kmh(0.0)
 
     # ------------------------------------------------------------------ lifecycle
@@ -375,7 +376,16 @@ class Testbed:
             return
         departed = set(lib.vehicle.getIDList())
         leader_eta: float | None = None
-        for p in self._platoons:
+        platoons = self._platoons
+        i = self._first_active
+        while (
+            i + 1 < len(platoons)
+            and platoons[i].passed_s is not None
+            and platoons[i + 1].passed_s is not None
+        ):
+            i += 1  # both passed: nobody behind needs platoon i any more
+        self._first_active = i
+        for p in platoons[self._first_active :]:
             if p.departed_s is None:
                 break
             if p.passed_s is not None:
