@@ -122,6 +122,23 @@ def data_fingerprint(path: Path) -> list[tuple[str, bool, str]]:
     return out
 
 
+def blueprint_queries(path: Path) -> dict[str, list[str]]:
+    """View name -> its contents queries, from the .rrd's blueprint store."""
+    reader = RrdReader(path)
+    (bp,) = reader.blueprints()
+    names: dict[str, str] = {}
+    queries: dict[str, list[str]] = {}
+    for chunk in reader.stream(store=bp):
+        rb = chunk.to_record_batch()
+        cols = dict(zip(rb.schema.names, rb.columns, strict=True))
+        ent = chunk.entity_path
+        if "ViewBlueprint:display_name" in cols:
+            names[ent] = cols["ViewBlueprint:display_name"].to_pylist()[-1][0]
+        if "ViewContents:query" in cols:
+            queries[ent.removesuffix("/ViewContents")] = cols["ViewContents:query"].to_pylist()[-1]
+    return {names[v]: q for v, q in queries.items() if v in names}
+
+
 # ------------------------------------------------------------------ expected values
 
 
@@ -249,6 +266,18 @@ def test_entities_rows_and_values_equal_the_payloads(converted, short_recording)
     assert got["blueprints"] == 1
 
 
+def test_default_blueprint_lays_out_every_section(converted):
+    rrd, _stats = converted
+    q = blueprint_queries(rrd)
+    for s in ("s1", "s2"):
+        assert q[f"{s}: total m+n, observed vs predicted [veh]"] == [f"+ /{s}/total/**"]
+        assert q[f"{s}: prediction error |Δ(m+n)|/(m+n)"] == [f"+ /{s}/error/**"]
+    # every logged series is shown by some view
+    shown = {p[2:-3] for qs in q.values() for p in qs}
+    for ent in read_rrd(rrd)["rows"]:
+        assert any(ent == p or ent.startswith(p + "/") for p in shown), ent
+
+
 def test_two_conversions_hold_identical_data(short_recording, tmp_path):
     a, b = tmp_path / "a.rrd", tmp_path / "b.rrd"
     sa = mcap_to_rrd(short_recording.path, a)
@@ -277,6 +306,17 @@ def test_several_recordings_side_by_side(tmp_path):
     exp = expected_series(a, "orig/run") | expected_series(b, "whatif/run")
     assert_rows_equal(got["rows"], exp)
     rerun_cli("rrd", "verify", str(out))
+    # both in the same plots, told apart by name and colour
+    sa = got["static"]["/orig/run/s1/total/predicted"]
+    sb = got["static"]["/whatif/run/s1/total/predicted"]
+    assert sa["SeriesLines:names"] == ["orig/run: predicted m̂+n̂"]
+    assert sb["SeriesLines:names"] == ["whatif/run: predicted m̂+n̂"]
+    assert sa["SeriesLines:colors"] != sb["SeriesLines:colors"]
+    queries = blueprint_queries(out)
+    assert queries["s1: total m+n, observed vs predicted [veh]"] == [
+        "+ /orig/run/s1/total/**",
+        "+ /whatif/run/s1/total/**",
+    ]
 
 
 def test_truncated_recording_converts_what_is_readable(tmp_path):
@@ -478,8 +518,8 @@ def _listening(port: int) -> set[str]:
 
 
 @pytest.mark.skipif(not os.path.exists("/proc/net/tcp"), reason="needs /proc/net/tcp")
-def test_serve_web_listens_on_loopback_only(tmp_path):
-    stream = open_stream("serve-web", recording_id="web-test")
+def test_serve_web_listens_on_loopback_only_and_tees_to_rrd(tmp_path):
+    stream = open_stream("serve-web", recording_id="web-test", path=tmp_path / "tee.rrd")
     try:
         g = int(stream.url.split(":")[2].split("/")[0])
         w = int(stream.web_url.split(":")[2].split("/")[0])
@@ -511,6 +551,7 @@ def test_serve_web_listens_on_loopback_only(tmp_path):
     finally:
         stream.close()
     assert stream.process is not None and stream.process.poll() is not None
+    assert read_rrd(tmp_path / "tee.rrd")["rows"]["/s1/total/observed"] == [(0, 0, 1, (1.0,))]
 
 
 def test_rerun_cli_is_available():

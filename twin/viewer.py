@@ -233,76 +233,54 @@ def open_stream(
     - ``serve-web``: start ``rerun --serve-web`` bound to 127.0.0.1 (gRPC on ``port``, the web
       viewer on ``web_port``; ``server_memory_limit`` bounds its buffer) and log into it.
 
-    The stream sends no wall-clock properties of its own: pass ``recording_name`` and
-    ``start_time_ns`` (file conversion takes them from the file).
+    With ``path`` in another mode, the stream also saves to that .rrd (one stream, two
+    sinks: what ``hqm run --viewer`` needs). The stream sends no wall-clock properties of its
+    own: pass ``recording_name`` and ``start_time_ns`` (file conversion takes them from the
+    file).
     """
     if mode not in MODES:
         raise ViewerError(f"unknown viewer mode {mode!r}; one of {', '.join(MODES)}")
+    save_to = None if path is None else Path(path)
+    if save_to is not None and not save_to.parent.exists():
+        raise ViewerError(f"{save_to.parent}: no such directory")
+    if mode == "save" and save_to is None:
+        raise ViewerError("save mode needs a path (.rrd)")
     rec = rr.RecordingStream(
         application_id,
         recording_id=recording_id or str(uuid.uuid4()),
         send_properties=False,
     )
+    stream = ViewerStream(rec, mode, path=save_to)
+    if mode == "connect":
+        stream.url = url or f"rerun+http://127.0.0.1:{port or DEFAULT_VIEWER_PORT}/proxy"
+    elif mode == "spawn":
+        p_ = port or DEFAULT_VIEWER_PORT
+        if not _port_open(p_):
+            args = ["--bind", "127.0.0.1", "--port", str(p_), "--memory-limit", memory_limit]
+            stream.process = _start_rerun(
+                [*args, "--expect-data-soon"], p_, startup_timeout_s, detach=True
+            )
+        stream.url = f"rerun+http://127.0.0.1:{p_}/proxy"
+    elif mode == "serve-web":
+        g = port or bus.free_port()
+        w = web_port if web_port is not None else bus.free_port()
+        args = ["--serve-web", "--bind", "127.0.0.1", "--port", str(g)]
+        args += ["--web-viewer-port", str(w), "--server-memory-limit", server_memory_limit]
+        stream.process = _start_rerun(args, g, startup_timeout_s, detach=False)
+        stream.owns_process = True
+        stream.url = f"rerun+http://127.0.0.1:{g}/proxy"
+        stream.web_url = f"http://127.0.0.1:{w}/?url={stream.url}"
+    if mode == "save":
+        rec.save(save_to)  # type: ignore[arg-type]
+    elif save_to is not None:  # show it and save it: one stream, two sinks
+        rec.set_sinks(rr.FileSink(str(save_to)), rr.GrpcSink(stream.url))
+    else:
+        rec.connect_grpc(stream.url)
     if recording_name:
         rec.send_recording_name(recording_name)
     if start_time_ns is not None:
         rec.send_recording_start_time_nanos(int(start_time_ns))
-    if mode == "save":
-        if path is None:
-            raise ViewerError("save mode needs a path (.rrd)")
-        p = Path(path)
-        if p.parent and not p.parent.exists():
-            raise ViewerError(f"{p.parent}: no such directory")
-        rec.save(p)
-        return ViewerStream(rec, mode, path=p)
-    if mode == "connect":
-        target = url or f"rerun+http://127.0.0.1:{port or DEFAULT_VIEWER_PORT}/proxy"
-        rec.connect_grpc(target)
-        return ViewerStream(rec, mode, url=target)
-    if mode == "spawn":
-        p_ = port or DEFAULT_VIEWER_PORT
-        proc = None
-        if not _port_open(p_):
-            proc = _start_rerun(
-                [
-                    "--bind",
-                    "127.0.0.1",
-                    "--port",
-                    str(p_),
-                    "--memory-limit",
-                    memory_limit,
-                    "--expect-data-soon",
-                ],
-                p_,
-                startup_timeout_s,
-                detach=True,
-            )
-        target = f"rerun+http://127.0.0.1:{p_}/proxy"
-        rec.connect_grpc(target)
-        return ViewerStream(rec, mode, url=target, process=proc, owns_process=False)
-    # serve-web
-    g = port or bus.free_port()
-    w = web_port if web_port is not None else bus.free_port()
-    proc = _start_rerun(
-        [
-            "--serve-web",
-            "--bind",
-            "127.0.0.1",
-            "--port",
-            str(g),
-            "--web-viewer-port",
-            str(w),
-            "--server-memory-limit",
-            server_memory_limit,
-        ],
-        g,
-        startup_timeout_s,
-        detach=False,
-    )
-    target = f"rerun+http://127.0.0.1:{g}/proxy"
-    rec.connect_grpc(target)
-    web = f"http://127.0.0.1:{w}/?url={target}"
-    return ViewerStream(rec, mode, url=target, web_url=web, process=proc, owns_process=True)
+    return stream
 
 
 # ---------------------------------------------------------------------- files
@@ -328,7 +306,12 @@ def log_recordings(
     messages = rows = 0
     for src, label in zip(sources, labels, strict=True):
         sink = RerunSink(
-            rec, prefix=label, flush_rows=1 << 20, flush_interval_s=None, blueprint=False
+            rec,
+            prefix=label,
+            variant=len(per_file) % 2,
+            flush_rows=1 << 20,
+            flush_interval_s=None,
+            blueprint=False,
         )
         read = 0
         for m in src.messages():
@@ -477,8 +460,12 @@ def run_live(
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("files", nargs="*", metavar="FILE.mcap", help="recordings to show")
     parser.add_argument("--live", action="store_true", help="subscribe to hqm/** on zenoh")
+    parser.add_argument(
+        "--save",
+        metavar="OUT.rrd",
+        help="write a .rrd file (alone: headless; with a viewer flag: both)",
+    )
     out = parser.add_mutually_exclusive_group()
-    out.add_argument("--save", metavar="OUT.rrd", help="write a .rrd file (headless)")
     out.add_argument("--spawn", action="store_true", help="spawn a native viewer (default)")
     out.add_argument(
         "--connect-viewer",
@@ -534,12 +521,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _mode(args: argparse.Namespace) -> str:
-    if args.save:
-        return "save"
     if args.connect_viewer:
         return "connect"
     if args.serve_web:
         return "serve-web"
+    if args.save and not args.spawn:
+        return "save"
     return "spawn"
 
 
@@ -588,6 +575,7 @@ def _main_files(args: argparse.Namespace, mode: str) -> int:
         recording_id=deterministic_recording_id(paths),
         recording_name=args.name or " + ".join(Path(p).stem for p in paths),
         start_time_ns=_first_log_time(paths),
+        path=args.save,
         url=args.connect_viewer,
         port=args.port,
         web_port=args.web_port,

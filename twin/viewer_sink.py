@@ -94,6 +94,8 @@ for _c in THETA:
         1.0,
     )
 _STYLE["theta/T_s/nominal"] = ("nominal L/v(t)", _OBSERVED, 1.5)
+# a second recording shown beside the first (a what-if beside its original): other colours
+_VARIANT = {_OBSERVED: (130, 130, 130), _PREDICTED: (20, 130, 220)}
 
 
 @dataclass
@@ -130,8 +132,11 @@ class RerunSink:
     it (the owner does). Every message of a kind gives exactly one row in each series of
     that kind; a null (pred.error, policy.delta_star_s) gives an empty row: a gap, not a zero.
 
-    With ``blueprint=True`` the sink sends the default blueprint (:func:`default_blueprint`)
-    whenever it sees a new section, so a live viewer lays itself out as sections appear.
+    ``prefix`` puts every entity under ``<prefix>/`` and into every series name, and
+    ``variant=1`` switches observed/predicted colours, so a what-if re-run can be shown
+    beside its original in the same plots. With ``blueprint=True`` the sink sends the
+    default blueprint (:func:`default_blueprint`) whenever it sees a new section, so a live
+    viewer lays itself out as sections appear.
     """
 
     def __init__(
@@ -139,6 +144,7 @@ class RerunSink:
         rec: rr.RecordingStream,
         *,
         prefix: str = "",
+        variant: int = 0,
         flush_rows: int = 65536,
         flush_interval_s: float | None = 0.5,
         blueprint: bool = True,
@@ -150,6 +156,7 @@ class RerunSink:
             raise ValueError("flush_interval_s must be >= 0 or None")
         self.rec = rec
         self.prefix = prefix.strip("/")
+        self.variant = variant
         self.flush_rows = flush_rows
         self.flush_interval_s = flush_interval_s
         self.blueprint = blueprint
@@ -261,12 +268,19 @@ class RerunSink:
 
     def _style(self, path: str, rel: str) -> None:
         self._styled.add(path)
+        label = f"{self.prefix}: " if self.prefix else ""
         style = _STYLE.get(rel)
         if style is None:  # rejected/<role>/<reason>, _viewer/rejected/<reason>
-            self.rec.log(path, rr.SeriesLines(names=rel.replace("/", " ")), static=True)
+            self.rec.log(path, rr.SeriesLines(names=label + rel.replace("/", " ")), static=True)
             return
         name, color, width = style
-        self.rec.log(path, rr.SeriesLines(names=name, colors=[color], widths=width), static=True)
+        if self.variant:
+            color = _VARIANT.get(color, color)
+        self.rec.log(
+            path,
+            rr.SeriesLines(names=label + name, colors=[color], widths=width),
+            static=True,
+        )
 
     def _send_rejected(self, reason: str, rej: list[tuple[int, int]]) -> None:
         root = f"{self.prefix}/{VIEWER_ENTITY}" if self.prefix else VIEWER_ENTITY
@@ -391,26 +405,30 @@ def section_blueprint(section: str, prefixes: Iterable[str]) -> rrb.Container:
         contents=[f"+ {p}/**" for p in _paths(roots, "error")],
     )
     m = rrb.TimeSeriesView(
-        name="m against m̂ [veh]", origin="/", contents=[f"+ {p}/**" for p in _paths(roots, "m")]
+        name=f"{section}: m against m̂ [veh]",
+        origin="/",
+        contents=[f"+ {p}/**" for p in _paths(roots, "m")],
     )
     n = rrb.TimeSeriesView(
-        name="n against n̂ [veh]", origin="/", contents=[f"+ {p}/**" for p in _paths(roots, "n")]
+        name=f"{section}: n against n̂ [veh]",
+        origin="/",
+        contents=[f"+ {p}/**" for p in _paths(roots, "n")],
     )
     theta = [
         rrb.TimeSeriesView(
-            name=f"θ: {THETA_LABEL[c]}",
+            name=f"{section}: θ {THETA_LABEL[c]}",
             origin="/",
             contents=[f"+ {p}/**" for p in _paths(roots, f"theta/{c}")],
         )
         for c in THETA
     ]
     headway = rrb.TimeSeriesView(
-        name="Δ* and applied headway [s]",
+        name=f"{section}: Δ* and applied headway [s]",
         origin="/",
         contents=[f"+ {p}/**" for p in _paths(roots, "headway")],
     )
     rejected = rrb.TimeSeriesView(
-        name="rejected messages",
+        name=f"{section}: rejected messages",
         origin="/",
         contents=[f"+ {p}/**" for p in _paths(roots, "rejected")]
         + [f"+ /{section_root(p, VIEWER_ENTITY)}/**" for p in prefixes],
