@@ -123,20 +123,28 @@ def data_fingerprint(path: Path) -> list[tuple[str, bool, str]]:
 
 
 def blueprint_queries(path: Path) -> dict[str, list[str]]:
-    """View name -> its contents queries, from the .rrd's blueprint store."""
+    """View name -> its contents queries, from the .rrd's latest blueprint (a live sink sends
+    a new one whenever a section appears; the last one sent is the active one)."""
     reader = RrdReader(path)
-    (bp,) = reader.blueprints()
-    names: dict[str, str] = {}
-    queries: dict[str, list[str]] = {}
-    for chunk in reader.stream(store=bp):
-        rb = chunk.to_record_batch()
-        cols = dict(zip(rb.schema.names, rb.columns, strict=True))
-        ent = chunk.entity_path
-        if "ViewBlueprint:display_name" in cols:
-            names[ent] = cols["ViewBlueprint:display_name"].to_pylist()[-1][0]
-        if "ViewContents:query" in cols:
-            queries[ent.removesuffix("/ViewContents")] = cols["ViewContents:query"].to_pylist()[-1]
-    return {names[v]: q for v, q in queries.items() if v in names}
+    latest: tuple[int, dict[str, list[str]]] = (-1, {})
+    for bp in reader.blueprints():
+        names: dict[str, str] = {}
+        queries: dict[str, list[str]] = {}
+        sent = 0
+        for chunk in reader.stream(store=bp):
+            rb = chunk.to_record_batch()
+            cols = dict(zip(rb.schema.names, rb.columns, strict=True))
+            if "log_time" in cols:
+                sent = max(sent, max(_ns(cols["log_time"])))
+            ent = chunk.entity_path
+            if "ViewBlueprint:display_name" in cols:
+                names[ent] = cols["ViewBlueprint:display_name"].to_pylist()[-1][0]
+            if "ViewContents:query" in cols:
+                key = ent.removesuffix("/ViewContents")
+                queries[key] = cols["ViewContents:query"].to_pylist()[-1]
+        if sent > latest[0]:
+            latest = (sent, {names[v]: q for v, q in queries.items() if v in names})
+    return latest[1]
 
 
 # ------------------------------------------------------------------ expected values
@@ -189,6 +197,7 @@ def expected_series(rec: SynthRecording, prefix: str = "") -> dict[str, list[tup
         elif isinstance(msg, M.Control):
             put("headway/commanded", msg.headway_s)
         elif isinstance(msg, M.Status):
+            put(f"rejected/{msg.role}/total", sum(msg.rejected.values()))
             for reason, count in msg.rejected.items():
                 put(f"rejected/{msg.role}/{reason}", count)
     for ent in exp:
@@ -272,6 +281,8 @@ def test_default_blueprint_lays_out_every_section(converted):
     for s in ("s1", "s2"):
         assert q[f"{s}: total m+n, observed vs predicted [veh]"] == [f"+ /{s}/total/**"]
         assert q[f"{s}: prediction error |Δ(m+n)|/(m+n)"] == [f"+ /{s}/error/**"]
+    # the rejected view of each tab shows that section's counts and the viewer's own
+    assert q["s1: rejected messages"] == ["+ /s1/rejected/**", "+ /_viewer/**"]
     # every logged series is shown by some view
     shown = {p[2:-3] for qs in q.values() for p in qs}
     for ent in read_rrd(rrd)["rows"]:
@@ -316,6 +327,41 @@ def test_several_recordings_side_by_side(tmp_path):
     assert queries["s1: total m+n, observed vs predicted [veh]"] == [
         "+ /orig/run/s1/total/**",
         "+ /whatif/run/s1/total/**",
+    ]
+
+
+def test_status_only_key_gets_no_tab_but_its_counts_are_shown(tmp_path):
+    """The twin publishes its status on hqm/_twin/status: counts, not a section."""
+    rec = write_synthetic(tmp_path / "run.mcap", steps=30, malformed=False, status_every=0)
+    stream = open_stream("save", recording_id="st", path=tmp_path / "st.rrd")
+    sink = RerunSink(stream.rec, flush_interval_s=None)
+    for topic, log_ns, data in rec.messages:
+        assert sink.log_payload(topic, data, log_ns)
+    status = M.Status(
+        run_id="_twin",
+        section="_twin",
+        seq=0,
+        t=29,
+        dt_s=1.0,
+        role="twin",
+        sections=1,
+        received=120,
+        accepted=120,
+        rejected={"nan": 3},
+    )
+    assert sink.log_payload("hqm/_twin/status", status.encode(), 99)
+    sink.close()
+    stream.close()
+    assert sink.data_sections == ["s1"] and sink.status_sections == ["_twin"]
+    got = read_rrd(tmp_path / "st.rrd")["rows"]
+    assert got["/_twin/rejected/twin/total"] == [(29, 29_000_000_000, 99, (3.0,))]
+    assert got["/_twin/rejected/twin/nan"] == [(29, 29_000_000_000, 99, (3.0,))]
+    q = blueprint_queries(tmp_path / "st.rrd")
+    assert not any(name.startswith("_twin") for name in q)
+    assert q["s1: rejected messages"] == [
+        "+ /s1/rejected/**",
+        "+ /_twin/rejected/**",
+        "+ /_viewer/**",
     ]
 
 

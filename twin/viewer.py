@@ -302,6 +302,7 @@ def log_recordings(
         raise ViewerError("one prefix per file")
     per_file = []
     all_sources: list[tuple[str, str]] = []
+    status_sources: list[tuple[str, str]] = []
     totals: dict[str, Counter[str]] = {"logged": Counter(), "rejected": Counter()}
     messages = rows = 0
     for src, label in zip(sources, labels, strict=True):
@@ -327,19 +328,20 @@ def log_recordings(
             recovery=src.recovery.describe(),
         )
         per_file.append(st)
-        all_sources += [(label, s) for s in sink.sections]
+        all_sources += [(label, s) for s in sink.data_sections]
+        status_sources += [(label, s) for s in sink.status_sections]
         totals["logged"].update(sink.logged)
         totals["rejected"].update(sink.rejected)
         messages += read
         rows += st["rows"]
     if blueprint:
-        rec.send_blueprint(default_blueprint(all_sources))
+        rec.send_blueprint(default_blueprint(all_sources, status_sources))
     return {
         "files": per_file,
         "messages": messages,
         "logged": dict(sorted(totals["logged"].items())),
         "rejected": dict(sorted(totals["rejected"].items())),
-        "sections": sorted({s for _, s in all_sources}),
+        "sections": sorted({s for _, s in all_sources + status_sources}),
         "rows": rows,
         "complete": all(f["complete"] for f in per_file),
     }

@@ -64,6 +64,7 @@ THETA_LABEL = {
     "gamma": "γ",
 }
 VIEWER_ENTITY = "_viewer"
+_STATUS_KINDS = frozenset({"status", "control"})
 
 TIMELINE_SIM = "sim_time"
 TIMELINE_STEP = "step"
@@ -165,6 +166,7 @@ class RerunSink:
         self._rejected_rows: dict[str, list[tuple[int, int]]] = {}  # reason -> (log_ns, count)
         self._styled: set[str] = set()
         self._sections: dict[str, _SectionState] = {}
+        self._kinds: dict[str, set[str]] = {}
         self._pending = 0
         self._last_flush = time.monotonic()
         self.logged: Counter[str] = Counter()  # messages logged, per kind
@@ -175,7 +177,18 @@ class RerunSink:
     # ------------------------------------------------------------------ public
     @property
     def sections(self) -> list[str]:
+        """Every section seen, including status-only keys such as the twin's ``_twin``."""
         return sorted(self._sections)
+
+    @property
+    def data_sections(self) -> list[str]:
+        """Sections with traffic data (obs, pred, params or policy): one tab each."""
+        return sorted(s for s, k in self._kinds.items() if k - _STATUS_KINDS)
+
+    @property
+    def status_sections(self) -> list[str]:
+        """Sections that carried only status/control so far."""
+        return sorted(s for s, k in self._kinds.items() if not k - _STATUS_KINDS)
 
     def stats(self) -> dict[str, Any]:
         return {
@@ -212,7 +225,12 @@ class RerunSink:
         sec = msg.section
         if sec not in self._sections:
             self._sections[sec] = _SectionState()
-            if self.blueprint:
+        kinds = self._kinds.setdefault(sec, set())
+        if msg.KIND not in kinds:
+            had_data = bool(kinds - _STATUS_KINDS)
+            kinds.add(msg.KIND)
+            # a new section, or a status-only one that just got data: lay it out
+            if self.blueprint and (len(kinds) == 1 or (not had_data and kinds - _STATUS_KINDS)):
                 self.send_blueprint()
         rows = self._rows.get((sec, msg.KIND))
         if rows is None:
@@ -242,7 +260,12 @@ class RerunSink:
         self._last_flush = time.monotonic()
 
     def send_blueprint(self) -> None:
-        self.rec.send_blueprint(default_blueprint([(self.prefix, s) for s in self.sections]))
+        self.rec.send_blueprint(
+            default_blueprint(
+                [(self.prefix, s) for s in self.data_sections],
+                [(self.prefix, s) for s in self.status_sections],
+            )
+        )
 
     def close(self) -> None:
         if self._closed:
@@ -360,7 +383,25 @@ class RerunSink:
         elif kind == "control":
             send("headway/commanded", col("headway_s"))
         elif kind == "status":
-            # one series per (role, reason), a row for each status message that carries it
+            # per role: the total rejected (0 when none), then one series per (role, reason)
+            # with a row for each status message that carries it
+            by_role: dict[str, list[int]] = {}
+            for i, m in enumerate(msgs):
+                by_role.setdefault(m.role, []).append(i)  # type: ignore[attr-defined]
+            for role, idx in by_role.items():
+                ix = np.asarray(idx)
+                rel = f"rejected/{rr.escape_entity_path_part(role or 'unknown')}/total"
+                path = f"{root}/{rel}"
+                if path not in self._styled:
+                    self._style(path, rel)
+                tot = _f64([sum(msgs[i].rejected.values()) for i in idx])  # type: ignore[attr-defined]
+                sub = [
+                    rr.TimeColumn(TIMELINE_SIM, duration=sim_ns[ix]),
+                    rr.TimeColumn(TIMELINE_STEP, sequence=steps[ix]),
+                    rr.TimeColumn(TIMELINE_LOG, timestamp=log_ts[ix]),
+                ]
+                self.rec.send_columns(path, indexes=sub, columns=rr.Scalars.columns(scalars=tot))
+                self.rows += len(idx)
             groups: dict[tuple[str, str], list[int]] = {}
             for i, m in enumerate(msgs):
                 for reason in m.rejected:  # type: ignore[attr-defined]
@@ -391,8 +432,13 @@ def _paths(roots: list[str], rel: str) -> list[str]:
     return [f"/{r}/{rel}" for r in roots]
 
 
-def section_blueprint(section: str, prefixes: Iterable[str]) -> rrb.Container:
-    """The layout of one section; with several prefixes their series share each plot."""
+def section_blueprint(
+    section: str, prefixes: Iterable[str], status_roots: Iterable[str] = ()
+) -> rrb.Container:
+    """The layout of one section; with several prefixes their series share each plot.
+    ``status_roots`` are entity roots of status-only keys (the twin's ``hqm/_twin/status``)
+    whose rejected counts belong in every section's rejected view."""
+    prefixes = list(prefixes)
     roots = [section_root(p, section) for p in prefixes]
     total = rrb.TimeSeriesView(
         name=f"{section}: total m+n, observed vs predicted [veh]",
@@ -430,7 +476,7 @@ def section_blueprint(section: str, prefixes: Iterable[str]) -> rrb.Container:
     rejected = rrb.TimeSeriesView(
         name=f"{section}: rejected messages",
         origin="/",
-        contents=[f"+ {p}/**" for p in _paths(roots, "rejected")]
+        contents=[f"+ {p}/**" for p in _paths([*roots, *status_roots], "rejected")]
         + [f"+ /{section_root(p, VIEWER_ENTITY)}/**" for p in prefixes],
     )
     return rrb.Vertical(
@@ -442,16 +488,21 @@ def section_blueprint(section: str, prefixes: Iterable[str]) -> rrb.Container:
     )
 
 
-def default_blueprint(sources: Iterable[tuple[str, str]]) -> rrb.Blueprint:
+def default_blueprint(
+    sources: Iterable[tuple[str, str]], status_sources: Iterable[tuple[str, str]] = ()
+) -> rrb.Blueprint:
     """The first screen answers "is the twin tracking?": the total m+n plot big, the error
     beside m and n, then θ, Δ* and rejected counts. One tab per section; ``sources`` are
-    (prefix, section) pairs, and several prefixes of one section share its plots."""
+    (prefix, section) pairs, and several prefixes of one section share its plots.
+    ``status_sources`` are (prefix, section) pairs that carry only status (the twin's own
+    ``_twin``): no tab of their own, their rejected counts shown in every tab."""
     by_section: dict[str, list[str]] = {}
     for prefix, section in sources:
         lst = by_section.setdefault(section, [])
         if prefix not in lst:
             lst.append(prefix)
-    tabs = [section_blueprint(s, by_section[s]) for s in sorted(by_section)]
+    status_roots = sorted({section_root(p, s) for p, s in status_sources})
+    tabs = [section_blueprint(s, by_section[s], status_roots) for s in sorted(by_section)]
     if not tabs:
         root: rrb.Container = rrb.Vertical(
             rrb.TimeSeriesView(name="waiting for hqm/**", origin="/")
