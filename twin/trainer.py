@@ -378,16 +378,20 @@ class Trainer:
         b_bar = (BP_t - (c["BP"][self._i(lo)] if lo >= 0 else 0.0)) / n
         base = t - self.T_max - 1
         L = self.T_max + 1 + H + 1
+        # Vectorised (a per-element Python loop here was 70 % of a step): the same values,
+        # element for element, as A[j] = A(k) for k <= t (0 before step 0), else
+        # A_t + (k - t)·a_bar, and BP_t + floor((k - t)·b_bar + 1e-9).
+        k = np.arange(base, base + L)
+        past = k <= t
+        kp = k[past]
+        ip = kp % self.ring.size
         A = np.empty(L)
         BP = np.empty(L)
-        for j in range(L):
-            k = base + j
-            if k <= t:
-                A[j] = c["A"][self._i(k)] if k >= 0 else 0.0
-                BP[j] = c["BP"][self._i(k)] if k >= 0 else 0.0
-            else:
-                A[j] = A_t + (k - t) * a_bar
-                BP[j] = BP_t + math.floor((k - t) * b_bar + 1e-9)
+        A[past] = np.where(kp >= 0, c["A"][ip], 0.0)
+        BP[past] = np.where(kp >= 0, c["BP"][ip], 0.0)
+        ahead = (k[~past] - t).astype(np.float64)
+        A[~past] = A_t + ahead * a_bar
+        BP[~past] = BP_t + np.floor(ahead * b_bar + 1e-9)
         mh = np.empty(H)
         nh = np.empty(H)
         i = self._i(t)
