@@ -8,7 +8,9 @@ Both sides write the same route file and start SUMO with the same command line
 (:func:`publishers.testbed.sumo_command`); the net is built (cached) before timing. The
 bare side only calls ``simulationStep``. Prints both wall times and their ratio
 (target: publisher / bare <= 1.15). ``--repeat`` runs both sides that many times,
-interleaved, and compares the medians.
+interleaved, and compares the medians and the minima. The process CPU time (which includes
+zenoh's threads) is printed too: on a machine shared with other work, the wall time of the
+bare side (one thread) and of the publisher (several) are not scheduled alike.
 """
 
 from __future__ import annotations
@@ -99,6 +101,7 @@ def main() -> int:
         f"publisher (obs->zenoh): {tp:8.2f} s wall   (runs: {', '.join(f'{x:.2f}' for x in pubs)})"
     )
     print(f"ratio publisher / bare: {tp / tb:8.3f}   (wall, medians; target <= 1.15)")
+    print(f"ratio, best of {len(pubs)} runs : {min(pubs) / min(bares):8.3f}   (wall, minima)")
     print(
         f"CPU time bare / publ. : {cb:8.2f} s / {cp:.2f} s   ratio {cp / cb:.3f} "
         "(process CPU incl. zenoh threads; robust to other load on the machine)"
