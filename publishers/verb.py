@@ -9,8 +9,8 @@ session); :func:`main` only turns flags into a scenario and a session.
 - As fast as possible by default; ``realtime=FACTOR`` paces one step per dt/FACTOR wall s.
 - Closed loop: with ``control=True`` it subscribes to ``hqm/<section>/control`` and applies
   every valid ``control`` message's ``headway_s`` to the platoon controller before the next
-  step. A malformed control message (not JSON, wrong type, NaN, negative, another section
-  ...) is rejected, counted by reason and logged; the run goes on.
+  step. A malformed control message (not JSON, wrong type, NaN, negative, above 600 s,
+  another section ...) is rejected, counted by reason and logged; the run goes on.
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ from publishers.testbed import Testbed
 from twin.messages import Control, MessageError, decode, key_of
 
 log = logging.getLogger("publishers.verb")
+MAX_HEADWAY_S = 600.0  # same bound as a scenario's headway_s
 
 
 class ControlInbox:
@@ -65,6 +66,15 @@ class ControlInbox:
                 self.key,
                 msg.section,
                 self.section,
+            )
+            return None
+        if msg.headway_s > MAX_HEADWAY_S:
+            self.rejected["range"] += 1
+            log.warning(
+                "rejected control message on %s: headway_s: %r above the maximum %r s",
+                self.key,
+                msg.headway_s,
+                MAX_HEADWAY_S,
             )
             return None
         self.accepted += 1

@@ -91,6 +91,7 @@ def test_control_sets_the_headway_and_malformed_control_is_rejected(
                 b'"seq":0,"t":0,"dt_s":1.0,"headway_s":-3}'
             )
             ctl_pub.put(Control("x", "elsewhere", 0, 0, 1.0, headway_s=9.0).encode())
+            ctl_pub.put(Control("x", sc.section, 0, 0, 1.0, headway_s=1e6).encode())
             ctl_pub.put(Control("x", sc.section, 1, 0, 1.0, headway_s=7.5).encode())
 
     sub = sub_s.declare_subscriber(key_obs, on_obs)
@@ -104,7 +105,12 @@ def test_control_sets_the_headway_and_malformed_control_is_rejected(
     assert 5 < switch < sc.steps - 50
     assert set(heads[switch:]) == {7.5}
     assert summary["control"]["accepted"] == 1
-    assert summary["control"]["rejected"] == {"negative": 1, "not_json": 1, "section": 1}
+    assert summary["control"]["rejected"] == {
+        "negative": 1,
+        "not_json": 1,
+        "range": 1,
+        "section": 1,
+    }
     assert summary["headway_s"] == 7.5
     assert summary["collisions"] == 0 and summary["teleports"] == 0
     sub.undeclare()
