@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -24,6 +25,7 @@ import numpy as np
 import pyarrow as pa
 import pytest
 from rerun.chunk import RrdReader
+from rerun.error_utils import RerunWarning
 
 from twin import bus, cli
 from twin import messages as M
@@ -544,6 +546,36 @@ def test_cli_view_live_save(tmp_path):
     assert [r[3] for r in got["/s1/total/predicted"]] == [
         r[3] for r in expected_series(rec)["/s1/total/predicted"]
     ]
+
+
+def test_cli_view_connect_viewer_sends_the_recording(short_recording, tmp_path):
+    """``--connect-viewer URL`` to a running rerun gRPC server (here a headless one that
+    saves what it receives): the data that arrives is the recording's."""
+    port = bus.free_port()
+    received = tmp_path / "received.rrd"
+    server = subprocess.Popen(
+        [rerun_executable(), "--bind", "127.0.0.1", "--port", str(port), "--save", str(received)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 20
+        while not _listening(port) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert _listening(port) <= {"0100007F"}
+        url = f"rerun+http://127.0.0.1:{port}/proxy"
+        assert cli.main(["view", short_recording.path, "--connect-viewer", url]) == 0
+    finally:
+        server.send_signal(signal.SIGINT)
+        try:
+            server.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            server.kill()
+            server.wait()
+    # the server's own file has no footer (it was interrupted): rerun says so, and reads it
+    with pytest.warns(RerunWarning, match="no footer"):
+        got = read_rrd(received)
+    assert_rows_equal(got["rows"], expected_series(short_recording))
 
 
 def _listening(port: int) -> set[str]:

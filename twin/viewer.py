@@ -30,6 +30,7 @@ import argparse
 import hashlib
 import os
 import queue
+import re
 import shutil
 import socket
 import subprocess
@@ -194,8 +195,10 @@ def _start_rerun(
         while time.monotonic() < deadline:
             if proc.poll() is not None:
                 err.seek(0)
-                text = err.read().decode(errors="replace")
-                tail = "\n".join(text.strip().splitlines()[-5:])
+                text = re.sub(r"\x1b\[[0-9;]*m", "", err.read().decode(errors="replace"))
+                lines = [ln for ln in text.strip().splitlines() if ln.strip()]
+                errors = [ln for ln in lines if "error" in ln.lower()]
+                tail = (errors or lines or [""])[-1].strip()
                 raise ViewerError(
                     f"rerun {' '.join(args[:2])} exited with {proc.returncode}: "
                     f"{tail or 'no output'} (no display? try --save OUT.rrd or --serve-web)"
@@ -256,6 +259,13 @@ def open_stream(
     elif mode == "spawn":
         p_ = port or DEFAULT_VIEWER_PORT
         if not _port_open(p_):
+            if sys.platform.startswith("linux") and not (
+                os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+            ):
+                raise ViewerError(
+                    "no display to spawn a viewer on (DISPLAY/WAYLAND_DISPLAY unset): "
+                    "use --save OUT.rrd, --serve-web or --connect-viewer URL"
+                )
             args = ["--bind", "127.0.0.1", "--port", str(p_), "--memory-limit", memory_limit]
             stream.process = _start_rerun(
                 [*args, "--expect-data-soon"], p_, startup_timeout_s, detach=True
