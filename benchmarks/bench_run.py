@@ -1,0 +1,63 @@
+"""``hqm run`` against bare libsumo stepping of the same scenario, in the same command.
+
+    .venv/bin/python benchmarks/bench_run.py                 # 2 h stationary (target <= 1.3)
+    .venv/bin/python benchmarks/bench_run.py --duration 900
+
+The bare side builds the same net and routes and only calls ``simulationStep`` (see
+bench_publisher.py); the run side is the whole main job (publisher + twin + recorder + .rrd
+viewer, every message through zenoh, summary.json from the read-back recording).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parent))
+
+from bench_publisher import bare  # noqa: E402
+
+from publishers.scenario import load_scenario  # noqa: E402
+from twin.bus import BusOptions, free_port  # noqa: E402
+from twin.run import RunOptions, run  # noqa: E402
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--scenario", default="stationary")
+    p.add_argument("--duration", type=float, default=None)
+    p.add_argument("--repeat", type=int, default=1)
+    p.add_argument("--no-rrd", action="store_true")
+    a = p.parse_args()
+    sc = load_scenario(a.scenario)
+    if a.duration:
+        sc = sc.with_overrides(duration_s=a.duration)
+    bares, runs = [], []
+    for _ in range(a.repeat):
+        bares.append(bare(sc)[0])
+        with tempfile.TemporaryDirectory() as d:
+            s = run(
+                RunOptions(
+                    scenario=a.scenario,
+                    duration_s=sc.duration_s,
+                    out=Path(d),
+                    rrd=not a.no_rrd,
+                    progress=False,
+                    bus=BusOptions(listen=(f"tcp/127.0.0.1:{free_port()}",)),
+                )
+            )
+            runs.append(s["wall_s"])
+            assert all(s["checks"].values()), s["checks"]
+    b, r = statistics.median(bares), statistics.median(runs)
+    print(f"scenario {sc.name}, {sc.duration_s:.0f} s simulated, {a.repeat} repeat(s)")
+    print(f"bare libsumo stepping : {b:8.2f} s")
+    print(f"hqm run (whole job)   : {r:8.2f} s")
+    print(f"ratio run / bare      : {r / b:8.3f}   (target <= 1.3)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

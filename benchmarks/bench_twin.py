@@ -1,0 +1,215 @@
+"""The live twin on real zenoh over loopback: latency, sections kept in real time, memory.
+
+    .venv/bin/python benchmarks/bench_twin.py latency                 # obs -> pred p50/p99
+    .venv/bin/python benchmarks/bench_twin.py sections --n 1000 --duration 600
+    .venv/bin/python benchmarks/bench_twin.py memory --n 20 --steps 7200
+
+``latency``: a twin in this process, obs for one section at 100 Hz from another session; the
+time from put(obs) to the arrival of its pred (target p99 <= 5 ms).
+``sections``: ``hqm twin`` as a subprocess pinned to one core (taskset), N synthetic sections
+at 1 Hz from this process; for each step the lag from publishing the step to the arrival of
+its last pred, preds lost, and the twin's RSS over time (target: N >= 1000 in real time, 0
+lost over 10 minutes).
+``memory``: the twin subprocess fed N sections × STEPS at full speed; its RSS at each tenth
+of the run (target: flat).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from publishers.synthetic import make_corridor, publish_corridor
+from twin import bus
+from twin.core import TwinConfig
+from twin.messages import Obs
+from twin.service import TwinService
+
+
+def rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def latency(n: int, rate_hz: float) -> None:
+    ep = f"tcp/127.0.0.1:{bus.free_port()}"
+    with (
+        zenoh.open(bus.make_config(bus.BusOptions(listen=(ep,)))) as s_twin,
+        zenoh.open(bus.make_config(bus.BusOptions(connect=(ep,)))) as s_io,
+    ):
+        svc = TwinService(s_twin, TwinConfig()).start()
+        recv: dict[int, int] = {}
+        done = threading.Event()
+
+        def on_pred(s: zenoh.Sample) -> None:
+            b = s.payload.to_bytes()
+            i = b.index(b'"obs_seq":') + 10
+            seq = int(b[i : b.index(b",", i)])
+            recv[seq] = time.perf_counter_ns()
+            if len(recv) == n:
+                done.set()
+
+        sub = s_io.declare_subscriber("hqm/lat/pred", on_pred)
+        pub = s_io.declare_publisher(
+            "hqm/lat/obs",
+            reliability=zenoh.Reliability.RELIABLE,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+        )
+        while not pub.matching_status.matching:
+            time.sleep(0.01)
+        s = make_corridor(1, n, seed=3)[0]
+        sent: dict[int, int] = {}
+        time.sleep(0.5)
+        t0 = time.perf_counter()
+        for t in range(n):
+            due = t0 + t / rate_hz
+            while time.perf_counter() < due:
+                time.sleep(max(0.0, min(0.001, due - time.perf_counter())))
+            o = Obs(
+                run_id="lat",
+                section="lat",
+                seq=t,
+                t=t,
+                dt_s=1.0,
+                a=int(s.a[t]),
+                b=int(s.b[t]),
+                m=int(s.m[t]),
+                n=int(s.n[t]),
+                l=10,
+                v_free_kmh=100.0,
+                L_m=s.L_m,
+            ).encode()
+            sent[t] = time.perf_counter_ns()
+            pub.put(o)
+        done.wait(30)
+        sub.undeclare()
+        svc.stop()
+    lat = np.array([(recv[k] - sent[k]) / 1e6 for k in recv if k >= 50])  # skip JIT warm-up
+    print(
+        f"obs -> pred latency over loopback, {len(lat)} obs at {rate_hz:g} Hz "
+        f"(lost {n - len(recv)}): p50 {np.percentile(lat, 50):.3f} ms, "
+        f"p99 {np.percentile(lat, 99):.3f} ms, max {lat.max():.3f} ms  (target p99 <= 5 ms)"
+    )
+
+
+def _twin_proc(ep: str) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "twin.cli", "twin", "--listen", ep, "--status-interval", "5"]
+    if shutil.which("taskset"):
+        cmd = ["taskset", "-c", "1", *cmd]
+    return subprocess.Popen(
+        cmd,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env=dict(os.environ, NUMBA_NUM_THREADS="1"),
+    )
+
+
+def sections(n: int, duration: int, rate: float | None, label: str) -> dict:
+    ep = f"tcp/127.0.0.1:{bus.free_port()}"
+    proc = _twin_proc(ep)
+    try:
+        corridor = make_corridor(n, duration, seed=11)
+        with zenoh.open(bus.make_config(bus.BusOptions(connect=(ep,)))) as s:
+            deadline = time.monotonic() + 30
+            probe = s.declare_publisher("hqm/probe/obs")
+            while not probe.matching_status.matching and time.monotonic() < deadline:
+                time.sleep(0.05)
+            probe.undeclare()
+            got = np.zeros(duration, dtype=np.int64)
+            last = np.zeros(duration)
+            lock = threading.Lock()
+
+            def on_pred(smp: zenoh.Sample) -> None:
+                b = smp.payload.to_bytes()
+                i = b.index(b'"t":') + 4
+                t = int(b[i : b.index(b",", i)])
+                with lock:
+                    got[t] += 1
+                    last[t] = time.perf_counter()
+
+            sub = s.declare_subscriber(
+                "hqm/*/pred",
+                on_pred,
+            )
+            # warm the JIT so the first real step is not a compile
+            rss: list[tuple[float, float]] = []
+            stop = threading.Event()
+
+            def sample_rss() -> None:
+                while not stop.wait(5):
+                    rss.append((time.perf_counter(), rss_mb(proc.pid)))
+
+            th = threading.Thread(target=sample_rss, daemon=True)
+            th.start()
+            t0 = time.perf_counter()
+            summary = publish_corridor(s, corridor, run_id=f"load-{label}", realtime=rate)
+            deadline = time.monotonic() + 60
+            while got.sum() < n * duration and time.monotonic() < deadline:
+                time.sleep(0.05)
+            stop.set()
+            sub.undeclare()
+        step_t = t0 + np.arange(duration) / (rate or np.inf)
+        lag = last - step_t if rate else None
+        lost = int(n * duration - got.sum())
+        out = {
+            "n": n,
+            "duration": duration,
+            "lost": lost,
+            "publisher": summary,
+            "rss_mb": [round(r, 1) for _, r in rss],
+        }
+        if lag is not None:
+            ok = got == n
+            out["lag_p50_s"] = float(np.percentile(lag[ok], 50)) if ok.any() else None
+            out["lag_p99_s"] = float(np.percentile(lag[ok], 99)) if ok.any() else None
+            out["lag_max_s"] = float(lag[ok].max()) if ok.any() else None
+        return out
+    finally:
+        proc.terminate()
+        proc.wait(30)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("what", choices=["latency", "sections", "memory"])
+    p.add_argument("--n", type=int, default=None)
+    p.add_argument("--duration", type=int, default=600)
+    p.add_argument("--steps", type=int, default=7200)
+    p.add_argument("--rate", type=float, default=100.0, help="latency: obs per second")
+    a = p.parse_args()
+    if a.what == "latency":
+        latency(a.n or 2000, a.rate)
+    elif a.what == "sections":
+        n = a.n or 1000
+        r = sections(n, a.duration, 1.0, "rt")
+        rss = r["rss_mb"]
+        print(
+            f"{n} sections at 1 Hz for {a.duration} s on one core: lost {r['lost']} preds; "
+            f"lag step->last pred p50 {r['lag_p50_s']:.3f} s, p99 {r['lag_p99_s']:.3f} s, "
+            f"max {r['lag_max_s']:.3f} s; twin RSS first {rss[0] if rss else '?'} MB, "
+            f"last {rss[-1] if rss else '?'} MB"
+        )
+        print(
+            "real time kept" if r["lost"] == 0 and r["lag_p99_s"] < 1.0 else "NOT kept in real time"
+        )
+    else:
+        n = a.n or 20
+        r = sections(n, a.steps, None, "mem")
+        print(f"twin memory, {n} sections × {a.steps} steps at full speed (lost {r['lost']}):")
+        print("  RSS MB every 5 s:", r["rss_mb"])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
