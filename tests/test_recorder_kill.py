@@ -141,6 +141,7 @@ def test_kill_9_loses_at_most_about_one_second(tmp_path, publisher_session):
     pub = connected_publisher(proc, session).start()
     assert wait_until(lambda: pub.sent >= int(2.5 * RATE), 15)
     sent_before_kill = pub.sent
+    t_kill = time.monotonic()
     proc.kill()  # SIGKILL: no handler runs, no footer is written
     proc.communicate(timeout=10)
     pub.stop()
@@ -150,8 +151,12 @@ def test_kill_9_loses_at_most_about_one_second(tmp_path, publisher_session):
     seqs = [json.loads(m.data)["seq"] for m in rec.messages()]
     assert seqs == list(range(len(seqs)))
     lost = sent_before_kill - len(seqs)
-    # the open chunk (<= flush interval 1 s, ticked every 0.1 s) plus what was in flight
-    assert lost <= 1.3 * RATE, f"lost {lost} of {sent_before_kill}"
+    # Lost: the open chunk (closed once its oldest message is 1 s old, checked every 0.1 s)
+    # plus what was in flight. Everything sent 1.5 s before the kill must be on disk.
+    older = sum(1 for t in pub.sent_at[:sent_before_kill] if t <= t_kill - 1.5)
+    assert older > RATE // 2
+    assert len(seqs) >= older, f"lost {lost} of {sent_before_kill}"
+    assert lost <= 1.5 * RATE
     assert rec.recovery.messages == len(seqs)
     assert rec.metadata["hqm.run"]["key_expr"] == "hqm/**"
     print(f"kill -9: sent {sent_before_kill}, recovered {len(seqs)}, lost {lost}")
