@@ -1,0 +1,350 @@
+"""TwinCore stream rules: every rejection reason and event of the core's table, isolation of
+rejected samples, restarts, gaps, determinism and the published messages."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from core_data import hqm_series
+from jsonschema import Draft202012Validator
+
+from twin.core import TwinConfig, TwinCore, section_rng
+from twin.messages import Obs, Params, Policy, Pred, Status, decode, json_schema
+from twin.trainer import Trainer, TrainerConfig
+
+N = 400
+SERIES = hqm_series(N, seed=11)
+BASE = {"v_free_kmh": 100.0, "L_m": 860.0, "l": 10, "dt_s": 1.0}
+
+
+def obs(
+    i: int,
+    *,
+    seq: int | None = None,
+    t: int | None = None,
+    run_id: str = "r1",
+    section: str = "s1",
+    **over,
+) -> Obs:
+    a, b, m, n = (x[i % N] for x in SERIES)
+    d = dict(BASE, a=int(a), b=int(b), m=int(m), n=int(n))
+    d.update(over)
+    return Obs(
+        run_id=run_id, section=section, seq=i if seq is None else seq, t=i if t is None else t, **d
+    )
+
+
+def key(section: str = "s1", kind: str = "obs") -> str:
+    return f"hqm/{section}/{kind}"
+
+
+def clean_stream(n: int = N, **kw) -> list[tuple[str, bytes]]:
+    return [(key(kw.get("section", "s1")), obs(i, **kw).encode()) for i in range(n)]
+
+
+def feed(core: TwinCore, stream) -> list[tuple[str, bytes]]:
+    out = []
+    for k, p in stream:
+        out.extend(core.handle(k, p))
+    return out
+
+
+@pytest.fixture(scope="module")
+def clean_out() -> list[tuple[str, bytes]]:
+    return feed(TwinCore(), clean_stream())
+
+
+def decoded(out, kind: str):
+    return [decode(p) for k, p in out if k.endswith("/" + kind)]
+
+
+# ----------------------------------------------------------------------------- outputs
+
+
+def test_outputs_of_a_clean_stream(clean_out) -> None:
+    assert len(clean_out) == 3 * N
+    preds, params, pols = (
+        decoded(clean_out, "pred"),
+        decoded(clean_out, "params"),
+        decoded(clean_out, "policy"),
+    )
+    assert len(preds) == len(params) == len(pols) == N
+    for i, (pr, pa, po) in enumerate(zip(preds, params, pols, strict=True)):
+        assert isinstance(pr, Pred) and isinstance(pa, Params) and isinstance(po, Policy)
+        assert pr.seq == pa.seq == po.seq == i  # the twin's own seq
+        assert pr.obs_seq == pa.obs_seq == po.obs_seq == i
+        assert pr.t == i and pr.run_id == "r1" and pr.section == "s1"
+        tot = pr.m + pr.n
+        if tot:
+            assert pr.error == pytest.approx(abs(pr.m_hat + pr.n_hat - tot) / tot)
+        else:
+            assert pr.error is None
+        assert pa.T_steps == round(pa.T_s) and (pa.objective, pa.mode) == ("J2", "fast")
+        assert po.finite and po.delta_star_s == pytest.approx(
+            (10 / pa.gamma) / (pa.F_veh_per_h - po.b_veh_per_h) * 3600
+        )
+    for k, p in clean_out:
+        kind = k.split("/")[2]
+        Draft202012Validator(json_schema(kind)).validate(json.loads(p))
+
+
+def test_same_stream_same_bytes_other_seed_differs(clean_out) -> None:
+    assert feed(TwinCore(), clean_stream()) == clean_out
+    other = feed(TwinCore(TwinConfig(seed=2)), clean_stream())
+    assert decoded(other, "params") != decoded(clean_out, "params")
+
+
+def test_core_equals_a_bare_trainer() -> None:
+    # The core is the trainer plus framing: its params are the trainer's theta path.
+    core = TwinCore()
+    out = feed(core, clean_stream(200))
+    tr = Trainer(TrainerConfig(), section_rng(1, "s1", "r1"), l=10)
+    a, b, m, n = SERIES
+    for i, pa in enumerate(decoded(out, "params")):
+        r = tr.update(float(a[i]), int(b[i]), float(m[i]), float(n[i]))
+        assert (pa.T_s, pa.rho, pa.F_veh_per_h, pa.gamma) == r.theta.as_tuple()
+
+
+def test_sections_are_independent() -> None:
+    s1 = clean_stream(150, section="s1")
+    s2 = clean_stream(150, section="s2")
+    mixed = [x for pair in zip(s1, s2, strict=True) for x in pair]
+    out = feed(TwinCore(), mixed)
+    assert [x for x in out if "/s1/" in x[0]] == feed(TwinCore(), s1)
+    assert [x for x in out if "/s2/" in x[0]] == feed(TwinCore(), s2)
+
+
+def test_close_loop_publishes_control() -> None:
+    out = feed(TwinCore(TwinConfig(close_loop=True)), clean_stream(20))
+    ctl = [decode(p) for k, p in out if k == "hqm/s1/control"]
+    pol = decoded(out, "policy")
+    assert len(ctl) == 20
+    assert [c.headway_s for c in ctl] == [p.delta_star_s for p in pol]
+    assert all(c.source == "twin" for c in ctl)
+
+
+def test_status() -> None:
+    core = TwinCore()
+    feed(core, clean_stream(5))
+    core.handle(key(), b"garbage")
+    st = decode(core.status(seq=3).encode())
+    assert isinstance(st, Status)
+    assert (st.sections, st.received, st.accepted, st.seq, st.t) == (1, 6, 5, 3, 4)
+    assert st.rejected == {"not_json": 1} and st.events == {"start": 1}
+
+
+# ----------------------------------------------------------------------------- rejections
+
+
+def payload_dict(i: int, **over) -> dict:
+    d = obs(i).to_dict()
+    d.update(over)
+    return d
+
+
+def bad_messages(i: int) -> list[tuple[str, str, bytes]]:
+    """Every kind of bad sample, relative to a stream whose last accepted obs is i - 1 and
+    whose next is i: (reason, key, payload). None of them may change anything."""
+    nxt = obs(i)
+    good = nxt.to_dict()
+    d_missing = dict(good)
+    del d_missing["m"]
+    out = [
+        ("not_json", key(), b"{oops"),
+        ("missing", key(), json.dumps(d_missing).encode()),
+        ("wrong_type", key(), json.dumps(payload_dict(i, a="3")).encode()),
+        ("nan", key(), json.dumps(payload_dict(i, m=float("nan"))).encode()),
+        ("nan", key(), json.dumps(payload_dict(i, v_free_kmh=float("inf"))).encode()),
+        ("negative", key(), json.dumps(payload_dict(i, n=-10)).encode()),
+        ("platoon", key(), json.dumps(payload_dict(i, b=5)).encode()),
+        ("version", key(), json.dumps(payload_dict(i, v=99)).encode()),
+        ("type", key(), json.dumps(payload_dict(i, type="pred")).encode()),
+        ("type", key(), json.dumps(payload_dict(i, type="bogus")).encode()),
+        ("unknown_field", key(), json.dumps(payload_dict(i, extra=1)).encode()),
+        ("invalid", key(), json.dumps(payload_dict(i, l=0)).encode()),
+        ("invalid", key(), json.dumps(payload_dict(i, section="bad name")).encode()),
+        ("bad_key", key(kind="pred"), nxt.encode()),
+        ("bad_key", "other/s1/obs", nxt.encode()),
+        ("bad_key", "hqm/s1", nxt.encode()),
+        ("bad_key", "hqm/s1/obs/x", nxt.encode()),
+        ("key_mismatch", key("s2"), nxt.encode()),
+    ]
+    if i > 0:  # (before the first obs these would start the section)
+        out += [
+            ("foreign_run", key(), obs(i, run_id="r0").encode()),
+            ("foreign_run", key(), obs(i, run_id="r2", seq=i + 5).encode()),
+            ("inconsistent", key(), obs(i, l=5, b=0).encode()),
+            ("inconsistent", key(), obs(i, dt_s=0.5).encode()),
+            ("duplicate", key(), obs(i - 1).encode()),
+            ("duplicate", key(), obs(i - 1, t=i + 3).encode()),  # same seq, any t
+        ]
+    if i > 1:
+        out += [
+            ("out_of_order", key(), obs(i - 2).encode()),
+            ("out_of_order", key(), obs(i - 2, t=i + 7).encode()),  # old seq, later t
+            ("out_of_order", key(), obs(i, t=i - 1).encode()),  # new seq, t not after
+        ]
+    return out
+
+
+REASONS = {
+    "not_json",
+    "missing",
+    "wrong_type",
+    "nan",
+    "negative",
+    "platoon",
+    "version",
+    "type",
+    "unknown_field",
+    "invalid",
+    "bad_key",
+    "key_mismatch",
+    "foreign_run",
+    "inconsistent",
+    "duplicate",
+    "out_of_order",
+}
+
+
+def test_every_rejection_reason() -> None:
+    core = TwinCore()
+    feed(core, clean_stream(3))
+    for reason, k, p in bad_messages(3):
+        before = dict(core.rejected)
+        assert core.handle(k, p) == [], reason
+        diff = {r: c - before.get(r, 0) for r, c in core.rejected.items() if c != before.get(r)}
+        assert diff == {reason: 1}, (reason, k, p)
+    assert set(core.rejected) == REASONS
+    assert core.accepted == 3 and core.events == {"start": 1}
+
+
+def test_rejections_are_logged_once_per_reason(caplog) -> None:
+    core = TwinCore()
+    feed(core, clean_stream(3))
+    with caplog.at_level("WARNING", logger="hqm.twin"):
+        for _ in range(5):
+            core.handle(key(), b"{oops")
+    assert len(caplog.records) == 1 and "not_json" in caplog.records[0].getMessage()
+
+
+def test_on_reject_callback() -> None:
+    seen = []
+    core = TwinCore(on_reject=lambda reason, k, seq, detail: seen.append((reason, k, seq)))
+    feed(core, clean_stream(2))
+    core.handle(key(), obs(0).encode())
+    core.handle(key(), obs(1).encode())
+    assert seen == [("out_of_order", "hqm/s1/obs", 0), ("duplicate", "hqm/s1/obs", 1)]
+
+
+def test_interleaved_bad_messages_change_nothing(clean_out) -> None:
+    # 1000+ bad samples of every kind between the clean ones: byte-identical outputs.
+    core = TwinCore()
+    out = []
+    n_bad = 0
+    rng = np.random.default_rng(0)
+    for i, (k, p) in enumerate(clean_stream()):
+        bad = bad_messages(i)
+        for j in rng.permutation(len(bad))[: 1 + i % 4]:
+            out.extend(core.handle(bad[j][1], bad[j][2]))
+            n_bad += 1
+        out.extend(core.handle(k, p))
+    for _ in range(0, N, 25):  # and every kind at least once, in bulk
+        for _r, k, p in bad_messages(N):
+            assert core.handle(k, p) == []
+            n_bad += 1
+    assert n_bad >= 1000
+    assert out == clean_out
+    assert core.accepted == N and sum(core.rejected.values()) == n_bad
+    assert set(core.rejected) == REASONS
+    assert core.events == {"start": 1}
+
+
+# ----------------------------------------------------------------------------- events
+
+
+def test_restart_starts_afresh() -> None:
+    core = TwinCore()
+    feed(core, clean_stream(120))
+    old_trainer = core.sections["s1"].trainer
+    # the publisher restarts: new run id, seq 0, and its own t from 0
+    new_run = [(key(), obs(i, run_id="r2").encode()) for i in range(100)]
+    out = feed(core, new_run)
+    assert core.events["restart"] == 1
+    assert core.sections["s1"].trainer is not old_trainer
+    # the same as a twin that only ever saw the new run (theta0, generator, output seq 0...)
+    assert out == feed(TwinCore(), new_run)
+    assert decoded(out, "pred")[0].seq == 0
+    # and the old run is foreign now
+    assert core.handle(key(), obs(120, run_id="r1").encode()) == []
+    assert core.rejected["foreign_run"] == 1
+
+
+def test_seq_gap_is_counted_and_used() -> None:
+    core = TwinCore()
+    feed(core, clean_stream(10))
+    out = core.handle(key(), obs(10, seq=14).encode())  # 4 messages lost upstream, t in order
+    assert core.events["seq_gap"] == 4 and "t_gap" not in core.events
+    assert len(out) == 3 and decoded(out, "pred")[0].obs_seq == 14
+    assert core.accepted == 11
+
+
+def test_t_gap_is_filled() -> None:
+    cfg = TwinConfig()
+    core = TwinCore(cfg)
+    feed(core, clean_stream(100))
+    # 5 steps lost: next obs has seq 100 (nothing lost on the wire) but t = 105
+    out = core.handle(key(), obs(100, t=105).encode())
+    assert core.events["t_gap"] == 5 and "reanchor" not in core.events
+    # reference: the trainer fed the same 100 steps, then 5 filled steps (mean inflow of the
+    # last minute, no platoons, the last observed count), then the obs
+    tr = Trainer(cfg.trainer, section_rng(cfg.seed, "s1", "r1"), l=10)
+    a, b, m, n = SERIES
+    for i in range(100):
+        tr.update(float(a[i]), int(b[i]), float(m[i]), float(n[i]))
+    a_bar = tr.recent_inflow()
+    assert a_bar == pytest.approx(float(np.mean(a[40:100])))
+    for _ in range(5):
+        tr.update(a_bar, 0, float(m[99] + n[99]), 0.0)
+    r = tr.update(float(a[100]), int(b[100]), float(m[100]), float(n[100]))
+    pr, pa = decoded(out, "pred")[0], decoded(out, "params")[0]
+    assert core.sections["s1"].trainer.t == tr.t == 105
+    assert (pr.m_hat, pr.n_hat) == (max(0.0, r.m_hat), max(0.0, r.n_hat))
+    assert (pa.T_s, pa.rho, pa.F_veh_per_h, pa.gamma) == r.theta.as_tuple()
+    assert pr.t == 105 and pr.seq == 100
+
+
+def test_huge_gap_reanchors() -> None:
+    cfg = TwinConfig(max_gap_s=300.0)
+    core = TwinCore(cfg)
+    feed(core, clean_stream(100))
+    theta_before = core.sections["s1"].trainer.theta
+    out = core.handle(key(), obs(100, t=100 + 301).encode())  # 301 missing steps > 300 s
+    assert core.events["reanchor"] == 1 and "t_gap" not in core.events
+    tr = core.sections["s1"].trainer
+    assert tr.t == 0  # a fresh model state ...
+    assert tr.cfg.theta0 == theta_before.as_tuple()  # ... at the current theta
+    assert decoded(out, "pred")[0].seq == 100  # the output stream goes on
+    # a gap of exactly max_gap_s is still filled
+    core2 = TwinCore(cfg)
+    feed(core2, clean_stream(100))
+    core2.handle(key(), obs(100, t=100 + 300).encode())
+    assert core2.events["t_gap"] == 300 and "reanchor" not in core2.events
+    # the reanchored twin keeps working
+    out = feed(core, [(key(), obs(i, t=i + 301).encode()) for i in range(101, 150)])
+    assert len(out) == 3 * 49
+
+
+def test_first_obs_may_start_anywhere() -> None:
+    core = TwinCore()
+    out = feed(core, [(key(), obs(i, seq=i + 50, t=i + 1000).encode()) for i in range(5)])
+    assert len(out) == 15 and core.events == {"start": 1}
+    assert core.sections["s1"].trainer.t == 4
+
+
+def test_twin_config_round_trip() -> None:
+    cfg = TwinConfig(trainer=replace(TrainerConfig(), alpha=0.995), seed=7, close_loop=True)
+    assert TwinConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
