@@ -18,11 +18,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
 
-from bench_publisher import bare  # noqa: E402
+from bench_publisher import bare
 
-from publishers.scenario import load_scenario  # noqa: E402
-from twin.bus import BusOptions, free_port  # noqa: E402
-from twin.run import RunOptions, run  # noqa: E402
+from publishers.scenario import load_scenario
+from twin.bus import BusOptions, free_port
+from twin.run import RunOptions, run
 
 
 def main() -> int:
