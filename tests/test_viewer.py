@@ -548,6 +548,36 @@ def test_cli_view_live_save(tmp_path):
     ]
 
 
+def test_cli_view_live_ends_cleanly_on_sigterm(tmp_path):
+    rec = write_synthetic(tmp_path / "src.mcap", steps=20, seed=8, malformed=False)
+    port = bus.free_port()
+    out = tmp_path / "term.rrd"
+    hqm = Path(sys.executable).parent / "hqm"
+    cmd = [str(hqm)] if hqm.exists() else [sys.executable, "-m", "twin.cli"]
+    proc = subprocess.Popen(
+        [*cmd, "view", "--live", "--save", str(out), "--listen", f"tcp/127.0.0.1:{port}"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        _publish(rec, f"tcp/127.0.0.1:{port}")  # returns once the viewer's subscriber matched
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, stderr
+    assert "samples received" in stdout
+    got = read_rrd(out)["rows"]  # a footer: no RerunWarning (filterwarnings=error)
+    rows = got["/s1/total/observed"]
+    exp = expected_series(rec)["/s1/total/observed"]
+    # what arrived before SIGTERM is there, in order, with the payloads' values
+    assert rows and [(r[0], r[3]) for r in rows] == [(r[0], r[3]) for r in exp[: len(rows)]]
+    rerun_cli("rrd", "verify", str(out))
+
+
 def test_cli_view_connect_viewer_sends_the_recording(short_recording, tmp_path):
     """``--connect-viewer URL`` to a running rerun gRPC server (here a headless one that
     saves what it receives): the data that arrives is the recording's."""

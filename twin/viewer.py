@@ -32,6 +32,7 @@ import os
 import queue
 import re
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -419,8 +420,9 @@ def run_live(
 ) -> dict[str, Any]:
     """Subscribe to ``key_expr`` and log every sample into ``sink`` as it arrives, until
     ``duration_s`` has passed, ``max_messages`` samples were handled, ``stop`` is set or
-    Ctrl-C. Samples wait in a bounded queue (``queue_size``): past it they are dropped and
-    counted as ``overflow``, so a viewer that cannot keep up never grows without bound.
+    Ctrl-C; samples already received by then are still logged. Samples wait in a bounded
+    queue (``queue_size``): past it they are dropped and counted as ``overflow``, so a
+    viewer that cannot keep up never grows without bound.
     ``ready`` is set once the subscriber is declared. Returns the sink's stats plus
     ``received`` and ``overflow``."""
     q: queue.Queue[tuple[str, bytes, int]] = queue.Queue(maxsize=queue_size)
@@ -458,8 +460,16 @@ def run_live(
             pass
         finally:
             sub.undeclare()
-    for _ in range(overflow[0]):
-        sink.rejected["overflow"] += 1
+        # what already arrived is logged, up to max_messages
+        while max_messages is None or received < max_messages:
+            try:
+                key, payload, t_ns = q.get_nowait()
+            except queue.Empty:
+                break
+            received += 1
+            sink.log_payload(key, payload, t_ns)
+    if overflow[0]:
+        sink.rejected["overflow"] += overflow[0]
     sink.close()
     st = sink.stats()
     st.update(received=received, overflow=overflow[0])
@@ -634,6 +644,11 @@ def _main_live(args: argparse.Namespace, mode: str) -> int:
         f"hqm view: live {args.key_expr} on zenoh ({bus.describe(opts)}) -> {where}",
         file=sys.stderr,
     )
+    if mode == "serve-web":
+        print(f"hqm view: web viewer at {stream.web_url}", file=sys.stderr)
+    stop = threading.Event()
+    # SIGTERM ends the view like Ctrl-C: the .rrd gets its footer
+    previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:
         sink = RerunSink(stream.rec)
         st = run_live(
@@ -642,8 +657,10 @@ def _main_live(args: argparse.Namespace, mode: str) -> int:
             key_expr=args.key_expr,
             duration_s=args.duration,
             max_messages=args.max_messages,
+            stop=stop,
         )
     finally:
+        signal.signal(signal.SIGTERM, previous)
         stream.close()
     print(f"hqm view: {st['received']} samples received; " + _summary(st))
     return 0
