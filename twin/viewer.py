@@ -135,13 +135,16 @@ class ViewerStream:
     owns_process: bool = False
 
     def wait(self) -> None:
-        """Block until the served process exits or Ctrl-C."""
+        """Block until the served process exits, Ctrl-C or SIGTERM."""
         if self.process is None:
             return
+        previous = signal.signal(signal.SIGTERM, signal.default_int_handler)
         try:
             self.process.wait()
         except KeyboardInterrupt:
             pass
+        finally:
+            signal.signal(signal.SIGTERM, previous)
 
     def close(self) -> None:
         try:
@@ -274,7 +277,7 @@ def open_stream(
         stream.url = f"rerun+http://127.0.0.1:{p_}/proxy"
     elif mode == "serve-web":
         g = port or bus.free_port()
-        w = web_port if web_port is not None else bus.free_port()
+        w = web_port or bus.free_port()
         args = ["--serve-web", "--bind", "127.0.0.1", "--port", str(g)]
         args += ["--web-viewer-port", str(w), "--server-memory-limit", server_memory_limit]
         stream.process = _start_rerun(args, g, startup_timeout_s, detach=False)
