@@ -254,10 +254,9 @@ class Testbed:
             now = lib.simulation.getTime()
             self.collisions += lib.simulation.getCollidingVehiclesNumber()
             self.teleports += lib.simulation.getStartingTeleportNumber()
-            if self.headway_s > 0:
-                for vid in lib.simulation.getDepartedIDList():
-                    if vid[0] == "p":
-                        self._on_depart(vid, now)
+            for vid in lib.simulation.getDepartedIDList():
+                if vid[0] == "p":
+                    self._on_depart(vid, now)
             da, db = self._count(now)
             a += da
             b += db
@@ -351,8 +350,9 @@ class Testbed:
             d = self._distance(vid)
             v = self._v_kmh / 3.6
             p.nominal_s = now + (d if d is not None else 0.0) / v
-            self._regulate(now, only=p)
-        elif p.target_s is not None and p.passed_s is None:
+            if self.headway_s > 0:
+                self._regulate(now, only=p)
+        elif self.headway_s > 0 and p.target_s is not None and p.passed_s is None:
             self._regulate(now, only=p)
 
     def _on_pass(self, vid: str, now: float) -> None:
@@ -420,6 +420,14 @@ class Testbed:
     def platoon_passing_times(self) -> list[float]:
         """Lane-drop passing time of each platoon that passed it, in platoon order."""
         return [p.passed_s for p in self._platoons if p.passed_s is not None]
+
+    def platoons(self) -> list[dict[str, Any]]:
+        """Per platoon so far: index, departure, lane-drop target and passing time [s]."""
+        return [
+            {"k": p.k, "departed_s": p.departed_s, "target_s": p.target_s, "passed_s": p.passed_s}
+            for p in self._platoons
+            if p.departed_s is not None
+        ]
 
     def summary(self) -> dict[str, Any]:
         return {

@@ -5,6 +5,7 @@ Each shipped scenario runs for 10 simulated minutes (about 1-2 s of wall time ea
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -119,6 +120,27 @@ def test_headway_regulation_keeps_platoons_apart_at_the_bottleneck() -> None:
     assert (regulated > 0).all()  # platoons pass in order
     for s in (s0, s1):
         assert s["collisions"] == 0 and s["teleports"] == 0
+
+
+def test_headway_switched_on_live_regulates_the_platoons_that_depart_after() -> None:
+    delta, switch_s = 20.0, 200.0
+    sc = load_scenario("stationary").with_overrides(duration_s=DURATION_S)
+    with Testbed(sc) as tb:
+        for obs in tb:
+            if obs.t == switch_s - 1:
+                tb.set_headway(delta)
+            assert obs.headway_s == (0.0 if obs.t < switch_s else delta)
+        ps = [p for p in tb.platoons() if p["passed_s"] is not None]
+    after = [
+        b["passed_s"] - a["passed_s"]
+        for a, b in itertools.pairwise(ps)
+        if b["departed_s"] > switch_s
+    ]
+    before = [b["passed_s"] - a["passed_s"] for a, b in itertools.pairwise(ps)]
+    assert len(after) >= 5
+    assert min(after) >= delta - GAP_TOLERANCE_S, after
+    assert min(after) < delta + 2.0, after  # the controller had to act (a bound pair)
+    assert min(before) < delta  # the same demand unregulated had closer platoons
 
 
 def test_set_headway_and_one_simulation_at_a_time() -> None:
