@@ -236,7 +236,7 @@ class Testbed:
         if not self._started or self._closed:
             raise RuntimeError("Testbed is not running (use it as a context manager)")
         if self.done:
-            raise StopIteration("the scenario's duration is over")
+            raise RuntimeError(f"the scenario's duration is over ({self.steps} steps done)")
         lib = self._lib
         sc = self.scenario
         t = self.t

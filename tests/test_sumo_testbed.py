@@ -144,7 +144,7 @@ def test_headway_switched_on_live_regulates_the_platoons_that_depart_after() -> 
 
 
 def test_set_headway_and_one_simulation_at_a_time() -> None:
-    sc = load_scenario("stationary").with_overrides(duration_s=20)
+    sc = load_scenario("stationary").with_overrides(duration_s=3)
     with Testbed(sc, run_id="custom") as tb:
         with pytest.raises(RuntimeError, match="already running"), Testbed(sc):
             pass
@@ -153,6 +153,9 @@ def test_set_headway_and_one_simulation_at_a_time() -> None:
         second = tb.step()
         with pytest.raises(ValueError, match="headway_s"):
             tb.set_headway(float("nan"))
+        assert [o.t for o in tb] == [2]
+        with pytest.raises(RuntimeError, match="duration is over"):
+            tb.step()
     assert (first.headway_s, second.headway_s) == (0.0, 4.5)
     assert first.run_id == "custom"
     with pytest.raises(RuntimeError, match="not running"):
