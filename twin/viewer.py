@@ -2,10 +2,13 @@
 
 Verbs::
 
-    hqm view run.mcap [whatif.mcap ...] [--save OUT.rrd | --spawn | --connect-viewer [URL]
-                                         | --serve-web]
-    hqm view --live [--save OUT.rrd | --spawn | --connect-viewer [URL] | --serve-web]
+    hqm view run.mcap [whatif.mcap ...] [--save OUT.rrd] [--spawn | --connect-viewer [URL]
+                                                          | --serve-web]
+    hqm view --live [--save OUT.rrd] [--spawn | --connect-viewer [URL] | --serve-web]
                     [--duration S] [--max-messages N] [zenoh flags]
+
+``--save`` alone writes the .rrd headless; with a viewer flag it does both. No flag at all:
+spawn a native viewer (which needs a display).
 
 Library API (what ``hqm run`` uses):
 
@@ -70,7 +73,6 @@ __all__ = [
 APPLICATION_ID = "hqm-twin"
 LAYOUT_VERSION = "hqm-viewer-1"  # goes into the recording id: a new layout, a new id
 DEFAULT_VIEWER_PORT = 9876
-DEFAULT_WEB_PORT = 9090
 MODES = ("save", "spawn", "connect", "serve-web")
 
 

@@ -2,12 +2,12 @@
 
 :class:`RerunSink` is the one place that turns hqm messages into rerun data. It is fed one
 payload at a time (``log_payload``) by the live path and by file conversion alike, buffers
-rows per series and sends them with the columnar API (``send_columns``), so a live run and
-the conversion of its recording log the same entities, the same values on the same
-timelines. It never logs through rerun's module-global recording: the
+messages per section and kind and sends them as one column per series with the columnar
+API (``send_columns``), so a live run and the conversion of its recording log the same
+entities, the same values on the same timelines. It never logs through rerun's module-global recording: the
 :class:`rerun.RecordingStream` is passed in.
 
-Timelines (every row carries all three):
+Timelines (every row carries all three, except the viewer's own counters: log_time only):
 
 - ``sim_time`` (duration, ``t * dt_s``): the main timeline; a replay and its live run line up.
 - ``step`` (sequence, the payload's ``t``).
@@ -32,8 +32,12 @@ per file when several recordings are shown together):
 ``headway/delta_star``              policy.delta_star_s [s] (null: no finite headway -> a gap)
 ``headway/applied``                 obs.headway_s [s]
 ``headway/commanded``               control.headway_s [s]
+``rejected/<role>/total``           sum of status.rejected (0 when nothing was rejected)
 ``rejected/<role>/<reason>``        status.rejected counts, as published
 ==================================  =====================================================
+
+A status-only key (the twin's ``hqm/_twin/status``) gets no tab of its own: its rejected
+counts appear in every section's "rejected messages" view.
 
 plus ``<prefix>/_viewer/rejected/<reason>``: the viewer's own count of payloads it could not
 decode or place (on the ``log_time`` timeline only: a payload that does not decode has no step).
