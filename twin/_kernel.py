@@ -42,6 +42,25 @@ def _cum(X: np.ndarray, R: int, k: int) -> float:
 
 
 @njit(cache=True, nogil=True)
+def _discharge(
+    q: float, P: float, c: float, rho: float, F: float, p: float, rule: int
+) -> tuple[float, float, float]:
+    """The bottleneck in one step: (f non-CAVs, k platoons, credit) — see twin.hqm."""
+    rF = rho * F
+    f = min(q, rF) if rule == 0 else min(q, max(rF, F - p * P))
+    k = 0.0
+    if P > 0.5:
+        c += F - f
+        k = min(P, math.floor(c / p + 1e-9))
+        c -= k * p
+        if P - k < 0.5:
+            c = 0.0
+    else:
+        c = 0.0
+    return f, k, c
+
+
+@njit(cache=True, nogil=True)
 def run_one(
     T: int,
     rho: float,
@@ -84,20 +103,7 @@ def run_one(
         if P < 0.0:
             DP += P
             P = 0.0
-        rF = rho * F
-        if rule == 0:
-            f = min(q, rF)
-        else:
-            f = min(q, max(rF, F - p * P))
-        k = 0.0
-        if P > 0.5:
-            c += F - f
-            k = min(P, math.floor(c / p + 1e-9))
-            c -= k * p
-            if P - k < 0.5:
-                c = 0.0
-        else:
-            c = 0.0
+        f, k, c = _discharge(q, P, c, rho, F, p, rule)
         D += f
         DP += k
         m = _cum(A, R, tau) - D
@@ -228,3 +234,103 @@ def batch_trajectories(
             nh[j],
             True,
         )
+
+
+@njit(cache=True, nogil=True)
+def _cum_ext(X: np.ndarray, R: int, k: int, t: int, rate: float, whole: bool) -> float:
+    """Cumulative value at k: recorded up to t, then growing at ``rate`` per step."""
+    if k < 0:
+        return 0.0
+    if k <= t:
+        return X[k % R]
+    v = (k - t) * rate
+    if whole:
+        v = math.floor(v + 1e-9)
+    return X[t % R] + v
+
+
+@njit(cache=True, nogil=True)
+def forecast(
+    T: int,
+    rho: float,
+    F: float,
+    p: float,
+    l: float,
+    rule: int,
+    A: np.ndarray,
+    BP: np.ndarray,
+    R: int,
+    t: int,
+    H: int,
+    a_bar: float,
+    b_bar: float,
+    D0: float,
+    DP0: float,
+    c0: float,
+    out: np.ndarray,
+) -> None:
+    """m̂+n̂ for t+1..t+H into out[0..H-1], from the state after t, holding the inflow rates
+    a_bar (non-CAVs per step) and b_bar (platoons per step, arriving whole)."""
+    D = D0
+    DP = DP0
+    c = c0
+    for tau in range(t + 1, t + H + 1):
+        q = _cum_ext(A, R, tau - T, t, a_bar, False) - D
+        if q < 0.0:
+            D += q
+            q = 0.0
+        P = _cum_ext(BP, R, tau - T, t, b_bar, True) - DP
+        if P < 0.0:
+            DP += P
+            P = 0.0
+        f, k, c = _discharge(q, P, c, rho, F, p, rule)
+        D += f
+        DP += k
+        m = _cum_ext(A, R, tau, t, a_bar, False) - D
+        nn = l * (_cum_ext(BP, R, tau, t, b_bar, True) - DP)
+        out[tau - t - 1] = m + nn
+
+
+@njit(cache=True, nogil=True)
+def perturb(
+    u: np.ndarray,
+    theta: np.ndarray,
+    steps: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    p_perturb: float,
+    Ts: np.ndarray,
+    rhos: np.ndarray,
+    Fs: np.ndarray,
+    gs: np.ndarray,
+) -> None:
+    """K candidates around theta = (T, rho, F, gamma) from uniforms u (K x 9).
+
+    Each coordinate is perturbed with probability p_perturb (u[:, 0:4]); a candidate with
+    none gets one, chosen by u[:, 4]. T moves by a whole number of steps in 1..step_T with
+    sign and size from u[:, 5]; rho and gamma by up to ±step, F by up to ±step_F_rel (relative),
+    from u[:, 6:9] mapped to [-1, 1]. Everything is clipped to [lo, hi].
+    """
+    for j in range(u.shape[0]):
+        m0 = u[j, 0] < p_perturb
+        m1 = u[j, 1] < p_perturb
+        m2 = u[j, 2] < p_perturb
+        m3 = u[j, 3] < p_perturb
+        if not (m0 or m1 or m2 or m3):
+            w = min(3, int(u[j, 4] * 4.0))
+            m0 = w == 0
+            m1 = w == 1
+            m2 = w == 2
+            m3 = w == 3
+        v = 2.0 * u[j, 5] - 1.0
+        T = theta[0]
+        if m0:
+            mag = min(steps[0], 1.0 + math.floor(abs(v) * steps[0]))
+            T += mag if v >= 0.0 else -mag
+        Ts[j] = int(min(hi[0], max(lo[0], T)))
+        r = theta[1] + ((2.0 * u[j, 6] - 1.0) * steps[1] if m1 else 0.0)
+        rhos[j] = min(hi[1], max(lo[1], r))
+        F = theta[2] * (1.0 + ((2.0 * u[j, 7] - 1.0) * steps[2] if m2 else 0.0))
+        Fs[j] = min(hi[2], max(lo[2], F))
+        g = theta[3] + ((2.0 * u[j, 8] - 1.0) * steps[3] if m3 else 0.0)
+        gs[j] = min(hi[3], max(lo[3], g))

@@ -15,6 +15,7 @@ b not whole platoons, unknown version, unknown type ...).
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import re
@@ -221,6 +222,14 @@ def _validate_field(kind: str, f: _F, x: Any) -> Any:
 
 # --------------------------------------------------------------------------- dataclasses
 
+_ENCODER = json.JSONEncoder(separators=(",", ":"), allow_nan=False)
+
+
+@functools.cache
+def _names(cls: type) -> tuple[str, ...]:
+    return tuple(f.name for f in fields(cls))
+
+
 
 @dataclass(frozen=True)
 class Message:
@@ -235,14 +244,14 @@ class Message:
 
     def to_dict(self) -> dict[str, Any]:
         d: dict[str, Any] = {"v": SCHEMA_VERSION, "type": self.KIND}
-        for f in fields(self):
-            val = getattr(self, f.name)
-            d[f.name] = list(val) if isinstance(val, tuple) else val
+        for name in _names(type(self)):
+            val = getattr(self, name)
+            d[name] = list(val) if isinstance(val, tuple) else val
         return d
 
     def encode(self) -> bytes:
         """Compact, deterministic JSON (field order fixed, no NaN)."""
-        return json.dumps(self.to_dict(), separators=(",", ":"), allow_nan=False).encode()
+        return _ENCODER.encode(self.to_dict()).encode()
 
     def key(self, prefix: str = "hqm") -> str:
         return f"{prefix}/{self.section}/{self.KIND}"

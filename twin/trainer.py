@@ -205,6 +205,7 @@ class Trainer:
         self.H = tuple(max(1, round(h / dt_s)) for h in config.horizons_s)
         self.H_max = max(self.H, default=0)
         self.n_fc = max(1, round(config.forecast_inflow_s / dt_s))
+        self._fc_out = np.empty(max(1, max(self.H, default=1)))
         self.n_b = max(1, round(config.b_window_s / dt_s))
         need = self.W + self.T_max + self.H_max + self.n_b + self.n_fc + 8
         size = 1 << (need - 1).bit_length()
@@ -218,6 +219,12 @@ class Trainer:
         self._obj = _kernel.OBJ_J1 if config.objective == "J1" else _kernel.OBJ_J2
         self._rule = rule_code(config.rule)
         self._out = np.empty((config.candidates + 1, 6))
+        c = config
+        self._steps = np.array(
+            [max(1, round(c.step_T_s / dt_s)), c.step_rho, c.step_F_rel, c.step_gamma], float
+        )
+        self._lo = np.array([self.T_min, c.rho_min, c.F_min_veh_per_h, c.gamma_min], float)
+        self._hi = np.array([self.T_max, c.rho_max, c.F_max_veh_per_h, c.gamma_max], float)
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -262,31 +269,14 @@ class Trainer:
         return out
 
     def _perturb(self, K: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        cfg, rng = self.cfg, self.rng
-        mask = rng.random((K, 4)) < cfg.p_perturb
-        none = ~mask.any(axis=1)
-        forced = rng.integers(0, 4, size=K)
-        mask[none, forced[none]] = True
-        u = rng.uniform(-1.0, 1.0, size=(K, 4))
-        step_T = max(1, round(cfg.step_T_s / self.dt_s))
-        dT = rng.integers(1, step_T + 1, size=K) * np.where(u[:, 0] >= 0, 1, -1)
-        Ts = np.clip(self.T + np.where(mask[:, 0], dT, 0), self.T_min, self.T_max)
-        rhos = np.clip(
-            self.rho + np.where(mask[:, 1], u[:, 1] * cfg.step_rho, 0.0),
-            cfg.rho_min,
-            cfg.rho_max,
-        )
-        Fs = np.clip(
-            self.F * (1.0 + np.where(mask[:, 2], u[:, 2] * cfg.step_F_rel, 0.0)),
-            cfg.F_min_veh_per_h,
-            cfg.F_max_veh_per_h,
-        )
-        gs = np.clip(
-            self.gamma + np.where(mask[:, 3], u[:, 3] * cfg.step_gamma, 0.0),
-            cfg.gamma_min,
-            cfg.gamma_max,
-        )
-        return Ts.astype(np.int64), rhos, Fs, gs
+        """K neighbours of θ from one draw of K×9 uniforms (see :func:`_kernel.perturb`)."""
+        u = self.rng.random((K, 9))
+        Ts = np.empty(K, dtype=np.int64)
+        rhos, Fs, gs = np.empty(K), np.empty(K), np.empty(K)
+        theta = np.array([self.T, self.rho, self.F, self.gamma], dtype=np.float64)
+        _kernel.perturb(u, theta, self._steps, self._lo, self._hi, self.cfg.p_perturb,
+                        Ts, rhos, Fs, gs)
+        return Ts, rhos, Fs, gs
 
     # ------------------------------------------------------------------ the step
     def update(self, a: float, b: int, m: float, n: float) -> StepResult:
@@ -376,44 +366,28 @@ class Trainer:
         A_t, BP_t = c["A"][self._i(t)], c["BP"][self._i(t)]
         a_bar = (A_t - (c["A"][self._i(lo)] if lo >= 0 else 0.0)) / n
         b_bar = (BP_t - (c["BP"][self._i(lo)] if lo >= 0 else 0.0)) / n
-        base = t - self.T_max - 1
-        L = self.T_max + 1 + H + 1
-        # Vectorised (a per-element Python loop here was 70 % of a step): the same values,
-        # element for element, as A[j] = A(k) for k <= t (0 before step 0), else
-        # A_t + (k - t)·a_bar, and BP_t + floor((k - t)·b_bar + 1e-9).
-        k = np.arange(base, base + L)
-        past = k <= t
-        kp = k[past]
-        ip = kp % self.ring.size
-        A = np.empty(L)
-        BP = np.empty(L)
-        A[past] = np.where(kp >= 0, c["A"][ip], 0.0)
-        BP[past] = np.where(kp >= 0, c["BP"][ip], 0.0)
-        ahead = (k[~past] - t).astype(np.float64)
-        A[~past] = A_t + ahead * a_bar
-        BP[~past] = BP_t + np.floor(ahead * b_bar + 1e-9)
-        mh = np.empty(H)
-        nh = np.empty(H)
+        out = self._fc_out
         i = self._i(t)
-        _kernel.trajectory(
+        _kernel.forecast(
             self.T,
             self.rho,
             self.F * self.dt_s / 3600.0,
             self.l / self.gamma,
             float(self.l),
             self._rule,
-            A,
-            BP,
-            L,
-            t + 1 - base,
-            t + H - base,
+            c["A"],
+            c["BP"],
+            self.ring.size,
+            t,
+            H,
+            float(a_bar),
+            float(b_bar),
             float(c["D"][i]),
             float(c["DP"][i]),
             float(c["C"][i]),
-            mh,
-            nh,
+            out,
         )
-        return tuple(float(mh[h - 1] + nh[h - 1]) for h in self.H)
+        return tuple(float(out[h - 1]) for h in self.H)
 
     def _verified(self) -> tuple[float | None, ...]:
         """For each horizon H: m̂+n̂ at t as issued at t−H (state and θ of t−H) with the
