@@ -183,6 +183,8 @@ class Recorder:
         self.tracker = SeqTracker()
         self.error: str | None = None
         self.received = 0
+        self.unwritten = 0  # samples received but not in the file (after a write error)
+        self._write_failed = False
         self._subscriber: Any = None
         self._drain: threading.Thread | None = None
         self._ticker: threading.Thread | None = None
@@ -215,24 +217,35 @@ class Recorder:
         self.stop()
 
     def _drain_loop(self) -> None:
+        # Once the file cannot be written (disk full ...), samples are still drained and
+        # counted as ``unwritten``: a stalled FIFO would block zenoh and, through
+        # backpressure, every publisher on the bus.
         write = self.writer.write
         observe = self.tracker.observe
-        try:
-            for sample in self._subscriber:
+        for sample in self._subscriber:
+            try:
                 now = time.time_ns()
                 key = str(sample.key_expr)
                 payload = sample.payload.to_bytes()
-                publish = now if sample.timestamp is None else _sample_times(sample, now)
-                write(key, payload, now, publish)
                 with self._lock:
                     observe(key, payload)
                     self.received += 1
-        except RecorderError as e:
-            self.error = str(e)
-            log.error("recorder stopped writing: %s", e)
-        except Exception as e:  # keep the cause; the service reports it, the process goes on
-            self.error = f"{type(e).__name__}: {e}"
-            log.error("recorder drain failed: %s", self.error)
+                if self._write_failed:
+                    self.unwritten += 1
+                    continue
+                publish = now if sample.timestamp is None else _sample_times(sample, now)
+                write(key, payload, now, publish)
+            except RecorderError as e:
+                self.unwritten += 1
+                if not self._write_failed:
+                    self.error = str(e)
+                    self._write_failed = True
+                    log.error("recorder cannot write any more, still draining: %s", e)
+            except Exception as e:  # keep the cause; the service reports it and goes on
+                self.unwritten += 1
+                if self.error is None:
+                    self.error = f"{type(e).__name__}: {e}"
+                    log.error("recorder failed on a sample: %s", self.error)
 
     def _tick_loop(self) -> None:
         period = self.writer.flush_interval_s / 10
@@ -240,8 +253,10 @@ class Recorder:
             try:
                 self.writer.tick()
             except RecorderError as e:
-                self.error = str(e)
-                log.error("recorder cannot flush: %s", e)
+                if not self._write_failed:
+                    self.error = str(e)
+                    self._write_failed = True
+                    log.error("recorder cannot write any more, still draining: %s", e)
                 return
 
     # ------------------------------------------------------------------ queries
@@ -306,12 +321,17 @@ class Recorder:
                     "wall_s": f"{self._wall_s:.3f}",
                 },
             )
+        except RecorderError as e:
+            self.error = self.error or str(e)
+        try:
             self.writer.close()
         except RecorderError as e:
             self.error = self.error or str(e)
         summary["chunks"] = self.writer.chunks
+        summary["messages_in_file"] = self.writer.messages_on_disk
         summary["file_bytes"] = self.path.stat().st_size if self.path.exists() else 0
         summary["error"] = self.error
+        summary["unwritten"] = self.unwritten
         self._summary = summary
         return summary
 

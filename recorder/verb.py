@@ -190,7 +190,11 @@ def record(opts: RecordOptions) -> int:
         for s, h in old.items():
             signal.signal(s, h)
         logging.getLogger("hqm").removeHandler(handler)
-    summary["stopped_by"] = reason[0]
+    summary["stopped_by"] = (
+        "error" if summary.get("error") and reason[0] == "duration" else reason[0]
+    )
+    if summary.get("error"):
+        summary["messages_in_file"] = _readable_count(opts.out, summary["messages_in_file"])
     _print_summary(out, summary)
     if opts.summary_json is not None:
         opts.summary_json.write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
@@ -237,6 +241,16 @@ def _wait(rec: Any, opts: RecordOptions, stop: threading.Event, err: Any) -> Non
             live.stop()
 
 
+def _readable_count(path: Path, lower_bound: int) -> int:
+    """After a write error, what a reader actually recovers (a chunk may have made it)."""
+    from replay.reader import RecordingError, open_recording
+
+    try:
+        return open_recording(path).message_count
+    except RecordingError:
+        return lower_bound
+
+
 def _fmt_bytes(n: int) -> str:
     for unit in ("B", "kB", "MB", "GB"):
         if n < 1000 or unit == "GB":
@@ -248,7 +262,7 @@ def _fmt_bytes(n: int) -> str:
 def _print_summary(console: Any, summary: dict[str, Any]) -> None:
     from rich.table import Table
 
-    table = Table(title=f"hqm record: {summary['path']}", title_justify="left")
+    table = Table(title=f"hqm record: {Path(summary['path']).name}", title_justify="left")
     cols = ("messages", "bytes", "gaps", "missing", "duplicates", "reorders", "restarts")
     heads = ("msgs", "bytes", "gaps", "missing", "dups", "reorders", "restarts")
     width = max([len("total"), *map(len, summary["keys"])])
@@ -261,8 +275,16 @@ def _print_summary(console: Any, summary: dict[str, Any]) -> None:
     console.print(table)
     wall = summary["wall_s"] or 0.0
     rate = summary["messages"] / wall if wall > 0 else 0.0
+    in_file = summary["messages_in_file"]
+    if in_file < summary["messages"]:
+        console.print(
+            f"NOT in the file: {summary['messages'] - in_file} of {summary['messages']} "
+            f"messages received ({summary.get('error')})",
+            highlight=False,
+            soft_wrap=True,
+        )
     console.print(
-        f"wrote {summary['path']}: {summary['messages']} messages, "
+        f"wrote {summary['path']}: {in_file} messages, "
         f"{_fmt_bytes(summary['file_bytes'])} in {summary['chunks']} chunks, "
         f"{wall:.1f} s ({rate:,.0f} msg/s), stopped by {summary['stopped_by']}",
         highlight=False,

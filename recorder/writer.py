@@ -29,6 +29,7 @@ messages, and everything before it reads back through :func:`replay.reader.open_
 
 from __future__ import annotations
 
+import contextlib
 import importlib.metadata
 import json
 import mimetypes
@@ -138,7 +139,9 @@ class McapRecorder:
         self._chunk_bytes = 0
         self._chunk_t0_ns: int | None = None
         self._chunk_wall0_ns = 0
-        self.messages = 0
+        self.messages = 0  # handed to write()
+        self.messages_on_disk = 0  # in chunks that reached the OS
+        self._chunk_messages = 0
         self.payload_bytes = 0
         self.chunks = 0
         self.closed = False
@@ -155,7 +158,8 @@ class McapRecorder:
                 self._writer.add_attachment(now, now, name, media, bytes(data))
             self._file.flush()
         except OSError as e:
-            self._file.close()
+            with contextlib.suppress(OSError):
+                self._file.close()
             raise RecorderError(f"cannot write {self.path}: {e.strerror or e}") from None
 
     # ------------------------------------------------------------------ channels
@@ -214,6 +218,7 @@ class McapRecorder:
                     seq & 0xFFFFFFFF,
                 )
                 self.messages += 1
+                self._chunk_messages += 1
                 self.payload_bytes += len(payload)
                 self._chunk_bytes += len(payload) + MESSAGE_RECORD_OVERHEAD
                 if (
@@ -251,6 +256,8 @@ class McapRecorder:
         if self._chunk_t0_ns is not None:
             self.chunks += 1
         self._writer.flush()  # finalizes the chunk (if any), writes it, flushes the file
+        self.messages_on_disk += self._chunk_messages
+        self._chunk_messages = 0
         self._chunk_bytes = 0
         self._chunk_t0_ns = None
 
@@ -259,7 +266,10 @@ class McapRecorder:
         with self._lock:
             if self.closed:
                 raise RecorderError(f"{self.path}: recorder is closed")
-            self._writer.add_metadata(name, string_map(values))
+            try:
+                self._writer.add_metadata(name, string_map(values))
+            except OSError as e:
+                raise RecorderError(f"cannot write {self.path}: {e.strerror or e}") from None
 
     def close(self) -> None:
         """Write the last chunk, the indexes, the summary and the footer; close the file."""
@@ -272,10 +282,13 @@ class McapRecorder:
                     self.chunks += 1
                 self._writer.finish()
                 self._file.flush()
+                self.messages_on_disk += self._chunk_messages
+                self._chunk_messages = 0
             except OSError as e:
                 raise RecorderError(f"cannot finish {self.path}: {e.strerror or e}") from None
             finally:
-                self._file.close()
+                with contextlib.suppress(OSError):  # reported above: the buffer failed too
+                    self._file.close()
 
     def __enter__(self) -> McapRecorder:
         return self

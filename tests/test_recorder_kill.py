@@ -218,3 +218,42 @@ def test_user_errors_are_one_line(tmp_path):
         assert len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert existing.read_bytes() == b"keep me"
     assert not (tmp_path / "a.mcap").exists()
+
+
+def test_write_failure_mid_stream_is_one_line_and_never_stalls_the_bus(tmp_path, publisher_session):
+    """A file size limit (RLIMIT_FSIZE: writes fail with EFBIG, as on a full disk) hit
+    mid-stream: the recorder says so in one line and exits 1, the publisher is never blocked,
+    and what was written before reads back."""
+    import resource
+
+    port, session = publisher_session
+    limit = 64_000
+
+    def limit_file_size() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    proc = subprocess.Popen(
+        [*HQM, "record", "--out", str(tmp_path / "run.mcap"), "--listen",
+         f"tcp/127.0.0.1:{port}", "--quiet", "--flush-interval", "0.2"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=ENV, text=True,
+        preexec_fn=limit_file_size,
+    )  # fmt: skip
+    pub = connected_publisher(proc, session)
+    noise = os.urandom(150).hex()  # incompressible: the limit is reached quickly
+    t0 = time.monotonic()
+    for i in range(3000):
+        pub.pub.put(json.dumps({"seq": i, "run_id": "full", "pad": noise}).encode())
+    put_s = time.monotonic() - t0
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 1
+    assert "Traceback" not in err
+    assert "NOT in the file" in out and "stopped by error" in out, out
+    assert "gap" not in err  # the samples that could not be written were still counted
+    lines = [line for line in err.splitlines() if line.startswith("hqm record: cannot")]
+    assert len(lines) == 1 and "File too large" in lines[0], err
+    assert put_s < 10  # BLOCK congestion control never stalled on a broken recorder
+    rec = open_recording(tmp_path / "run.mcap")
+    assert (tmp_path / "run.mcap").stat().st_size <= limit
+    seqs = [json.loads(m.data)["seq"] for m in rec.messages()]
+    assert seqs == list(range(len(seqs))) and len(seqs) > 0
+    assert f"wrote {tmp_path / 'run.mcap'}: {len(seqs)} messages" in out  # says the truth
