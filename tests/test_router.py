@@ -111,8 +111,11 @@ def test_clients_meet_through_the_router(tmp_path, router):
         pub_session.close()
         sub_session.close()
     assert summary["gaps"] == summary["duplicates"] == summary["reorders"] == 0
-    got = [m.data for m in open_recording(tmp_path / "via-router.mcap").messages()]
-    assert got == sent
+    msgs = list(open_recording(tmp_path / "via-router.mcap").messages())
+    assert [m.data for m in msgs] == sent
+    # the router timestamps what it routes: publish_time is zenoh's, just before log_time
+    assert all(m.publish_time_ns != m.log_time_ns for m in msgs)
+    assert all(abs(m.log_time_ns - m.publish_time_ns) < 5_000_000_000 for m in msgs)
     rc, err = router.stop()
     assert rc == 0, err
     assert "stopped by SIGTERM" in router.wait_line("stopped by")
