@@ -1,0 +1,621 @@
+"""``hqm report``: reproduce the paper's table and figures, and set ours beside them.
+
+What it runs (``--out DIR``):
+
+1. ``hqm run`` (the full main job: SUMO publisher + twin + recorder over zenoh, trainer
+   defaults) on the stationary and non-stationary scenarios of the paper and on two scenario
+   files it writes into ``DIR/scenarios/`` (:mod:`twin.report_scenarios`: ``moderate``, the
+   second sweep demand, and ``long``, a case the paper does not have), each for every seed
+   (``--seeds``, at least 3 for the real report: mean ± spread, never one lucky run).
+2. For every recording, a what-if replay with the paper's own variant
+   (:meth:`twin.trainer.TrainerConfig.paper`: J₁ and the faithful discharge rule), which costs
+   no SUMO run (:func:`replay.verb.rerun`).
+3. The headway sweep (:mod:`publishers.sweep`) at the paper's congested demand
+   (``stationary``) and at the moderate one, to set the twin's Δ* beside the simulated optimum.
+4. ``DIR/REPORT.md`` with the table (ours against the paper's), ``DIR/*.png`` figures
+   (matplotlib, Agg), ``DIR/results.json`` (every figure the report shows, and the per-run
+   summaries they come from) and ``DIR/runs.csv`` (one row per run and variant).
+
+Everything is resumable: a run whose ``DIR/runs/<scenario>-s<seed>/report_key.json`` matches
+(same scenario content, duration, seed and trainer configs) is read back instead of run
+again, and the sweeps resume from their ``runs.jsonl``. So ``hqm sweep --out DIR/sweep-...``
+started earlier with the same settings feeds the report.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import multiprocessing as mp
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from twin.report_scenarios import write_scenarios
+
+MAIN_SCENARIOS = ("stationary", "nonstationary")
+EXTRA_SCENARIOS = ("moderate", "long")
+SWEEP_SCENARIOS = ("stationary", "moderate")  # congested (paper) and moderate demand
+
+
+@dataclass
+class ReportOptions:
+    out: Path = Path("report")
+    seeds: tuple[int, ...] = (1, 2, 3)
+    duration_s: float | None = None  # None: the scenarios' own (7200 s)
+    sweep_duration_s: float | None = None  # None: as duration_s
+    deltas: tuple[float, ...] = (0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0)
+    replications: int = 8  # moderate-demand sweep
+    congested_replications: int | None = None  # stationary sweep (None: as replications)
+    drain_s: float = 1800.0
+    jobs: int = 2
+    extra_scenarios: tuple[str, ...] = EXTRA_SCENARIOS
+    progress: bool = True
+    command: str = ""
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------- one run
+
+
+def _run_key(scenario: Any, duration_s: float, seed: int) -> dict[str, Any]:
+    from publishers.sweep import scenario_fingerprint
+    from twin.trainer import TrainerConfig
+
+    return {
+        "scenario": scenario.name,
+        "fingerprint": scenario_fingerprint(scenario),
+        "duration_s": duration_s,
+        "seed": seed,
+        "defaults": TrainerConfig().to_dict(),
+        "paper": TrainerConfig.paper().to_dict(),
+    }
+
+
+def extract_series(mcap: Path) -> dict[str, np.ndarray]:
+    """Time series of one recording: observed and predicted totals, θ path, nominal T, Δ*."""
+    from replay.reader import open_recording
+    from twin.messages import Obs, Params, Policy, Pred, decode
+
+    obs_t, obs_tot, nom_T = [], [], []
+    pred_t, pred_hat, pred_tot = [], [], []
+    par_t, T, F, g, rho = [], [], [], [], []
+    pol_t, dstar = [], []
+    for m in open_recording(mcap).messages():
+        if m.kind not in ("obs", "pred", "params", "policy"):
+            continue
+        msg = decode(m.data, expected=m.kind)
+        if isinstance(msg, Obs):
+            obs_t.append(msg.t)
+            obs_tot.append(msg.m + msg.n)
+            nom_T.append(msg.nominal_T_s)
+        elif isinstance(msg, Pred):
+            pred_t.append(msg.t)
+            pred_hat.append(msg.m_hat + msg.n_hat)
+            pred_tot.append(msg.m + msg.n)
+        elif isinstance(msg, Params):
+            par_t.append(msg.t)
+            T.append(msg.T_s)
+            F.append(msg.F_veh_per_h)
+            g.append(msg.gamma)
+            rho.append(msg.rho)
+        elif isinstance(msg, Policy):
+            pol_t.append(msg.t)
+            dstar.append(math.nan if msg.delta_star_s is None else msg.delta_star_s)
+    f = np.asarray
+    return {
+        "obs_t": f(obs_t, dtype=np.int64),
+        "obs_total": f(obs_tot, dtype=float),
+        "nominal_T_s": f(nom_T, dtype=float),
+        "pred_t": f(pred_t, dtype=np.int64),
+        "pred_total_hat": f(pred_hat, dtype=float),
+        "pred_total": f(pred_tot, dtype=float),
+        "params_t": f(par_t, dtype=np.int64),
+        "T_s": f(T, dtype=float),
+        "F_veh_per_h": f(F, dtype=float),
+        "gamma": f(g, dtype=float),
+        "rho": f(rho, dtype=float),
+        "policy_t": f(pol_t, dtype=np.int64),
+        "delta_star_s": f(dstar, dtype=float),
+    }
+
+
+def _second_half_theta(series: dict[str, np.ndarray]) -> dict[str, float | None]:
+    n = len(series["T_s"])
+    if n == 0:
+        return {"T_s": None, "rho": None, "F_veh_per_h": None, "gamma": None}
+    h = n // 2
+    return {k: float(np.median(series[k][h:])) for k in ("T_s", "rho", "F_veh_per_h", "gamma")}
+
+
+def _T_tracking(series: dict[str, np.ndarray]) -> dict[str, float | None]:
+    """How learned T follows the nominal L/v(t): correlation and mean gap, second half."""
+    T, tp = series["T_s"], series["params_t"]
+    nom = dict(zip(series["obs_t"].tolist(), series["nominal_T_s"].tolist(), strict=False))
+    if len(T) < 4:
+        return {"corr": None, "mean_T_s": None, "mean_nominal_s": None}
+    nominal = np.asarray([nom.get(int(t), math.nan) for t in tp])
+    ok = np.isfinite(nominal)
+    T, nominal = T[ok], nominal[ok]
+    corr = None
+    if T.size > 3 and np.std(T) > 0 and np.std(nominal) > 1e-9:
+        corr = float(np.corrcoef(T, nominal)[0, 1])
+    h = T.size // 2
+    return {
+        "corr": corr,
+        "mean_T_s": float(T[h:].mean()) if T.size else None,
+        "mean_nominal_s": float(nominal[h:].mean()) if T.size else None,
+    }
+
+
+def _compact(s: dict[str, Any], series: dict[str, np.ndarray]) -> dict[str, Any]:
+    keep = (
+        "error",
+        "theta",
+        "nominal_T_s",
+        "delta_star_s",
+        "delta_star_second_half",
+        "b_veh_per_h",
+        "wall_s",
+        "complete",
+        "checks",
+        "messages",
+    )
+    out = {k: s.get(k) for k in keep}
+    out["theta_second_half"] = _second_half_theta(series)
+    out["T_tracking"] = _T_tracking(series)
+    pub = s.get("publisher") or {}
+    out["publisher"] = {
+        k: pub.get(k) for k in ("vehicles_in", "collisions", "teleports", "queue") if k in pub
+    }
+    return out
+
+
+def run_one(task: dict[str, Any]) -> dict[str, Any]:
+    """One scenario × seed: ``hqm run`` with the defaults + a what-if with the paper's variant.
+
+    Top-level (spawned worker). Reuses the run folder when its key matches.
+    """
+    from publishers.scenario import load_scenario
+    from replay.verb import rerun
+    from twin import bus
+    from twin.core import TwinConfig
+    from twin.run import RunOptions, run
+    from twin.trainer import TrainerConfig
+
+    out = Path(task["out"])
+    sc = load_scenario(task["scenario"])
+    duration = task["duration_s"] if task["duration_s"] is not None else sc.duration_s
+    key = _run_key(sc, duration, task["seed"])
+    key_path = out / "report_key.json"
+    files = [out / n for n in ("summary.json", "paper.summary.json", "series.npz")]
+    files += [out / "paper_series.npz"]
+    reused = False
+    t0 = time.monotonic()
+    if key_path.is_file() and all(p.is_file() for p in files):
+        try:
+            reused = json.loads(key_path.read_text()) == json.loads(json.dumps(key))
+        except json.JSONDecodeError:
+            reused = False
+    if not reused:
+        key_path.unlink(missing_ok=True)
+        ep = f"tcp/127.0.0.1:{bus.free_port()}"
+        run(
+            RunOptions(
+                scenario=task["scenario"],
+                duration_s=duration,
+                seed=task["seed"],
+                out=out,
+                rrd=False,
+                progress=False,
+                bus=bus.BusOptions(listen=(ep,)),
+                run_id=f"{sc.name}-s{task['seed']}",
+            )
+        )
+        rerun(
+            out / "run.mcap",
+            out / "paper.mcap",
+            TwinConfig(trainer=TrainerConfig.paper()),
+            note="hqm report: the paper's variant (J1, paper discharge rule)",
+        )
+        np.savez_compressed(out / "series.npz", **extract_series(out / "run.mcap"))
+        np.savez_compressed(out / "paper_series.npz", **extract_series(out / "paper.mcap"))
+        key_path.write_text(json.dumps(key, indent=2) + "\n")
+    summary = json.loads((out / "summary.json").read_text())
+    paper = json.loads((out / "paper.summary.json").read_text())
+    series = dict(np.load(out / "series.npz"))
+    paper_series = dict(np.load(out / "paper_series.npz"))
+    return {
+        "scenario": sc.name,
+        "seed": task["seed"],
+        "duration_s": duration,
+        "dir": str(out),
+        "reused": reused,
+        "wall_s": time.monotonic() - t0,
+        "defaults": _compact(summary, series),
+        "paper": _compact(paper, paper_series),
+    }
+
+
+def _pool_map(fn: Any, tasks: list[dict[str, Any]], jobs: int, progress: Any = None) -> list:
+    out = []
+    if not tasks:
+        return out
+    jobs = max(1, min(jobs, len(tasks)))
+    if jobs == 1:
+        for t in tasks:
+            out.append(fn(t))
+            if progress:
+                progress(out[-1])
+        return out
+    with mp.get_context("spawn").Pool(jobs) as pool:
+        for r in pool.imap_unordered(fn, tasks, chunksize=1):
+            out.append(r)
+            if progress:
+                progress(r)
+    return out
+
+
+# --------------------------------------------------------------------------- aggregation
+
+
+def mean_sd(xs: Sequence[float | None]) -> dict[str, Any]:
+    v = [float(x) for x in xs if x is not None and math.isfinite(float(x))]
+    if not v:
+        return {"mean": None, "sd": None, "min": None, "max": None, "n": 0}
+    a = np.asarray(v)
+    return {
+        "mean": float(a.mean()),
+        "sd": float(a.std(ddof=1)) if a.size > 1 else 0.0,
+        "min": float(a.min()),
+        "max": float(a.max()),
+        "n": int(a.size),
+    }
+
+
+ERROR_KEYS = (
+    "whole_run",
+    "after_warmup",
+    "forecast_60s",
+    "persistence_60s",
+    "forecast_300s",
+    "persistence_300s",
+)
+THETA_KEYS = ("T_s", "rho", "F_veh_per_h", "gamma")
+
+
+def aggregate(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per scenario and variant: mean ± sd over seeds of every error, θ and Δ* figure."""
+    agg: dict[str, Any] = {}
+    for name in dict.fromkeys(r["scenario"] for r in runs):  # in run order
+        rs = sorted((r for r in runs if r["scenario"] == name), key=lambda r: r["seed"])
+        agg[name] = {"seeds": [r["seed"] for r in rs]}
+        for var in ("defaults", "paper"):
+            a: dict[str, Any] = {"error": {}, "theta": {}, "theta_second_half": {}}
+            for k in ERROR_KEYS:
+                a["error"][k] = mean_sd([r[var]["error"].get(k) for r in rs])
+            for k in THETA_KEYS:
+                a["theta"][k] = mean_sd([r[var]["theta"].get(k) for r in rs])
+                a["theta_second_half"][k] = mean_sd(
+                    [r[var]["theta_second_half"].get(k) for r in rs]
+                )
+            med = [(r[var]["delta_star_second_half"] or {}).get("median") for r in rs]
+            p10 = [(r[var]["delta_star_second_half"] or {}).get("p10") for r in rs]
+            p90 = [(r[var]["delta_star_second_half"] or {}).get("p90") for r in rs]
+            fin = [x for x in med if x is not None]
+            a["delta_star"] = {
+                "median_of_medians_s": float(np.median(fin)) if fin else None,
+                "medians": mean_sd(med),
+                "p10_min_s": min((x for x in p10 if x is not None), default=None),
+                "p90_max_s": max((x for x in p90 if x is not None), default=None),
+                "last": mean_sd([r[var]["delta_star_s"] for r in rs]),
+                "b_veh_per_h": mean_sd([r[var]["b_veh_per_h"] for r in rs]),
+            }
+            a["T_corr"] = mean_sd([r[var]["T_tracking"]["corr"] for r in rs])
+            a["nominal_T_s"] = mean_sd([r[var]["T_tracking"]["mean_nominal_s"] for r in rs])
+            agg[name][var] = a
+    return agg
+
+
+# --------------------------------------------------------------------------- orchestration
+
+
+def build_report(opts: ReportOptions) -> dict[str, Any]:
+    from publishers.scenario import load_scenario
+    from publishers.sweep import SweepOptions, contains, run_sweep
+    from twin import report_figures, report_md
+
+    t_start = time.monotonic()
+    out = Path(opts.out)
+    out.mkdir(parents=True, exist_ok=True)
+    extra_paths = write_scenarios(out / "scenarios")
+    scen_path = {n: n for n in MAIN_SCENARIOS}
+    scen_path.update({n: str(extra_paths[n]) for n in EXTRA_SCENARIOS})
+    names = list(MAIN_SCENARIOS) + [n for n in opts.extra_scenarios if n in EXTRA_SCENARIOS]
+    if "moderate" not in names:
+        names.append("moderate")  # its Δ* is needed beside the moderate sweep
+    say = _Say(opts.progress)
+
+    # 1-2. the runs and their what-if replays (two at a time)
+    tasks = [
+        {
+            "scenario": scen_path[n],
+            "seed": s,
+            "duration_s": opts.duration_s,
+            "out": str(out / "runs" / f"{n}-s{s}"),
+        }
+        for n in names
+        for s in opts.seeds
+    ]
+    say(f"hqm report: {len(tasks)} runs (defaults + paper variant what-if) into {out}/runs")
+    t_runs = time.monotonic()
+    runs = _pool_map(
+        run_one,
+        tasks,
+        opts.jobs,
+        progress=lambda r: say(
+            f"  {r['scenario']} seed {r['seed']}: error {_pct(r['defaults']['error']['whole_run'])}"
+            f" (paper variant {_pct(r['paper']['error']['whole_run'])})"
+            f"{' [reused]' if r['reused'] else ''} {r['wall_s']:.0f} s"
+        ),
+    )
+    runs.sort(key=lambda r: (names.index(r["scenario"]), r["seed"]))
+    runs_wall = time.monotonic() - t_runs
+    agg = aggregate(runs)
+
+    # 3. the sweeps
+    sweeps: dict[str, Any] = {}
+    t_sweep = time.monotonic()
+    for n in SWEEP_SCENARIOS:
+        reps = opts.replications
+        if n == "stationary" and opts.congested_replications is not None:
+            reps = opts.congested_replications
+        say(f"hqm report: sweep {n}, Δ {list(opts.deltas)}, {reps} replications")
+        res = run_sweep(
+            SweepOptions(
+                scenario=scen_path[n],
+                deltas=tuple(opts.deltas),
+                replications=reps,
+                seed=1,
+                duration_s=opts.sweep_duration_s
+                if opts.sweep_duration_s is not None
+                else opts.duration_s,
+                drain_s=opts.drain_s,
+                jobs=opts.jobs,
+                out=out / f"sweep-{n}",
+                progress=opts.progress,
+            )
+        )
+        opt = res["stats"]["optimum"]
+        grid = float(np.min(np.diff(opts.deltas))) if len(opts.deltas) > 1 else 0.0
+        ds = agg.get(n, {}).get("defaults", {}).get("delta_star", {})
+        dstar = ds.get("median_of_medians_s")
+        sweeps[n] = {
+            "scenario": n,
+            "duration_s": res["duration_s"],
+            "replications": res["replications"],
+            "seeds": res["seeds"],
+            "deltas_s": res["deltas_s"],
+            "demand": res["demand"],
+            "stats": res["stats"],
+            "optimum": opt,
+            "runs_total": res["runs_total"],
+            "runs_reused": res["runs_reused"],
+            "collisions": res["collisions"],
+            "teleports": res["teleports"],
+            "unfinished": res["unfinished"],
+            "run_wall_s": res["run_wall_s"],
+            "twin_delta_star_s": dstar,
+            "twin_delta_star_p10_s": ds.get("p10_min_s"),
+            "twin_delta_star_p90_s": ds.get("p90_max_s"),
+            "twin_in_interval": contains(opt, dstar, grid_step=grid),
+            "files": {
+                "csv": str(out / f"sweep-{n}" / "sweep.csv"),
+                "json": str(out / f"sweep-{n}" / "sweep.json"),
+            },
+        }
+    sweep_wall = time.monotonic() - t_sweep
+
+    # 4. figures, tables, REPORT.md
+    figs = report_figures.make_all(out, runs, sweeps, names)
+    results = {
+        "command": opts.command,
+        "created_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
+        "options": {
+            "seeds": list(opts.seeds),
+            "duration_s": opts.duration_s,
+            "sweep_duration_s": opts.sweep_duration_s,
+            "deltas_s": list(opts.deltas),
+            "replications": opts.replications,
+            "congested_replications": opts.congested_replications,
+            "drain_s": opts.drain_s,
+            "jobs": opts.jobs,
+        },
+        "scenarios": {n: _scenario_info(load_scenario(scen_path[n])) for n in names},
+        "aggregate": agg,
+        "sweeps": sweeps,
+        "figures": figs,
+        "runs": runs,
+        "compute": {
+            "runs_wall_s": runs_wall,
+            "runs_reused": sum(r["reused"] for r in runs),
+            "sweeps_wall_s": sweep_wall,
+            "sweep_run_wall_s": sum(s["run_wall_s"] for s in sweeps.values()),
+            "total_wall_s": time.monotonic() - t_start,
+        },
+    }
+    results["table"] = report_md.main_table(results)
+    (out / "results.json").write_text(json.dumps(_clean(results), indent=2) + "\n")
+    _write_runs_csv(out / "runs.csv", runs)
+    (out / "REPORT.md").write_text(report_md.render(results), encoding="utf-8")
+    say(f"hqm report: wrote {out / 'REPORT.md'} ({results['compute']['total_wall_s']:.0f} s)")
+    return results
+
+
+def _scenario_info(sc: Any) -> dict[str, Any]:
+    return {
+        "source": sc.source,
+        "lanes": f"{sc.road.lanes_up}->{sc.road.lanes_down}",
+        "length_m": sc.road.length_m,
+        "total_veh_per_h": sc.demand.total_veh_per_h,
+        "cav_veh_per_h": sc.demand.cav_veh_per_h,
+        "platoon_size": sc.demand.platoon_size,
+        "speed_kmh": [list(p) for p in sc.profile_kmh],
+    }
+
+
+RUN_CSV = (
+    "scenario", "seed", "variant", "whole_run", "after_warmup", "forecast_60s",
+    "persistence_60s", "forecast_300s", "persistence_300s", "T_s", "rho", "F_veh_per_h",
+    "gamma", "T_s_2nd_half_median", "delta_star_s", "delta_star_median_2nd_half", "b_veh_per_h",
+    "wall_s",
+)  # fmt: skip
+
+
+def _write_runs_csv(path: Path, runs: list[dict[str, Any]]) -> None:
+    with path.open("w", newline="", encoding="utf-8") as f:
+        w = csv.DictWriter(f, fieldnames=RUN_CSV)
+        w.writeheader()
+        for r in runs:
+            for var in ("defaults", "paper"):
+                v = r[var]
+                w.writerow(
+                    {
+                        "scenario": r["scenario"],
+                        "seed": r["seed"],
+                        "variant": var,
+                        **{k: v["error"].get(k) for k in ERROR_KEYS},
+                        **{k: v["theta"].get(k) for k in THETA_KEYS},
+                        "T_s_2nd_half_median": v["theta_second_half"]["T_s"],
+                        "delta_star_s": v["delta_star_s"],
+                        "delta_star_median_2nd_half": (v["delta_star_second_half"] or {}).get(
+                            "median"
+                        ),
+                        "b_veh_per_h": v["b_veh_per_h"],
+                        "wall_s": v["wall_s"],
+                    }
+                )
+
+
+def _pct(x: float | None) -> str:
+    return "—" if x is None else f"{100 * x:.2f} %"
+
+
+def _clean(x: Any) -> Any:
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {str(k): _clean(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_clean(v) for v in x]
+    if isinstance(x, np.generic):
+        return _clean(x.item())
+    return x
+
+
+class _Say:
+    def __init__(self, on: bool) -> None:
+        self.on = on
+
+    def __call__(self, text: str) -> None:
+        if self.on:
+            print(text, flush=True)
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def parse_seeds(spec: str) -> tuple[int, ...]:
+    """``"3"`` -> seeds 1, 2, 3; ``"1,5,9"`` -> those seeds."""
+    try:
+        if "," in spec:
+            seeds = tuple(int(x) for x in spec.split(",") if x.strip())
+        else:
+            n = int(spec)
+            if n < 1:
+                raise ValueError
+            seeds = tuple(range(1, n + 1))
+    except ValueError:
+        raise ValueError(f"--seeds {spec!r}: expected a count (3) or a list (1,2,3)") from None
+    if not seeds or any(s < 0 for s in seeds):
+        raise ValueError(f"--seeds {spec!r}: expected seeds >= 0")
+    return seeds
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", default="report", metavar="DIR", help="default report/")
+    parser.add_argument(
+        "--seeds", default="3", help="a count N (seeds 1..N) or a list 1,2,3 (default 3)"
+    )
+    parser.add_argument(
+        "--duration", type=float, default=None, metavar="S", help="simulated s per run (7200)"
+    )
+    parser.add_argument(
+        "--sweep-duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help="simulated s of demand per sweep run (default: as --duration)",
+    )
+    parser.add_argument(
+        "--deltas", default="0:10:1", help="sweep headways: start:stop:step or a,b,c (0:10:1)"
+    )
+    parser.add_argument(
+        "--replications", type=int, default=8, metavar="N", help="sweep seeds per Δ (8)"
+    )
+    parser.add_argument(
+        "--congested-replications",
+        type=int,
+        default=None,
+        metavar="N",
+        help="replications of the stationary (congested) sweep (default: --replications)",
+    )
+    parser.add_argument("--drain", type=float, default=1800.0, metavar="S", help="sweep drain")
+    parser.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
+    parser.add_argument(
+        "--no-extra", action="store_true", help="skip the 'long' scenario (moderate stays)"
+    )
+    parser.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def main(args: argparse.Namespace) -> int:
+    import logging
+
+    from publishers.sweep import parse_deltas
+
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        seeds = parse_seeds(args.seeds)
+        deltas = parse_deltas(args.deltas)
+    except ValueError as e:
+        print(f"hqm report: {e}", file=sys.stderr)
+        return 2
+    if args.replications < 1 or args.jobs < 1:
+        print("hqm report: --replications and --jobs must be >= 1", file=sys.stderr)
+        return 2
+    opts = ReportOptions(
+        out=Path(args.out),
+        seeds=seeds,
+        duration_s=args.duration,
+        sweep_duration_s=args.sweep_duration,
+        deltas=deltas,
+        replications=args.replications,
+        congested_replications=args.congested_replications,
+        drain_s=args.drain,
+        jobs=args.jobs,
+        extra_scenarios=() if args.no_extra else EXTRA_SCENARIOS,
+        progress=not args.quiet,
+        command="hqm report " + " ".join(sys.argv[2:] if len(sys.argv) > 2 else []),
+    )
+    res = build_report(opts)
+    from twin.report_md import print_table
+
+    print_table(res)
+    return 0

@@ -1,0 +1,160 @@
+"""The PNG figures of ``hqm report`` (matplotlib, Agg backend: no display needed).
+
+- ``counts.png``: total vehicles m+n on the section, SUMO against the twin's nowcast m̂+n̂
+  (defaults and the paper variant), first seed, one panel per scenario.
+- ``theta_T.png``: learned T against its nominal L/v(t), every seed, per scenario.
+- ``sweep.png``: average trip delay against Δ with 95 % intervals (top), the paired
+  difference to Δ = 0 (bottom), the simulated optimum's bootstrap interval and the twin's Δ*
+  (median and p10–p90 band), per sweep demand.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def _plt() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _series(run: dict[str, Any], which: str) -> dict[str, np.ndarray]:
+    name = "series.npz" if which == "defaults" else "paper_series.npz"
+    with np.load(Path(run["dir"]) / name) as z:
+        return {k: z[k] for k in z.files}
+
+
+def counts_figure(path: Path, runs: list[dict[str, Any]], names: list[str]) -> None:
+    plt = _plt()
+    first = {n: min((r for r in runs if r["scenario"] == n), key=lambda r: r["seed"])
+             for n in names if any(r["scenario"] == n for r in runs)}  # fmt: skip
+    fig, axes = plt.subplots(len(first), 1, figsize=(11, 2.6 * len(first)), squeeze=False)
+    for ax, (n, r) in zip(axes[:, 0], first.items(), strict=True):
+        d, p = _series(r, "defaults"), _series(r, "paper")
+        t = d["pred_t"] / 60.0
+        ax.plot(t, d["pred_total"], color="0.45", lw=0.8, label="SUMO m+n")
+        ax.plot(t, d["pred_total_hat"], color="tab:blue", lw=0.8, label="twin (defaults)")
+        ax.plot(p["pred_t"] / 60.0, p["pred_total_hat"], color="tab:orange", lw=0.6,
+                alpha=0.7, label="paper variant")  # fmt: skip
+        e_d = r["defaults"]["error"]["whole_run"]
+        e_p = r["paper"]["error"]["whole_run"]
+        ax.set_title(
+            f"{n}, seed {r['seed']}: nowcast error {100 * (e_d or 0):.2f} % "
+            f"(paper variant {100 * (e_p or 0):.2f} %)",
+            fontsize=10,
+        )
+        ax.set_ylabel("vehicles")
+        ax.grid(alpha=0.3)
+    axes[-1, 0].set_xlabel("time [min]")
+    axes[0, 0].legend(loc="upper left", fontsize=8, ncol=3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def theta_figure(path: Path, runs: list[dict[str, Any]], names: list[str]) -> None:
+    plt = _plt()
+    present = [n for n in names if any(r["scenario"] == n for r in runs)]
+    fig, axes = plt.subplots(len(present), 1, figsize=(11, 2.6 * len(present)), squeeze=False)
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for ax, n in zip(axes[:, 0], present, strict=True):
+        rs = sorted((r for r in runs if r["scenario"] == n), key=lambda r: r["seed"])
+        for i, r in enumerate(rs):
+            d = _series(r, "defaults")
+            ax.plot(d["params_t"] / 60.0, d["T_s"], lw=0.8, color=colors[i % len(colors)],
+                    label=f"T, defaults, seed {r['seed']}")  # fmt: skip
+        p = _series(rs[0], "paper")
+        ax.plot(p["params_t"] / 60.0, p["T_s"], lw=0.7, ls=":", color="tab:orange",
+                label=f"T, paper variant, seed {rs[0]['seed']}")  # fmt: skip
+        d0 = _series(rs[0], "defaults")
+        ax.plot(d0["obs_t"] / 60.0, d0["nominal_T_s"], color="k", lw=1.5, ls="--",
+                label="nominal L/v(t)")  # fmt: skip
+        ax.set_title(f"{n}: learned traverse time T", fontsize=10)
+        ax.set_ylabel("T [s]")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper left", fontsize=7, ncol=3)
+    axes[-1, 0].set_xlabel("time [min]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def sweep_figure(path: Path, sweeps: dict[str, Any]) -> None:
+    plt = _plt()
+    names = list(sweeps)
+    fig, axes = plt.subplots(2, len(names), figsize=(6 * len(names), 7), squeeze=False,
+                             sharex="col", gridspec_kw={"height_ratios": [3, 2]})  # fmt: skip
+    for j, n in enumerate(names):
+        sw = sweeps[n]
+        st = sw["stats"]["by_class"]
+        top, bot = axes[0, j], axes[1, j]
+        for cls, color, off in (("all", "k", 0.0), ("human", "tab:red", -0.08),
+                                ("cav", "tab:olive", 0.08)):  # fmt: skip
+            rows = st[cls]["rows"]
+            x = np.asarray([r["delta_s"] for r in rows]) + off
+            y = np.asarray([np.nan if r["mean_s"] is None else r["mean_s"] for r in rows])
+            e = np.asarray([np.nan if r["ci95_s"] is None else r["ci95_s"] for r in rows])
+            top.errorbar(x, y, yerr=np.nan_to_num(e), fmt="o-", ms=3, lw=1, capsize=2,
+                         color=color, label=cls)  # fmt: skip
+        rows = st["all"]["rows"]
+        x = np.asarray([r["delta_s"] for r in rows])
+        dy = np.asarray([np.nan if r["diff_vs_ref_s"] is None else r["diff_vs_ref_s"]
+                         for r in rows])  # fmt: skip
+        de = np.asarray([np.nan if r["diff_ci95_s"] is None else r["diff_ci95_s"]
+                         for r in rows])  # fmt: skip
+        bot.errorbar(x, dy, yerr=np.nan_to_num(de), fmt="o-", ms=3, lw=1, capsize=2, color="k")
+        bot.axhline(0.0, color="0.5", lw=0.8)
+        opt = sw["optimum"]
+        for ax in (top, bot):
+            if opt:
+                b = opt["bootstrap"]
+                ax.axvspan(b["lo_s"] - 0.1, b["hi_s"] + 0.1, color="tab:green", alpha=0.12,
+                           label="optimum: bootstrap 95 %")  # fmt: skip
+                ax.axvline(opt["delta_s"], color="tab:green", lw=1.2, label="simulated optimum")
+            ds = sw["twin_delta_star_s"]
+            if ds is not None:
+                lo, hi = sw["twin_delta_star_p10_s"], sw["twin_delta_star_p90_s"]
+                if lo is not None and hi is not None:
+                    ax.axvspan(lo, hi, color="tab:blue", alpha=0.10, hatch="//",
+                               label="twin Δ* p10–p90")  # fmt: skip
+                ax.axvline(ds, color="tab:blue", lw=1.5, ls="--", label="twin Δ* (median)")
+            if n == "stationary":
+                ax.axvline(4.5, color="tab:purple", lw=0.8, ls=":", label="paper optimum 4.5 s")
+        dem = sw["demand"]
+        top.set_title(
+            f"{n}: {dem['human_veh_per_h']:.0f} + {dem['cav_veh_per_h']:.0f} veh/h, "
+            f"{sw['replications']} CRN replications",
+            fontsize=10,
+        )
+        top.set_ylabel("mean trip delay [s]")
+        bot.set_ylabel("paired diff. to Δ=0 [s]")
+        bot.set_xlabel("platoon headway Δ [s]")
+        top.grid(alpha=0.3)
+        bot.grid(alpha=0.3)
+        top.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def make_all(
+    out: Path, runs: list[dict[str, Any]], sweeps: dict[str, Any], names: list[str]
+) -> dict[str, str]:
+    """Write every figure into ``out``; returns name -> file name (relative to ``out``)."""
+    figs: dict[str, str] = {}
+    if runs:
+        counts_figure(out / "counts.png", runs, names)
+        figs["counts"] = "counts.png"
+        theta_figure(out / "theta_T.png", runs, names)
+        figs["theta_T"] = "theta_T.png"
+    if sweeps:
+        sweep_figure(out / "sweep.png", sweeps)
+        figs["sweep"] = "sweep.png"
+    return figs
