@@ -184,6 +184,7 @@ class Recorder:
         self.error: str | None = None
         self.received = 0
         self.unwritten = 0  # samples received but not in the file (after a write error)
+        self.sample_errors = 0  # samples that failed on their own (the recording goes on)
         self._write_failed = False
         self._subscriber: Any = None
         self._drain: threading.Thread | None = None
@@ -241,11 +242,11 @@ class Recorder:
                     self.error = str(e)
                     self._write_failed = True
                     log.error("recorder cannot write any more, still draining: %s", e)
-            except Exception as e:  # keep the cause; the service reports it and goes on
+            except Exception as e:  # one odd sample: count it, say it once, go on
                 self.unwritten += 1
-                if self.error is None:
-                    self.error = f"{type(e).__name__}: {e}"
-                    log.error("recorder failed on a sample: %s", self.error)
+                self.sample_errors += 1
+                if self.sample_errors == 1:
+                    log.error("recorder could not write a sample: %s: %s", type(e).__name__, e)
 
     def _tick_loop(self) -> None:
         period = self.writer.flush_interval_s / 10
@@ -332,6 +333,7 @@ class Recorder:
         summary["file_bytes"] = self.path.stat().st_size if self.path.exists() else 0
         summary["error"] = self.error
         summary["unwritten"] = self.unwritten
+        summary["sample_errors"] = self.sample_errors
         self._summary = summary
         return summary
 

@@ -135,7 +135,7 @@ def record(opts: RecordOptions) -> int:
 
     from recorder.service import Recorder
     from recorder.writer import RecorderError
-    from twin.bus import open_session
+    from twin.bus import BusError, open_session
 
     err = Console(stderr=True)
     out = Console()
@@ -154,8 +154,8 @@ def record(opts: RecordOptions) -> int:
     try:
         try:
             session = open_session(opts.bus)
-        except Exception as e:
-            print(f"{PROG}: cannot open zenoh session ({describe(opts.bus)}): {e}", file=sys.stderr)
+        except BusError as e:  # already one line, naming the endpoints
+            print(f"{PROG}: {' '.join(str(e).split())}", file=sys.stderr)
             return 1
         try:
             run_meta = {"key_expr": opts.key_expr, **opts.run_meta}

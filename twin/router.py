@@ -16,7 +16,7 @@ import threading
 import time
 from typing import Any
 
-from twin.bus import DEFAULT_ENDPOINT, BusOptions, add_zenoh_args, make_config
+from twin.bus import DEFAULT_ENDPOINT, BusError, BusOptions, add_zenoh_args, open_session
 
 PROG = "hqm router"
 _TCP = re.compile(r"^(tcp|udp)/(\d+\.\d+\.\d+\.\d+):(\d+)$")
@@ -51,8 +51,6 @@ def _busy(listen: tuple[str, ...]) -> str | None:
 
 
 def main(args: argparse.Namespace) -> int:
-    import zenoh
-
     try:
         opts = router_options(args)
     except ValueError as e:
@@ -73,10 +71,9 @@ def main(args: argparse.Namespace) -> int:
     t0 = time.monotonic()
     try:
         try:
-            session = zenoh.open(make_config(opts))
-        except Exception as e:
-            msg = re.sub(r" at /\S+:\d+\.?$", "", str(e))
-            print(f"{PROG}: cannot start: {msg}", file=sys.stderr)
+            session = open_session(opts)
+        except BusError as e:
+            print(f"{PROG}: {' '.join(str(e).split())}", file=sys.stderr)
             return 1
         try:
             zid = session.info.zid()
