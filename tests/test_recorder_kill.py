@@ -257,3 +257,14 @@ def test_write_failure_mid_stream_is_one_line_and_never_stalls_the_bus(tmp_path,
     seqs = [json.loads(m.data)["seq"] for m in rec.messages()]
     assert seqs == list(range(len(seqs))) and len(seqs) > 0
     assert f"wrote {tmp_path / 'run.mcap'}: {len(seqs)} messages" in out  # says the truth
+
+
+def test_zenoh_errors_are_one_line(tmp_path):
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{mode: ")
+    for cfg in (bad, tmp_path / "missing.json5"):
+        r = run_cli("record", "--out", str(tmp_path / "a.mcap"), "--zenoh-config", str(cfg))
+        assert r.returncode == 1, r.stderr
+        assert r.stderr.startswith(f"hqm record: zenoh config {cfg}")
+        assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+    assert not (tmp_path / "a.mcap").exists()
