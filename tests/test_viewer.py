@@ -30,6 +30,7 @@ from rerun.error_utils import RerunWarning
 from twin import bus, cli
 from twin import messages as M
 from twin.viewer import (
+    LiveView,
     RerunSink,
     ViewerError,
     deterministic_recording_id,
@@ -578,34 +579,81 @@ def test_cli_view_live_ends_cleanly_on_sigterm(tmp_path):
     rerun_cli("rrd", "verify", str(out))
 
 
-def test_cli_view_connect_viewer_sends_the_recording(short_recording, tmp_path):
-    """``--connect-viewer URL`` to a running rerun gRPC server (here a headless one that
-    saves what it receives): the data that arrives is the recording's."""
-    port = bus.free_port()
-    received = tmp_path / "received.rrd"
-    server = subprocess.Popen(
-        [rerun_executable(), "--bind", "127.0.0.1", "--port", str(port), "--save", str(received)],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    try:
+class HeadlessViewer:
+    """A real rerun gRPC server on 127.0.0.1 that saves what it receives (``rerun --save``):
+    stands in for a viewer where there is no display."""
+
+    def __init__(self, path: Path) -> None:
+        self.port = bus.free_port()
+        self.path = path
+        self.url = f"rerun+http://127.0.0.1:{self.port}/proxy"
+        self.proc = subprocess.Popen(
+            [
+                rerun_executable(),
+                "--bind",
+                "127.0.0.1",
+                "--port",
+                str(self.port),
+                "--save",
+                str(path),
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
         deadline = time.monotonic() + 20
-        while not _listening(port) and time.monotonic() < deadline:
+        while not _listening(self.port) and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert _listening(port) <= {"0100007F"}
-        url = f"rerun+http://127.0.0.1:{port}/proxy"
-        assert cli.main(["view", short_recording.path, "--connect-viewer", url]) == 0
-    finally:
-        server.send_signal(signal.SIGINT)
+        assert _listening(self.port) <= {"0100007F"}, "the server must listen on 127.0.0.1"
+
+    def stop(self) -> None:
+        self.proc.send_signal(signal.SIGINT)
         try:
-            server.wait(timeout=20)
+            self.proc.wait(timeout=20)
         except subprocess.TimeoutExpired:
-            server.kill()
-            server.wait()
-    # the server's own file has no footer (it was interrupted): rerun says so, and reads it
-    with pytest.warns(RerunWarning, match="no footer"):
-        got = read_rrd(received)
-    assert_rows_equal(got["rows"], expected_series(short_recording))
+            self.proc.kill()
+            self.proc.wait()
+
+    def rows(self) -> dict[str, list]:
+        # the server's own file has no footer (it was interrupted): rerun says so, reads it
+        with pytest.warns(RerunWarning, match="no footer"):
+            return read_rrd(self.path)["rows"]
+
+
+def test_cli_view_connect_viewer_sends_the_recording(short_recording, tmp_path):
+    """``--connect-viewer URL`` to a running rerun gRPC server: what arrives is the
+    recording's data."""
+    server = HeadlessViewer(tmp_path / "received.rrd")
+    try:
+        assert cli.main(["view", short_recording.path, "--connect-viewer", server.url]) == 0
+    finally:
+        server.stop()
+    assert_rows_equal(server.rows(), expected_series(short_recording))
+
+
+def test_live_view_to_a_viewer_and_a_file_at_once(tmp_path):
+    """LiveView: one sink per output (viewer: short flushes; file: long ones), same data."""
+    rec = write_synthetic(tmp_path / "src.mcap", steps=30, seed=9)
+    server = HeadlessViewer(tmp_path / "viewer.rrd")
+    try:
+        view = LiveView(
+            "connect",
+            url=server.url,
+            save=tmp_path / "file.rrd",
+            recording_id="tee",
+            display_flush_s=0.0,
+            file_flush_s=3600.0,
+        )
+        for topic, log_ns, data in rec.messages:
+            view.log_payload(topic, data, log_ns)
+        view.count_rejected("overflow", 2)
+        view.close()
+    finally:
+        server.stop()
+    exp = expected_series(rec)
+    file_rows = read_rrd(tmp_path / "file.rrd")["rows"]
+    assert_rows_equal(file_rows, exp)
+    assert_rows_equal(server.rows(), exp)
+    assert view.stats()["rejected"] == {"negative": 2, "not_json": 2, "overflow": 2}
 
 
 def _listening(port: int) -> set[str]:

@@ -53,7 +53,7 @@ import rerun as rr
 
 from replay.reader import Recording, RecordingError, open_recording
 from twin import bus
-from twin.viewer_sink import RerunSink, default_blueprint
+from twin.viewer_sink import PayloadSink, RerunSink, default_blueprint
 
 __all__ = [
     "LAYOUT_VERSION",
@@ -411,9 +411,94 @@ def mcap_to_rrd(
 
 # ---------------------------------------------------------------------- live
 
+DISPLAY_FLUSH_S = 0.5  # a live viewer: data shows up within half a second
+FILE_FLUSH_S = 30.0  # a live .rrd: chunks of ~30 s, not one per step (~1.4 kB each)
+
+
+class LiveView:
+    """The live outputs of ``hqm view --live`` (and ``hqm run``): a viewer and/or a .rrd.
+
+    A viewer wants data within ``display_flush_s``; a file wants big chunks (a chunk per
+    series per flush costs ~1.4 kB of overhead, so flushing a 1 Hz stream every 0.5 s would
+    write ~225 MB for two hours instead of ~5 MB). So with both, there are two streams
+    (same recording id) and two :class:`RerunSink` s fed the same payloads; a live rate of
+    messages makes decoding twice negligible. ``mode`` is an :func:`open_stream` mode;
+    ``save`` a .rrd path (alone with ``mode="save"``, else beside the viewer).
+    """
+
+    def __init__(
+        self,
+        mode: str,
+        *,
+        save: str | os.PathLike[str] | None = None,
+        recording_id: str | None = None,
+        display_flush_s: float = DISPLAY_FLUSH_S,
+        file_flush_s: float = FILE_FLUSH_S,
+        **stream_kwargs: Any,
+    ) -> None:
+        rid = recording_id or str(uuid.uuid4())
+        self._final: dict[str, Any] = {}
+        self.streams: list[ViewerStream] = []
+        self.sinks: list[RerunSink] = []
+        try:
+            if mode != "save":
+                self.viewer = open_stream(mode, recording_id=rid, **stream_kwargs)
+                self.streams.append(self.viewer)
+                self.sinks.append(RerunSink(self.viewer.rec, flush_interval_s=display_flush_s))
+            if save is not None:
+                kw = {k: v for k, v in stream_kwargs.items() if k in _FILE_KWARGS}
+                f = open_stream("save", recording_id=rid, path=save, **kw)
+                self.streams.append(f)
+                self.sinks.append(RerunSink(f.rec, flush_interval_s=file_flush_s))
+        except BaseException:
+            self.close()
+            raise
+        if not self.sinks:
+            raise ViewerError("save mode needs a path (.rrd)")
+
+    @property
+    def where(self) -> str:
+        return ", ".join(
+            str(s.path) if s.mode == "save" else (s.web_url or s.url) for s in self.streams
+        )
+
+    def log_payload(
+        self, key: str, payload: bytes | bytearray | memoryview, log_time_ns: int
+    ) -> bool:
+        ok = True
+        for sink in self.sinks:
+            ok = sink.log_payload(key, payload, log_time_ns) and ok
+        return ok
+
+    def count_rejected(self, reason: str, n: int = 1) -> None:
+        for sink in self.sinks:
+            sink.count_rejected(reason, n)
+
+    def tick(self) -> None:
+        for sink in self.sinks:
+            sink.tick()
+
+    def stats(self) -> dict[str, Any]:
+        return self.sinks[0].stats() if self.sinks else dict(self._final)
+
+    def close(self) -> None:
+        """Flush and close every sink and stream (idempotent; ``stats()`` stays valid)."""
+        try:
+            for sink in self.sinks:
+                sink.close()
+            if self.sinks:
+                self._final = self.sinks[0].stats()
+        finally:
+            for st in self.streams:
+                st.close()
+            self.sinks, self.streams = [], []
+
+
+_FILE_KWARGS = ("application_id", "recording_name", "start_time_ns")
+
 
 def run_live(
-    sink: RerunSink,
+    sink: PayloadSink,
     opts: bus.BusOptions,
     *,
     key_expr: str = "hqm/**",
@@ -473,8 +558,7 @@ def run_live(
                 break
             received += 1
             sink.log_payload(key, payload, t_ns)
-    if overflow[0]:
-        sink.rejected["overflow"] += overflow[0]
+    sink.count_rejected("overflow", overflow[0])
     sink.close()
     st = sink.stats()
     st.update(received=received, overflow=overflow[0])
@@ -544,6 +628,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="stop the live view after N samples",
     )
     live.add_argument("--key-expr", default="hqm/**", help="zenoh key expression")
+    live.add_argument(
+        "--file-flush",
+        type=float,
+        default=FILE_FLUSH_S,
+        metavar="S",
+        help=f"live .rrd: write a chunk every S seconds (default {FILE_FLUSH_S:g})",
+    )
     bus.add_zenoh_args(parser)
 
 
@@ -633,31 +724,28 @@ def _warn_incomplete(st: dict[str, Any]) -> None:
 
 def _main_live(args: argparse.Namespace, mode: str) -> int:
     opts = bus.options_from_args(args)
-    stream = open_stream(
+    view = LiveView(
         mode,
+        save=args.save,
+        file_flush_s=args.file_flush,
         application_id=args.application_id,
         recording_name=args.name or "live",
-        path=args.save,
         url=args.connect_viewer,
         port=args.port,
         web_port=args.web_port,
         memory_limit=args.memory_limit,
         server_memory_limit=args.server_memory_limit,
     )
-    where = args.save or stream.web_url or stream.url
     print(
-        f"hqm view: live {args.key_expr} on zenoh ({bus.describe(opts)}) -> {where}",
+        f"hqm view: live {args.key_expr} on zenoh ({bus.describe(opts)}) -> {view.where}",
         file=sys.stderr,
     )
-    if mode == "serve-web":
-        print(f"hqm view: web viewer at {stream.web_url}", file=sys.stderr)
     stop = threading.Event()
     # SIGTERM ends the view like Ctrl-C: the .rrd gets its footer
     previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
     try:
-        sink = RerunSink(stream.rec)
         st = run_live(
-            sink,
+            view,
             opts,
             key_expr=args.key_expr,
             duration_s=args.duration,
@@ -666,6 +754,6 @@ def _main_live(args: argparse.Namespace, mode: str) -> int:
         )
     finally:
         signal.signal(signal.SIGTERM, previous)
-        stream.close()
+        view.close()
     print(f"hqm view: {st['received']} samples received; " + _summary(st))
     return 0

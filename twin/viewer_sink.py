@@ -4,8 +4,8 @@
 payload at a time (``log_payload``) by the live path and by file conversion alike, buffers
 messages per section and kind and sends them as one column per series with the columnar
 API (``send_columns``), so a live run and the conversion of its recording log the same
-entities, the same values on the same timelines. It never logs through rerun's module-global recording: the
-:class:`rerun.RecordingStream` is passed in.
+entities, the same values on the same timelines. It never logs through rerun's
+module-global recording: the :class:`rerun.RecordingStream` is passed in.
 
 Timelines (every row carries all three, except the viewer's own counters: log_time only):
 
@@ -49,7 +49,7 @@ import time
 from collections import Counter
 from collections.abc import Iterable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import rerun as rr
@@ -101,6 +101,22 @@ for _c in THETA:
 _STYLE["theta/T_s/nominal"] = ("nominal L/v(t)", _OBSERVED, 1.5)
 # a second recording shown beside the first (a what-if beside its original): other colours
 _VARIANT = {_OBSERVED: (130, 130, 130), _PREDICTED: (20, 130, 220)}
+
+
+class PayloadSink(Protocol):
+    """What the live loop feeds: :class:`RerunSink`, or several of them (``LiveView``)."""
+
+    def log_payload(
+        self, key: str, payload: bytes | bytearray | memoryview, log_time_ns: int
+    ) -> bool: ...
+
+    def count_rejected(self, reason: str, n: int = 1) -> None: ...
+
+    def tick(self) -> None: ...
+
+    def close(self) -> None: ...
+
+    def stats(self) -> dict[str, Any]: ...
 
 
 @dataclass
@@ -244,6 +260,11 @@ class RerunSink:
         self.logged[msg.KIND] += 1
         self._pending += 1
         self._maybe_flush()
+
+    def count_rejected(self, reason: str, n: int = 1) -> None:
+        """Count samples that never reached the sink (e.g. ``overflow`` of a live queue)."""
+        if n > 0:
+            self.rejected[reason] += n
 
     def tick(self) -> None:
         """Send the buffered rows if ``flush_interval_s`` has passed (call it when idle)."""
