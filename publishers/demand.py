@@ -4,7 +4,8 @@ Humans (non-CAVs) depart as a Poisson process at ``human_veh_per_h`` on ``hum_sr
 platoons depart as a Poisson process at ``cav_veh_per_h / l`` platoons per hour on
 ``cav_src``, all ``l`` members of a platoon with the same departure time (SUMO inserts them
 one after another as room allows, spread over the lanes: a soft platoon). Randomness comes
-only from ``numpy.random.default_rng(seed)``, so a seed fixes the file byte for byte.
+only from ``numpy.random.SeedSequence(seed)`` (one stream per class), so a seed fixes the
+file byte for byte, and the demand of a shorter run is the beginning of a longer one's.
 
 Vehicle ids carry the class: humans ``h<i>``, CAVs ``p<k>.<j>`` (member j of platoon k).
 Both classes use Krauss car following and LC2013 with SUMO's defaults, except the CAV
@@ -52,10 +53,13 @@ def _poisson_times(rng: np.random.Generator, rate_per_s: float, horizon_s: float
 
 def draw(scenario: Scenario) -> Demand:
     """The departure times of one run (pure function of the scenario and its seed)."""
-    rng = np.random.default_rng(scenario.seed)
+    # one independent stream per class, so a shorter run's demand is a prefix of a longer one
+    rng_h, rng_p = (
+        np.random.default_rng(s) for s in np.random.SeedSequence(scenario.seed).spawn(2)
+    )
     d = scenario.demand
-    humans = _poisson_times(rng, d.human_veh_per_h / 3600.0, scenario.duration_s)
-    platoons = _poisson_times(rng, d.cav_veh_per_h / d.platoon_size / 3600.0, scenario.duration_s)
+    humans = _poisson_times(rng_h, d.human_veh_per_h / 3600.0, scenario.duration_s)
+    platoons = _poisson_times(rng_p, d.cav_veh_per_h / d.platoon_size / 3600.0, scenario.duration_s)
     return Demand(tuple(humans), tuple(platoons), d.platoon_size)
 
 

@@ -122,25 +122,37 @@ def test_headway_regulation_keeps_platoons_apart_at_the_bottleneck() -> None:
         assert s["collisions"] == 0 and s["teleports"] == 0
 
 
-def test_headway_switched_on_live_regulates_the_platoons_that_depart_after() -> None:
+def _platoon_gaps(tb: Testbed) -> dict[int, tuple[float, float]]:
+    """Follower platoon k -> (its departure, gap to platoon k-1 at the lane drop) [s]."""
+    ps = [p for p in tb.platoons() if p["passed_s"] is not None]
+    return {
+        b["k"]: (b["departed_s"], b["passed_s"] - a["passed_s"])
+        for a, b in itertools.pairwise(ps)
+        if b["k"] == a["k"] + 1
+    }
+
+
+def test_headway_switched_on_live_regulates_the_platoons_still_upstream() -> None:
     delta, switch_s = 20.0, 200.0
     sc = load_scenario("stationary").with_overrides(duration_s=DURATION_S)
+    with Testbed(sc) as tb:
+        for _ in tb:
+            pass
+        free = _platoon_gaps(tb)
     with Testbed(sc) as tb:
         for obs in tb:
             if obs.t == switch_s - 1:
                 tb.set_headway(delta)
             assert obs.headway_s == (0.0 if obs.t < switch_s else delta)
-        ps = [p for p in tb.platoons() if p["passed_s"] is not None]
-    after = [
-        b["passed_s"] - a["passed_s"]
-        for a, b in itertools.pairwise(ps)
-        if b["departed_s"] > switch_s
-    ]
-    before = [b["passed_s"] - a["passed_s"] for a, b in itertools.pairwise(ps)]
+        live = _platoon_gaps(tb)
+    after = {k: g for k, (dep, g) in live.items() if dep > switch_s}
     assert len(after) >= 5
-    assert min(after) >= delta - GAP_TOLERANCE_S, after
-    assert min(after) < delta + 2.0, after  # the controller had to act (a bound pair)
-    assert min(before) < delta  # the same demand unregulated had closer platoons
+    assert min(after.values()) >= delta - GAP_TOLERANCE_S, after
+    # the same platoons, unregulated, came closer than delta: the controller acted
+    assert min(free[k][1] for k in after) < delta - GAP_TOLERANCE_S
+    # before the switch nothing was regulated: those gaps are the free ones
+    early = [k for k, (dep, _) in live.items() if dep + 90 < switch_s]  # passed before it
+    assert early and all(live[k][1] == free[k][1] for k in early)
 
 
 def test_set_headway_and_one_simulation_at_a_time() -> None:
@@ -183,3 +195,13 @@ def test_other_lane_counts_lengths_and_platoon_sizes(tmp_path: Path) -> None:
             assert len(ids) == obs.m + obs.n
         assert total_b > 0
         assert tb.summary()["teleports"] == 0
+
+
+def test_a_shorter_run_is_the_beginning_of_a_longer_one() -> None:
+    sc = load_scenario("stationary")
+    with Testbed(sc.with_overrides(duration_s=240)) as tb:
+        long = [o.encode() for o in tb]
+    with Testbed(sc.with_overrides(duration_s=150)) as tb:
+        short = [o.encode() for o in tb]
+    assert len(short) == 150 and short == long[:150]
+    assert any(b'"b":10' in o for o in long[:150])  # platoons arrived in the prefix
