@@ -196,6 +196,8 @@ def _start_rerun(
             stdout=subprocess.DEVNULL,
             stderr=err,
             start_new_session=detach,
+            # as rerun's own spawn(): the process is an app of the SDK (no opt-in banner)
+            env={**os.environ, "RERUN_APP_ONLY": "true"},
         )
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
