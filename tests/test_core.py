@@ -348,3 +348,18 @@ def test_first_obs_may_start_anywhere() -> None:
 def test_twin_config_round_trip() -> None:
     cfg = TwinConfig(trainer=replace(TrainerConfig(), alpha=0.995), seed=7, close_loop=True)
     assert TwinConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+
+
+def test_absurd_step_length_is_rejected_not_allocated() -> None:
+    # dt_s = 1e-7 s would need a history ring of ~2^31 steps per section (tens of GB): the
+    # first obs of such a section, or a restart with it, is rejected and changes nothing.
+    core = TwinCore()
+    assert core.handle(key("x"), obs(0, section="x", dt_s=1e-7).encode()) == []
+    assert core.rejected == {"invalid": 1} and "x" not in core.sections
+    feed(core, clean_stream(5))
+    tr = core.sections["s1"].trainer
+    assert core.handle(key(), obs(0, run_id="r9", dt_s=1e-7).encode()) == []
+    assert core.rejected["invalid"] == 2 and core.sections["s1"].trainer is tr
+    assert "restart" not in core.events
+    with pytest.raises(ValueError, match="too short"):
+        Trainer(TrainerConfig(), np.random.default_rng(0), l=10, dt_s=1e-7)

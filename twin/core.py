@@ -13,7 +13,8 @@ changes any state.
 =================  ======================================================================
 not_json ...       decode errors: every :class:`~twin.messages.MessageError` code (not_json,
                    missing, wrong_type, nan, negative, platoon, version, type, unknown_field,
-                   invalid) rejects the sample.
+                   invalid) rejects the sample; so does (as ``invalid``) a first obs whose
+                   dt_s is too short for the trainer's history ring.
 bad_key            the key is not ``<prefix>/<section>/obs``.
 key_mismatch       the payload's section is not the key's.
 foreign_run        a run_id other than the section's current run, with seq > 0.
@@ -184,7 +185,10 @@ class TwinCore:
             return self._reject("key_mismatch", key, obs.seq, f"payload section {obs.section!r}")
         st = self.sections.get(obs.section)
         if st is None:
-            st = self.sections[obs.section] = self._new_section(obs)
+            try:
+                st = self.sections[obs.section] = self._new_section(obs)
+            except ValueError as e:  # e.g. a dt_s too short for any history ring
+                return self._reject("invalid", key, obs.seq, str(e))
             self._event("start")
         elif obs.run_id != st.run_id:
             if obs.seq != 0:
@@ -194,7 +198,10 @@ class TwinCore:
                     obs.seq,
                     f"run {obs.run_id!r}, section follows {st.run_id!r}",
                 )
-            st = self.sections[obs.section] = self._new_section(obs)
+            try:
+                st = self.sections[obs.section] = self._new_section(obs)
+            except ValueError as e:
+                return self._reject("invalid", key, obs.seq, str(e))
             self._event("restart")
         if obs.l != st.l or obs.dt_s != st.dt_s:
             return self._reject("inconsistent", key, obs.seq, "l or dt_s changed within a run")

@@ -34,6 +34,8 @@ import numpy as np
 from twin import _kernel
 from twin.hqm import NOMINAL, RULES, Theta, rule_code
 
+MAX_RING = 1 << 20  # steps of history a fast-mode section may keep (12 columns of float64)
+
 
 @dataclass(frozen=True)
 class TrainerConfig:
@@ -209,6 +211,11 @@ class Trainer:
         self.n_b = max(1, round(config.b_window_s / dt_s))
         need = self.W + self.T_max + self.H_max + self.n_b + self.n_fc + 8
         size = 1 << (need - 1).bit_length()
+        if size > MAX_RING:  # e.g. dt_s = 1e-7 s from the wire: never allocate gigabytes
+            raise ValueError(
+                f"dt_s={dt_s} s needs a history of {size} steps (> {MAX_RING}); "
+                "the step is too short for this config"
+            )
         self.ring = _Ring(size)
         self.t = -1  # internal step index of the last update
         T_s, rho, F, g = config.theta0
@@ -274,8 +281,9 @@ class Trainer:
         Ts = np.empty(K, dtype=np.int64)
         rhos, Fs, gs = np.empty(K), np.empty(K), np.empty(K)
         theta = np.array([self.T, self.rho, self.F, self.gamma], dtype=np.float64)
-        _kernel.perturb(u, theta, self._steps, self._lo, self._hi, self.cfg.p_perturb,
-                        Ts, rhos, Fs, gs)
+        _kernel.perturb(
+            u, theta, self._steps, self._lo, self._hi, self.cfg.p_perturb, Ts, rhos, Fs, gs
+        )
         return Ts, rhos, Fs, gs
 
     # ------------------------------------------------------------------ the step
