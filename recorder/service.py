@@ -50,6 +50,14 @@ def scan_seq(payload: bytes) -> tuple[bytes | None, int | None]:
 
 
 @dataclass
+class _Stream:
+    """One publisher run on one key: the highest seq so far and the seqs it skipped."""
+
+    max_seq: int
+    missing: set[int] = field(default_factory=set)
+
+
+@dataclass
 class KeyStats:
     """What arrived on one key, and what the seq numbers say about it."""
 
@@ -59,24 +67,33 @@ class KeyStats:
     missing: int = 0  # seqs skipped by those jumps and never seen since
     duplicates: int = 0  # a seq seen before
     reorders: int = 0  # a skipped seq that arrived late
-    restarts: int = 0  # run_id changed (seq restarts; not a gap)
+    restarts: int = 0  # a new run_id, or seq back to 0: numbering restarts, not a gap
     no_seq: int = 0  # payloads without a readable seq
     first_seq: int | None = None
     last_seq: int | None = None
-    run_id: str | None = None
-    _max_seq: int | None = field(default=None, repr=False)
-    _missing: set[int] = field(default_factory=set, repr=False)
+    run_id: str | None = None  # of the latest payload
+    runs: int = 0  # distinct run_ids seen
+    _streams: dict[str | None, _Stream] = field(default_factory=dict, repr=False)
     _logged: set[str] = field(default_factory=set, repr=False)
 
     def summary(self) -> dict[str, Any]:
         d = asdict(self)
-        for k in ("_max_seq", "_missing", "_logged"):
+        for k in ("_streams", "_logged"):
             d.pop(k)
         return d
 
 
 class SeqTracker:
-    """Per-key gap/duplicate/reorder/restart detection from payload seq numbers."""
+    """Per-key gap/duplicate/reorder/restart detection from payload seq numbers.
+
+    Each (key, run_id) is its own stream, so two publishers' runs interleaving on one key
+    (a replay beside a live run) are not mistaken for gaps: the first payload of a new
+    run_id on a key counts as a restart. Within a stream, seq n+1 is normal, a jump forward
+    a gap, a skipped seq arriving later a reorder, seq 0 after more a restart (a publisher
+    that restarted with the same run_id), anything else seen before a duplicate.
+    """
+
+    MAX_STREAMS_PER_KEY = 64
 
     def __init__(self) -> None:
         self.keys: dict[str, KeyStats] = {}
@@ -93,41 +110,49 @@ class SeqTracker:
             st.no_seq += 1
             return None
         run = run_b.decode("utf-8", "replace") if run_b is not None else None
-        event = None
-        if st._max_seq is None or (run is not None and st.run_id is not None and run != st.run_id):
-            if st._max_seq is not None:
+        if st.first_seq is None:
+            st.first_seq = seq
+        st.last_seq = seq
+        st.run_id = run
+        stream = st._streams.get(run)
+        if stream is None:
+            new_run = bool(st._streams)
+            if len(st._streams) >= self.MAX_STREAMS_PER_KEY:
+                st._streams.pop(next(iter(st._streams)))
+            st._streams[run] = _Stream(seq)
+            st.runs += 1
+            if new_run:
                 st.restarts += 1
-                event = "restart"
-            st.run_id = run if run is not None else st.run_id
-            st._max_seq = seq
-            st._missing.clear()
-            st.first_seq = seq if st.first_seq is None else st.first_seq
-        elif seq == st._max_seq + 1:
-            st._max_seq = seq
-        elif seq > st._max_seq + 1:
+                self._log_once(key, st, "restart", f"new run_id {run!r}, seq starts at {seq}")
+                return "restart"
+            return None
+        top = stream.max_seq
+        if seq == top + 1:
+            stream.max_seq = seq
+            return None
+        if seq > top + 1:
+            skipped = seq - top - 1
             st.gaps += 1
-            skipped = seq - st._max_seq - 1
             st.missing += skipped
-            if len(st._missing) + skipped <= MAX_MISSING_TRACKED:
-                st._missing.update(range(st._max_seq + 1, seq))
-            event = "gap"
-            detail = f"seq {st._max_seq} -> {seq} ({skipped} missing)"
-            st._max_seq = seq
-            self._log_once(key, st, event, detail)
-        elif seq in st._missing:
-            st._missing.discard(seq)
+            if len(stream.missing) + skipped <= MAX_MISSING_TRACKED:
+                stream.missing.update(range(top + 1, seq))
+            stream.max_seq = seq
+            self._log_once(key, st, "gap", f"seq {top} -> {seq} ({skipped} missing)")
+            return "gap"
+        if seq in stream.missing:
+            stream.missing.discard(seq)
             st.missing -= 1
             st.reorders += 1
-            event = "reorder"
-            self._log_once(key, st, event, f"seq {seq} arrived after {st._max_seq}")
-        else:
-            st.duplicates += 1
-            event = "duplicate"
-            self._log_once(key, st, event, f"seq {seq} again (latest {st._max_seq})")
-        if event == "restart":
-            self._log_once(key, st, event, f"run_id changed to {run!r}, seq restarts at {seq}")
-        st.last_seq = seq
-        return event
+            self._log_once(key, st, "reorder", f"seq {seq} arrived after {top}")
+            return "reorder"
+        if seq == 0:
+            st._streams[run] = _Stream(0)
+            st.restarts += 1
+            self._log_once(key, st, "restart", f"seq back to 0 after {top} (run_id {run!r})")
+            return "restart"
+        st.duplicates += 1
+        self._log_once(key, st, "duplicate", f"seq {seq} again (latest {top})")
+        return "duplicate"
 
     @staticmethod
     def _log_once(key: str, st: KeyStats, event: str, detail: str) -> None:

@@ -224,11 +224,19 @@ def test_seq_tracker_tells_gap_duplicate_reorder_restart():
     assert tr.observe("k", _payload(0, run="run-2")) == "restart"
     assert tr.observe("k", _payload(1, run="run-2")) is None
     assert (st.restarts, st.gaps, st.duplicates, st.run_id) == (1, 1, 1, "run-2")
+    # the old run going on beside it (a replay next to a live run) is its own stream
+    assert tr.observe("k", _payload(7)) is None
+    assert tr.observe("k", _payload(2, run="run-2")) is None
+    assert (st.restarts, st.gaps, st.duplicates, st.runs) == (1, 1, 1, 2)
+    # a publisher restarted with the same run_id: seq back to 0
+    assert tr.observe("k", _payload(0, run="run-2")) == "restart"
+    assert tr.observe("k", _payload(1, run="run-2")) is None
+    assert st.restarts == 2
     # unreadable seq: counted, never rejected
     assert tr.observe("k", b"not json at all") is None
     assert tr.observe("k", b'{"seq": -3}') is None
     assert tr.observe("k", b'{"seq": 2.5}') is None
-    assert (st.no_seq, st.messages) == (3, 13)
+    assert (st.no_seq, st.messages) == (3, 17)
     # other keys are separate streams
     assert tr.observe("other", _payload(7)) is None
     assert tr.keys["other"].gaps == 0
