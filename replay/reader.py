@@ -205,7 +205,12 @@ class Recording:
                         raise RecordingError(
                             f"{self.path}: corrupt chunk at offset {seg.offset}: {e}"
                         ) from None
-                    yield from _messages_in(records, info, self.path)
+                    try:
+                        yield from _messages_in(records, info)
+                    except struct.error:
+                        raise RecordingError(
+                            f"{self.path}: corrupt record inside the chunk at offset {seg.offset}"
+                        ) from None
                 else:
                     cid, seq, lt, pt = _MSG.unpack_from(body, 0)
                     t = info.get(cid)
@@ -220,7 +225,7 @@ class _Corrupt(Exception):
 
 
 def _messages_in(
-    data: bytes, info: dict[int, tuple[str, str | None, str | None]], path: Path
+    data: bytes, info: dict[int, tuple[str, str | None, str | None]]
 ) -> Iterator[RecordedMessage]:
     unpack_rec = _REC.unpack_from
     unpack_msg = _MSG.unpack_from
@@ -450,6 +455,8 @@ def _open_complete(p: Path, f: BinaryIO, size: int) -> Recording | None:
         summary: Summary | None = reader.get_summary()
         if summary is None or not summary.chunk_indexes or summary.statistics is None:
             return None
+        if not set(summary.statistics.channel_message_counts) <= set(summary.channels):
+            return None  # channels not repeated in the summary: only a scan finds them
         for s in summary.schemas.values():
             b.add(s)
         for c in summary.channels.values():

@@ -201,3 +201,21 @@ def test_a_wrong_chunk_crc_is_caught(recording, tmp_path):
     p.write_bytes(bytes(data[:-8]))
     rec = open_recording(p)  # no footer: the scan stops before the bad chunk
     assert rec.recovery.messages == 0 and "CRC mismatch" in rec.recovery.reason
+
+
+def test_a_summary_without_channels_is_read_by_scanning(tmp_path):
+    """Writers may skip repeating channels in the summary; then only a scan knows them."""
+    buf = io.BytesIO()
+    w = Writer(buf, repeat_channels=False, repeat_schemas=False)
+    w.start("", "other")
+    cid = w.register_channel("hqm/s9/obs", "json", 0, {"kind": "obs", "section": "s9"})
+    for i in range(5):
+        w.add_message(cid, T0 + i, b'{"seq":%d}' % i, T0 + i, i + 1)
+    w.finish()
+    p = tmp_path / "norepeat.mcap"
+    p.write_bytes(buf.getvalue())
+    rec = open_recording(p)
+    assert rec.complete
+    assert [(m.kind, m.section, m.data) for m in rec.messages()] == [
+        ("obs", "s9", b'{"seq":%d}' % i) for i in range(5)
+    ]
