@@ -156,7 +156,7 @@ def blueprint_queries(path: Path) -> dict[str, list[str]]:
 def expected_series(rec: SynthRecording, prefix: str = "") -> dict[str, list[tuple]]:
     """What the viewer must log for the synthetic recording, computed from the payloads."""
     exp: dict[str, list[tuple]] = defaultdict(list)
-    err_state: dict[str, list[float]] = defaultdict(list)
+    err_state: dict[str, list[tuple[float, float]]] = defaultdict(list)
     rejected: dict[str, int] = defaultdict(int)
     root0 = f"{prefix}/" if prefix else ""
     for topic, log_ns, data in rec.messages:
@@ -186,10 +186,13 @@ def expected_series(rec: SynthRecording, prefix: str = "") -> dict[str, list[tup
             put("m/predicted", msg.m_hat)
             put("n/predicted", msg.n_hat)
             put("error/step", msg.error)
+            now = msg.t * msg.dt_s
             if msg.error is not None:
-                err_state[section].append(msg.error)
-            e = err_state[section]
+                err_state[section].append((now, msg.error))
+            e = [x for _, x in err_state[section]]
             put("error/time_average", sum(e) / len(e) if e else None)
+            w = [x for t, x in err_state[section] if t > now - 300.0]
+            put("error/rolling", sum(w) / len(w) if w else None)
         elif isinstance(msg, M.Params):
             for c in THETA:
                 put(f"theta/{c}/learned", getattr(msg, c))
@@ -224,7 +227,8 @@ def assert_rows_equal(got: dict[str, list], exp: dict[str, list]) -> None:
 @pytest.fixture(scope="module")
 def short_recording(tmp_path_factory: pytest.TempPathFactory) -> SynthRecording:
     d = tmp_path_factory.mktemp("mcap")
-    return write_synthetic(d / "run.mcap", steps=STEPS, sections=("s1", "s2"), seed=3)
+    # dt 2 s: 300 steps are 600 s, so the 300 s rolling error window slides
+    return write_synthetic(d / "run.mcap", steps=STEPS, sections=("s1", "s2"), seed=3, dt_s=2.0)
 
 
 @pytest.fixture(scope="module")
@@ -266,6 +270,11 @@ def test_entities_rows_and_values_equal_the_payloads(converted, short_recording)
         assert len(steps) == len(set(steps)), ent
     assert len(got["rows"]["/s1/total/observed"]) == STEPS
     assert len(got["rows"]["/s2/theta/gamma/paper_learned"]) == STEPS
+    assert got["rows"]["/s1/total/observed"][-1][:2] == (STEPS - 1, (STEPS - 1) * 2_000_000_000)
+    # the running error forgets: it differs from the time average once the window slid
+    roll = got["rows"]["/s1/error/rolling"][-1][3]
+    avg = got["rows"]["/s1/error/time_average"][-1][3]
+    assert roll and avg and abs(roll[0] - avg[0]) > 1e-9
     # a null delta_star is a gap (an empty row), never a zero
     delta = got["rows"]["/s1/headway/delta_star"]
     gaps = [r for r in delta if r[3] == ()]

@@ -298,6 +298,9 @@ def open_stream(
         rec.send_recording_name(recording_name)
     if start_time_ns is not None:
         rec.send_recording_start_time_nanos(int(start_time_ns))
+    # the properties go through rerun's batcher; flush so they precede the data chunks
+    # (which the sink sends directly) in a deterministic order
+    rec.flush(timeout_sec=10.0)
     return stream
 
 

@@ -23,7 +23,8 @@ per file when several recordings are shown together):
 ``m/observed``, ``m/predicted``     obs m, pred m_hat [veh]
 ``n/observed``, ``n/predicted``     obs n, pred n_hat [veh] (CAVs as vehicles)
 ``error/step``                      pred.error (fraction; null -> a gap)
-``error/time_average``              running mean of the non-null pred.error
+``error/time_average``              mean of the non-null pred.error so far (the summary's)
+``error/rolling``                   mean of the non-null pred.error of the last 300 s
 ``theta/T_s/learned``               params.T_s [s]
 ``theta/T_s/nominal``               obs L_m / (v_free_kmh / 3.6): L/v(t) [s]
 ``theta/<c>/learned``               params rho, F_veh_per_h, gamma
@@ -46,7 +47,7 @@ decode or place (on the ``log_time`` timeline only: a payload that does not deco
 from __future__ import annotations
 
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -68,6 +69,7 @@ THETA_LABEL = {
     "gamma": "γ",
 }
 VIEWER_ENTITY = "_viewer"
+ROLLING_WINDOW_S = 300.0  # the running error: mean of the non-null errors of the last 300 s
 _STATUS_KINDS = frozenset({"status", "control"})
 
 TIMELINE_SIM = "sim_time"
@@ -86,6 +88,7 @@ _STYLE: dict[str, tuple[str, tuple[int, int, int], float]] = {
     "n/predicted": ("n̂ predicted", _PREDICTED, 1.0),
     "error/step": ("error per step", (200, 60, 60), 1.0),
     "error/time_average": ("time-averaged error", (20, 20, 160), 2.0),
+    "error/rolling": (f"running error ({ROLLING_WINDOW_S:g} s mean)", (200, 130, 0), 1.5),
     "headway/delta_star": ("Δ* model headway", _PREDICTED, 2.0),
     "headway/applied": ("applied headway", _OBSERVED, 1.5),
     "headway/commanded": ("commanded headway", (60, 140, 60), 1.0),
@@ -131,6 +134,9 @@ class _Rows:
 class _SectionState:
     error_sum: float = 0.0
     error_count: int = 0
+    # the rolling window: (sim time [s], error) of the non-null errors in the last window
+    window: deque[tuple[float, float]] = field(default_factory=deque)
+    window_sum: float = 0.0
 
 
 def section_root(prefix: str, section: str) -> str:
@@ -315,20 +321,20 @@ class RerunSink:
             self.flush()
 
     def _style(self, path: str, rel: str) -> None:
+        """Static series name/colour/width, sent as a static column (``send_columns`` with
+        no index) like the data, not through rerun's batcher: the chunk order in the file,
+        and so the file, does not depend on thread timing."""
         self._styled.add(path)
         label = f"{self.prefix}: " if self.prefix else ""
         style = _STYLE.get(rel)
         if style is None:  # rejected/<role>/<reason>, _viewer/rejected/<reason>
-            self.rec.log(path, rr.SeriesLines(names=label + rel.replace("/", " ")), static=True)
-            return
-        name, color, width = style
-        if self.variant:
-            color = _VARIANT.get(color, color)
-        self.rec.log(
-            path,
-            rr.SeriesLines(names=label + name, colors=[color], widths=width),
-            static=True,
-        )
+            cols = rr.SeriesLines.columns(names=[label + rel.replace("/", " ")])
+        else:
+            name, color, width = style
+            if self.variant:
+                color = _VARIANT.get(color, color)
+            cols = rr.SeriesLines.columns(names=[label + name], colors=[color], widths=[width])
+        self.rec.send_columns(path, indexes=[], columns=cols)
 
     def _send_rejected(self, reason: str, rej: list[tuple[int, int]]) -> None:
         root = f"{self.prefix}/{VIEWER_ENTITY}" if self.prefix else VIEWER_ENTITY
@@ -390,13 +396,22 @@ class RerunSink:
             errors: list[float | None] = [m.error for m in msgs]  # type: ignore[attr-defined]
             st = self._sections[sec]
             avg: list[float | None] = []
-            for e in errors:
+            rolling: list[float | None] = []
+            win = st.window
+            for m, e in zip(msgs, errors, strict=True):
+                now = m.t * m.dt_s
                 if e is not None:
                     st.error_sum += e
                     st.error_count += 1
+                    win.append((now, e))
+                    st.window_sum += e
+                while win and win[0][0] <= now - ROLLING_WINDOW_S:
+                    st.window_sum -= win.popleft()[1]
                 avg.append(st.error_sum / st.error_count if st.error_count else None)
+                rolling.append(max(st.window_sum, 0.0) / len(win) if win else None)
             send("error/step", errors if None in errors else _f64(errors))
             send("error/time_average", avg if None in avg else _f64(avg))
+            send("error/rolling", rolling if None in rolling else _f64(rolling))
         elif kind == "params":
             for c in THETA:
                 send(f"theta/{c}/learned", col(c))
