@@ -309,7 +309,7 @@ def open_stream(
 
 def log_recordings(
     rec: rr.RecordingStream,
-    paths: Sequence[str | os.PathLike[str]],
+    paths: Sequence[str | os.PathLike[str] | Recording],
     *,
     prefixes: Sequence[str] | None = None,
     blueprint: bool = True,
@@ -317,8 +317,8 @@ def log_recordings(
     """Log MCAP recordings into ``rec``, one entity prefix per file; each series is sent as
     whole columns. Returns stats: per file and in total, messages read, logged per kind,
     rejected per reason, sections, rows, whether each file was complete."""
-    sources = [read_mcap(p) for p in paths]
-    labels = list(prefixes) if prefixes is not None else source_labels(paths)
+    sources = [p if isinstance(p, Recording) else read_mcap(p) for p in paths]
+    labels = list(prefixes) if prefixes is not None else source_labels([s.path for s in sources])
     if len(labels) != len(sources):
         raise ViewerError("one prefix per file")
     per_file = []
@@ -368,9 +368,9 @@ def log_recordings(
     }
 
 
-def _first_log_time(paths: Sequence[str | os.PathLike[str]]) -> int | None:
-    for p in paths:
-        t = read_mcap(p).recovery.first_log_time_ns
+def _first_log_time(recordings: Sequence[Recording]) -> int | None:
+    for r in recordings:
+        t = r.recovery.first_log_time_ns
         if t is not None:
             return int(t)
     return None
@@ -394,8 +394,7 @@ def mcap_to_rrd(
     paths = [mcap_path] if isinstance(mcap_path, str | os.PathLike) else list(mcap_path)
     if not paths:
         raise ViewerError("no MCAP file given")
-    for p in paths:
-        read_mcap(p)  # clear errors before anything is written
+    recordings = [read_mcap(p) for p in paths]  # clear errors before anything is written
     rid = deterministic_recording_id(paths)
     name = recording_name or " + ".join(Path(p).stem for p in paths)
     stream = open_stream(
@@ -403,11 +402,11 @@ def mcap_to_rrd(
         application_id=application_id,
         recording_id=rid,
         recording_name=name,
-        start_time_ns=_first_log_time(paths),
+        start_time_ns=_first_log_time(recordings),
         path=rrd_path,
     )
     try:
-        stats = log_recordings(stream.rec, paths, prefixes=prefixes)
+        stats = log_recordings(stream.rec, recordings, prefixes=prefixes)
     finally:
         stream.close()
     stats.update(recording_id=rid, rrd=str(rrd_path), wall_s=time.perf_counter() - t0)
@@ -689,15 +688,14 @@ def _main_files(args: argparse.Namespace, mode: str) -> int:
         )
         _warn_incomplete(st)
         return 0
-    for p in args.files:
-        read_mcap(p)
     paths = list(args.files)
+    recordings = [read_mcap(p) for p in paths]
     stream = open_stream(
         mode,
         application_id=args.application_id,
         recording_id=deterministic_recording_id(paths),
         recording_name=args.name or " + ".join(Path(p).stem for p in paths),
-        start_time_ns=_first_log_time(paths),
+        start_time_ns=_first_log_time(recordings),
         path=args.save,
         url=args.connect_viewer,
         port=args.port,
@@ -706,7 +704,7 @@ def _main_files(args: argparse.Namespace, mode: str) -> int:
         server_memory_limit=args.server_memory_limit,
     )
     try:
-        st = log_recordings(stream.rec, paths)
+        st = log_recordings(stream.rec, recordings)
         stream.rec.flush(timeout_sec=10.0)
         print(f"hqm view: {st['messages']} messages -> {stream.url}; " + _summary(st))
         _warn_incomplete(st)
