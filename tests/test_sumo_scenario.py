@@ -91,3 +91,17 @@ def test_unknown_name_lists_the_shipped_ones() -> None:
     assert "stationary" in str(e.value)
     with pytest.raises(ScenarioError):
         parse_scenario("section = 5")
+
+
+def test_hqm_publish_rejects_a_bad_scenario_naming_the_field(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from twin.cli import main
+
+    p = tmp_path / "bad.toml"
+    p.write_text('section = "x"\n[road]\nlanes_up = 2\nlanes_down = 3\n')
+    assert main(["publish", "--scenario", str(p), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "road.lanes_down" in err and "impossible" in err
+    assert main(["publish", "--headway", "-2", "--no-progress"]) == 2
+    assert "headway_s" in capsys.readouterr().err
