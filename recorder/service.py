@@ -211,6 +211,7 @@ class Recorder:
         self.unwritten = 0  # samples received but not in the file (after a write error)
         self.sample_errors = 0  # samples that failed on their own (the recording goes on)
         self._write_failed = False
+        self.receiving = False  # subscribed: between start() and stop()
         self._subscriber: Any = None
         self._drain: threading.Thread | None = None
         self._ticker: threading.Thread | None = None
@@ -234,6 +235,7 @@ class Recorder:
         )
         self._drain.start()
         self._ticker.start()
+        self.receiving = True
         return self
 
     def __enter__(self) -> Recorder:
@@ -248,7 +250,15 @@ class Recorder:
         # backpressure, every publisher on the bus.
         write = self.writer.write
         observe = self.tracker.observe
-        for sample in self._subscriber:
+        # The handler (the FIFO's receiving end), not the subscriber: after undeclare() it
+        # still yields what was queued, then ends.
+        try:
+            self._drain_from(self._subscriber.handler, write, observe)
+        except Exception as e:  # the session went away under us: nothing more will come
+            log.debug("recorder drain ended: %s", e)
+
+    def _drain_from(self, handler: Any, write: Any, observe: Any) -> None:
+        for sample in handler:
             try:
                 now = time.time_ns()
                 key = str(sample.key_expr)
@@ -326,6 +336,7 @@ class Recorder:
                 self._subscriber.undeclare()  # ends the drain loop once the FIFO is empty
             except Exception as e:  # an already-closed session: nothing more will come
                 log.debug("undeclare: %s", e)
+        self.receiving = False
         if self._drain is not None:
             self._drain.join()
         self._stopping.set()

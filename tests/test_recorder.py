@@ -341,3 +341,33 @@ def test_stop_twice_returns_the_same_summary(tmp_path, sessions):
     first = r.stop()
     assert r.stop() is first
     assert first["messages"] == 0 and first["file_bytes"] > 0
+
+
+def test_stop_drains_the_backlog_already_received(tmp_path, sessions):
+    """stop() with samples queued in the FIFO but not yet written: they are written."""
+    rec_session, pub_session = sessions
+    path = tmp_path / "burst.mcap"
+    recorder = Recorder(rec_session, path).start()
+    # a second subscriber on the recorder's session tells when zenoh has delivered all
+    probe = rec_session.declare_subscriber("hqm/**", zenoh.handlers.FifoChannel(1 << 16))
+    pub = pub_session.declare_publisher(
+        "hqm/s1/obs", congestion_control=zenoh.CongestionControl.BLOCK
+    )
+    wait_matching(pub)
+    payload = sample_messages()["obs"]
+    n = 5_000
+    stopper = threading.Thread(target=recorder.stop)
+    with recorder.writer._lock:  # the drain thread blocks on its first write: a backlog
+        for _ in range(n):
+            pub.put(payload)
+        for _ in range(n):
+            probe.recv()
+        stopper.start()  # undeclares while the FIFO holds ~n samples
+        assert wait_until(lambda: not recorder.receiving, 10)
+        assert stopper.is_alive()  # waiting for the drain, which waits for the lock
+    stopper.join(30)
+    summary = recorder.stop()
+    probe.undeclare()
+    rec = open_recording(path)
+    assert rec.complete
+    assert summary["messages"] == rec.message_count == summary["messages_in_file"] == n
