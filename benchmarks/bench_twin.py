@@ -6,9 +6,10 @@
 
 ``latency``: a twin in this process, obs for one section at 100 Hz from another session; the
 time from put(obs) to the arrival of its pred (target p99 <= 5 ms).
-``sections``: ``hqm twin`` as a subprocess pinned to one core (taskset), N synthetic sections
-at 1 Hz from this process; for each step the lag from publishing the step to the arrival of
-its last pred, preds lost, and the twin's RSS over time (target: N >= 1000 in real time, 0
+``sections``: ``hqm twin`` as a subprocess pinned to one core (taskset -c 1), N synthetic
+sections at 1 Hz from this process, ``hqm record`` as a second subprocess (core 0) recording
+everything; from the recording, for each step the lag from publishing the step to the
+recorder's receipt of its last pred, preds lost, and the twin's RSS over time (target: N >= 1000 in real time, 0
 lost over 10 minutes).
 ``memory``: the twin subprocess fed N sections × STEPS at full speed; its RSS at each tenth
 of the run (target: flat).
@@ -19,8 +20,10 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
+import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -103,10 +106,10 @@ def latency(n: int, rate_hz: float) -> None:
     )
 
 
-def _twin_proc(ep: str) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "twin.cli", "twin", "--listen", ep, "--status-interval", "5"]
+def _proc(args: list[str], core: int) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "twin.cli", *args]
     if shutil.which("taskset"):
-        cmd = ["taskset", "-c", "1", *cmd]
+        cmd = ["taskset", "-c", str(core), *cmd]
     return subprocess.Popen(
         cmd,
         stdout=subprocess.DEVNULL,
@@ -116,68 +119,77 @@ def _twin_proc(ep: str) -> subprocess.Popen:
 
 
 def sections(n: int, duration: int, rate: float | None, label: str) -> dict:
+    """Twin subprocess on core 1; recorder subprocess and this publisher on core 0."""
+    from replay.reader import open_recording
+
     ep = f"tcp/127.0.0.1:{bus.free_port()}"
-    proc = _twin_proc(ep)
+    tmp = Path(tempfile.mkdtemp(prefix="hqm-bench-"))
+    rec_path = tmp / "load.mcap"
+    recorder = _proc(["record", "--out", str(rec_path), "--listen", ep], 0)
+    time.sleep(1.0)
+    twin = _proc(["twin", "--connect", ep, "--status-interval", "5"], 1)
+    rss: list[float] = []
     try:
         corridor = make_corridor(n, duration, seed=11)
         with zenoh.open(bus.make_config(bus.BusOptions(connect=(ep,)))) as s:
-            deadline = time.monotonic() + 30
-            probe = s.declare_publisher("hqm/probe/obs")
-            while not probe.matching_status.matching and time.monotonic() < deadline:
-                time.sleep(0.05)
-            probe.undeclare()
-            got = np.zeros(duration, dtype=np.int64)
-            last = np.zeros(duration)
-            lock = threading.Lock()
-
-            def on_pred(smp: zenoh.Sample) -> None:
-                b = smp.payload.to_bytes()
-                i = b.index(b'"t":') + 4
-                t = int(b[i : b.index(b",", i)])
-                with lock:
-                    got[t] += 1
-                    last[t] = time.perf_counter()
-
-            sub = s.declare_subscriber(
-                "hqm/*/pred",
-                on_pred,
-            )
-            # warm the JIT so the first real step is not a compile
-            rss: list[tuple[float, float]] = []
+            up = threading.Event()
+            st = s.declare_subscriber("hqm/_twin/status", lambda _s: up.set())
+            if not up.wait(60):
+                raise RuntimeError("the twin did not come up")
+            st.undeclare()
+            time.sleep(0.5)
             stop = threading.Event()
 
             def sample_rss() -> None:
                 while not stop.wait(5):
-                    rss.append((time.perf_counter(), rss_mb(proc.pid)))
+                    rss.append(rss_mb(twin.pid))
 
             th = threading.Thread(target=sample_rss, daemon=True)
             th.start()
-            t0 = time.perf_counter()
+            t0_ns = time.time_ns()
             summary = publish_corridor(s, corridor, run_id=f"load-{label}", realtime=rate)
-            deadline = time.monotonic() + 60
-            while got.sum() < n * duration and time.monotonic() < deadline:
-                time.sleep(0.05)
+            # wait until the recorder file stops growing (the twin has caught up)
+            last, still = -1, 0
+            while still < 4:
+                time.sleep(0.5)
+                size = rec_path.stat().st_size if rec_path.exists() else 0
+                still = still + 1 if size == last else 0
+                last = size
             stop.set()
-            sub.undeclare()
-        step_t = t0 + np.arange(duration) / (rate or np.inf)
-        lag = last - step_t if rate else None
-        lost = int(n * duration - got.sum())
+        recorder.send_signal(signal.SIGINT)
+        recorder.wait(60)
+        got = np.zeros(duration, dtype=np.int64)
+        last_ns = np.zeros(duration, dtype=np.int64)
+        for m in open_recording(rec_path).messages():
+            if m.kind == "pred":
+                b = m.data
+                i = b.index(b'"t":') + 4
+                t = int(b[i : b.index(b",", i)])
+                got[t] += 1
+                last_ns[t] = max(last_ns[t], m.log_time_ns)
         out = {
             "n": n,
             "duration": duration,
-            "lost": lost,
+            "lost": int(n * duration - got.sum()),
             "publisher": summary,
-            "rss_mb": [round(r, 1) for _, r in rss],
+            "rss_mb": [round(r, 1) for r in rss],
         }
-        if lag is not None:
+        if rate:
+            step_ns = t0_ns + (np.arange(duration) / rate * 1e9).astype(np.int64)
             ok = got == n
-            out["lag_p50_s"] = float(np.percentile(lag[ok], 50)) if ok.any() else None
-            out["lag_p99_s"] = float(np.percentile(lag[ok], 99)) if ok.any() else None
-            out["lag_max_s"] = float(lag[ok].max()) if ok.any() else None
+            lag = (last_ns - step_ns)[ok] / 1e9
+            out["lag_p50_s"] = float(np.percentile(lag, 50)) if ok.any() else None
+            out["lag_p99_s"] = float(np.percentile(lag, 99)) if ok.any() else None
+            out["lag_max_s"] = float(lag.max()) if ok.any() else None
+        else:
+            out["wall_s"] = (int(last_ns.max()) - t0_ns) / 1e9
         return out
     finally:
-        proc.terminate()
-        proc.wait(30)
+        for p in (twin, recorder):
+            if p.poll() is None:
+                p.terminate()
+                p.wait(30)
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def main() -> int:
@@ -206,7 +218,10 @@ def main() -> int:
     else:
         n = a.n or 20
         r = sections(n, a.steps, None, "mem")
-        print(f"twin memory, {n} sections × {a.steps} steps at full speed (lost {r['lost']}):")
+        print(
+            f"twin memory, {n} sections × {a.steps} steps at full speed (lost {r['lost']}, "
+            f"{r['wall_s']:.1f} s):"
+        )
         print("  RSS MB every 5 s:", r["rss_mb"])
     return 0
 

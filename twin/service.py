@@ -117,6 +117,8 @@ class TwinService:
         self._sub = self.session.declare_subscriber(
             self.key_expr, zenoh.handlers.FifoChannel(self.queue_size)
         )
+        self.publish_status()  # announce: a status with nothing received says "I am up"
+        self._next_status = time.monotonic() + self.status_interval_s
         self._thread = threading.Thread(target=self._run, name="hqm-twin", daemon=True)
         self._thread.start()
         return self
