@@ -28,9 +28,10 @@ time − L/v on the section) is kept beside it as ``section_*``.
 
 Runs are spread over ``jobs`` worker processes (multiprocessing, spawn: one libsumo per
 process). Each finished run is appended to ``DIR/runs.jsonl`` at once, so an interrupted
-sweep resumes where it stopped (runs of the same scenario, Δ, seed, duration and drain are
-taken from the file). At the end ``DIR/sweep.csv`` (one row per run) and ``DIR/sweep.json``
-(options, every run, the statistics) are written.
+sweep resumes where it stopped (runs of the same scenario, Δ, seed, duration, drain and drawn
+demand — a hash of the departures, so a change in the demand code never mixes two demands
+under one seed — are taken from the file). At the end ``DIR/sweep.csv`` (one row per run)
+and ``DIR/sweep.json`` (options, every run, the statistics) are written.
 """
 
 from __future__ import annotations
@@ -94,6 +95,12 @@ def parse_deltas(spec: str) -> tuple[float, ...]:
     if not vals or any(not math.isfinite(v) or v < 0 for v in vals):
         raise ValueError(f"--deltas {spec!r}: expected finite values >= 0")
     return tuple(sorted(set(vals)))
+
+
+def demand_fingerprint(demand: Any) -> str:
+    """A hash of one run's drawn departures (CRN holds only for equal demands)."""
+    text = json.dumps([demand.human_departs, demand.platoon_departs, demand.platoon_size])
+    return hashlib.sha256(text.encode()).hexdigest()[:12]
 
 
 def scenario_fingerprint(scenario: Scenario) -> str:
@@ -170,6 +177,7 @@ def simulate(task: RunTask) -> dict[str, Any]:
                 pass
             outcomes = tb.outcomes()
             summary = tb.summary()
+            demand_fp = demand_fingerprint(tb.demand)
             passing = tb.platoon_passing_times()
         trips = _tripinfo(trip_path)
     gaps = np.diff(np.asarray(passing)) if len(passing) > 1 else np.zeros(0)
@@ -178,6 +186,7 @@ def simulate(task: RunTask) -> dict[str, Any]:
         "delta_s": task.delta_s,
         "rep": task.rep,
         "seed": task.seed,
+        "demand": demand_fp,
         **trips,
         **{f"section_{c}_s": sec[c] for c in CLASSES},
         "platoons_passed": len(passing),
@@ -320,8 +329,8 @@ class SweepOptions:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-def _key(fp: str, duration_s: float, drain_s: float, delta: float, seed: int) -> str:
-    return f"{fp}|{duration_s:g}|{drain_s:g}|{delta:g}|{seed}"
+def _key(fp: str, duration_s: float, drain_s: float, delta: float, seed: int, demand: str) -> str:
+    return f"{fp}|{duration_s:g}|{drain_s:g}|{delta:g}|{seed}|{demand}"
 
 
 def _load_done(path: Path) -> dict[str, dict[str, Any]]:
@@ -358,9 +367,12 @@ def run_sweep(
     reps = list(range(opts.replications))
     tasks: list[RunTask] = []
     runs: list[dict[str, Any]] = []
+    from publishers import demand as demand_mod
+
     for r in reps:  # replication-major: a partial sweep still has whole replications
+        dfp = demand_fingerprint(demand_mod.draw(sc.with_overrides(seed=opts.seed + r)))
         for d in opts.deltas:
-            k = _key(fp, sc.duration_s, opts.drain_s, d, opts.seed + r)
+            k = _key(fp, sc.duration_s, opts.drain_s, d, opts.seed + r, dfp)
             if k in done:
                 runs.append({**done[k], "rep": r})
             else:
@@ -370,7 +382,9 @@ def run_sweep(
     try:
         with runs_path.open("a", encoding="utf-8") as f:
             for res in _map(simulate, tasks, opts.jobs):
-                res["key"] = _key(fp, sc.duration_s, opts.drain_s, res["delta_s"], res["seed"])
+                res["key"] = _key(
+                    fp, sc.duration_s, opts.drain_s, res["delta_s"], res["seed"], res["demand"]
+                )
                 f.write(json.dumps(res) + "\n")
                 f.flush()
                 runs.append(res)

@@ -129,7 +129,8 @@ def test_every_file_is_written(tiny) -> None:
             assert (out / f"sweep-{sw}" / name).stat().st_size > 0
     for sc in ("stationary", "nonstationary", "moderate", "long"):
         d = out / "runs" / f"{sc}-s1"
-        for name in ("run.mcap", "summary.json", "paper.mcap", "paper.summary.json"):
+        for name in ("run.mcap", "summary.json", "paper.mcap", "paper.summary.json",
+                     "paper_exact.mcap", "paper_exact.summary.json"):  # fmt: skip
             assert (d / name).stat().st_size > 0, (sc, name)
 
 
@@ -155,7 +156,7 @@ def test_run_values_are_sane(tiny) -> None:
     assert [r["scenario"] for r in res["runs"]] == ["stationary", "nonstationary", "moderate",
                                                     "long"]  # fmt: skip
     for r in res["runs"]:
-        for var in ("defaults", "paper"):
+        for var in ("defaults", "paper", "paper_exact"):
             v = r[var]
             assert 0.0 < v["error"]["whole_run"] < 0.5, (r["scenario"], var)
             assert v["error"]["after_warmup"] is None  # the run is shorter than 400 s
@@ -165,9 +166,12 @@ def test_run_values_are_sane(tiny) -> None:
             assert v["messages"]["obs"] == DURATION
         assert all(r["defaults"]["checks"].values())
         assert r["defaults"]["publisher"]["collisions"] == 0
-    # the paper variant is another trainer on the same data: other θ paths
+    # the paper's trainer is another trainer on the same data: other θ paths
     st = next(r for r in res["runs"] if r["scenario"] == "stationary")
     assert st["defaults"]["error"]["whole_run"] != st["paper"]["error"]["whole_run"]
+    # with less history than J1's 600-s window, the windowed and the full J1 are the same
+    assert st["paper"]["theta"] == st["paper_exact"]["theta"]
+    assert st["paper"]["error"] == st["paper_exact"]["error"]
 
 
 def test_sweep_values_are_sane_and_csv_matches_json(tiny) -> None:
@@ -215,8 +219,8 @@ def test_report_table_figures_are_the_json_results(tiny) -> None:
     for row in results["table"]:
         cells = table[row["figure"]]
         assert cells[0] == row["paper"]
-        for cell, col in zip(cells[1:], ("ours", "paper_variant"), strict=True):
-            want = [round(v, d) for v, d in row[col]["values"]]
+        for cell, col in zip(cells[1:], ("defaults", "paper", "paper_exact"), strict=True):
+            want = [round(v, d) for v, d in row["cells"][col]["values"]]
             assert _subsequence(want, _cell_numbers(cell)), (row["figure"], cell, want)
     # and the JSON's table comes from the per-run summaries
     runs = {(r["scenario"], r["seed"]): r for r in results["runs"]}
@@ -227,6 +231,9 @@ def test_report_table_figures_are_the_json_results(tiny) -> None:
     )
     assert _cell_numbers(cell[2])[0] == pytest.approx(
         round(100 * st["paper"]["error"]["whole_run"], 2)
+    )
+    assert _cell_numbers(cell[3])[0] == pytest.approx(
+        round(100 * st["paper_exact"]["error"]["whole_run"], 2)
     )
     ns = runs[("nonstationary", 1)]
     cell = table["nowcast error, whole run, non-stationary"]
@@ -255,7 +262,7 @@ def test_runs_csv_matches_results(tiny) -> None:
     out, res, _ = tiny
     with (out / "runs.csv").open() as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 2 * len(res["runs"])
+    assert len(rows) == 3 * len(res["runs"])
     for row in rows:
         r = next(x for x in res["runs"] if x["scenario"] == row["scenario"])
         v = r[row["variant"]]

@@ -7,9 +7,10 @@ What it runs (``--out DIR``):
    files it writes into ``DIR/scenarios/`` (:mod:`twin.report_scenarios`: ``moderate``, the
    second sweep demand, and ``long``, a case the paper does not have), each for every seed
    (``--seeds``, at least 3 for the real report: mean ± spread, never one lucky run).
-2. For every recording, a what-if replay with the paper's own variant
-   (:meth:`twin.trainer.TrainerConfig.paper`: J₁ and the faithful discharge rule), which costs
-   no SUMO run (:func:`replay.verb.rerun`).
+2. For every recording, what-if replays with the paper's own trainer
+   (:meth:`twin.trainer.TrainerConfig.paper`: J₁ and the faithful discharge rule; as shipped
+   its J₁ is a 600-s sliding window, so a second replay uses the full-history J₁ of the
+   paper's Algorithm 1, ``mode="exact"``), which cost no SUMO run (:func:`replay.verb.rerun`).
 3. The headway sweep (:mod:`publishers.sweep`) at the paper's congested demand
    (``stationary``) and at the moderate one, to set the twin's Δ* beside the simulated optimum.
 4. ``DIR/REPORT.md`` with the table (ours against the paper's), ``DIR/*.png`` figures
@@ -17,9 +18,9 @@ What it runs (``--out DIR``):
    summaries they come from) and ``DIR/runs.csv`` (one row per run and variant).
 
 Everything is resumable: a run whose ``DIR/runs/<scenario>-s<seed>/report_key.json`` matches
-(same scenario content, duration, seed and trainer configs) is read back instead of run
-again, and the sweeps resume from their ``runs.jsonl``. So ``hqm sweep --out DIR/sweep-...``
-started earlier with the same settings feeds the report.
+(same scenario content, duration, seed, drawn demand and trainer configs) is read back
+instead of run again, and the sweeps resume from their ``runs.jsonl``. So an
+``hqm sweep --out DIR/sweep-...`` started earlier with the same settings feeds the report.
 """
 
 from __future__ import annotations
@@ -41,6 +42,15 @@ import numpy as np
 from twin.report_scenarios import write_scenarios
 
 MAIN_SCENARIOS = ("stationary", "nonstationary")
+# the trainer variants of every run: the defaults (the recorded run itself), the paper's own
+# trainer as TrainerConfig.paper() has it (fast mode: J1 as a 600-s sliding-window mean), and
+# the same with the full-history J1 of the paper's Algorithm 1 (exact mode)
+VARIANTS = ("defaults", "paper", "paper_exact")
+VARIANT_LABEL = {
+    "defaults": "ours (defaults)",
+    "paper": "paper's trainer, windowed J₁",
+    "paper_exact": "paper's trainer, full J₁",
+}
 EXTRA_SCENARIOS = ("moderate", "long")
 SWEEP_SCENARIOS = ("stationary", "moderate")  # congested (paper) and moderate demand
 
@@ -65,13 +75,24 @@ class ReportOptions:
 # --------------------------------------------------------------------------- one run
 
 
-def _run_key(scenario: Any, duration_s: float, seed: int) -> dict[str, Any]:
-    from publishers.sweep import scenario_fingerprint
+def _extra_variants() -> dict[str, Any]:
+    from dataclasses import replace
+
     from twin.trainer import TrainerConfig
 
+    return {"paper_exact": replace(TrainerConfig.paper(), mode="exact")}
+
+
+def _run_key(scenario: Any, duration_s: float, seed: int) -> dict[str, Any]:
+    from publishers import demand
+    from publishers.sweep import demand_fingerprint, scenario_fingerprint
+    from twin.trainer import TrainerConfig
+
+    drawn = demand.draw(scenario.with_overrides(duration_s=duration_s, seed=seed))
     return {
         "scenario": scenario.name,
         "fingerprint": scenario_fingerprint(scenario),
+        "demand": demand_fingerprint(drawn),
         "duration_s": duration_s,
         "seed": seed,
         "defaults": TrainerConfig().to_dict(),
@@ -190,6 +211,7 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
     from twin.run import RunOptions, run
     from twin.trainer import TrainerConfig
 
+    extra_variants = _extra_variants()
     out = Path(task["out"])
     sc = load_scenario(task["scenario"])
     duration = task["duration_s"] if task["duration_s"] is not None else sc.duration_s
@@ -228,20 +250,42 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
         np.savez_compressed(out / "series.npz", **extract_series(out / "run.mcap"))
         np.savez_compressed(out / "paper_series.npz", **extract_series(out / "paper.mcap"))
         key_path.write_text(json.dumps(key, indent=2) + "\n")
-    summary = json.loads((out / "summary.json").read_text())
-    paper = json.loads((out / "paper.summary.json").read_text())
-    series = dict(np.load(out / "series.npz"))
-    paper_series = dict(np.load(out / "paper_series.npz"))
-    return {
+    # further what-if variants, each cached under its own key (added without re-running SUMO)
+    for var, cfg in extra_variants.items():
+        vkey = {**key, "variant": cfg.to_dict()}
+        vkey_path = out / f"{var}.key.json"
+        vfiles = [out / f"{var}.summary.json", out / f"{var}_series.npz"]
+        ok = vkey_path.is_file() and all(p.is_file() for p in vfiles)
+        if ok:
+            try:
+                ok = json.loads(vkey_path.read_text()) == json.loads(json.dumps(vkey))
+            except json.JSONDecodeError:
+                ok = False
+        if not ok:
+            vkey_path.unlink(missing_ok=True)
+            rerun(
+                out / "run.mcap",
+                out / f"{var}.mcap",
+                TwinConfig(trainer=cfg),
+                note=f"hqm report: what-if variant {var}",
+            )
+            np.savez_compressed(out / f"{var}_series.npz", **extract_series(out / f"{var}.mcap"))
+            vkey_path.write_text(json.dumps(vkey, indent=2) + "\n")
+    res: dict[str, Any] = {
         "scenario": sc.name,
         "seed": task["seed"],
         "duration_s": duration,
         "dir": str(out),
         "reused": reused,
-        "wall_s": time.monotonic() - t0,
-        "defaults": _compact(summary, series),
-        "paper": _compact(paper, paper_series),
     }
+    for var in VARIANTS:
+        summ = "summary.json" if var == "defaults" else f"{var}.summary.json"
+        ser = "series.npz" if var == "defaults" else f"{var}_series.npz"
+        with np.load(out / ser) as z:
+            series = {k: z[k] for k in z.files}
+        res[var] = _compact(json.loads((out / summ).read_text()), series)
+    res["wall_s"] = time.monotonic() - t0
+    return res
 
 
 def _pool_map(fn: Any, tasks: list[dict[str, Any]], jobs: int, progress: Any = None) -> list:
@@ -297,7 +341,7 @@ def aggregate(runs: list[dict[str, Any]]) -> dict[str, Any]:
     for name in dict.fromkeys(r["scenario"] for r in runs):  # in run order
         rs = sorted((r for r in runs if r["scenario"] == name), key=lambda r: r["seed"])
         agg[name] = {"seeds": [r["seed"] for r in rs]}
-        for var in ("defaults", "paper"):
+        for var in VARIANTS:
             a: dict[str, Any] = {"error": {}, "theta": {}, "theta_second_half": {}}
             for k in ERROR_KEYS:
                 a["error"][k] = mean_sd([r[var]["error"].get(k) for r in rs])
@@ -362,7 +406,8 @@ def build_report(opts: ReportOptions) -> dict[str, Any]:
         opts.jobs,
         progress=lambda r: say(
             f"  {r['scenario']} seed {r['seed']}: error {_pct(r['defaults']['error']['whole_run'])}"
-            f" (paper variant {_pct(r['paper']['error']['whole_run'])})"
+            f" (paper's trainer {_pct(r['paper']['error']['whole_run'])}, full J1 "
+            f"{_pct(r['paper_exact']['error']['whole_run'])})"
             f"{' [reused]' if r['reused'] else ''} {r['wall_s']:.0f} s"
         ),
     )
@@ -484,7 +529,7 @@ def _write_runs_csv(path: Path, runs: list[dict[str, Any]]) -> None:
         w = csv.DictWriter(f, fieldnames=RUN_CSV)
         w.writeheader()
         for r in runs:
-            for var in ("defaults", "paper"):
+            for var in VARIANTS:
                 v = r[var]
                 w.writerow(
                     {

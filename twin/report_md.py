@@ -20,7 +20,13 @@ PAPER = {
     "sim_opt": "4.5 s",
 }
 TARGET = {"stationary": 0.10, "nonstationary": 0.08}
-COLUMNS = ("figure", "paper", "ours (defaults)", "paper variant (what-if)")
+COLUMNS = (
+    "figure",
+    "paper",
+    "ours (hqm run defaults)",
+    "paper's trainer, windowed J₁ (what-if)",
+    "paper's trainer, full J₁ (what-if)",
+)
 
 
 def _f(x: float | None, d: int) -> str:
@@ -58,13 +64,17 @@ class _Cell:
         return {"text": "".join(self.parts) or "—", "values": self.values}
 
 
-def _row(key: str, figure: str, paper: str, ours: _Cell, variant: _Cell) -> dict[str, Any]:
+VARIANTS = ("defaults", "paper", "paper_exact")
+VNAME = {"defaults": "defaults", "paper": "paper, windowed J₁", "paper_exact": "paper, full J₁"}
+
+
+def _row(key: str, figure: str, paper: str, make: Any) -> dict[str, Any]:
+    """One table row; ``make(var) -> _Cell`` builds the cell of each trainer variant."""
     return {
         "key": key,
         "figure": figure,
         "paper": paper,
-        "ours": ours.as_dict(),
-        "paper_variant": variant.as_dict(),
+        "cells": {v: make(v).as_dict() for v in VARIANTS},
     }
 
 
@@ -94,8 +104,7 @@ def main_table(results: dict[str, Any]) -> list[dict[str, Any]]:
                     f"err_{k}_{n}",
                     f"nowcast error, {what}, {label[n]}",
                     paper,
-                    _Cell().pm(a["defaults"]["error"][k], 2, 100, " %"),
-                    _Cell().pm(a["paper"]["error"][k], 2, 100, " %"),
+                    lambda v, a=a, k=k: _Cell().pm(a[v]["error"][k], 2, 100, " %"),
                 )
             )
     for n in ("stationary", "nonstationary"):
@@ -114,8 +123,7 @@ def main_table(results: dict[str, Any]) -> list[dict[str, Any]]:
                     f"forecast_{h}s_{n}",
                     f"forecast error {h} s ahead, {label[n]}",
                     "—",
-                    fc("defaults"),
-                    fc("paper"),
+                    fc,
                 )
             )
     for n in ("stationary", "nonstationary"):
@@ -127,8 +135,7 @@ def main_table(results: dict[str, Any]) -> list[dict[str, Any]]:
                 f"theta_{n}",
                 f"learned T / F / γ / ρ (end of run), {label[n]}",
                 PAPER["theta_stationary"] if n == "stationary" else "T tracks L/v(t)",
-                _theta_cell(a["defaults"]["theta"]),
-                _theta_cell(a["paper"]["theta"]),
+                lambda v, a=a: _theta_cell(a[v]["theta"]),
             )
         )
     if "nonstationary" in agg:
@@ -138,8 +145,7 @@ def main_table(results: dict[str, Any]) -> list[dict[str, Any]]:
                 "T_corr_nonstationary",
                 "correlation of learned T with L/v(t), non-stationary",
                 "tracks (no figure)",
-                _Cell().pm(a["defaults"]["T_corr"], 2),
-                _Cell().pm(a["paper"]["T_corr"], 2),
+                lambda v, a=a: _Cell().pm(a[v]["T_corr"], 2),
             )
         )
     for n, sw in results.get("sweeps", {}).items():
@@ -152,8 +158,7 @@ def main_table(results: dict[str, Any]) -> list[dict[str, Any]]:
                 f"delta_star_{n}",
                 f"model headway Δ* = (l/γ)/(F−b), 2nd half, {demand}",
                 PAPER["delta_star"] if n == "stationary" else "—",
-                _dstar_cell(a["defaults"]["delta_star"]),
-                _dstar_cell(a["paper"]["delta_star"]),
+                lambda v, a=a: _dstar_cell(a[v]["delta_star"]),
             )
         )
         opt = sw["optimum"]
@@ -171,18 +176,17 @@ def main_table(results: dict[str, Any]) -> list[dict[str, Any]]:
                 f"sim_opt_{n}",
                 f"simulated optimal headway (sweep, average delay), {demand}",
                 PAPER["sim_opt"] if n == "stationary" else "—",
-                c,
-                _Cell().text("(same SUMO sweep)"),
+                lambda v, c=c: c if v == "defaults" else _Cell().text("(same SUMO sweep)"),
             )
         )
         inside = sw["twin_in_interval"]
+        yn = f"{_yn(inside['bootstrap'])} / {_yn(inside['indistinguishable'])}"
         rows.append(
             _row(
                 f"delta_star_inside_{n}",
                 f"Δ* inside the optimum's interval (bootstrap / n.s. set), {demand}",
                 "yes (4.4 vs 4.5 s)" if n == "stationary" else "—",
-                _Cell().text(f"{_yn(inside['bootstrap'])} / {_yn(inside['indistinguishable'])}"),
-                _Cell().text("—"),
+                lambda v, t=yn: _Cell().text(t if v == "defaults" else "—"),
             )
         )
     for n in agg:
@@ -194,8 +198,7 @@ def main_table(results: dict[str, Any]) -> list[dict[str, Any]]:
                 f"err_whole_run_{n}",
                 f"nowcast error, whole run, {n} (not in the paper)",
                 "—",
-                _Cell().pm(a["defaults"]["error"]["whole_run"], 2, 100, " %"),
-                _Cell().pm(a["paper"]["error"]["whole_run"], 2, 100, " %"),
+                lambda v, a=a: _Cell().pm(a[v]["error"]["whole_run"], 2, 100, " %"),
             )
         )
     return rows
@@ -212,7 +215,7 @@ def _yn(x: bool | None) -> str:
 def table_md(rows: list[dict[str, Any]]) -> str:
     lines = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
     for r in rows:
-        cells = [r["figure"], r["paper"], r["ours"]["text"], r["paper_variant"]["text"]]
+        cells = [r["figure"], r["paper"], *(r["cells"][v]["text"] for v in VARIANTS)]
         lines.append("| " + " | ".join(c.replace("|", "/") for c in cells) + " |")
     return "\n".join(lines)
 
@@ -257,14 +260,20 @@ def _errors_section(results: dict[str, Any]) -> list[str]:
         "|---|---|---|---|---|---|---|---|",
     ]
     for n, a in agg.items():
-        for var, vname in (("defaults", "defaults"), ("paper", "paper variant")):
+        for var in VARIANTS:
+            vname = VNAME[var]
             e = a[var]["error"]
             cells = [_pm(e[k], 2, 100) for k in (
                 "whole_run", "after_warmup", "forecast_60s", "persistence_60s",
                 "forecast_300s", "persistence_300s",
             )]  # fmt: skip
             out.append(f"| {n} | {vname} | " + " | ".join(cells) + " |")
-    out += ["", "Per seed (whole-run nowcast error, defaults / paper variant):", ""]
+    out += [
+        "",
+        "Per seed, whole-run nowcast error in % (defaults / paper's trainer windowed J₁ "
+        "/ full J₁):",
+        "",
+    ]
     out += ["| scenario | " + " | ".join(f"seed {s}" for s in results["options"]["seeds"]) + " |"]
     out += ["|---|" + "---|" * len(results["options"]["seeds"])]
     for n in agg:
@@ -274,9 +283,8 @@ def _errors_section(results: dict[str, Any]) -> list[str]:
             if r is None:
                 cells.append("—")
                 continue
-            d, p = r["defaults"]["error"]["whole_run"], r["paper"]["error"]["whole_run"]
-            cells.append(f"{_f(100 * d if d is not None else None, 2)} / "
-                         f"{_f(100 * p if p is not None else None, 2)} %")  # fmt: skip
+            es = [r[v]["error"]["whole_run"] for v in VARIANTS]
+            cells.append(" / ".join(_f(None if e is None else 100 * e, 2) for e in es))
         out.append(f"| {n} | " + " | ".join(cells) + " |")
     return out
 
@@ -294,7 +302,8 @@ def _theta_section(results: dict[str, Any]) -> list[str]:
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for n, a in agg.items():
-        for var, vname in (("defaults", "defaults"), ("paper", "paper variant")):
+        for var in VARIANTS:
+            vname = VNAME[var]
             v = a[var]
             out.append(
                 f"| {n} | {vname} | {_pm(v['theta']['T_s'], 1)} | "
@@ -401,10 +410,11 @@ METHOD = """\
 
 - **Runs** are the full main job (`hqm run`: SUMO/libsumo publisher → zenoh → online twin →
   MCAP recorder), trainer defaults (J₂, α = 0.99, fast windowed cost, work-conserving
-  discharge), the same configuration in every scenario. **Paper variant**: the same
-  recordings replayed through `TrainerConfig.paper()` (J₁ — in the fast mode a 600-s
-  sliding-window mean — and the faithful `paper` discharge rule, in which a platoon leaves
-  once the capacity accumulated while it waits reaches l/γ); no SUMO involved.
+  discharge), the same configuration in every scenario. **The paper's trainer**: the same
+  recordings replayed through `TrainerConfig.paper()` (J₁ and the faithful `paper` discharge
+  rule, in which a platoon leaves once the capacity accumulated while it waits reaches l/γ):
+  as shipped, whose fast mode makes J₁ a 600-s sliding-window mean, and with `mode = exact`,
+  the full-history J₁ of the paper's Algorithm 1; no SUMO involved.
 - **Errors** (DESIGN.md): mean over t of |(m̂+n̂) − (m+n)| / (m+n), steps with m+n = 0 left
   out; nowcast = the model at t with θ*(t) on the trajectory its cost is evaluated on.
   Forecast H s ahead: from the state and θ at t, the inflows held at their mean of the last
@@ -418,7 +428,11 @@ METHOD = """\
   section-only delay would miss its cost; the section-only figure is in the CSV too); each run
   goes on after the demand ends until the road is empty. Optimum = argmin of the mean;
   interval = bootstrap over replications (resampled jointly at every Δ) of the argmin, and
-  the set of Δ whose paired difference to the best is not significant at 95 %.
+  the set of Δ whose paired difference to the best is not significant at 95 % (no
+  multiplicity correction, so a generous set). The grid is discrete: Δ* counts as inside an
+  interval when it lies within half a grid step of it.
+- **Budget**: 2 cores shared with other work. A finer Δ grid buys resolution the noise does
+  not allow; a coarser grid with more replications resolves more (see the intervals).
 """
 
 
@@ -443,9 +457,11 @@ def render(results: dict[str, Any]) -> str:
         "",
         "## The table: ours beside the paper's",
         "",
-        "*ours* = `hqm run` defaults; *paper variant* = what-if replay of the same recordings "
-        "with the paper's trainer (J₁ + its discharge rule). Mean ± sd over "
-        f"{len(seeds)} seed(s).",
+        "*ours* = `hqm run` defaults (J₂, α = 0.99, work-conserving discharge); the paper's "
+        "trainer = what-if replays of the same recordings with `TrainerConfig.paper()` (J₁ + "
+        "the paper's discharge rule), once as shipped (fast mode: J₁ over a 600-s sliding "
+        "window) and once with the full-history J₁ of Algorithm 1 (`mode = exact`). Mean ± sd "
+        f"over {len(seeds)} seed(s).",
         "",
         table_md(results["table"]),
         "",
@@ -476,5 +492,5 @@ def print_table(results: dict[str, Any]) -> None:
     for c in COLUMNS:
         t.add_column(c)
     for r in results["table"]:
-        t.add_row(r["figure"], r["paper"], r["ours"]["text"], r["paper_variant"]["text"])
+        t.add_row(r["figure"], r["paper"], *(r["cells"][v]["text"] for v in VARIANTS))
     Console().print(t)
