@@ -138,7 +138,7 @@ def record(opts: RecordOptions) -> int:
     from twin.bus import BusError, open_session
 
     err = Console(stderr=True)
-    out = Console()
+    out = Console() if sys.stdout.isatty() else Console(width=120)  # a log keeps all columns
     handler = RichHandler(console=err, show_time=False, show_path=False, markup=False)
     logging.getLogger("hqm").addHandler(handler)
     logging.getLogger("hqm").setLevel(logging.INFO)
