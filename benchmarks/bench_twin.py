@@ -9,8 +9,8 @@ time from put(obs) to the arrival of its pred (target p99 <= 5 ms).
 ``sections``: ``hqm twin`` as a subprocess pinned to one core (taskset -c 1), N synthetic
 sections at 1 Hz from this process, ``hqm record`` as a second subprocess (core 0) recording
 everything; from the recording, for each step the lag from publishing the step to the
-recorder's receipt of its last pred, preds lost, and the twin's RSS over time (target: N >= 1000 in real time, 0
-lost over 10 minutes).
+recorder's receipt of its last pred, preds lost, and the twin's RSS over time (target:
+N >= 1000 in real time, 0 lost over 10 minutes).
 ``memory``: the twin subprocess fed N sections × STEPS at full speed; its RSS at each tenth
 of the run (target: flat).
 """

@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 
 import zenoh
-from zenoh_util import loopback_pair
+from zenoh_util import Collector, loopback_pair, wait_matching
 
 from recorder.service import Recorder
 from recorder.writer import McapRecorder
@@ -143,8 +143,12 @@ def test_publish_rate_max_into_live_twin_reproduces_outputs(tmp_path: Path) -> N
         zenoh.open(bus.make_config(connect)) as s_pub,
     ):
         rec = Recorder(s_rec, tmp_path / "again.mcap").start()
+        up = Collector(s_pub, "hqm/_twin/status")
+        wait_matching(s_twin.declare_publisher("hqm/_twin/status"))
         svc = TwinService(s_twin, cfg).start()
-        time.sleep(0)  # both declared; publish() waits for matching subscribers
+        # the twin's first status comes after its subscriber's declaration on the same link
+        assert up.wait(lambda s: len(s) > 0, timeout=30)
+        up.close()
         s = publish(s_pub, GOLDEN / "run.mcap", rate=None, topics=["hqm/*/obs"])
         assert s["sent"] == 180
         assert rec.wait_for({"hqm/stationary/policy": 180}, timeout=30)
