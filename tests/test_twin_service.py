@@ -79,8 +79,11 @@ def _run(inject: bool) -> tuple[dict[str, list[bytes]], dict[str, int], Status]:
         zenoh.open(bus.make_config(listen)) as s_twin,
         zenoh.open(bus.make_config(connect)) as s_io,
     ):
-        svc = TwinService(s_twin, TwinConfig(seed=3), status_interval_s=3600).start()
         col = Collector(s_io, "hqm/**")
+        wait_matching(s_twin.declare_publisher("hqm/_twin/status"))
+        svc = TwinService(s_twin, TwinConfig(seed=3), status_interval_s=3600).start()
+        # its first status follows its subscriber's declaration on the same link
+        assert col.wait(lambda s: any(k.endswith("/status") for k, _ in s), timeout=30)
         pub = s_io.declare_publisher(
             "hqm/s1/obs",
             reliability=zenoh.Reliability.RELIABLE,
