@@ -27,10 +27,11 @@ from __future__ import annotations
 import io
 import json
 import os
+import re
 import struct
 import zlib
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, BinaryIO, NamedTuple
 
@@ -123,6 +124,8 @@ class RecoveryReport:
     reason: str  # why the tail was cut (empty when it was not)
     bytes_read: int  # offset up to which the file was understood
     file_size: int
+    first_t: int | None = None  # simulation step of the first / last message carrying one
+    last_t: int | None = None
 
     @property
     def duration_s(self) -> float:
@@ -136,6 +139,8 @@ class RecoveryReport:
             f"{state}: {self.messages} messages in {self.chunks} chunks, "
             f"{self.duration_s:.1f} s of log time"
         )
+        if self.first_t is not None:
+            text += f", t {self.first_t}..{self.last_t}"
         if self.tail_cut:
             lost = self.file_size - self.bytes_read
             text += f"; last {lost} bytes unreadable ({self.reason})"
@@ -180,6 +185,11 @@ class Recording:
 
     def messages(self, topics: Iterable[str] | None = None) -> Iterator[RecordedMessage]:
         """Every message in file order (= receive order), optionally only some topics."""
+        return self._read(self._segments, topics)
+
+    def _read(
+        self, segments: list[_Segment], topics: Iterable[str] | None = None
+    ) -> Iterator[RecordedMessage]:
         wanted = None if topics is None else set(topics)
         info = {
             cid: (c.topic, c.kind, c.section)
@@ -191,7 +201,7 @@ class Recording:
         except OSError as e:
             raise RecordingError(f"{self.path}: cannot open: {e.strerror or e}") from None
         try:
-            for seg in self._segments:
+            for seg in segments:
                 f.seek(seg.offset + 9)
                 body = f.read(seg.length)
                 if len(body) != seg.length:
@@ -407,6 +417,38 @@ class _Builder:
         )
 
 
+_T_RE = re.compile(rb'"t"\s*:\s*(\d+)\s*[,}]')
+
+
+def _t_of(data: bytes) -> int | None:
+    m = _T_RE.search(data)
+    return int(m.group(1)) if m else None
+
+
+def _t_range(rec: Recording) -> tuple[int | None, int | None]:
+    """t of the first and of the last message that has one, from the first and last two
+    segments only (a few chunks: cheap, and bounded for foreign files without t)."""
+    segs = rec._segments
+    try:
+        first = next((t for m in rec._read(segs[:2]) if (t := _t_of(m.data)) is not None), None)
+        if first is None:
+            return None, None
+        last = None
+        for m in rec._read(segs[-2:] if len(segs) > 2 else segs):
+            t = _t_of(m.data)
+            if t is not None:
+                last = t
+    except RecordingError:
+        return None, None
+    return first, last
+
+
+def _with_t(rec: Recording) -> Recording:
+    first, last = _t_range(rec)
+    rec.recovery = replace(rec.recovery, first_t=first, last_t=last)
+    return rec
+
+
 def open_recording(path: str | os.PathLike[str]) -> Recording:
     """Open a recording (complete or cut short). Raises :class:`RecordingError`."""
     p = Path(path)
@@ -430,7 +472,7 @@ def open_recording(path: str | os.PathLike[str]) -> Recording:
                 rec = _open_complete(p, f, size)
         if rec is None:
             rec = _scan(p, f, size)
-        return rec
+    return _with_t(rec)
 
 
 def _check_magic(p: Path, head: bytes, size: int) -> None:

@@ -57,7 +57,8 @@ def test_complete_file_reads_back_everything(recording):
     assert (r.first_log_time_ns, r.last_log_time_ns) == (T0, T0 + 599 * 1_000_000)
     assert rec.topic_counts == {"hqm/s1/obs": 300, "hqm/s1/pred": 300}
     assert [m.topic for m in rec.messages(topics=["hqm/s1/pred"])] == ["hqm/s1/pred"] * 300
-    assert "complete: 600 messages" in r.describe()
+    assert (r.first_t, r.last_t) == (0, 299)
+    assert "complete: 600 messages" in r.describe() and "t 0..299" in r.describe()
 
 
 def test_footerless_copy_reads_the_same_messages(recording, tmp_path):
@@ -93,6 +94,8 @@ def test_cut_anywhere_recovers_a_prefix_and_never_raises_anything_else(recording
         assert got == sent[: len(got)]  # a prefix: nothing invented, nothing reordered
         assert len(got) >= previous  # more file, never fewer messages
         assert rec.recovery.messages == len(got)
+        if got:  # the payloads' t: the last recovered one is the report's last_t
+            assert rec.recovery.last_t == json.loads(got[-1][1])["t"]
         previous = len(got)
     assert header_end is not None and previous > 500
 
