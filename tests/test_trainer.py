@@ -43,7 +43,7 @@ def mean_error(res, series) -> float:
 # queues of up to 45-76 veh build and clear; the bottleneck queue is above 5 veh about half the
 # time), plus N(0, 1) noise on m. The trainer starts at the paper's nominal (37, 0.5, 3600, 2).
 # Measured (seeds 0-3, both rules, J1 and J2, fast mode): final T = 31 s exactly, rho within
-# 0.002, F within 0.3 %, gamma within 0.06 in all 16 runs.
+# 0.004, F within 0.4 %, gamma within 0.13 in all 16 runs.
 
 
 @pytest.mark.parametrize("objective", ["J1", "J2"])
