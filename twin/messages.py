@@ -230,7 +230,6 @@ def _names(cls: type) -> tuple[str, ...]:
     return tuple(f.name for f in fields(cls))
 
 
-
 @dataclass(frozen=True)
 class Message:
     """Fields shared by every message."""
