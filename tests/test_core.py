@@ -3,12 +3,15 @@ rejected samples, restarts, gaps, determinism and the published messages."""
 
 from __future__ import annotations
 
+import itertools
 import json
 from dataclasses import replace
 
 import numpy as np
 import pytest
 from core_data import hqm_series
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from jsonschema import Draft202012Validator
 
 from twin.core import TwinConfig, TwinCore, section_rng
@@ -363,3 +366,40 @@ def test_absurd_step_length_is_rejected_not_allocated() -> None:
     assert "restart" not in core.events
     with pytest.raises(ValueError, match="too short"):
         Trainer(TrainerConfig(), np.random.default_rng(0), l=10, dt_s=1e-7)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    ops=st.lists(
+        st.sampled_from(["deliver", "drop", "dup", "swap", "garbage", "old", "jump"]),
+        min_size=1,
+        max_size=60,
+    )
+)
+def test_any_mangled_stream_is_handled(ops: list[str]) -> None:
+    # Drops, duplicates, swaps, garbage, stale and jumping samples: never an exception, the
+    # counters add up, every output is a valid message and the twin's own seq has no holes.
+    core = TwinCore()
+    out = []
+    msgs = [(key(), obs(i).encode()) for i in range(len(ops) + 1)]
+    i = 0
+    for op in ops:
+        if op == "deliver":
+            out += core.handle(*msgs[i])
+        elif op == "dup":
+            out += core.handle(*msgs[i]) + core.handle(*msgs[i])
+        elif op == "swap" and i + 1 < len(msgs):
+            out += core.handle(*msgs[i + 1]) + core.handle(*msgs[i])
+            i += 1
+        elif op == "garbage":
+            out += core.handle(key(), msgs[i][1][:-3])
+        elif op == "old":
+            out += core.handle(*msgs[max(0, i - 3)])
+        elif op == "jump":
+            out += core.handle(key(), obs(i, t=i + 500).encode())
+        i += 1
+    assert core.received == core.accepted + sum(core.rejected.values())
+    preds = decoded(out, "pred")
+    assert len(out) == 3 * core.accepted == 3 * len(preds)
+    assert [p.seq for p in preds] == list(range(len(preds)))
+    assert all(b.obs_seq > a.obs_seq for a, b in itertools.pairwise(preds))
