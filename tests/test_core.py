@@ -381,7 +381,7 @@ def test_any_mangled_stream_is_handled(ops: list[str]) -> None:
     # counters add up, every output is a valid message and the twin's own seq has no holes.
     core = TwinCore()
     out = []
-    msgs = [(key(), obs(i).encode()) for i in range(len(ops) + 1)]
+    msgs = [(key(), obs(i).encode()) for i in range(2 * len(ops) + 2)]
     i = 0
     for op in ops:
         if op == "deliver":
