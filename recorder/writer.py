@@ -8,7 +8,8 @@
   ``hqm.<kind>``, encoding ``jsonschema``, data = the type's JSON Schema.
 - Message data is the payload bytes verbatim (malformed ones included); ``sequence`` is a
   per-channel counter starting at 1 (MCAP reads 0 as "unset").
-- zstd chunks; metadata ``hqm.versions`` (always) plus whatever the caller passes
+- zstd chunks (written by :mod:`recorder.mcap_file`: mcap's record classes, plus a fast
+  path for messages); metadata ``hqm.versions`` (always) plus whatever the caller passes
   (``hqm.run``, ``hqm.twin`` ...); attachments passed as ``(name, bytes)`` (TOML files get
   ``application/toml``).
 
@@ -42,16 +43,13 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
-from mcap.writer import CompressionType, Writer
-
+from recorder.mcap_file import McapFile
 from twin.messages import KINDS, json_schema, parse_key, schema_name
 
 PROFILE = ""  # no well-known MCAP profile fits JSON-over-zenoh; the layout is ours
 LIBRARY = "hqm-twin recorder"
 DEFAULT_CHUNK_SIZE = 1 << 20
 DEFAULT_FLUSH_INTERVAL_S = 1.0
-MESSAGE_RECORD_OVERHEAD = 9 + 22  # opcode + length + channel/sequence/log/publish time
-INDEX_ENTRY_BYTES = 16  # per message in the chunk's message index
 
 _DIST_NAMES = {
     "hqm-twin": "hqm-twin",
@@ -129,14 +127,10 @@ class McapRecorder:
             self._file = open(self.path, "wb")
         except OSError as e:
             raise RecorderError(f"cannot write {self.path}: {e.strerror or e}") from None
-        # The library's own size trigger is switched off (huge chunk_size): this class closes
-        # chunks itself, through the public Writer.flush(), so each one also reaches the OS.
-        self._writer = Writer(self._file, chunk_size=1 << 62, compression=CompressionType.ZSTD)
         self._lock = threading.Lock()
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._sequence: dict[int, int] = {}
-        self._chunk_bytes = 0
         self._chunk_t0_ns: int | None = None
         self._chunk_wall0_ns = 0
         self.messages = 0  # handed to write()
@@ -146,7 +140,7 @@ class McapRecorder:
         self.chunks = 0
         self.closed = False
         try:
-            self._writer.start(PROFILE, LIBRARY)
+            self._writer = McapFile(self._file, profile=PROFILE, library=LIBRARY)
             meta = {name: string_map(values) for name, values in (metadata or {}).items()}
             meta.setdefault("hqm.versions", versions())
             for name, values in meta.items():
@@ -220,9 +214,8 @@ class McapRecorder:
                 self.messages += 1
                 self._chunk_messages += 1
                 self.payload_bytes += len(payload)
-                self._chunk_bytes += len(payload) + MESSAGE_RECORD_OVERHEAD
                 if (
-                    self._chunk_bytes >= self.chunk_size
+                    self._writer.chunk_bytes >= self.chunk_size
                     or log_time_ns - self._chunk_t0_ns >= self._interval_ns
                 ):
                     self._flush_locked()
@@ -253,12 +246,11 @@ class McapRecorder:
                 self._flush_locked()
 
     def _flush_locked(self) -> None:
-        if self._chunk_t0_ns is not None:
+        if self._writer.end_chunk():  # compressed and written with its message indexes
             self.chunks += 1
-        self._writer.flush()  # finalizes the chunk (if any), writes it, flushes the file
+        self._file.flush()  # to the OS: from here on a kill -9 cannot lose it
         self.messages_on_disk += self._chunk_messages
         self._chunk_messages = 0
-        self._chunk_bytes = 0
         self._chunk_t0_ns = None
 
     def add_metadata(self, name: str, values: Mapping[str, Any]) -> None:
@@ -278,7 +270,7 @@ class McapRecorder:
                 return
             self.closed = True
             try:
-                if self._chunk_t0_ns is not None:
+                if self._writer.chunk_messages:
                     self.chunks += 1
                 self._writer.finish()
                 self._file.flush()
