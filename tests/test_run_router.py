@@ -29,9 +29,8 @@ def test_client_mode_through_router_gives_the_same_stream(tmp_path: Path) -> Non
     port = bus.free_port()
     router = subprocess.Popen(
         [*HQM, "router", "--listen", f"tcp/127.0.0.1:{port}"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
     )
     try:
         deadline = time.monotonic() + 30
