@@ -13,7 +13,8 @@ recorder recorded at >= 95 % of it (sent / (send time + time to drain the backlo
 nothing was lost.
 
 Then the reader: the whole recording read back through ``replay.reader`` and through
-mcap's own reader, in the same command, with the ratio.
+mcap's own reader; and the writer: recorder.mcap_file against mcap's own Writer; both in
+the same command, with the ratio.
 
     .venv/bin/python benchmarks/bench_recorder.py [--seconds 3] [--rates 10000,25000,...]
 """
@@ -139,6 +140,40 @@ def run_stage(rec, endpoint: str, stage: int, rate: float, n: int) -> dict:
     }
 
 
+def bench_writer(tmp: Path, n: int = 300_000) -> tuple[float, float]:
+    """Seconds to write n pred payloads: recorder.mcap_file vs mcap's own Writer."""
+    import io
+
+    from mcap.writer import CompressionType, Writer
+
+    from recorder.mcap_file import McapFile
+
+    tpl = template("pred")
+    payloads = [tpl % i for i in range(n)]
+    t_ns = 1_800_000_000_000_000_000
+    chunk = 1 << 20
+
+    t0 = time.perf_counter()
+    ours = McapFile(io.BytesIO())
+    cid = ours.register_channel("hqm/s1/pred", "json", ours.register_schema("s", "x", b""), {})
+    for i, p in enumerate(payloads):
+        ours.add_message(cid, t_ns + i, p, t_ns + i, i + 1)
+        if ours.chunk_bytes >= chunk:
+            ours.end_chunk()
+    ours.finish()
+    t_ours = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    lib = Writer(io.BytesIO(), chunk_size=chunk, compression=CompressionType.ZSTD)
+    lib.start()
+    cid = lib.register_channel("hqm/s1/pred", "json", lib.register_schema("s", "x", b""))
+    for i, p in enumerate(payloads):
+        lib.add_message(cid, t_ns + i, p, t_ns + i, i + 1)
+    lib.finish()
+    t_lib = time.perf_counter() - t0
+    return t_ours / n, t_lib / n
+
+
 def bench_reader(path: Path) -> tuple[int, float, float]:
     from mcap.reader import make_reader
 
@@ -203,6 +238,7 @@ def main() -> int:
             session.close()
         size = path.stat().st_size
         n, ours, lib = bench_reader(path)
+        w_ours, w_lib = bench_writer(Path(tmp))
     best = max((r["asked"] for r in results if r["sustained"] and r["asked"] > 0), default=0)
     peak = results[-1]
     total_loss = sum(r["loss"] for r in results)
@@ -218,6 +254,10 @@ def main() -> int:
     print(
         f"reader: {n:,} messages, replay.reader {n / ours:,.0f} msg/s ({ours:.2f} s), "
         f"mcap iter_messages {n / lib:,.0f} msg/s ({lib:.2f} s), ratio {lib / ours:.1f}x"
+    )
+    print(
+        f"writer: recorder.mcap_file {w_ours * 1e6:.2f} us/msg, mcap Writer "
+        f"{w_lib * 1e6:.2f} us/msg, ratio {w_lib / w_ours:.1f}x"
     )
     return 0 if best >= 50_000 and total_loss == 0 else 1
 
