@@ -47,7 +47,7 @@ class RunOptions:
     close_loop: bool = False
     headway_s: float | None = None
     rrd: bool = True
-    viewer: bool = False
+    viewer: str | None = None  # None, "spawn", "serve-web" or "connect"
     realtime: float | None = None
     progress: bool = True
     bus: bus.BusOptions = field(default_factory=bus.BusOptions)
@@ -79,39 +79,43 @@ def wait_visible(session: Any, roles: list[str], timeout: float = 15.0) -> None:
 
 
 class LiveRerun:
-    """The viewer role inside ``hqm run``: hqm/** from zenoh into a rerun RecordingStream."""
+    """The viewer role inside ``hqm run``: hqm/** from zenoh into :class:`twin.viewer.LiveView`
+    (``run.rrd``, and a spawned viewer with ``--viewer``) — the code ``hqm view --live`` uses."""
 
-    def __init__(self, session: Any, rrd: Path | None, spawn: bool, recording_name: str) -> None:
-        import rerun as rr
+    def __init__(
+        self, session: Any, rrd: Path | None, mode: str | None, recording_name: str
+    ) -> None:
         import zenoh
 
-        from twin.viewer_sink import RerunSink
+        from twin.viewer import LiveView
 
-        self.rec = rr.RecordingStream("hqm-twin", recording_id=recording_name)
-        if spawn:
-            self.rec.spawn(connect=True)
-            if rrd is not None:
-                # spawn and save: tee by saving through a second stream would double the
-                # work; rerun >= 0.23 lets a stream have several sinks.
-                self.rec.set_sinks(rr.FileSink(str(rrd)), rr.GrpcSink())
-        elif rrd is not None:
-            self.rec.save(str(rrd))
-        self.sink = RerunSink(self.rec, flush_interval_s=0.5)
+        self.view = LiveView(
+            mode or "save",
+            save=rrd,
+            recording_id=recording_name,
+            recording_name=recording_name,
+        )
         self.sub = session.declare_subscriber("hqm/**", zenoh.handlers.FifoChannel(1 << 16))
         self.thread = threading.Thread(target=self._loop, name="hqm-viewer", daemon=True)
         self.thread.start()
 
     def _loop(self) -> None:
         for s in self.sub:
-            self.sink.log_payload(str(s.key_expr), s.payload.to_bytes(), time.time_ns())
+            self.view.log_payload(str(s.key_expr), s.payload.to_bytes(), time.time_ns())
 
     def close(self) -> dict[str, Any]:
         self.sub.undeclare()
         self.thread.join(timeout=30)
-        self.sink.close()
-        self.rec.flush()
-        self.rec.disconnect()
-        return self.sink.stats()
+        if self.view.streams and self.view.streams[0].mode == "serve-web":
+            web = self.view.streams[0]
+            print(f"hqm run: web viewer at {web.web_url} — Ctrl-C to stop serving", flush=True)
+            web.wait()
+        self.view.close()
+        return self.view.stats()
+
+    @property
+    def where(self) -> str:
+        return self.view.where
 
 
 def _bus_for_run(opts: bus.BusOptions) -> tuple[bus.BusOptions, bus.BusOptions]:
@@ -205,6 +209,8 @@ def run(opts: RunOptions, stop_event: threading.Event | None = None) -> dict[str
             viewer = LiveRerun(
                 s_view, rrd_path if opts.rrd else None, opts.viewer, f"{run_id}-live"
             )
+            if opts.viewer and opts.progress:
+                print(f"hqm run: viewer {viewer.where}", flush=True)
             probes.append(_Probe(s_view, "viewer"))
             roles.append("viewer")
         wait_visible(s_pub, roles)
@@ -365,7 +371,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="FACTOR",
         help="pace the simulation at FACTOR × real time (default: max speed)",
     )
-    parser.add_argument("--viewer", action="store_true", help="open a live rerun viewer")
+    parser.add_argument(
+        "--viewer",
+        nargs="?",
+        const="spawn",
+        choices=["spawn", "serve-web"],
+        default=None,
+        help="show the run live: spawn a native rerun viewer (default) or serve the web "
+        "viewer on 127.0.0.1 (serve-web)",
+    )
     parser.add_argument("--no-rrd", action="store_true", help="do not write run.rrd")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     bus.add_zenoh_args(parser)
@@ -400,9 +414,11 @@ def main(args: argparse.Namespace) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    from twin.viewer import ViewerError
+
     try:
         s = run(opts, stop_event=stop)
-    except ScenarioError as e:
+    except (ScenarioError, ViewerError) as e:
         print(f"hqm run: {e}", file=sys.stderr)
         return 2
     print_summary(s)
