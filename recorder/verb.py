@@ -15,6 +15,7 @@ import signal
 import sys
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -211,13 +212,19 @@ def _wait(rec: Any, opts: RecordOptions, stop: threading.Event, err: Any) -> Non
     t0 = time.monotonic()
     deadline = None if opts.duration_s is None else t0 + opts.duration_s
 
+    history: deque[tuple[float, int]] = deque(maxlen=5)  # ~1 s of (time, count) at 4 Hz
+
     def line() -> Text:
         counts = rec.counts()
         n = sum(counts.values())
-        dt = time.monotonic() - t0
+        now = time.monotonic()
+        history.append((now, n))
+        t_old, n_old = history[0]
+        rate = (n - n_old) / (now - t_old) if now > t_old else 0.0
+        keys = f"{len(counts)} key" + ("" if len(counts) == 1 else "s")
         return Text(
-            f"recording {opts.out.name}: {n:,} messages on {len(counts)} keys, "
-            f"{dt:,.1f} s, {n / dt if dt > 0 else 0:,.0f} msg/s"
+            f"recording {opts.out.name}: {n:,} messages on {keys}, "
+            f"{now - t0:,.1f} s, {rate:,.0f} msg/s now"
         )
 
     live = None
