@@ -5,8 +5,8 @@
 
 Without ``--mcap`` it writes a synthetic recording (``twin.viewer_synth``: obs, pred,
 params, policy per step and section, plus control/status and a few malformed payloads) to a
-temp dir. Figures (best of ``--repeat``, all in this one command, so the ratio compares
-like with like on a shared machine):
+temp dir. Figures (best of ``--repeat`` rounds, the four measurements interleaved in each
+round, all in this one command, so the ratio compares like with like on a shared machine):
 
 - read: iterate every message of the file (``replay.reader``);
 - read+decode: the same and decode every payload with ``twin.messages.decode``;
@@ -23,7 +23,9 @@ import os
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 os.environ.setdefault("CI", "1")  # rerun: no analytics from this process or its children
 
@@ -33,13 +35,18 @@ from twin.viewer_sink import RerunSink
 from twin.viewer_synth import write_synthetic
 
 
-def best(fn, repeat: int) -> tuple[float, object]:
-    out, times = None, []
+def interleaved(fns: dict[str, Callable[[], Any]], repeat: int) -> dict[str, tuple[float, Any]]:
+    """Best wall time of each function over ``repeat`` rounds, the functions interleaved in
+    every round, so a shared machine's load hits them alike."""
+    best: dict[str, tuple[float, Any]] = {}
     for _ in range(repeat):
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
-    return min(times), out
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            out = fn()
+            dt = time.perf_counter() - t0
+            if name not in best or dt < best[name][0]:
+                best[name] = (dt, out)
+    return best
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -93,10 +100,11 @@ def main(argv: list[str] | None = None) -> int:
             stream.close()
             return sink.rows
 
-        t_read, n_msgs = best(read, args.repeat)
-        t_dec, n_ok = best(read_decode, args.repeat)
-        t_conv, stats = best(convert, args.repeat)
-        t_live, _ = best(live, max(1, args.repeat - 1))
+        res = interleaved(
+            {"read": read, "decode": read_decode, "convert": convert, "live": live}, args.repeat
+        )
+        (t_read, n_msgs), (t_dec, n_ok) = res["read"], res["decode"]
+        (t_conv, stats), (t_live, _) = res["convert"], res["live"]
 
     assert isinstance(stats, dict)
     print(f"recording      {what}")
