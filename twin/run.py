@@ -34,6 +34,7 @@ from twin.trainer import TrainerConfig
 
 log = logging.getLogger("hqm.run")
 PROBE = "hqm-probe"
+SERVING: list[Any] = []  # web viewers kept up after the run (hqm run --viewer serve-web)
 
 
 @dataclass
@@ -103,10 +104,22 @@ class LiveRerun:
         for s in self.sub:
             self.view.log_payload(str(s.key_expr), s.payload.to_bytes(), time.time_ns())
 
-    def close(self) -> dict[str, Any]:
+    @property
+    def serving(self) -> bool:
+        return bool(self.view.streams) and self.view.streams[0].mode == "serve-web"
+
+    def stop_receiving(self) -> dict[str, Any]:
+        """Stop the subscription and send what is buffered; the viewer stays up."""
         self.sub.undeclare()
         self.thread.join(timeout=30)
-        if self.view.streams and self.view.streams[0].mode == "serve-web":
+        for sink in self.view.sinks:
+            sink.flush()
+        return self.view.stats()
+
+    def close(self, wait: bool = False) -> dict[str, Any]:
+        if self.thread.is_alive():
+            self.stop_receiving()
+        if wait and self.serving:
             web = self.view.streams[0]
             print(f"hqm run: web viewer at {web.web_url} — Ctrl-C to stop serving", flush=True)
             web.wait()
@@ -229,8 +242,14 @@ def run(opts: RunOptions, stop_event: threading.Event | None = None) -> dict[str
         keys = {key_of(section, k): n_obs for k in ("obs", "pred", "params", "policy")}
         complete = recorder.wait_for(keys, timeout=60.0)
         twin_summary = twin.stop()
-        viewer_stats = viewer.close() if viewer else None
-        viewer = None
+        viewer_stats = None
+        if viewer is not None:
+            viewer_stats = viewer.stop_receiving()
+            if viewer.serving:
+                SERVING.append(viewer)  # main() shows the summary, then serves until Ctrl-C
+            else:
+                viewer.close()
+            viewer = None
         rec_summary = recorder.stop()
         for p in probes:
             p.close()
@@ -422,4 +441,7 @@ def main(args: argparse.Namespace) -> int:
         print(f"hqm run: {e}", file=sys.stderr)
         return 2
     print_summary(s)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    while SERVING:
+        SERVING.pop().close(wait=True)
     return 0 if all(s["checks"].values()) else 1
