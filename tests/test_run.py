@@ -132,3 +132,30 @@ def test_cli_bad_scenario_is_a_clear_error(tmp_path: Path) -> None:
     )
     assert p.returncode == 2
     assert "duration_s" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_close_loop_applies_the_twins_headway(tmp_path: Path) -> None:
+    ep = f"tcp/127.0.0.1:{bus.free_port()}"
+    s = run(
+        RunOptions(
+            scenario="stationary",
+            duration_s=200,
+            seed=4,
+            out=tmp_path,
+            progress=False,
+            rrd=False,
+            close_loop=True,
+            bus=bus.BusOptions(listen=(ep,)),
+        )
+    )
+    assert all(s["checks"].values())
+    rec = open_recording(tmp_path / "run.mcap")
+    controls = [decode(m.data) for m in rec.messages() if m.kind == "control"]
+    obs = [decode(m.data) for m in rec.messages() if m.kind == "obs"]
+    assert len(controls) > 100
+    assert all(c.source == "twin" and c.headway_s > 0 for c in controls)
+    applied = [o.headway_s for o in obs]
+    assert applied[0] == 0.0  # nothing commanded before the first obs
+    commanded = {round(c.headway_s, 9) for c in controls}
+    late = [round(h, 9) for h in applied[-50:]]
+    assert all(h in commanded for h in late), "the publisher applies the twin's Δ*"
