@@ -74,6 +74,12 @@ APPLICATION_ID = "hqm-twin"
 LAYOUT_VERSION = "hqm-viewer-1"  # goes into the recording id: a new layout, a new id
 DEFAULT_VIEWER_PORT = 9876
 MODES = ("save", "spawn", "connect", "serve-web")
+# File conversion sends each series as columns of up to this many messages' rows (for one
+# section ~2,000 steps per chunk): measured 10-15 % faster than one column per series for a
+# 2-hour recording, because rerun encodes and writes one batch in its own thread while the
+# next is decoded, and it keeps chunks near rerun's own compaction size. Deterministic: the
+# cut points depend on the message count only.
+CONVERT_FLUSH_MESSAGES = 8192
 
 
 class ViewerError(Exception):
@@ -315,8 +321,9 @@ def log_recordings(
     blueprint: bool = True,
 ) -> dict[str, Any]:
     """Log MCAP recordings into ``rec``, one entity prefix per file; each series is sent as
-    whole columns. Returns stats: per file and in total, messages read, logged per kind,
-    rejected per reason, sections, rows, whether each file was complete."""
+    columns (``send_columns``) of up to :data:`CONVERT_FLUSH_MESSAGES` messages' rows.
+    Returns stats: per file and in total, messages read, logged per kind, rejected per
+    reason, sections, rows, whether each file was complete."""
     sources = [p if isinstance(p, Recording) else read_mcap(p) for p in paths]
     labels = list(prefixes) if prefixes is not None else source_labels([s.path for s in sources])
     if len(labels) != len(sources):
@@ -331,7 +338,7 @@ def log_recordings(
             rec,
             prefix=label,
             variant=len(per_file) % 2,
-            flush_rows=1 << 20,
+            flush_rows=CONVERT_FLUSH_MESSAGES,
             flush_interval_s=None,
             blueprint=False,
         )

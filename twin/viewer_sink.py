@@ -154,8 +154,8 @@ class RerunSink:
     under ``<prefix>/_viewer/rejected/<reason>`` and skipped, never raised) and buffers it;
     the buffer is sent as one column per series (``send_columns``) once ``flush_rows``
     messages are pending or ``flush_interval_s`` has passed since the last send (``None``:
-    only on ``flush``/``close``; file conversion uses that and sends each series as one
-    column). ``close()`` sends what is left and flushes the stream; it does not disconnect
+    only on ``flush``/``close``; file conversion uses that with ``flush_rows=8192``).
+    ``close()`` sends what is left and flushes the stream; it does not disconnect
     it (the owner does). Every message of a kind gives exactly one row in each series of
     that kind; a null (pred.error, policy.delta_star_s) gives an empty row: a gap, not a zero.
 
