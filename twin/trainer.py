@@ -99,8 +99,9 @@ class TrainerConfig:
 
     @staticmethod
     def paper() -> TrainerConfig:
-        """The paper's own variant: Algorithm 1 on J₁ with the printed (faithful) rule."""
-        return TrainerConfig(objective="J1", rule="paper")
+        """The paper's own variant: Algorithm 1 on the full-history J₁ (exact cost) with the
+        printed discharge rule read faithfully (rule ``paper``)."""
+        return TrainerConfig(objective="J1", rule="paper", mode="exact")
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
