@@ -161,6 +161,7 @@ def main(args: argparse.Namespace) -> int:
         except KeyboardInterrupt:
             stop.set()
             return 130
+        bus.linger()
     print(
         f"hqm publish: {s['messages']} obs for {s['sections']} sections over {s['steps']} "
         f"steps in {s['wall_s']:.1f} s (max lag behind the pace {s['max_lag_s']:.3f} s)"

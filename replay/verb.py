@@ -372,6 +372,7 @@ def main(args: argparse.Namespace) -> int:
                     start_offset_s=args.start_offset,
                     topics=args.topics,
                 )
+                bus.linger()
             print(
                 f"published {s['sent']} messages on {s['topics']} keys in "
                 f"{s['wall_s']:.2f} s ({s['recovery']})"

@@ -123,3 +123,14 @@ def describe(opts: BusOptions) -> str:
     if o.config_file:
         parts.append("config " + o.config_file)
     return "; ".join(parts)
+
+
+LINGER_S = 0.5
+
+
+def linger(seconds: float = LINGER_S) -> None:
+    """Before a publishing session closes: zenoh has no flush, and closing right after the last
+    put drops what is still queued under back-pressure. Give it ``seconds`` to leave."""
+    import time
+
+    time.sleep(seconds)
