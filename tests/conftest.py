@@ -6,6 +6,12 @@ import os
 import sys
 from pathlib import Path
 
-os.environ.setdefault("RERUN_ANALYTICS", "0")
-os.environ.setdefault("RERUN_TELEMETRY", "0")
+import tempfile
+
+# rerun 0.41 reads no RERUN_ANALYTICS variable: CI (any value) is what turns its analytics
+# off, and XDG dirs in a temp folder keep anything it writes out of the home directory
+os.environ.setdefault("CI", "1")
+_xdg = tempfile.mkdtemp(prefix="hqm-test-xdg-")
+os.environ.setdefault("XDG_CONFIG_HOME", os.path.join(_xdg, "config"))
+os.environ.setdefault("XDG_DATA_HOME", os.path.join(_xdg, "data"))
 sys.path.insert(0, str(Path(__file__).parent))

@@ -404,15 +404,20 @@ def from_dict(d: Any, expected: str | None = None) -> Message:
     return TYPES[kind](**kwargs)
 
 
+# NaN/Infinity literals become floats here so that the field checks reject them naming the
+# field (a payload must never carry them; Python's json accepts them). One decoder for all.
+_DECODER = json.JSONDecoder(parse_constant=float)
+
+
 def decode(payload: bytes | bytearray | memoryview | str, expected: str | None = None) -> Message:
     """Decode and validate one payload. Raises :class:`MessageError` naming field and reason."""
     try:
-        d = json.loads(
-            bytes(payload) if not isinstance(payload, str) else payload,
-            # NaN/Infinity literals become floats here so that the field checks reject them
-            # naming the field (a payload must never carry them; json.loads accepts them).
-            parse_constant=float,
-        )
+        if isinstance(payload, str):
+            text = payload
+        else:
+            b = bytes(payload)
+            text = b.decode(json.detect_encoding(b), "surrogatepass")  # as json.loads does
+        d = _DECODER.decode(text)
     except (ValueError, UnicodeDecodeError, RecursionError) as e:  # deep nesting: RecursionError
         raise MessageError("<payload>", f"not JSON: {e}") from None
     return from_dict(d, expected)
