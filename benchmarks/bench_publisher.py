@@ -6,11 +6,16 @@ subscriber in this process) against bare libsumo stepping of the very same scena
 
 Both sides write the same route file and start SUMO with the same command line
 (:func:`publishers.testbed.sumo_command`); the net is built (cached) before timing. The
-bare side only calls ``simulationStep``. Prints both wall times and their ratio
-(target: publisher / bare <= 1.15). ``--repeat`` runs both sides that many times,
-interleaved, and compares the medians and the minima. The process CPU time (which includes
-zenoh's threads) is printed too: on a machine shared with other work, the wall time of the
-bare side (one thread) and of the publisher (several) are not scheduled alike.
+bare side only calls ``simulationStep``. Two placements of the subscriber are measured:
+``same-session`` (a subscriber on the publisher's own zenoh session: local delivery) and
+``second-session`` (a second session in this process, connected over loopback TCP, as a
+separate twin process would be). ``--repeat`` runs every side that many times, interleaved.
+
+Printed per placement: the wall-time ratio publisher / bare (medians and minima; target
+<= 1.15), the process CPU ratio (includes zenoh's threads) and the main-thread CPU ratio
+(the critical path: SUMO, counting, encoding, put). On a machine shared with other work the
+wall times of a one-thread process and a many-thread one are not scheduled alike, and on
+two hyper-threads zenoh's background threads slow SUMO down: read the CPU ratios too.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 from publishers import demand as demand_mod
 from publishers.network import build_network
@@ -31,8 +37,10 @@ from publishers.verb import publish
 from twin.bus import BusOptions, free_port, open_session
 from twin.messages import key_of
 
+PLACEMENTS = ("same-session", "second-session")
 
-def bare(sc: Scenario) -> tuple[float, float]:
+
+def bare(sc: Scenario) -> dict[str, float]:
     import libsumo
 
     net = build_network(sc.road, sc.speed_kmh(0) / 3.6)
@@ -47,10 +55,11 @@ def bare(sc: Scenario) -> tuple[float, float]:
         libsumo.close()
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    return time.perf_counter() - t0, time.process_time() - c0
+    cpu = time.process_time() - c0
+    return {"wall": time.perf_counter() - t0, "cpu": cpu, "main": cpu}
 
 
-def published(sc: Scenario) -> tuple[float, float, dict]:
+def published(sc: Scenario, placement: str) -> tuple[dict[str, float], dict[str, Any]]:
     ep = f"tcp/127.0.0.1:{free_port()}"
     with open_session(BusOptions(listen=(ep,))) as a, open_session(BusOptions(connect=(ep,))) as b:
         got = 0
@@ -62,54 +71,62 @@ def published(sc: Scenario) -> tuple[float, float, dict]:
             if got == sc.steps:
                 done.set()
 
-        sub = b.declare_subscriber(key_of(sc.section, "obs"), on_obs)
-        t0, c0 = time.perf_counter(), time.process_time()
+        sub_session = a if placement == "same-session" else b
+        sub = sub_session.declare_subscriber(key_of(sc.section, "obs"), on_obs)
+        t0, c0, m0 = time.perf_counter(), time.process_time(), time.thread_time()
         s = publish(a, sc, progress=False, control=True, wait_subscribers_s=10)
+        main_cpu = time.thread_time() - m0
         if not done.wait(30):
             raise RuntimeError(f"subscriber got {got} of {sc.steps} obs")
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         sub.undeclare()
     s["received"] = got
-    return wall, cpu, s
+    return {"wall": wall, "cpu": cpu, "main": main_cpu}, s
 
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--scenario", default="stationary")
     p.add_argument("--duration", type=float, default=None, help="simulated s (default: file)")
-    p.add_argument("--repeat", type=int, default=3, help="interleaved runs per side (median)")
+    p.add_argument("--repeat", type=int, default=3, help="interleaved runs per side")
+    p.add_argument("--placement", choices=[*PLACEMENTS, "both"], default="both")
     args = p.parse_args()
     sc = load_scenario(args.scenario).with_overrides(duration_s=args.duration)
+    placements = PLACEMENTS if args.placement == "both" else (args.placement,)
     build_network(sc.road, sc.speed_kmh(0) / 3.6)
     bare(sc.with_overrides(duration_s=10))  # warm-up: libsumo's first start loads more
-    bares, pubs, bcpu, pcpu = [], [], [], []
-    summary: dict = {}
+    runs: dict[str, list[dict[str, float]]] = {k: [] for k in ("bare", *placements)}
+    summary: dict[str, Any] = {}
     for _ in range(max(1, args.repeat)):
-        w, c = bare(sc)
-        bares.append(w)
-        bcpu.append(c)
-        w, c, summary = published(sc)
-        pubs.append(w)
-        pcpu.append(c)
-    tb, tp = statistics.median(bares), statistics.median(pubs)
-    cb, cp = statistics.median(bcpu), statistics.median(pcpu)
+        runs["bare"].append(bare(sc))
+        for pl in placements:
+            r, summary = published(sc, pl)
+            runs[pl].append(r)
+
+    def med(side: str, key: str) -> float:
+        return statistics.median(r[key] for r in runs[side])
+
+    def low(side: str, key: str) -> float:
+        return min(r[key] for r in runs[side])
+
     print(f"scenario {sc.section}: {sc.steps} steps of {sc.dt_s} s ({sc.substeps} SUMO steps each)")
-    print(
-        f"bare libsumo stepping : {tb:8.2f} s wall   (runs: {', '.join(f'{x:.2f}' for x in bares)})"
-    )
-    print(
-        f"publisher (obs->zenoh): {tp:8.2f} s wall   (runs: {', '.join(f'{x:.2f}' for x in pubs)})"
-    )
-    print(f"ratio publisher / bare: {tp / tb:8.3f}   (wall, medians; target <= 1.15)")
-    print(f"ratio, best of {len(pubs)} runs : {min(pubs) / min(bares):8.3f}   (wall, minima)")
-    print(
-        f"CPU time bare / publ. : {cb:8.2f} s / {cp:.2f} s   ratio {cp / cb:.3f} "
-        "(process CPU incl. zenoh threads; robust to other load on the machine)"
-    )
+    for side in runs:
+        walls = ", ".join(f"{r['wall']:.2f}" for r in runs[side])
+        print(
+            f"{side:15s} wall {med(side, 'wall'):7.2f} s (runs {walls})  "
+            f"cpu {med(side, 'cpu'):6.2f} s  main-thread cpu {med(side, 'main'):6.2f} s"
+        )
+    for pl in placements:
+        print(
+            f"ratio {pl:15s}: wall {med(pl, 'wall') / med('bare', 'wall'):.3f} (median), "
+            f"{low(pl, 'wall') / low('bare', 'wall'):.3f} (best); "
+            f"cpu {med(pl, 'cpu') / med('bare', 'cpu'):.3f}; "
+            f"main-thread cpu {med(pl, 'main') / med('bare', 'main'):.3f}   (target <= 1.15)"
+        )
     print(
         f"obs sent {summary['messages']['obs']}, received {summary['received']}, "
         f"collisions {summary['collisions']}, teleports {summary['teleports']}, "
-        f"simulated speed-up {sc.steps * sc.dt_s / tp:.0f}x real time"
+        f"simulated speed-up {sc.steps * sc.dt_s / med(placements[-1], 'wall'):.0f}x real time"
     )
     return 0
 
