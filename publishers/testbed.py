@@ -7,10 +7,13 @@ step of ``dt_s`` (1 s), returns one :class:`twin.messages.Obs`.
 
 Counting (exact bookkeeping). A vehicle is *on the section* while its front is on a lane
 of ``sec``, of the lane-drop junction's internal edges, or of ``bn`` (see
-:mod:`publishers.network`). The testbed reads those edges' vehicle lists after every
-sub-step; a vehicle is *in* at the first sub-step it is on the section and *out* at the
-first sub-step it is not any more (it went on to ``down``, or was teleported away). Step t
-covers simulated time (t·dt, (t+1)·dt]; obs.t = t starts at 0.
+:mod:`publishers.network`). The testbed reads those edges' vehicle lists at the end of
+every publish step (every sub-step if dt > 1 s, so that no vehicle can cross the whole
+section unseen); a vehicle is *in* at the first reading that finds it on the section and
+*out* at the first that does not any more (it went on to ``down``, or was teleported
+away); entry and exit times in :meth:`Testbed.outcomes` have that resolution (1 s). The
+lane-drop passing times are read every 0.5-s sub-step. Step t covers simulated time
+(t·dt, (t+1)·dt]; obs.t = t starts at 0.
 
 - ``a(t)``: non-CAVs in during step t; ``m(t)``: non-CAVs on the section at its end.
 - ``n(t)``: CAVs physically on the section at the end of step t.
@@ -193,6 +196,10 @@ class Testbed:
             2,
         )
         self.sec_length_m = libsumo.lane.getLength("sec_0")
+        # Membership is read once per publish step when no vehicle can cross the whole
+        # section within one (section >= 90 m, dt <= 1 s, speeds <= 250 km/h); else per
+        # sub-step. Lane-drop passings are read every sub-step either way.
+        self._count_every_substep = sc.dt_s > 1.0
 
     def close(self) -> None:
         if self._started and not self._closed:
@@ -249,17 +256,20 @@ class Testbed:
         if self.headway_s > 0 or self._regulated:
             self._regulate(lib.simulation.getTime())
         a = b = 0
-        for _ in range(sc.substeps):
+        sim = lib.simulation
+        for i in range(sc.substeps):
             lib.simulationStep()
-            now = lib.simulation.getTime()
-            self.collisions += lib.simulation.getCollidingVehiclesNumber()
-            self.teleports += lib.simulation.getStartingTeleportNumber()
-            for vid in lib.simulation.getDepartedIDList():
+            now = sim.getTime()
+            self.collisions += sim.getCollidingVehiclesNumber()
+            self.teleports += sim.getStartingTeleportNumber()
+            for vid in sim.getDepartedIDList():
                 if vid[0] == "p":
                     self._on_depart(vid, now)
-            da, db = self._count(now)
-            a += da
-            b += db
+            in_bneck = self._watch_bottleneck(now)
+            if self._count_every_substep or i == sc.substeps - 1:
+                da, db = self._count(now, in_bneck)
+                a += da
+                b += db
         self.max_pending_insertion = max(
             self.max_pending_insertion, len(lib.simulation.getPendingVehicles())
         )
@@ -289,17 +299,25 @@ class Testbed:
         self.t += 1
         return obs
 
-    def _count(self, now: float) -> tuple[int, int]:
-        """Update the section membership after one sub-step; return (humans in, b batch)."""
+    def _watch_bottleneck(self, now: float) -> list[str]:
+        """Vehicles past the lane drop and still on the section; notes first passings."""
         edge_ids = self._lib.edge.getLastStepVehicleIDs
-        current: set[str] = set(edge_ids("sec"))
+        passed = self._passed
+        out: list[str] = []
         for e in self._bneck_edges:
-            for vid in edge_ids(e):
-                current.add(vid)
-                if vid not in self._passed:
-                    self._passed[vid] = now
+            ids = edge_ids(e)
+            out.extend(ids)
+            for vid in ids:
+                if vid not in passed:
+                    passed[vid] = now
                     if vid[0] == "p":
                         self._on_pass(vid, now)
+        return out
+
+    def _count(self, now: float, in_bneck: list[str]) -> tuple[int, int]:
+        """Update the section membership; return (humans in, b batch)."""
+        current: set[str] = set(self._lib.edge.getLastStepVehicleIDs("sec"))
+        current.update(in_bneck)
         on = self._on
         a = b = 0
         for vid in sorted(on.keys() - current):
