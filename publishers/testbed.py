@@ -200,6 +200,7 @@ class Testbed:
         # section within one (section >= 90 m, dt <= 1 s, speeds <= 250 km/h); else per
         # sub-step. Lane-drop passings are read every sub-step either way.
         self._count_every_substep = sc.dt_s > 1.0
+        self._substeps = sc.substeps
 
     def close(self) -> None:
         if self._started and not self._closed:
@@ -257,7 +258,8 @@ class Testbed:
             self._regulate(lib.simulation.getTime())
         a = b = 0
         sim = lib.simulation
-        for i in range(sc.substeps):
+        last = self._substeps - 1
+        for i in range(self._substeps):
             lib.simulationStep()
             now = sim.getTime()
             self.collisions += sim.getCollidingVehiclesNumber()
@@ -266,7 +268,7 @@ class Testbed:
                 if vid[0] == "p":
                     self._on_depart(vid, now)
             in_bneck = self._watch_bottleneck(now)
-            if self._count_every_substep or i == sc.substeps - 1:
+            if self._count_every_substep or i == last:
                 da, db = self._count(now, in_bneck)
                 a += da
                 b += db
