@@ -174,25 +174,33 @@ def test_set_headway_and_one_simulation_at_a_time() -> None:
         tb.step()
 
 
-def test_other_lane_counts_lengths_and_platoon_sizes(tmp_path: Path) -> None:
+@pytest.mark.parametrize("dt_s", [1.0, 2.0])
+def test_other_lane_counts_lengths_platoon_sizes_and_steps(tmp_path: Path, dt_s: float) -> None:
     p = tmp_path / "wide.toml"
     p.write_text(
         'section = "wide"\nduration_s = 300\nseed = 3\n'
         "[road]\nlanes_up = 4\nlanes_down = 2\nlength_m = 700\nbottleneck_m = 80\n"
         "[demand]\ntotal_veh_per_h = 4000\ncav_share = 0.3\nplatoon_size = 4\n"
+        f"[sim]\ndt_s = {dt_s}\n"
     )
     sc = load_scenario(p)
+    assert sc.steps == 300 / dt_s
     e3 = _e3_file(tmp_path, sc)
     import libsumo
 
     with Testbed(sc, additional_files=[e3]) as tb:
         assert tb.L_m == pytest.approx(700, abs=1.0)
         total_b = 0
+        cum_a = 0
         for obs in tb:
-            assert obs.b % 4 == 0 and obs.l == 4
+            assert obs.b % 4 == 0 and obs.l == 4 and obs.dt_s == dt_s
             total_b += obs.b
+            cum_a += obs.a
             ids = libsumo.multientryexit.getLastStepVehicleIDs("e3")
-            assert len(ids) == obs.m + obs.n
+            cav = sum(1 for v in ids if v.startswith("p"))
+            assert (len(ids) - cav, cav) == (obs.m, obs.n)
+            assert cum_a - tb.cum_out["human"] == obs.m
+            assert total_b - tb.cum_out["cav"] == obs.n + tb.pending
         assert total_b > 0
         assert tb.summary()["teleports"] == 0
 
