@@ -179,7 +179,11 @@ class Testbed:
             for k in range(len(self.demand.platoon_departs))
         ]
         self.sumo_cmd = sumo_command(sc, net.net, routes, self._additional) + self._extra_args
-        libsumo.start(self.sumo_cmd)
+        try:
+            libsumo.start(self.sumo_cmd)
+        except Exception:
+            shutil.rmtree(self._workdir, ignore_errors=True)
+            raise
         _ACTIVE.append(self)
         self._started = True
         self._lib = libsumo
