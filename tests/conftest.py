@@ -14,4 +14,6 @@ os.environ.setdefault("CI", "1")
 _xdg = tempfile.mkdtemp(prefix="hqm-test-xdg-")
 os.environ.setdefault("XDG_CONFIG_HOME", os.path.join(_xdg, "config"))
 os.environ.setdefault("XDG_DATA_HOME", os.path.join(_xdg, "data"))
+# the testbed's netconvert cache: inside the temp folder, not ~/.cache, during tests
+os.environ.setdefault("HQM_CACHE_DIR", os.path.join(_xdg, "cache"))
 sys.path.insert(0, str(Path(__file__).parent))

@@ -144,7 +144,10 @@ def test_publish_rate_max_into_live_twin_reproduces_outputs(tmp_path: Path) -> N
     ):
         rec = Recorder(s_rec, tmp_path / "again.mcap").start()
         up = Collector(s_pub, "hqm/_twin/status")
-        wait_matching(s_twin.declare_publisher("hqm/_twin/status"))
+        # a probe only s_pub subscribes to: once s_twin sees it, it sees `up` (declared first)
+        probe = Collector(s_pub, "hqm-probe/pub")
+        wait_matching(s_twin.declare_publisher("hqm-probe/pub"))
+        probe.close()
         svc = TwinService(s_twin, cfg).start()
         # the twin's first status comes after its subscriber's declaration on the same link
         assert up.wait(lambda s: len(s) > 0, timeout=30)

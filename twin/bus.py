@@ -94,6 +94,10 @@ def make_config(opts: BusOptions) -> Any:
         conf.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
     if opts.listen:
         conf.insert_json5("listen/endpoints", json.dumps(list(opts.listen)))
+    elif not opts.config_file and opts.mode != "client":
+        # zenoh's default for a peer is to listen on tcp/[::]:0 — every interface. Ours listen
+        # on loopback (a random port: gossip tells the other peers where), unless told otherwise.
+        conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
     for k, v in opts.extra.items():
         conf.insert_json5(k, json.dumps(v))
     return conf
