@@ -26,6 +26,7 @@ import sys
 import tempfile
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -34,7 +35,6 @@ import zenoh
 from publishers.synthetic import make_corridor, publish_corridor
 from twin import bus
 from twin.core import TwinConfig
-from twin.messages import Obs
 from twin.service import TwinService
 
 
@@ -79,20 +79,7 @@ def latency(n: int, rate_hz: float) -> None:
             due = t0 + t / rate_hz
             while time.perf_counter() < due:
                 time.sleep(max(0.0, min(0.001, due - time.perf_counter())))
-            o = Obs(
-                run_id="lat",
-                section="lat",
-                seq=t,
-                t=t,
-                dt_s=1.0,
-                a=int(s.a[t]),
-                b=int(s.b[t]),
-                m=int(s.m[t]),
-                n=int(s.n[t]),
-                l=10,
-                v_free_kmh=100.0,
-                L_m=s.L_m,
-            ).encode()
+            o = replace(s.obs(t, "lat"), section="lat").encode()
             sent[t] = time.perf_counter_ns()
             pub.put(o)
         done.wait(30)

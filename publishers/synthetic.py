@@ -33,6 +33,23 @@ class SectionSeries:
     n: np.ndarray
     L_m: float
 
+    def obs(self, t: int, run_id: str, *, seq: int | None = None) -> Obs:
+        """The obs of step t (seq = t unless given)."""
+        return Obs(
+            run_id=run_id,
+            section=self.name,
+            seq=t if seq is None else seq,
+            t=t,
+            dt_s=1.0,
+            a=int(self.a[t]),
+            b=int(self.b[t]),
+            m=int(self.m[t]),
+            n=int(self.n[t]),
+            l=10,
+            v_free_kmh=100.0,
+            L_m=self.L_m,
+        )
+
 
 def make_corridor(n_sections: int, steps: int, seed: int, *, l: int = 10) -> list[SectionSeries]:
     rng = np.random.default_rng(seed)
@@ -102,22 +119,7 @@ def publish_corridor(
             else:
                 lag_max = max(lag_max, -lag)
         for s, pub in zip(corridor, pubs, strict=True):
-            pub.put(
-                Obs(
-                    run_id=run_id,
-                    section=s.name,
-                    seq=t,
-                    t=t,
-                    dt_s=1.0,
-                    a=int(s.a[t]),
-                    b=int(s.b[t]),
-                    m=int(s.m[t]),
-                    n=int(s.n[t]),
-                    l=10,
-                    v_free_kmh=100.0,
-                    L_m=s.L_m,
-                ).encode()
-            )
+            pub.put(s.obs(t, run_id).encode())
             sent += 1
         if progress and t % 60 == 0:
             print(f"  t={t}  sent {sent}", flush=True)

@@ -122,12 +122,13 @@ def tiny(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict, ReportOp
 def test_every_file_is_written(tiny) -> None:
     out, _, _ = tiny
     for name in ("REPORT.md", "results.json", "runs.csv", "counts.png", "theta_T.png",
-                 "sweep.png", "scenarios/moderate.toml", "scenarios/long.toml"):  # fmt: skip
+                 "sweep.png", "scenarios/moderate.toml", "scenarios/low.toml",
+                 "scenarios/long.toml"):  # fmt: skip
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
-    for sw in ("stationary", "moderate"):
+    for sw in ("stationary", "low", "moderate"):
         for name in ("sweep.csv", "sweep.json", "runs.jsonl"):
             assert (out / f"sweep-{sw}" / name).stat().st_size > 0
-    for sc in ("stationary", "nonstationary", "moderate", "long"):
+    for sc in ("stationary", "nonstationary", "moderate", "low", "long"):
         d = out / "runs" / f"{sc}-s1"
         for name in ("run.mcap", "summary.json", "paper.mcap", "paper.summary.json",
                      "paper_exact.mcap", "paper_exact.summary.json"):  # fmt: skip
@@ -154,7 +155,7 @@ def test_figures_are_valid_pngs(tiny) -> None:
 def test_run_values_are_sane(tiny) -> None:
     _, res, _ = tiny
     assert [r["scenario"] for r in res["runs"]] == ["stationary", "nonstationary", "moderate",
-                                                    "long"]  # fmt: skip
+                                                    "low", "long"]  # fmt: skip
     for r in res["runs"]:
         for var in ("defaults", "paper", "paper_exact"):
             v = r[var]
@@ -240,15 +241,15 @@ def test_report_table_figures_are_the_json_results(tiny) -> None:
     assert _cell_numbers(cell[1])[0] == pytest.approx(
         round(100 * ns["defaults"]["error"]["whole_run"], 2)
     )
-    th = st["defaults"]["theta"]
-    nums = _cell_numbers(table["learned T / F / γ / ρ (end of run), stationary"][1])
+    th = st["defaults"]["theta_second_half"]
+    nums = _cell_numbers(table["learned T / F / γ / ρ (median over the 2nd half), stationary"][1])
     assert nums[0] == pytest.approx(round(th["T_s"], 1))
     assert nums[2] == pytest.approx(round(th["F_veh_per_h"], 0))
     opt = results["sweeps"]["stationary"]["optimum"]
-    key = "simulated optimal headway (sweep, average delay), congested (paper)"
+    key = "simulated optimal headway (sweep, average delay), paper's demand"
     assert _cell_numbers(table[key][1])[0] == pytest.approx(opt["delta_s"])
     med = st["defaults"]["delta_star_second_half"]["median"]
-    key = "model headway Δ* = (l/γ)/(F−b), 2nd half, congested (paper)"
+    key = "model headway Δ* = (l/γ)/(F−b), 2nd half, paper's demand"
     assert _cell_numbers(table[key][1])[0] == pytest.approx(round(med, 2))
     fc = st["defaults"]["error"]["forecast_60s"]
     pers = st["defaults"]["error"]["persistence_60s"]

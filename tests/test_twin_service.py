@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import pytest
 import zenoh
@@ -19,23 +20,7 @@ STEPS = 240
 
 def _obs_stream(section: str = "s1") -> list[Obs]:
     s = make_corridor(1, STEPS, seed=7)[0]
-    return [
-        Obs(
-            run_id="run-a",
-            section=section,
-            seq=t,
-            t=t,
-            dt_s=1.0,
-            a=int(s.a[t]),
-            b=int(s.b[t]),
-            m=int(s.m[t]),
-            n=int(s.n[t]),
-            l=10,
-            v_free_kmh=100.0,
-            L_m=s.L_m,
-        )
-        for t in range(STEPS)
-    ]
+    return [replace(s.obs(t, "run-a"), section=section) for t in range(STEPS)]
 
 
 def _bad_after(o: Obs, clean: list[bytes]) -> list[tuple[str, bytes, str]]:

@@ -185,34 +185,8 @@ def simulate(
     rule: str = "paper",
 ) -> tuple[np.ndarray, np.ndarray]:
     """m̂(t), n̂(t) over a whole series from the empty road, with the compiled kernel."""
-    a = np.asarray(a, dtype=np.float64)
-    B = np.asarray(b, dtype=np.int64)
-    if np.any(B % l):
-        raise ValueError(f"b is not whole platoons of l={l}")
-    A = np.cumsum(a)
-    BP = np.cumsum(B // l).astype(np.float64)
-    n = len(a)
-    mh = np.empty(n)
-    nh = np.empty(n)
-    _kernel.trajectory(
-        theta.T_steps(dt_s),
-        theta.rho,
-        theta.F_veh_per_h * dt_s / 3600.0,
-        l / theta.gamma,
-        float(l),
-        rule_code(rule),
-        A,
-        BP,
-        n,  # ring size = length: no wrap
-        0,
-        n - 1,
-        0.0,
-        0.0,
-        0.0,
-        mh,
-        nh,
-    )
-    return mh, nh
+    mh, nh = simulate_many([theta], a, b, l=l, dt_s=dt_s, rule=rule)
+    return mh[0], nh[0]
 
 
 def simulate_many(

@@ -51,8 +51,9 @@ VARIANT_LABEL = {
     "paper": "paper's trainer, windowed J₁",
     "paper_exact": "paper's trainer, full J₁",
 }
-EXTRA_SCENARIOS = ("moderate", "long")
-SWEEP_SCENARIOS = ("stationary", "moderate")  # congested (paper) and moderate demand
+EXTRA_SCENARIOS = ("moderate", "low", "long")
+# the sweep demands: the paper's (stationary), one clearly below saturation, PAPER.md's moderate
+SWEEP_SCENARIOS = ("stationary", "low", "moderate")
 
 
 @dataclass
@@ -64,6 +65,7 @@ class ReportOptions:
     deltas: tuple[float, ...] = (0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0)
     replications: int = 8  # moderate-demand sweep
     congested_replications: int | None = None  # stationary sweep (None: as replications)
+    sweep_replications: dict[str, int] = field(default_factory=dict)  # per sweep, overrides
     drain_s: float = 1800.0
     jobs: int = 2
     extra_scenarios: tuple[str, ...] = EXTRA_SCENARIOS
@@ -383,8 +385,9 @@ def build_report(opts: ReportOptions) -> dict[str, Any]:
     scen_path = {n: n for n in MAIN_SCENARIOS}
     scen_path.update({n: str(extra_paths[n]) for n in EXTRA_SCENARIOS})
     names = list(MAIN_SCENARIOS) + [n for n in opts.extra_scenarios if n in EXTRA_SCENARIOS]
-    if "moderate" not in names:
-        names.append("moderate")  # its Δ* is needed beside the moderate sweep
+    for n in SWEEP_SCENARIOS:
+        if n not in names:
+            names.append(n)  # its Δ* is needed beside its sweep
     say = _Say(opts.progress)
 
     # 1-2. the runs and their what-if replays (two at a time)
@@ -422,6 +425,7 @@ def build_report(opts: ReportOptions) -> dict[str, Any]:
         reps = opts.replications
         if n == "stationary" and opts.congested_replications is not None:
             reps = opts.congested_replications
+        reps = opts.sweep_replications.get(n, reps)
         say(f"hqm report: sweep {n}, Δ {list(opts.deltas)}, {reps} replications")
         res = run_sweep(
             SweepOptions(
@@ -480,6 +484,7 @@ def build_report(opts: ReportOptions) -> dict[str, Any]:
             "deltas_s": list(opts.deltas),
             "replications": opts.replications,
             "congested_replications": opts.congested_replications,
+            "sweep_replications": dict(opts.sweep_replications),
             "drain_s": opts.drain_s,
             "jobs": opts.jobs,
         },
@@ -594,6 +599,20 @@ def parse_seeds(spec: str) -> tuple[int, ...]:
     return seeds
 
 
+def parse_sweep_reps(spec: str) -> dict[str, int]:
+    """``"stationary=8,low=6"`` -> {"stationary": 8, "low": 6}."""
+    out: dict[str, int] = {}
+    for part in (p.strip() for p in spec.split(",") if p.strip()):
+        name, _, n = part.partition("=")
+        if name not in SWEEP_SCENARIOS or not n.isdigit() or int(n) < 1:
+            raise ValueError(
+                f"--sweep-reps {spec!r}: expected NAME=N,... with NAME in "
+                f"{', '.join(SWEEP_SCENARIOS)} and N >= 1"
+            )
+        out[name] = int(n)
+    return out
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="report", metavar="DIR", help="default report/")
     parser.add_argument(
@@ -622,6 +641,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="N",
         help="replications of the stationary (congested) sweep (default: --replications)",
     )
+    parser.add_argument(
+        "--sweep-reps",
+        default="",
+        metavar="NAME=N,...",
+        help=f"replications per sweep, overriding the above ({', '.join(SWEEP_SCENARIOS)})",
+    )
     parser.add_argument("--drain", type=float, default=1800.0, metavar="S", help="sweep drain")
     parser.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
     parser.add_argument(
@@ -639,6 +664,7 @@ def main(args: argparse.Namespace) -> int:
     try:
         seeds = parse_seeds(args.seeds)
         deltas = parse_deltas(args.deltas)
+        sweep_reps = parse_sweep_reps(args.sweep_reps)
     except ValueError as e:
         print(f"hqm report: {e}", file=sys.stderr)
         return 2
@@ -653,6 +679,7 @@ def main(args: argparse.Namespace) -> int:
         deltas=deltas,
         replications=args.replications,
         congested_replications=args.congested_replications,
+        sweep_replications=sweep_reps,
         drain_s=args.drain,
         jobs=args.jobs,
         extra_scenarios=() if args.no_extra else EXTRA_SCENARIOS,

@@ -20,6 +20,11 @@ PAPER = {
     "sim_opt": "4.5 s",
 }
 TARGET = {"stationary": 0.10, "nonstationary": 0.08}
+DEMAND_LABEL = {
+    "stationary": "paper's demand",
+    "low": "low demand",
+    "moderate": "PAPER.md's moderate demand",
+}
 COLUMNS = (
     "figure",
     "paper",
@@ -133,9 +138,9 @@ def main_table(results: dict[str, Any]) -> list[dict[str, Any]]:
         rows.append(
             _row(
                 f"theta_{n}",
-                f"learned T / F / γ / ρ (end of run), {label[n]}",
+                f"learned T / F / γ / ρ (median over the 2nd half), {label[n]}",
                 PAPER["theta_stationary"] if n == "stationary" else "T tracks L/v(t)",
-                lambda v, a=a: _theta_cell(a[v]["theta"]),
+                lambda v, a=a: _theta_cell(a[v]["theta_second_half"]),
             )
         )
     if "nonstationary" in agg:
@@ -152,7 +157,7 @@ def main_table(results: dict[str, Any]) -> list[dict[str, Any]]:
         if n not in agg:
             continue
         a = agg[n]
-        demand = "congested (paper)" if n == "stationary" else "moderate demand"
+        demand = DEMAND_LABEL.get(n, n)
         rows.append(
             _row(
                 f"delta_star_{n}",
@@ -447,9 +452,9 @@ def render(results: dict[str, Any]) -> str:
         "",
         f"Made by `{results['command'] or 'hqm report'}` on {results['created_utc']} UTC. "
         f"Runs: seeds {', '.join(map(str, seeds))}, duration {dur}; sweeps: Δ ∈ "
-        f"{{{', '.join(f'{d:g}' for d in opts['deltas_s'])}}} s, "
-        f"{opts['replications']} replications (moderate), "
-        f"{opts['congested_replications'] or opts['replications']} (congested), demand "
+        f"{{{', '.join(f'{d:g}' for d in opts['deltas_s'])}}} s, replications "
+        + ", ".join(f"{n} {sw['replications']}" for n, sw in results.get("sweeps", {}).items())
+        + ", demand "
         f"{'7200 s' if sdur is None else f'{sdur:g} s'} per run. Compute: runs "
         f"{comp['runs_wall_s']:.0f} s wall ({comp['runs_reused']} reused), sweeps "
         f"{comp['sweeps_wall_s']:.0f} s wall ({comp['sweep_run_wall_s']:.0f} s of SUMO runs, "

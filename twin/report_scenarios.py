@@ -1,7 +1,8 @@
 """Scenario files that ``hqm report`` writes into ``DIR/scenarios/`` beside the shipped two.
 
-- ``moderate``: the paper's road at a demand below saturation (the second demand of the
-  headway sweep, PAPER.md: 3700 + 1400 veh/h barely congests).
+- ``moderate``: the paper's road at PAPER.md's "moderate" 3700 + 1400 veh/h (on this testbed
+  it queues about as often as the shipped stationary case: a second demand near saturation).
+- ``low``: 3240 + 1260 veh/h, clearly below saturation (no standing queue).
 - ``long``: a case the paper does not have (longer section, lower speed, smaller platoons,
   more CAVs), run with the same trainer defaults to show that nothing is tuned per scenario.
 """
@@ -11,10 +12,11 @@ from __future__ import annotations
 from pathlib import Path
 
 MODERATE = """\
-# Moderate demand, below saturation: the paper's road with about 3700 veh/h of non-CAVs and
-# 1400 veh/h of CAVs in platoons of 10 (5100 veh/h in all, CAV share 0.2745). A queue forms
-# now and then at the lane drop but does not stand (PAPER.md: "barely congests"). Written by
-# `hqm report` for the headway sweep at two demands. Keys and defaults: publishers/scenario.py.
+# PAPER.md's "moderate" demand: the paper's road with about 3700 veh/h of non-CAVs and
+# 1400 veh/h of CAVs in platoons of 10 (5100 veh/h in all, CAV share 0.2745). On this testbed
+# a queue forms at the lane drop in 6-42 % of the steps (the shipped stationary case: 5-20 %),
+# so it is a second demand near saturation, not below it. Written by `hqm report` for the
+# headway sweep. Keys and defaults: publishers/scenario.py.
 section = "moderate"
 duration_s = 7200
 seed = 1
@@ -77,7 +79,40 @@ step_s = 0.5
 dt_s = 1.0
 """
 
-EXTRA = {"moderate": MODERATE, "long": LONG}
+LOW = """\
+# Low demand, below saturation: the paper's road with 3240 veh/h of non-CAVs and 1260 veh/h
+# of CAVs in platoons of 10 (4500 veh/h in all, CAV share 0.28). No standing queue at the lane
+# drop: the third demand of the headway sweep. Written by `hqm report`.
+section = "low"
+duration_s = 7200
+seed = 1
+headway_s = 0.0
+
+[road]
+lanes_up = 3
+lanes_down = 2
+length_m = 1028.0
+bottleneck_m = 100.0
+upstream_m = 1500.0
+downstream_m = 500.0
+
+[demand]
+total_veh_per_h = 4500.0
+cav_share = 0.28        # 1260 veh/h of CAVs, 3240 veh/h of non-CAVs
+platoon_size = 10
+
+[cav]
+tau_s = 0.5
+
+[speed]
+profile_kmh = [[0, 100.0]]
+
+[sim]
+step_s = 0.5
+dt_s = 1.0
+"""
+
+EXTRA = {"moderate": MODERATE, "low": LOW, "long": LONG}
 
 
 def write_scenarios(directory: Path) -> dict[str, Path]:

@@ -29,7 +29,7 @@ from typing import Any
 from twin import bus
 from twin.core import TwinConfig
 from twin.messages import key_of
-from twin.service import TwinService, load_trainer_config
+from twin.service import TwinService, add_trainer_args, load_trainer_config
 from twin.trainer import TrainerConfig
 
 log = logging.getLogger("hqm.run")
@@ -362,15 +362,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--out", default=None, metavar="DIR", help="output folder (default runs/<scenario>-s<seed>)"
     )
-    parser.add_argument("--config", default=None, metavar="TRAINER.toml", help="trainer config")
-    parser.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override one trainer knob (repeatable)",
-    )
-    parser.add_argument("--twin-seed", type=int, default=1, help="seed of the trainer's draws")
+    add_trainer_args(parser, seed_flag="--twin-seed")
     parser.add_argument(
         "--close-loop",
         action="store_true",

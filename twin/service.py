@@ -155,9 +155,14 @@ class TwinService:
         }
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--key", default="hqm/*/obs", help="obs key expression to serve")
-    parser.add_argument("--config", default=None, metavar="TRAINER.toml", help="trainer config")
+def add_trainer_args(parser: argparse.ArgumentParser, seed_flag: str) -> None:
+    """--config TRAINER.toml, --set KEY=VALUE (repeatable) and the twin's seed flag."""
+    parser.add_argument(
+        "--config",
+        default=None,
+        metavar="TRAINER.toml",
+        help="trainer config (examples: twin/configs/default.toml, paper.toml)",
+    )
     parser.add_argument(
         "--set",
         action="append",
@@ -165,7 +170,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="KEY=VALUE",
         help="override one trainer knob (repeatable)",
     )
-    parser.add_argument("--seed", type=int, default=1, help="seed of the perturbation draws")
+    parser.add_argument(seed_flag, type=int, default=1, help="seed of the trainer's draws")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--key", default="hqm/*/obs", help="obs key expression to serve")
+    add_trainer_args(parser, seed_flag="--seed")
     parser.add_argument(
         "--close-loop",
         action="store_true",
