@@ -131,7 +131,7 @@ def test_every_file_is_written(tiny) -> None:
     for sc in ("stationary", "nonstationary", "moderate", "low", "long"):
         d = out / "runs" / f"{sc}-s1"
         for name in ("run.mcap", "summary.json", "paper.mcap", "paper.summary.json",
-                     "paper_exact.mcap", "paper_exact.summary.json"):  # fmt: skip
+                     "paper_windowed.mcap", "paper_windowed.summary.json"):  # fmt: skip
             assert (d / name).stat().st_size > 0, (sc, name)
 
 
@@ -157,7 +157,7 @@ def test_run_values_are_sane(tiny) -> None:
     assert [r["scenario"] for r in res["runs"]] == ["stationary", "nonstationary", "moderate",
                                                     "low", "long"]  # fmt: skip
     for r in res["runs"]:
-        for var in ("defaults", "paper", "paper_exact"):
+        for var in ("defaults", "paper", "paper_windowed"):
             v = r[var]
             assert 0.0 < v["error"]["whole_run"] < 0.5, (r["scenario"], var)
             assert v["error"]["after_warmup"] is None  # the run is shorter than 400 s
@@ -171,8 +171,8 @@ def test_run_values_are_sane(tiny) -> None:
     st = next(r for r in res["runs"] if r["scenario"] == "stationary")
     assert st["defaults"]["error"]["whole_run"] != st["paper"]["error"]["whole_run"]
     # with less history than J1's 600-s window, the windowed and the full J1 are the same
-    assert st["paper"]["theta"] == st["paper_exact"]["theta"]
-    assert st["paper"]["error"] == st["paper_exact"]["error"]
+    assert st["paper"]["theta"] == st["paper_windowed"]["theta"]
+    assert st["paper"]["error"] == st["paper_windowed"]["error"]
 
 
 def test_sweep_values_are_sane_and_csv_matches_json(tiny) -> None:
@@ -220,7 +220,7 @@ def test_report_table_figures_are_the_json_results(tiny) -> None:
     for row in results["table"]:
         cells = table[row["figure"]]
         assert cells[0] == row["paper"]
-        for cell, col in zip(cells[1:], ("defaults", "paper", "paper_exact"), strict=True):
+        for cell, col in zip(cells[1:], ("defaults", "paper", "paper_windowed"), strict=True):
             want = [round(v, d) for v, d in row["cells"][col]["values"]]
             assert _subsequence(want, _cell_numbers(cell)), (row["figure"], cell, want)
     # and the JSON's table comes from the per-run summaries
@@ -234,7 +234,7 @@ def test_report_table_figures_are_the_json_results(tiny) -> None:
         round(100 * st["paper"]["error"]["whole_run"], 2)
     )
     assert _cell_numbers(cell[3])[0] == pytest.approx(
-        round(100 * st["paper_exact"]["error"]["whole_run"], 2)
+        round(100 * st["paper_windowed"]["error"]["whole_run"], 2)
     )
     ns = runs[("nonstationary", 1)]
     cell = table["nowcast error, whole run, non-stationary"]

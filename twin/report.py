@@ -8,9 +8,9 @@ What it runs (``--out DIR``):
    second sweep demand, and ``long``, a case the paper does not have), each for every seed
    (``--seeds``, at least 3 for the real report: mean ± spread, never one lucky run).
 2. For every recording, what-if replays with the paper's own trainer
-   (:meth:`twin.trainer.TrainerConfig.paper`: J₁ and the faithful discharge rule; as shipped
-   its J₁ is a 600-s sliding window, so a second replay uses the full-history J₁ of the
-   paper's Algorithm 1, ``mode="exact"``), which cost no SUMO run (:func:`replay.verb.rerun`).
+   (:meth:`twin.trainer.TrainerConfig.paper`: the full-history J₁ of Algorithm 1 and the
+   faithful discharge rule) and with the same in the fast mode (J₁ as a 600-s sliding
+   window), which cost no SUMO run (:func:`replay.verb.rerun`).
 3. The headway sweep (:mod:`publishers.sweep`) at the paper's congested demand
    (``stationary``) and at the moderate one, to set the twin's Δ* beside the simulated optimum.
 4. ``DIR/REPORT.md`` with the table (ours against the paper's), ``DIR/*.png`` figures
@@ -43,14 +43,9 @@ from twin.report_scenarios import write_scenarios
 
 MAIN_SCENARIOS = ("stationary", "nonstationary")
 # the trainer variants of every run: the defaults (the recorded run itself), the paper's own
-# trainer as TrainerConfig.paper() has it (fast mode: J1 as a 600-s sliding-window mean), and
-# the same with the full-history J1 of the paper's Algorithm 1 (exact mode)
-VARIANTS = ("defaults", "paper", "paper_exact")
-VARIANT_LABEL = {
-    "defaults": "ours (defaults)",
-    "paper": "paper's trainer, windowed J₁",
-    "paper_exact": "paper's trainer, full J₁",
-}
+# trainer (TrainerConfig.paper(): full-history J1 of Algorithm 1, the paper's discharge rule),
+# and the same in the fast mode, where J1 becomes a 600-s sliding-window mean
+VARIANTS = ("defaults", "paper", "paper_windowed")
 EXTRA_SCENARIOS = ("moderate", "low", "long")
 # the sweep demands: the paper's (stationary), one clearly below saturation, PAPER.md's moderate
 SWEEP_SCENARIOS = ("stationary", "low", "moderate")
@@ -77,15 +72,18 @@ class ReportOptions:
 # --------------------------------------------------------------------------- one run
 
 
-def _extra_variants() -> dict[str, Any]:
+def variant_configs() -> dict[str, Any]:
+    """The what-if trainer variants of every run (name -> TrainerConfig)."""
     from dataclasses import replace
 
     from twin.trainer import TrainerConfig
 
-    return {"paper_exact": replace(TrainerConfig.paper(), mode="exact")}
+    paper = TrainerConfig.paper()
+    return {"paper": paper, "paper_windowed": replace(paper, mode="fast")}
 
 
 def _run_key(scenario: Any, duration_s: float, seed: int) -> dict[str, Any]:
+    """What the recorded run depends on (the what-if variants have keys of their own)."""
     from publishers import demand
     from publishers.sweep import demand_fingerprint, scenario_fingerprint
     from twin.trainer import TrainerConfig
@@ -98,7 +96,6 @@ def _run_key(scenario: Any, duration_s: float, seed: int) -> dict[str, Any]:
         "duration_s": duration_s,
         "seed": seed,
         "defaults": TrainerConfig().to_dict(),
-        "paper": TrainerConfig.paper().to_dict(),
     }
 
 
@@ -201,35 +198,77 @@ def _compact(s: dict[str, Any], series: dict[str, np.ndarray]) -> dict[str, Any]
     return out
 
 
-def run_one(task: dict[str, Any]) -> dict[str, Any]:
-    """One scenario × seed: ``hqm run`` with the defaults + a what-if with the paper's variant.
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
 
-    Top-level (spawned worker). Reuses the run folder when its key matches.
+
+def _norm(x: Any) -> Any:
+    return json.loads(json.dumps(x))
+
+
+def _migrate(out: Path) -> None:
+    """Folders of an earlier layout: the what-if once stored as ``paper`` under the run key."""
+    old = _read_json(out / "report_key.json")
+    if not isinstance(old, dict) or "paper" not in old:
+        return
+    base = {k: v for k, v in old.items() if k != "paper"}
+    moves = [("paper", "paper_legacy", old["paper"])]
+    ex = _read_json(out / "paper_exact.key.json")
+    if isinstance(ex, dict) and "variant" in ex:
+        moves.append(("paper_exact", "paper", ex["variant"]))
+    for src, dst, cfg in moves:
+        for suffix in (".mcap", ".summary.json", "_series.npz"):
+            f = out / f"{src}{suffix}"
+            if f.is_file():
+                f.replace(out / f"{dst}{suffix}")
+        (out / f"{src}.key.json").unlink(missing_ok=True)
+        (out / f"{dst}.key.json").write_text(json.dumps({**base, "variant": cfg}, indent=2))
+    (out / "report_key.json").write_text(json.dumps(base, indent=2) + "\n")
+
+
+def _find_variant(out: Path, vkey: dict[str, Any]) -> str | None:
+    """The stem of any cached what-if in ``out`` made with exactly this key."""
+    for kf in sorted(out.glob("*.key.json")):
+        stem = kf.name[: -len(".key.json")]
+        if _read_json(kf) == vkey and all(
+            (out / f"{stem}{s}").is_file() for s in (".summary.json", "_series.npz")
+        ):
+            return stem
+    return None
+
+
+def run_one(task: dict[str, Any]) -> dict[str, Any]:
+    """One scenario × seed: ``hqm run`` with the defaults + what-ifs with the paper's trainer.
+
+    Top-level (spawned worker). Reuses the run folder when its key matches, and every
+    what-if whose own key (the run key + the variant's trainer config) matches.
     """
     from publishers.scenario import load_scenario
     from replay.verb import rerun
     from twin import bus
     from twin.core import TwinConfig
     from twin.run import RunOptions, run
-    from twin.trainer import TrainerConfig
 
-    extra_variants = _extra_variants()
     out = Path(task["out"])
     sc = load_scenario(task["scenario"])
     duration = task["duration_s"] if task["duration_s"] is not None else sc.duration_s
-    key = _run_key(sc, duration, task["seed"])
+    key = _norm(_run_key(sc, duration, task["seed"]))
     key_path = out / "report_key.json"
-    files = [out / n for n in ("summary.json", "paper.summary.json", "series.npz")]
-    files += [out / "paper_series.npz"]
-    reused = False
     t0 = time.monotonic()
-    if key_path.is_file() and all(p.is_file() for p in files):
-        try:
-            reused = json.loads(key_path.read_text()) == json.loads(json.dumps(key))
-        except json.JSONDecodeError:
-            reused = False
+    if out.is_dir():
+        _migrate(out)
+    reused = (
+        _read_json(key_path) == key
+        and (out / "summary.json").is_file()
+        and (out / "series.npz").is_file()
+    )
     if not reused:
         key_path.unlink(missing_ok=True)
+        for kf in out.glob("*.key.json"):
+            kf.unlink()  # what-ifs of an older recording are stale
         ep = f"tcp/127.0.0.1:{bus.free_port()}"
         run(
             RunOptions(
@@ -243,36 +282,8 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
                 run_id=f"{sc.name}-s{task['seed']}",
             )
         )
-        rerun(
-            out / "run.mcap",
-            out / "paper.mcap",
-            TwinConfig(trainer=TrainerConfig.paper()),
-            note="hqm report: the paper's variant (J1, paper discharge rule)",
-        )
         np.savez_compressed(out / "series.npz", **extract_series(out / "run.mcap"))
-        np.savez_compressed(out / "paper_series.npz", **extract_series(out / "paper.mcap"))
         key_path.write_text(json.dumps(key, indent=2) + "\n")
-    # further what-if variants, each cached under its own key (added without re-running SUMO)
-    for var, cfg in extra_variants.items():
-        vkey = {**key, "variant": cfg.to_dict()}
-        vkey_path = out / f"{var}.key.json"
-        vfiles = [out / f"{var}.summary.json", out / f"{var}_series.npz"]
-        ok = vkey_path.is_file() and all(p.is_file() for p in vfiles)
-        if ok:
-            try:
-                ok = json.loads(vkey_path.read_text()) == json.loads(json.dumps(vkey))
-            except json.JSONDecodeError:
-                ok = False
-        if not ok:
-            vkey_path.unlink(missing_ok=True)
-            rerun(
-                out / "run.mcap",
-                out / f"{var}.mcap",
-                TwinConfig(trainer=cfg),
-                note=f"hqm report: what-if variant {var}",
-            )
-            np.savez_compressed(out / f"{var}_series.npz", **extract_series(out / f"{var}.mcap"))
-            vkey_path.write_text(json.dumps(vkey, indent=2) + "\n")
     res: dict[str, Any] = {
         "scenario": sc.name,
         "seed": task["seed"],
@@ -280,12 +291,27 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
         "dir": str(out),
         "reused": reused,
     }
-    for var in VARIANTS:
-        summ = "summary.json" if var == "defaults" else f"{var}.summary.json"
-        ser = "series.npz" if var == "defaults" else f"{var}_series.npz"
-        with np.load(out / ser) as z:
+    with np.load(out / "series.npz") as z:
+        series = {k: z[k] for k in z.files}
+    res["defaults"] = _compact(json.loads((out / "summary.json").read_text()), series)
+    for var, cfg in variant_configs().items():
+        vkey = _norm({**key, "variant": cfg.to_dict()})
+        stem = _find_variant(out, vkey)
+        if stem is None:
+            stem = var
+            (out / f"{var}.key.json").unlink(missing_ok=True)
+            rerun(
+                out / "run.mcap",
+                out / f"{var}.mcap",
+                TwinConfig(trainer=cfg),
+                note=f"hqm report: what-if {var}",
+            )
+            np.savez_compressed(out / f"{var}_series.npz", **extract_series(out / f"{var}.mcap"))
+            (out / f"{var}.key.json").write_text(json.dumps(vkey, indent=2) + "\n")
+        with np.load(out / f"{stem}_series.npz") as z:
             series = {k: z[k] for k in z.files}
-        res[var] = _compact(json.loads((out / summ).read_text()), series)
+        res[var] = _compact(json.loads((out / f"{stem}.summary.json").read_text()), series)
+        res[var]["stem"] = stem
     res["wall_s"] = time.monotonic() - t0
     return res
 
@@ -409,8 +435,8 @@ def build_report(opts: ReportOptions) -> dict[str, Any]:
         opts.jobs,
         progress=lambda r: say(
             f"  {r['scenario']} seed {r['seed']}: error {_pct(r['defaults']['error']['whole_run'])}"
-            f" (paper's trainer {_pct(r['paper']['error']['whole_run'])}, full J1 "
-            f"{_pct(r['paper_exact']['error']['whole_run'])})"
+            f" (paper's trainer {_pct(r['paper']['error']['whole_run'])}, windowed J1 "
+            f"{_pct(r['paper_windowed']['error']['whole_run'])})"
             f"{' [reused]' if r['reused'] else ''} {r['wall_s']:.0f} s"
         ),
     )

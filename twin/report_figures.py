@@ -26,7 +26,8 @@ def _plt() -> Any:
 
 
 def _series(run: dict[str, Any], which: str) -> dict[str, np.ndarray]:
-    name = "series.npz" if which == "defaults" else f"{which}_series.npz"
+    stem = run[which].get("stem", which)
+    name = "series.npz" if which == "defaults" else f"{stem}_series.npz"
     with np.load(Path(run["dir"]) / name) as z:
         return {k: z[k] for k in z.files}
 
@@ -37,18 +38,18 @@ def counts_figure(path: Path, runs: list[dict[str, Any]], names: list[str]) -> N
              for n in names if any(r["scenario"] == n for r in runs)}  # fmt: skip
     fig, axes = plt.subplots(len(first), 1, figsize=(11, 2.6 * len(first)), squeeze=False)
     for ax, (n, r) in zip(axes[:, 0], first.items(), strict=True):
-        d, p, x = _series(r, "defaults"), _series(r, "paper"), _series(r, "paper_exact")
+        d, p, x = _series(r, "defaults"), _series(r, "paper"), _series(r, "paper_windowed")
         t = d["pred_t"] / 60.0
         ax.plot(t, d["pred_total"], color="0.45", lw=0.8, label="SUMO m+n")
         ax.plot(t, d["pred_total_hat"], color="tab:blue", lw=0.8, label="twin (defaults)")
         ax.plot(p["pred_t"] / 60.0, p["pred_total_hat"], color="tab:orange", lw=0.6,
-                alpha=0.7, label="paper's trainer, windowed J1")  # fmt: skip
+                alpha=0.7, label="paper's trainer (full J1)")  # fmt: skip
         ax.plot(x["pred_t"] / 60.0, x["pred_total_hat"], color="tab:green", lw=0.6,
-                alpha=0.7, label="paper's trainer, full J1")  # fmt: skip
-        e = [r[v]["error"]["whole_run"] or 0.0 for v in ("defaults", "paper", "paper_exact")]
+                alpha=0.7, label="paper's trainer, windowed J1")  # fmt: skip
+        e = [r[v]["error"]["whole_run"] or 0.0 for v in ("defaults", "paper", "paper_windowed")]
         ax.set_title(
             f"{n}, seed {r['seed']}: nowcast error {100 * e[0]:.2f} % (paper's trainer: "
-            f"windowed J1 {100 * e[1]:.2f} %, full J1 {100 * e[2]:.2f} %)",
+            f"full J1 {100 * e[1]:.2f} %, windowed J1 {100 * e[2]:.2f} %)",
             fontsize=10,
         )
         ax.set_ylabel("vehicles")
@@ -71,7 +72,7 @@ def theta_figure(path: Path, runs: list[dict[str, Any]], names: list[str]) -> No
             d = _series(r, "defaults")
             ax.plot(d["params_t"] / 60.0, d["T_s"], lw=0.8, color=colors[i % len(colors)],
                     label=f"T, defaults, seed {r['seed']}")  # fmt: skip
-        p = _series(rs[0], "paper_exact")
+        p = _series(rs[0], "paper")
         ax.plot(p["params_t"] / 60.0, p["T_s"], lw=0.7, ls=":", color="tab:green",
                 label=f"T, paper's trainer (full J1), seed {rs[0]['seed']}")  # fmt: skip
         d0 = _series(rs[0], "defaults")

@@ -29,8 +29,8 @@ COLUMNS = (
     "figure",
     "paper",
     "ours (hqm run defaults)",
-    "paper's trainer, windowed J₁ (what-if)",
     "paper's trainer, full J₁ (what-if)",
+    "paper's trainer, windowed J₁ (what-if)",
 )
 
 
@@ -69,8 +69,8 @@ class _Cell:
         return {"text": "".join(self.parts) or "—", "values": self.values}
 
 
-VARIANTS = ("defaults", "paper", "paper_exact")
-VNAME = {"defaults": "defaults", "paper": "paper, windowed J₁", "paper_exact": "paper, full J₁"}
+VARIANTS = ("defaults", "paper", "paper_windowed")
+VNAME = {"defaults": "defaults", "paper": "paper, full J₁", "paper_windowed": "paper, windowed J₁"}
 
 
 def _row(key: str, figure: str, paper: str, make: Any) -> dict[str, Any]:
@@ -275,8 +275,8 @@ def _errors_section(results: dict[str, Any]) -> list[str]:
             out.append(f"| {n} | {vname} | " + " | ".join(cells) + " |")
     out += [
         "",
-        "Per seed, whole-run nowcast error in % (defaults / paper's trainer windowed J₁ "
-        "/ full J₁):",
+        "Per seed, whole-run nowcast error in % (defaults / paper's trainer full J₁ "
+        "/ windowed J₁):",
         "",
     ]
     out += ["| scenario | " + " | ".join(f"seed {s}" for s in results["options"]["seeds"]) + " |"]
@@ -417,9 +417,9 @@ METHOD = """\
   MCAP recorder), trainer defaults (J₂, α = 0.99, fast windowed cost, work-conserving
   discharge), the same configuration in every scenario. **The paper's trainer**: the same
   recordings replayed through `TrainerConfig.paper()` (J₁ and the faithful `paper` discharge
-  rule, in which a platoon leaves once the capacity accumulated while it waits reaches l/γ):
-  as shipped, whose fast mode makes J₁ a 600-s sliding-window mean, and with `mode = exact`,
-  the full-history J₁ of the paper's Algorithm 1; no SUMO involved.
+  rule, in which a platoon leaves once the capacity accumulated while it waits reaches l/γ;
+  the full-history J₁ of the paper's Algorithm 1, `mode = exact`) and the same in the fast
+  mode, where J₁ becomes a 600-s sliding-window mean; no SUMO involved.
 - **Errors** (DESIGN.md): mean over t of |(m̂+n̂) − (m+n)| / (m+n), steps with m+n = 0 left
   out; nowcast = the model at t with θ*(t) on the trajectory its cost is evaluated on.
   Forecast H s ahead: from the state and θ at t, the inflows held at their mean of the last
@@ -463,9 +463,9 @@ def render(results: dict[str, Any]) -> str:
         "## The table: ours beside the paper's",
         "",
         "*ours* = `hqm run` defaults (J₂, α = 0.99, work-conserving discharge); the paper's "
-        "trainer = what-if replays of the same recordings with `TrainerConfig.paper()` (J₁ + "
-        "the paper's discharge rule), once as shipped (fast mode: J₁ over a 600-s sliding "
-        "window) and once with the full-history J₁ of Algorithm 1 (`mode = exact`). Mean ± sd "
+        "trainer = what-if replays of the same recordings with `TrainerConfig.paper()` (the "
+        "full-history J₁ of Algorithm 1 + the paper's discharge rule), and the same in the "
+        "fast mode (J₁ over a 600-s sliding window). Mean ± sd "
         f"over {len(seeds)} seed(s).",
         "",
         table_md(results["table"]),
