@@ -168,6 +168,10 @@ def sections(n: int, duration: int, rate: float | None, label: str) -> dict:
             out["lag_p50_s"] = float(np.percentile(lag, 50)) if ok.any() else None
             out["lag_p99_s"] = float(np.percentile(lag, 99)) if ok.any() else None
             out["lag_max_s"] = float(lag.max()) if ok.any() else None
+            out["within_1s"] = float(np.mean(lag <= 1.0)) if ok.any() else None
+            out["lag_by_minute_p99_s"] = [
+                round(float(np.percentile(lag[i : i + 60], 99)), 3) for i in range(0, len(lag), 60)
+            ]
         else:
             out["wall_s"] = (int(last_ns.max()) - t0_ns) / 1e9
         return out
@@ -200,8 +204,11 @@ def main() -> int:
             f"last {rss[-1] if rss else '?'} MB"
         )
         print(
-            "real time kept" if r["lost"] == 0 and r["lag_p99_s"] < 1.0 else "NOT kept in real time"
+            f"steps answered within 1 s: {100 * r['within_1s']:.1f} %; p99 lag per minute:",
+            r["lag_by_minute_p99_s"],
         )
+        kept = r["lost"] == 0 and r["lag_p99_s"] < 1.0
+        print("real time kept" if kept else "NOT kept in real time (p99 lag >= 1 s or losses)")
     else:
         n = a.n or 20
         r = sections(n, a.steps, None, "mem")
