@@ -38,7 +38,7 @@ import zlib
 from collections import Counter
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -300,8 +300,14 @@ class TwinCore:
         return out
 
 
+class Handler(Protocol):
+    """What drive() needs: a TwinCore, or a wrapper of one (the live service locks it)."""
+
+    def handle(self, key: str, payload: bytes) -> list[tuple[str, bytes]]: ...
+
+
 def drive(
-    core: TwinCore,
+    core: Handler,
     source: Iterable[tuple[str, bytes]],
     sink: Callable[[str, bytes], None],
     tick: Callable[[], None] | None = None,

@@ -52,6 +52,17 @@ def load_trainer_config(path: str | None, sets: list[str] | None) -> TrainerConf
     return cfg
 
 
+class _Locked:
+    """The core as drive() sees it: handle() under the service's lock (status reads it)."""
+
+    def __init__(self, svc: TwinService) -> None:
+        self.svc = svc
+
+    def handle(self, key: str, payload: bytes) -> list[tuple[str, bytes]]:
+        with self.svc._lock:
+            return self.svc.core.handle(key, payload)
+
+
 class TwinService:
     """A TwinCore on a zenoh session, draining its own subscriber on a thread."""
 
@@ -67,6 +78,7 @@ class TwinService:
     ) -> None:
         self.session = session
         self.core = TwinCore(config)
+        self._locked = _Locked(self)
         self.key_expr = key_expr
         self.name = name
         self.status_interval_s = status_interval_s
@@ -75,7 +87,10 @@ class TwinService:
         self._sub: Any = None
         self._thread: threading.Thread | None = None
         self._status_seq = 0
-        self._next_status = 0.0
+        self._status_pub: Any = None
+        self._lock = threading.Lock()  # the loop's handle() and the status ticker
+        self._stop_ticker = threading.Event()
+        self._ticker: threading.Thread | None = None
         self.published = 0
         self.error: BaseException | None = None
 
@@ -100,32 +115,33 @@ class TwinService:
         for sample in self._sub:
             yield str(sample.key_expr), sample.payload.to_bytes()
 
-    def _tick(self) -> None:
-        now = time.monotonic()
-        if now >= self._next_status:
-            self._next_status = now + self.status_interval_s
-            self.publish_status()
-
     def publish_status(self) -> None:
-        st = self.core.status(self.name, self._status_seq)
-        self._status_seq += 1
-        self._publisher(key_of(self.name, "status", self.core.cfg.prefix)).put(st.encode())
+        with self._lock:
+            st = self.core.status(self.name, self._status_seq)
+            self._status_seq += 1
+        self._status_pub.put(st.encode())
+
+    def _tick_loop(self) -> None:
+        while not self._stop_ticker.wait(self.status_interval_s):
+            self.publish_status()
 
     def start(self) -> TwinService:
         import zenoh
 
+        self._status_pub = self._publisher(key_of(self.name, "status", self.core.cfg.prefix))
         self._sub = self.session.declare_subscriber(
             self.key_expr, zenoh.handlers.FifoChannel(self.queue_size)
         )
         self.publish_status()  # announce: a status with nothing received says "I am up"
-        self._next_status = time.monotonic() + self.status_interval_s
         self._thread = threading.Thread(target=self._run, name="hqm-twin", daemon=True)
         self._thread.start()
+        self._ticker = threading.Thread(target=self._tick_loop, name="hqm-twin-status", daemon=True)
+        self._ticker.start()
         return self
 
     def _run(self) -> None:
         try:
-            drive(self.core, self._source(), self._sink, self._tick)
+            drive(self._locked, self._source(), self._sink)
         except BaseException as e:  # pragma: no cover - reported by stop()
             self.error = e
             log.exception("twin loop failed")
@@ -136,6 +152,9 @@ class TwinService:
             self._sub = None
         if self._thread is not None:
             self._thread.join(timeout=30)
+        self._stop_ticker.set()
+        if self._ticker is not None:
+            self._ticker.join(timeout=30)
         if self.error is None:
             self.publish_status()
         for p in self._pubs.values():
