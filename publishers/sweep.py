@@ -295,19 +295,18 @@ def _analyze_matrix(
 
 
 def contains(optimum: dict[str, Any] | None, delta: float | None, *, grid_step: float) -> dict:
-    """Whether Δ lies in the optimum's bootstrap interval / indistinguishable range.
+    """Whether Δ lies in the optimum's bootstrap interval / the not-significantly-worse set.
 
-    The grid is discrete: Δ counts as inside when within half a grid step of the interval.
+    The grid is discrete: Δ counts as inside the bootstrap interval when within half a grid
+    step of it, and inside the set (which need not be contiguous) when a member of the set
+    is within half a grid step of Δ.
     """
     if optimum is None or delta is None or not math.isfinite(delta):
         return {"bootstrap": None, "indistinguishable": None}
-    half = grid_step / 2
+    half = grid_step / 2 + 1e-9
     lo, hi = optimum["bootstrap"]["lo_s"], optimum["bootstrap"]["hi_s"]
-    ilo, ihi = optimum["indistinguishable_range_s"]
-    return {
-        "bootstrap": bool(lo - half <= delta <= hi + half),
-        "indistinguishable": bool(ilo - half <= delta <= ihi + half),
-    }
+    near = [d for d in optimum["indistinguishable_s"] if abs(d - delta) <= half]
+    return {"bootstrap": bool(lo - half <= delta <= hi + half), "indistinguishable": bool(near)}
 
 
 # --------------------------------------------------------------------------- the sweep

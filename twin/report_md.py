@@ -170,9 +170,10 @@ def main_table(results: dict[str, Any]) -> list[dict[str, Any]]:
         c = _Cell()
         if opt:
             b = opt["bootstrap"]
-            lo, hi = opt["indistinguishable_range_s"]
             c.num(opt["delta_s"], 2).text(" s (bootstrap ").num(b["lo_s"], 2).text("–")
-            c.num(b["hi_s"], 2).text(" s; n.s. from best ").num(lo, 2).text("–").num(hi, 2)
+            c.num(b["hi_s"], 2).text(" s; not significantly worse: ")
+            for i, d in enumerate(opt["indistinguishable_s"]):
+                c.text(", " if i else "").num(d, 0)
             c.text(f" s; {sw['replications']} reps)")
         else:
             c.text("—")
@@ -355,13 +356,23 @@ def _sweep_section(results: dict[str, Any]) -> list[str]:
         out.append("")
         if opt:
             b = opt["bootstrap"]
-            lo, hi = opt["indistinguishable_range_s"]
             ins = sw["twin_in_interval"]
             ds = sw["twin_delta_star_s"]
+            nsw = ", ".join(f"{d:g}" for d in opt["indistinguishable_s"])
+            worse = [
+                r["delta_s"]
+                for r in rows_all
+                if r["diff_ci95_s"] is not None
+                and r["diff_vs_ref_s"] is not None
+                and r["diff_vs_ref_s"] - r["diff_ci95_s"] > 0
+            ]
+            worse_txt = ", ".join(f"{d:g}" for d in worse) or "none"
             out.append(
                 f"Simulated optimum: Δ = {opt['delta_s']:g} s (mean delay {opt['mean_s']:.2f} s); "
                 f"bootstrap 95 % interval of the argmin {b['lo_s']:g}–{b['hi_s']:g} s; Δ not "
-                f"significantly worse than the best (paired 95 %): {lo:g}–{hi:g} s. "
+                f"significantly worse than the best (paired 95 %): {nsw} s; Δ with a delay "
+                f"significantly above Δ = {st['all']['reference_delta_s']:g} (paired 95 %): "
+                f"{worse_txt} s. "
                 f"Twin (defaults, {len(results['options']['seeds'])} seeds, no control): Δ* = "
                 f"{_f(ds, 2)} s (p10–p90 over the second half, all seeds: "
                 f"{_f(sw['twin_delta_star_p10_s'], 2)}–{_f(sw['twin_delta_star_p90_s'], 2)} s): "
