@@ -190,6 +190,12 @@ def main() -> int:
     p.add_argument("--duration", type=int, default=600)
     p.add_argument("--steps", type=int, default=7200)
     p.add_argument("--rate", type=float, default=100.0, help="latency: obs per second")
+    p.add_argument(
+        "--realtime",
+        type=float,
+        default=None,
+        help="memory: pace the steps at this factor (default: full speed)",
+    )
     a = p.parse_args()
     if a.what == "latency":
         latency(a.n or 2000, a.rate)
@@ -211,11 +217,9 @@ def main() -> int:
         print("real time kept" if kept else "NOT kept in real time (p99 lag >= 1 s or losses)")
     else:
         n = a.n or 20
-        r = sections(n, a.steps, None, "mem")
-        print(
-            f"twin memory, {n} sections × {a.steps} steps at full speed (lost {r['lost']}, "
-            f"{r['wall_s']:.1f} s):"
-        )
+        r = sections(n, a.steps, a.realtime, "mem")
+        pace = "full speed" if a.realtime is None else f"{a.realtime:g}x real time"
+        print(f"twin memory, {n} sections × {a.steps} steps at {pace} (lost {r['lost']}):")
         print("  RSS MB every 5 s:", r["rss_mb"])
     return 0
 

@@ -74,7 +74,7 @@ class TwinService:
         key_expr: str = "hqm/*/obs",
         name: str = "_twin",
         status_interval_s: float = 1.0,
-        queue_size: int = 1 << 16,
+        queue_size: int = 1 << 14,  # a full queue back-pressures the publishers (BLOCK)
     ) -> None:
         self.session = session
         self.core = TwinCore(config)
