@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import os
 import sys
-from pathlib import Path
-
 import tempfile
+from pathlib import Path
 
 # rerun 0.41 reads no RERUN_ANALYTICS variable: CI (any value) is what turns its analytics
 # off, and XDG dirs in a temp folder keep anything it writes out of the home directory
