@@ -524,6 +524,7 @@ def build_report(opts: ReportOptions) -> dict[str, Any]:
             "runs_reused": sum(r["reused"] for r in runs),
             "sweeps_wall_s": sweep_wall,
             "sweep_run_wall_s": sum(s["run_wall_s"] for s in sweeps.values()),
+            "hqm_run_wall_s": sum(r["defaults"].get("wall_s") or 0.0 for r in runs),
             "total_wall_s": time.monotonic() - t_start,
         },
     }

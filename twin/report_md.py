@@ -466,10 +466,14 @@ def render(results: dict[str, Any]) -> str:
         f"{{{', '.join(f'{d:g}' for d in opts['deltas_s'])}}} s, replications "
         + ", ".join(f"{n} {sw['replications']}" for n, sw in results.get("sweeps", {}).items())
         + ", demand "
-        f"{'7200 s' if sdur is None else f'{sdur:g} s'} per run. Compute: runs "
-        f"{comp['runs_wall_s']:.0f} s wall ({comp['runs_reused']} reused), sweeps "
-        f"{comp['sweeps_wall_s']:.0f} s wall ({comp['sweep_run_wall_s']:.0f} s of SUMO runs, "
-        f"2 workers), total {comp['total_wall_s']:.0f} s.",
+        f"{'7200 s' if sdur is None else f'{sdur:g} s'} per run. Compute, summed over the "
+        f"records (whichever invocation made them; 2 workers on 2 shared cores): `hqm run`s "
+        f"{comp['hqm_run_wall_s']:.0f} s, sweep SUMO runs {comp['sweep_run_wall_s']:.0f} s "
+        f"({sum(sw['runs_total'] for sw in results.get('sweeps', {}).values())} runs); this "
+        f"invocation {comp['total_wall_s']:.0f} s wall ({comp['runs_reused']} of "
+        f"{len(results['runs'])} runs and "
+        f"{sum(sw['runs_reused'] for sw in results.get('sweeps', {}).values())} sweep runs "
+        "reused).",
         "",
         "## The table: ours beside the paper's",
         "",
