@@ -37,7 +37,7 @@ def main() -> int:
         sc = sc.with_overrides(duration_s=a.duration)
     bares, runs = [], []
     for _ in range(a.repeat):
-        bares.append(bare(sc)[0])
+        bares.append(bare(sc)["wall"])
         with tempfile.TemporaryDirectory() as d:
             s = run(
                 RunOptions(

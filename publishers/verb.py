@@ -16,10 +16,12 @@ session); :func:`main` only turns flags into a scenario and a session.
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import threading
 import time
 from collections import Counter
+from pathlib import Path
 from typing import Any
 
 from publishers.scenario import Scenario, ScenarioError, load_scenario
@@ -105,6 +107,7 @@ def publish(
     run_id: str | None = None,
     stop_event: threading.Event | None = None,
     wait_subscribers_s: float = 3.0,
+    ready_key: str | None = None,
 ) -> dict[str, Any]:
     """Run the testbed of ``scenario`` and publish every obs on ``session``; the summary."""
     import zenoh
@@ -118,6 +121,13 @@ def publish(
         congestion_control=zenoh.CongestionControl.BLOCK,
     )
     inbox = ControlInbox(session, scenario.section) if control else None
+    if ready_key:
+        # a barrier: the caller declares a subscriber on ready_key after all the others on
+        # its session; declarations travel in order, so once this one matches, all do
+        barrier = session.declare_publisher(ready_key)
+        if not wait_for_subscribers(barrier, wait_subscribers_s):
+            log.warning("nobody declared %s within %.1f s", ready_key, wait_subscribers_s)
+        barrier.undeclare()
     matched = wait_for_subscribers(pub, wait_subscribers_s)
     if not matched:
         log.info("no subscriber on %s after %.1f s; publishing anyway", key, wait_subscribers_s)
@@ -252,6 +262,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="N",
         help="publish N synthetic sections instead of SUMO (publishers.synthetic)",
     )
+    parser.add_argument(
+        "--ready-key",
+        default=None,
+        metavar="KEYEXPR",
+        help="before step 0, wait until a subscriber on this key appears (hqm run's barrier)",
+    )
+    parser.add_argument(
+        "--summary-json",
+        default=None,
+        metavar="FILE",
+        help="also write the closing summary as JSON (hqm run reads it)",
+    )
     add_zenoh_args(parser)
 
 
@@ -267,7 +289,7 @@ def main(args: argparse.Namespace) -> int:
         return int(synthetic_main(args) or 0)
     from rich.console import Console
 
-    from twin.bus import describe, open_session, options_from_args
+    from twin.bus import describe, linger, open_session, options_from_args
 
     console = Console(stderr=True)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
@@ -295,7 +317,11 @@ def main(args: argparse.Namespace) -> int:
             progress=not args.no_progress,
             run_id=args.run_id,
             wait_subscribers_s=args.wait_subscribers,
+            ready_key=args.ready_key,
         )
+        linger()
+    if args.summary_json:
+        Path(args.summary_json).write_text(json.dumps(s, indent=2, default=str) + "\n")
     _print_summary(console, s)
     return 130 if s.get("interrupted") else 0
 

@@ -1,16 +1,14 @@
 """``hqm run``: the main job — publisher + twin + recorder (+ viewer) on zenoh over loopback.
 
-Every role opens its own zenoh session in one process (embedded peer mode, no router, no
-network): the recorder's session listens on ``tcp/127.0.0.1:7447`` (or a free loopback port
-when 7447 is taken, so two runs never mix), the others connect to it. Every message goes
-through zenoh and the recorder; the run writes ``run.mcap``, ``run.rrd`` (unless
-``--no-rrd``) and ``summary.json`` to ``--out``, then checks the recording: every simulated
-step once, one pred, one params and one policy per obs, seq continuous.
-
-Before the first step, each publishing session waits until it sees every subscribing role
-(a probe subscriber per role, declared after the role's real subscriber: declarations travel
-in order, so seeing the probe means seeing the subscriber), so nothing is published into the
-void at start-up.
+Embedded peer mode, no router, no network: one zenoh session in this process listens on
+``tcp/127.0.0.1:7447`` (or a free loopback port when 7447 is taken, so two runs never mix) and
+carries the recorder, the twin and the viewer; the SUMO publisher runs as a subprocess
+(``hqm publish``), so SUMO and the twin do not share one GIL, and connects to that session.
+Its single link brings it every subscriber's declaration before its first step, so nothing is
+published into the void at start-up. Every message goes through zenoh and the recorder; the
+run writes ``run.mcap``, ``run.rrd`` (unless ``--no-rrd``) and ``summary.json`` to ``--out``,
+then checks the recording: every simulated step once, one pred, one params and one policy per
+obs, seq continuous.
 """
 
 from __future__ import annotations
@@ -18,10 +16,14 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import shutil
 import signal
+import subprocess
 import sys
+import tempfile
 import threading
 import time
+import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -33,7 +35,6 @@ from twin.service import TwinService, add_trainer_args, load_trainer_config
 from twin.trainer import TrainerConfig
 
 log = logging.getLogger("hqm.run")
-PROBE = "hqm-probe"
 SERVING: list[Any] = []  # web viewers kept up after the run (hqm run --viewer serve-web)
 
 
@@ -53,30 +54,6 @@ class RunOptions:
     progress: bool = True
     bus: bus.BusOptions = field(default_factory=bus.BusOptions)
     run_id: str | None = None
-
-
-class _Probe:
-    """A subscriber on ``hqm-probe/<role>`` that others can see (see module docstring)."""
-
-    def __init__(self, session: Any, role: str) -> None:
-        self.sub = session.declare_subscriber(f"{PROBE}/{role}", lambda _s: None)
-
-    def close(self) -> None:
-        self.sub.undeclare()
-
-
-def wait_visible(session: Any, roles: list[str], timeout: float = 15.0) -> None:
-    pubs = [session.declare_publisher(f"{PROBE}/{r}") for r in roles]
-    deadline = time.monotonic() + timeout
-    try:
-        for r, p in zip(roles, pubs, strict=True):
-            while not p.matching_status.matching:
-                if time.monotonic() > deadline:
-                    raise RuntimeError(f"zenoh: the {r} role did not appear within {timeout} s")
-                time.sleep(0.002)
-    finally:
-        for p in pubs:
-            p.undeclare()
 
 
 class LiveRerun:
@@ -131,6 +108,18 @@ class LiveRerun:
         return self.view.where
 
 
+def _bus_flags(o: bus.BusOptions) -> list[str]:
+    """The command-line flags of a role that connects as ``o`` says."""
+    out = ["--mode", o.mode]
+    for ep in o.connect:
+        out += ["--connect", ep]
+    for ep in o.listen:
+        out += ["--listen", ep]
+    if o.config_file:
+        out += ["--zenoh-config", o.config_file]
+    return out
+
+
 def _bus_for_run(opts: bus.BusOptions) -> tuple[bus.BusOptions, bus.BusOptions]:
     """(options for the recorder's session, options for every other role's session).
 
@@ -159,7 +148,6 @@ def _bus_for_run(opts: bus.BusOptions) -> tuple[bus.BusOptions, bus.BusOptions]:
 def run(opts: RunOptions, stop_event: threading.Event | None = None) -> dict[str, Any]:
     """Run the main job; returns the summary (also written to ``out/summary.json``)."""
     from publishers.scenario import load_scenario
-    from publishers.verb import publish
     from recorder.service import Recorder
     from recorder.writer import versions
     from replay.reader import open_recording
@@ -204,40 +192,54 @@ def run(opts: RunOptions, stop_event: threading.Event | None = None) -> dict[str
     attachments = [(f"scenario/{scen.name}.toml", scen.source_text.encode())]
 
     listen, connect = _bus_for_run(opts.bus)
+    # recorder, twin and viewer share one session: the publisher (a subprocess, so that SUMO
+    # does not share a GIL with the twin) connects to it and, on that one link, learns every
+    # subscriber before its first step
     s_rec = bus.open_session(listen)
-    sessions = [s_rec]
-    roles = ["recorder", "twin"]
     viewer: LiveRerun | None = None
+    pub_proc: subprocess.Popen[bytes] | None = None
+    tmp = Path(tempfile.mkdtemp(prefix="hqm-run-"))
+    ready_key = f"hqm-ready/{uuid.uuid4().hex}"
+    err = open(tmp / "publisher.err", "wb") if not opts.progress else None
     try:
-        s_twin = bus.open_session(connect)
-        s_pub = bus.open_session(connect)
-        sessions += [s_twin, s_pub]
+        scen_file = tmp / f"{scen.name}.toml"
+        scen_file.write_text(scen.source_text)
+        pub_json = tmp / "publisher.json"
+        cmd = [
+            sys.executable, "-m", "twin.cli", "publish",
+            "--scenario", str(scen_file),
+            "--duration", repr(float(scen.duration_s)),
+            "--seed", str(scen.seed),
+            "--headway", repr(float(scen.headway_s)),
+            "--run-id", run_id,
+            "--wait-subscribers", "60",
+            "--ready-key", ready_key,
+            "--summary-json", str(pub_json),
+            *(["--realtime", repr(opts.realtime)] if opts.realtime else []),
+            *([] if opts.close_loop else ["--no-control"]),
+            *([] if opts.progress else ["--no-progress"]),
+            *_bus_flags(connect),
+        ]  # fmt: skip
+        # started first: it imports and starts SUMO while the roles here come up
+        pub_proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err)
         recorder = Recorder(s_rec, mcap_path, metadata=metadata, attachments=attachments).start()
-        probes = [_Probe(s_rec, "recorder")]
-        twin = TwinService(s_twin, twin_cfg).start()
-        probes.append(_Probe(s_twin, "twin"))
+        twin = TwinService(s_rec, twin_cfg).start()
         if opts.rrd or opts.viewer:
-            s_view = bus.open_session(connect)
-            sessions.append(s_view)
-            viewer = LiveRerun(
-                s_view, rrd_path if opts.rrd else None, opts.viewer, f"{run_id}-live"
-            )
+            viewer = LiveRerun(s_rec, rrd_path if opts.rrd else None, opts.viewer, f"{run_id}-live")
             if opts.viewer and opts.progress:
                 print(f"hqm run: viewer {viewer.where}", flush=True)
-            probes.append(_Probe(s_view, "viewer"))
-            roles.append("viewer")
-        wait_visible(s_pub, roles)
-        wait_visible(s_twin, [r for r in roles if r != "twin"])
-
-        pub_summary = publish(
-            s_pub,
-            scen,
-            realtime=opts.realtime,
-            control=opts.close_loop,
-            progress=opts.progress,
-            run_id=run_id,
-            stop_event=stop_event,
-        )
+        ready = s_rec.declare_subscriber(ready_key, lambda _s: None)  # last: the barrier
+        while pub_proc.poll() is None:
+            if stop_event is not None and stop_event.wait(0.05):
+                pub_proc.send_signal(signal.SIGINT)
+                pub_proc.wait()
+            elif stop_event is None:
+                time.sleep(0.05)
+        ready.undeclare()
+        if not pub_json.exists():
+            tail = (tmp / "publisher.err").read_text()[-2000:] if not opts.progress else ""
+            raise RuntimeError(f"the publisher exited with {pub_proc.returncode}: {tail}")
+        pub_summary = json.loads(pub_json.read_text())
         n_obs = int(pub_summary.get("steps", steps))
         keys = {key_of(section, k): n_obs for k in ("obs", "pred", "params", "policy")}
         complete = recorder.wait_for(keys, timeout=60.0)
@@ -251,13 +253,16 @@ def run(opts: RunOptions, stop_event: threading.Event | None = None) -> dict[str
                 viewer.close()
             viewer = None
         rec_summary = recorder.stop()
-        for p in probes:
-            p.close()
     finally:
+        if pub_proc is not None and pub_proc.poll() is None:
+            pub_proc.kill()
+            pub_proc.wait()
+        if err is not None:
+            err.close()
         if viewer is not None:
             viewer.close()
-        for s in reversed(sessions):
-            s.close()
+        s_rec.close()
+        shutil.rmtree(tmp, ignore_errors=True)
 
     rec = open_recording(mcap_path)
     msgs = [(m.kind or "", m.data) for m in rec.messages()]
