@@ -682,7 +682,6 @@ def _listening(port: int) -> set[str]:
     return addrs
 
 
-@pytest.mark.skipif(not os.path.exists("/proc/net/tcp"), reason="needs /proc/net/tcp")
 def test_serve_web_listens_on_loopback_only_and_tees_to_rrd(tmp_path):
     stream = open_stream("serve-web", recording_id="web-test", path=tmp_path / "tee.rrd")
     try:
