@@ -615,6 +615,17 @@ class HeadlessViewer:
         assert _listening(self.port) <= {"0100007F"}, "the server must listen on 127.0.0.1"
 
     def stop(self) -> None:
+        # let the server write out what it received: wait (bounded) until its file has
+        # stopped growing for a second, then interrupt it
+        deadline = time.monotonic() + 20
+        last, stable_since = -1, time.monotonic()
+        while time.monotonic() < deadline:
+            size = self.path.stat().st_size if self.path.exists() else -1
+            if size != last:
+                last, stable_since = size, time.monotonic()
+            elif size > 0 and time.monotonic() - stable_since >= 1.0:
+                break
+            time.sleep(0.05)
         self.proc.send_signal(signal.SIGINT)
         try:
             self.proc.wait(timeout=20)
