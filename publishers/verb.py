@@ -269,6 +269,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="before step 0, wait until a subscriber on this key appears (hqm run's barrier)",
     )
     parser.add_argument(
+        "--no-summary", action="store_true", help="no closing summary table (hqm run has its own)"
+    )
+    parser.add_argument(
         "--summary-json",
         default=None,
         metavar="FILE",
@@ -322,7 +325,8 @@ def main(args: argparse.Namespace) -> int:
         linger()
     if args.summary_json:
         Path(args.summary_json).write_text(json.dumps(s, indent=2, default=str) + "\n")
-    _print_summary(console, s)
+    if not args.no_summary:
+        _print_summary(console, s)
     return 130 if s.get("interrupted") else 0
 
 

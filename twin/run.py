@@ -214,7 +214,7 @@ def run(opts: RunOptions, stop_event: threading.Event | None = None) -> dict[str
             "--run-id", run_id,
             "--wait-subscribers", "60",
             "--ready-key", ready_key,
-            "--summary-json", str(pub_json),
+            "--summary-json", str(pub_json), "--no-summary",
             *(["--realtime", repr(opts.realtime)] if opts.realtime else []),
             *([] if opts.close_loop else ["--no-control"]),
             *([] if opts.progress else ["--no-progress"]),
