@@ -55,6 +55,7 @@ import numpy as np
 
 from publishers.scenario import Scenario, ScenarioError, load_scenario
 from publishers.testbed import Testbed, mean_delay
+from replay.summary import clean_json
 
 CLASSES = ("all", "human", "cav")
 _T95 = (  # two-sided 95 % quantiles of Student's t, df = 1 .. 30
@@ -424,7 +425,7 @@ def run_sweep(
         **opts.extra,
     }
     _write_csv(out / "sweep.csv", sc.name, runs)
-    (out / "sweep.json").write_text(json.dumps(_clean(result), indent=2) + "\n")
+    (out / "sweep.json").write_text(json.dumps(clean_json(result), indent=2) + "\n")
     return result
 
 
@@ -451,18 +452,6 @@ def _write_csv(path: Path, scenario: str, runs: list[dict[str, Any]]) -> None:
         w.writeheader()
         for r in runs:
             w.writerow({"scenario": scenario, **r})
-
-
-def _clean(x: Any) -> Any:
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, dict):
-        return {str(k): _clean(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_clean(v) for v in x]
-    if isinstance(x, np.generic):
-        return _clean(x.item())
-    return x
 
 
 class _Bar:

@@ -18,6 +18,8 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from twin.messages import MessageError, Obs, Params, Policy, Pred, decode
 
 WARMUP_S = 400.0
@@ -178,14 +180,18 @@ def _theta_policy(acc: _Acc) -> dict[str, Any]:
     }
 
 
-def dumps(summary: dict[str, Any]) -> str:
-    def clean(x: Any) -> Any:
-        if isinstance(x, float) and not math.isfinite(x):
-            return None
-        if isinstance(x, dict):
-            return {str(k): clean(v) for k, v in x.items()}
-        if isinstance(x, list | tuple):
-            return [clean(v) for v in x]
-        return x
+def clean_json(x: Any) -> Any:
+    """x with non-finite floats as None, numpy scalars as Python ones, keys as strings."""
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {str(k): clean_json(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [clean_json(v) for v in x]
+    if isinstance(x, np.generic):
+        return clean_json(x.item())
+    return x
 
-    return json.dumps(clean(summary), indent=2) + "\n"
+
+def dumps(summary: dict[str, Any]) -> str:
+    return json.dumps(clean_json(summary), indent=2) + "\n"

@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from replay.summary import clean_json
 from twin.report_scenarios import write_scenarios
 
 MAIN_SCENARIOS = ("stationary", "nonstationary")
@@ -529,7 +530,7 @@ def build_report(opts: ReportOptions) -> dict[str, Any]:
         },
     }
     results["table"] = report_md.main_table(results)
-    (out / "results.json").write_text(json.dumps(_clean(results), indent=2) + "\n")
+    (out / "results.json").write_text(json.dumps(clean_json(results), indent=2) + "\n")
     _write_runs_csv(out / "runs.csv", runs)
     (out / "REPORT.md").write_text(report_md.render(results), encoding="utf-8")
     say(f"hqm report: wrote {out / 'REPORT.md'} ({results['compute']['total_wall_s']:.0f} s)")
@@ -583,18 +584,6 @@ def _write_runs_csv(path: Path, runs: list[dict[str, Any]]) -> None:
 
 def _pct(x: float | None) -> str:
     return "—" if x is None else f"{100 * x:.2f} %"
-
-
-def _clean(x: Any) -> Any:
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, dict):
-        return {str(k): _clean(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_clean(v) for v in x]
-    if isinstance(x, np.generic):
-        return _clean(x.item())
-    return x
 
 
 class _Say:
