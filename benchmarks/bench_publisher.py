@@ -29,13 +29,13 @@ import time
 from pathlib import Path
 from typing import Any
 
-from publishers import demand as demand_mod
-from publishers.network import build_network
-from publishers.scenario import Scenario, load_scenario
-from publishers.testbed import sumo_command
-from publishers.verb import publish
-from twin.bus import BusOptions, free_port, open_session
-from twin.messages import key_of
+from hqm_twin.bus.session import BusOptions, free_port, open_session
+from hqm_twin.publishers import demand as demand_mod
+from hqm_twin.publishers.network import build_network
+from hqm_twin.publishers.scenario import Scenario, load_scenario
+from hqm_twin.publishers.testbed import sumo_command
+from hqm_twin.publishers.verb import publish
+from hqm_twin.twin.messages import key_of
 
 PLACEMENTS = ("same-session", "second-session")
 

@@ -36,7 +36,7 @@ sys.path.insert(0, str(ROOT))
 
 def template(kind: str) -> bytes:
     """A realistic payload with ``%d`` in place of seq (pred: ~330 bytes, obs: ~180)."""
-    from twin.messages import Obs, Pred
+    from hqm_twin.twin.messages import Obs, Pred
 
     if kind == "obs":
         m = Obs("run-20261212-7f3a", "s1", 999_999_999, 3600, 1.0, 2, 4, 37, 24, 4, 101.3, 1200.0)
@@ -53,8 +53,7 @@ def template(kind: str) -> bytes:
 
 def publisher(endpoint: str, key_prefix: str, rate: float, n: int) -> None:
     import zenoh
-
-    from twin.bus import BusOptions, open_session
+    from hqm_twin.bus.session import BusOptions, open_session
 
     session = open_session(BusOptions("peer", (endpoint,), ()))
     pubs = {
@@ -144,9 +143,8 @@ def bench_writer(tmp: Path, n: int = 300_000) -> tuple[float, float]:
     """Seconds to write n pred payloads: recorder.mcap_file vs mcap's own Writer."""
     import io
 
+    from hqm_twin.recorder.mcap_format import McapFile
     from mcap.writer import CompressionType, Writer
-
-    from recorder.mcap_file import McapFile
 
     tpl = template("pred")
     payloads = [tpl % i for i in range(n)]
@@ -175,9 +173,8 @@ def bench_writer(tmp: Path, n: int = 300_000) -> tuple[float, float]:
 
 
 def bench_reader(path: Path) -> tuple[int, float, float]:
+    from hqm_twin.replay.reader import open_recording
     from mcap.reader import make_reader
-
-    from replay.reader import open_recording
 
     t0 = time.perf_counter()
     rec = open_recording(path)
@@ -203,8 +200,8 @@ def main() -> int:
         publisher(endpoint, prefix, float(rate), int(n))
         return 0
 
-    from recorder.service import Recorder
-    from twin.bus import BusOptions, free_port, open_session
+    from hqm_twin.bus.session import BusOptions, free_port, open_session
+    from hqm_twin.recorder.service import Recorder
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     session = open_session(BusOptions("peer", (), (endpoint,)))

@@ -16,9 +16,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from replay.verb import verify
-from twin.bus import BusOptions, free_port
-from twin.run import RunOptions, run
+from hqm_twin.bus.session import BusOptions, free_port
+from hqm_twin.replay.verb import verify
+from hqm_twin.run import RunOptions, run
 
 
 def main() -> int:

@@ -19,10 +19,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 
 from bench_publisher import bare
-
-from publishers.scenario import load_scenario
-from twin.bus import BusOptions, free_port
-from twin.run import RunOptions, run
+from hqm_twin.bus.session import BusOptions, free_port
+from hqm_twin.publishers.scenario import load_scenario
+from hqm_twin.run import RunOptions, run
 
 
 def main() -> int:

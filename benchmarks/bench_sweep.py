@@ -15,9 +15,9 @@ from __future__ import annotations
 import argparse
 import time
 
-from publishers.scenario import load_scenario
-from publishers.sweep import RunTask, simulate
-from publishers.testbed import Testbed
+from hqm_twin.publishers.scenario import load_scenario
+from hqm_twin.publishers.testbed import Testbed
+from hqm_twin.sweep import RunTask, simulate
 
 
 def bare(scenario, delta: float, seed: int) -> tuple[float, float]:

@@ -31,11 +31,10 @@ from pathlib import Path
 
 import numpy as np
 import zenoh
-
-from publishers.synthetic import make_corridor, publish_corridor
-from twin import bus
-from twin.core import TwinConfig
-from twin.service import TwinService
+from hqm_twin.bus import session as bus
+from hqm_twin.bus.twin_service import TwinService
+from hqm_twin.publishers.synthetic import make_corridor, publish_corridor
+from hqm_twin.twin.core import TwinConfig
 
 
 def rss_mb(pid: int) -> float:
@@ -94,7 +93,7 @@ def latency(n: int, rate_hz: float) -> None:
 
 
 def _proc(args: list[str], core: int) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "twin.cli", *args]
+    cmd = [sys.executable, "-m", "hqm_twin.cli", *args]
     if shutil.which("taskset"):
         cmd = ["taskset", "-c", str(core), *cmd]
     return subprocess.Popen(
@@ -107,7 +106,7 @@ def _proc(args: list[str], core: int) -> subprocess.Popen:
 
 def sections(n: int, duration: int, rate: float | None, label: str) -> dict:
     """Twin subprocess on core 1; recorder subprocess and this publisher on core 0."""
-    from replay.reader import open_recording
+    from hqm_twin.replay.reader import open_recording
 
     ep = f"tcp/127.0.0.1:{bus.free_port()}"
     tmp = Path(tempfile.mkdtemp(prefix="hqm-bench-"))

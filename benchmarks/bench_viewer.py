@@ -28,11 +28,12 @@ from pathlib import Path
 from typing import Any
 
 os.environ.setdefault("CI", "1")  # rerun: no analytics from this process or its children
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the test fixture
 
-from twin import messages as M
-from twin.viewer import mcap_to_rrd, open_stream, read_mcap
-from twin.viewer_sink import RerunSink
-from twin.viewer_synth import write_synthetic
+from hqm_twin.twin import messages as M
+from hqm_twin.viewer.sink import RerunSink
+from hqm_twin.viewer.view import mcap_to_rrd, open_stream, read_mcap
+from synth_mcap import write_synthetic
 
 
 def interleaved(fns: dict[str, Callable[[], Any]], repeat: int) -> dict[str, tuple[float, Any]]:

@@ -18,9 +18,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-
-from publishers.network import ROUTE_CAV, ROUTE_HUMAN
-from publishers.scenario import Scenario
+from hqm_twin.publishers.network import ROUTE_CAV, ROUTE_HUMAN
+from hqm_twin.publishers.scenario import Scenario
 
 HUMAN_TYPE = "human"
 CAV_TYPE = "cav"

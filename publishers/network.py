@@ -37,7 +37,7 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from publishers.scenario import Road
+from hqm_twin.publishers.scenario import Road
 
 SRC_M = 200.0  # length of each departure edge
 SECTION_EDGES = ("sec", "bn")  # plus the internal edges of junction "drop"

@@ -56,6 +56,8 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from hqm_twin.twin.messages import SECTION_RE
+
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 
 
@@ -255,7 +257,6 @@ def from_dict(d: dict[str, Any], *, source_text: str = "", source: str = "") -> 
     section = d["section"]
     if not isinstance(section, str):
         raise ScenarioError("section", f"expected a string, got {type(section).__name__}")
-    from twin.messages import SECTION_RE
 
     if not SECTION_RE.match(section):
         raise ScenarioError("section", f"{section!r}: expected 1-64 characters of [A-Za-z0-9_-]")

@@ -17,10 +17,9 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-
-from twin import bus
-from twin.hqm import Theta, simulate
-from twin.messages import Obs, key_of
+from hqm_twin.bus import session as bus
+from hqm_twin.twin.hqm import Theta, simulate
+from hqm_twin.twin.messages import Obs, key_of
 
 
 @dataclass(frozen=True)

@@ -51,10 +51,10 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from publishers import demand as demand_mod
-from publishers.network import DROP_NODE, build_network
-from publishers.scenario import Scenario
-from twin.messages import Obs
+from hqm_twin.publishers import demand as demand_mod
+from hqm_twin.publishers.network import DROP_NODE, build_network
+from hqm_twin.publishers.scenario import Scenario
+from hqm_twin.twin.messages import Obs
 
 _ACTIVE: list[Testbed] = []
 QUEUE_SPEED_SHARE = 0.6  # a step "has a queue" when sec's mean speed is below 60 % of v_free

@@ -24,11 +24,13 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
-from publishers.scenario import Scenario, ScenarioError, load_scenario
-from publishers.testbed import Testbed
-from twin.messages import Control, MessageError, decode, key_of
+from hqm_twin.bus.session import add_zenoh_args, describe, linger, open_session, options_from_args
+from hqm_twin.publishers.scenario import Scenario, ScenarioError, load_scenario
+from hqm_twin.publishers.synthetic import main as synthetic_main
+from hqm_twin.publishers.testbed import Testbed
+from hqm_twin.twin.messages import Control, MessageError, decode, key_of
 
-log = logging.getLogger("publishers.verb")
+log = logging.getLogger("hqm_twin.publishers.verb")
 MAX_HEADWAY_S = 600.0  # same bound as a scenario's headway_s
 
 
@@ -223,7 +225,6 @@ class _Progress:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from twin.bus import add_zenoh_args
 
     parser.add_argument(
         "--scenario",
@@ -282,17 +283,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     if args.synthetic is not None:
-        try:
-            from publishers.synthetic import main as synthetic_main
-        except ModuleNotFoundError as e:
-            if e.name in ("publishers.synthetic",):
-                print("hqm publish --synthetic: publishers.synthetic is not in this build")
-                return 2
-            raise
         return int(synthetic_main(args) or 0)
     from rich.console import Console
-
-    from twin.bus import describe, linger, open_session, options_from_args
 
     console = Console(stderr=True)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")

@@ -20,7 +20,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from twin.bus import BusOptions, add_zenoh_args, describe, options_from_args
+from hqm_twin.bus.session import (
+    BusError,
+    BusOptions,
+    add_zenoh_args,
+    describe,
+    open_session,
+    options_from_args,
+)
+from hqm_twin.recorder.mcap_format import count_messages
+from hqm_twin.recorder.service import Recorder
+from hqm_twin.recorder.writer import RecorderError
 
 PROG = "hqm record"
 
@@ -134,10 +144,6 @@ def record(opts: RecordOptions) -> int:
     from rich.console import Console
     from rich.logging import RichHandler
 
-    from recorder.service import Recorder
-    from recorder.writer import RecorderError
-    from twin.bus import BusError, open_session
-
     err = Console(stderr=True)
     out = Console() if sys.stdout.isatty() else Console(width=120)  # a log keeps all columns
     handler = RichHandler(console=err, show_time=False, show_path=False, markup=False)
@@ -250,12 +256,8 @@ def _wait(rec: Any, opts: RecordOptions, stop: threading.Event, err: Any) -> Non
 
 def _readable_count(path: Path, lower_bound: int) -> int:
     """After a write error, what a reader actually recovers (a chunk may have made it)."""
-    from replay.reader import RecordingError, open_recording
-
-    try:
-        return open_recording(path).message_count
-    except RecordingError:
-        return lower_bound
+    n = count_messages(path)
+    return lower_bound if n is None else n
 
 
 def _fmt_bytes(n: int) -> str:

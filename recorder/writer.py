@@ -43,8 +43,8 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
-from recorder.mcap_file import McapFile
-from twin.messages import KINDS, json_schema, parse_key, schema_name
+from hqm_twin.recorder.mcap_format import McapFile
+from hqm_twin.twin.messages import KINDS, json_schema, parse_key, schema_name
 
 PROFILE = ""  # no well-known MCAP profile fits JSON-over-zenoh; the layout is ours
 LIBRARY = "hqm-twin recorder"

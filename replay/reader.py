@@ -24,67 +24,34 @@ A missing, empty, foreign (a PNG, a JSON file, ...) or hopelessly corrupt file r
 
 from __future__ import annotations
 
-import io
 import json
 import os
 import re
 import struct
-import zlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, BinaryIO, NamedTuple
 
-from mcap.data_stream import ReadDataStream
+from hqm_twin.recorder import mcap_format
+from hqm_twin.recorder.mcap_format import (
+    FOOTER_LEN,
+    MAGIC,
+    MESSAGE_HEAD,
+    OP_MESSAGE,
+    RECORD_HEAD,
+    FormatError,
+    chunk_records,
+    magic_problem,
+)
+from hqm_twin.twin.errors import HqmError
+from hqm_twin.twin.messages import parse_key
 from mcap.reader import SeekingReader
-from mcap.records import Attachment, Channel, Footer, Header, Metadata, Schema, Statistics
+from mcap.records import Attachment, Channel, Header, Metadata, Schema
 from mcap.summary import Summary
 
-from twin.messages import parse_key
 
-MAGIC = b"\x89MCAP0\r\n"
-_REC = struct.Struct("<BQ")  # opcode, record length
-_MSG = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
-_CHUNK = struct.Struct("<QQQI")  # start time, end time, uncompressed size, uncompressed crc
-_U32 = struct.Struct("<I")
-_U64 = struct.Struct("<Q")
-_FOOTER_LEN = 9 + 8 + 8 + 4
-
-OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 1, 2, 3, 4, 5, 6
-OP_METADATA, OP_ATTACHMENT, OP_STATISTICS, OP_DATA_END = 0x0C, 0x09, 0x0B, 0x0F
-_KNOWN_OPS = set(range(0x01, 0x10))
-_OP_NAMES = {
-    1: "header",
-    2: "footer",
-    3: "schema",
-    4: "channel",
-    5: "message",
-    6: "chunk",
-    7: "message index",
-    8: "chunk index",
-    9: "attachment",
-    10: "attachment index",
-    11: "statistics",
-    12: "metadata",
-    13: "metadata index",
-    14: "summary offset",
-    15: "data end",
-}
-_SIGNATURES = (
-    (b"\x89PNG", "a PNG image"),
-    (b"\xff\xd8\xff", "a JPEG image"),
-    (b"PK\x03\x04", "a zip archive"),
-    (b"\x1f\x8b", "a gzip file"),
-    (b"\x28\xb5\x2f\xfd", "a zstd file"),
-    (b"SQLite format", "an SQLite database"),
-    (b"RRF", "a rerun .rrd file"),
-    (b"\x7fELF", "an executable"),
-    (b"{", "JSON text"),
-    (b"[", "JSON or TOML text"),
-)
-
-
-class RecordingError(Exception):
+class RecordingError(HqmError):
     """A file that cannot be read as a recording. The message is one line, for the user."""
 
 
@@ -210,8 +177,8 @@ class Recording:
                     )
                 if seg.chunk:
                     try:
-                        records = _chunk_records(body)
-                    except _Corrupt as e:
+                        records = chunk_records(body)
+                    except FormatError as e:
                         raise RecordingError(
                             f"{self.path}: corrupt chunk at offset {seg.offset}: {e}"
                         ) from None
@@ -222,7 +189,7 @@ class Recording:
                             f"{self.path}: corrupt record inside the chunk at offset {seg.offset}"
                         ) from None
                 else:
-                    cid, seq, lt, pt = _MSG.unpack_from(body, 0)
+                    cid, seq, lt, pt = MESSAGE_HEAD.unpack_from(body, 0)
                     t = info.get(cid)
                     if t is not None:
                         yield RecordedMessage(t[0], t[1], t[2], seq, lt, pt, body[22:])
@@ -230,15 +197,11 @@ class Recording:
             f.close()
 
 
-class _Corrupt(Exception):
-    pass
-
-
 def _messages_in(
     data: bytes, info: dict[int, tuple[str, str | None, str | None]]
 ) -> Iterator[RecordedMessage]:
-    unpack_rec = _REC.unpack_from
-    unpack_msg = _MSG.unpack_from
+    unpack_rec = RECORD_HEAD.unpack_from
+    unpack_msg = MESSAGE_HEAD.unpack_from
     new = tuple.__new__
     cls = RecordedMessage
     pos, end = 0, len(data)
@@ -251,83 +214,6 @@ def _messages_in(
             t = info.get(cid)
             if t is not None:
                 yield new(cls, (t[0], t[1], t[2], seq, lt, pt, data[body + 22 : pos]))
-
-
-def _chunk_records(body: bytes) -> bytes:
-    """Decompress a chunk record body and check its CRC; returns its inner records."""
-    try:
-        _start, _end, usize, ucrc = _CHUNK.unpack_from(body, 0)
-        (clen,) = _U32.unpack_from(body, _CHUNK.size)
-        p = _CHUNK.size + 4
-        compression = body[p : p + clen].decode()
-        p += clen
-        (rlen,) = _U64.unpack_from(body, p)
-        p += 8
-        raw = body[p : p + rlen]
-    except (struct.error, UnicodeDecodeError) as e:
-        raise _Corrupt(f"bad chunk header ({e})") from None
-    if len(raw) != rlen:
-        raise _Corrupt("chunk data is cut")
-    if compression == "zstd":
-        import zstandard
-
-        try:
-            data = zstandard.ZstdDecompressor().decompress(raw, max_output_size=usize)
-        except zstandard.ZstdError as e:
-            raise _Corrupt(f"zstd: {e}") from None
-    elif compression == "lz4":
-        try:
-            import lz4.frame  # type: ignore[import-not-found]
-        except ImportError:
-            raise _Corrupt("lz4-compressed chunk, and the lz4 package is not installed") from None
-        try:
-            data = lz4.frame.decompress(raw)
-        except RuntimeError as e:
-            raise _Corrupt(f"lz4: {e}") from None
-    elif compression == "":
-        data = bytes(raw)
-    else:
-        raise _Corrupt(f"unknown compression {compression!r}")
-    if len(data) != usize:
-        raise _Corrupt(f"decompressed to {len(data)} bytes, expected {usize}")
-    if ucrc != 0 and zlib.crc32(data) != ucrc:
-        raise _Corrupt("CRC mismatch")
-    return data
-
-
-def _read_record(op: int, body: bytes) -> Any:
-    stream = ReadDataStream(io.BytesIO(body))
-    if op == OP_HEADER:
-        return Header.read(stream)
-    if op == OP_SCHEMA:
-        return Schema.read(stream)
-    if op == OP_CHANNEL:
-        return Channel.read(stream)
-    if op == OP_METADATA:
-        return Metadata.read(stream)
-    if op == OP_ATTACHMENT:
-        return Attachment.read(stream)
-    if op == OP_STATISTICS:
-        return Statistics.read(stream)
-    if op == OP_FOOTER:
-        return Footer.read(stream)
-    return None
-
-
-def _inner_records(data: bytes) -> Iterator[tuple[int, int, int]]:
-    """(opcode, body start, body end) of each record in a chunk; raises _Corrupt."""
-    pos, end = 0, len(data)
-    while pos < end:
-        if end - pos < 9:
-            raise _Corrupt("cut record header inside chunk")
-        op, length = _REC.unpack_from(data, pos)
-        body = pos + 9
-        if body + length > end:
-            raise _Corrupt("record runs past the end of its chunk")
-        if op == OP_MESSAGE and length < 22:
-            raise _Corrupt("message record too short")
-        yield op, body, body + length
-        pos = body + length
 
 
 # --------------------------------------------------------------------------- opening
@@ -361,6 +247,9 @@ class _Builder:
             self.attachments.append((rec.name, rec.media_type, bytes(rec.data)))
         elif isinstance(rec, Header):
             self.header = rec
+
+    def segment(self, offset: int, length: int, chunk: bool) -> None:
+        self.segments.append(_Segment(offset, length, chunk))
 
     def count(self, cid: int, log_time: int) -> None:
         self.messages += 1
@@ -466,7 +355,7 @@ def open_recording(path: str | os.PathLike[str]) -> Recording:
     with f:
         _check_magic(p, f.read(8), size)
         rec = None
-        if size >= 8 + _FOOTER_LEN + 8 + 8:
+        if size >= 8 + FOOTER_LEN + 8 + 8:
             f.seek(size - 8)
             if f.read(8) == MAGIC:
                 rec = _open_complete(p, f, size)
@@ -476,15 +365,9 @@ def open_recording(path: str | os.PathLike[str]) -> Recording:
 
 
 def _check_magic(p: Path, head: bytes, size: int) -> None:
-    if size == 0:
-        raise RecordingError(f"{p}: empty file, not an MCAP recording")
-    if head == MAGIC:
-        return
-    if MAGIC.startswith(head):
-        raise RecordingError(f"{p}: cut short inside the MCAP magic ({size} bytes)")
-    what = next((name for sig, name in _SIGNATURES if head.startswith(sig)), None)
-    detail = f"it looks like {what}" if what else f"it starts with {head!r}"
-    raise RecordingError(f"{p}: not an MCAP file ({detail})")
+    problem = magic_problem(head, size)
+    if problem is not None:
+        raise RecordingError(f"{p}: {problem}")
 
 
 def _open_complete(p: Path, f: BinaryIO, size: int) -> Recording | None:
@@ -533,91 +416,14 @@ def _open_complete(p: Path, f: BinaryIO, size: int) -> Recording | None:
 
 
 def _scan(p: Path, f: BinaryIO, size: int) -> Recording:
-    """Record by record from the start; stops at the first truncated or corrupt record."""
+    """Record by record from the start (:func:`mcap_format.scan`); every complete chunk
+    before the first truncated or corrupt record is recovered."""
     b = _Builder(p)
-    pos = 8
-    f.seek(pos)
-    reason = ""
-    footer = False
-    while pos < size:
-        head = f.read(9)
-        if len(head) < 9:
-            reason = f"record header cut at offset {pos}"
-            break
-        op, length = _REC.unpack(head)
-        name = _OP_NAMES.get(op, f"opcode {op:#x}")
-        if op == 0 or (op not in _KNOWN_OPS and op < 0x80):
-            reason = f"invalid record (opcode {op:#x}) at offset {pos}"
-            break
-        if pos + 9 + length > size:
-            reason = (
-                f"{name} record at offset {pos} is cut: {length} bytes declared, "
-                f"{size - pos - 9} present"
-            )
-            break
-        if pos == 8 and op != OP_HEADER:
-            raise RecordingError(f"{p}: corrupt MCAP file: no header after the magic")
-        if op == OP_CHUNK:
-            body = f.read(length)
-            found: list[tuple[int, int]] = []
-            inner: list[Any] = []
-            try:
-                data = _chunk_records(body)
-                known = set(b.channels)
-                for iop, s, e in _inner_records(data):
-                    if iop == OP_MESSAGE:
-                        cid, _seq, lt, _pt = _MSG.unpack_from(data, s)
-                        if cid not in known:
-                            raise _Corrupt(f"message on unknown channel {cid}")
-                        found.append((cid, lt))
-                    elif iop in (OP_SCHEMA, OP_CHANNEL):
-                        rec = _read_record(iop, data[s:e])
-                        inner.append(rec)
-                        if iop == OP_CHANNEL:
-                            known.add(rec.id)
-            except _Corrupt as e:
-                reason = f"corrupt chunk at offset {pos}: {e}"
-                break
-            except Exception as e:  # a corrupt schema/channel record inside the chunk
-                reason = f"corrupt chunk at offset {pos}: {type(e).__name__}"
-                break
-            for rec in inner:
-                b.add(rec)
-            for cid, lt in found:
-                b.count(cid, lt)
-            b.segments.append(_Segment(pos, length, True))
-        elif op in (OP_HEADER, OP_SCHEMA, OP_CHANNEL, OP_METADATA, OP_ATTACHMENT, OP_FOOTER):
-            body = f.read(length)
-            try:
-                rec = _read_record(op, body)
-            except Exception as e:  # struct/Unicode/EOF from a corrupt record
-                if pos == 8:
-                    raise RecordingError(f"{p}: corrupt MCAP header ({type(e).__name__})") from None
-                reason = f"corrupt {name} record at offset {pos}"
-                break
-            b.add(rec)
-            if op == OP_FOOTER:
-                pos += 9 + length
-                if f.read(8) == MAGIC:
-                    footer = True
-                    pos += 8
-                else:
-                    reason = f"closing magic missing after the footer at offset {pos - 9 - length}"
-                break
-        elif op == OP_MESSAGE:
-            body = f.read(length)
-            if length < 22:
-                reason = f"corrupt message record at offset {pos}"
-                break
-            cid, _seq, lt, _pt = _MSG.unpack_from(body, 0)
-            if cid not in b.channels:
-                reason = f"message on unknown channel {cid} at offset {pos}"
-                break
-            b.count(cid, lt)
-            b.segments.append(_Segment(pos, length, False))
-        else:
-            f.seek(length, io.SEEK_CUR)  # indexes, statistics, data end, user records
-        pos += 9 + length
+    try:
+        end = mcap_format.scan(f, size, b)
+    except FormatError as e:
+        raise RecordingError(f"{p}: {e}") from None
+    pos, reason, footer = end.pos, end.reason, end.footer
     if b.header is None:
         raise RecordingError(f"{p}: corrupt MCAP file: no readable header ({reason})")
     # A footer followed by the closing magic would have taken the seeking path; reaching

@@ -19,8 +19,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-
-from twin.messages import MessageError, Obs, Params, Policy, Pred, decode
+from hqm_twin.twin.messages import MessageError, Obs, Params, Policy, Pred, decode
 
 WARMUP_S = 400.0
 

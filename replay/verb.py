@@ -29,9 +29,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from replay.reader import Recording, RecordingError, open_recording
-from twin.core import TwinConfig, TwinCore, drive
-from twin.messages import MessageError, decode
+from hqm_twin.bus import session as bus
+from hqm_twin.bus.twin_service import load_trainer_config
+from hqm_twin.recorder.writer import McapRecorder, versions
+from hqm_twin.replay.reader import Recording, RecordingError, open_recording
+from hqm_twin.replay.summary import dumps, summarize
+from hqm_twin.twin.core import TwinConfig, TwinCore, drive
+from hqm_twin.twin.messages import MessageError, decode
 
 TWIN_KINDS = ("pred", "params", "policy")
 
@@ -159,8 +163,6 @@ def rerun(
     path: str | Path, out: str | Path, config: TwinConfig, *, note: str = ""
 ) -> dict[str, Any]:
     """What-if: the recorded obs through ``config``; a new recording + summary.json."""
-    from recorder.writer import McapRecorder, versions
-    from replay.summary import dumps, summarize
 
     rec = open_recording(path)
     out = Path(out)
@@ -271,7 +273,6 @@ def publish(
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from twin import bus
 
     parser.add_argument("file", metavar="FILE.mcap", help="the recording")
     g = parser.add_mutually_exclusive_group(required=True)
@@ -299,7 +300,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _config_for(args: argparse.Namespace, rec_path: str) -> TwinConfig:
-    from twin.service import load_trainer_config
 
     try:
         base = twin_config_of(open_recording(rec_path))
@@ -359,8 +359,6 @@ def main(args: argparse.Namespace) -> int:
             )
             return 0
         if args.publish:
-            from twin import bus
-
             rate = None if str(args.rate).lower() == "max" else float(args.rate)
             if rate is not None and rate <= 0:
                 raise ReplayError("--rate must be > 0 or 'max'")

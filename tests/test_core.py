@@ -10,13 +10,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 from core_data import hqm_series
+from hqm_twin.twin.core import TwinConfig, TwinCore, section_rng
+from hqm_twin.twin.messages import Obs, Params, Policy, Pred, Status, decode, json_schema
+from hqm_twin.twin.trainer import Trainer, TrainerConfig
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from jsonschema import Draft202012Validator
-
-from twin.core import TwinConfig, TwinCore, section_rng
-from twin.messages import Obs, Params, Policy, Pred, Status, decode, json_schema
-from twin.trainer import Trainer, TrainerConfig
 
 N = 400
 SERIES = hqm_series(N, seed=11)

@@ -11,7 +11,14 @@ from pathlib import Path
 
 import pytest
 
-CORE = ["twin.messages", "twin.hqm", "twin._kernel", "twin.trainer", "twin.policy", "twin.core"]
+CORE = [
+    "hqm_twin.twin.messages",
+    "hqm_twin.twin.hqm",
+    "hqm_twin.twin._kernel",
+    "hqm_twin.twin.trainer",
+    "hqm_twin.twin.policy",
+    "hqm_twin.twin.core",
+]
 ADAPTERS = ["zenoh", "mcap", "rerun", "libsumo", "traci", "sumolib", "jsonschema", "hypothesis"]
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -30,18 +37,18 @@ def test_core_pulls_in_no_adapter() -> None:
         assert m in mods
     bad = sorted({m.split(".")[0] for m in mods} & set(ADAPTERS))
     assert bad == [], f"core modules import adapters: {bad}"
-    # every top-level package loaded is numpy, numba (with llvmlite), twin or the stdlib
+    # every top-level package loaded is numpy, numba (with llvmlite), ours or the stdlib
     # (plus interpreter/packaging shims: the editable-install finder, cython runtime helpers)
     others = {m.split(".")[0] for m in mods} - set(sys.stdlib_module_names)
-    others -= {"numpy", "numba", "llvmlite", "twin", "__main__", "_distutils_hack"}
+    others -= {"numpy", "numba", "llvmlite", "hqm_twin", "__main__", "_distutils_hack"}
     others = {m for m in others if not m.startswith(("__editable__", "_cython", "cython_"))}
     assert others == set(), others
-    twin_mods = {m for m in mods if m.startswith("twin.")}
-    assert twin_mods == set(CORE), twin_mods
+    ours = {m for m in mods if m.startswith("hqm_twin.")}
+    assert ours == {*CORE, "hqm_twin.twin"}, ours
 
 
 def _sources() -> list[tuple[str, Path]]:
-    return [(m, ROOT / (m.replace(".", "/") + ".py")) for m in CORE]
+    return [(m, ROOT / "twin" / (m.rsplit(".", 1)[1] + ".py")) for m in CORE]
 
 
 @pytest.mark.parametrize(("mod", "path"), _sources(), ids=CORE)
@@ -59,9 +66,9 @@ def test_core_imports_only_numpy_numba_stdlib(mod: str, path: Path) -> None:
             continue
         for name in names:
             top = name.split(".")[0]
-            assert top in stdlib | {"numpy", "numba", "twin", "__future__"}, (mod, name)
-            if top == "twin":
-                assert name in CORE or name == "twin", f"{mod} imports adapter {name}"
+            assert top in stdlib | {"numpy", "numba", "hqm_twin", "__future__"}, (mod, name)
+            if top == "hqm_twin":
+                assert name in CORE or name == "hqm_twin.twin", f"{mod} imports adapter {name}"
 
 
 FORBIDDEN_CALLS = {

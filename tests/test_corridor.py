@@ -7,13 +7,12 @@ import sys
 from collections import Counter
 
 import zenoh
+from hqm_twin.bus import session as bus
+from hqm_twin.bus.twin_service import TwinService
+from hqm_twin.publishers.synthetic import make_corridor, publish_corridor
+from hqm_twin.twin.core import TwinConfig
+from hqm_twin.twin.messages import decode
 from zenoh_util import Collector, loopback_pair, wait_matching
-
-from publishers.synthetic import make_corridor, publish_corridor
-from twin import bus
-from twin.core import TwinConfig
-from twin.messages import decode
-from twin.service import TwinService
 
 N, STEPS = 12, 60
 
@@ -63,7 +62,7 @@ def test_publish_synthetic_cli() -> None:
         [
             sys.executable,
             "-m",
-            "twin.cli",
+            "hqm_twin.cli",
             "publish",
             "--synthetic",
             "3",

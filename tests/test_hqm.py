@@ -4,10 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
-
-from twin.hqm import (
+from hqm_twin.twin.hqm import (
     RULES,
     CellState,
     Theta,
@@ -17,6 +14,8 @@ from twin.hqm import (
     simulate_many,
     step_cells,
 )
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 # ----------------------------------------------------------------------------- hand-computed
 # Tiny HQM: T = 3 cells, dt = 1 s, F = 3600 veh/h -> F = 1 equivalent per step, rho = 0.5

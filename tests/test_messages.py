@@ -5,11 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
-from jsonschema import Draft202012Validator
-
-from twin.messages import (
+from hqm_twin.twin.messages import (
     KINDS,
     SCHEMA_VERSION,
     TYPES,
@@ -27,6 +23,9 @@ from twin.messages import (
     parse_key,
     schema_name,
 )
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from jsonschema import Draft202012Validator
 
 COMMON = {"run_id": "r1", "section": "s-1_A", "seq": 7, "t": 12, "dt_s": 1.0}
 

@@ -5,10 +5,9 @@ from __future__ import annotations
 import math
 
 import pytest
+from hqm_twin.twin.policy import delta_star
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from twin.policy import delta_star
 
 
 def test_golden_paper_value() -> None:

@@ -1,4 +1,4 @@
-"""replay.reader: complete files, files cut anywhere, and files that are not recordings."""
+"""hqm_twin.replay.reader: complete files, files cut anywhere, and files that are not recordings."""
 
 from __future__ import annotations
 
@@ -6,11 +6,10 @@ import io
 import json
 
 import pytest
+from hqm_twin.recorder.writer import McapRecorder
+from hqm_twin.replay.reader import MAGIC, RecordingError, open_recording
+from hqm_twin.twin.messages import Obs, Pred
 from mcap.writer import CompressionType, Writer
-
-from recorder.writer import McapRecorder
-from replay.reader import MAGIC, RecordingError, open_recording
-from twin.messages import Obs, Pred
 
 T0 = 1_700_000_000_000_000_000
 

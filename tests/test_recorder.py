@@ -12,13 +12,11 @@ from pathlib import Path
 import jsonschema
 import pytest
 import zenoh
-from mcap.reader import make_reader
-
-from recorder.service import Recorder, SeqTracker, scan_seq
-from recorder.writer import McapRecorder, RecorderError
-from replay.reader import open_recording
-from twin.bus import BusOptions, free_port, open_session
-from twin.messages import (
+from hqm_twin.bus.session import BusOptions, free_port, open_session
+from hqm_twin.recorder.service import Recorder, SeqTracker, scan_seq
+from hqm_twin.recorder.writer import McapRecorder, RecorderError
+from hqm_twin.replay.reader import open_recording
+from hqm_twin.twin.messages import (
     KINDS,
     Control,
     Obs,
@@ -29,6 +27,7 @@ from twin.messages import (
     json_schema,
     schema_name,
 )
+from mcap.reader import make_reader
 
 RUN = "run-test"
 

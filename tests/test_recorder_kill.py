@@ -13,13 +13,12 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from hqm_twin.bus.session import BusOptions, free_port, open_session
+from hqm_twin.replay.reader import open_recording
+from hqm_twin.twin.messages import Obs
 from mcap.reader import make_reader
 
-from replay.reader import open_recording
-from twin.bus import BusOptions, free_port, open_session
-from twin.messages import Obs
-
-HQM = [sys.executable, "-m", "twin.cli"]
+HQM = [sys.executable, "-m", "hqm_twin.cli"]
 RATE = 1000  # msg/s published while the recorder is signalled
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "RERUN_ANALYTICS": "0"}
 

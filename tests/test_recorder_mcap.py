@@ -1,4 +1,4 @@
-"""recorder.mcap_file against the MCAP spec, checked with mcap's own readers and records."""
+"""hqm_twin.recorder.mcap_format against the MCAP spec, checked with mcap's own readers."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import struct
 import zlib
 
 import zstandard
+from hqm_twin.recorder.writer import McapRecorder
 from mcap.data_stream import ReadDataStream
 from mcap.reader import NonSeekingReader, SeekingReader
 from mcap.records import (
@@ -20,8 +21,6 @@ from mcap.records import (
     SummaryOffset,
 )
 from mcap.stream_reader import StreamReader, breakup_chunk
-
-from recorder.writer import McapRecorder
 
 T0 = 1_800_000_000_000_000_000
 KEYS = ["hqm/s1/obs", "hqm/s1/pred", "hqm/s2/obs", "elsewhere/raw"]

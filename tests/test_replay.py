@@ -12,18 +12,17 @@ import time
 from pathlib import Path
 
 import zenoh
+from hqm_twin.bus import session as bus
+from hqm_twin.bus.twin_service import TwinService
+from hqm_twin.recorder.service import Recorder
+from hqm_twin.recorder.writer import McapRecorder
+from hqm_twin.replay.reader import open_recording
+from hqm_twin.replay.verb import publish, twin_config_of, verify
+from hqm_twin.twin.core import TwinCore, drive
 from zenoh_util import Collector, loopback_pair, wait_matching
 
-from recorder.service import Recorder
-from recorder.writer import McapRecorder
-from replay.reader import open_recording
-from replay.verb import publish, twin_config_of, verify
-from twin import bus
-from twin.core import TwinCore, drive
-from twin.service import TwinService
-
 GOLDEN = Path(__file__).parent / "golden"
-HQM = [sys.executable, "-m", "twin.cli"]
+HQM = [sys.executable, "-m", "hqm_twin.cli"]
 
 
 def _golden_dump() -> dict[str, list[str]]:

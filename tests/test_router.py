@@ -12,13 +12,12 @@ import time
 
 import pytest
 import zenoh
+from hqm_twin.bus.session import BusOptions, free_port, open_session
+from hqm_twin.recorder.service import Recorder
+from hqm_twin.replay.reader import open_recording
+from hqm_twin.twin.messages import Obs
 
-from recorder.service import Recorder
-from replay.reader import open_recording
-from twin.bus import BusOptions, free_port, open_session
-from twin.messages import Obs
-
-HQM = [sys.executable, "-m", "twin.cli"]
+HQM = [sys.executable, "-m", "hqm_twin.cli"]
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
 
 

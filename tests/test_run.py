@@ -9,12 +9,11 @@ from pathlib import Path
 
 import jsonschema
 import pytest
-
-from replay.reader import open_recording
-from replay.verb import verify
-from twin import bus
-from twin.messages import decode
-from twin.run import RunOptions, run
+from hqm_twin.bus import session as bus
+from hqm_twin.replay.reader import open_recording
+from hqm_twin.replay.verb import verify
+from hqm_twin.run import RunOptions, run
+from hqm_twin.twin.messages import decode
 
 DURATION = 240
 
@@ -120,7 +119,7 @@ def test_cli_bad_scenario_is_a_clear_error(tmp_path: Path) -> None:
         [
             sys.executable,
             "-m",
-            "twin.cli",
+            "hqm_twin.cli",
             "run",
             "--scenario",
             str(bad),

@@ -10,11 +10,11 @@ import sys
 import time
 from pathlib import Path
 
-from replay.reader import open_recording
-from twin import bus
-from twin.run import RunOptions, run
+from hqm_twin.bus import session as bus
+from hqm_twin.replay.reader import open_recording
+from hqm_twin.run import RunOptions, run
 
-HQM = [sys.executable, "-m", "twin.cli"]
+HQM = [sys.executable, "-m", "hqm_twin.cli"]
 
 
 def _payloads(mcap: Path) -> dict[str, list[bytes]]:

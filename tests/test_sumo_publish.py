@@ -12,11 +12,10 @@ from collections.abc import Iterator
 from typing import Any
 
 import pytest
-
-from publishers.scenario import load_scenario
-from publishers.verb import publish
-from twin.bus import BusOptions, free_port, open_session
-from twin.messages import Control, Obs, decode, key_of
+from hqm_twin.bus.session import BusOptions, free_port, open_session
+from hqm_twin.publishers.scenario import load_scenario
+from hqm_twin.publishers.verb import publish
+from hqm_twin.twin.messages import Control, Obs, decode, key_of
 
 RECV_TIMEOUT_S = 20.0
 

@@ -5,8 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-
-from publishers.scenario import ScenarioError, load_scenario, parse_scenario, shipped
+from hqm_twin.publishers.scenario import ScenarioError, load_scenario, parse_scenario, shipped
 
 
 def test_shipped_scenarios_load_with_the_paper_figures() -> None:
@@ -96,7 +95,7 @@ def test_unknown_name_lists_the_shipped_ones() -> None:
 def test_hqm_publish_rejects_a_bad_scenario_naming_the_field(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from twin.cli import main
+    from hqm_twin.cli import main
 
     p = tmp_path / "bad.toml"
     p.write_text('section = "x"\n[road]\nlanes_up = 2\nlanes_down = 3\n')

@@ -11,10 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import sumolib
-
-from publishers.network import build_network
-from publishers.scenario import Scenario, load_scenario
-from publishers.testbed import Testbed, mean_delay
+from hqm_twin.publishers.network import build_network
+from hqm_twin.publishers.scenario import Scenario, load_scenario
+from hqm_twin.publishers.testbed import Testbed, mean_delay
 
 DURATION_S = 600.0
 

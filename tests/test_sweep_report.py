@@ -17,10 +17,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from publishers.sweep import analyze, contains, parse_deltas, t95
-from twin.report import ReportOptions, build_report, parse_seeds
-from twin.report_md import NUM_RE, parse_table
+from hqm_twin.report import ReportOptions, build_report, parse_seeds
+from hqm_twin.report_md import NUM_RE, parse_table
+from hqm_twin.sweep import analyze, contains, parse_deltas, t95
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 DURATION = 150.0
@@ -286,7 +285,7 @@ def test_a_second_report_reuses_every_run(tiny) -> None:
 
 
 def test_hqm_sweep_cli(tmp_path: Path) -> None:
-    from twin.cli import main
+    from hqm_twin.cli import main
 
     args = ["--duration", "60", "--deltas", "0,3", "--replications", "1", "--jobs", "1"]
     rc = main(["sweep", "--scenario", "stationary", *args, "--quiet", "--out", str(tmp_path)])

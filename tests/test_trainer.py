@@ -8,9 +8,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 from core_data import START, TRUE, hqm_series
-
-from twin.hqm import Theta, simulate
-from twin.trainer import Trainer, TrainerConfig, with_theta0
+from hqm_twin.twin.hqm import Theta, simulate
+from hqm_twin.twin.trainer import Trainer, TrainerConfig, with_theta0
 
 L = 10
 

@@ -7,13 +7,12 @@ from dataclasses import replace
 
 import pytest
 import zenoh
+from hqm_twin.bus import session as bus
+from hqm_twin.bus.twin_service import TwinService
+from hqm_twin.publishers.synthetic import make_corridor
+from hqm_twin.twin.core import TwinConfig
+from hqm_twin.twin.messages import Obs, Status, decode
 from zenoh_util import Collector, loopback_pair, wait_matching
-
-from publishers.synthetic import make_corridor
-from twin import bus
-from twin.core import TwinConfig
-from twin.messages import Obs, Status, decode
-from twin.service import TwinService
 
 STEPS = 240
 

@@ -24,12 +24,11 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pytest
-from rerun.chunk import RrdReader
-from rerun.error_utils import RerunWarning
-
-from twin import bus, cli
-from twin import messages as M
-from twin.viewer import (
+from hqm_twin import cli
+from hqm_twin.bus import session as bus
+from hqm_twin.twin import messages as M
+from hqm_twin.viewer.sink import PAPER_LEARNED, PAPER_NOMINAL, THETA
+from hqm_twin.viewer.view import (
     LiveView,
     RerunSink,
     ViewerError,
@@ -40,8 +39,9 @@ from twin.viewer import (
     rerun_executable,
     run_live,
 )
-from twin.viewer_sink import PAPER_LEARNED, PAPER_NOMINAL, THETA
-from twin.viewer_synth import SynthRecording, write_synthetic
+from rerun.chunk import RrdReader
+from rerun.error_utils import RerunWarning
+from synth_mcap import SynthRecording, write_synthetic
 
 STEPS = 300
 
@@ -522,7 +522,7 @@ def test_cli_view_live_save(tmp_path):
     port = bus.free_port()
     out = tmp_path / "cli_live.rrd"
     hqm = Path(sys.executable).parent / "hqm"
-    cmd = [str(hqm)] if hqm.exists() else [sys.executable, "-m", "twin.cli"]
+    cmd = [str(hqm)] if hqm.exists() else [sys.executable, "-m", "hqm_twin.cli"]
     proc = subprocess.Popen(
         [
             *cmd,
@@ -563,7 +563,7 @@ def test_cli_view_live_ends_cleanly_on_sigterm(tmp_path):
     port = bus.free_port()
     out = tmp_path / "term.rrd"
     hqm = Path(sys.executable).parent / "hqm"
-    cmd = [str(hqm)] if hqm.exists() else [sys.executable, "-m", "twin.cli"]
+    cmd = [str(hqm)] if hqm.exists() else [sys.executable, "-m", "hqm_twin.cli"]
     proc = subprocess.Popen(
         [*cmd, "view", "--live", "--save", str(out), "--listen", f"tcp/127.0.0.1:{port}"],
         stdout=subprocess.PIPE,

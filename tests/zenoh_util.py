@@ -8,8 +8,7 @@ from collections.abc import Callable
 from typing import Any
 
 import zenoh
-
-from twin import bus
+from hqm_twin.bus import session as bus
 
 
 def loopback_pair() -> tuple[bus.BusOptions, bus.BusOptions]:

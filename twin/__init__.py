@@ -1,9 +1,6 @@
-"""hqm-twin: the twin package.
+"""The pure core: messages, HQM dynamics, the trainer, the headway policy and the one loop.
 
-Core modules (numpy and the standard library only; no zenoh, mcap, rerun, libsumo, no
-clock, no global RNG): ``messages``, ``hqm``, ``trainer``, ``policy``, ``core``, ``_kernel``.
-Adapters around the core live beside them: ``bus`` (zenoh wiring), ``service`` (the live
-twin), ``run`` (``hqm run``), ``viewer`` (rerun), and ``cli`` (the one command on top).
+numpy, numba and the standard library only: no zenoh, mcap, rerun or libsumo, no clock, no
+global RNG, and nothing of ours outside this package (``tests/test_layers.py`` checks it).
+Modules: ``errors``, ``messages``, ``hqm``, ``_kernel``, ``trainer``, ``policy``, ``core``.
 """
-
-__version__ = "0.1.0"

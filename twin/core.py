@@ -41,8 +41,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import numpy as np
-
-from twin.messages import (
+from hqm_twin.twin.messages import (
     Control,
     MessageError,
     Obs,
@@ -53,8 +52,8 @@ from twin.messages import (
     decode,
     key_of,
 )
-from twin.policy import delta_star
-from twin.trainer import Trainer, TrainerConfig
+from hqm_twin.twin.policy import delta_star
+from hqm_twin.twin.trainer import Trainer, TrainerConfig
 
 log = logging.getLogger("hqm.twin")
 

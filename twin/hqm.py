@@ -46,8 +46,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
-from twin import _kernel
+from hqm_twin.twin import _kernel
 
 RULES = ("paper", "work_conserving")
 

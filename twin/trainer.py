@@ -30,9 +30,8 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
-
-from twin import _kernel
-from twin.hqm import NOMINAL, RULES, Theta, rule_code
+from hqm_twin.twin import _kernel
+from hqm_twin.twin.hqm import NOMINAL, RULES, Theta, rule_code
 
 MAX_RING = 1 << 20  # steps of history a fast-mode section may keep (12 columns of float64)
 

@@ -14,8 +14,8 @@ import json
 import shutil
 from pathlib import Path
 
-from replay.reader import open_recording
-from twin.run import RunOptions, run
+from hqm_twin.replay.reader import open_recording
+from hqm_twin.run import RunOptions, run
 
 HERE = Path(__file__).parent
 

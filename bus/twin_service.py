@@ -22,10 +22,10 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from twin import bus
-from twin.core import TwinConfig, TwinCore, drive
-from twin.messages import key_of
-from twin.trainer import TrainerConfig
+from hqm_twin.bus import session as bus
+from hqm_twin.twin.core import TwinConfig, TwinCore, drive
+from hqm_twin.twin.messages import key_of
+from hqm_twin.twin.trainer import TrainerConfig
 
 log = logging.getLogger("hqm.twin")
 

@@ -52,10 +52,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from publishers.scenario import Scenario, ScenarioError, load_scenario
-from publishers.testbed import Testbed, mean_delay
-from replay.summary import clean_json
+from hqm_twin.publishers import demand as demand_mod
+from hqm_twin.publishers.scenario import Scenario, ScenarioError, load_scenario
+from hqm_twin.publishers.testbed import Testbed, mean_delay
+from hqm_twin.replay.summary import clean_json
 
 CLASSES = ("all", "human", "cav")
 _T95 = (  # two-sided 95 % quantiles of Student's t, df = 1 .. 30
@@ -367,7 +367,6 @@ def run_sweep(
     reps = list(range(opts.replications))
     tasks: list[RunTask] = []
     runs: list[dict[str, Any]] = []
-    from publishers import demand as demand_mod
 
     for r in reps:  # replication-major: a partial sweep still has whole replications
         dfp = demand_fingerprint(demand_mod.draw(sc.with_overrides(seed=opts.seed + r)))

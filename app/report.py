@@ -38,9 +38,27 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from replay.summary import clean_json
-from twin.report_scenarios import write_scenarios
+from hqm_twin import report_figures, report_md
+from hqm_twin.bus import session as bus
+from hqm_twin.publishers import demand
+from hqm_twin.publishers.scenario import load_scenario
+from hqm_twin.replay.reader import open_recording
+from hqm_twin.replay.summary import clean_json
+from hqm_twin.replay.verb import rerun
+from hqm_twin.report_md import print_table
+from hqm_twin.report_scenarios import write_scenarios
+from hqm_twin.run import RunOptions, run
+from hqm_twin.sweep import (
+    SweepOptions,
+    contains,
+    demand_fingerprint,
+    parse_deltas,
+    run_sweep,
+    scenario_fingerprint,
+)
+from hqm_twin.twin.core import TwinConfig
+from hqm_twin.twin.messages import Obs, Params, Policy, Pred, decode
+from hqm_twin.twin.trainer import TrainerConfig
 
 MAIN_SCENARIOS = ("stationary", "nonstationary")
 # the trainer variants of every run: the defaults (the recorded run itself), the paper's own
@@ -77,17 +95,12 @@ def variant_configs() -> dict[str, Any]:
     """The what-if trainer variants of every run (name -> TrainerConfig)."""
     from dataclasses import replace
 
-    from twin.trainer import TrainerConfig
-
     paper = TrainerConfig.paper()
     return {"paper": paper, "paper_windowed": replace(paper, mode="fast")}
 
 
 def _run_key(scenario: Any, duration_s: float, seed: int) -> dict[str, Any]:
     """What the recorded run depends on (the what-if variants have keys of their own)."""
-    from publishers import demand
-    from publishers.sweep import demand_fingerprint, scenario_fingerprint
-    from twin.trainer import TrainerConfig
 
     drawn = demand.draw(scenario.with_overrides(duration_s=duration_s, seed=seed))
     return {
@@ -102,8 +115,6 @@ def _run_key(scenario: Any, duration_s: float, seed: int) -> dict[str, Any]:
 
 def extract_series(mcap: Path) -> dict[str, np.ndarray]:
     """Time series of one recording: observed and predicted totals, θ path, nominal T, Δ*."""
-    from replay.reader import open_recording
-    from twin.messages import Obs, Params, Policy, Pred, decode
 
     obs_t, obs_tot, nom_T = [], [], []
     pred_t, pred_hat, pred_tot = [], [], []
@@ -247,11 +258,6 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
     Top-level (spawned worker). Reuses the run folder when its key matches, and every
     what-if whose own key (the run key + the variant's trainer config) matches.
     """
-    from publishers.scenario import load_scenario
-    from replay.verb import rerun
-    from twin import bus
-    from twin.core import TwinConfig
-    from twin.run import RunOptions, run
 
     out = Path(task["out"])
     sc = load_scenario(task["scenario"])
@@ -401,9 +407,6 @@ def aggregate(runs: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def build_report(opts: ReportOptions) -> dict[str, Any]:
-    from publishers.scenario import load_scenario
-    from publishers.sweep import SweepOptions, contains, run_sweep
-    from twin import report_figures, report_md
 
     t_start = time.monotonic()
     out = Path(opts.out)
@@ -674,8 +677,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     import logging
 
-    from publishers.sweep import parse_deltas
-
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:
         seeds = parse_seeds(args.seeds)
@@ -703,7 +704,6 @@ def main(args: argparse.Namespace) -> int:
         command="hqm report " + " ".join(sys.argv[2:] if len(sys.argv) > 2 else []),
     )
     res = build_report(opts)
-    from twin.report_md import print_table
 
     print_table(res)
     return 0

@@ -11,19 +11,24 @@ import argparse
 import importlib
 import sys
 
+from hqm_twin.bus.session import BusError
+
 VERBS: dict[str, tuple[str, str]] = {
-    "run": ("twin.run", "the main job: publisher + twin + recorder (+ viewer) on zenoh"),
+    "run": ("hqm_twin.run", "the main job: publisher + twin + recorder (+ viewer) on zenoh"),
     "publish": (
-        "publishers.verb",
+        "hqm_twin.publishers.verb",
         "run the SUMO testbed (or a synthetic corridor) and publish obs",
     ),
-    "twin": ("twin.service", "subscribe to obs, train the HQM online, publish pred/params/policy"),
-    "record": ("recorder.verb", "record every hqm/** sample to MCAP"),
-    "replay": ("replay.verb", "verify, re-run or re-publish a recording"),
-    "view": ("twin.viewer", "show a recording or a live bus in rerun"),
-    "sweep": ("publishers.sweep", "headway sweep in SUMO: average delay against Delta"),
-    "report": ("twin.report", "reproduce the paper: errors, theta, sweep, figures"),
-    "router": ("twin.router", "a zenoh router for runs across machines"),
+    "twin": (
+        "hqm_twin.bus.twin_service",
+        "subscribe to obs, train the HQM online, publish pred/params/policy",
+    ),
+    "record": ("hqm_twin.recorder.verb", "record every hqm/** sample to MCAP"),
+    "replay": ("hqm_twin.replay.verb", "verify, re-run or re-publish a recording"),
+    "view": ("hqm_twin.viewer.view", "show a recording or a live bus in rerun"),
+    "sweep": ("hqm_twin.sweep", "headway sweep in SUMO: average delay against Delta"),
+    "report": ("hqm_twin.report", "reproduce the paper: errors, theta, sweep, figures"),
+    "router": ("hqm_twin.router", "a zenoh router for runs across machines"),
 }
 
 
@@ -60,7 +65,6 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog=f"hqm {verb}", description=help_)
     mod.add_arguments(parser)
     args = parser.parse_args(argv[1:])
-    from twin.bus import BusError
 
     try:
         return int(mod.main(args) or 0)

@@ -55,8 +55,7 @@ from typing import Any, Protocol
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
-
-from twin import messages as M
+from hqm_twin.twin import messages as M
 
 # The paper's values (PAPER.md): nominal testbed and what it learned.
 PAPER_NOMINAL: dict[str, float] = {"T_s": 37.0, "rho": 0.5, "F_veh_per_h": 3600.0, "gamma": 2.0}

@@ -50,10 +50,9 @@ from pathlib import Path
 from typing import Any
 
 import rerun as rr
-
-from replay.reader import Recording, RecordingError, open_recording
-from twin import bus
-from twin.viewer_sink import PayloadSink, RerunSink, default_blueprint
+from hqm_twin.bus import session as bus
+from hqm_twin.replay.reader import Recording, RecordingError, open_recording
+from hqm_twin.viewer.sink import PayloadSink, RerunSink, default_blueprint
 
 __all__ = [
     "LAYOUT_VERSION",

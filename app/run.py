@@ -28,11 +28,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from twin import bus
-from twin.core import TwinConfig
-from twin.messages import key_of
-from twin.service import TwinService, add_trainer_args, load_trainer_config
-from twin.trainer import TrainerConfig
+from hqm_twin.bus import session as bus
+from hqm_twin.bus.twin_service import TwinService, add_trainer_args, load_trainer_config
+from hqm_twin.publishers.scenario import ScenarioError, load_scenario
+from hqm_twin.recorder.service import Recorder
+from hqm_twin.recorder.writer import versions
+from hqm_twin.replay.reader import open_recording
+from hqm_twin.replay.summary import dumps, summarize
+from hqm_twin.twin.core import TwinConfig
+from hqm_twin.twin.messages import key_of
+from hqm_twin.twin.trainer import TrainerConfig
+from hqm_twin.viewer.view import LiveView, ViewerError
 
 log = logging.getLogger("hqm.run")
 SERVING: list[Any] = []  # web viewers kept up after the run (hqm run --viewer serve-web)
@@ -64,8 +70,6 @@ class LiveRerun:
         self, session: Any, rrd: Path | None, mode: str | None, recording_name: str
     ) -> None:
         import zenoh
-
-        from twin.viewer import LiveView
 
         self.view = LiveView(
             mode or "save",
@@ -147,11 +151,6 @@ def _bus_for_run(opts: bus.BusOptions) -> tuple[bus.BusOptions, bus.BusOptions]:
 
 def run(opts: RunOptions, stop_event: threading.Event | None = None) -> dict[str, Any]:
     """Run the main job; returns the summary (also written to ``out/summary.json``)."""
-    from publishers.scenario import load_scenario
-    from recorder.service import Recorder
-    from recorder.writer import versions
-    from replay.reader import open_recording
-    from replay.summary import dumps, summarize
 
     t_start = time.monotonic()
     scen = load_scenario(opts.scenario)
@@ -206,7 +205,7 @@ def run(opts: RunOptions, stop_event: threading.Event | None = None) -> dict[str
         scen_file.write_text(scen.source_text)
         pub_json = tmp / "publisher.json"
         cmd = [
-            sys.executable, "-m", "twin.cli", "publish",
+            sys.executable, "-m", "hqm_twin.cli", "publish",
             "--scenario", str(scen_file),
             "--duration", repr(float(scen.duration_s)),
             "--seed", str(scen.seed),
@@ -403,7 +402,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    from publishers.scenario import ScenarioError, load_scenario
 
     try:
         scen = load_scenario(args.scenario)
@@ -430,7 +428,6 @@ def main(args: argparse.Namespace) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    from twin.viewer import ViewerError
 
     try:
         s = run(opts, stop_event=stop)

@@ -16,7 +16,14 @@ import threading
 import time
 from typing import Any
 
-from twin.bus import DEFAULT_ENDPOINT, BusError, BusOptions, add_zenoh_args, open_session
+from hqm_twin.bus.session import (
+    DEFAULT_ENDPOINT,
+    BusError,
+    BusOptions,
+    add_zenoh_args,
+    open_session,
+    port_free,
+)
 
 PROG = "hqm router"
 _TCP = re.compile(r"^(tcp|udp)/(\d+\.\d+\.\d+\.\d+):(\d+)$")
@@ -36,7 +43,6 @@ def router_options(args: argparse.Namespace) -> BusOptions:
 
 
 def _busy(listen: tuple[str, ...]) -> str | None:
-    from twin.bus import port_free
 
     for ep in listen:
         m = _TCP.match(ep)

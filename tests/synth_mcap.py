@@ -1,4 +1,4 @@
-"""A synthetic MCAP recording in the recorder's layout, for the viewer's tests and benchmark.
+"""A test fixture: a synthetic MCAP recording, written by the recorder's own format module.
 
 One channel per key (topic ``hqm/<section>/<kind>``, message encoding ``json``, schema
 ``hqm.<kind>`` / ``jsonschema``), the payload bytes verbatim, ``log_time`` = a made-up
@@ -13,10 +13,11 @@ import json
 import math
 import os
 from dataclasses import dataclass, field
+from typing import BinaryIO
 
 import numpy as np
-
-from twin import messages as M
+from hqm_twin.recorder.mcap_format import McapFile
+from hqm_twin.twin import messages as M
 
 T0_NS = 1_767_225_600_000_000_000  # 2026-01-01T00:00:00Z, a fixed made-up receive time
 
@@ -30,12 +31,32 @@ class SynthRecording:
     malformed: int = 0
 
 
-def _writer(f: object, chunk_size: int) -> object:
-    from mcap.writer import CompressionType, Writer
+class _Writer:
+    """McapFile (the one MCAP format module) with chunks closed at ``chunk_size`` bytes."""
 
-    w = Writer(f, chunk_size=chunk_size, compression=CompressionType.ZSTD)  # type: ignore[arg-type]
-    w.start(profile="", library="hqm-twin viewer_synth")
-    return w
+    def __init__(self, f: BinaryIO, chunk_size: int) -> None:
+        self.file = McapFile(f, profile="", library="hqm-twin test fixture")
+        self.chunk_size = chunk_size
+
+    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        return self.file.register_schema(name, encoding, data)
+
+    def register_channel(self, topic: str, message_encoding: str, schema_id: int) -> int:
+        return self.file.register_channel(topic, message_encoding, schema_id, {})
+
+    def add_message(
+        self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int
+    ) -> None:
+        self.file.add_message(channel_id, log_time, data, publish_time, sequence)
+        if self.file.chunk_bytes >= self.chunk_size:
+            self.file.end_chunk()
+
+    def finish(self) -> None:
+        self.file.finish()
+
+
+def _writer(f: BinaryIO, chunk_size: int) -> _Writer:
+    return _Writer(f, chunk_size)
 
 
 def write_synthetic(
@@ -65,12 +86,12 @@ def write_synthetic(
         def channel(topic: str, kind: str) -> int:
             if topic not in channels:
                 if kind not in schemas:
-                    schemas[kind] = w.register_schema(  # type: ignore[attr-defined]
+                    schemas[kind] = w.register_schema(
                         name=M.schema_name(kind),
                         encoding="jsonschema",
                         data=json.dumps(M.json_schema(kind)).encode(),
                     )
-                channels[topic] = w.register_channel(  # type: ignore[attr-defined]
+                channels[topic] = w.register_channel(
                     topic=topic, message_encoding="json", schema_id=schemas[kind]
                 )
             return channels[topic]
@@ -81,7 +102,7 @@ def write_synthetic(
             cid = channel(topic, kind)
             seq = seqs.get(topic, 0)
             seqs[topic] = seq + 1
-            w.add_message(  # type: ignore[attr-defined]
+            w.add_message(
                 channel_id=cid, log_time=log_ns, data=data, publish_time=log_ns, sequence=seq
             )
             if keep:
@@ -195,6 +216,6 @@ def write_synthetic(
                     put(f"hqm/{sec}/obs", "obs", json.dumps(bad).encode(), ns + 800)
                     out.malformed += 2
         if finish:
-            w.finish()  # type: ignore[attr-defined]
+            w.finish()
         # else: no footer and the open chunk is lost, like a recorder that was killed
     return out

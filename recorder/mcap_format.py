@@ -1,0 +1,566 @@
+"""The MCAP format, in one place: magic, opcodes, record layouts, the crash-tolerant scan,
+and a chunked writer (format v0) with a fast message path.
+
+Everything that writes or parses MCAP bytes by hand goes through this module: the
+recorder's writer (:class:`McapFile`), the reader (:mod:`hqm_twin.replay.reader`, through
+:func:`chunk_records`, :func:`read_record` and :func:`scan`) and the test fixtures.
+
+Why not ``mcap.writer.Writer``: it builds a ``Message`` dataclass, five ``struct.pack``
+calls and a seek per message, about two thirds of the recorder's time per sample (see
+``benchmarks/bench_recorder.py``). Here a message is one ``struct.pack`` appended to a
+``bytearray`` plus two ints appended to its channel's message index; every other record
+(header, schema, channel, chunk index, metadata, attachment, statistics, summary offsets,
+footer) is serialised by ``mcap.records``, so the file is exactly what the spec says and
+what mcap's readers (and Foxglove, the mcap CLI ...) read. The tests check files with
+mcap's own readers, CRCs validated, and check every message index entry.
+
+Layout choices: schemas and channels are written *outside* chunks, to the file, when they
+are registered (before any message that uses them), and repeated in the summary; so a
+streaming reader of a cut file knows every channel even if a chunk is lost. Chunks are
+zstd-compressed with their uncompressed CRC; each is followed by its message indexes. The
+data section CRC in DataEnd is 0 (not computed), as mcap's writer does by default.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import struct
+import sys
+import zlib
+from array import array
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any, BinaryIO, Protocol
+
+import zstandard
+from hqm_twin.twin.errors import HqmError
+from mcap.data_stream import ReadDataStream, RecordBuilder
+from mcap.opcode import Opcode
+from mcap.records import (
+    Attachment,
+    AttachmentIndex,
+    Channel,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
+
+# ----------------------------------------------------------------------------- layouts
+MAGIC = b"\x89MCAP0\r\n"
+RECORD_HEAD = struct.Struct("<BQ")  # opcode, record length
+MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+MESSAGE_BODY = MESSAGE_HEAD.size  # 22: channel id + sequence + two times, then the payload
+CHUNK_HEAD = struct.Struct("<QQQI")  # start time, end time, uncompressed size, uncompressed crc
+FOOTER_LEN = 9 + 8 + 8 + 4  # a footer record: head + summary start + offset start + crc
+_MESSAGE = struct.Struct("<BQHIQQ")  # RECORD_HEAD + MESSAGE_HEAD, packed in one call
+_CHUNK_RECORD = struct.Struct("<BQQQQI")  # RECORD_HEAD + CHUNK_HEAD
+_INDEX_HEAD = struct.Struct("<BQHI")  # opcode, length, channel id, entries byte length
+_U32 = struct.Struct("<I")
+_U64 = struct.Struct("<Q")
+_LITTLE = sys.byteorder == "little"
+
+OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 1, 2, 3, 4, 5, 6
+OP_METADATA, OP_ATTACHMENT, OP_STATISTICS, OP_DATA_END = 0x0C, 0x09, 0x0B, 0x0F
+KNOWN_OPS = frozenset(range(0x01, 0x10))
+OP_NAMES = {
+    1: "header",
+    2: "footer",
+    3: "schema",
+    4: "channel",
+    5: "message",
+    6: "chunk",
+    7: "message index",
+    8: "chunk index",
+    9: "attachment",
+    10: "attachment index",
+    11: "statistics",
+    12: "metadata",
+    13: "metadata index",
+    14: "summary offset",
+    15: "data end",
+}
+
+
+class McapFile:
+    """Writes one MCAP file to ``stream``; call :meth:`finish` to write the summary."""
+
+    def __init__(self, stream: BinaryIO, *, profile: str = "", library: str = "") -> None:
+        self._f = stream
+        self._pos = 0
+        self._zstd = zstandard.ZstdCompressor(level=3)
+        self._schemas: dict[int, Schema] = {}
+        self._channels: dict[int, Channel] = {}
+        self._chunk = bytearray()
+        self._index: dict[int, array] = {}  # channel id -> flat (log time, offset) pairs
+        self._chunk_start = 0
+        self._chunk_end = 0
+        self._chunk_messages = 0
+        self._chunk_indexes: list[ChunkIndex] = []
+        self._metadata_indexes: list[MetadataIndex] = []
+        self._attachment_indexes: list[AttachmentIndex] = []
+        self._counts: dict[int, int] = {}
+        self._messages = 0
+        self._start = 0
+        self._end = 0
+        self._write(MAGIC)
+        self._record(Header(profile, library))
+
+    # ------------------------------------------------------------------ low level
+    def _write(self, data: bytes | bytearray | memoryview) -> None:
+        self._f.write(data)
+        self._pos += len(data)
+
+    def _record(self, rec: object) -> tuple[int, int]:
+        """Serialise one mcap.records record to the file; (offset, length)."""
+        b = RecordBuilder()
+        rec.write(b)  # type: ignore[attr-defined]
+        data = b.end()
+        offset = self._pos
+        self._write(data)
+        return offset, len(data)
+
+    @property
+    def chunk_bytes(self) -> int:
+        """Uncompressed bytes in the open chunk."""
+        return len(self._chunk)
+
+    @property
+    def chunk_messages(self) -> int:
+        return self._chunk_messages
+
+    # ------------------------------------------------------------------ registration
+    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        sid = len(self._schemas) + 1
+        schema = Schema(id=sid, data=data, encoding=encoding, name=name)
+        self._schemas[sid] = schema
+        self._record(schema)
+        return sid
+
+    def register_channel(
+        self, topic: str, message_encoding: str, schema_id: int, metadata: dict[str, str]
+    ) -> int:
+        cid = len(self._channels) + 1
+        if cid > 0xFFFF:
+            raise ValueError("more than 65535 channels in one recording")
+        channel = Channel(
+            id=cid,
+            topic=topic,
+            message_encoding=message_encoding,
+            metadata=dict(metadata),
+            schema_id=schema_id,
+        )
+        self._channels[cid] = channel
+        self._counts[cid] = 0
+        self._record(channel)
+        return cid
+
+    # ------------------------------------------------------------------ messages
+    def add_message(
+        self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int
+    ) -> None:
+        chunk = self._chunk
+        offset = len(chunk)
+        chunk += _MESSAGE.pack(
+            Opcode.MESSAGE, MESSAGE_BODY + len(data), channel_id, sequence, log_time, publish_time
+        )
+        chunk += data
+        idx = self._index.get(channel_id)
+        if idx is None:
+            idx = self._index[channel_id] = array("Q")
+        idx.append(log_time)
+        idx.append(offset)
+        if self._chunk_messages == 0:
+            self._chunk_start = self._chunk_end = log_time
+        elif log_time < self._chunk_start:
+            self._chunk_start = log_time
+        elif log_time > self._chunk_end:
+            self._chunk_end = log_time
+        self._chunk_messages += 1
+
+    def end_chunk(self) -> bool:
+        """Compress and write the open chunk and its message indexes; False if it was empty."""
+        if self._chunk_messages == 0:
+            return False
+        raw = bytes(self._chunk)
+        packed = self._zstd.compress(raw)
+        compression = b"zstd"
+        body_len = 8 + 8 + 8 + 4 + 4 + len(compression) + 8 + len(packed)
+        head = _CHUNK_RECORD.pack(
+            Opcode.CHUNK, body_len, self._chunk_start, self._chunk_end, len(raw), zlib.crc32(raw)
+        )
+        chunk_offset = self._pos
+        self._write(
+            b"".join(
+                (head, _U32.pack(len(compression)), compression, _U64.pack(len(packed)), packed)
+            )
+        )
+        chunk_length = self._pos - chunk_offset
+        index_offsets: dict[int, int] = {}
+        parts = []
+        pos = self._pos
+        for cid in sorted(self._index):
+            entries = self._index[cid]
+            if not _LITTLE:
+                entries.byteswap()
+            blob = entries.tobytes()
+            index_offsets[cid] = pos
+            rec = _INDEX_HEAD.pack(Opcode.MESSAGE_INDEX, 2 + 4 + len(blob), cid, len(blob)) + blob
+            parts.append(rec)
+            pos += len(rec)
+            self._counts[cid] += len(entries) // 2
+        index_blob = b"".join(parts)
+        self._write(index_blob)
+        self._chunk_indexes.append(
+            ChunkIndex(
+                message_start_time=self._chunk_start,
+                message_end_time=self._chunk_end,
+                chunk_start_offset=chunk_offset,
+                chunk_length=chunk_length,
+                message_index_offsets=index_offsets,
+                message_index_length=len(index_blob),
+                compression="zstd",
+                compressed_size=len(packed),
+                uncompressed_size=len(raw),
+            )
+        )
+        if self._messages == 0:
+            self._start, self._end = self._chunk_start, self._chunk_end
+        else:
+            self._start = min(self._start, self._chunk_start)
+            self._end = max(self._end, self._chunk_end)
+        self._messages += self._chunk_messages
+        self._chunk = bytearray()
+        self._index = {}
+        self._chunk_messages = 0
+        return True
+
+    # ------------------------------------------------------------------ other records
+    def add_metadata(self, name: str, values: dict[str, str]) -> None:
+        offset, length = self._record(Metadata(name=name, metadata=values))
+        self._metadata_indexes.append(MetadataIndex(offset=offset, length=length, name=name))
+
+    def add_attachment(
+        self, create_time: int, log_time: int, name: str, media_type: str, data: bytes
+    ) -> None:
+        att = Attachment(
+            create_time=create_time, log_time=log_time, name=name, media_type=media_type, data=data
+        )
+        offset, length = self._record(att)
+        self._attachment_indexes.append(
+            AttachmentIndex(
+                offset=offset,
+                length=length,
+                log_time=log_time,
+                create_time=create_time,
+                data_size=len(data),
+                name=name,
+                media_type=media_type,
+            )
+        )
+
+    # ------------------------------------------------------------------ the end
+    def finish(self) -> None:
+        """Last chunk, DataEnd, the summary (repeated schemas and channels, statistics,
+        chunk/attachment/metadata indexes, summary offsets), the footer and the magic."""
+        self.end_chunk()
+        self._record(DataEnd(0))
+        summary_start = self._pos
+        b = RecordBuilder()
+        offsets: list[SummaryOffset] = []
+
+        def group(opcode: Opcode, records: list) -> None:
+            if not records:
+                return
+            start = b.count
+            for r in records:
+                r.write(b)
+            offsets.append(SummaryOffset(opcode, summary_start + start, b.count - start))
+
+        group(Opcode.SCHEMA, list(self._schemas.values()))
+        group(Opcode.CHANNEL, list(self._channels.values()))
+        stats = Statistics(
+            message_count=self._messages,
+            schema_count=len(self._schemas),
+            channel_count=len(self._channels),
+            attachment_count=len(self._attachment_indexes),
+            metadata_count=len(self._metadata_indexes),
+            chunk_count=len(self._chunk_indexes),
+            message_start_time=self._start,
+            message_end_time=self._end,
+            channel_message_counts={c: n for c, n in self._counts.items() if n},
+        )
+        group(Opcode.STATISTICS, [stats])
+        group(Opcode.CHUNK_INDEX, self._chunk_indexes)
+        group(Opcode.ATTACHMENT_INDEX, self._attachment_indexes)
+        group(Opcode.METADATA_INDEX, self._metadata_indexes)
+        summary_offset_start = summary_start + b.count
+        for o in offsets:
+            o.write(b)
+        summary = b.end()
+        # the footer's CRC covers the summary and the footer up to (not including) the CRC
+        crc = zlib.crc32(summary)
+        crc = zlib.crc32(
+            struct.pack("<BQQQ", Opcode.FOOTER, 8 + 8 + 4, summary_start, summary_offset_start),
+            crc,
+        )
+        self._write(summary)
+        self._record(Footer(summary_start, summary_offset_start, crc))
+        self._write(MAGIC)
+
+
+# ----------------------------------------------------------------------------- reading
+SIGNATURES = (
+    (b"\x89PNG", "a PNG image"),
+    (b"\xff\xd8\xff", "a JPEG image"),
+    (b"PK\x03\x04", "a zip archive"),
+    (b"\x1f\x8b", "a gzip file"),
+    (b"\x28\xb5\x2f\xfd", "a zstd file"),
+    (b"SQLite format", "an SQLite database"),
+    (b"RRF", "a rerun .rrd file"),
+    (b"\x7fELF", "an executable"),
+    (b"{", "JSON text"),
+    (b"[", "JSON or TOML text"),
+)
+
+
+class FormatError(HqmError):
+    """Bytes that break the MCAP format (a corrupt chunk, a record cut inside a chunk)."""
+
+
+def magic_problem(head: bytes, size: int) -> str | None:
+    """Why a file starting with ``head`` (of ``size`` bytes) is no MCAP file, or None."""
+    if size == 0:
+        return "empty file, not an MCAP recording"
+    if head == MAGIC:
+        return None
+    if MAGIC.startswith(head):
+        return f"cut short inside the MCAP magic ({size} bytes)"
+    what = next((name for sig, name in SIGNATURES if head.startswith(sig)), None)
+    detail = f"it looks like {what}" if what else f"it starts with {head!r}"
+    return f"not an MCAP file ({detail})"
+
+
+def chunk_records(body: bytes) -> bytes:
+    """Decompress a chunk record body and check its CRC; returns its inner records."""
+    try:
+        _start, _end, usize, ucrc = CHUNK_HEAD.unpack_from(body, 0)
+        (clen,) = _U32.unpack_from(body, CHUNK_HEAD.size)
+        p = CHUNK_HEAD.size + 4
+        compression = body[p : p + clen].decode()
+        p += clen
+        (rlen,) = _U64.unpack_from(body, p)
+        p += 8
+        raw = body[p : p + rlen]
+    except (struct.error, UnicodeDecodeError) as e:
+        raise FormatError(f"bad chunk header ({e})") from None
+    if len(raw) != rlen:
+        raise FormatError("chunk data is cut")
+    if compression == "zstd":
+        try:
+            data = zstandard.ZstdDecompressor().decompress(raw, max_output_size=usize)
+        except zstandard.ZstdError as e:
+            raise FormatError(f"zstd: {e}") from None
+    elif compression == "lz4":
+        try:
+            import lz4.frame  # type: ignore[import-not-found]
+        except ImportError:
+            raise FormatError(
+                "lz4-compressed chunk, and the lz4 package is not installed"
+            ) from None
+        try:
+            data = lz4.frame.decompress(raw)
+        except RuntimeError as e:
+            raise FormatError(f"lz4: {e}") from None
+    elif compression == "":
+        data = bytes(raw)
+    else:
+        raise FormatError(f"unknown compression {compression!r}")
+    if len(data) != usize:
+        raise FormatError(f"decompressed to {len(data)} bytes, expected {usize}")
+    if ucrc != 0 and zlib.crc32(data) != ucrc:
+        raise FormatError("CRC mismatch")
+    return data
+
+
+def read_record(op: int, body: bytes) -> Any:
+    stream = ReadDataStream(io.BytesIO(body))
+    if op == OP_HEADER:
+        return Header.read(stream)
+    if op == OP_SCHEMA:
+        return Schema.read(stream)
+    if op == OP_CHANNEL:
+        return Channel.read(stream)
+    if op == OP_METADATA:
+        return Metadata.read(stream)
+    if op == OP_ATTACHMENT:
+        return Attachment.read(stream)
+    if op == OP_STATISTICS:
+        return Statistics.read(stream)
+    if op == OP_FOOTER:
+        return Footer.read(stream)
+    return None
+
+
+def inner_records(data: bytes) -> Iterator[tuple[int, int, int]]:
+    """(opcode, body start, body end) of each record in a chunk; raises FormatError."""
+    pos, end = 0, len(data)
+    while pos < end:
+        if end - pos < 9:
+            raise FormatError("cut record header inside chunk")
+        op, length = RECORD_HEAD.unpack_from(data, pos)
+        body = pos + 9
+        if body + length > end:
+            raise FormatError("record runs past the end of its chunk")
+        if op == OP_MESSAGE and length < 22:
+            raise FormatError("message record too short")
+        yield op, body, body + length
+        pos = body + length
+
+
+class ScanSink(Protocol):
+    """What :func:`scan` fills: the records it read and where the messages are."""
+
+    channels: dict[int, Any]
+
+    def add(self, rec: Any) -> None: ...
+    def count(self, cid: int, log_time: int) -> None: ...
+    def segment(self, offset: int, length: int, chunk: bool) -> None: ...
+
+
+@dataclass(frozen=True)
+class ScanEnd:
+    """Where a scan stopped: the offset understood, why it stopped early, a footer seen."""
+
+    pos: int
+    reason: str  # empty when the data section was read whole
+    footer: bool
+
+
+def scan(f: BinaryIO, size: int, b: ScanSink) -> ScanEnd:
+    """Record by record from the start (the crash-tolerant path, like ``mcap recover``);
+    stops at the first truncated or corrupt record. Every complete chunk before it counts.
+    Raises :class:`FormatError` when not even the header can be read."""
+    pos = 8
+    f.seek(pos)
+    reason = ""
+    footer = False
+    while pos < size:
+        head = f.read(9)
+        if len(head) < 9:
+            reason = f"record header cut at offset {pos}"
+            break
+        op, length = RECORD_HEAD.unpack(head)
+        name = OP_NAMES.get(op, f"opcode {op:#x}")
+        if op == 0 or (op not in KNOWN_OPS and op < 0x80):
+            reason = f"invalid record (opcode {op:#x}) at offset {pos}"
+            break
+        if pos + 9 + length > size:
+            reason = (
+                f"{name} record at offset {pos} is cut: {length} bytes declared, "
+                f"{size - pos - 9} present"
+            )
+            break
+        if pos == 8 and op != OP_HEADER:
+            raise FormatError("corrupt MCAP file: no header after the magic")
+        if op == OP_CHUNK:
+            body = f.read(length)
+            found: list[tuple[int, int]] = []
+            inner: list[Any] = []
+            try:
+                data = chunk_records(body)
+                known = set(b.channels)
+                for iop, s, e in inner_records(data):
+                    if iop == OP_MESSAGE:
+                        cid, _seq, lt, _pt = MESSAGE_HEAD.unpack_from(data, s)
+                        if cid not in known:
+                            raise FormatError(f"message on unknown channel {cid}")
+                        found.append((cid, lt))
+                    elif iop in (OP_SCHEMA, OP_CHANNEL):
+                        rec = read_record(iop, data[s:e])
+                        inner.append(rec)
+                        if iop == OP_CHANNEL:
+                            known.add(rec.id)
+            except FormatError as e:
+                reason = f"corrupt chunk at offset {pos}: {e}"
+                break
+            except Exception as e:  # a corrupt schema/channel record inside the chunk
+                reason = f"corrupt chunk at offset {pos}: {type(e).__name__}"
+                break
+            for rec in inner:
+                b.add(rec)
+            for cid, lt in found:
+                b.count(cid, lt)
+            b.segment(pos, length, True)
+        elif op in (OP_HEADER, OP_SCHEMA, OP_CHANNEL, OP_METADATA, OP_ATTACHMENT, OP_FOOTER):
+            body = f.read(length)
+            try:
+                rec = read_record(op, body)
+            except Exception as e:  # struct/Unicode/EOF from a corrupt record
+                if pos == 8:
+                    raise FormatError(f"corrupt MCAP header ({type(e).__name__})") from None
+                reason = f"corrupt {name} record at offset {pos}"
+                break
+            b.add(rec)
+            if op == OP_FOOTER:
+                pos += 9 + length
+                if f.read(8) == MAGIC:
+                    footer = True
+                    pos += 8
+                else:
+                    reason = f"closing magic missing after the footer at offset {pos - 9 - length}"
+                break
+        elif op == OP_MESSAGE:
+            body = f.read(length)
+            if length < 22:
+                reason = f"corrupt message record at offset {pos}"
+                break
+            cid, _seq, lt, _pt = MESSAGE_HEAD.unpack_from(body, 0)
+            if cid not in b.channels:
+                reason = f"message on unknown channel {cid} at offset {pos}"
+                break
+            b.count(cid, lt)
+            b.segment(pos, length, False)
+        else:
+            f.seek(length, io.SEEK_CUR)  # indexes, statistics, data end, user records
+        pos += 9 + length
+    return ScanEnd(pos, reason, footer)
+
+
+class _Counter:
+    """A :class:`ScanSink` that only counts messages."""
+
+    def __init__(self) -> None:
+        self.channels: dict[int, Any] = {}
+        self.messages = 0
+
+    def add(self, rec: Any) -> None:
+        if isinstance(rec, Channel):
+            self.channels[rec.id] = rec
+
+    def count(self, cid: int, log_time: int) -> None:
+        self.messages += 1
+
+    def segment(self, offset: int, length: int, chunk: bool) -> None:
+        pass
+
+
+def count_messages(path: str | os.PathLike[str]) -> int | None:
+    """Messages a scan recovers from the file (complete or cut short); None when it is no
+    readable MCAP file."""
+    try:
+        with open(path, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            if magic_problem(f.read(8), size) is not None:
+                return None
+            counter = _Counter()
+            scan(f, size, counter)
+            return counter.messages
+    except (OSError, FormatError):
+        return None
