@@ -2,16 +2,19 @@
 
 Each verb lives in its own module with ``add_arguments(parser)`` and ``main(args) -> int``
 (rosbag2's shape): ``main`` turns arguments into an options object and calls the library.
-Modules are imported lazily so ``hqm --help`` stays instant.
+Verb modules are imported by name (``importlib``) when their verb runs, so ``hqm --help``
+stays instant.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
-from hqm_twin.bus.session import BusError
+from hqm_twin import __version__
+from hqm_twin.twin.errors import HqmError
 
 VERBS: dict[str, tuple[str, str]] = {
     "run": ("hqm_twin.run", "the main job: publisher + twin + recorder (+ viewer) on zenoh"),
@@ -37,6 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="hqm",
         description="hqm-twin: streaming digital twin of a mixed-autonomy highway bottleneck",
     )
+    p.add_argument("--version", action="version", version=f"hqm {__version__}")
     sub = p.add_subparsers(dest="verb", metavar="VERB")
     for verb, (_mod, help_) in VERBS.items():
         sub.add_parser(verb, help=help_, add_help=False)
@@ -44,8 +48,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one verb. The one place that turns an error into a line and an exit status:
+    an :class:`HqmError` prints ``hqm VERB: message`` on stderr and exits with its
+    ``exit_status`` (2 usage, 1 failure); argparse exits 2 on a bad flag; a closed pipe
+    (``| head``) ends quietly; Ctrl-C exits 130."""
     argv = list(sys.argv[1:] if argv is None else argv)
     top = build_parser()
+    if argv and argv[0] == "--version":
+        print(f"hqm {__version__}")
+        return 0
     if not argv or argv[0] in ("-h", "--help") or argv[0] not in VERBS:
         if argv and argv[0] not in ("-h", "--help"):
             top.print_usage(sys.stderr)
@@ -55,22 +66,23 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     verb = argv[0]
     mod_name, help_ = VERBS[verb]
-    try:
-        mod = importlib.import_module(mod_name)
-    except ModuleNotFoundError as e:
-        if e.name == mod_name:
-            print(f"hqm {verb}: not there yet in this build", file=sys.stderr)
-            return 2
-        raise
+    mod = importlib.import_module(mod_name)
     parser = argparse.ArgumentParser(prog=f"hqm {verb}", description=help_)
     mod.add_arguments(parser)
     args = parser.parse_args(argv[1:])
-
     try:
-        return int(mod.main(args) or 0)
-    except BusError as e:
-        print(f"hqm {verb}: {e}", file=sys.stderr)
-        return 2
+        status = int(mod.main(args) or 0)
+        sys.stdout.flush()  # a closed pipe shows here, not at interpreter exit
+        return status
+    except HqmError as e:
+        print(f"hqm {verb}: {' '.join(str(e).split())}", file=sys.stderr)  # one line
+        return e.exit_status
+    except BrokenPipeError:
+        # the reader went away (`hqm replay --info | head`): no traceback, and no second
+        # error when Python flushes stdout at exit
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 141  # 128 + SIGPIPE, what a shell reports for a command killed by it
     except KeyboardInterrupt:
         print(f"hqm {verb}: interrupted", file=sys.stderr)
         return 130

@@ -10,7 +10,7 @@ What it runs (``--out DIR``):
 2. For every recording, what-if replays with the paper's own trainer
    (:meth:`twin.trainer.TrainerConfig.paper`: the full-history J₁ of Algorithm 1 and the
    faithful discharge rule) and with the same in the fast mode (J₁ as a 600-s sliding
-   window), which cost no SUMO run (:func:`replay.verb.rerun`).
+   window), which cost no SUMO run (:func:`hqm_twin.replay.verb.what_if`).
 3. The headway sweep (:mod:`publishers.sweep`) at the paper's congested demand
    (``stationary``) and at the moderate one, to set the twin's Δ* beside the simulated optimum.
 4. ``DIR/REPORT.md`` with the table (ours against the paper's), ``DIR/*.png`` figures
@@ -44,7 +44,7 @@ from hqm_twin.publishers import demand
 from hqm_twin.publishers.scenario import load_scenario
 from hqm_twin.replay.reader import open_recording
 from hqm_twin.replay.summary import clean_json
-from hqm_twin.replay.verb import rerun
+from hqm_twin.replay.verb import what_if
 from hqm_twin.report_md import print_table
 from hqm_twin.report_scenarios import write_scenarios
 from hqm_twin.run import RunOptions, run
@@ -57,6 +57,7 @@ from hqm_twin.sweep import (
     scenario_fingerprint,
 )
 from hqm_twin.twin.core import TwinConfig
+from hqm_twin.twin.errors import UsageError
 from hqm_twin.twin.messages import Obs, Params, Policy, Pred, decode
 from hqm_twin.twin.trainer import TrainerConfig
 
@@ -307,7 +308,7 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
         if stem is None:
             stem = var
             (out / f"{var}.key.json").unlink(missing_ok=True)
-            rerun(
+            what_if(
                 out / "run.mcap",
                 out / f"{var}.mcap",
                 TwinConfig(trainer=cfg),
@@ -612,9 +613,9 @@ def parse_seeds(spec: str) -> tuple[int, ...]:
                 raise ValueError
             seeds = tuple(range(1, n + 1))
     except ValueError:
-        raise ValueError(f"--seeds {spec!r}: expected a count (3) or a list (1,2,3)") from None
+        raise UsageError(f"--seeds {spec!r}: expected a count (3) or a list (1,2,3)") from None
     if not seeds or any(s < 0 for s in seeds):
-        raise ValueError(f"--seeds {spec!r}: expected seeds >= 0")
+        raise UsageError(f"--seeds {spec!r}: expected seeds >= 0")
     return seeds
 
 
@@ -624,7 +625,7 @@ def parse_sweep_reps(spec: str) -> dict[str, int]:
     for part in (p.strip() for p in spec.split(",") if p.strip()):
         name, _, n = part.partition("=")
         if name not in SWEEP_SCENARIOS or not n.isdigit() or int(n) < 1:
-            raise ValueError(
+            raise UsageError(
                 f"--sweep-reps {spec!r}: expected NAME=N,... with NAME in "
                 f"{', '.join(SWEEP_SCENARIOS)} and N >= 1"
             )
@@ -678,16 +679,11 @@ def main(args: argparse.Namespace) -> int:
     import logging
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    try:
-        seeds = parse_seeds(args.seeds)
-        deltas = parse_deltas(args.deltas)
-        sweep_reps = parse_sweep_reps(args.sweep_reps)
-    except ValueError as e:
-        print(f"hqm report: {e}", file=sys.stderr)
-        return 2
+    seeds = parse_seeds(args.seeds)
+    deltas = parse_deltas(args.deltas)
+    sweep_reps = parse_sweep_reps(args.sweep_reps)
     if args.replications < 1 or args.jobs < 1:
-        print("hqm report: --replications and --jobs must be >= 1", file=sys.stderr)
-        return 2
+        raise UsageError("--replications and --jobs must be >= 1")
     opts = ReportOptions(
         out=Path(args.out),
         seeds=seeds,

@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import re
 import signal
-import sys
 import threading
 import time
 from typing import Any
@@ -24,6 +23,7 @@ from hqm_twin.bus.session import (
     open_session,
     port_free,
 )
+from hqm_twin.twin.errors import UsageError
 
 PROG = "hqm router"
 _TCP = re.compile(r"^(tcp|udp)/(\d+\.\d+\.\d+\.\d+):(\d+)$")
@@ -35,7 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def router_options(args: argparse.Namespace) -> BusOptions:
     if args.mode not in (None, "router"):
-        raise ValueError(f"--mode {args.mode}: a router runs in router mode")
+        raise UsageError(f"--mode {args.mode}: a router runs in router mode")
     listen = tuple(args.listen or ())
     if not listen and not args.zenoh_config:
         listen = (DEFAULT_ENDPOINT,)
@@ -57,15 +57,10 @@ def _busy(listen: tuple[str, ...]) -> str | None:
 
 
 def main(args: argparse.Namespace) -> int:
-    try:
-        opts = router_options(args)
-    except ValueError as e:
-        print(f"{PROG}: {e}", file=sys.stderr)
-        return 2
+    opts = router_options(args)
     busy = _busy(opts.listen)
     if busy:
-        print(f"{PROG}: cannot listen on {busy}: the port is in use", file=sys.stderr)
-        return 1
+        raise BusError(f"cannot listen on {busy}: the port is in use")
     stop = threading.Event()
     got: list[str] = []
 
@@ -76,11 +71,7 @@ def main(args: argparse.Namespace) -> int:
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     t0 = time.monotonic()
     try:
-        try:
-            session = open_session(opts)
-        except BusError as e:
-            print(f"{PROG}: {' '.join(str(e).split())}", file=sys.stderr)
-            return 1
+        session = open_session(opts)
         try:
             zid = session.info.zid()
             where = ", ".join(opts.listen) or "(from the zenoh config)"

@@ -29,16 +29,17 @@ from pathlib import Path
 from typing import Any
 
 from hqm_twin.bus import session as bus
-from hqm_twin.bus.twin_service import TwinService, add_trainer_args, load_trainer_config
-from hqm_twin.publishers.scenario import ScenarioError, load_scenario
+from hqm_twin.bus.twin_service import TwinService, add_trainer_args
+from hqm_twin.publishers.scenario import load_scenario
 from hqm_twin.recorder.service import Recorder
 from hqm_twin.recorder.writer import versions
 from hqm_twin.replay.reader import open_recording
 from hqm_twin.replay.summary import dumps, summarize
+from hqm_twin.twin.config_file import load_trainer_config
 from hqm_twin.twin.core import TwinConfig
 from hqm_twin.twin.messages import key_of
 from hqm_twin.twin.trainer import TrainerConfig
-from hqm_twin.viewer.view import LiveView, ViewerError
+from hqm_twin.viewer.view import LiveView
 
 log = logging.getLogger("hqm.run")
 SERVING: list[Any] = []  # web viewers kept up after the run (hqm run --viewer serve-web)
@@ -403,11 +404,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
 
-    try:
-        scen = load_scenario(args.scenario)
-    except ScenarioError as e:
-        print(f"hqm run: {e}", file=sys.stderr)
-        return 2
+    scen = load_scenario(args.scenario)
     seed = args.seed if args.seed is not None else scen.seed
     out = Path(args.out) if args.out else Path("runs") / f"{scen.name}-s{seed}"
     opts = RunOptions(
@@ -429,11 +426,7 @@ def main(args: argparse.Namespace) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
 
-    try:
-        s = run(opts, stop_event=stop)
-    except (ScenarioError, ViewerError) as e:
-        print(f"hqm run: {e}", file=sys.stderr)
-        return 2
+    s = run(opts, stop_event=stop)
     print_summary(s)
     signal.signal(signal.SIGINT, signal.default_int_handler)
     while SERVING:

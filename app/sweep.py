@@ -42,7 +42,6 @@ import hashlib
 import json
 import math
 import multiprocessing as mp
-import sys
 import tempfile
 import time
 import xml.etree.ElementTree as ET
@@ -53,9 +52,10 @@ from typing import Any
 
 import numpy as np
 from hqm_twin.publishers import demand as demand_mod
-from hqm_twin.publishers.scenario import Scenario, ScenarioError, load_scenario
+from hqm_twin.publishers.scenario import Scenario, load_scenario
 from hqm_twin.publishers.testbed import Testbed, mean_delay
 from hqm_twin.replay.summary import clean_json
+from hqm_twin.twin.errors import UsageError
 
 CLASSES = ("all", "human", "cav")
 _T95 = (  # two-sided 95 % quantiles of Student's t, df = 1 .. 30
@@ -90,11 +90,11 @@ def parse_deltas(spec: str) -> tuple[float, ...]:
         else:
             vals = [float(x) for x in spec.split(",") if x.strip()]
     except ValueError:
-        raise ValueError(
+        raise UsageError(
             f"--deltas {spec!r}: expected start:stop:step (e.g. 0:10:0.5) or a list (0,2,4)"
         ) from None
     if not vals or any(not math.isfinite(v) or v < 0 for v in vals):
-        raise ValueError(f"--deltas {spec!r}: expected finite values >= 0")
+        raise UsageError(f"--deltas {spec!r}: expected finite values >= 0")
     return tuple(sorted(set(vals)))
 
 
@@ -559,15 +559,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    try:
-        deltas = parse_deltas(args.deltas)
-        sc = load_scenario(args.scenario)
-    except (ValueError, ScenarioError) as e:
-        print(f"hqm sweep: {e}", file=sys.stderr)
-        return 2
+    deltas = parse_deltas(args.deltas)
+    sc = load_scenario(args.scenario)
     if args.replications < 1 or args.jobs < 1:
-        print("hqm sweep: --replications and --jobs must be >= 1", file=sys.stderr)
-        return 2
+        raise UsageError("--replications and --jobs must be >= 1")
     out = Path(args.out) if args.out else Path("runs") / f"sweep-{sc.name}"
     opts = SweepOptions(
         scenario=args.scenario,
@@ -581,11 +576,7 @@ def main(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         resume=not args.no_resume,
     )
-    try:
-        res = run_sweep(opts)
-    except ScenarioError as e:
-        print(f"hqm sweep: {e}", file=sys.stderr)
-        return 2
+    res = run_sweep(opts)
     res["out"] = str(out)
     print_result(res)
     return 0 if res["collisions"] == 0 else 1

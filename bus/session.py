@@ -14,8 +14,11 @@ from __future__ import annotations
 import argparse
 import json
 import socket
+import time
 from dataclasses import dataclass, field
 from typing import Any
+
+from hqm_twin.twin.errors import HqmError, UsageError
 
 DEFAULT_PORT = 7447
 DEFAULT_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_PORT}"
@@ -103,7 +106,7 @@ def make_config(opts: BusOptions) -> Any:
     return conf
 
 
-class BusError(RuntimeError):
+class BusError(HqmError):
     """Zenoh could not be set up as asked (a port in use, a bad endpoint or config file)."""
 
 
@@ -113,8 +116,39 @@ def open_session(opts: BusOptions) -> Any:
     try:
         return zenoh.open(make_config(opts))
     except zenoh.ZError as e:
-        msg = str(e).split(" at /")[0]
-        raise BusError(f"zenoh: cannot open a session ({describe(opts)}): {msg}") from None
+        raise BusError(
+            f"zenoh: cannot open a session ({describe(opts)}): {zenoh_message(e)}"
+        ) from None
+
+
+def zenoh_message(e: BaseException) -> str:
+    """A zenoh error as one line for the user: no source location, no line breaks."""
+    return " ".join(str(e).split(" at /")[0].split())
+
+
+def key_expr(text: str, flag: str) -> str:
+    """``text`` if zenoh accepts it as a key expression; else a :class:`UsageError` naming
+    the flag, the value and the rule it breaks."""
+    import zenoh
+
+    try:
+        zenoh.KeyExpr(text)
+    except zenoh.ZError as e:
+        raise UsageError(
+            f"{flag} {text!r} is not a zenoh key expression: {zenoh_message(e)} "
+            "(example: 'hqm/*/obs')"
+        ) from None
+    return text
+
+
+def wait_matching(entity: Any, timeout_s: float, poll_s: float = 0.005) -> bool:
+    """Wait (bounded) until a publisher or subscriber has a match on the other side."""
+    deadline = time.monotonic() + max(0.0, timeout_s)
+    while not entity.matching_status.matching:
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(poll_s)
+    return True
 
 
 def describe(opts: BusOptions) -> str:

@@ -17,39 +17,15 @@ import logging
 import signal
 import threading
 import time
-import tomllib
 from collections.abc import Iterator
-from pathlib import Path
 from typing import Any
 
 from hqm_twin.bus import session as bus
+from hqm_twin.twin.config_file import load_trainer_config
 from hqm_twin.twin.core import TwinConfig, TwinCore, drive
 from hqm_twin.twin.messages import key_of
-from hqm_twin.twin.trainer import TrainerConfig
 
 log = logging.getLogger("hqm.twin")
-
-
-def load_trainer_config(path: str | None, sets: list[str] | None) -> TrainerConfig:
-    """A trainer config from a TOML file (``[trainer]`` table or top level) and ``k=v`` sets."""
-    cfg = TrainerConfig()
-    if path:
-        try:
-            d = tomllib.loads(Path(path).read_text())
-        except OSError as e:
-            raise SystemExit(f"hqm: cannot read trainer config {path}: {e.strerror}") from None
-        except tomllib.TOMLDecodeError as e:
-            raise SystemExit(f"hqm: {path} is not valid TOML: {e}") from None
-        try:
-            cfg = TrainerConfig.from_dict(d.get("trainer", d))
-        except (TypeError, ValueError) as e:
-            raise SystemExit(f"hqm: {path}: {e}") from None
-    if sets:
-        try:
-            cfg = cfg.with_set(sets)
-        except ValueError as e:
-            raise SystemExit(f"hqm: --set: {e}") from None
-    return cfg
 
 
 class _Locked:
@@ -214,6 +190,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    bus.key_expr(args.key, "--key")
     tcfg = load_trainer_config(args.config, args.set)
     cfg = TwinConfig(trainer=tcfg, seed=args.seed, close_loop=args.close_loop)
     opts = bus.options_from_args(args)

@@ -56,12 +56,13 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from hqm_twin.twin.errors import UsageError
 from hqm_twin.twin.messages import SECTION_RE
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 
 
-class ScenarioError(ValueError):
+class ScenarioError(UsageError, ValueError):
     """A scenario that cannot be run. ``field`` names the culprit, ``reason`` says why."""
 
     def __init__(self, field: str, reason: str, source: str | None = None) -> None:

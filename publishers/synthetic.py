@@ -10,7 +10,6 @@ rounding noise on m. The obs are ordinary obs messages — the twin cannot tell 
 from __future__ import annotations
 
 import argparse
-import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -18,6 +17,7 @@ from typing import Any
 
 import numpy as np
 from hqm_twin.bus import session as bus
+from hqm_twin.twin.errors import UsageError
 from hqm_twin.twin.hqm import Theta, simulate
 from hqm_twin.twin.messages import Obs, key_of
 
@@ -99,9 +99,8 @@ def publish_corridor(
         )
         for s in corridor
     ]
-    deadline = time.monotonic() + wait_subscribers_s
-    while pubs and not pubs[-1].matching_status.matching and time.monotonic() < deadline:
-        time.sleep(0.005)
+    if pubs:
+        bus.wait_matching(pubs[-1], wait_subscribers_s)
     steps = len(corridor[0].a) if corridor else 0
     t0 = time.perf_counter()
     lag_max = 0.0
@@ -136,8 +135,7 @@ def publish_corridor(
 def main(args: argparse.Namespace) -> int:
     n = int(args.synthetic)
     if n < 1:
-        print("hqm publish: --synthetic needs N >= 1", file=sys.stderr)
-        return 2
+        raise UsageError("--synthetic needs N >= 1")
     duration = getattr(args, "duration", None) or 600.0
     seed = getattr(args, "seed", None)
     seed = 1 if seed is None else int(seed)

@@ -24,10 +24,18 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
-from hqm_twin.bus.session import add_zenoh_args, describe, linger, open_session, options_from_args
-from hqm_twin.publishers.scenario import Scenario, ScenarioError, load_scenario
+from hqm_twin.bus.session import (
+    add_zenoh_args,
+    describe,
+    linger,
+    open_session,
+    options_from_args,
+    wait_matching,
+)
+from hqm_twin.publishers.scenario import Scenario, load_scenario
 from hqm_twin.publishers.synthetic import main as synthetic_main
 from hqm_twin.publishers.testbed import Testbed
+from hqm_twin.twin.errors import UsageError
 from hqm_twin.twin.messages import Control, MessageError, decode, key_of
 
 log = logging.getLogger("hqm_twin.publishers.verb")
@@ -90,13 +98,7 @@ class ControlInbox:
 
 def wait_for_subscribers(publisher: Any, timeout_s: float) -> bool:
     """Wait (bounded) until the publisher has a matching subscriber."""
-    deadline = time.monotonic() + max(0.0, timeout_s)
-    while True:
-        if publisher.matching_status.matching:
-            return True
-        if time.monotonic() >= deadline:
-            return False
-        time.sleep(0.01)
+    return wait_matching(publisher, timeout_s, poll_s=0.01)
 
 
 def publish(
@@ -288,16 +290,11 @@ def main(args: argparse.Namespace) -> int:
 
     console = Console(stderr=True)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    try:
-        scenario = load_scenario(args.scenario).with_overrides(
-            duration_s=args.duration, seed=args.seed, headway_s=args.headway
-        )
-    except ScenarioError as e:
-        console.print(f"[red]hqm publish: bad scenario: {e}[/red]")
-        return 2
+    scenario = load_scenario(args.scenario).with_overrides(
+        duration_s=args.duration, seed=args.seed, headway_s=args.headway
+    )
     if args.realtime is not None and not args.realtime > 0:
-        console.print("[red]hqm publish: --realtime: expected a factor > 0[/red]")
-        return 2
+        raise UsageError("--realtime: expected a factor > 0")
     opts = options_from_args(args)
     console.print(
         f"publishing [bold]{scenario.section}[/bold] ({scenario.steps} steps, seed "

@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import re
 import signal
 import sys
 import threading
@@ -21,22 +20,18 @@ from pathlib import Path
 from typing import Any
 
 from hqm_twin.bus.session import (
-    BusError,
     BusOptions,
     add_zenoh_args,
     describe,
+    key_expr,
     open_session,
     options_from_args,
 )
 from hqm_twin.recorder.mcap_format import count_messages
 from hqm_twin.recorder.service import Recorder
-from hqm_twin.recorder.writer import RecorderError
+from hqm_twin.twin.errors import UsageError
 
 PROG = "hqm record"
-
-
-class UsageError(Exception):
-    """Bad arguments; the message is the one line the user sees."""
 
 
 @dataclass(frozen=True)
@@ -93,7 +88,7 @@ def options(args: argparse.Namespace) -> RecordOptions:
         raise UsageError(f"--duration must be positive, got {args.duration}")
     if not args.flush_interval > 0:
         raise UsageError(f"--flush-interval must be positive, got {args.flush_interval}")
-    _check_key_expr(args.key)
+    key_expr(args.key, "--key")
     meta: dict[str, str] = {}
     for item in args.meta:
         key, sep, value = item.partition("=")
@@ -120,23 +115,8 @@ def options(args: argparse.Namespace) -> RecordOptions:
     )
 
 
-def _check_key_expr(key: str) -> None:
-    import zenoh
-
-    try:
-        zenoh.KeyExpr(key)
-    except zenoh.ZError as e:
-        msg = re.sub(r" at /\S+:\d+\.?$", "", str(e))
-        raise UsageError(f"--key {key!r}: {msg}") from None
-
-
 def main(args: argparse.Namespace) -> int:
-    try:
-        opts = options(args)
-    except UsageError as e:
-        print(f"{PROG}: {e}", file=sys.stderr)
-        return 2
-    return record(opts)
+    return record(options(args))
 
 
 def record(opts: RecordOptions) -> int:
@@ -159,27 +139,19 @@ def record(opts: RecordOptions) -> int:
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        try:
-            session = open_session(opts.bus)
-        except BusError as e:  # already one line, naming the endpoints
-            print(f"{PROG}: {' '.join(str(e).split())}", file=sys.stderr)
-            return 1
+        session = open_session(opts.bus)
         try:
             run_meta = {"key_expr": opts.key_expr, **opts.run_meta}
             if opts.duration_s is not None:
                 run_meta.setdefault("duration", f"{opts.duration_s:g}")
-            try:
-                rec = Recorder(
-                    session,
-                    opts.out,
-                    key_expr=opts.key_expr,
-                    metadata={"hqm.run": run_meta},
-                    attachments=opts.attachments,
-                    flush_interval_s=opts.flush_interval_s,
-                )
-            except RecorderError as e:
-                print(f"{PROG}: {e}", file=sys.stderr)
-                return 1
+            rec = Recorder(
+                session,
+                opts.out,
+                key_expr=opts.key_expr,
+                metadata={"hqm.run": run_meta},
+                attachments=opts.attachments,
+                flush_interval_s=opts.flush_interval_s,
+            )
             rec.start()
             err.print(
                 f"{PROG}: recording {opts.key_expr} -> {opts.out} ({describe(opts.bus)})",

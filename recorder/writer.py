@@ -44,6 +44,7 @@ from types import TracebackType
 from typing import Any
 
 from hqm_twin.recorder.mcap_format import McapFile
+from hqm_twin.twin.errors import HqmError
 from hqm_twin.twin.messages import KINDS, json_schema, parse_key, schema_name
 
 PROFILE = ""  # no well-known MCAP profile fits JSON-over-zenoh; the layout is ours
@@ -63,7 +64,7 @@ _DIST_NAMES = {
 }
 
 
-class RecorderError(Exception):
+class RecorderError(HqmError):
     """The recording cannot be written (bad path, disk full, closed recorder)."""
 
 

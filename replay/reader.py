@@ -55,6 +55,14 @@ class RecordingError(HqmError):
     """A file that cannot be read as a recording. The message is one line, for the user."""
 
 
+class NotARecording(RecordingError):
+    """The file named is not there, or is no MCAP file at all (empty, a directory, a PNG,
+    a text file): the wrong argument, a usage mistake. A damaged recording is a plain
+    :class:`RecordingError` (a failure)."""
+
+    exit_status = 2
+
+
 class RecordedMessage(NamedTuple):
     """One recorded sample: where it went, when, and its payload bytes verbatim."""
 
@@ -344,10 +352,10 @@ def open_recording(path: str | os.PathLike[str]) -> Recording:
     try:
         size = p.stat().st_size
         if p.is_dir():
-            raise RecordingError(f"{p}: is a directory, not an MCAP recording")
+            raise NotARecording(f"{p}: is a directory, not an MCAP recording")
         f = open(p, "rb")
     except FileNotFoundError:
-        raise RecordingError(f"{p}: no such file") from None
+        raise NotARecording(f"{p}: no such file") from None
     except PermissionError:
         raise RecordingError(f"{p}: permission denied") from None
     except OSError as e:
@@ -367,7 +375,7 @@ def open_recording(path: str | os.PathLike[str]) -> Recording:
 def _check_magic(p: Path, head: bytes, size: int) -> None:
     problem = magic_problem(head, size)
     if problem is not None:
-        raise RecordingError(f"{p}: {problem}")
+        raise NotARecording(f"{p}: {problem}")
 
 
 def _open_complete(p: Path, f: BinaryIO, size: int) -> Recording | None:

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from collections.abc import Iterable, Iterator
@@ -30,17 +31,18 @@ from pathlib import Path
 from typing import Any
 
 from hqm_twin.bus import session as bus
-from hqm_twin.bus.twin_service import load_trainer_config
 from hqm_twin.recorder.writer import McapRecorder, versions
-from hqm_twin.replay.reader import Recording, RecordingError, open_recording
+from hqm_twin.replay.reader import Recording, open_recording
 from hqm_twin.replay.summary import dumps, summarize
+from hqm_twin.twin.config_file import load_trainer_config
 from hqm_twin.twin.core import TwinConfig, TwinCore, drive
+from hqm_twin.twin.errors import HqmError, UsageError
 from hqm_twin.twin.messages import MessageError, decode
 
 TWIN_KINDS = ("pred", "params", "policy")
 
 
-class ReplayError(Exception):
+class ReplayError(HqmError):
     """A recording that cannot be replayed as asked (the message is for the user)."""
 
 
@@ -159,7 +161,7 @@ def verify(path: str | Path, config: TwinConfig | None = None) -> VerifyResult:
     )
 
 
-def rerun(
+def what_if(
     path: str | Path, out: str | Path, config: TwinConfig, *, note: str = ""
 ) -> dict[str, Any]:
     """What-if: the recorded obs through ``config``; a new recording + summary.json."""
@@ -252,9 +254,7 @@ def publish(
                 congestion_control=zenoh.CongestionControl.BLOCK,
             )
             pubs[m.topic] = pub
-            deadline = time.monotonic() + wait_subscribers_s
-            while not pub.matching_status.matching and time.monotonic() < deadline:
-                time.sleep(0.005)
+            bus.wait_matching(pub, wait_subscribers_s)
         if rate is not None:
             due = (rel - start_offset_s) / rate
             lag = due - (time.perf_counter() - t0)
@@ -270,6 +270,19 @@ def publish(
         "wall_s": time.perf_counter() - t0,
         "recovery": rec.recovery.describe(),
     }
+
+
+def parse_rate(text: str) -> float | None:
+    """``--rate``: a speed factor > 0, or ``max`` (None: as fast as the bus takes it)."""
+    if text.strip().lower() == "max":
+        return None
+    try:
+        rate = float(text)
+    except ValueError:
+        rate = float("nan")
+    if not (rate > 0 and math.isfinite(rate)):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a factor > 0 or 'max'")
+    return rate
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -293,7 +306,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="override one trainer knob (with --out; repeatable)",
     )
     parser.add_argument("--seed", type=int, default=None, help="twin seed override")
-    parser.add_argument("--rate", default="1", help="replay speed factor, or 'max'")
+    parser.add_argument(
+        "--rate", type=parse_rate, default=1.0, help="replay speed factor > 0, or 'max'"
+    )
     parser.add_argument("--start-offset", type=float, default=0.0, metavar="S")
     parser.add_argument("--topics", nargs="+", default=[], metavar="KEYEXPR")
     bus.add_zenoh_args(parser)
@@ -326,60 +341,54 @@ def _config_for(args: argparse.Namespace, rec_path: str) -> TwinConfig:
 
 
 def main(args: argparse.Namespace) -> int:
-    try:
-        if args.info:
-            rec = open_recording(args.file)
-            print(f"{args.file}: {rec.recovery.describe()}")
-            for topic, n in sorted(rec.topic_counts.items()):
-                print(f"  {topic}: {n}")
+    if args.info:
+        rec = open_recording(args.file)
+        print(f"{args.file}: {rec.recovery.describe()}")
+        for topic, n in sorted(rec.topic_counts.items()):
+            print(f"  {topic}: {n}")
+        return 0
+    if args.verify:
+        cfg = (
+            _config_for(args, args.file)
+            if (args.config or args.set or args.seed is not None)
+            else None
+        )
+        r = verify(args.file, cfg)
+        if not r.complete:
+            print(f"{args.file}: {r.recovery}; verifying what was recovered", file=sys.stderr)
+        if r.identical:
+            print(f"identical: {r.compared} messages ({r.wall_s:.2f} s)")
             return 0
-        if args.verify:
-            cfg = (
-                _config_for(args, args.file)
-                if (args.config or args.set or args.seed is not None)
-                else None
+        assert r.difference is not None
+        print(f"differs: {r.difference.describe()} (after {r.compared} identical)")
+        return 1
+    if args.out:
+        cfg = _config_for(args, args.file)
+        s = what_if(args.file, args.out, cfg)
+        e = s["error"]
+        wr = e["whole_run"]
+        print(
+            f"what-if written to {args.out}: {s['messages'].get('pred', 0)} predictions, "
+            f"error whole run {'—' if wr is None else f'{100 * wr:.2f} %'}"
+        )
+        return 0
+    if args.publish:
+        topics = [bus.key_expr(k, "--topics") for k in args.topics]
+        with bus.open_session(bus.options_from_args(args)) as session:
+            s = publish(
+                session,
+                args.file,
+                rate=args.rate,
+                start_offset_s=args.start_offset,
+                topics=topics,
             )
-            r = verify(args.file, cfg)
-            if not r.complete:
-                print(f"{args.file}: {r.recovery}; verifying what was recovered", file=sys.stderr)
-            if r.identical:
-                print(f"identical: {r.compared} messages ({r.wall_s:.2f} s)")
-                return 0
-            assert r.difference is not None
-            print(f"differs: {r.difference.describe()} (after {r.compared} identical)")
-            return 1
-        if args.out:
-            cfg = _config_for(args, args.file)
-            s = rerun(args.file, args.out, cfg)
-            e = s["error"]
-            wr = e["whole_run"]
-            print(
-                f"what-if written to {args.out}: {s['messages'].get('pred', 0)} predictions, "
-                f"error whole run {'—' if wr is None else f'{100 * wr:.2f} %'}"
-            )
-            return 0
-        if args.publish:
-            rate = None if str(args.rate).lower() == "max" else float(args.rate)
-            if rate is not None and rate <= 0:
-                raise ReplayError("--rate must be > 0 or 'max'")
-            with bus.open_session(bus.options_from_args(args)) as session:
-                s = publish(
-                    session,
-                    args.file,
-                    rate=rate,
-                    start_offset_s=args.start_offset,
-                    topics=args.topics,
-                )
-                bus.linger()
-            print(
-                f"published {s['sent']} messages on {s['topics']} keys in "
-                f"{s['wall_s']:.2f} s ({s['recovery']})"
-            )
-            return 0
-    except (RecordingError, ReplayError, MessageError) as e:
-        print(f"hqm replay: {e}", file=sys.stderr)
-        return 2
-    return 2
+            bus.linger()
+        print(
+            f"published {s['sent']} messages on {s['topics']} keys in "
+            f"{s['wall_s']:.2f} s ({s['recovery']})"
+        )
+        return 0
+    raise UsageError("give one of --verify, --out, --publish, --info")
 
 
 def decode_all(payloads: Iterable[bytes]) -> int:  # used by the benchmark

@@ -12,12 +12,14 @@ from pathlib import Path
 import pytest
 
 CORE = [
+    "hqm_twin.twin.errors",
     "hqm_twin.twin.messages",
     "hqm_twin.twin.hqm",
     "hqm_twin.twin._kernel",
     "hqm_twin.twin.trainer",
     "hqm_twin.twin.policy",
     "hqm_twin.twin.core",
+    "hqm_twin.twin.config_file",
 ]
 ADAPTERS = ["zenoh", "mcap", "rerun", "libsumo", "traci", "sumolib", "jsonschema", "hypothesis"]
 ROOT = Path(__file__).resolve().parents[1]

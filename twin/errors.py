@@ -16,7 +16,8 @@ class HqmError(Exception):
     exit_status = 1
 
 
-class UsageError(HqmError):
-    """The command line asks for something that cannot be done as written."""
+class UsageError(HqmError, ValueError):
+    """The command line asks for something that cannot be done as written (a bad value:
+    also a ``ValueError``)."""
 
     exit_status = 2

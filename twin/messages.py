@@ -22,12 +22,14 @@ import re
 from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar
 
+from hqm_twin.twin.errors import HqmError
+
 SCHEMA_VERSION = 1
 SECTION_RE = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
 KINDS = ("obs", "pred", "params", "policy", "control", "status")
 
 
-class MessageError(ValueError):
+class MessageError(HqmError, ValueError):
     """A payload that is not a valid message. ``field`` names the culprit, ``reason`` says why."""
 
     def __init__(self, field: str, reason: str, kind: str | None = None) -> None:

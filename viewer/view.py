@@ -52,6 +52,7 @@ from typing import Any
 import rerun as rr
 from hqm_twin.bus import session as bus
 from hqm_twin.replay.reader import Recording, RecordingError, open_recording
+from hqm_twin.twin.errors import HqmError, UsageError
 from hqm_twin.viewer.sink import PayloadSink, RerunSink, default_blueprint
 
 __all__ = [
@@ -81,7 +82,7 @@ MODES = ("save", "spawn", "connect", "serve-web")
 CONVERT_FLUSH_MESSAGES = 8192
 
 
-class ViewerError(Exception):
+class ViewerError(HqmError):
     """Bad input or a viewer that cannot be reached: a clear message, no traceback."""
 
 
@@ -95,7 +96,9 @@ def read_mcap(path: str | os.PathLike[str]) -> Recording:
     try:
         return open_recording(path)
     except RecordingError as e:
-        raise ViewerError(str(e)) from None
+        err = ViewerError(str(e))
+        err.exit_status = e.exit_status  # a missing file stays a usage mistake
+        raise err from None
 
 
 def deterministic_recording_id(paths: Sequence[str | os.PathLike[str]]) -> str:
@@ -669,18 +672,12 @@ def _summary(stats: dict[str, Any]) -> str:
 def main(args: argparse.Namespace) -> int:
     mode = _mode(args)
     if args.live and args.files:
-        print("hqm view: give recordings or --live, not both", file=sys.stderr)
-        return 2
+        raise UsageError("give recordings or --live, not both")
     if not args.live and not args.files:
-        print("hqm view: give one or more FILE.mcap, or --live", file=sys.stderr)
-        return 2
-    try:
-        if args.files:
-            return _main_files(args, mode)
-        return _main_live(args, mode)
-    except ViewerError as e:
-        print(f"hqm view: {e}", file=sys.stderr)
-        return 2
+        raise UsageError("give one or more FILE.mcap, or --live")
+    if args.files:
+        return _main_files(args, mode)
+    return _main_live(args, mode)
 
 
 def _main_files(args: argparse.Namespace, mode: str) -> int:
