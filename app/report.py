@@ -3,16 +3,17 @@
 What it runs (``--out DIR``):
 
 1. ``hqm run`` (the full main job: SUMO publisher + twin + recorder over zenoh, trainer
-   defaults) on the stationary and non-stationary scenarios of the paper and on two scenario
-   files it writes into ``DIR/scenarios/`` (:mod:`twin.report_scenarios`: ``moderate``, the
-   second sweep demand, and ``long``, a case the paper does not have), each for every seed
+   defaults) on the stationary and non-stationary scenarios of the paper and on the three
+   extra scenarios (``EXTRA_SCENARIOS``: ``moderate``, ``low`` and ``long``, package data in
+   ``publishers/scenarios/more/``, copied into ``DIR/scenarios/``), each for every seed
    (``--seeds``, at least 3 for the real report: mean ± spread, never one lucky run).
 2. For every recording, what-if replays with the paper's own trainer
-   (:meth:`twin.trainer.TrainerConfig.paper`: the full-history J₁ of Algorithm 1 and the
-   faithful discharge rule) and with the same in the fast mode (J₁ as a 600-s sliding
-   window), which cost no SUMO run (:func:`hqm_twin.replay.verb.what_if`).
-3. The headway sweep (:mod:`publishers.sweep`) at the paper's congested demand
-   (``stationary``) and at the moderate one, to set the twin's Δ* beside the simulated optimum.
+   (:meth:`hqm_twin.twin.trainer.TrainerConfig.paper`: the full-history J₁ of Algorithm 1
+   and the faithful discharge rule) and with the same in the fast mode (J₁ as a 600-s
+   sliding window), which cost no SUMO run (:func:`hqm_twin.replay.verb.what_if`).
+3. The headway sweep (:mod:`hqm_twin.sweep`) at three demands (``SWEEP_SCENARIOS``: the
+   paper's congested ``stationary``, ``low`` below saturation and ``moderate``), to set the
+   twin's Δ* beside the simulated optimum.
 4. ``DIR/REPORT.md`` with the table (ours against the paper's), ``DIR/*.png`` figures
    (matplotlib, Agg), ``DIR/results.json`` (every figure the report shows, and the per-run
    summaries they come from) and ``DIR/runs.csv`` (one row per run and variant).
@@ -29,7 +30,6 @@ import argparse
 import csv
 import json
 import math
-import multiprocessing as mp
 import sys
 import time
 from collections.abc import Sequence
@@ -41,18 +41,18 @@ import numpy as np
 from hqm_twin import report_figures, report_md
 from hqm_twin.bus import session as bus
 from hqm_twin.publishers import demand
-from hqm_twin.publishers.scenario import load_scenario
+from hqm_twin.publishers.scenario import SCENARIO_DIR, load_scenario
 from hqm_twin.replay.reader import open_recording
 from hqm_twin.replay.summary import clean_json
 from hqm_twin.replay.verb import what_if
 from hqm_twin.report_md import print_table
-from hqm_twin.report_scenarios import write_scenarios
 from hqm_twin.run import RunOptions, run
 from hqm_twin.sweep import (
     SweepOptions,
     contains,
     demand_fingerprint,
     parse_deltas,
+    pool_imap,
     run_sweep,
     scenario_fingerprint,
 )
@@ -67,6 +67,13 @@ MAIN_SCENARIOS = ("stationary", "nonstationary")
 # and the same in the fast mode, where J1 becomes a 600-s sliding-window mean
 VARIANTS = ("defaults", "paper", "paper_windowed")
 EXTRA_SCENARIOS = ("moderate", "low", "long")
+# The extra scenarios' one home: package data beside the shipped two (not shipped by name).
+#  - moderate: the paper's road at PAPER.md's "moderate" 3700 + 1400 veh/h (on this testbed
+#    it queues about as often as the shipped stationary case: a second demand near saturation);
+#  - low: 3240 + 1260 veh/h, clearly below saturation (no standing queue);
+#  - long: a case the paper does not have (longer section, lower speed, smaller platoons, more
+#    CAVs), run with the trainer defaults to show that nothing is tuned per scenario.
+EXTRA_SCENARIO_DIR = SCENARIO_DIR / "more"
 # the sweep demands: the paper's (stationary), one clearly below saturation, PAPER.md's moderate
 SWEEP_SCENARIOS = ("stationary", "low", "moderate")
 
@@ -326,20 +333,10 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
 
 def _pool_map(fn: Any, tasks: list[dict[str, Any]], jobs: int, progress: Any = None) -> list:
     out = []
-    if not tasks:
-        return out
-    jobs = max(1, min(jobs, len(tasks)))
-    if jobs == 1:
-        for t in tasks:
-            out.append(fn(t))
-            if progress:
-                progress(out[-1])
-        return out
-    with mp.get_context("spawn").Pool(jobs) as pool:
-        for r in pool.imap_unordered(fn, tasks, chunksize=1):
-            out.append(r)
-            if progress:
-                progress(r)
+    for r in pool_imap(fn, tasks, jobs, in_process_if_one=True):
+        out.append(r)
+        if progress:
+            progress(r)
     return out
 
 
@@ -597,6 +594,20 @@ class _Say:
     def __call__(self, text: str) -> None:
         if self.on:
             print(text, flush=True)
+
+
+def write_scenarios(directory: Path) -> dict[str, Path]:
+    """Copy the extra scenario files into ``directory`` (the report's ``scenarios/``, so a
+    report folder holds every file it ran); name -> path."""
+    directory.mkdir(parents=True, exist_ok=True)
+    out = {}
+    for name in EXTRA_SCENARIOS:
+        text = (EXTRA_SCENARIO_DIR / f"{name}.toml").read_text(encoding="utf-8")
+        p = directory / f"{name}.toml"
+        if not p.is_file() or p.read_text(encoding="utf-8") != text:
+            p.write_text(text, encoding="utf-8")
+        out[name] = p
+    return out
 
 
 # --------------------------------------------------------------------------- CLI

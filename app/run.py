@@ -30,7 +30,7 @@ from typing import Any
 
 from hqm_twin.bus import session as bus
 from hqm_twin.bus.twin_service import TwinService, add_trainer_args
-from hqm_twin.publishers.scenario import load_scenario
+from hqm_twin.publishers.scenario import add_scenario_args, load_scenario
 from hqm_twin.recorder.service import Recorder
 from hqm_twin.recorder.writer import versions
 from hqm_twin.replay.reader import open_recording
@@ -39,7 +39,7 @@ from hqm_twin.twin.config_file import load_trainer_config
 from hqm_twin.twin.core import TwinConfig
 from hqm_twin.twin.messages import key_of
 from hqm_twin.twin.trainer import TrainerConfig
-from hqm_twin.viewer.view import LiveView
+from hqm_twin.viewer.view import LiveFeed, LiveView
 
 log = logging.getLogger("hqm.run")
 SERVING: list[Any] = []  # web viewers kept up after the run (hqm run --viewer serve-web)
@@ -64,27 +64,26 @@ class RunOptions:
 
 
 class LiveRerun:
-    """The viewer role inside ``hqm run``: hqm/** from zenoh into :class:`twin.viewer.LiveView`
-    (``run.rrd``, and a spawned viewer with ``--viewer``) — the code ``hqm view --live`` uses."""
+    """The viewer role inside ``hqm run``: hqm/** from zenoh into
+    :class:`hqm_twin.viewer.view.LiveView` (``run.rrd``, and a spawned viewer with
+    ``--viewer``) through the same :class:`~hqm_twin.viewer.view.LiveFeed` as
+    ``hqm view --live``, in a thread of its own."""
 
     def __init__(
         self, session: Any, rrd: Path | None, mode: str | None, recording_name: str
     ) -> None:
-        import zenoh
-
         self.view = LiveView(
             mode or "save",
             save=rrd,
             recording_id=recording_name,
             recording_name=recording_name,
         )
-        self.sub = session.declare_subscriber("hqm/**", zenoh.handlers.FifoChannel(1 << 16))
-        self.thread = threading.Thread(target=self._loop, name="hqm-viewer", daemon=True)
+        self.feed = LiveFeed(session, self.view, queue_size=1 << 16)
+        self._stopping = threading.Event()
+        self.thread = threading.Thread(
+            target=self.feed.run, args=(self._stopping.is_set,), name="hqm-viewer", daemon=True
+        )
         self.thread.start()
-
-    def _loop(self) -> None:
-        for s in self.sub:
-            self.view.log_payload(str(s.key_expr), s.payload.to_bytes(), time.time_ns())
 
     @property
     def serving(self) -> bool:
@@ -92,21 +91,22 @@ class LiveRerun:
 
     def stop_receiving(self) -> dict[str, Any]:
         """Stop the subscription and send what is buffered; the viewer stays up."""
-        self.sub.undeclare()
+        self._stopping.set()
         self.thread.join(timeout=30)
+        counts = self.feed.close()
         for sink in self.view.sinks:
             sink.flush()
-        return self.view.stats()
+        return self.view.stats() | counts
 
     def close(self, wait: bool = False) -> dict[str, Any]:
-        if self.thread.is_alive():
+        if not self._stopping.is_set():
             self.stop_receiving()
         if wait and self.serving:
             web = self.view.streams[0]
             print(f"hqm run: web viewer at {web.web_url} — Ctrl-C to stop serving", flush=True)
             web.wait()
         self.view.close()
-        return self.view.stats()
+        return self.view.stats() | self.feed.close()
 
     @property
     def where(self) -> str:
@@ -154,16 +154,9 @@ def run(opts: RunOptions, stop_event: threading.Event | None = None) -> dict[str
     """Run the main job; returns the summary (also written to ``out/summary.json``)."""
 
     t_start = time.monotonic()
-    scen = load_scenario(opts.scenario)
-    overrides: dict[str, Any] = {}
-    if opts.duration_s is not None:
-        overrides["duration_s"] = opts.duration_s
-    if opts.seed is not None:
-        overrides["seed"] = opts.seed
-    if opts.headway_s is not None:
-        overrides["headway_s"] = opts.headway_s
-    if overrides:
-        scen = scen.with_overrides(**overrides)
+    scen = load_scenario(opts.scenario).with_overrides(
+        duration_s=opts.duration_s, seed=opts.seed, headway_s=opts.headway_s
+    )
     out = Path(opts.out)
     out.mkdir(parents=True, exist_ok=True)
     mcap_path, rrd_path, summary_path = out / "run.mcap", out / "run.rrd", out / "summary.json"
@@ -355,15 +348,7 @@ def print_summary(s: dict[str, Any]) -> None:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--scenario", default="stationary", help="shipped NAME or a TOML FILE")
-    parser.add_argument(
-        "--duration",
-        type=float,
-        default=None,
-        metavar="S",
-        help="simulated seconds (default: the scenario's)",
-    )
-    parser.add_argument("--seed", type=int, default=None, help="demand seed (default: scenario's)")
+    add_scenario_args(parser)
     parser.add_argument(
         "--out", default=None, metavar="DIR", help="output folder (default runs/<scenario>-s<seed>)"
     )
@@ -372,13 +357,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--close-loop",
         action="store_true",
         help="the twin's Δ* drives the publisher's headway controller",
-    )
-    parser.add_argument(
-        "--headway",
-        type=float,
-        default=None,
-        metavar="S",
-        help="fixed platoon headway Δ (default: the scenario's)",
     )
     parser.add_argument(
         "--realtime",

@@ -45,14 +45,14 @@ import multiprocessing as mp
 import tempfile
 import time
 import xml.etree.ElementTree as ET
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from hqm_twin.publishers import demand as demand_mod
-from hqm_twin.publishers.scenario import Scenario, load_scenario
+from hqm_twin.publishers.scenario import Scenario, add_scenario_args, load_scenario
 from hqm_twin.publishers.testbed import Testbed, mean_delay
 from hqm_twin.replay.summary import clean_json
 from hqm_twin.twin.errors import UsageError
@@ -380,7 +380,7 @@ def run_sweep(
     bar = _Bar(len(tasks) + reused, reused, sc.section) if opts.progress else None
     try:
         with runs_path.open("a", encoding="utf-8") as f:
-            for res in _map(simulate, tasks, opts.jobs):
+            for res in pool_imap(simulate, tasks, opts.jobs):
                 res["key"] = _key(
                     fp, sc.duration_s, opts.drain_s, res["delta_s"], res["seed"], res["demand"]
                 )
@@ -428,12 +428,21 @@ def run_sweep(
     return result
 
 
-def _map(fn: Callable[[RunTask], dict[str, Any]], tasks: list[RunTask], jobs: int):
+def pool_imap(
+    fn: Callable[[Any], Any], tasks: list[Any], jobs: int, *, in_process_if_one: bool = False
+) -> Iterator[Any]:
+    """``fn`` over ``tasks`` on ``jobs`` spawned worker processes (one libsumo simulation
+    per process), results in completion order. ``in_process_if_one``: with one job, run
+    in this process instead (no worker start-up). The one process pool of the sweep and
+    the report."""
     if not tasks:
         return
     jobs = max(1, min(jobs, len(tasks)))
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(jobs, maxtasksperchild=None) as pool:
+    if jobs == 1 and in_process_if_one:
+        for t in tasks:
+            yield fn(t)
+        return
+    with mp.get_context("spawn").Pool(jobs) as pool:
         yield from pool.imap_unordered(fn, tasks, chunksize=1)
 
 
@@ -530,7 +539,12 @@ def print_result(res: dict[str, Any]) -> None:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--scenario", default="stationary", help="shipped NAME or a TOML FILE")
+    add_scenario_args(
+        parser,
+        seed_default=1,
+        seed_help="first seed; replication r uses seed + r (default 1)",
+        headway=False,
+    )
     parser.add_argument(
         "--deltas",
         default="0:10:0.5",
@@ -538,12 +552,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--replications", type=int, default=8, metavar="N", help="seeds per Δ (default 8)"
-    )
-    parser.add_argument(
-        "--seed", type=int, default=1, help="first seed; replication r uses seed + r (default 1)"
-    )
-    parser.add_argument(
-        "--duration", type=float, default=None, metavar="S", help="simulated seconds of demand"
     )
     parser.add_argument(
         "--drain",

@@ -49,6 +49,7 @@ Example (all keys; every key but ``section`` has the default shown)::
 
 from __future__ import annotations
 
+import argparse
 import itertools
 import math
 import tomllib
@@ -152,6 +153,14 @@ class Scenario:
         d["overrides"] = dict(self.overrides)
         return d
 
+    def with_args(self, args: argparse.Namespace) -> Scenario:
+        """A copy with the flags of :func:`add_scenario_args` applied (those given)."""
+        return self.with_overrides(
+            duration_s=getattr(args, "duration", None),
+            seed=getattr(args, "seed", None),
+            headway_s=getattr(args, "headway", None),
+        )
+
     def with_overrides(
         self,
         *,
@@ -172,6 +181,40 @@ class Scenario:
         ov = dict(self.overrides)
         ov.update(changes)
         return replace(self, overrides=tuple(sorted(ov.items())), **changes)
+
+
+def add_scenario_args(
+    parser: argparse.ArgumentParser,
+    *,
+    seed_default: int | None = None,
+    seed_help: str = "demand and SUMO seed (default: the scenario's)",
+    headway: bool = True,
+) -> None:
+    """The scenario flags, declared once for every verb that runs the testbed:
+    ``--scenario NAME|FILE``, ``--duration S`` (simulated seconds), ``--seed N`` and
+    (with ``headway``) ``--headway S``. They override the file's values, with its limits."""
+    parser.add_argument(
+        "--scenario",
+        default="stationary",
+        metavar="NAME|FILE",
+        help=f"a shipped scenario ({', '.join(shipped())}) or a TOML file",
+    )
+    parser.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help="simulated seconds (default: the scenario's)",
+    )
+    parser.add_argument("--seed", type=int, default=seed_default, help=seed_help)
+    if headway:
+        parser.add_argument(
+            "--headway",
+            type=float,
+            default=None,
+            metavar="S",
+            help="platoon headway Δ [s], 0 = off (default: the scenario's)",
+        )
 
 
 # --------------------------------------------------------------------------- validation

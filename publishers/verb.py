@@ -1,10 +1,12 @@
 """``hqm publish``: run the SUMO testbed and put one ``obs`` per step on zenoh.
 
-The library entry is :func:`publish` (``hqm run`` calls it in-process with its own
-session); :func:`main` only turns flags into a scenario and a session.
+The library entry is :func:`publish`; :func:`main` only turns flags into a scenario and a
+session. ``hqm run`` starts this verb as a subprocess (SUMO then has a core and a GIL of its
+own) with ``--ready-key`` (its barrier) and ``--summary-json``.
 
-- Key: ``hqm/<section>/obs``, published reliably with congestion control BLOCK, so nothing
-  is dropped at full speed. Before step 0 the publisher waits (bounded by
+- Key: ``hqm/<section>/obs``, published reliably with congestion control BLOCK: the
+  publisher waits rather than drops when zenoh's queue towards a subscriber is full (zenoh
+  has no end-to-end flow control beyond that). Before step 0 the publisher waits (bounded by
   ``wait_subscribers_s``) until a subscriber matches, so one started first sees step 0.
 - As fast as possible by default; ``realtime=FACTOR`` paces one step per dt/FACTOR wall s.
 - Closed loop: with ``control=True`` it subscribes to ``hqm/<section>/control`` and applies
@@ -32,7 +34,7 @@ from hqm_twin.bus.session import (
     options_from_args,
     wait_matching,
 )
-from hqm_twin.publishers.scenario import Scenario, load_scenario
+from hqm_twin.publishers.scenario import Scenario, add_scenario_args, load_scenario
 from hqm_twin.publishers.synthetic import main as synthetic_main
 from hqm_twin.publishers.testbed import Testbed
 from hqm_twin.twin.errors import UsageError
@@ -227,18 +229,7 @@ class _Progress:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-
-    parser.add_argument(
-        "--scenario",
-        default="stationary",
-        metavar="NAME|FILE",
-        help="a shipped scenario (stationary, nonstationary) or a TOML file",
-    )
-    parser.add_argument("--duration", type=float, default=None, metavar="S", help="simulated s")
-    parser.add_argument("--seed", type=int, default=None, help="demand and SUMO seed")
-    parser.add_argument(
-        "--headway", type=float, default=None, metavar="S", help="platoon headway Δ [s]; 0=off"
-    )
+    add_scenario_args(parser)
     parser.add_argument(
         "--realtime",
         type=float,
@@ -290,9 +281,7 @@ def main(args: argparse.Namespace) -> int:
 
     console = Console(stderr=True)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    scenario = load_scenario(args.scenario).with_overrides(
-        duration_s=args.duration, seed=args.seed, headway_s=args.headway
-    )
+    scenario = load_scenario(args.scenario).with_args(args)
     if args.realtime is not None and not args.realtime > 0:
         raise UsageError("--realtime: expected a factor > 0")
     opts = options_from_args(args)

@@ -1,9 +1,10 @@
 """``hqm sweep`` and ``hqm report``: statistics on known numbers, then a tiny real report.
 
-The tiny report is real end to end: ``hqm run`` (libsumo + zenoh + MCAP) on the four
-scenarios for 150 s, what-if replays with the paper's trainer, and two SUMO sweeps of two Δ
-values × two replications. Its files are checked for existence and sane values, its PNGs for
-validity, and REPORT.md's table against results.json and the per-run summaries.
+The tiny report is real end to end: ``hqm run`` (libsumo + zenoh + MCAP) on the five
+scenarios (the shipped two and the three extra ones) for a short run, what-if replays with
+the paper's trainer, and three SUMO sweeps of two Δ values × two replications. Its files are
+checked for existence and sane values, its PNGs for validity, and REPORT.md's table against
+results.json and the per-run summaries.
 """
 
 from __future__ import annotations

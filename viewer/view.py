@@ -44,7 +44,7 @@ import threading
 import time
 import uuid
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -510,6 +510,66 @@ class LiveView:
 _FILE_KWARGS = ("application_id", "recording_name", "start_time_ns")
 
 
+class LiveFeed:
+    """The one live loop: samples of ``key_expr`` from a zenoh session into a sink
+    (``hqm view --live`` and the viewer role of ``hqm run``).
+
+    Zenoh's callback only appends to a bounded queue (``queue_size``) and never blocks, so a
+    slow viewer never stalls zenoh's receive thread; past the bound a sample is dropped and
+    counted as ``overflow`` (reported in the stats and as a rejection in the viewer).
+    :meth:`run` drains the queue into the sink until told to stop; :meth:`close` undeclares
+    the subscriber and logs what had already arrived."""
+
+    def __init__(
+        self,
+        session: Any,
+        sink: PayloadSink,
+        *,
+        key_expr: str = "hqm/**",
+        queue_size: int = 100_000,
+    ) -> None:
+        self.sink = sink
+        self.queue: queue.Queue[tuple[str, bytes, int]] = queue.Queue(maxsize=queue_size)
+        self.overflow = 0
+        self.received = 0
+        self._closed = False
+        self.sub = session.declare_subscriber(key_expr, self._on_sample)
+
+    def _on_sample(self, sample: Any) -> None:
+        item = (str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
+        try:
+            self.queue.put_nowait(item)
+        except queue.Full:
+            self.overflow += 1
+
+    def run(self, done: Callable[[], bool], max_messages: int | None = None) -> None:
+        """Log samples as they arrive until ``done()`` or ``max_messages`` were logged."""
+        while not done() and (max_messages is None or self.received < max_messages):
+            try:
+                key, payload, t_ns = self.queue.get(timeout=0.05)
+            except queue.Empty:
+                self.sink.tick()
+                continue
+            self.received += 1
+            self.sink.log_payload(key, payload, t_ns)
+
+    def close(self, max_messages: int | None = None) -> dict[str, Any]:
+        """Stop receiving; log what already arrived (up to ``max_messages``) and count the
+        overflow into the sink. Idempotent. Returns ``received`` and ``overflow``."""
+        if not self._closed:
+            self._closed = True
+            self.sub.undeclare()
+            while max_messages is None or self.received < max_messages:
+                try:
+                    key, payload, t_ns = self.queue.get_nowait()
+                except queue.Empty:
+                    break
+                self.received += 1
+                self.sink.log_payload(key, payload, t_ns)
+            self.sink.count_rejected("overflow", self.overflow)
+        return {"received": self.received, "overflow": self.overflow}
+
+
 def run_live(
     sink: PayloadSink,
     opts: bus.BusOptions,
@@ -521,60 +581,30 @@ def run_live(
     ready: threading.Event | None = None,
     queue_size: int = 100_000,
 ) -> dict[str, Any]:
-    """Subscribe to ``key_expr`` and log every sample into ``sink`` as it arrives, until
-    ``duration_s`` has passed, ``max_messages`` samples were handled, ``stop`` is set or
-    Ctrl-C; samples already received by then are still logged. Samples wait in a bounded
-    queue (``queue_size``): past it they are dropped and counted as ``overflow``, so a
-    viewer that cannot keep up never grows without bound.
-    ``ready`` is set once the subscriber is declared. Returns the sink's stats plus
-    ``received`` and ``overflow``."""
-    q: queue.Queue[tuple[str, bytes, int]] = queue.Queue(maxsize=queue_size)
-    overflow = [0]
-
-    def on_sample(sample: Any) -> None:
-        item = (str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
-        try:
-            q.put_nowait(item)
-        except queue.Full:
-            overflow[0] += 1
-
-    received = 0
+    """A :class:`LiveFeed` in the foreground, on a session of its own, until ``duration_s``
+    has passed, ``max_messages`` samples were handled, ``stop`` is set or Ctrl-C; samples
+    already received by then are still logged. ``ready`` is set once the subscriber is
+    declared. Returns the sink's stats plus ``received`` and ``overflow``."""
     deadline = None if duration_s is None else time.monotonic() + duration_s
+
+    def done() -> bool:
+        if stop is not None and stop.is_set():
+            return True
+        return deadline is not None and time.monotonic() >= deadline
+
     with bus.open_session(opts) as session:
-        sub = session.declare_subscriber(key_expr, on_sample)
+        feed = LiveFeed(session, sink, key_expr=key_expr, queue_size=queue_size)
         if ready is not None:
             ready.set()
         try:
-            while True:
-                if stop is not None and stop.is_set():
-                    break
-                if deadline is not None and time.monotonic() >= deadline:
-                    break
-                if max_messages is not None and received >= max_messages:
-                    break
-                try:
-                    key, payload, t_ns = q.get(timeout=0.05)
-                except queue.Empty:
-                    sink.tick()
-                    continue
-                received += 1
-                sink.log_payload(key, payload, t_ns)
+            feed.run(done, max_messages)
         except KeyboardInterrupt:
             pass
         finally:
-            sub.undeclare()
-        # what already arrived is logged, up to max_messages
-        while max_messages is None or received < max_messages:
-            try:
-                key, payload, t_ns = q.get_nowait()
-            except queue.Empty:
-                break
-            received += 1
-            sink.log_payload(key, payload, t_ns)
-    sink.count_rejected("overflow", overflow[0])
+            counts = feed.close(max_messages)
     sink.close()
     st = sink.stats()
-    st.update(received=received, overflow=overflow[0])
+    st.update(counts)
     return st
 
 
