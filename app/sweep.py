@@ -1,7 +1,7 @@
 """``hqm sweep``: the headway sweep in SUMO — average delay against the platoon headway Δ.
 
 Every (Δ, replication) pair is one libsumo run of the scenario with the headway controller
-at Δ (:class:`publishers.testbed.Testbed`). Replication r uses the demand/SUMO seed
+at Δ (:class:`hqm_twin.publishers.testbed.Testbed`). Replication r uses the demand/SUMO seed
 ``seed + r`` at *every* Δ: common random numbers, so differences between two Δ are paired
 and most of the seed-to-seed spread cancels.
 
@@ -12,7 +12,7 @@ the route: SUMO's ``departDelay`` (waiting to be inserted) + ``timeLoss`` (time 
 driving the route at the vehicle's own desired speed), from ``--tripinfo-output``. Every
 vehicle the demand holds is counted: after the scenario's duration the run goes on, with no
 new departures, until the road is empty (at most ``drain_s``), so the last vehicles are not
-censored. The section-only delay of the testbed (:func:`publishers.testbed.mean_delay`, travel
+censored. The section-only delay of the testbed (:func:`hqm_twin.publishers.testbed.mean_delay`, travel
 time − L/v on the section) is kept beside it as ``section_*``.
 
 **Statistics** (:func:`analyze`), per class (``all``, ``human``, ``cav``):

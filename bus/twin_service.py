@@ -1,8 +1,8 @@
 """The live twin service (``hqm twin``): zenoh obs in, pred/params/policy(/control) out.
 
 One process serves any number of sections (each with its own trainer state inside one
-:class:`~twin.core.TwinCore`); several processes split the sections by key expression
-(``--key 'hqm/corridor-a-*/obs'``). The loop is :func:`twin.core.drive`, the same one replay
+:class:`~hqm_twin.twin.core.TwinCore`); several processes split the sections by key expression
+(``--key 'hqm/corridor-a-*/obs'``). The loop is :func:`hqm_twin.twin.core.drive`, the same one replay
 uses; only the source (a zenoh subscriber) and the sink (zenoh publishers) are live here.
 
 A periodic ``status`` message (``hqm/<name>/status``, default name ``_twin``) reports samples

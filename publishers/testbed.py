@@ -1,13 +1,13 @@
 """The SUMO testbed: one libsumo simulation of a scenario, counted per publish step.
 
 ``Testbed(scenario)`` is a context manager that owns the (one per process) libsumo
-simulation: it builds the net (:mod:`publishers.network`), draws the demand
-(:mod:`publishers.demand`), starts SUMO at ``step_s`` (0.5 s) sub-steps and, per publish
-step of ``dt_s`` (1 s), returns one :class:`twin.messages.Obs`.
+simulation: it builds the net (:mod:`hqm_twin.publishers.network`), draws the demand
+(:mod:`hqm_twin.publishers.demand`), starts SUMO at ``step_s`` (0.5 s) sub-steps and, per publish
+step of ``dt_s`` (1 s), returns one :class:`hqm_twin.twin.messages.Obs`.
 
 Counting (exact bookkeeping). A vehicle is *on the section* while its front is on a lane
 of ``sec``, of the lane-drop junction's internal edges, or of ``bn`` (see
-:mod:`publishers.network`). The testbed reads those edges' vehicle lists at the end of
+:mod:`hqm_twin.publishers.network`). The testbed reads those edges' vehicle lists at the end of
 every publish step (every sub-step if dt > 1 s, so that no vehicle can cross the whole
 section unseen); a vehicle is *in* at the first reading that finds it on the section and
 *out* at the first that does not any more (it went on to ``down``, or was teleported

@@ -3,7 +3,7 @@
 ``Recorder(session, path, ...)`` declares one subscriber with a large FIFO channel (a full
 FIFO blocks zenoh's receive path instead of dropping, and zenoh subscribers are RELIABLE,
 so backpressure reaches the publishers rather than losing samples) and drains it on a
-background thread into :class:`recorder.writer.McapRecorder`. A second thread ticks the
+background thread into :class:`hqm_twin.recorder.writer.McapRecorder`. A second thread ticks the
 writer so a quiet stream still gets its last chunk to disk within ``flush_interval_s``.
 
 It never decodes-and-rejects: every sample is written as it came. It only scans each

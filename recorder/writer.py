@@ -2,13 +2,13 @@
 
 - One channel per key expression: topic = the key (``hqm/s1/obs``), ``message_encoding``
   ``json``, channel metadata ``{"kind": ..., "section": ...}``. A key that
-  :func:`twin.messages.parse_key` cannot parse is still recorded, on a channel with schema
+  :func:`hqm_twin.twin.messages.parse_key` cannot parse is still recorded, on a channel with schema
   id 0 and empty channel metadata.
 - One schema per message type, registered with the first channel of that type: name
   ``hqm.<kind>``, encoding ``jsonschema``, data = the type's JSON Schema.
 - Message data is the payload bytes verbatim (malformed ones included); ``sequence`` is a
   per-channel counter starting at 1 (MCAP reads 0 as "unset").
-- zstd chunks (written by :mod:`recorder.mcap_file`: mcap's record classes, plus a fast
+- zstd chunks (written by :mod:`hqm_twin.recorder.mcap_file`: mcap's record classes, plus a fast
   path for messages); metadata ``hqm.versions`` (always) plus whatever the caller passes
   (``hqm.run``, ``hqm.twin`` ...); attachments passed as ``(name, bytes)`` (TOML files get
   ``application/toml``).
@@ -24,7 +24,7 @@ OS already has) as soon as either
   the recorder service calls every ``flush_interval_s / 10`` of wall time.
 
 So a killed recorder loses at most the open chunk, i.e. about ``flush_interval_s`` of
-messages, and everything before it reads back through :func:`replay.reader.open_recording`
+messages, and everything before it reads back through :func:`hqm_twin.replay.reader.open_recording`
 (MCAP's streaming reader recovers every complete chunk of a file that has no footer).
 """
 

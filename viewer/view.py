@@ -12,7 +12,7 @@ spawn a native viewer (which needs a display).
 
 Library API (what ``hqm run`` uses):
 
-- :class:`~twin.viewer_sink.RerunSink` — ``RerunSink(rec).log_payload(key, payload,
+- :class:`~hqm_twin.viewer.sink.RerunSink` — ``RerunSink(rec).log_payload(key, payload,
   log_time_ns)``, ``.close()``; the one place that logs (see ``twin/viewer_sink.py`` for the
   entity paths, timelines and the default blueprint).
 - :func:`open_stream` — a :class:`ViewerStream` (``.rec``, ``.close()``) for the ``save``,
@@ -90,7 +90,7 @@ class ViewerError(HqmError):
 
 
 def read_mcap(path: str | os.PathLike[str]) -> Recording:
-    """Open one recording with the project's reader (``replay.reader.open_recording``): a
+    """Open one recording with the project's reader (``hqm_twin.replay.reader.open_recording``): a
     complete file through its summary, a file without a footer (a recorder that was killed)
     up to its last complete chunk. Raises :class:`ViewerError` with the reader's message."""
     try:
