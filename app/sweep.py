@@ -12,8 +12,8 @@ the route: SUMO's ``departDelay`` (waiting to be inserted) + ``timeLoss`` (time 
 driving the route at the vehicle's own desired speed), from ``--tripinfo-output``. Every
 vehicle the demand holds is counted: after the scenario's duration the run goes on, with no
 new departures, until the road is empty (at most ``drain_s``), so the last vehicles are not
-censored. The section-only delay of the testbed (:func:`hqm_twin.publishers.testbed.mean_delay`, travel
-time − L/v on the section) is kept beside it as ``section_*``.
+censored. The section-only delay of the testbed (:func:`~hqm_twin.publishers.testbed.mean_delay`,
+travel time − L/v on the section) is kept beside it as ``section_*``.
 
 **Statistics** (:func:`analyze`), per class (``all``, ``human``, ``cav``):
 

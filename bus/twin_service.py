@@ -2,8 +2,8 @@
 
 One process serves any number of sections (each with its own trainer state inside one
 :class:`~hqm_twin.twin.core.TwinCore`); several processes split the sections by key expression
-(``--key 'hqm/corridor-a-*/obs'``). The loop is :func:`hqm_twin.twin.core.drive`, the same one replay
-uses; only the source (a zenoh subscriber) and the sink (zenoh publishers) are live here.
+(``--key 'hqm/corridor-a-*/obs'``). The loop is :func:`~hqm_twin.twin.core.drive`, the same one
+replay uses; only the source (a zenoh subscriber) and the sink (zenoh publishers) are live here.
 
 A periodic ``status`` message (``hqm/<name>/status``, default name ``_twin``) reports samples
 received and accepted, rejections per reason and stream events. Status is the one place a

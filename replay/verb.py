@@ -2,10 +2,10 @@
 
 * ``hqm replay FILE.mcap --verify`` — a fresh twin core, built from the config and seed stored
   in the recording (``hqm.twin`` metadata), is driven by the recorded obs stream through the
-  same loop as the live twin (:func:`hqm_twin.twin.core.drive`, no zenoh); every ``pred``, ``params``
-  and ``policy`` payload it produces is compared byte for byte with the recorded one, in order
-  per channel. Exit 0 with ``identical: N messages``, or 1 naming the first message that
-  differs (channel, t, field, both values).
+  same loop as the live twin (:func:`~hqm_twin.twin.core.drive`, no zenoh); every ``pred``,
+  ``params`` and ``policy`` payload it produces is compared byte for byte with the recorded
+  one, in order per channel. Exit 0 with ``identical: N messages``, or 1 naming the first
+  message that differs (channel, t, field, both values).
 * ``hqm replay FILE.mcap --out NEW.mcap [--config TRAINER.toml | --set key=value ...]`` — a
   what-if re-run: the same observations through another trainer config, written as a new
   recording (obs copied verbatim with their log times, the new twin outputs stamped with the
