@@ -40,6 +40,26 @@ def _mean(xs: list[float]) -> float | None:
     return sum(xs) / len(xs) if xs else None
 
 
+def _error(
+    whole: list[float],
+    after: list[float],
+    fc: dict[int, list[float]],
+    pers: dict[int, list[float]],
+    warmup_s: float,
+) -> dict[str, Any]:
+    """The ``error`` dict: the means of the nowcast errors (whole run, after the warm-up) and
+    of the forecast and persistence errors per horizon."""
+    err: dict[str, Any] = {
+        "whole_run": _mean(whole),
+        "after_warmup": _mean(after),
+        "warmup_s": warmup_s,
+    }
+    for h in sorted(set(fc) | set(pers)):
+        err[f"forecast_{h}s"] = _mean(fc.get(h, []))
+        err[f"persistence_{h}s"] = _mean(pers.get(h, []))
+    return err
+
+
 def _section_figures(acc: _Acc, warmup_s: float) -> dict[str, Any]:
     whole: list[float] = []
     after: list[float] = []
@@ -63,16 +83,8 @@ def _section_figures(acc: _Acc, warmup_s: float) -> dict[str, Any]:
             past = acc.obs_total.get(p.t - H)
             if past is not None:
                 pers.setdefault(h_s, []).append(abs(past - tot) / tot)
-    err: dict[str, Any] = {
-        "whole_run": _mean(whole),
-        "after_warmup": _mean(after),
-        "warmup_s": warmup_s,
-    }
-    for h in sorted(set(fc) | set(pers)):
-        err[f"forecast_{h}s"] = _mean(fc.get(h, []))
-        err[f"persistence_{h}s"] = _mean(pers.get(h, []))
     return {
-        "error": err,
+        "error": _error(whole, after, fc, pers, warmup_s),
         "n_err": len(whole),
         "fc": fc,
         "pers": pers,
@@ -131,14 +143,7 @@ def summarize(
         for h, v in f["pers"].items():
             pers.setdefault(h, []).extend(v)
         per[name] = {"error": f["error"], **_theta_policy(acc), "messages": acc.counts}
-    err: dict[str, Any] = {
-        "whole_run": _mean(whole),
-        "after_warmup": _mean(after),
-        "warmup_s": warmup_s,
-    }
-    for h in sorted(set(fc) | set(pers)):
-        err[f"forecast_{h}s"] = _mean(fc.get(h, []))
-        err[f"persistence_{h}s"] = _mean(pers.get(h, []))
+    err = _error(whole, after, fc, pers, warmup_s)
     first = secs[min(secs)] if secs else _Acc()
     out: dict[str, Any] = {
         "scenario": scenario,
