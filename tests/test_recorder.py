@@ -6,7 +6,6 @@ import json
 import logging
 import shutil
 import threading
-import time
 from pathlib import Path
 
 import jsonschema
@@ -28,6 +27,7 @@ from hqm_twin.twin.messages import (
     schema_name,
 )
 from mcap.reader import make_reader
+from zenoh_util import wait_matching, wait_until
 
 RUN = "run-test"
 
@@ -53,22 +53,6 @@ def peer_pair() -> tuple[zenoh.Session, zenoh.Session]:
     a = open_session(BusOptions("peer", (), (ep,)))
     b = open_session(BusOptions("peer", (ep,), ()))
     return a, b
-
-
-def wait_until(predicate, timeout: float) -> bool:
-    """Poll ``predicate`` every 10 ms until it holds or ``timeout`` s pass."""
-    ev = threading.Event()
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        ev.wait(0.01)
-    return bool(predicate())
-
-
-def wait_matching(pub: zenoh.Publisher, timeout: float = 10.0) -> None:
-    """Wait until zenoh reports a subscriber matching the publisher."""
-    assert wait_until(lambda: pub.matching_status.matching, timeout), "no subscriber matched"
 
 
 @pytest.fixture

@@ -17,20 +17,11 @@ from hqm_twin.bus.session import BusOptions, free_port, open_session
 from hqm_twin.replay.reader import open_recording
 from hqm_twin.twin.messages import Obs
 from mcap.reader import make_reader
+from zenoh_util import wait_until
 
 HQM = [sys.executable, "-m", "hqm_twin.cli"]
 RATE = 1000  # msg/s published while the recorder is signalled
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "RERUN_ANALYTICS": "0"}
-
-
-def wait_until(predicate, timeout: float) -> bool:
-    ev = threading.Event()
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        ev.wait(0.01)
-    return bool(predicate())
 
 
 class PacedPublisher:

@@ -16,19 +16,10 @@ from hqm_twin.bus.session import BusOptions, free_port, open_session
 from hqm_twin.recorder.service import Recorder
 from hqm_twin.replay.reader import open_recording
 from hqm_twin.twin.messages import Obs
+from zenoh_util import wait_until
 
 HQM = [sys.executable, "-m", "hqm_twin.cli"]
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1"}
-
-
-def wait_until(predicate, timeout: float) -> bool:
-    ev = threading.Event()
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        ev.wait(0.01)
-    return bool(predicate())
 
 
 class Router:

@@ -42,6 +42,7 @@ from hqm_twin.viewer.view import (
 from rerun.chunk import RrdReader
 from rerun.error_utils import RerunWarning
 from synth_mcap import SynthRecording, write_synthetic
+from zenoh_util import wait_matching
 
 STEPS = 300
 
@@ -450,16 +451,6 @@ def test_sink_rejects_bad_keys_and_mismatches(tmp_path):
 # ------------------------------------------------------------------ tests: live
 
 
-def _wait_matching(pub: Any, timeout_s: float = 10.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        ms = pub.matching_status
-        if getattr(ms, "matching", ms):
-            return
-        time.sleep(0.02)
-    raise AssertionError("no subscriber matched within the timeout")
-
-
 def _publish(rec: SynthRecording, endpoint: str) -> None:
     """Publish the recording's payloads, in order, from a second zenoh session."""
     opts = bus.BusOptions(mode="peer", connect=(endpoint,))
@@ -468,7 +459,7 @@ def _publish(rec: SynthRecording, endpoint: str) -> None:
         for topic, _log, _data in rec.messages:
             if topic not in pubs:
                 pubs[topic] = session.declare_publisher(topic)
-                _wait_matching(pubs[topic])
+                wait_matching(pubs[topic])
         for topic, _log, data in rec.messages:
             pubs[topic].put(data)
 

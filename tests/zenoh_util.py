@@ -48,9 +48,18 @@ class Collector:
         self.sub.undeclare()
 
 
-def wait_matching(pub: Any, timeout: float = 10.0) -> None:
+def wait_until(predicate: Callable[[], Any], timeout: float, poll_s: float = 0.01) -> bool:
+    """Poll ``predicate`` every ``poll_s`` until it holds or ``timeout`` s pass; its last value."""
+    ev = threading.Event()
     deadline = time.monotonic() + timeout
-    while not pub.matching_status.matching:
-        if time.monotonic() > deadline:
-            raise TimeoutError("no matching subscriber")
-        time.sleep(0.002)
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        ev.wait(poll_s)
+    return bool(predicate())
+
+
+def wait_matching(pub: Any, timeout: float = 10.0) -> None:
+    """Wait until zenoh reports a subscriber matching the publisher."""
+    if not wait_until(lambda: pub.matching_status.matching, timeout, poll_s=0.002):
+        raise TimeoutError("no matching subscriber")
