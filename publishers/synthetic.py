@@ -2,9 +2,10 @@
 --synthetic N``), for load tests and demos of many sections on one bus.
 
 Each section ``syn-0000 … syn-(N−1)`` gets its own θ (T 25–45 s, ρ 0.6–1, F 3500–4500 veh/h,
-γ 2–3.5) and demand (non-CAVs 2500–3500 veh/h Poisson, CAV platoons of 10 at 800–1400 veh/h),
-all drawn from the seed; m and n come from the HQM (work-conserving rule) with ±1 vehicle of
-rounding noise on m. The obs are ordinary obs messages — the twin cannot tell them from SUMO's.
+γ 2–3.5) and demand (non-CAVs 2500–3500 veh/h Poisson, CAV platoons of ``l`` vehicles, 10
+unless ``make_corridor(l=…)`` says otherwise, at 800–1400 veh/h), all drawn from the seed;
+m and n come from the HQM (work-conserving rule) with ±1 vehicle of rounding noise on m.
+The obs are ordinary obs messages — the twin cannot tell them from SUMO's.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ class SectionSeries:
     m: np.ndarray
     n: np.ndarray
     L_m: float
+    l: int = 10  # platoon size [veh]: b and n are whole platoons of l
 
     def obs(self, t: int, run_id: str, *, seq: int | None = None) -> Obs:
         """The obs of step t (seq = t unless given)."""
@@ -44,7 +46,7 @@ class SectionSeries:
             b=int(self.b[t]),
             m=int(self.m[t]),
             n=int(self.n[t]),
-            l=10,
+            l=self.l,
             v_free_kmh=100.0,
             L_m=self.L_m,
         )
@@ -73,6 +75,7 @@ def make_corridor(n_sections: int, steps: int, seed: int, *, l: int = 10) -> lis
                 m,
                 np.rint(nh).astype(np.int32),
                 th.T_s * 100.0 / 3.6,
+                l,
             )
         )
     return out

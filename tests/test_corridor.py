@@ -6,12 +6,13 @@ import subprocess
 import sys
 from collections import Counter
 
+import pytest
 import zenoh
 from hqm_twin.bus import session as bus
 from hqm_twin.bus.twin_service import TwinService
 from hqm_twin.publishers.synthetic import make_corridor, publish_corridor
-from hqm_twin.twin.core import TwinConfig
-from hqm_twin.twin.messages import decode
+from hqm_twin.twin.core import TwinConfig, TwinCore
+from hqm_twin.twin.messages import decode, key_of
 from zenoh_util import Collector, loopback_pair, wait_matching
 
 N, STEPS = 12, 60
@@ -55,6 +56,19 @@ def test_two_twins_split_the_sections_by_key_expression() -> None:
     preds, served = _serve(["hqm/syn-000$*/obs", "hqm/syn-001$*/obs"])
     assert served == [10, 2]
     assert len(preds) == N * STEPS and set(preds.values()) == {1}
+
+
+@pytest.mark.parametrize("l", [1, 4, 10, 16])
+def test_corridor_honours_the_platoon_size(l: int) -> None:
+    corridor = make_corridor(2, 300, seed=3, l=l)
+    core = TwinCore(TwinConfig())
+    for s in corridor:
+        assert any(s.b) and not any(s.b % l)
+        for t in range(len(s.a)):
+            obs = s.obs(t, "corr")
+            assert obs.l == l
+            assert core.handle(key_of(s.name, "obs"), obs.encode())
+    assert not core.rejected and core.accepted == 2 * 300
 
 
 def test_publish_synthetic_cli() -> None:
