@@ -3,8 +3,20 @@
 State is in cumulative form (see :mod:`twin.hqm`): ``D`` cumulative non-CAV departures,
 ``DP`` cumulative platoon departures, ``c`` the capacity credit of waiting platoons. Inputs
 are ring buffers of the section's history, indexed by the absolute step ``k`` at
-``k % R``: ``A`` cumulative non-CAV arrivals through k, ``BP`` cumulative platoon arrivals,
-``TOT`` observed m+n. Values before step 0 are 0 (the empty road).
+``k % R`` (``R`` the buffers' length): ``A`` cumulative non-CAV arrivals through k, ``BP``
+cumulative platoon arrivals, ``TOT`` observed m+n. Values before step 0 are 0 (the empty road).
+
+Every kernel runs the one transition :func:`step` (in the spirit of a functional
+``transition(state, params)``) and takes its inputs packed:
+
+* ``th``: θ of one candidate in kernel units, ``(T, rho, F, p)``: T in steps, F in non-CAV
+  equivalents per step, p = l/γ; ``ths``: K candidates as the tuple of arrays
+  ``(Ts, rhos, Fs, ps)``;
+* ``model``: what stays fixed for a section, ``(l, rule, objective, alpha)`` — platoon size,
+  discharge rule code, ``OBJ_*`` and the J₂ discount (the last two unused by trajectories and
+  forecasts);
+* ``hist``: the ring buffers ``(A, BP, TOT)``;
+* ``state``: ``(D, DP, c)`` after the step before the first one simulated.
 
 Without numba (it is a declared dependency, but the core stays importable without it) the
 same functions run as plain Python, much slower and with identical results.
@@ -33,12 +45,17 @@ OBJ_NONE = -1
 OBJ_J1 = 0  # mean of the squared error over the evaluated steps
 OBJ_J2 = 1  # sum of alpha^(t-tau) times the squared error
 
+State = tuple[float, float, float]  # (D, DP, c)
+ThetaK = tuple[int, float, float, float]  # (T, rho, F, p) in kernel units
+Model = tuple[float, int, int, float]  # (l, rule, objective, alpha)
+Hist = tuple[np.ndarray, np.ndarray, np.ndarray]  # (A, BP, TOT)
+
 
 @njit(cache=True, nogil=True)
-def _cum(X: np.ndarray, R: int, k: int) -> float:
+def _cum(X: np.ndarray, k: int) -> float:
     if k < 0:
         return 0.0
-    return X[k % R]
+    return X[k % X.shape[0]]
 
 
 @njit(cache=True, nogil=True)
@@ -60,187 +77,127 @@ def _discharge(
     return f, k, c
 
 
+@njit(cache=True, nogil=True, inline="always")
+def step(
+    state: State,
+    arrived: tuple[float, float],
+    entered: tuple[float, float],
+    th: ThetaK,
+    model: Model,
+) -> tuple[State, float, float]:
+    """One HQM step τ in cumulative form, the one transition every kernel runs.
+
+    ``arrived`` = (A(τ−T), BP(τ−T)): what has reached the bottleneck; ``entered`` =
+    (A(τ), BP(τ)): what has entered the section. Returns the state after τ and
+    (m̂(τ), n̂(τ)).
+    """
+    D, DP, c = state
+    _, rho, F, p = th
+    q = arrived[0] - D
+    if q < 0.0:
+        D += q
+        q = 0.0
+    P = arrived[1] - DP
+    if P < 0.0:
+        DP += P
+        P = 0.0
+    f, k, c = _discharge(q, P, c, rho, F, p, model[1])
+    D += f
+    DP += k
+    m = entered[0] - D
+    nn = model[0] * (entered[1] - DP)
+    return (D, DP, c), m, nn
+
+
 @njit(cache=True, nogil=True)
 def run_one(
-    T: int,
-    rho: float,
-    F: float,
-    p: float,
-    l: float,
-    rule: int,
-    A: np.ndarray,
-    BP: np.ndarray,
-    TOT: np.ndarray,
-    R: int,
+    th: ThetaK,
+    model: Model,
+    hist: Hist,
     s0: int,
     t: int,
-    D0: float,
-    DP0: float,
-    c0: float,
-    objective: int,
-    alpha: float,
+    state: State,
     mh: np.ndarray,
     nh: np.ndarray,
-    store: bool,
 ) -> tuple[float, float, float, float, float, float]:
-    """Simulate steps s0..t from the state after step s0-1; return the cost and end state.
+    """Simulate steps s0..t from ``state`` (after step s0-1); return the cost and end state.
 
+    The cost is ``model``'s objective against ``TOT`` (0 for ``OBJ_NONE``). m̂, n̂ of each
+    step go to ``mh``/``nh`` (length t-s0+1), unless they have length 0.
     Returns (cost, D, DP, c, m_hat(t), n_hat(t)).
     """
-    D = D0
-    DP = DP0
-    c = c0
+    A, BP, TOT = hist
+    T = th[0]
+    objective, alpha = model[2], model[3]
+    store = mh.shape[0] > 0
     cost = 0.0
     m = 0.0
     nn = 0.0
     nsteps = t - s0 + 1
     for tau in range(s0, t + 1):
-        q = _cum(A, R, tau - T) - D
-        if q < 0.0:
-            D += q
-            q = 0.0
-        P = _cum(BP, R, tau - T) - DP
-        if P < 0.0:
-            DP += P
-            P = 0.0
-        f, k, c = _discharge(q, P, c, rho, F, p, rule)
-        D += f
-        DP += k
-        m = _cum(A, R, tau) - D
-        nn = l * (_cum(BP, R, tau) - DP)
+        state, m, nn = step(
+            state,
+            (_cum(A, tau - T), _cum(BP, tau - T)),
+            (_cum(A, tau), _cum(BP, tau)),
+            th,
+            model,
+        )
         if store:
             mh[tau - s0] = m
             nh[tau - s0] = nn
         if objective >= 0:
-            e = m + nn - TOT[tau % R]
+            e = m + nn - TOT[tau % TOT.shape[0]]
             if objective == 0:
                 cost += e * e / nsteps
             else:
                 cost += alpha ** (t - tau) * e * e
+    D, DP, c = state
     return cost, D, DP, c, m, nn
 
 
 @njit(cache=True, nogil=True)
-def trajectory(
-    T: int,
-    rho: float,
-    F: float,
-    p: float,
-    l: float,
-    rule: int,
-    A: np.ndarray,
-    BP: np.ndarray,
-    R: int,
-    s0: int,
-    t: int,
-    D0: float,
-    DP0: float,
-    c0: float,
-    mh: np.ndarray,
-    nh: np.ndarray,
-) -> tuple[float, float, float]:
-    """m̂, n̂ of steps s0..t into mh/nh; returns the end state (D, DP, c)."""
-    _, D, DP, c, _, _ = run_one(
-        T, rho, F, p, l, rule, A, BP, A, R, s0, t, D0, DP0, c0, -1, 1.0, mh, nh, True
-    )
-    return D, DP, c
-
-
-@njit(cache=True, nogil=True)
 def batch_cost(
-    Ts: np.ndarray,
-    rhos: np.ndarray,
-    Fs: np.ndarray,
-    ps: np.ndarray,
-    l: float,
-    rule: int,
-    A: np.ndarray,
-    BP: np.ndarray,
-    TOT: np.ndarray,
-    R: int,
+    ths: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+    model: Model,
+    hist: Hist,
     s0: int,
     t: int,
-    D0: float,
-    DP0: float,
-    c0: float,
-    objective: int,
-    alpha: float,
+    state: State,
     out: np.ndarray,
 ) -> None:
     """Cost and end state of K candidates. ``out`` has shape (K, 6): cost, D, DP, c, m̂, n̂."""
+    Ts, rhos, Fs, ps = ths
     dummy = np.empty(0)
     for j in range(Ts.shape[0]):
-        r = run_one(
-            Ts[j],
-            rhos[j],
-            Fs[j],
-            ps[j],
-            l,
-            rule,
-            A,
-            BP,
-            TOT,
-            R,
-            s0,
-            t,
-            D0,
-            DP0,
-            c0,
-            objective,
-            alpha,
-            dummy,
-            dummy,
-            False,
-        )
+        th = (Ts[j], rhos[j], Fs[j], ps[j])
+        r = run_one(th, model, hist, s0, t, state, dummy, dummy)
         for i in range(6):
             out[j, i] = r[i]
 
 
 @njit(cache=True, nogil=True)
 def batch_trajectories(
-    Ts: np.ndarray,
-    rhos: np.ndarray,
-    Fs: np.ndarray,
-    ps: np.ndarray,
-    l: float,
-    rule: int,
-    A: np.ndarray,
-    BP: np.ndarray,
-    n: int,
+    ths: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+    model: Model,
+    hist: Hist,
     mh: np.ndarray,
     nh: np.ndarray,
 ) -> None:
-    """Whole-series m̂, n̂ of K candidates from the empty road into (K, n) arrays."""
+    """Whole-series m̂, n̂ of K candidates from the empty road into (K, n) arrays; the
+    buffers in ``hist`` hold the n steps unwrapped."""
+    Ts, rhos, Fs, ps = ths
+    n = hist[0].shape[0]
     for j in range(Ts.shape[0]):
-        run_one(
-            Ts[j],
-            rhos[j],
-            Fs[j],
-            ps[j],
-            l,
-            rule,
-            A,
-            BP,
-            A,
-            n,
-            0,
-            n - 1,
-            0.0,
-            0.0,
-            0.0,
-            -1,
-            1.0,
-            mh[j],
-            nh[j],
-            True,
-        )
+        th = (Ts[j], rhos[j], Fs[j], ps[j])
+        run_one(th, model, hist, 0, n - 1, (0.0, 0.0, 0.0), mh[j], nh[j])
 
 
 @njit(cache=True, nogil=True)
-def _cum_ext(X: np.ndarray, R: int, k: int, t: int, rate: float, whole: bool) -> float:
+def _cum_ext(X: np.ndarray, k: int, t: int, rate: float, whole: bool) -> float:
     """Cumulative value at k: recorded up to t, then growing at ``rate`` per step."""
     if k < 0:
         return 0.0
+    R = X.shape[0]
     if k <= t:
         return X[k % R]
     v = (k - t) * rate
@@ -251,43 +208,27 @@ def _cum_ext(X: np.ndarray, R: int, k: int, t: int, rate: float, whole: bool) ->
 
 @njit(cache=True, nogil=True)
 def forecast(
-    T: int,
-    rho: float,
-    F: float,
-    p: float,
-    l: float,
-    rule: int,
-    A: np.ndarray,
-    BP: np.ndarray,
-    R: int,
+    th: ThetaK,
+    model: Model,
+    hist: Hist,
     t: int,
-    H: int,
-    a_bar: float,
-    b_bar: float,
-    D0: float,
-    DP0: float,
-    c0: float,
+    inflow: tuple[float, float],
+    state: State,
     out: np.ndarray,
 ) -> None:
-    """m̂+n̂ for t+1..t+H into out[0..H-1], from the state after t, holding the inflow rates
-    a_bar (non-CAVs per step) and b_bar (platoons per step, arriving whole)."""
-    D = D0
-    DP = DP0
-    c = c0
-    for tau in range(t + 1, t + H + 1):
-        q = _cum_ext(A, R, tau - T, t, a_bar, False) - D
-        if q < 0.0:
-            D += q
-            q = 0.0
-        P = _cum_ext(BP, R, tau - T, t, b_bar, True) - DP
-        if P < 0.0:
-            DP += P
-            P = 0.0
-        f, k, c = _discharge(q, P, c, rho, F, p, rule)
-        D += f
-        DP += k
-        m = _cum_ext(A, R, tau, t, a_bar, False) - D
-        nn = l * (_cum_ext(BP, R, tau, t, b_bar, True) - DP)
+    """m̂+n̂ for t+1..t+H into out[0..H-1] (H = len(out)), from ``state`` after t, holding the
+    inflow rates ``(a_bar, b_bar)``: non-CAVs per step, platoons per step (arriving whole)."""
+    A, BP, _ = hist
+    T = th[0]
+    a_bar, b_bar = inflow
+    for tau in range(t + 1, t + out.shape[0] + 1):
+        state, m, nn = step(
+            state,
+            (_cum_ext(A, tau - T, t, a_bar, False), _cum_ext(BP, tau - T, t, b_bar, True)),
+            (_cum_ext(A, tau, t, a_bar, False), _cum_ext(BP, tau, t, b_bar, True)),
+            th,
+            model,
+        )
         out[tau - t - 1] = m + nn
 
 

@@ -211,5 +211,6 @@ def simulate_many(
     ps = np.array([l / th.gamma for th in thetas])
     mh = np.empty((K, n))
     nh = np.empty((K, n))
-    _kernel.batch_trajectories(Ts, rhos, Fs, ps, float(l), rule_code(rule), A, BP, n, mh, nh)
+    model = (float(l), rule_code(rule), _kernel.OBJ_NONE, 1.0)
+    _kernel.batch_trajectories((Ts, rhos, Fs, ps), model, (A, BP, A), mh, nh)
     return mh, nh

@@ -34,6 +34,7 @@ from hqm_twin.twin import _kernel
 from hqm_twin.twin.hqm import NOMINAL, RULES, Theta, rule_code
 
 MAX_RING = 1 << 20  # steps of history a fast-mode section may keep (12 columns of float64)
+_NO_TRAJ = np.empty(0)  # run_one stores no trajectory
 
 
 @dataclass(frozen=True)
@@ -223,8 +224,10 @@ class Trainer:
         self.rho = float(np.clip(rho, config.rho_min, config.rho_max))
         self.F = float(np.clip(F, config.F_min_veh_per_h, config.F_max_veh_per_h))
         self.gamma = float(np.clip(g, config.gamma_min, config.gamma_max))
-        self._obj = _kernel.OBJ_J1 if config.objective == "J1" else _kernel.OBJ_J2
-        self._rule = rule_code(config.rule)
+        obj = _kernel.OBJ_J1 if config.objective == "J1" else _kernel.OBJ_J2
+        rule = rule_code(config.rule)
+        self._model: _kernel.Model = (float(self.l), rule, obj, config.alpha)
+        self._model_traj: _kernel.Model = (float(self.l), rule, _kernel.OBJ_NONE, 1.0)
         self._out = np.empty((config.candidates + 1, 6))
         c = config
         self._steps = np.array(
@@ -248,31 +251,20 @@ class Trainer:
         i = self._i(s0 - 1)
         return float(c["D"][i]), float(c["DP"][i]), float(c["C"][i])
 
-    def _evaluate(self, Ts, rhos, Fs, gammas, s0: int) -> np.ndarray:
+    def _hist(self) -> _kernel.Hist:
         c = self.ring.cols
-        D0, DP0, c0 = self._state_before(s0)
+        return c["A"], c["BP"], c["TOT"]
+
+    def _evaluate(self, Ts, rhos, Fs, gammas, s0: int) -> np.ndarray:
         K = len(Ts)
         out = self._out[:K] if len(self._out) >= K else np.empty((K, 6))
-        _kernel.batch_cost(
+        ths = (
             np.asarray(Ts, dtype=np.int64),
             np.asarray(rhos, dtype=np.float64),
             np.asarray(Fs, dtype=np.float64) * (self.dt_s / 3600.0),
             self.l / np.asarray(gammas, dtype=np.float64),
-            float(self.l),
-            self._rule,
-            c["A"],
-            c["BP"],
-            c["TOT"],
-            self.ring.size,
-            s0,
-            self.t,
-            D0,
-            DP0,
-            c0,
-            self._obj,
-            self.cfg.alpha,
-            out,
         )
+        _kernel.batch_cost(ths, self._model, self._hist(), s0, self.t, self._state_before(s0), out)
         return out
 
     def _perturb(self, K: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -368,32 +360,17 @@ class Trainer:
         if not self.H:
             return ()
         c, t = self.ring.cols, self.t
-        H = self.H_max
         n = min(t + 1, self.n_fc)
         lo = t - n
         A_t, BP_t = c["A"][self._i(t)], c["BP"][self._i(t)]
         a_bar = (A_t - (c["A"][self._i(lo)] if lo >= 0 else 0.0)) / n
         b_bar = (BP_t - (c["BP"][self._i(lo)] if lo >= 0 else 0.0)) / n
-        out = self._fc_out
+        out = self._fc_out  # H_max long
         i = self._i(t)
+        th = (self.T, self.rho, self.F * self.dt_s / 3600.0, self.l / self.gamma)
+        state = (float(c["D"][i]), float(c["DP"][i]), float(c["C"][i]))
         _kernel.forecast(
-            self.T,
-            self.rho,
-            self.F * self.dt_s / 3600.0,
-            self.l / self.gamma,
-            float(self.l),
-            self._rule,
-            c["A"],
-            c["BP"],
-            self.ring.size,
-            t,
-            H,
-            float(a_bar),
-            float(b_bar),
-            float(c["D"][i]),
-            float(c["DP"][i]),
-            float(c["C"][i]),
-            out,
+            th, self._model_traj, self._hist(), t, (float(a_bar), float(b_bar)), state, out
         )
         return tuple(float(out[h - 1]) for h in self.H)
 
@@ -408,29 +385,10 @@ class Trainer:
                 continue
             j = self._i(t - H)
             T, rho, F, g = int(c["T"][j]), c["RHO"][j], c["F"][j], c["P"][j]
-            mh = np.empty(1)
-            D, DP, cc = float(c["D"][j]), float(c["DP"][j]), float(c["C"][j])
+            th = (T, float(rho), float(F) * self.dt_s / 3600.0, self.l / float(g))
+            state = (float(c["D"][j]), float(c["DP"][j]), float(c["C"][j]))
             _, _, _, _, m, nn = _kernel.run_one(
-                T,
-                float(rho),
-                float(F) * self.dt_s / 3600.0,
-                self.l / float(g),
-                float(self.l),
-                self._rule,
-                c["A"],
-                c["BP"],
-                c["TOT"],
-                self.ring.size,
-                t - H + 1,
-                t,
-                D,
-                DP,
-                cc,
-                -1,
-                1.0,
-                mh,
-                mh,
-                False,
+                th, self._model_traj, self._hist(), t - H + 1, t, state, _NO_TRAJ, _NO_TRAJ
             )
             res.append(float(m + nn))
         return tuple(res)
