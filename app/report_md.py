@@ -12,10 +12,17 @@ import math
 import re
 from typing import Any
 
+from hqm_twin.twin.hqm import NOMINAL, PAPER_LEARNED, Theta
+
+
+def _theta(th: Theta) -> str:
+    return f"{th.T_s:g} s / {th.F_veh_per_h:g} veh/h / {th.gamma:g} / {th.rho:g}"
+
+
 PAPER = {
     "err_stationary": "14.6 %",
     "err_nonstationary": "24.38 % (mostly the first 400 s)",
-    "theta_stationary": "31 s / 4000 veh/h / 3 / 0.9 (nominal 37 s / 3600 veh/h / 2 / 0.5)",
+    "theta_stationary": f"{_theta(PAPER_LEARNED)} (nominal {_theta(NOMINAL)})",
     "delta_star": "4.4 s",
     "sim_opt": "4.5 s",
 }

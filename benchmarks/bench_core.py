@@ -43,12 +43,12 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from hqm_twin.twin.core import TwinConfig, TwinCore  # noqa: E402
-from hqm_twin.twin.hqm import Theta, simulate  # noqa: E402
+from hqm_twin.twin.hqm import NOMINAL, PAPER_LEARNED, simulate  # noqa: E402
 from hqm_twin.twin.messages import Obs  # noqa: E402
 from hqm_twin.twin.trainer import Trainer, TrainerConfig  # noqa: E402
 
-TRUE = Theta(31.0, 0.9, 4000.0, 3.0)
-START = (37.0, 0.5, 3600.0, 2.0)
+TRUE = PAPER_LEARNED
+START = NOMINAL.as_tuple()
 L = 10
 
 

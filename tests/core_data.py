@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import numpy as np
-from hqm_twin.twin.hqm import Theta, simulate
+from hqm_twin.twin.hqm import NOMINAL, PAPER_LEARNED, Theta, simulate
 
-TRUE = Theta(31.0, 0.9, 4000.0, 3.0)  # the paper's learned values
-START = (37.0, 0.5, 3600.0, 2.0)  # the paper's nominal values, the trainer's theta0
+TRUE = PAPER_LEARNED  # the paper's learned values
+START = NOMINAL.as_tuple()  # the paper's nominal values, the trainer's theta0
 
 
 def hqm_series(

@@ -67,6 +67,8 @@ class Theta:
         return (self.T_s, self.rho, self.F_veh_per_h, self.gamma)
 
 
+# The paper's θ values, written down here only: the trainer's default θ₀, the viewer's
+# reference lines, the report's table, the tests and benchmarks import them.
 NOMINAL = Theta(37.0, 0.5, 3600.0, 2.0)  # the paper's nominal values
 PAPER_LEARNED = Theta(31.0, 0.9, 4000.0, 3.0)  # the paper's learned values
 

@@ -55,12 +55,13 @@ from typing import Any, Protocol
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
+from hqm_twin.twin import hqm
 from hqm_twin.twin import messages as M
 
-# The paper's values (PAPER.md): nominal testbed and what it learned.
-PAPER_NOMINAL: dict[str, float] = {"T_s": 37.0, "rho": 0.5, "F_veh_per_h": 3600.0, "gamma": 2.0}
-PAPER_LEARNED: dict[str, float] = {"T_s": 31.0, "rho": 0.9, "F_veh_per_h": 4000.0, "gamma": 3.0}
 THETA = ("T_s", "rho", "F_veh_per_h", "gamma")
+# The paper's values (PAPER.md), from the core: nominal testbed and what it learned.
+PAPER_NOMINAL: dict[str, float] = dict(zip(THETA, hqm.NOMINAL.as_tuple(), strict=True))
+PAPER_LEARNED: dict[str, float] = dict(zip(THETA, hqm.PAPER_LEARNED.as_tuple(), strict=True))
 THETA_LABEL = {
     "T_s": "T [s]",
     "rho": "ρ",
