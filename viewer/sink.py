@@ -26,7 +26,7 @@ per file when several recordings are shown together):
 ``error/time_average``              mean of the non-null pred.error so far (the summary's)
 ``error/rolling``                   mean of the non-null pred.error of the last 300 s
 ``theta/T_s/learned``               params.T_s [s]
-``theta/T_s/nominal``               obs L_m / (v_free_kmh / 3.6): L/v(t) [s]
+``theta/T_s/nominal``               obs.nominal_T_s: L/v(t) [s]
 ``theta/<c>/learned``               params rho, F_veh_per_h, gamma
 ``theta/<c>/paper_nominal``         the paper's nominal value (T 37 s, rho 0.5, F 3600, gamma 2)
 ``theta/<c>/paper_learned``         the paper's learned value (31 s, 0.9, 4000, 3)
@@ -386,7 +386,7 @@ class RerunSink:
             send("total/observed", m_ + n_)
             send("m/observed", m_)
             send("n/observed", n_)
-            send("theta/T_s/nominal", col("L_m") / (col("v_free_kmh") / 3.6))
+            send("theta/T_s/nominal", col("nominal_T_s"))
             send("headway/applied", col("headway_s"))
         elif kind == "pred":
             mh, nh = col("m_hat"), col("n_hat")
