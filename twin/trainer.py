@@ -336,23 +336,24 @@ class Trainer:
         )
 
     # ------------------------------------------------------------------ forecasts
-    def _b_rate(self) -> float:
-        c, t = self.ring.cols, self.t
-        n = min(t + 1, self.n_b)
+    def _last(self, col: str, n: int) -> tuple[float, int]:
+        """What the cumulative column ``col`` gained over the last n steps (fewer at the
+        start), and that number of steps: ``gain / steps`` is the mean per step."""
+        X, t = self.ring.cols[col], self.t
+        n = min(t + 1, n)
         lo = t - n
-        BP_lo = c["BP"][self._i(lo)] if lo >= 0 else 0.0
-        platoons = c["BP"][self._i(t)] - BP_lo
+        return X[self._i(t)] - (X[self._i(lo)] if lo >= 0 else 0.0), n
+
+    def _b_rate(self) -> float:
+        platoons, n = self._last("BP", self.n_b)
         return float(platoons * self.l / (n * self.dt_s) * 3600.0)
 
     def recent_inflow(self) -> float:
         """Mean non-CAV arrivals per step over the last ``forecast_inflow_s`` (0 at the start)."""
-        c, t = self.ring.cols, self.t
-        if t < 0:
+        if self.t < 0:
             return 0.0
-        n = min(t + 1, self.n_fc)
-        lo = t - n
-        A_lo = c["A"][self._i(lo)] if lo >= 0 else 0.0
-        return float((c["A"][self._i(t)] - A_lo) / n)
+        arrived, n = self._last("A", self.n_fc)
+        return float(arrived / n)
 
     def _forecasts(self) -> tuple[float, ...]:
         """m̂+n̂ at t+H for each horizon, from the state at t with θ*(t), holding the mean
@@ -360,11 +361,9 @@ class Trainer:
         if not self.H:
             return ()
         c, t = self.ring.cols, self.t
-        n = min(t + 1, self.n_fc)
-        lo = t - n
-        A_t, BP_t = c["A"][self._i(t)], c["BP"][self._i(t)]
-        a_bar = (A_t - (c["A"][self._i(lo)] if lo >= 0 else 0.0)) / n
-        b_bar = (BP_t - (c["BP"][self._i(lo)] if lo >= 0 else 0.0)) / n
+        arrived, n = self._last("A", self.n_fc)
+        platoons, _ = self._last("BP", self.n_fc)
+        a_bar, b_bar = arrived / n, platoons / n
         out = self._fc_out  # H_max long
         i = self._i(t)
         th = (self.T, self.rho, self.F * self.dt_s / 3600.0, self.l / self.gamma)
