@@ -1,10 +1,13 @@
 """Online training of the HQM: the paper's Algorithm 1 (J₁) and its discounted variant (J₂).
 
-At every step t the search starts from θ*(t−1) (warm start), draws a set of K random
-perturbations from a passed-in ``numpy.random.Generator``, moves to the best neighbour while
-that improves the cost by at least ``eps_rel`` (relative), and stops otherwise. δ = 0 is
-always a member of the set, so a step never makes θ worse (the printed algorithm would move
-to a worse neighbour once before stopping).
+At every step t the search starts from θ*(t−1) (warm start) and first evaluates the cost of
+that current θ. Each iteration (at most ``max_iter``) draws a set of K random perturbations
+from a passed-in ``numpy.random.Generator`` (each moves at least one coordinate; clipping at
+a bound may give θ back) and moves to the best of them only if its cost is below the current
+θ's by at least ``eps_rel`` (relative) and strictly; otherwise, or once the cost is 0, the
+search stops. δ = 0 is not a member of the set: the guarantee that a step never makes the
+cost J(t; θ) worse comes from comparing every move with the current θ (the printed algorithm
+would move to a worse neighbour once before stopping).
 
 Cost evaluation — two modes over the same kernel:
 
