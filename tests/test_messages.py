@@ -100,6 +100,8 @@ def test_round_trip(kind: str) -> None:
     assert decode(memoryview(payload)) == msg
     assert msg.key() == f"hqm/{msg.section}/{kind}" == key_of(msg.section, kind)
     assert parse_key(msg.key()) == (msg.section, kind)
+    assert parse_key(msg.key("run2"), "run2") == (msg.section, kind)
+    assert parse_key(msg.key(), "run2") is None
     assert schema_name(kind) == f"hqm.{kind}"
 
 

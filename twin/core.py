@@ -51,6 +51,7 @@ from hqm_twin.twin.messages import (
     Status,
     decode,
     key_of,
+    parse_key,
 )
 from hqm_twin.twin.policy import delta_star
 from hqm_twin.twin.trainer import Trainer, TrainerConfig
@@ -172,15 +173,15 @@ class TwinCore:
     def handle(self, key: str, payload: bytes) -> list[tuple[str, bytes]]:
         """One sample in; the messages to publish out (key, payload) — possibly none."""
         self.received += 1
-        parts = str(key).split("/")
-        if len(parts) != 3 or parts[0] != self.cfg.prefix or parts[2] != "obs":
+        parsed = parse_key(key, self.cfg.prefix)
+        if parsed is None or parsed[1] != "obs":
             return self._reject("bad_key", key, None, "expected <prefix>/<section>/obs")
         try:
             obs = decode(payload, expected="obs")
         except MessageError as e:
             return self._reject(e.code, key, None, str(e))
         assert isinstance(obs, Obs)
-        if obs.section != parts[1]:
+        if obs.section != parsed[0]:
             return self._reject("key_mismatch", key, obs.seq, f"payload section {obs.section!r}")
         st = self.sections.get(obs.section)
         if st is None:

@@ -253,7 +253,8 @@ class Message:
         return _ENCODER.encode(self.to_dict()).encode()
 
     def key(self, prefix: str = "hqm") -> str:
-        return f"{prefix}/{self.section}/{self.KIND}"
+        """The key this message is published on: :func:`key_of` its section and kind."""
+        return key_of(self.section, self.KIND, prefix)
 
 
 @dataclass(frozen=True)
@@ -491,12 +492,16 @@ def schema_name(kind: str) -> str:
 
 
 def key_of(section: str, kind: str, prefix: str = "hqm") -> str:
+    """``<prefix>/<section>/<kind>``: the one place a key is built."""
     return f"{prefix}/{section}/{kind}"
 
 
-def parse_key(key: str) -> tuple[str, str] | None:
-    """``hqm/<section>/<kind>`` -> (section, kind), or None for a key of another shape."""
+def parse_key(key: str, prefix: str | None = None) -> tuple[str, str] | None:
+    """``<prefix>/<section>/<kind>`` -> (section, kind), or None for a key of another shape
+    (with ``prefix`` given: also for another prefix). The one place a key is taken apart."""
     parts = str(key).split("/")
     if len(parts) != 3 or parts[2] not in KINDS:
+        return None
+    if prefix is not None and parts[0] != prefix:
         return None
     return parts[1], parts[2]
