@@ -141,7 +141,7 @@ _SPECS: dict[str, tuple[_F, ...]] = {
         _F("source", "str", doc="who set it: twin or user"),
     ),
     "status": (
-        _F("role", "str", doc="twin, recorder, publisher"),
+        _F("role", "str", doc="who publishes it: twin (the only role that sends status)"),
         _F("sections", "int", minimum=0, doc="sections served"),
         _F("received", "int", minimum=0, doc="samples received"),
         _F("accepted", "int", minimum=0, doc="obs accepted and trained on"),
