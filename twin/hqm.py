@@ -67,6 +67,8 @@ class Theta:
         return (self.T_s, self.rho, self.F_veh_per_h, self.gamma)
 
 
+# The paper's θ values, written down here only: the trainer's default θ₀, the viewer's
+# reference lines, the report's table, the tests and benchmarks import them.
 NOMINAL = Theta(37.0, 0.5, 3600.0, 2.0)  # the paper's nominal values
 PAPER_LEARNED = Theta(31.0, 0.9, 4000.0, 3.0)  # the paper's learned values
 
@@ -211,5 +213,6 @@ def simulate_many(
     ps = np.array([l / th.gamma for th in thetas])
     mh = np.empty((K, n))
     nh = np.empty((K, n))
-    _kernel.batch_trajectories(Ts, rhos, Fs, ps, float(l), rule_code(rule), A, BP, n, mh, nh)
+    model = (float(l), rule_code(rule), _kernel.OBJ_NONE, 1.0)
+    _kernel.batch_trajectories((Ts, rhos, Fs, ps), model, (A, BP, A), mh, nh)
     return mh, nh

@@ -143,7 +143,7 @@ _SPECS: dict[str, tuple[_F, ...]] = {
         _F("source", "str", doc="who set it: twin or user"),
     ),
     "status": (
-        _F("role", "str", doc="twin, recorder, publisher"),
+        _F("role", "str", doc="who publishes it: twin (the only role that sends status)"),
         _F("sections", "int", minimum=0, doc="sections served"),
         _F("received", "int", minimum=0, doc="samples received"),
         _F("accepted", "int", minimum=0, doc="obs accepted and trained on"),
@@ -255,7 +255,8 @@ class Message:
         return _ENCODER.encode(self.to_dict()).encode()
 
     def key(self, prefix: str = "hqm") -> str:
-        return f"{prefix}/{self.section}/{self.KIND}"
+        """The key this message is published on: :func:`key_of` its section and kind."""
+        return key_of(self.section, self.KIND, prefix)
 
 
 @dataclass(frozen=True)
@@ -493,12 +494,16 @@ def schema_name(kind: str) -> str:
 
 
 def key_of(section: str, kind: str, prefix: str = "hqm") -> str:
+    """``<prefix>/<section>/<kind>``: the one place a key is built."""
     return f"{prefix}/{section}/{kind}"
 
 
-def parse_key(key: str) -> tuple[str, str] | None:
-    """``hqm/<section>/<kind>`` -> (section, kind), or None for a key of another shape."""
+def parse_key(key: str, prefix: str | None = None) -> tuple[str, str] | None:
+    """``<prefix>/<section>/<kind>`` -> (section, kind), or None for a key of another shape
+    (with ``prefix`` given: also for another prefix). The one place a key is taken apart."""
     parts = str(key).split("/")
     if len(parts) != 3 or parts[2] not in KINDS:
+        return None
+    if prefix is not None and parts[0] != prefix:
         return None
     return parts[1], parts[2]

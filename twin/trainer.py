@@ -1,10 +1,13 @@
 """Online training of the HQM: the paper's Algorithm 1 (J₁) and its discounted variant (J₂).
 
-At every step t the search starts from θ*(t−1) (warm start), draws a set of K random
-perturbations from a passed-in ``numpy.random.Generator``, moves to the best neighbour while
-that improves the cost by at least ``eps_rel`` (relative), and stops otherwise. δ = 0 is
-always a member of the set, so a step never makes θ worse (the printed algorithm would move
-to a worse neighbour once before stopping).
+At every step t the search starts from θ*(t−1) (warm start) and first evaluates the cost of
+that current θ. Each iteration (at most ``max_iter``) draws a set of K random perturbations
+from a passed-in ``numpy.random.Generator`` (each moves at least one coordinate; clipping at
+a bound may give θ back) and moves to the best of them only if its cost is below the current
+θ's by at least ``eps_rel`` (relative) and strictly; otherwise, or once the cost is 0, the
+search stops. δ = 0 is not a member of the set: the guarantee that a step never makes the
+cost J(t; θ) worse comes from comparing every move with the current θ (the printed algorithm
+would move to a worse neighbour once before stopping).
 
 Cost evaluation — two modes over the same kernel:
 
@@ -34,6 +37,7 @@ from hqm_twin.twin import _kernel
 from hqm_twin.twin.hqm import NOMINAL, RULES, Theta, rule_code
 
 MAX_RING = 1 << 20  # steps of history a fast-mode section may keep (12 columns of float64)
+_NO_TRAJ = np.empty(0)  # run_one stores no trajectory
 
 
 @dataclass(frozen=True)
@@ -223,8 +227,10 @@ class Trainer:
         self.rho = float(np.clip(rho, config.rho_min, config.rho_max))
         self.F = float(np.clip(F, config.F_min_veh_per_h, config.F_max_veh_per_h))
         self.gamma = float(np.clip(g, config.gamma_min, config.gamma_max))
-        self._obj = _kernel.OBJ_J1 if config.objective == "J1" else _kernel.OBJ_J2
-        self._rule = rule_code(config.rule)
+        obj = _kernel.OBJ_J1 if config.objective == "J1" else _kernel.OBJ_J2
+        rule = rule_code(config.rule)
+        self._model: _kernel.Model = (float(self.l), rule, obj, config.alpha)
+        self._model_traj: _kernel.Model = (float(self.l), rule, _kernel.OBJ_NONE, 1.0)
         self._out = np.empty((config.candidates + 1, 6))
         c = config
         self._steps = np.array(
@@ -248,31 +254,20 @@ class Trainer:
         i = self._i(s0 - 1)
         return float(c["D"][i]), float(c["DP"][i]), float(c["C"][i])
 
-    def _evaluate(self, Ts, rhos, Fs, gammas, s0: int) -> np.ndarray:
+    def _hist(self) -> _kernel.Hist:
         c = self.ring.cols
-        D0, DP0, c0 = self._state_before(s0)
+        return c["A"], c["BP"], c["TOT"]
+
+    def _evaluate(self, Ts, rhos, Fs, gammas, s0: int) -> np.ndarray:
         K = len(Ts)
         out = self._out[:K] if len(self._out) >= K else np.empty((K, 6))
-        _kernel.batch_cost(
+        ths = (
             np.asarray(Ts, dtype=np.int64),
             np.asarray(rhos, dtype=np.float64),
             np.asarray(Fs, dtype=np.float64) * (self.dt_s / 3600.0),
             self.l / np.asarray(gammas, dtype=np.float64),
-            float(self.l),
-            self._rule,
-            c["A"],
-            c["BP"],
-            c["TOT"],
-            self.ring.size,
-            s0,
-            self.t,
-            D0,
-            DP0,
-            c0,
-            self._obj,
-            self.cfg.alpha,
-            out,
         )
+        _kernel.batch_cost(ths, self._model, self._hist(), s0, self.t, self._state_before(s0), out)
         return out
 
     def _perturb(self, K: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -344,23 +339,24 @@ class Trainer:
         )
 
     # ------------------------------------------------------------------ forecasts
-    def _b_rate(self) -> float:
-        c, t = self.ring.cols, self.t
-        n = min(t + 1, self.n_b)
+    def _last(self, col: str, n: int) -> tuple[float, int]:
+        """What the cumulative column ``col`` gained over the last n steps (fewer at the
+        start), and that number of steps: ``gain / steps`` is the mean per step."""
+        X, t = self.ring.cols[col], self.t
+        n = min(t + 1, n)
         lo = t - n
-        BP_lo = c["BP"][self._i(lo)] if lo >= 0 else 0.0
-        platoons = c["BP"][self._i(t)] - BP_lo
+        return X[self._i(t)] - (X[self._i(lo)] if lo >= 0 else 0.0), n
+
+    def _b_rate(self) -> float:
+        platoons, n = self._last("BP", self.n_b)
         return float(platoons * self.l / (n * self.dt_s) * 3600.0)
 
     def recent_inflow(self) -> float:
         """Mean non-CAV arrivals per step over the last ``forecast_inflow_s`` (0 at the start)."""
-        c, t = self.ring.cols, self.t
-        if t < 0:
+        if self.t < 0:
             return 0.0
-        n = min(t + 1, self.n_fc)
-        lo = t - n
-        A_lo = c["A"][self._i(lo)] if lo >= 0 else 0.0
-        return float((c["A"][self._i(t)] - A_lo) / n)
+        arrived, n = self._last("A", self.n_fc)
+        return float(arrived / n)
 
     def _forecasts(self) -> tuple[float, ...]:
         """m̂+n̂ at t+H for each horizon, from the state at t with θ*(t), holding the mean
@@ -368,32 +364,15 @@ class Trainer:
         if not self.H:
             return ()
         c, t = self.ring.cols, self.t
-        H = self.H_max
-        n = min(t + 1, self.n_fc)
-        lo = t - n
-        A_t, BP_t = c["A"][self._i(t)], c["BP"][self._i(t)]
-        a_bar = (A_t - (c["A"][self._i(lo)] if lo >= 0 else 0.0)) / n
-        b_bar = (BP_t - (c["BP"][self._i(lo)] if lo >= 0 else 0.0)) / n
-        out = self._fc_out
+        arrived, n = self._last("A", self.n_fc)
+        platoons, _ = self._last("BP", self.n_fc)
+        a_bar, b_bar = arrived / n, platoons / n
+        out = self._fc_out  # H_max long
         i = self._i(t)
+        th = (self.T, self.rho, self.F * self.dt_s / 3600.0, self.l / self.gamma)
+        state = (float(c["D"][i]), float(c["DP"][i]), float(c["C"][i]))
         _kernel.forecast(
-            self.T,
-            self.rho,
-            self.F * self.dt_s / 3600.0,
-            self.l / self.gamma,
-            float(self.l),
-            self._rule,
-            c["A"],
-            c["BP"],
-            self.ring.size,
-            t,
-            H,
-            float(a_bar),
-            float(b_bar),
-            float(c["D"][i]),
-            float(c["DP"][i]),
-            float(c["C"][i]),
-            out,
+            th, self._model_traj, self._hist(), t, (float(a_bar), float(b_bar)), state, out
         )
         return tuple(float(out[h - 1]) for h in self.H)
 
@@ -408,29 +387,10 @@ class Trainer:
                 continue
             j = self._i(t - H)
             T, rho, F, g = int(c["T"][j]), c["RHO"][j], c["F"][j], c["P"][j]
-            mh = np.empty(1)
-            D, DP, cc = float(c["D"][j]), float(c["DP"][j]), float(c["C"][j])
+            th = (T, float(rho), float(F) * self.dt_s / 3600.0, self.l / float(g))
+            state = (float(c["D"][j]), float(c["DP"][j]), float(c["C"][j]))
             _, _, _, _, m, nn = _kernel.run_one(
-                T,
-                float(rho),
-                float(F) * self.dt_s / 3600.0,
-                self.l / float(g),
-                float(self.l),
-                self._rule,
-                c["A"],
-                c["BP"],
-                c["TOT"],
-                self.ring.size,
-                t - H + 1,
-                t,
-                D,
-                DP,
-                cc,
-                -1,
-                1.0,
-                mh,
-                mh,
-                False,
+                th, self._model_traj, self._hist(), t - H + 1, t, state, _NO_TRAJ, _NO_TRAJ
             )
             res.append(float(m + nn))
         return tuple(res)
