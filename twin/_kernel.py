@@ -1,6 +1,6 @@
 """The hot loop: HQM simulation and cost of K candidate θ over a window, compiled by numba.
 
-State is in cumulative form (see :mod:`twin.hqm`): ``D`` cumulative non-CAV departures,
+State is in cumulative form (see :mod:`hqm_twin.twin.hqm`): ``D`` cumulative non-CAV departures,
 ``DP`` cumulative platoon departures, ``c`` the capacity credit of waiting platoons. Inputs
 are ring buffers of the section's history, indexed by the absolute step ``k`` at
 ``k % R`` (``R`` the buffers' length): ``A`` cumulative non-CAV arrivals through k, ``BP``

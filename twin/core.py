@@ -11,7 +11,7 @@ logged once per reason with key and seq, and reported in ``status``). A rejected
 changes any state.
 
 =================  ======================================================================
-not_json ...       decode errors: every :class:`~twin.messages.MessageError` code (not_json,
+not_json ...       decode errors: every :class:`~.messages.MessageError` code (not_json,
                    missing, wrong_type, nan, negative, platoon, version, type, unknown_field,
                    invalid) rejects the sample; so does (as ``invalid``) a first obs whose
                    dt_s is too short for the trainer's history ring.

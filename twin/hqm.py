@@ -36,7 +36,7 @@ Initial state: the empty road (all cells zero, no credit), as the testbed starts
 The queue is a Lindley recursion on cumulative counts: with ``A(k)`` the cumulative arrivals
 through step k and ``D(t)`` the cumulative departures, the bottleneck holds
 ``A(t−T+1) − D(t)`` and the whole section ``A(t) − D(t)``. The compiled kernel in
-:mod:`twin._kernel` runs on that form (state = ``D``, ``DP`` platoon departures, credit ``c``)
+:mod:`._kernel` runs on that form (state = ``D``, ``DP`` platoon departures, credit ``c``)
 for K candidate parameter sets at once; :func:`simulate_cells` here is the cell-by-cell
 reference it is tested against.
 """
