@@ -3,11 +3,17 @@
 ``error`` is the time-average percentage error of the total count, mean over t of
 |(m̂+n̂)−(m+n)| / (m+n) with steps where m+n = 0 left out, as a fraction. ``whole_run`` and
 ``after_warmup`` (t·dt ≥ ``warmup_s``) use the nowcast the twin published in ``pred``
-(the model at t with θ*(t) on the trajectory its cost is evaluated on). ``forecast_Hs`` uses
-``pred.verified_total``: the value for t issued at t−H from the state and θ of t−H with the
-inflows that then arrived. ``persistence_Hs`` is the same error for "m+n stays as it was at
-t−H". With several sections, figures are over all their steps together, and ``sections``
-gives each one's own.
+(the model at t with θ*(t) on the trajectory its cost is evaluated on).
+
+Forecasts are scored on what was published, with nothing from after the issue time:
+``forecast_Hs`` is the error of ``pred.forecast_total`` issued at t for t+H against the
+observation at t+H; ``persistence_Hs`` is the error of "m+n stays as it is at t" on the same
+pairs (t, t+H). Both over issue times after the warm-up (t·dt ≥ ``warmup_s``), where the
+twin has learned; pairs whose target has m+n = 0 are left out. ``hindcast_Hs`` scores
+``pred.verified_total`` (the state and θ of t−H run forward with the inflows that then
+arrived: it knows the future inflows, so it is no forecast) against m+n at t.
+With several sections, figures are over all their steps together, and ``sections`` gives
+each one's own.
 """
 
 from __future__ import annotations
@@ -45,18 +51,21 @@ def _error(
     after: list[float],
     fc: dict[int, list[float]],
     pers: dict[int, list[float]],
+    hind: dict[int, list[float]],
     warmup_s: float,
 ) -> dict[str, Any]:
-    """The ``error`` dict: the means of the nowcast errors (whole run, after the warm-up) and
-    of the forecast and persistence errors per horizon."""
+    """The ``error`` dict: the means of the nowcast errors (whole run, after the warm-up), of
+    the published forecast's and persistence's errors per horizon (same pairs), and of the
+    hindcast's."""
     err: dict[str, Any] = {
         "whole_run": _mean(whole),
         "after_warmup": _mean(after),
         "warmup_s": warmup_s,
     }
-    for h in sorted(set(fc) | set(pers)):
+    for h in sorted(set(fc) | set(pers) | set(hind)):
         err[f"forecast_{h}s"] = _mean(fc.get(h, []))
         err[f"persistence_{h}s"] = _mean(pers.get(h, []))
+        err[f"hindcast_{h}s"] = _mean(hind.get(h, []))
     return err
 
 
@@ -65,29 +74,32 @@ def _section_figures(acc: _Acc, warmup_s: float) -> dict[str, Any]:
     after: list[float] = []
     fc: dict[int, list[float]] = {}
     pers: dict[int, list[float]] = {}
+    hind: dict[int, list[float]] = {}
     for p in acc.preds:
         for h_s in p.forecast_h_s:
             fc.setdefault(h_s, [])
             pers.setdefault(h_s, [])
+            hind.setdefault(h_s, [])
         if p.error is not None:
             whole.append(p.error)
             if p.t * p.dt_s >= warmup_s:
                 after.append(p.error)
-        tot = p.m + p.n
-        if tot <= 0:
-            continue
-        for h_s, v in zip(p.forecast_h_s, p.verified_total, strict=False):
-            if v is not None:
-                fc.setdefault(h_s, []).append(abs(v - tot) / tot)
-            H = round(h_s / p.dt_s)
-            past = acc.obs_total.get(p.t - H)
-            if past is not None:
-                pers.setdefault(h_s, []).append(abs(past - tot) / tot)
+        now = p.m + p.n
+        if p.t * p.dt_s >= warmup_s:
+            for h_s, f in zip(p.forecast_h_s, p.forecast_total, strict=False):
+                target = acc.obs_total.get(p.t + round(h_s / p.dt_s))
+                if target is not None and target > 0:
+                    fc[h_s].append(abs(f - target) / target)
+                    pers[h_s].append(abs(now - target) / target)
+        if now > 0:
+            for h_s, v in zip(p.forecast_h_s, p.verified_total, strict=False):
+                if v is not None:
+                    hind[h_s].append(abs(v - now) / now)
     return {
-        "error": _error(whole, after, fc, pers, warmup_s),
-        "n_err": len(whole),
+        "error": _error(whole, after, fc, pers, hind, warmup_s),
         "fc": fc,
         "pers": pers,
+        "hind": hind,
         "whole": whole,
         "after": after,
     }
@@ -132,18 +144,16 @@ def summarize(
     per: dict[str, Any] = {}
     whole: list[float] = []
     after: list[float] = []
-    fc: dict[int, list[float]] = {}
-    pers: dict[int, list[float]] = {}
+    pooled: dict[str, dict[int, list[float]]] = {"fc": {}, "pers": {}, "hind": {}}
     for name, acc in sorted(secs.items()):
         f = _section_figures(acc, warmup_s)
         whole += f["whole"]
         after += f["after"]
-        for h, v in f["fc"].items():
-            fc.setdefault(h, []).extend(v)
-        for h, v in f["pers"].items():
-            pers.setdefault(h, []).extend(v)
+        for which, by_h in pooled.items():
+            for h, v in f[which].items():
+                by_h.setdefault(h, []).extend(v)
         per[name] = {"error": f["error"], **_theta_policy(acc), "messages": acc.counts}
-    err = _error(whole, after, fc, pers, warmup_s)
+    err = _error(whole, after, pooled["fc"], pooled["pers"], pooled["hind"], warmup_s)
     first = secs[min(secs)] if secs else _Acc()
     out: dict[str, Any] = {
         "scenario": scenario,

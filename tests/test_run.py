@@ -52,7 +52,9 @@ def test_summary_has_every_field_with_sane_values(short_run) -> None:
         assert k in e
     assert 0 < e["whole_run"] < 0.5
     assert e["after_warmup"] is None  # 240 s is inside the 400-s warm-up
-    assert 0 < e["forecast_60s"] < 1.0
+    # forecasts are scored after the warm-up too: none in a 240-s run, hindcasts are
+    assert e["forecast_60s"] is None and e["persistence_60s"] is None
+    assert 0 < e["hindcast_60s"] < 1.0
     th = on_disk["theta"]
     assert 2 <= th["T_s"] <= 200 and 0.05 <= th["rho"] <= 1
     assert 720 <= th["F_veh_per_h"] <= 18000 and 1 <= th["gamma"] <= 6

@@ -253,9 +253,13 @@ def test_report_table_figures_are_the_json_results(tiny) -> None:
     assert _cell_numbers(table[key][1])[0] == pytest.approx(round(med, 2))
     fc = st["defaults"]["error"]["forecast_60s"]
     pers = st["defaults"]["error"]["persistence_60s"]
-    nums = _cell_numbers(table["forecast error 60 s ahead, stationary"][1])
-    assert nums[0] == pytest.approx(round(100 * fc, 2))
-    assert nums[2] == pytest.approx(round(100 * pers, 2))
+    cell = table["forecast error 60 s ahead, stationary"][1]
+    if fc is None:  # a tiny report's runs end inside the warm-up: nothing scored, said so
+        assert pers is None and _cell_numbers(cell) == [], cell
+    else:
+        nums = _cell_numbers(cell)
+        assert nums[0] == pytest.approx(round(100 * fc, 2))
+        assert nums[2] == pytest.approx(round(100 * pers, 2))
     assert re.search(r"^\| figure \| paper \|", md, re.M)
 
 
