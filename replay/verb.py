@@ -39,7 +39,7 @@ from hqm_twin.twin.core import TwinConfig, TwinCore, drive
 from hqm_twin.twin.errors import HqmError, UsageError
 from hqm_twin.twin.messages import MessageError, decode
 
-TWIN_KINDS = ("pred", "params", "policy")
+TWIN_KINDS = ("pred", "params", "policy", "state")
 
 
 class ReplayError(HqmError):

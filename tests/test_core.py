@@ -59,6 +59,11 @@ def clean_out() -> list[tuple[str, bytes]]:
     return feed(TwinCore(), clean_stream())
 
 
+def no_state(out):
+    """The outputs without the snapshots (``state``, every snapshot_s; tested on their own)."""
+    return [(k, p) for k, p in out if not k.endswith("/state")]
+
+
 def decoded(out, kind: str):
     return [decode(p) for k, p in out if k.endswith("/" + kind)]
 
@@ -67,7 +72,9 @@ def decoded(out, kind: str):
 
 
 def test_outputs_of_a_clean_stream(clean_out) -> None:
-    assert len(clean_out) == 3 * N
+    states = decoded(clean_out, "state")  # one per snapshot_s = 60 s, not at t = 0
+    assert [s.t for s in states] == list(range(60, N, 60))
+    assert len(clean_out) == 3 * N + len(states)
     preds, params, pols = (
         decoded(clean_out, "pred"),
         decoded(clean_out, "params"),
@@ -337,7 +344,7 @@ def test_huge_gap_reanchors() -> None:
     assert core2.events["t_gap"] == 300 and "reanchor" not in core2.events
     # the reanchored twin keeps working
     out = feed(core, [(key(), obs(i, t=i + 301).encode()) for i in range(101, 150)])
-    assert len(out) == 3 * 49
+    assert len(no_state(out)) == 3 * 49
 
 
 def test_first_obs_may_start_anywhere() -> None:
@@ -399,6 +406,6 @@ def test_any_mangled_stream_is_handled(ops: list[str]) -> None:
         i += 1
     assert core.received == core.accepted + sum(core.rejected.values())
     preds = decoded(out, "pred")
-    assert len(out) == 3 * core.accepted == 3 * len(preds)
+    assert len(no_state(out)) == 3 * core.accepted == 3 * len(preds)
     assert [p.seq for p in preds] == list(range(len(preds)))
     assert all(b.obs_seq > a.obs_seq for a, b in itertools.pairwise(preds))

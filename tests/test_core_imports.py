@@ -18,6 +18,7 @@ CORE = [
     "hqm_twin.twin._kernel",
     "hqm_twin.twin.trainer",
     "hqm_twin.twin.policy",
+    "hqm_twin.twin.snapshot",
     "hqm_twin.twin.core",
     "hqm_twin.twin.config_file",
 ]

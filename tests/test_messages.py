@@ -7,7 +7,7 @@ import json
 import pytest
 from hqm_twin.twin.messages import (
     KINDS,
-    SCHEMA_VERSION,
+    TYPE_VERSION,
     TYPES,
     Control,
     MessageError,
@@ -15,6 +15,7 @@ from hqm_twin.twin.messages import (
     Params,
     Policy,
     Pred,
+    State,
     Status,
     decode,
     from_dict,
@@ -80,6 +81,24 @@ EXAMPLES = {
         rejected={"duplicate": 1, "nan": 1},
         events={"start": 1},
     ),
+    "state": State(
+        **COMMON,
+        obs_seq=7,
+        out_seq=8,
+        l=10,
+        last_total=31,
+        accepted=8,
+        config_sha256="ab" * 32,
+        theta0=(37.0, 0.9, 4000.0, 3.0),
+        trainer_t=7,
+        T_steps=37,
+        rho=0.9000000000000001,
+        F_veh_per_h=4012.345678901234,
+        gamma=2.9999999999999996,
+        ring_size=2048,
+        ring={"A": [1.0, 3.0], "D": [0.1 + 0.2, 1e-300]},
+        rng="1f:2b:0:0",
+    ),
 }
 
 
@@ -135,7 +154,7 @@ def test_encoded_validates_against_own_schema(kind: str) -> None:
     Draft202012Validator.check_schema(schema)
     v = Draft202012Validator(schema)
     v.validate(json.loads(EXAMPLES[kind].encode()))
-    assert schema["$id"] == f"hqm.{kind}.v{SCHEMA_VERSION}"
+    assert schema["$id"] == f"hqm.{kind}.v{TYPE_VERSION[kind]}"
     # the schema knows exactly the fields the decoder knows
     assert set(schema["properties"]) == set(EXAMPLES[kind].to_dict())
 

@@ -97,7 +97,9 @@ def test_live_recording_replays_identically(short_run) -> None:
     out, _ = short_run
     r = verify(out / "run.mcap")
     assert r.identical, r.difference and r.difference.describe()
-    assert r.compared == 3 * DURATION
+    states = (DURATION - 1) // 60  # hqm run snapshots every 60 s (t = 60, 120, ...)
+    assert r.compared == 3 * DURATION + states
+    assert sum(n for k, n in r.recorded.items() if k.endswith("/state")) == states
 
 
 def test_rrd_written_and_verified(short_run) -> None:

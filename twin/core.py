@@ -34,6 +34,7 @@ t_gap (event)      t jumped by g > 1: the g − 1 missing steps are filled with 
 from __future__ import annotations
 
 import logging
+import math
 import zlib
 from collections import Counter
 from collections.abc import Callable, Iterable
@@ -48,12 +49,14 @@ from hqm_twin.twin.messages import (
     Params,
     Policy,
     Pred,
+    State,
     Status,
     decode,
     key_of,
     parse_key,
 )
 from hqm_twin.twin.policy import delta_star
+from hqm_twin.twin.snapshot import SnapshotError, config_digest, restore_trainer, trainer_fields
 from hqm_twin.twin.trainer import Trainer, TrainerConfig
 
 log = logging.getLogger("hqm.twin")
@@ -66,6 +69,8 @@ class TwinConfig:
     close_loop: bool = False
     max_gap_s: float = 300.0
     prefix: str = "hqm"
+    # a ``state`` message per section every snapshot_s of simulated time (0: none)
+    snapshot_s: float = 60.0
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -74,13 +79,20 @@ class TwinConfig:
             "close_loop": self.close_loop,
             "max_gap_s": self.max_gap_s,
             "prefix": self.prefix,
+            "snapshot_s": self.snapshot_s,
         }
 
     @staticmethod
     def from_dict(d: dict[str, Any]) -> TwinConfig:
+        """From a stored config; a config stored before snapshots existed has none (off)."""
         d = dict(d)
         tr = TrainerConfig.from_dict(d.pop("trainer", {}))
+        d.setdefault("snapshot_s", 0.0)
         return TwinConfig(trainer=tr, **d)
+
+    def digest(self) -> str:
+        """sha256 of the config (what a snapshot must have been made with to be restored)."""
+        return config_digest(self.to_dict())
 
 
 @dataclass
@@ -94,6 +106,9 @@ class Section:
     last_t: int
     last_total: int = 0
     out_seq: int = 0
+    accepted: int = 0
+    snap_k: int = -1  # the snapshot period of the last state (or of the first obs)
+    snap_seq: int = 0  # seq of the section's next state message (its own stream)
 
 
 def section_rng(seed: int, section: str, run_id: str) -> np.random.Generator:
@@ -121,6 +136,7 @@ class TwinCore:
         self._on_reject = on_reject or self._log_once
         self._logged: set[str] = set()
         self.last_t = 0
+        self._digest = self.cfg.digest()
 
     # ------------------------------------------------------------------ bookkeeping
     def _log_once(self, reason: str, key: str, seq: Any, detail: str) -> None:
@@ -217,6 +233,7 @@ class TwinCore:
         if gap > 0:
             self._fill_gap(st, gap)
         st.last_seq, st.last_t, st.last_total = obs.seq, obs.t, obs.m + obs.n
+        st.accepted += 1
         self.accepted += 1
         self.last_t = max(self.last_t, obs.t)
         return self._train(st, obs)
@@ -297,7 +314,70 @@ class TwinCore:
         if self.cfg.close_loop and hp.delta_star_s is not None:
             ctl = Control(**common, headway_s=hp.delta_star_s, source="twin")
             out.append((key_of(obs.section, "control", p), ctl.encode()))
+        if self.cfg.snapshot_s > 0:
+            k = self._period(obs.t, obs.dt_s)
+            if st.snap_k < 0:
+                st.snap_k = k  # the first obs: no snapshot of a state that holds one step
+            elif k > st.snap_k:
+                st.snap_k = k
+                out.append((key_of(obs.section, "state", p), self.snapshot(st).encode()))
+                st.snap_seq += 1
         return out
+
+    # ------------------------------------------------------------------ snapshots
+    def _period(self, t: int, dt_s: float) -> int:
+        return math.floor(t * dt_s / self.cfg.snapshot_s)
+
+    def snapshot(self, st: Section) -> State:
+        """The section's complete state after its last accepted obs (a ``state`` message).
+        Its seq numbers the section's snapshots (0, 1, 2 ...: a stream of its own, so that
+        the recorder sees no gaps); ``out_seq`` is the seq of the section's next outputs."""
+        return State(
+            run_id=st.run_id,
+            section=st.name,
+            seq=st.snap_seq,
+            t=st.last_t,
+            dt_s=st.dt_s,
+            obs_seq=st.last_seq,
+            out_seq=st.out_seq,
+            l=st.l,
+            last_total=st.last_total,
+            accepted=st.accepted,
+            config_sha256=self._digest,
+            **trainer_fields(st.trainer),
+        )
+
+    def restore(self, payload: bytes | State) -> Section:
+        """Put a section back in the state a ``state`` message (bytes or decoded) holds;
+        the next obs it accepts is the one after ``obs_seq``. Raises :class:`SnapshotError`
+        for a snapshot of another config or version, or one that does not fit."""
+        if isinstance(payload, State):
+            s = payload
+        else:
+            try:
+                m = decode(payload, expected="state")
+            except MessageError as e:
+                raise SnapshotError(f"unusable snapshot: {e}") from None
+            assert isinstance(m, State)
+            s = m
+        where = f"snapshot of {s.section} at t={s.t}"
+        if s.config_sha256 != self._digest:
+            raise SnapshotError(
+                f"{where} was made with another twin config (sha256 {s.config_sha256[:12]}, "
+                f"this twin's is {self._digest[:12]}): pass the config and seed it ran with"
+            )
+        try:
+            tr = restore_trainer(self.cfg.trainer, s, l=s.l, dt_s=s.dt_s)
+        except ValueError as e:
+            raise SnapshotError(f"{where}: {e}") from None
+        st = Section(s.section, s.run_id, s.l, s.dt_s, tr, s.obs_seq, s.t)
+        st.last_total, st.out_seq, st.accepted = s.last_total, s.out_seq, s.accepted
+        st.snap_seq = s.seq + 1
+        st.snap_k = self._period(s.t, s.dt_s) if self.cfg.snapshot_s > 0 else -1
+        self.sections[s.section] = st
+        self.last_t = max(self.last_t, s.t)
+        self._event("restored")
+        return st
 
 
 class Handler(Protocol):

@@ -24,9 +24,21 @@ from typing import Any, ClassVar
 
 from hqm_twin.twin.errors import HqmError
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # the schema's version: the highest version of any message type
 SECTION_RE = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
-KINDS = ("obs", "pred", "params", "policy", "control", "status")
+KINDS = ("obs", "pred", "params", "policy", "control", "status", "state")
+# The version each type is written with (its ``v``), raised when that type changes. Version 2
+# added ``state``; the types of version 1 are unchanged, so their payloads (and the JSON Schemas
+# stored in old recordings) stay byte for byte what they were.
+TYPE_VERSION: dict[str, int] = {
+    "obs": 1,
+    "pred": 1,
+    "params": 1,
+    "policy": 1,
+    "control": 1,
+    "status": 1,
+    "state": 2,
+}
 
 
 class MessageError(HqmError, ValueError):
@@ -150,6 +162,27 @@ _SPECS: dict[str, tuple[_F, ...]] = {
         _F("rejected", "counts", doc="rejected samples by reason"),
         _F("events", "counts", doc="handled stream events by kind (gap, restart ...)"),
     ),
+    "state": (
+        _F("obs_seq", "int", minimum=0, doc="seq of the last obs the section accepted"),
+        _F("out_seq", "int", minimum=0, doc="seq the section's next outputs get"),
+        _F("l", "int", minimum=1, doc="platoon size [veh]"),
+        _F("last_total", "int", minimum=0, doc="m+n of the last obs [veh] (gap filling)"),
+        _F("accepted", "int", minimum=0, doc="obs the section accepted so far"),
+        _F("config_sha256", "str", doc="sha256 of the twin config (canonical JSON)"),
+        _F("theta0", "nums", doc="the trainer's start theta (T_s, rho, F_veh_per_h, gamma)"),
+        _F("trainer_t", "int", minimum=-1, doc="the trainer's internal step (-1: none yet)"),
+        _F("T_steps", "int", minimum=1, doc="theta*: traverse time [steps]"),
+        _F("rho", "num", minimum=0, maximum=1, doc="theta*: non-CAV priority"),
+        _F("F_veh_per_h", "num", exclusive_minimum=0, doc="theta*: capacity [veh/h]"),
+        _F("gamma", "num", minimum=1, doc="theta*: CAV scaling factor"),
+        _F("ring_size", "int", minimum=1, doc="length of the trainer's history ring [steps]"),
+        _F(
+            "ring",
+            "cols",
+            doc="history columns; each list holds the last len steps, ending at trainer_t",
+        ),
+        _F("rng", "str", doc="the section generator: PCG64 state:inc:has_uint32:uinteger (hex)"),
+    ),
 }
 
 _INT_KINDS_BOOL_SAFE = True  # bools are not ints in our schema (JSON true is not 1)
@@ -213,6 +246,12 @@ def _validate_field(kind: str, f: _F, x: Any) -> Any:
             sub = _F(f"{name}[{i}]", {"nums": "num", "nums?": "num?", "ints": "int"}[k])
             out.append(_validate_field(kind, sub, e))
         return tuple(out)
+    if k == "cols":
+        if not isinstance(x, dict):
+            raise MessageError(name, f"expected an object, got {type(x).__name__}", kind)
+        return {
+            key: list(_validate_field(kind, _F(f"{name}.{key}", "nums"), e)) for key, e in x.items()
+        }
     if k == "counts":
         if not isinstance(x, dict):
             raise MessageError(name, f"expected an object, got {type(x).__name__}", kind)
@@ -244,7 +283,7 @@ class Message:
     dt_s: float
 
     def to_dict(self) -> dict[str, Any]:
-        d: dict[str, Any] = {"v": SCHEMA_VERSION, "type": self.KIND}
+        d: dict[str, Any] = {"v": TYPE_VERSION[self.KIND], "type": self.KIND}
         for name in _names(type(self)):
             val = getattr(self, name)
             d[name] = list(val) if isinstance(val, tuple) else val
@@ -344,6 +383,30 @@ class Status(Message):
     events: dict[str, int] = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class State(Message):
+    """A section's complete twin state after step ``t`` (a snapshot): enough to resume it
+    byte for byte (see :mod:`hqm_twin.twin.snapshot`). Floats are JSON numbers written with
+    Python's shortest round-tripping repr, so decode(encode(x)) gives back the same doubles."""
+
+    KIND: ClassVar[str] = "state"
+    obs_seq: int
+    out_seq: int
+    l: int
+    last_total: int
+    accepted: int
+    config_sha256: str
+    theta0: tuple[float, ...]
+    trainer_t: int
+    T_steps: int
+    rho: float
+    F_veh_per_h: float
+    gamma: float
+    ring_size: int
+    ring: dict[str, list[float]]
+    rng: str
+
+
 TYPES: dict[str, type[Message]] = {
     "obs": Obs,
     "pred": Pred,
@@ -351,6 +414,7 @@ TYPES: dict[str, type[Message]] = {
     "policy": Policy,
     "control": Control,
     "status": Status,
+    "state": State,
 }
 
 _ALL_SPECS = {kind: _COMMON + spec for kind, spec in _SPECS.items()}
@@ -372,13 +436,17 @@ def from_dict(d: Any, expected: str | None = None) -> Message:
     v = d["v"]
     if isinstance(v, bool) or not isinstance(v, int):
         raise MessageError("v", f"expected an integer, got {type(v).__name__}")
-    if v != SCHEMA_VERSION:
-        raise MessageError("v", f"unknown version {v} (this build reads {SCHEMA_VERSION})")
+    if not 1 <= v <= SCHEMA_VERSION:
+        raise MessageError("v", f"unknown version {v} (this build reads 1..{SCHEMA_VERSION})")
     kind = d.get("type")
     if kind is None:
         raise MessageError("type", "missing field")
     if not isinstance(kind, str) or kind not in TYPES:  # a list/object is unhashable
         raise MessageError("type", f"unknown message type {kind!r}")
+    if v != TYPE_VERSION[kind]:
+        raise MessageError(
+            "v", f"unknown version {v} of {kind} (this build reads {kind} v{TYPE_VERSION[kind]})"
+        )
     if expected is not None and kind != expected:
         raise MessageError("type", f"expected message type {expected!r}, got {kind!r}", kind)
     specs = _ALL_SPECS[kind]
@@ -452,6 +520,11 @@ def _schema_of(f: _F) -> dict[str, Any]:
         s = {"type": "array", "items": {"type": "integer"}}
     elif k == "counts":
         s = {"type": "object", "additionalProperties": {"type": "integer", "minimum": 0}}
+    elif k == "cols":
+        s = {
+            "type": "object",
+            "additionalProperties": {"type": "array", "items": {"type": "number"}},
+        }
     else:  # pragma: no cover
         raise AssertionError(k)
     if f.minimum is not None:
@@ -471,12 +544,12 @@ def json_schema(kind: str) -> dict[str, Any]:
     """The JSON Schema (draft 2020-12) of one message type, as stored in MCAP."""
     specs = _ALL_SPECS[kind]
     props = {f.name: _schema_of(f) for f in specs}
-    props["v"] = {"const": SCHEMA_VERSION, "description": "schema version"}
+    props["v"] = {"const": TYPE_VERSION[kind], "description": "schema version"}
     props["type"] = {"const": kind, "description": "message type"}
     required = [f.name for f in specs if f.name not in _OPTIONAL.get(kind, set())]
     out: dict[str, Any] = {
         "$schema": "https://json-schema.org/draft/2020-12/schema",
-        "$id": f"hqm.{kind}.v{SCHEMA_VERSION}",
+        "$id": f"hqm.{kind}.v{TYPE_VERSION[kind]}",
         "title": f"hqm.{kind}",
         "type": "object",
         "properties": props,

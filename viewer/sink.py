@@ -235,6 +235,8 @@ class RerunSink:
             self._reject("bad_key", log_time_ns)
             return False
         section, kind = parsed
+        if kind == "state":
+            return True  # a snapshot (resume/replay state): nothing to plot
         try:
             msg = M.decode(payload, expected=kind)
         except M.MessageError as e:

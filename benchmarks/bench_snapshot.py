@@ -1,0 +1,116 @@
+"""Snapshots (``state`` messages): their size per section and what writing them costs, as
+ratios against the same run without snapshots, in one command.
+
+    .venv/bin/python benchmarks/bench_snapshot.py                 # 2 sections, 2 h, default config
+    .venv/bin/python benchmarks/bench_snapshot.py --steps 3600 --sections 4 --snapshot-s 30
+
+One core runs the synthetic corridor with ``snapshot_s`` and one without (same obs); both
+output streams are written to MCAP (zstd chunks) as the recorder writes them. Reported: the
+state payload size per section (raw JSON and in the zstd file), the core's time and the MCAP
+writer's time and file size, each with/without.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+from hqm_twin.publishers.synthetic import make_corridor
+from hqm_twin.recorder.writer import McapRecorder
+from hqm_twin.twin.core import TwinConfig, TwinCore
+from hqm_twin.twin.messages import key_of
+
+
+def run_core(cfg: TwinConfig, stream: list[tuple[str, bytes]]) -> tuple[list, float]:
+    core = TwinCore(cfg)
+    out = []
+    t0 = time.perf_counter()
+    for i, (k, p) in enumerate(stream):
+        out.append((k, p, i))
+        for ko, po in core.handle(k, p):
+            out.append((ko, po, i))
+    return out, time.perf_counter() - t0
+
+
+def write(path: Path, msgs: list) -> float:
+    t0 = time.perf_counter()
+    with McapRecorder(path, metadata={}) as w:
+        for k, p, i in msgs:
+            ns = 1_000_000_000 + i * 1_000_000
+            w.write(k, p, ns, ns)
+    return time.perf_counter() - t0
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--steps", type=int, default=7200)
+    ap.add_argument("--sections", type=int, default=2)
+    ap.add_argument("--snapshot-s", type=float, default=60.0)
+    ap.add_argument("--repeat", type=int, default=2)
+    a = ap.parse_args()
+    cor = make_corridor(a.sections, a.steps, 7)
+    stream = [
+        (key_of(s.name, "obs"), s.obs(t, "bench").encode()) for t in range(a.steps) for s in cor
+    ]
+    run_core(TwinConfig(snapshot_s=0.0), stream[: 50 * a.sections])  # numba warm-up
+    t_off = t_on = float("inf")
+    for _ in range(a.repeat):  # interleaved, best of: the machine is shared
+        off, t = run_core(TwinConfig(snapshot_s=0.0), stream)
+        t_off = min(t_off, t)
+        on, t = run_core(TwinConfig(snapshot_s=a.snapshot_s), stream)
+        t_on = min(t_on, t)
+    core = TwinCore(TwinConfig(snapshot_s=a.snapshot_s))
+    for k, p in stream:
+        core.handle(k, p)
+    t0 = time.perf_counter()
+    n_enc = 0
+    for _ in range(20):
+        for st in core.sections.values():
+            core.snapshot(st).encode()
+            n_enc += 1
+    enc_ms = (time.perf_counter() - t0) / n_enc * 1e3
+    step_ms = t_off / len(stream) * 1e3
+    states = [p for k, p, _ in on if k.endswith("/state")]
+    assert [m for m in on if not m[0].endswith("/state")] == off, "snapshots changed outputs"
+    sizes = [len(p) for p in states]
+    with tempfile.TemporaryDirectory() as d:
+        w_off = write(Path(d) / "off.mcap", off)
+        w_on = write(Path(d) / "on.mcap", on)
+        f_off = (Path(d) / "off.mcap").stat().st_size
+        f_on = (Path(d) / "on.mcap").stat().st_size
+        only = [m for m in on if m[0].endswith("/state")]
+        write(Path(d) / "states.mcap", only)
+        f_states = (Path(d) / "states.mcap").stat().st_size
+    res = {
+        "steps": a.steps,
+        "sections": a.sections,
+        "snapshot_s": a.snapshot_s,
+        "snapshots": len(states),
+        "state_bytes_json": {
+            "mean": round(statistics.mean(sizes)),
+            "max": max(sizes),
+            "min": min(sizes),
+        },
+        "state_bytes_in_mcap_zstd_per_snapshot": round(f_states / len(states)),
+        "core_s": {"without": round(t_off, 3), "with": round(t_on, 3)},
+        "core_cost_ratio": round(t_on / t_off, 4),
+        "snapshot_encode_ms": round(enc_ms, 3),
+        "train_step_ms": round(step_ms, 3),
+        "snapshot_cost_per_step_vs_training": round(
+            enc_ms / (a.snapshot_s / cor[0].obs(0, "x").dt_s) / step_ms, 5
+        ),
+        "mcap_write_s": {"without": round(w_off, 3), "with": round(w_on, 3)},
+        "core_plus_write_ratio": round((t_on + w_on) / (t_off + w_off), 4),
+        "mcap_bytes": {"without": f_off, "with": f_on},
+        "mcap_size_ratio": round(f_on / f_off, 4),
+    }
+    print(json.dumps(res, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,115 @@
+"""Snapshots (``state`` messages): a core restored from any snapshot goes on byte for byte."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from hqm_twin.publishers.synthetic import make_corridor
+from hqm_twin.twin.core import TwinConfig, TwinCore
+from hqm_twin.twin.messages import State, decode, key_of
+from hqm_twin.twin.snapshot import SnapshotError
+from hqm_twin.twin.trainer import TrainerConfig
+
+STEPS = 700
+
+
+def _stream(n_sections: int = 2, steps: int = STEPS, *, jump_at: int | None = None):
+    cor = make_corridor(n_sections, steps, 5)
+    out = []
+    for t in range(steps):
+        tt = t if jump_at is None or t < jump_at else t + 400  # a gap > max_gap_s: reanchor
+        for s in cor:
+            o = s.obs(t, "r1")
+            out.append((key_of(s.name, "obs"), replace(o, t=tt).encode()))
+    return out
+
+
+def _run(core: TwinCore, stream):
+    out = []
+    for k, p in stream:
+        out.extend(core.handle(k, p))
+    return out
+
+
+CONFIGS = {
+    "default": TwinConfig(),
+    "J1-paper-exact": TwinConfig(trainer=TrainerConfig.paper(), snapshot_s=120.0),
+    "J1-fast-close-loop": TwinConfig(
+        trainer=TrainerConfig(objective="J1", window_s=300.0), close_loop=True, snapshot_s=45.0
+    ),
+}
+
+
+@pytest.mark.parametrize("name", list(CONFIGS))
+def test_resume_from_every_snapshot_is_byte_identical(name: str) -> None:
+    cfg = CONFIGS[name]
+    stream = _stream(jump_at=500 if name == "default" else None)
+    ref = _run(TwinCore(cfg), stream)
+    states = [(k, p) for k, p in ref if k.endswith("/state")]
+    assert states, "no snapshots"
+    step = cfg.snapshot_s
+    by_section: dict[str, list[State]] = {}
+    for _, p in states:
+        s = decode(p)
+        assert isinstance(s, State)
+        by_section.setdefault(s.section, []).append(s)
+    for sec, ss in by_section.items():  # one per snapshot_s of simulated time
+        periods = [int(s.t * s.dt_s // step) for s in ss]
+        assert periods == sorted(set(periods)) and len(ss) >= 2, sec
+    n_snap = min(len(v) for v in by_section.values())
+    for i in range(n_snap):
+        core = TwinCore(cfg)
+        t_of = {}
+        for sec, ss in by_section.items():
+            core.restore(ss[i].encode())
+            t_of[sec] = ss[i].t
+        tail_in = [(k, p) for k, p in stream if decode(p).t > t_of[decode(p).section]]
+        got = _run(core, tail_in)
+        want = [(k, p) for k, p in ref if decode(p).t > t_of[decode(p).section]]
+        assert got == want, f"{name}: resumed from snapshot #{i}"
+
+
+def test_state_floats_round_trip_exactly() -> None:
+    core = TwinCore()
+    out = _run(core, _stream(1, 200))
+    p = next(p for k, p in out if k.endswith("/state"))
+    s = decode(p)
+    assert s.encode() == p
+    tr = TwinCore()
+    tr.restore(p)
+    st = tr.sections[s.section]
+    for name, vals in s.ring.items():
+        back = json.loads(p)["ring"][name]
+        assert np.array_equal(np.array(back), np.array(vals))
+        assert all(float(repr(x)) == x for x in vals)
+    # restoring and snapshotting again is the identity (but for the seq: the next snapshot's)
+    assert st.snap_seq == s.seq + 1
+    assert replace(tr.snapshot(st), seq=s.seq).encode() == p
+
+
+def test_snapshot_of_another_config_or_version_is_refused() -> None:
+    out = _run(TwinCore(), _stream(1, 200))
+    p = next(p for k, p in out if k.endswith("/state"))
+    with pytest.raises(SnapshotError, match="another twin config"):
+        TwinCore(TwinConfig(seed=2)).restore(p)
+    with pytest.raises(SnapshotError, match="another twin config"):
+        TwinCore(TwinConfig(trainer=TrainerConfig(candidates=3))).restore(p)
+    d = json.loads(p)
+    d["v"] = 3
+    with pytest.raises(SnapshotError, match="unknown version"):
+        TwinCore().restore(json.dumps(d).encode())
+    d["v"] = 1  # a state of version 1 never existed
+    with pytest.raises(SnapshotError, match="unknown version 1 of state"):
+        TwinCore().restore(json.dumps(d).encode())
+
+
+def test_old_stored_configs_have_snapshots_off() -> None:
+    d = TwinConfig().to_dict()
+    assert d["snapshot_s"] == 60.0
+    del d["snapshot_s"]
+    assert TwinConfig.from_dict(d).snapshot_s == 0.0
+    out = _run(TwinCore(TwinConfig.from_dict(d)), _stream(1, 200))
+    assert not [k for k, _ in out if k.endswith("/state")]

@@ -1,0 +1,133 @@
+"""Snapshots of a trainer: what goes into a ``state`` message and how it comes back.
+
+Everything a section's future outputs depend on is in a snapshot: θ*(t), the trainer's
+start θ (it changes on a re-anchor), its internal step, the section generator's PCG64 state,
+and the part of the history ring that any later step can still read. Nothing else of the
+trainer is state: every other attribute is derived from the config, ``l`` and ``dt_s``.
+
+The history window per column is the farthest any future read reaches back (fast mode):
+
+* ``A``, ``BP`` (cumulative arrivals): the cost window (W) or a verified forecast (H_max),
+  shifted by the largest traverse time T_max, and the b / forecast inflow means;
+* ``TOT`` (observed totals): the cost window W;
+* ``D``, ``DP``, ``C`` (the model state): the state before the window (t−W) and at t−H;
+* ``T``, ``RHO``, ``F``, ``P`` (θ per step): at t−H for the verified forecasts.
+
+Columns no step ever reads back (``a``, ``B``) are not stored. Exact mode re-simulates all
+history, so there the whole history is stored. A restored ring holds zeros outside the window;
+no step reads them (the resume tests run across every window edge, byte for byte).
+
+All floats cross JSON as Python's repr, which round-trips every double exactly.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from typing import Any
+
+import numpy as np
+from hqm_twin.twin.errors import HqmError
+from hqm_twin.twin.trainer import Trainer, TrainerConfig
+
+STORED = ("A", "BP", "TOT", "D", "DP", "C", "T", "RHO", "F", "P")
+MARGIN = 2  # steps kept beyond the farthest read
+
+
+class SnapshotError(HqmError):
+    """A snapshot that cannot be restored here (another config, version or shape)."""
+
+
+def config_digest(config: dict[str, Any]) -> str:
+    """sha256 of a config's canonical JSON (sorted keys, compact)."""
+    text = json.dumps(config, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def windows(tr: Trainer) -> dict[str, int]:
+    """How many of the last steps of each stored column a future step can read."""
+    reach_state = max(tr.W, tr.H_max) + MARGIN
+    reach_cum = max(max(tr.W, tr.H_max) + tr.T_max, tr.n_b, tr.n_fc) + MARGIN
+    w = {"A": reach_cum, "BP": reach_cum, "TOT": tr.W + MARGIN}
+    w.update({k: reach_state for k in ("D", "DP", "C")})
+    w.update({k: tr.H_max + MARGIN for k in ("T", "RHO", "F", "P")})
+    return w
+
+
+def _rng_text(rng: np.random.Generator) -> str:
+    st = rng.bit_generator.state
+    if st.get("bit_generator") != "PCG64":
+        raise SnapshotError(f"cannot snapshot a {st.get('bit_generator')} generator (PCG64 only)")
+    s = st["state"]
+    return f"{s['state']:x}:{s['inc']:x}:{int(st['has_uint32']):x}:{int(st['uinteger']):x}"
+
+
+def _rng_from(text: str) -> np.random.Generator:
+    try:
+        state, inc, has, uint = (int(x, 16) for x in text.split(":"))
+    except ValueError:
+        raise SnapshotError(
+            f"snapshot rng {text[:40]!r}: not state:inc:has_uint32:uinteger"
+        ) from None
+    bg = np.random.PCG64()
+    bg.state = {
+        "bit_generator": "PCG64",
+        "state": {"state": state, "inc": inc},
+        "has_uint32": has,
+        "uinteger": uint,
+    }
+    return np.random.Generator(bg)
+
+
+def trainer_fields(tr: Trainer) -> dict[str, Any]:
+    """The trainer's part of a ``state`` message (field name -> value)."""
+    t = tr.t
+    ring: dict[str, list[float]] = {}
+    if t >= 0:
+        win = windows(tr)
+        for name in STORED:
+            col = tr.ring.cols[name]
+            n = t + 1 if tr.cfg.mode == "exact" else min(t + 1, win[name], tr.ring.size)
+            idx = np.arange(t - n + 1, t + 1) % tr.ring.size
+            ring[name] = col[idx].tolist()
+    return {
+        "theta0": tuple(float(x) for x in tr.cfg.theta0),
+        "trainer_t": t,
+        "T_steps": int(tr.T),
+        "rho": float(tr.rho),
+        "F_veh_per_h": float(tr.F),
+        "gamma": float(tr.gamma),
+        "ring_size": tr.ring.size,
+        "ring": ring,
+        "rng": _rng_text(tr.rng),
+    }
+
+
+def restore_trainer(cfg: TrainerConfig, s: Any, *, l: int, dt_s: float) -> Trainer:
+    """A trainer in exactly the state ``s`` (a decoded ``State``) describes."""
+    if len(s.theta0) != 4:
+        raise SnapshotError("snapshot theta0 must have 4 entries")
+    tcfg = TrainerConfig.from_dict({**cfg.to_dict(), "theta0": list(s.theta0)})
+    tr = Trainer(tcfg, _rng_from(s.rng), l=l, dt_s=dt_s)
+    if s.ring_size != tr.ring.size:
+        if tcfg.mode != "exact" or s.ring_size < tr.ring.size:
+            raise SnapshotError(
+                f"snapshot ring of {s.ring_size} steps, this trainer keeps {tr.ring.size}"
+            )
+        tr.ring.grow(s.ring_size)
+    t = s.trainer_t
+    tr.t = t
+    tr.T, tr.rho, tr.F, tr.gamma = int(s.T_steps), float(s.rho), float(s.F_veh_per_h), s.gamma
+    tr.gamma = float(tr.gamma)
+    if t >= 0:
+        missing = [k for k in STORED if k not in s.ring]
+        if missing:
+            raise SnapshotError(f"snapshot ring lacks columns {missing}")
+        for name in STORED:
+            vals = s.ring[name]
+            n = len(vals)
+            if n > t + 1 or n > tr.ring.size:
+                raise SnapshotError(f"snapshot ring column {name}: {n} steps for t={t}")
+            idx = np.arange(t - n + 1, t + 1) % tr.ring.size
+            tr.ring.cols[name][idx] = np.asarray(vals, dtype=np.float64)
+    return tr
