@@ -23,7 +23,7 @@ VERBS: dict[str, tuple[str, str]] = {
         "run the SUMO testbed (or a synthetic corridor) and publish obs",
     ),
     "twin": (
-        "hqm_twin.bus.twin_service",
+        "hqm_twin.twin_verb",
         "subscribe to obs, train the HQM online, publish pred/params/policy",
     ),
     "record": ("hqm_twin.recorder.verb", "record every hqm/** sample to MCAP"),

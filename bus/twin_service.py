@@ -17,13 +17,15 @@ import logging
 import signal
 import threading
 import time
-from collections.abc import Iterator
+from collections import deque
+from collections.abc import Callable, Iterator
 from typing import Any
 
 from hqm_twin.bus import session as bus
 from hqm_twin.twin.config_file import load_trainer_config
 from hqm_twin.twin.core import TwinConfig, TwinCore, drive
-from hqm_twin.twin.messages import key_of
+from hqm_twin.twin.errors import HqmError, UsageError
+from hqm_twin.twin.messages import MessageError, Obs, decode, key_of, parse_key
 
 log = logging.getLogger("hqm.twin")
 
@@ -69,6 +71,10 @@ class TwinService:
         self._ticker: threading.Thread | None = None
         self.published = 0
         self.error: BaseException | None = None
+        # resume (--resume): samples buffered while catching up, and what catch-up handled
+        self._catch_up: Callable[[TwinService], dict[str, tuple[str, int]]] | None = None
+        self._pending: deque[tuple[str, bytes]] = deque()
+        self.skipped = 0  # live obs dropped because catch-up had handled them already
 
     def _publisher(self, key: str) -> Any:
         import zenoh
@@ -101,8 +107,70 @@ class TwinService:
         while not self._stop_ticker.wait(self.status_interval_s):
             self.publish_status()
 
-    def start(self) -> TwinService:
+    # ------------------------------------------------------------------ resume
+    @property
+    def lock(self) -> threading.Lock:
+        return self._lock
+
+    def sink(self, key: str, payload: bytes) -> None:
+        self._sink(key, payload)
+
+    def pull_pending(self) -> int:
+        """Move what the subscriber holds into the pending buffer (catch-up peeks at it)."""
+        n = 0
+        while self._sub is not None:
+            sample = self._sub.try_recv()
+            if sample is None:
+                break
+            self._pending.append((str(sample.key_expr), sample.payload.to_bytes()))
+            n += 1
+        return n
+
+    def first_pending_seq(self) -> dict[str, tuple[str, int]]:
+        """section -> (run_id, seq) of its first buffered obs."""
+        out: dict[str, tuple[str, int]] = {}
+        for _key, payload in self._pending:
+            o = _obs_or_none(payload)
+            if o is not None and o.section not in out:
+                out[o.section] = (o.run_id, o.seq)
+        return out
+
+    def _resumed_source(self, done: dict[str, tuple[str, int]]) -> Iterator[tuple[str, bytes]]:
+        """Pending samples, then live ones; obs catch-up already handled are dropped."""
+        skip = dict(done)
+
+        def fresh(key: str, payload: bytes) -> bool:
+            if not skip:
+                return True
+            parsed = parse_key(key)
+            if parsed is None or parsed[0] not in skip:
+                return True
+            o = _obs_or_none(payload)
+            if o is None:
+                return True
+            run_id, seq = skip[o.section]
+            if o.run_id == run_id and o.seq <= seq:
+                self.skipped += 1
+                return False
+            del skip[o.section]
+            return True
+
+        while self._pending:
+            k, p = self._pending.popleft()
+            if fresh(k, p):
+                yield k, p
+        for k, p in self._source():
+            if fresh(k, p):
+                yield k, p
+
+    def start(
+        self, catch_up: Callable[[TwinService], dict[str, tuple[str, int]]] | None = None
+    ) -> TwinService:
+        """Subscribe and run the loop. With ``catch_up`` (resume), the loop first calls it
+        (it restores sections and re-handles recorded obs while live ones are buffered)."""
         import zenoh
+
+        self._catch_up = catch_up
 
         self._status_pub = self._publisher(key_of(self.name, "status", self.core.cfg.prefix))
         self._sub = self.session.declare_subscriber(
@@ -117,6 +185,10 @@ class TwinService:
 
     def _run(self) -> None:
         try:
+            if self._catch_up is not None:
+                done = self._catch_up(self)
+                drive(self._locked, self._resumed_source(done), self._sink)
+                return
             drive(self._locked, self._source(), self._sink)
         except BaseException as e:  # pragma: no cover - reported by stop()
             self.error = e
@@ -150,6 +222,14 @@ class TwinService:
         }
 
 
+def _obs_or_none(payload: bytes) -> Obs | None:
+    try:
+        o = decode(payload, expected="obs")
+    except MessageError:
+        return None
+    return o if isinstance(o, Obs) else None
+
+
 def add_trainer_args(parser: argparse.ArgumentParser, seed_flag: str) -> None:
     """--config TRAINER.toml, --set KEY=VALUE (repeatable) and the twin's seed flag."""
     parser.add_argument(
@@ -176,6 +256,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="also publish control (the headway the publisher must apply)",
     )
+    parser.add_argument(
+        "--snapshot-s",
+        type=float,
+        default=60.0,
+        metavar="S",
+        help="a state snapshot per section every S simulated seconds (0: none)",
+    )
     parser.add_argument("--name", default="_twin", help="status key hqm/<name>/status")
     parser.add_argument("--status-interval", type=float, default=1.0, metavar="S")
     parser.add_argument(
@@ -188,11 +275,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     bus.add_zenoh_args(parser)
 
 
-def main(args: argparse.Namespace) -> int:
+def config_from_args(args: argparse.Namespace) -> TwinConfig:
+    """The TwinConfig ``hqm twin`` runs with these flags."""
+    tcfg = load_trainer_config(args.config, args.set)
+    snap = getattr(args, "snapshot_s", 60.0)
+    if not (snap >= 0 and snap < float("inf")):
+        raise UsageError(f"--snapshot-s: expected S >= 0, got {snap}")
+    return TwinConfig(trainer=tcfg, seed=args.seed, close_loop=args.close_loop, snapshot_s=snap)
+
+
+def main(
+    args: argparse.Namespace,
+    catch_up: Callable[[TwinService], dict[str, tuple[str, int]]] | None = None,
+) -> int:
+    """``hqm twin``; ``catch_up`` is what ``--resume`` passes (see hqm_twin.twin_verb)."""
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     bus.key_expr(args.key, "--key")
-    tcfg = load_trainer_config(args.config, args.set)
-    cfg = TwinConfig(trainer=tcfg, seed=args.seed, close_loop=args.close_loop)
+    cfg = config_from_args(args)
     opts = bus.options_from_args(args)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -200,11 +299,14 @@ def main(args: argparse.Namespace) -> int:
     with bus.open_session(opts) as session:
         svc = TwinService(
             session, cfg, key_expr=args.key, name=args.name, status_interval_s=args.status_interval
-        ).start()
+        ).start(catch_up)
         print(f"hqm twin: serving {args.key} on zenoh ({bus.describe(opts)}); Ctrl-C to stop")
         t0 = time.monotonic()
         last = -1
         while not stop.wait(1.0):
+            if isinstance(svc.error, HqmError):  # e.g. a snapshot --resume cannot use
+                svc.stop()
+                raise svc.error
             if args.duration is not None and time.monotonic() - t0 >= args.duration:
                 break
             if svc.core.accepted != last:

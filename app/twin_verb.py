@@ -1,0 +1,32 @@
+"""``hqm twin``: the live twin service (hqm_twin.bus.twin_service) plus ``--resume FILE.mcap``,
+which needs the recording reader and so lives in the application layer."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from hqm_twin.bus import twin_service
+from hqm_twin.replay.resume import Catchup
+from hqm_twin.twin.errors import UsageError
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    twin_service.add_arguments(parser)
+    parser.add_argument(
+        "--resume",
+        metavar="FILE.mcap",
+        default=None,
+        help="continue every section from its latest snapshot in this recording (the one a "
+        "running hqm record writes), re-reading the obs after it",
+    )
+
+
+def main(args: argparse.Namespace) -> int:
+    catch_up = None
+    if args.resume is not None:
+        if not Path(args.resume).is_file():
+            raise UsageError(f"--resume: no such file {args.resume}")
+        catch_up = Catchup(args.resume)
+        catch_up.check(twin_service.config_from_args(args))  # refuse before going on the bus
+    return twin_service.main(args, catch_up)
