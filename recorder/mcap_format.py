@@ -33,6 +33,8 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any, BinaryIO, Protocol
 
+import numba
+import numpy as np
 import zstandard
 from hqm_twin.twin.errors import HqmError
 from mcap.data_stream import ReadDataStream, RecordBuilder
@@ -564,3 +566,132 @@ def count_messages(path: str | os.PathLike[str]) -> int | None:
             return counter.messages
     except (OSError, FormatError):
         return None
+
+
+# ----------------------------------------------------------------------------- fast summary
+OP_CHUNK_INDEX, OP_ATTACHMENT_INDEX, OP_METADATA_INDEX = 0x08, 0x0A, 0x0D
+_CHUNK_INDEX_HEAD = struct.Struct("<QQQQ")  # message start/end time, chunk offset, length
+
+
+@dataclass
+class QuickSummary:
+    """The summary section as :func:`read_summary` reads it: schemas, channels, statistics,
+    the chunk index reduced to what a reader needs (offset, length, message time range) and
+    where the metadata and attachment records are. A day-long recording closes a chunk a
+    second (86 400 chunk indexes): record by record through the mcap library that takes
+    seconds; here, one struct unpack per chunk index."""
+
+    header: Header | None
+    schemas: dict[int, Schema]
+    channels: dict[int, Channel]
+    statistics: Statistics | None
+    chunks: np.ndarray  # (N, 4) uint64: message start time, end time, chunk offset, length
+    metadata_offsets: list[int]
+    attachment_offsets: list[int]
+
+
+def _record_at(f: BinaryIO, offset: int, size: int) -> tuple[int, bytes]:
+    f.seek(offset)
+    head = f.read(9)
+    if len(head) != 9:
+        raise FormatError(f"cut record at offset {offset}")
+    op, length = RECORD_HEAD.unpack(head)
+    if offset + 9 + length > size:
+        raise FormatError(f"record at offset {offset} runs past the end of the file")
+    return op, f.read(length)
+
+
+def read_summary(f: BinaryIO, size: int) -> QuickSummary | None:
+    """The summary of a complete file (footer and closing magic present), or None when the
+    file has no usable summary. Raises :class:`FormatError` on a corrupt one."""
+    if size < len(MAGIC) * 2 + FOOTER_LEN:
+        return None
+    f.seek(size - len(MAGIC) - FOOTER_LEN)
+    tail = f.read(FOOTER_LEN + len(MAGIC))
+    if tail[-len(MAGIC) :] != MAGIC:
+        return None
+    op, length = RECORD_HEAD.unpack_from(tail, 0)
+    if op != OP_FOOTER or length != FOOTER_LEN - 9:
+        return None
+    summary_start, summary_offset_start = struct.unpack_from("<QQ", tail, 9)
+    if summary_start == 0:
+        return None
+    end = summary_offset_start or (size - len(MAGIC) - FOOTER_LEN)
+    if not len(MAGIC) <= summary_start <= end <= size:
+        raise FormatError("summary offsets point outside the file")
+    f.seek(summary_start)
+    data = f.read(end - summary_start)
+    hop, hbody = _record_at(f, len(MAGIC), size)
+    header = read_record(hop, hbody) if hop == OP_HEADER else None
+    out = QuickSummary(header, {}, {}, None, np.empty((0, 4), np.uint64), [], [])
+    buf = np.frombuffer(data, dtype=np.uint8)
+    ops, bodies, ends, ok = _record_table(buf)
+    if not ok:
+        raise FormatError("cut record in the summary")
+    ci = np.flatnonzero(ops == OP_CHUNK_INDEX)
+    if len(ci):  # message start/end time, chunk offset, chunk length: 4 u64 at the body
+        cols = buf[bodies[ci, None] + np.arange(32)].copy().view("<u8").reshape(-1, 4)
+        out.chunks = cols
+    for i in np.flatnonzero(ops != OP_CHUNK_INDEX).tolist():
+        op, body, end = int(ops[i]), int(bodies[i]), int(ends[i])
+        if op == OP_METADATA_INDEX:
+            out.metadata_offsets.append(_U64.unpack_from(data, body)[0])
+        elif op == OP_ATTACHMENT_INDEX:
+            out.attachment_offsets.append(_U64.unpack_from(data, body)[0])
+        elif op in (OP_SCHEMA, OP_CHANNEL, OP_STATISTICS):
+            rec = read_record(op, data[body:end])
+            if op == OP_SCHEMA:
+                out.schemas[rec.id] = rec
+            elif op == OP_CHANNEL:
+                out.channels[rec.id] = rec
+            else:
+                out.statistics = rec
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _record_table(buf: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+    """(opcode, body start, body end) of every record in a run of records, and whether the
+    run ends exactly at the end of the buffer (a serial walk: compiled, it takes ~1 ms for
+    the ~86 400 chunk indexes of a day-long recording)."""
+    n = buf.shape[0]
+    cap = max(16, n // 40)
+    ops = np.empty(cap, np.uint8)
+    bodies = np.empty(cap, np.int64)
+    ends = np.empty(cap, np.int64)
+    k = 0
+    pos = 0
+    while pos < n:
+        if n - pos < 9:
+            return ops[:k], bodies[:k], ends[:k], False
+        length = 0
+        for j in range(8):
+            length |= np.int64(buf[pos + 1 + j]) << (8 * j)
+        body = pos + 9
+        end = body + length
+        if length < 0 or end > n:
+            return ops[:k], bodies[:k], ends[:k], False
+        if k == cap:
+            cap *= 2
+            ops2 = np.empty(cap, np.uint8)
+            bodies2 = np.empty(cap, np.int64)
+            ends2 = np.empty(cap, np.int64)
+            ops2[:k] = ops[:k]
+            bodies2[:k] = bodies[:k]
+            ends2[:k] = ends[:k]
+            ops, bodies, ends = ops2, bodies2, ends2
+        ops[k] = buf[pos]
+        bodies[k] = body
+        ends[k] = end
+        k += 1
+        pos = end
+    return ops[:k], bodies[:k], ends[:k], True
+
+
+def records_at(f: BinaryIO, offsets: list[int], size: int) -> Iterator[Any]:
+    """The records (metadata, attachments) at these file offsets."""
+    for off in offsets:
+        op, body = _record_at(f, off, size)
+        rec = read_record(op, body)
+        if rec is not None:
+            yield rec

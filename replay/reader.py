@@ -33,6 +33,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, BinaryIO, NamedTuple
 
+import numpy as np
 from hqm_twin.recorder import mcap_format
 from hqm_twin.recorder.mcap_format import (
     FOOTER_LEN,
@@ -46,9 +47,7 @@ from hqm_twin.recorder.mcap_format import (
 )
 from hqm_twin.twin.errors import HqmError
 from hqm_twin.twin.messages import parse_key
-from mcap.reader import SeekingReader
 from mcap.records import Attachment, Channel, Header, Metadata, Schema
-from mcap.summary import Summary
 
 
 class RecordingError(HqmError):
@@ -122,8 +121,7 @@ class RecoveryReport:
         return text
 
 
-@dataclass
-class _Segment:
+class _Segment(NamedTuple):
     """A piece of the data section holding messages: a chunk, or one unchunked message."""
 
     offset: int  # of the record's opcode byte
@@ -379,32 +377,37 @@ def _check_magic(p: Path, head: bytes, size: int) -> None:
 
 
 def _open_complete(p: Path, f: BinaryIO, size: int) -> Recording | None:
-    """Through the summary; None when the summary is missing or unusable (then: scan)."""
+    """Through the summary; None when the summary is missing or unusable (then: scan).
+    The summary is read by :func:`mcap_format.read_summary` (one struct unpack per chunk
+    index: a day-long file has ~86 400 of them)."""
     b = _Builder(p)
     try:
-        f.seek(0)
-        reader = SeekingReader(f)
-        b.add(reader.get_header())
-        summary: Summary | None = reader.get_summary()
-        if summary is None or not summary.chunk_indexes or summary.statistics is None:
+        summary = mcap_format.read_summary(f, size)
+        if summary is None or not len(summary.chunks) or summary.statistics is None:
             return None
-        if not set(summary.statistics.channel_message_counts) <= set(summary.channels):
+        stats = summary.statistics
+        if not set(stats.channel_message_counts) <= set(summary.channels):
             return None  # channels not repeated in the summary: only a scan finds them
+        if summary.header is not None:
+            b.add(summary.header)
         for s in summary.schemas.values():
             b.add(s)
         for c in summary.channels.values():
             b.add(c)
-        for m in reader.iter_metadata():
-            b.add(m)
-        for a in reader.iter_attachments():
-            b.add(a)
+        for rec in mcap_format.records_at(f, summary.metadata_offsets, size):
+            b.add(rec)
+        for rec in mcap_format.records_at(f, summary.attachment_offsets, size):
+            b.add(rec)
     except Exception:  # any failure here means: read it the slow way
         return None
-    stats = summary.statistics
-    for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
-        if ci.chunk_start_offset + ci.chunk_length > size:
-            return None
-        b.segments.append(_Segment(ci.chunk_start_offset, ci.chunk_length - 9, True))
+    ci = summary.chunks  # (N, 4) uint64: message start/end time, chunk offset, length
+    order = np.argsort(ci[:, 2], kind="stable")
+    offs, lens = ci[order, 2], ci[order, 3]
+    if len(offs) and int((offs + lens).max()) > size:
+        return None
+    new = tuple.__new__
+    pairs = zip(offs.tolist(), lens.tolist(), strict=True)
+    b.segments = [new(_Segment, (o, n - 9, True)) for o, n in pairs]
     b.counts = dict(stats.channel_message_counts)
     b.messages = stats.message_count
     if stats.message_count:

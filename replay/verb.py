@@ -32,6 +32,7 @@ from typing import Any
 
 from hqm_twin.bus import session as bus
 from hqm_twin.recorder.writer import McapRecorder, versions
+from hqm_twin.replay import seek
 from hqm_twin.replay.reader import Recording, open_recording
 from hqm_twin.replay.summary import dumps, summarize
 from hqm_twin.twin.config_file import load_trainer_config
@@ -161,6 +162,78 @@ def verify(path: str | Path, config: TwinConfig | None = None) -> VerifyResult:
     )
 
 
+def _compare(
+    recorded: dict[str, list[bytes]], replayed: dict[str, list[bytes]], cut: bool
+) -> tuple[Difference | None, int]:
+    diff: Difference | None = None
+    compared = 0
+    topics = sorted(
+        {t for t in set(recorded) | set(replayed) if t.rsplit("/", 1)[-1] in TWIN_KINDS}
+    )
+    for topic in topics:
+        r, p = recorded.get(topic, []), replayed.get(topic, [])
+        n = min(len(r), len(p)) if cut else max(len(r), len(p))
+        for i in range(n):
+            a = r[i] if i < len(r) else None
+            b = p[i] if i < len(p) else None
+            if a != b:
+                t, fld, va, vb = _first_field_diff(a, b)
+                cand = Difference(topic, i, t, fld, va, vb)
+                if diff is None or (t is not None and (diff.t is None or t < diff.t)):
+                    diff = cand
+                break
+            compared += 1
+    return diff, compared
+
+
+@dataclass
+class FromResult(VerifyResult):
+    plan: seek.StartPlan | None = None
+
+
+def verify_from(path: str | Path, T: int, config: TwinConfig | None = None) -> FromResult:
+    """``--verify --from T``: restore every section from its last snapshot at or before T
+    (found through the chunk index, see :mod:`hqm_twin.replay.seek`), replay from there and
+    compare the outputs from the snapshot's step on."""
+    t0 = time.perf_counter()
+    rec = open_recording(path)
+    cfg = config or twin_config_of(rec)
+    p = seek.plan(rec, T)
+    core = TwinCore(cfg)
+    for payload in p.states.values():
+        core.restore(payload)
+    recorded: dict[str, list[bytes]] = {}
+    replayed: dict[str, list[bytes]] = {}
+
+    def sink(k: str, pl: bytes) -> None:
+        if seek.is_after(p, k.split("/")[1] if k.count("/") == 2 else None, pl):
+            replayed.setdefault(k, []).append(pl)
+
+    def source() -> Iterator[tuple[str, bytes]]:
+        for m in seek.stream_from(rec, p):
+            if m.kind in TWIN_KINDS:
+                if seek.is_after(p, m.section, m.data):
+                    recorded.setdefault(m.topic, []).append(m.data)
+            elif m.kind == "obs":
+                st = p.snap_t.get(m.section or "")
+                if st is None or (seek._t(m.data) or 0) > st:
+                    yield m.topic, m.data
+
+    drive(core, source(), sink)
+    diff, compared = _compare(recorded, replayed, not rec.complete)
+    return FromResult(
+        identical=diff is None,
+        compared=compared,
+        difference=diff,
+        replayed={k: len(v) for k, v in sorted(replayed.items())},
+        recorded={k: len(v) for k, v in sorted(recorded.items())},
+        recovery=rec.recovery.describe(),
+        complete=rec.complete,
+        wall_s=time.perf_counter() - t0,
+        plan=p,
+    )
+
+
 def what_if(
     path: str | Path, out: str | Path, config: TwinConfig, *, note: str = ""
 ) -> dict[str, Any]:
@@ -211,6 +284,70 @@ def what_if(
     return summary
 
 
+def what_if_from(
+    path: str | Path, out: str | Path, config: TwinConfig, T: int
+) -> tuple[dict[str, Any], seek.StartPlan]:
+    """What-if from T: each section starts from the recorded twin's snapshot at or before T
+    (taken as the starting state of ``config``) and goes on under ``config``. The new
+    recording holds the stretch from the snapshots on, its summary covers that stretch."""
+    rec = open_recording(path)
+    p = seek.plan(rec, T)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    meta = {k: dict(v) for k, v in rec.metadata.items() if k not in ("hqm.twin", "hqm.recorder")}
+    meta["hqm.twin"] = {
+        "config": json.dumps(config.to_dict(), sort_keys=True),
+        "seed": str(config.seed),
+    }
+    meta["hqm.versions"] = versions()
+    meta["hqm.whatif"] = {"source": str(path), "from_t": str(T), "start": p.describe()}
+    core = TwinCore(config)
+    for payload in p.states.values():
+        core.restore(payload, any_config=True)
+    kinds: list[tuple[str, bytes]] = []
+    with McapRecorder(
+        out, metadata=meta, attachments=[(n, d, mt) for n, mt, d in rec.attachments]
+    ) as w:
+        for m in seek.stream_from(rec, p):
+            if m.kind in TWIN_KINDS or m.kind == "control":
+                continue
+            st = p.snap_t.get(m.section or "")
+            if st is not None and (seek._t(m.data) or 0) <= st:
+                continue  # before the section's starting snapshot
+            w.write(m.topic, m.data, m.log_time_ns, m.publish_time_ns)
+            kinds.append((m.kind or "", m.data))
+            if m.kind == "obs":
+                for k, pl in core.handle(m.topic, m.data):
+                    w.write(k, pl, m.log_time_ns, m.log_time_ns)
+                    kinds.append((k.rsplit("/", 1)[-1], pl))
+    summary = summarize(kinds, scenario=rec.metadata.get("hqm.run", {}).get("scenario"))
+    summary["whatif_of"] = str(path)
+    summary["from_t"] = T
+    summary["start"] = p.describe()
+    summary["trainer"] = config.trainer.to_dict()
+    (out.parent / (out.stem + ".summary.json")).write_text(dumps(summary))
+    return summary, p
+
+
+def messages_from(rec: Recording, T: int | None) -> Iterator[Any]:
+    """The recorded messages (all, or from each section's snapshot at or before T on)."""
+    if T is None:
+        yield from rec.messages()
+        return
+    p = seek.plan(rec, T)
+    for m in seek.stream_from(rec, p):
+        st = p.snap_t.get(m.section or "")
+        if st is None and p.note and m.section:
+            t = seek._t(m.data)
+            if t is not None and t < T:
+                continue  # no snapshots: from T on
+        if st is not None:
+            t = seek._t(m.data)
+            if t is not None and t < st:
+                continue
+        yield m
+
+
 def _matches(topic: str, patterns: list[str]) -> bool:
     if not patterns:
         return True
@@ -228,8 +365,10 @@ def publish(
     start_offset_s: float = 0.0,
     topics: Iterable[str] = (),
     wait_subscribers_s: float = 5.0,
+    from_t: int | None = None,
 ) -> dict[str, Any]:
-    """Put the recorded samples back on ``session``; ``rate=None`` is as fast as possible."""
+    """Put the recorded samples back on ``session``; ``rate=None`` is as fast as possible;
+    ``from_t``: from each section's last snapshot at or before that step (its state first)."""
     import zenoh
 
     rec = open_recording(path)
@@ -238,7 +377,7 @@ def publish(
     sent = 0
     t_first: int | None = None
     t0 = time.perf_counter()
-    for m in rec.messages():
+    for m in messages_from(rec, from_t):
         if not _matches(m.topic, pats):
             continue
         if t_first is None:
@@ -285,6 +424,16 @@ def parse_rate(text: str) -> float | None:
     return rate
 
 
+def _step(text: str) -> int:
+    try:
+        t = int(text)
+    except ValueError:
+        t = -1
+    if t < 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a step t >= 0")
+    return t
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     parser.add_argument("file", metavar="FILE.mcap", help="the recording")
@@ -310,6 +459,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--rate", type=parse_rate, default=1.0, help="replay speed factor > 0, or 'max'"
     )
     parser.add_argument("--start-offset", type=float, default=0.0, metavar="S")
+    parser.add_argument(
+        "--from",
+        dest="from_t",
+        type=_step,
+        default=None,
+        metavar="T",
+        help="start at each section's last snapshot at or before step T (seconds at 1-s "
+        "steps), seeking through the chunk index (with --verify, --out, --publish)",
+    )
     parser.add_argument("--topics", nargs="+", default=[], metavar="KEYEXPR")
     bus.add_zenoh_args(parser)
 
@@ -353,7 +511,12 @@ def main(args: argparse.Namespace) -> int:
             if (args.config or args.set or args.seed is not None)
             else None
         )
-        r = verify(args.file, cfg)
+        if args.from_t is not None:
+            r = verify_from(args.file, args.from_t, cfg)
+            assert r.plan is not None
+            print(f"{args.file}: {r.plan.describe()}", file=sys.stderr)
+        else:
+            r = verify(args.file, cfg)
         if not r.complete:
             print(f"{args.file}: {r.recovery}; verifying what was recovered", file=sys.stderr)
         if r.identical:
@@ -362,6 +525,17 @@ def main(args: argparse.Namespace) -> int:
         assert r.difference is not None
         print(f"differs: {r.difference.describe()} (after {r.compared} identical)")
         return 1
+    if args.out and args.from_t is not None:
+        cfg = _config_for(args, args.file)
+        s, plan = what_if_from(args.file, args.out, cfg, args.from_t)
+        print(f"{args.file}: {plan.describe()}", file=sys.stderr)
+        e = s["error"]["whole_run"]
+        print(
+            f"what-if from t={args.from_t} written to {args.out}: "
+            f"{s['messages'].get('pred', 0)} predictions, error "
+            f"{'—' if e is None else f'{100 * e:.2f} %'}"
+        )
+        return 0
     if args.out:
         cfg = _config_for(args, args.file)
         s = what_if(args.file, args.out, cfg)
@@ -381,6 +555,7 @@ def main(args: argparse.Namespace) -> int:
                 rate=args.rate,
                 start_offset_s=args.start_offset,
                 topics=topics,
+                from_t=args.from_t,
             )
             bus.linger()
         print(

@@ -347,10 +347,13 @@ class TwinCore:
             **trainer_fields(st.trainer),
         )
 
-    def restore(self, payload: bytes | State) -> Section:
+    def restore(self, payload: bytes | State, *, any_config: bool = False) -> Section:
         """Put a section back in the state a ``state`` message (bytes or decoded) holds;
         the next obs it accepts is the one after ``obs_seq``. Raises :class:`SnapshotError`
-        for a snapshot of another config or version, or one that does not fit."""
+        for a snapshot of another config or version, or one that does not fit.
+
+        ``any_config`` (a what-if from a snapshot): take a snapshot made with another config
+        as this config's starting state, if it holds all the history this config reads."""
         if isinstance(payload, State):
             s = payload
         else:
@@ -361,13 +364,13 @@ class TwinCore:
             assert isinstance(m, State)
             s = m
         where = f"snapshot of {s.section} at t={s.t}"
-        if s.config_sha256 != self._digest:
+        if s.config_sha256 != self._digest and not any_config:
             raise SnapshotError(
                 f"{where} was made with another twin config (sha256 {s.config_sha256[:12]}, "
                 f"this twin's is {self._digest[:12]}): pass the config and seed it ran with"
             )
         try:
-            tr = restore_trainer(self.cfg.trainer, s, l=s.l, dt_s=s.dt_s)
+            tr = restore_trainer(self.cfg.trainer, s, l=s.l, dt_s=s.dt_s, check_windows=any_config)
         except ValueError as e:
             raise SnapshotError(f"{where}: {e}") from None
         st = Section(s.section, s.run_id, s.l, s.dt_s, tr, s.obs_seq, s.t)

@@ -103,13 +103,20 @@ def trainer_fields(tr: Trainer) -> dict[str, Any]:
     }
 
 
-def restore_trainer(cfg: TrainerConfig, s: Any, *, l: int, dt_s: float) -> Trainer:
-    """A trainer in exactly the state ``s`` (a decoded ``State``) describes."""
+def restore_trainer(
+    cfg: TrainerConfig, s: Any, *, l: int, dt_s: float, check_windows: bool = False
+) -> Trainer:
+    """A trainer in exactly the state ``s`` (a decoded ``State``) describes. With
+    ``check_windows`` (a snapshot of another config), refuse one that holds less history
+    than this config reads, and clip θ into this config's bounds."""
     if len(s.theta0) != 4:
         raise SnapshotError("snapshot theta0 must have 4 entries")
     tcfg = TrainerConfig.from_dict({**cfg.to_dict(), "theta0": list(s.theta0)})
     tr = Trainer(tcfg, _rng_from(s.rng), l=l, dt_s=dt_s)
-    if s.ring_size != tr.ring.size:
+    if check_windows:
+        while tcfg.mode == "exact" and tr.ring.size <= s.trainer_t:
+            tr.ring.grow(tr.ring.size * 2)
+    elif s.ring_size != tr.ring.size:
         if tcfg.mode != "exact" or s.ring_size < tr.ring.size:
             raise SnapshotError(
                 f"snapshot ring of {s.ring_size} steps, this trainer keeps {tr.ring.size}"
@@ -119,6 +126,21 @@ def restore_trainer(cfg: TrainerConfig, s: Any, *, l: int, dt_s: float) -> Train
     tr.t = t
     tr.T, tr.rho, tr.F, tr.gamma = int(s.T_steps), float(s.rho), float(s.F_veh_per_h), s.gamma
     tr.gamma = float(tr.gamma)
+    if check_windows:
+        tr.T = int(min(max(tr.T, tr.T_min), tr.T_max))
+        tr.rho = float(min(max(tr.rho, tcfg.rho_min), tcfg.rho_max))
+        tr.F = float(min(max(tr.F, tcfg.F_min_veh_per_h), tcfg.F_max_veh_per_h))
+        tr.gamma = float(min(max(tr.gamma, tcfg.gamma_min), tcfg.gamma_max))
+        if t >= 0:
+            win = windows(tr)
+            for name in STORED:
+                need = t + 1 if tcfg.mode == "exact" else min(t + 1, win[name])
+                have = len(s.ring.get(name, ()))
+                if have < need:
+                    raise SnapshotError(
+                        f"the snapshot holds {have} steps of {name}; this config reads {need} "
+                        "(another mode or a longer window): it cannot start from it"
+                    )
     if t >= 0:
         missing = [k for k in STORED if k not in s.ring]
         if missing:
