@@ -7,7 +7,7 @@ import argparse
 from pathlib import Path
 
 from hqm_twin.bus import twin_service
-from hqm_twin.replay.resume import Catchup
+from hqm_twin.replay.resume import BusCatchup, Catchup
 from hqm_twin.twin.errors import UsageError
 
 
@@ -20,10 +20,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="continue every section from its latest snapshot in this recording (the one a "
         "running hqm record writes), re-reading the obs after it",
     )
+    parser.add_argument(
+        "--resume-bus",
+        action="store_true",
+        help="the same from the bus: the running hqm record answers with each section's "
+        "latest snapshot and what it recorded after it",
+    )
 
 
 def main(args: argparse.Namespace) -> int:
-    catch_up = None
+    catch_up: Catchup | None = None
+    if args.resume is not None and args.resume_bus:
+        raise UsageError("give --resume FILE.mcap or --resume-bus, not both")
+    if args.resume_bus:
+        catch_up = BusCatchup()
     if args.resume is not None:
         if not Path(args.resume).is_file():
             raise UsageError(f"--resume: no such file {args.resume}")

@@ -26,6 +26,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from hqm_twin.recorder.resume_cache import ResumeCache
 from hqm_twin.recorder.writer import (
     DEFAULT_CHUNK_SIZE,
     DEFAULT_FLUSH_INTERVAL_S,
@@ -220,6 +221,9 @@ class Recorder:
         self._wall_s: float | None = None
         self._summary: dict[str, Any] | None = None
         self._lock = threading.Lock()
+        # twins resume from the bus through it (hqm twin --resume-bus)
+        self.resume_cache = ResumeCache()
+        self._queryable: Any = None
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> Recorder:
@@ -235,6 +239,9 @@ class Recorder:
         )
         self._drain.start()
         self._ticker.start()
+        self._queryable = self.session.declare_queryable(
+            self.resume_cache.key_expr(), self.resume_cache.answer
+        )
         self.receiving = True
         return self
 
@@ -266,6 +273,7 @@ class Recorder:
                 with self._lock:
                     observe(key, payload)
                     self.received += 1
+                self.resume_cache.observe(key, payload)
                 if self._write_failed:
                     self.unwritten += 1
                     continue
@@ -331,6 +339,12 @@ class Recorder:
         """Stop receiving, drain what arrived, close the file; the summary (also kept)."""
         if self._summary is not None:
             return self._summary
+        if self._queryable is not None:
+            try:
+                self._queryable.undeclare()
+            except Exception as e:  # an already-closed session
+                log.debug("undeclare queryable: %s", e)
+            self._queryable = None
         if self._subscriber is not None:
             try:
                 self._subscriber.undeclare()  # ends the drain loop once the FIFO is empty

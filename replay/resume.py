@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from hqm_twin.recorder.resume_cache import RESUME_KEY
 from hqm_twin.replay.reader import Recording, open_recording
 from hqm_twin.twin.core import TwinConfig, TwinCore
 from hqm_twin.twin.errors import HqmError
@@ -93,7 +94,8 @@ def latest_states(rec: Recording) -> dict[str, bytes]:
 
 
 class Catchup:
-    """Restore + re-read, run on the twin's loop thread before it goes live."""
+    """Restore + re-read a recording file, run on the twin's loop thread before it goes
+    live (``hqm twin --resume FILE.mcap``)."""
 
     def __init__(self, path: str | Path, *, settle_s: float = 1.5, timeout_s: float = 15.0):
         self.path = Path(path)
@@ -112,41 +114,50 @@ class Catchup:
         for payload in latest_states(rec).values():
             scratch.restore(payload)
 
-    def _read(self, svc: Any, first: bool) -> None:
+    def _fetch(
+        self, svc: Any, first: bool
+    ) -> tuple[dict[str, bytes], list[tuple[str, str, bytes]]]:
+        """(latest state per section, every (topic, kind, payload) in recorded order)."""
         rec = open_recording(self.path)
+        if first:
+            check_config(rec, svc.core.cfg)
+        msgs = [(m.topic, m.kind or "", m.data) for m in rec.messages() if m.kind]
+        return (latest_states(rec) if first else {}), msgs
+
+    def _read(self, svc: Any, first: bool) -> None:
+        states, msgs = self._fetch(svc, first)
         self.report.reads += 1
         core: TwinCore = svc.core
-        if first:
-            check_config(rec, core.cfg)
-            for section, payload in latest_states(rec).items():
-                with svc.lock:
-                    st = core.restore(payload)
-                self.report.restored[section] = st.last_t
+        for section, payload in states.items():
+            with svc.lock:
+                st = core.restore(payload)
+            self.report.restored[section] = st.last_t
         recorded: dict[str, dict[tuple[str, int], bytes]] = {}
         obs: list[tuple[str, bytes, Obs]] = []
-        for m in rec.messages():
-            if m.kind == "obs":
+        for topic, kind, data in msgs:
+            if kind == "obs":
                 try:
-                    o = decode(m.data, expected="obs")
+                    o = decode(data, expected="obs")
                 except MessageError:
                     continue
                 assert isinstance(o, Obs)
                 st = core.sections.get(o.section)
                 if st is not None and o.run_id == st.run_id and o.seq <= st.last_seq:
                     continue  # before the snapshot, or handled by an earlier read
-                obs.append((m.topic, m.data, o))
-            elif m.kind in TWIN_OUT:
+                obs.append((topic, data, o))
+            elif kind in TWIN_OUT:
                 try:
-                    d = json.loads(m.data)
+                    d = json.loads(data)
                     ident = (d["run_id"], d["seq"])
                 except (ValueError, KeyError, TypeError):
                     continue
-                recorded.setdefault(m.topic, {})[ident] = m.data
+                recorded.setdefault(topic, {})[ident] = data
         for key, data, _o in obs:
             with svc.lock:
                 self._outs.extend(core.handle(key, data))
             self.report.replayed_obs += 1
-        self._recorded = recorded  # the file only grows: the last read knows the most
+        for topic, got in recorded.items():  # the file only grows; the bus cache moves on
+            self._recorded.setdefault(topic, {}).update(got)
 
     def _publish(self, svc: Any) -> None:
         """Send what catch-up computed and the recording does not hold yet (once the dead
@@ -200,3 +211,56 @@ class Catchup:
         self._publish(svc)
         print(f"hqm twin: {self.report.describe()}", flush=True)
         return {s: (st.run_id, st.last_seq) for s, st in svc.core.sections.items()}
+
+
+class BusCatchup(Catchup):
+    """The same from the bus (``hqm twin --resume-bus``): the recorder's ``hqm/_resume/**``
+    queryable answers, per section, its latest snapshot and what was recorded after it
+    (:mod:`hqm_twin.recorder.resume_cache`). No file, no flush delay: a short settle."""
+
+    def __init__(self, *, settle_s: float = 0.5, timeout_s: float = 15.0, prefix: str = "hqm"):
+        super().__init__(Path("<bus>"), settle_s=settle_s, timeout_s=timeout_s)
+        self.prefix = prefix
+        self._restored: set[str] = set()
+
+    def check(self, cfg: TwinConfig) -> None:  # the snapshots are checked as they come
+        return None
+
+    def _fetch(
+        self, svc: Any, first: bool
+    ) -> tuple[dict[str, bytes], list[tuple[str, str, bytes]]]:
+        states: dict[str, bytes] = {}
+        msgs: list[tuple[str, str, bytes]] = []
+        n = 0
+        import zenoh
+
+        # every reply, in order: the default consolidation keeps only the last per key
+        replies = svc.session.get(
+            f"{self.prefix}/{RESUME_KEY}/**",
+            timeout=10.0,
+            consolidation=zenoh.ConsolidationMode.NONE,
+        )
+        for reply in replies:
+            ok = reply.ok
+            if ok is None:
+                continue
+            n += 1
+            parts = str(ok.key_expr).split("/")
+            if len(parts) != 4:
+                continue
+            section, kind = parts[2], parts[3]
+            data = ok.payload.to_bytes()
+            if kind == "state":
+                if section not in self._restored:
+                    states[section] = data
+            elif kind == "truncated":
+                log.warning("resume: the recorder kept only the last part of %s", section)
+            else:
+                msgs.append((f"{self.prefix}/{section}/{kind}", kind, data))
+        if first and n == 0:
+            raise ResumeError(
+                "--resume-bus: no recorder answered on the bus (hqm record serves the "
+                f"snapshots on {self.prefix}/{RESUME_KEY}/**)"
+            )
+        self._restored |= set(states)
+        return states, msgs

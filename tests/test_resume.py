@@ -72,7 +72,8 @@ def bus_port():
     yield port
 
 
-def test_kill_9_and_resume_is_byte_identical(tmp_path: Path, bus_port: int) -> None:
+@pytest.mark.parametrize("source", ["file", "bus"])
+def test_kill_9_and_resume_is_byte_identical(tmp_path: Path, bus_port: int, source: str) -> None:
     port = bus_port
     mcap = tmp_path / "run.mcap"
     rec = _spawn("record", "--out", str(mcap), "--listen", f"tcp/127.0.0.1:{port}", "--quiet")
@@ -103,7 +104,7 @@ def test_kill_9_and_resume_is_byte_identical(tmp_path: Path, bus_port: int) -> N
             twin.send_signal(signal.SIGKILL)
             reports.append(twin.communicate(timeout=10)[0])
             killed_at.append(_max_t(preds))
-            twin = start_twin("--resume", str(mcap))
+            twin = start_twin(*(("--resume", str(mcap)) if source == "file" else ("--resume-bus",)))
         assert preds.wait(lambda _s: _max_t(preds) >= STEPS - 1, 120)
         pub.join(30)
         # every section's last step answered, then stop twin and recorder properly
