@@ -75,6 +75,9 @@ class TwinService:
         self._catch_up: Callable[[TwinService], dict[str, tuple[str, int]]] | None = None
         self._pending: deque[tuple[str, bytes]] = deque()
         self.skipped = 0  # live obs dropped because catch-up had handled them already
+        # the latest snapshot of each section served, answered on <prefix>/*/state queries
+        self._latest_state: dict[str, bytes] = {}
+        self._state_queryable: Any = None
 
     def _publisher(self, key: str) -> Any:
         import zenoh
@@ -92,6 +95,18 @@ class TwinService:
     def _sink(self, key: str, payload: bytes) -> None:
         self._publisher(key).put(payload)
         self.published += 1
+        if key.endswith("/state"):
+            self._latest_state[key] = payload
+
+    def _answer_state(self, query: Any) -> None:
+        """A ``get`` on ``hqm/<section>/state`` (wildcards allowed): the latest snapshot of
+        every matching section this twin serves."""
+        import zenoh
+
+        want = zenoh.KeyExpr(str(query.key_expr))
+        for key, payload in list(self._latest_state.items()):
+            if want.intersects(zenoh.KeyExpr(key)):
+                query.reply(key, payload)
 
     def _source(self) -> Iterator[tuple[str, bytes]]:
         for sample in self._sub:
@@ -171,6 +186,9 @@ class TwinService:
         import zenoh
 
         self._catch_up = catch_up
+        self._state_queryable = self.session.declare_queryable(
+            key_of("*", "state", self.core.cfg.prefix), self._answer_state
+        )
 
         self._status_pub = self._publisher(key_of(self.name, "status", self.core.cfg.prefix))
         self._sub = self.session.declare_subscriber(
@@ -195,6 +213,9 @@ class TwinService:
             log.exception("twin loop failed")
 
     def stop(self) -> dict[str, Any]:
+        if self._state_queryable is not None:
+            self._state_queryable.undeclare()
+            self._state_queryable = None
         if self._sub is not None:
             self._sub.undeclare()
             self._sub = None

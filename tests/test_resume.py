@@ -15,12 +15,13 @@ from pathlib import Path
 import pytest
 import zenoh
 from hqm_twin.bus.session import BusOptions, free_port, open_session
+from hqm_twin.bus.twin_service import TwinService
 from hqm_twin.publishers.synthetic import make_corridor
 from hqm_twin.recorder.writer import McapRecorder
 from hqm_twin.replay.reader import open_recording
 from hqm_twin.twin.core import TwinConfig, TwinCore
 from hqm_twin.twin.messages import key_of
-from zenoh_util import Collector, wait_until
+from zenoh_util import Collector, loopback_pair, wait_until
 
 HQM = [sys.executable, "-m", "hqm_twin.cli"]
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "RERUN_ANALYTICS": "0", "CI": "1"}
@@ -179,3 +180,28 @@ def test_resume_refuses_another_config(tmp_path: Path) -> None:
     )
     assert r.returncode == 1
     assert "another twin config" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_a_live_twin_answers_its_latest_snapshots() -> None:
+    listen, connect = loopback_pair()
+    cor = make_corridor(2, 130, 2)
+    with open_session(listen) as a, open_session(connect) as b:
+        svc = TwinService(a, TwinConfig()).start()
+        states = Collector(b, "hqm/*/state")
+        pubs = [b.declare_publisher(key_of(s.name, "obs")) for s in cor]
+        assert wait_until(lambda: all(p.matching_status.matching for p in pubs), 30)
+        for t in range(130):
+            for s, p in zip(cor, pubs, strict=True):
+                p.put(s.obs(t, "q").encode())
+        assert states.wait(lambda x: len(x) >= 4, 30)  # t = 60 and 120, two sections
+        got = {
+            str(r.ok.key_expr): r.ok.payload.to_bytes()
+            for r in b.get("hqm/*/state", timeout=10)
+            if r.ok is not None
+        }
+        one = [r.ok for r in b.get("hqm/syn-0001/state", timeout=10) if r.ok is not None]
+        svc.stop()
+        states.close()
+    last = {k: p for k, p in states.samples}
+    assert got == last and {json.loads(p)["t"] for p in got.values()} == {120}
+    assert [str(r.key_expr) for r in one] == ["hqm/syn-0001/state"]
