@@ -93,10 +93,10 @@ class TwinService:
         return pub
 
     def _sink(self, key: str, payload: bytes) -> None:
+        if key.endswith("/state"):  # before the put: whoever saw it can query it
+            self._latest_state[key] = payload
         self._publisher(key).put(payload)
         self.published += 1
-        if key.endswith("/state"):
-            self._latest_state[key] = payload
 
     def _answer_state(self, query: Any) -> None:
         """A ``get`` on ``hqm/<section>/state`` (wildcards allowed): the latest snapshot of
