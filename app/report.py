@@ -320,6 +320,7 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
                 out / f"{var}.mcap",
                 TwinConfig(trainer=cfg),
                 note=f"hqm report: what-if {var}",
+                force=True,  # a stale variant of this run folder is replaced
             )
             np.savez_compressed(out / f"{var}_series.npz", **extract_series(out / f"{var}.mcap"))
             (out / f"{var}.key.json").write_text(json.dumps(vkey, indent=2) + "\n")

@@ -1,14 +1,17 @@
 """``hqm run``: the main job — publisher + twin + recorder (+ viewer) on zenoh over loopback.
 
-Embedded peer mode, no router, no network: one zenoh session in this process listens on
-``tcp/127.0.0.1:7447`` (or a free loopback port when 7447 is taken, so two runs never mix) and
-carries the recorder, the twin and the viewer; the SUMO publisher runs as a subprocess
-(``hqm publish``), so SUMO and the twin do not share one GIL, and connects to that session.
-Its single link brings it every subscriber's declaration before its first step, so nothing is
-published into the void at start-up. Every message goes through zenoh and the recorder; the
-run writes ``run.mcap``, ``run.rrd`` (unless ``--no-rrd``) and ``summary.json`` to ``--out``,
-then checks the recording: every simulated step once, one pred, one params and one policy per
-obs, seq continuous.
+Embedded peer mode, no router, no network: one zenoh session in this process listens on a
+private loopback port (a free one, never the shared default 7447, so a stray ``hqm publish``
+or a second run cannot join) and carries the recorder, the twin and the viewer; the SUMO
+publisher runs as a subprocess (``hqm publish``), so SUMO and the twin do not share one GIL,
+and connects to that session. Its single link brings it every subscriber's declaration before
+its first step, so nothing is published into the void at start-up. Every message goes
+through zenoh and the recorder; the run writes ``run.mcap``, ``run.rrd`` (unless
+``--no-rrd``) and ``summary.json`` to ``--out``, then checks the recording: every simulated
+step once, one pred, one params and one policy per obs, seq continuous.
+
+Nothing is lost or mixed: a folder that holds files is refused unless ``--force``; the run
+writes into a hidden folder beside ``--out`` and moves its files in only when it succeeded.
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import re
 import shutil
 import signal
 import subprocess
@@ -37,7 +41,9 @@ from hqm_twin.replay.reader import open_recording
 from hqm_twin.replay.summary import dumps, summarize
 from hqm_twin.twin.config_file import load_trainer_config
 from hqm_twin.twin.core import TwinConfig
+from hqm_twin.twin.errors import HqmError
 from hqm_twin.twin.messages import key_of
+from hqm_twin.twin.outputs import check_output, replacing_dir
 from hqm_twin.twin.trainer import TrainerConfig
 from hqm_twin.viewer.view import LiveFeed, LiveView
 
@@ -61,6 +67,12 @@ class RunOptions:
     progress: bool = True
     bus: bus.BusOptions = field(default_factory=bus.BusOptions)
     run_id: str | None = None
+    force: bool = False  # replace the files of a run already in ``out``
+
+
+# what a run writes into its folder; with --force, those of an older run that this one did
+# not write are removed, so that old and new files never sit side by side
+RUN_FILES = ("run.mcap", "run.rrd", "summary.json")
 
 
 class LiveRerun:
@@ -113,6 +125,75 @@ class LiveRerun:
         return self.view.where
 
 
+class RunError(HqmError):
+    """The run could not be completed (a role failed); nothing in ``--out`` was changed."""
+
+
+_ERROR_RE = re.compile(rb'"error"\s*:\s*([0-9.eE+-]+)')
+
+
+class RunProgress:
+    """The run's progress bar on stderr, only on a terminal: simulated time, steps per second
+    and the running whole-run error (from the twin's ``pred`` messages)."""
+
+    def __init__(self, session: Any, section: str, steps: int, dt_s: float) -> None:
+        from rich.console import Console
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+        self.console = Console(stderr=True)
+        self.enabled = self.console.is_terminal
+        self.steps, self.dt_s = steps, dt_s
+        self._sum = 0.0
+        self._n = 0
+        self._sub: Any = None
+        self._t0 = time.monotonic()
+        if not self.enabled:
+            return
+        self._sub = session.declare_subscriber(key_of(section, "pred"), self._on_pred)
+        self._p = Progress(
+            TextColumn("[bold]hqm run[/bold] " + section),
+            BarColumn(),
+            TextColumn("{task.fields[info]}"),
+            TimeElapsedColumn(),
+            console=self.console,
+            transient=True,
+        )
+        self._task = self._p.add_task("run", total=steps, info="starting SUMO")
+        self._p.start()
+
+    def _on_pred(self, sample: Any) -> None:
+        m = _ERROR_RE.search(sample.payload.to_bytes())
+        if m is not None:
+            try:
+                self._sum += float(m.group(1))
+                self._n += 1
+            except ValueError:
+                pass
+
+    @staticmethod
+    def _hms(s: float) -> str:
+        s = round(s)
+        return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
+
+    def update(self, done: int) -> None:
+        if not self.enabled or done == 0:
+            return
+        wall = time.monotonic() - self._t0
+        err = f"{100 * self._sum / self._n:5.2f} %" if self._n else "—"
+        info = (
+            f"sim {self._hms(done * self.dt_s)} / {self._hms(self.steps * self.dt_s)}  "
+            f"{done / wall:,.0f} steps/s  error {err}"
+        )
+        self._p.update(self._task, completed=done, info=info)
+
+    def close(self) -> None:
+        if not self.enabled:
+            return
+        self._p.stop()
+        if self._sub is not None:
+            self._sub.undeclare()
+
+
 def _bus_flags(o: bus.BusOptions) -> list[str]:
     """The command-line flags of a role that connects as ``o`` says."""
     out = ["--mode", o.mode]
@@ -128,10 +209,11 @@ def _bus_flags(o: bus.BusOptions) -> list[str]:
 def _bus_for_run(opts: bus.BusOptions) -> tuple[bus.BusOptions, bus.BusOptions]:
     """(options for the recorder's session, options for every other role's session).
 
-    No flags: the recorder listens on 7447 (a free loopback port if that is taken) and the
-    others connect to it. ``--listen``: the recorder listens there, the others connect to its
-    first endpoint. ``--connect`` (e.g. a router): everybody connects. ``--zenoh-config``:
-    every role uses the file, with its listen endpoints cleared for all but the recorder.
+    No flags: the recorder listens on a private loopback port (a free one, never the shared
+    default 7447) and the others connect to it. ``--listen``: the recorder listens there, the
+    others connect to its first endpoint. ``--connect`` (e.g. a router): everybody connects.
+    ``--zenoh-config``: every role uses the file, with its listen endpoints cleared for all
+    but the recorder.
     """
     if opts.config_file:
         return opts, bus.BusOptions(
@@ -142,8 +224,9 @@ def _bus_for_run(opts: bus.BusOptions) -> tuple[bus.BusOptions, bus.BusOptions]:
         return opts, bus.BusOptions(opts.mode, (first, *opts.connect), ())
     if opts.connect:
         return opts, opts
-    port = bus.DEFAULT_PORT if bus.port_free("127.0.0.1", bus.DEFAULT_PORT) else bus.free_port()
-    ep = f"tcp/127.0.0.1:{port}"
+    # a private port, never the shared default: a stray hqm publish/twin started in another
+    # terminal (they meet on 7447) cannot join this run, and two runs never meet
+    ep = f"tcp/127.0.0.1:{bus.free_port()}"
     return (
         bus.BusOptions(mode="peer", listen=(ep,)),
         bus.BusOptions(mode="peer", connect=(ep,)),
@@ -157,9 +240,22 @@ def run(opts: RunOptions, stop_event: threading.Event | None = None) -> dict[str
     scen = load_scenario(opts.scenario).with_overrides(
         duration_s=opts.duration_s, seed=opts.seed, headway_s=opts.headway_s
     )
-    out = Path(opts.out)
-    out.mkdir(parents=True, exist_ok=True)
-    mcap_path, rrd_path, summary_path = out / "run.mcap", out / "run.rrd", out / "summary.json"
+    out = check_output(opts.out, force=opts.force)
+    # everything is written to a hidden folder beside ``out`` and moved in only when the run
+    # succeeded: a run that fails leaves the previous run's files as they were
+    with replacing_dir(out, stale=RUN_FILES) as work:
+        return _run(opts, scen, out, work, t_start, stop_event)
+
+
+def _run(
+    opts: RunOptions,
+    scen: Any,
+    out: Path,
+    work: Path,
+    t_start: float,
+    stop_event: threading.Event | None,
+) -> dict[str, Any]:
+    mcap_path, rrd_path, summary_path = work / "run.mcap", work / "run.rrd", work / "summary.json"
     twin_cfg = TwinConfig(trainer=opts.trainer, seed=opts.twin_seed, close_loop=opts.close_loop)
     steps = round(scen.duration_s / scen.dt_s)
     run_id = opts.run_id or f"{scen.name}-s{scen.seed}"
@@ -193,7 +289,8 @@ def run(opts: RunOptions, stop_event: threading.Event | None = None) -> dict[str
     pub_proc: subprocess.Popen[bytes] | None = None
     tmp = Path(tempfile.mkdtemp(prefix="hqm-run-"))
     ready_key = f"hqm-ready/{uuid.uuid4().hex}"
-    err = open(tmp / "publisher.err", "wb") if not opts.progress else None
+    err = open(tmp / "publisher.err", "wb")  # shown when it fails
+    bar: RunProgress | None = None
     try:
         scen_file = tmp / f"{scen.name}.toml"
         scen_file.write_text(scen.source_text)
@@ -210,7 +307,7 @@ def run(opts: RunOptions, stop_event: threading.Event | None = None) -> dict[str
             "--summary-json", str(pub_json), "--no-summary",
             *(["--realtime", repr(opts.realtime)] if opts.realtime else []),
             *([] if opts.close_loop else ["--no-control"]),
-            *([] if opts.progress else ["--no-progress"]),
+            "--no-progress",  # the run shows its own
             *_bus_flags(connect),
         ]  # fmt: skip
         # started first: it imports and starts SUMO while the roles here come up
@@ -222,16 +319,21 @@ def run(opts: RunOptions, stop_event: threading.Event | None = None) -> dict[str
             if opts.viewer and opts.progress:
                 print(f"hqm run: viewer {viewer.where}", flush=True)
         ready = s_rec.declare_subscriber(ready_key, lambda _s: None)  # last: the barrier
+        if opts.progress:
+            bar = RunProgress(s_rec, section, steps, scen.dt_s)
+        obs_key = key_of(section, "obs")
         while pub_proc.poll() is None:
             if stop_event is not None and stop_event.wait(0.05):
                 pub_proc.send_signal(signal.SIGINT)
                 pub_proc.wait()
             elif stop_event is None:
                 time.sleep(0.05)
+            if bar is not None:
+                bar.update(recorder.counts().get(obs_key, 0))
         ready.undeclare()
         if not pub_json.exists():
-            tail = (tmp / "publisher.err").read_text()[-2000:] if not opts.progress else ""
-            raise RuntimeError(f"the publisher exited with {pub_proc.returncode}: {tail}")
+            tail = " ".join((tmp / "publisher.err").read_text()[-2000:].split())
+            raise RunError(f"the publisher exited with {pub_proc.returncode}: {tail}")
         pub_summary = json.loads(pub_json.read_text())
         n_obs = int(pub_summary.get("steps", steps))
         keys = {key_of(section, k): n_obs for k in ("obs", "pred", "params", "policy")}
@@ -250,8 +352,9 @@ def run(opts: RunOptions, stop_event: threading.Event | None = None) -> dict[str
         if pub_proc is not None and pub_proc.poll() is None:
             pub_proc.kill()
             pub_proc.wait()
-        if err is not None:
-            err.close()
+        if bar is not None:
+            bar.close()
+        err.close()
         if viewer is not None:
             viewer.close()
         s_rec.close()
@@ -281,9 +384,9 @@ def run(opts: RunOptions, stop_event: threading.Event | None = None) -> dict[str
     }
     summary["viewer"] = viewer_stats
     summary["files"] = {
-        "mcap": str(mcap_path),
-        "rrd": str(rrd_path) if opts.rrd else None,
-        "summary": str(summary_path),
+        "mcap": str(out / mcap_path.name),
+        "rrd": str(out / rrd_path.name) if opts.rrd else None,
+        "summary": str(out / summary_path.name),
     }
     summary["checks"] = _checks(summary, n_obs, rec_summary)
     summary_path.write_text(dumps(summary))
@@ -375,6 +478,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "viewer on 127.0.0.1 (serve-web)",
     )
     parser.add_argument("--no-rrd", action="store_true", help="do not write run.rrd")
+    parser.add_argument(
+        "--force", action="store_true", help="replace the run already in --out (default: refuse)"
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     bus.add_zenoh_args(parser)
 
@@ -399,7 +505,9 @@ def main(args: argparse.Namespace) -> int:
         realtime=args.realtime,
         progress=not args.quiet,
         bus=bus.options_from_args(args),
+        force=args.force,
     )
+    check_output(out, force=args.force)  # before anything starts
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

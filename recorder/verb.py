@@ -1,6 +1,6 @@
 """``hqm record --out FILE.mcap``: record every ``hqm/**`` sample until stopped.
 
-SIGINT and SIGTERM (and ``--duration``) end the recording properly: the last chunk, the
+SIGINT and SIGTERM (and ``--for S`` wall seconds) end the recording properly: the last chunk, the
 indexes, the summary and the footer are written, then a summary table is printed. A
 ``kill -9`` loses at most the last ~``--flush-interval`` seconds (see recorder/writer.py).
 """
@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import signal
 import sys
 import threading
@@ -30,6 +31,7 @@ from hqm_twin.bus.session import (
 from hqm_twin.recorder.mcap_format import count_messages
 from hqm_twin.recorder.service import Recorder
 from hqm_twin.twin.errors import UsageError
+from hqm_twin.twin.outputs import partial_name
 
 PROG = "hqm record"
 
@@ -50,7 +52,17 @@ class RecordOptions:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, metavar="FILE.mcap", help="recording to write")
     parser.add_argument("--key", default="hqm/**", metavar="KEYEXPR", help="what to record")
-    parser.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S s")
+    parser.add_argument("--key-expr", dest="key", help=argparse.SUPPRESS)
+    parser.add_argument(
+        "--for",
+        dest="duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help="stop after S wall-clock seconds (default: until Ctrl-C / SIGTERM)",
+    )
+    # the old spelling; --duration means simulated seconds everywhere else
+    parser.add_argument("--duration", dest="duration", type=float, help=argparse.SUPPRESS)
     parser.add_argument(
         "--meta",
         action="append",
@@ -85,7 +97,7 @@ def options(args: argparse.Namespace) -> RecordOptions:
     if not out.parent.exists():
         raise UsageError(f"--out {out}: directory {out.parent} does not exist")
     if args.duration is not None and not args.duration > 0:
-        raise UsageError(f"--duration must be positive, got {args.duration}")
+        raise UsageError(f"--for must be positive, got {args.duration}")
     if not args.flush_interval > 0:
         raise UsageError(f"--flush-interval must be positive, got {args.flush_interval}")
     key_expr(args.key, "--key")
@@ -138,6 +150,9 @@ def record(opts: RecordOptions) -> int:
         stop.set()
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    # --force over an existing recording: write beside it and replace it only at the end, so
+    # a recording that fails (or is killed) leaves the old file as it was
+    path = partial_name(opts.out) if opts.out.exists() else opts.out
     try:
         session = open_session(opts.bus)
         try:
@@ -146,7 +161,7 @@ def record(opts: RecordOptions) -> int:
                 run_meta.setdefault("duration", f"{opts.duration_s:g}")
             rec = Recorder(
                 session,
-                opts.out,
+                path,
                 key_expr=opts.key_expr,
                 metadata={"hqm.run": run_meta},
                 attachments=opts.attachments,
@@ -165,6 +180,16 @@ def record(opts: RecordOptions) -> int:
             summary = rec.stop()
         finally:
             session.close()
+        if path != opts.out:
+            if summary.get("error"):
+                print(f"{PROG}: {opts.out} left as it was; written: {path}", file=sys.stderr)
+            else:
+                os.replace(path, opts.out)
+                summary["path"] = str(opts.out)
+    except BaseException:
+        if path != opts.out:
+            path.unlink(missing_ok=True)
+        raise
     finally:
         for s, h in old.items():
             signal.signal(s, h)
@@ -173,7 +198,9 @@ def record(opts: RecordOptions) -> int:
         "error" if summary.get("error") and reason[0] == "duration" else reason[0]
     )
     if summary.get("error"):
-        summary["messages_in_file"] = _readable_count(opts.out, summary["messages_in_file"])
+        summary["messages_in_file"] = _readable_count(
+            Path(summary["path"]), summary["messages_in_file"]
+        )
     _print_summary(out, summary)
     if opts.summary_json is not None:
         opts.summary_json.write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n")
