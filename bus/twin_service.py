@@ -6,13 +6,20 @@ One process serves any number of sections (each with its own trainer state insid
 replay uses; only the source (a zenoh subscriber) and the sink (zenoh publishers) are live here.
 
 A periodic ``status`` message (``hqm/<name>/status``, default name ``_twin``) reports samples
-received and accepted, rejections per reason and stream events. Status is the one place a
-wall clock enters (when to send it), and it is never part of replay's comparison.
+received and accepted, rejections per reason and stream events. ``hqm/<name>/announce`` carries
+the twin's config, seed and hqm version: published at start and every ``ANNOUNCE_EVERY`` status
+intervals, and answered to any query on that key (zenoh has no retained messages: a recorder
+started later asks). ``hqm record`` stores it as the recording's ``hqm.twin`` metadata, so a
+recording made in separate terminals replays with ``--verify`` and nothing but the file.
+Status and announce are the one place a wall clock enters (when to send them), and they are
+never part of replay's comparison.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
+import json
 import logging
 import signal
 import threading
@@ -23,9 +30,17 @@ from typing import Any
 from hqm_twin.bus import session as bus
 from hqm_twin.twin.config_file import load_trainer_config
 from hqm_twin.twin.core import TwinConfig, TwinCore, drive
-from hqm_twin.twin.messages import key_of
+from hqm_twin.twin.messages import Announce, key_of
 
 log = logging.getLogger("hqm.twin")
+ANNOUNCE_EVERY = 10  # status intervals between two announcements (also at start and on query)
+
+
+def hqm_version() -> str:
+    try:
+        return importlib.metadata.version("hqm-twin")
+    except importlib.metadata.PackageNotFoundError:  # pragma: no cover - a bare checkout
+        return "unknown"
 
 
 class _Locked:
@@ -64,6 +79,10 @@ class TwinService:
         self._thread: threading.Thread | None = None
         self._status_seq = 0
         self._status_pub: Any = None
+        self._announce_pub: Any = None
+        self._announce_key = ""
+        self._announce_seq = 0
+        self._queryable: Any = None
         self._lock = threading.Lock()  # the loop's handle() and the status ticker
         self._stop_ticker = threading.Event()
         self._ticker: threading.Thread | None = None
@@ -97,18 +116,55 @@ class TwinService:
             self._status_seq += 1
         self._status_pub.put(st.encode())
 
+    def announcement(self) -> Announce:
+        """The twin's config, seed and version, as ``hqm/<name>/announce`` carries them."""
+        cfg = self.core.cfg
+        return Announce(
+            run_id=self.name,
+            section=self.name,
+            seq=self._announce_seq,
+            t=self.core.last_t,
+            dt_s=1.0,
+            role="twin",
+            hqm_version=hqm_version(),
+            key_expr=self.key_expr,
+            seed=cfg.seed,
+            config=json.dumps(cfg.to_dict(), sort_keys=True),
+        )
+
+    def publish_announcement(self) -> None:
+        with self._lock:
+            payload = self.announcement().encode()
+            self._announce_seq += 1
+        self._announce_pub.put(payload)
+
+    def _on_query(self, query: Any) -> None:
+        # retained-style: a recorder or viewer that starts after the twin asks for it
+        with self._lock:
+            payload = self.announcement().encode()
+        query.reply(self._announce_key, payload)
+
     def _tick_loop(self) -> None:
+        ticks = 0
         while not self._stop_ticker.wait(self.status_interval_s):
             self.publish_status()
+            ticks += 1
+            if ticks % ANNOUNCE_EVERY == 0:
+                self.publish_announcement()
 
     def start(self) -> TwinService:
         import zenoh
 
-        self._status_pub = self._publisher(key_of(self.name, "status", self.core.cfg.prefix))
+        prefix = self.core.cfg.prefix
+        self._status_pub = self._publisher(key_of(self.name, "status", prefix))
+        self._announce_key = key_of(self.name, "announce", prefix)
+        self._announce_pub = self._publisher(self._announce_key)
+        self._queryable = self.session.declare_queryable(self._announce_key, self._on_query)
         self._sub = self.session.declare_subscriber(
             self.key_expr, zenoh.handlers.FifoChannel(self.queue_size)
         )
-        self.publish_status()  # announce: a status with nothing received says "I am up"
+        self.publish_announcement()  # config, seed and version, for the recorders
+        self.publish_status()  # a status with nothing received says "I am up"
         self._thread = threading.Thread(target=self._run, name="hqm-twin", daemon=True)
         self._thread.start()
         self._ticker = threading.Thread(target=self._tick_loop, name="hqm-twin-status", daemon=True)
@@ -133,6 +189,9 @@ class TwinService:
             self._ticker.join(timeout=30)
         if self.error is None:
             self.publish_status()
+        if self._queryable is not None:
+            self._queryable.undeclare()
+            self._queryable = None
         for p in self._pubs.values():
             p.undeclare()
         self._pubs.clear()
@@ -155,8 +214,8 @@ def add_trainer_args(parser: argparse.ArgumentParser, seed_flag: str) -> None:
     parser.add_argument(
         "--config",
         default=None,
-        metavar="TRAINER.toml",
-        help="trainer config (examples: twin/configs/default.toml, paper.toml)",
+        metavar="NAME|FILE",
+        help="trainer config: a shipped one by name (default, paper) or a TOML file",
     )
     parser.add_argument(
         "--set",
@@ -169,7 +228,10 @@ def add_trainer_args(parser: argparse.ArgumentParser, seed_flag: str) -> None:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--key", default="hqm/*/obs", help="obs key expression to serve")
+    parser.add_argument(
+        "--key", default="hqm/*/obs", metavar="KEYEXPR", help="obs key expression to serve"
+    )
+    parser.add_argument("--key-expr", dest="key", help=argparse.SUPPRESS)
     add_trainer_args(parser, seed_flag="--seed")
     parser.add_argument(
         "--close-loop",
@@ -179,12 +241,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--name", default="_twin", help="status key hqm/<name>/status")
     parser.add_argument("--status-interval", type=float, default=1.0, metavar="S")
     parser.add_argument(
-        "--duration",
+        "--for",
+        dest="duration",
         type=float,
         default=None,
         metavar="S",
-        help="stop after S wall seconds (default: until SIGINT/SIGTERM)",
+        help="stop after S wall-clock seconds (default: until SIGINT/SIGTERM)",
     )
+    # the old spelling; --duration means simulated seconds everywhere else
+    parser.add_argument("--duration", dest="duration", type=float, help=argparse.SUPPRESS)
     bus.add_zenoh_args(parser)
 
 

@@ -12,6 +12,10 @@ decode) to tell, per key, a gap, a duplicate, a reordering or a restart (``run_i
 changed) from the normal case. The first of each kind of event on a key is logged
 (``hqm.recorder`` logger, WARNING), later ones are counted; :meth:`Recorder.stop` returns
 the figures. A payload without a readable seq counts as ``no_seq`` and is recorded anyway.
+
+A twin's announcement (``hqm/<name>/announce``: its config, seed and version) is recorded like
+any sample and also stored as the ``hqm.twin`` metadata record; at start the recorder asks
+the twins already up for theirs (a zenoh query), since zenoh keeps no retained samples.
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ from hqm_twin.recorder.writer import (
     McapRecorder,
     RecorderError,
 )
+from hqm_twin.twin.messages import Announce, MessageError, decode
 
 log = logging.getLogger("hqm.recorder")
 
@@ -206,6 +211,8 @@ class Recorder:
             flush_interval_s=flush_interval_s,
         )
         self.tracker = SeqTracker()
+        self._twin_meta_given = "hqm.twin" in (metadata or {})
+        self._announced_configs: dict[str, str] = {}
         self.error: str | None = None
         self.received = 0
         self.unwritten = 0  # samples received but not in the file (after a write error)
@@ -235,6 +242,9 @@ class Recorder:
         )
         self._drain.start()
         self._ticker.start()
+        threading.Thread(
+            target=self._ask_for_announcements, name="hqm-recorder-ask", daemon=True
+        ).start()
         self.receiving = True
         return self
 
@@ -271,6 +281,8 @@ class Recorder:
                     continue
                 publish = now if sample.timestamp is None else _sample_times(sample, now)
                 write(key, payload, now, publish)
+                if key.endswith("/announce"):
+                    self._announced(key, payload)
             except RecorderError as e:
                 self.unwritten += 1
                 if not self._write_failed:
@@ -282,6 +294,57 @@ class Recorder:
                 self.sample_errors += 1
                 if self.sample_errors == 1:
                     log.error("recorder could not write a sample: %s: %s", type(e).__name__, e)
+
+    def _announced(self, key: str, payload: bytes) -> None:
+        """A twin's announcement (config, seed, version) becomes the recording's ``hqm.twin``
+        metadata, unless the caller gave one (``hqm run``); a second twin with another
+        config gets ``hqm.twin/<name>``. Written as soon as it is heard, so a recording cut
+        by kill -9 keeps it too."""
+        try:
+            a = decode(payload, expected="announce")
+        except MessageError as e:
+            log.warning("%s: unreadable announcement: %s", key, e)
+            return
+        assert isinstance(a, Announce)
+        values = {
+            "config": a.config,
+            "seed": str(a.seed),
+            "hqm_version": a.hqm_version,
+            "key_expr": a.key_expr,
+            "announced_on": key,
+        }
+        with self._lock:
+            if self._announced_configs.get(key) == a.config:
+                return
+            first = not self._announced_configs
+            self._announced_configs[key] = a.config
+        if first and self._twin_meta_given:
+            return
+        name = "hqm.twin" if first else f"hqm.twin/{a.section}"
+        if self.writer.closed:
+            return
+        try:
+            self.writer.add_metadata(name, values)
+        except RecorderError as e:
+            log.error("cannot store the twin's announcement: %s", e)
+        else:
+            log.info("%s: twin config stored as %s metadata", key, name)
+
+    def _ask_for_announcements(self) -> None:
+        """Zenoh keeps no retained samples: ask the twins that are up already."""
+        import zenoh
+
+        first = self.key_expr.split("/", 1)[0]
+        selector = f"{first if '*' not in first else '*'}/*/announce"
+        try:
+            if not zenoh.KeyExpr(selector).intersects(zenoh.KeyExpr(self.key_expr)):
+                return
+            for reply in self.session.get(selector, timeout=5.0):
+                if reply.ok is not None:
+                    s = reply.ok
+                    self._announced(str(s.key_expr), s.payload.to_bytes())
+        except Exception as e:  # the session closed under us, a zenoh error: not fatal
+            log.debug("announce query: %s", e)
 
     def _tick_loop(self) -> None:
         period = self.writer.flush_interval_s / 10

@@ -9,6 +9,7 @@ from hqm_twin.twin.messages import (
     KINDS,
     SCHEMA_VERSION,
     TYPES,
+    Announce,
     Control,
     MessageError,
     Obs,
@@ -79,6 +80,14 @@ EXAMPLES = {
         accepted=8,
         rejected={"duplicate": 1, "nan": 1},
         events={"start": 1},
+    ),
+    "announce": Announce(
+        **COMMON,
+        role="twin",
+        hqm_version="0.1.0",
+        key_expr="hqm/*/obs",
+        seed=1,
+        config='{"seed": 1}',
     ),
 }
 

@@ -18,6 +18,7 @@ from hqm_twin.recorder.writer import McapRecorder, RecorderError
 from hqm_twin.replay.reader import open_recording
 from hqm_twin.twin.messages import (
     KINDS,
+    Announce,
     Control,
     Obs,
     Params,
@@ -44,6 +45,7 @@ def sample_messages(section: str = "s1", seq0: int = 0) -> dict[str, bytes]:
         Policy(*c, seq0 + 3, 10, 1.0, 0, 2.5, True, "", 400.0, 1800.0, 1.2, 4),
         Control(*c, seq0 + 4, 10, 1.0, 2.5, "twin"),
         Status(*c, seq0 + 5, 10, 1.0, "twin", 1, 11, 10, {"nan": 1}, {"gap": 0}),
+        Announce(*c, seq0 + 6, 10, 1.0, "twin", "0.1.0", "hqm/*/obs", 1, '{"seed": 1}'),
     ]
     return {m.KIND: m.encode() for m in msgs}
 

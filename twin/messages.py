@@ -26,7 +26,7 @@ from hqm_twin.twin.errors import HqmError
 
 SCHEMA_VERSION = 1
 SECTION_RE = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
-KINDS = ("obs", "pred", "params", "policy", "control", "status")
+KINDS = ("obs", "pred", "params", "policy", "control", "status", "announce")
 
 
 class MessageError(HqmError, ValueError):
@@ -149,6 +149,13 @@ _SPECS: dict[str, tuple[_F, ...]] = {
         _F("accepted", "int", minimum=0, doc="obs accepted and trained on"),
         _F("rejected", "counts", doc="rejected samples by reason"),
         _F("events", "counts", doc="handled stream events by kind (gap, restart ...)"),
+    ),
+    "announce": (
+        _F("role", "str", doc="who announces itself: twin"),
+        _F("hqm_version", "str", doc="hqm-twin version of the announcing process"),
+        _F("key_expr", "str", doc="the obs key expression it serves"),
+        _F("seed", "int", minimum=0, doc="seed of the trainer's draws"),
+        _F("config", "str", doc="its complete config (TwinConfig) as a JSON object in a string"),
     ),
 }
 
@@ -343,6 +350,20 @@ class Status(Message):
     events: dict[str, int] = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class Announce(Message):
+    """What a live twin says about itself on ``hqm/<name>/announce`` (at start, every
+    status interval, and to any query): enough for a recording made by separate processes to
+    be replayed with nothing but the file. ``run_id`` and ``section`` are the twin's name."""
+
+    KIND: ClassVar[str] = "announce"
+    role: str
+    hqm_version: str
+    key_expr: str
+    seed: int
+    config: str
+
+
 TYPES: dict[str, type[Message]] = {
     "obs": Obs,
     "pred": Pred,
@@ -350,6 +371,7 @@ TYPES: dict[str, type[Message]] = {
     "policy": Policy,
     "control": Control,
     "status": Status,
+    "announce": Announce,
 }
 
 _ALL_SPECS = {kind: _COMMON + spec for kind, spec in _SPECS.items()}

@@ -69,7 +69,7 @@ THETA_LABEL = {
 }
 VIEWER_ENTITY = "_viewer"
 ROLLING_WINDOW_S = 300.0  # the running error: mean of the non-null errors of the last 300 s
-_STATUS_KINDS = frozenset({"status", "control"})
+_STATUS_KINDS = frozenset({"status", "control", "announce"})
 
 TIMELINE_SIM = "sim_time"
 TIMELINE_STEP = "step"
