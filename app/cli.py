@@ -29,6 +29,11 @@ VERBS: dict[str, tuple[str, str]] = {
     "record": ("hqm_twin.recorder.verb", "record every hqm/** sample to MCAP"),
     "replay": ("hqm_twin.replay.verb", "verify, re-run or re-publish a recording"),
     "view": ("hqm_twin.viewer.view", "show a recording or a live bus in rerun"),
+    "info": ("hqm_twin.replay.info", "what a recording holds: time range, channels, metadata"),
+    "recover": (
+        "hqm_twin.recorder.recover",
+        "write a complete, indexed copy of a recording cut short (like mcap recover)",
+    ),
     "sweep": ("hqm_twin.sweep", "headway sweep in SUMO: average delay against Delta"),
     "report": ("hqm_twin.report", "reproduce the paper: errors, theta, sweep, figures"),
     "router": ("hqm_twin.router", "a zenoh router for runs across machines"),

@@ -564,3 +564,136 @@ def count_messages(path: str | os.PathLike[str]) -> int | None:
             return counter.messages
     except (OSError, FormatError):
         return None
+
+
+# ----------------------------------------------------------------------------- recovery
+def chunk_header(f: BinaryIO, offset: int) -> tuple[str, int, int]:
+    """(compression, compressed size, uncompressed size) of the chunk record at ``offset``."""
+    f.seek(offset + 9)
+    head = f.read(CHUNK_HEAD.size + 4)
+    _start, _end, usize, _crc = CHUNK_HEAD.unpack_from(head, 0)
+    (clen,) = _U32.unpack_from(head, CHUNK_HEAD.size)
+    compression = f.read(clen).decode("utf-8", "replace")
+    (rlen,) = _U64.unpack(f.read(8))
+    return compression, rlen, usize
+
+
+class _Collector:
+    """A :class:`ScanSink` that keeps every record a copy needs, in file order."""
+
+    def __init__(self) -> None:
+        self.header: Header | None = None
+        self.schemas: dict[int, Schema] = {}
+        self.channels: dict[int, Channel] = {}
+        self.metadata: list[Metadata] = []
+        self.attachments: list[Attachment] = []
+        self.segments: list[tuple[int, int, bool]] = []
+        self.messages = 0
+
+    def add(self, rec: Any) -> None:
+        if isinstance(rec, Header):
+            self.header = rec
+        elif isinstance(rec, Schema):
+            self.schemas.setdefault(rec.id, rec)
+        elif isinstance(rec, Channel):
+            self.channels.setdefault(rec.id, rec)
+        elif isinstance(rec, Metadata):
+            self.metadata.append(rec)
+        elif isinstance(rec, Attachment):
+            self.attachments.append(rec)
+
+    def count(self, cid: int, log_time: int) -> None:
+        self.messages += 1
+
+    def segment(self, offset: int, length: int, chunk: bool) -> None:
+        self.segments.append((offset, length, chunk))
+
+
+@dataclass(frozen=True)
+class RecoverResult:
+    """What :func:`recover` copied, and what it could not read."""
+
+    messages: int
+    chunks: int
+    channels: int
+    schemas: int
+    metadata: int
+    attachments: int
+    complete_before: bool  # the source had a footer (the copy is a re-indexed copy)
+    reason: str  # why the source's tail was unreadable (empty when it was whole)
+    bytes_read: int
+    file_size: int
+
+    @property
+    def bytes_lost(self) -> int:
+        return self.file_size - self.bytes_read
+
+
+def recover(src: BinaryIO, size: int, dst: BinaryIO, note: dict[str, str]) -> RecoverResult:
+    """Copy every readable record of ``src`` (complete, cut short or damaged) to ``dst`` as a
+    complete, indexed MCAP file: schemas, channels, metadata and attachments as they were,
+    every message of every complete chunk with its log time, publish time and sequence, one
+    chunk per source chunk, then a ``hqm.recover`` metadata record (``note`` plus what was
+    recovered), the summary and the footer — what ``mcap recover`` does. Raises
+    :class:`FormatError` when not even the header can be read."""
+    problem = magic_problem(src.read(8), size)
+    if problem is not None:
+        raise FormatError(problem)
+    c = _Collector()
+    end = scan(src, size, c)
+    header = c.header or Header("", "")
+    out = McapFile(dst, profile=header.profile, library=header.library)
+    schema_ids = {0: 0}
+    for old_id, s in sorted(c.schemas.items()):
+        schema_ids[old_id] = out.register_schema(s.name, s.encoding, s.data)
+    channel_ids: dict[int, int] = {}
+    for old_id, ch in sorted(c.channels.items()):
+        channel_ids[old_id] = out.register_channel(
+            ch.topic, ch.message_encoding, schema_ids.get(ch.schema_id, 0), ch.metadata
+        )
+    for m in c.metadata:
+        out.add_metadata(m.name, dict(m.metadata))
+    for a in c.attachments:
+        out.add_attachment(a.create_time, a.log_time, a.name, a.media_type, bytes(a.data))
+    messages = chunks = 0
+    for offset, length, is_chunk in c.segments:
+        src.seek(offset + 9)
+        body = src.read(length)
+        if is_chunk:
+            data = chunk_records(body)
+            for op, s, _e in inner_records(data):
+                if op == OP_MESSAGE:
+                    cid, seq, lt, pt = MESSAGE_HEAD.unpack_from(data, s)
+                    out.add_message(channel_ids[cid], lt, data[s + MESSAGE_BODY : _e], pt, seq)
+                    messages += 1
+            chunks += out.end_chunk()
+        else:
+            cid, seq, lt, pt = MESSAGE_HEAD.unpack_from(body, 0)
+            out.add_message(channel_ids[cid], lt, body[MESSAGE_BODY:], pt, seq)
+            messages += 1
+    chunks += out.end_chunk()
+    result = RecoverResult(
+        messages=messages,
+        chunks=chunks,
+        channels=len(channel_ids),
+        schemas=len(c.schemas),
+        metadata=len(c.metadata),
+        attachments=len(c.attachments),
+        complete_before=end.footer,
+        reason=end.reason,
+        bytes_read=end.pos,
+        file_size=size,
+    )
+    out.add_metadata(
+        "hqm.recover",
+        {
+            **note,
+            "messages": str(messages),
+            "source_complete": str(end.footer).lower(),
+            "source_bytes": str(size),
+            "source_bytes_unreadable": str(result.bytes_lost),
+            "reason": end.reason,
+        },
+    )
+    out.finish()
+    return result

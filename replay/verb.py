@@ -10,9 +10,12 @@
   what-if re-run: the same observations through another trainer config, written as a new
   recording (obs copied verbatim with their log times, the new twin outputs stamped with the
   log time of the obs that caused them) plus its own ``summary.json`` beside it.
-* ``hqm replay FILE.mcap --publish [--rate R | --rate max] [--start-offset S] [--topics K ...]``
-  — the recorded samples back on zenoh with their original spacing scaled by 1/R (``max``:
-  no waiting; reliable with blocking congestion control, so nothing is lost).
+* ``hqm replay FILE.mcap --publish [--rate R | --rate max] [--start-offset S] [--key K ...]
+  [--loop] [--prefix P | --remap FROM=TO]`` — the recorded samples back on zenoh, paced by
+  simulated time (each message's ``t · dt_s``): ``--rate 1`` is one simulated second per
+  second, ``--rate 60`` a minute per second, ``max`` no waiting (reliable with blocking
+  congestion control, so nothing is lost). ``--loop`` starts again at the end; ``--prefix``
+  and ``--remap`` rewrite the keys, so a recording replays beside a live twin unmixed.
 
 A recording without a footer (a killed recorder, a cut copy) is read as far as it goes: replay
 says how many messages and which time range it recovered, and goes on.
@@ -23,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import sys
 import time
 from collections.abc import Iterable, Iterator
@@ -37,7 +41,8 @@ from hqm_twin.replay.summary import dumps, summarize
 from hqm_twin.twin.config_file import load_trainer_config
 from hqm_twin.twin.core import TwinConfig, TwinCore, drive
 from hqm_twin.twin.errors import HqmError, UsageError
-from hqm_twin.twin.messages import MessageError, decode
+from hqm_twin.twin.messages import Announce, MessageError, decode
+from hqm_twin.twin.outputs import check_output, replacing_file, same_file
 
 TWIN_KINDS = ("pred", "params", "policy")
 
@@ -47,17 +52,32 @@ class ReplayError(HqmError):
 
 
 def twin_config_of(rec: Recording) -> TwinConfig:
+    """The twin that made the recording: its ``hqm.twin`` metadata (``hqm run``, or what a
+    live twin announced to ``hqm record``), else the first announcement in the stream."""
     meta = rec.metadata.get("hqm.twin")
     if not meta or "config" not in meta:
+        meta = _announced(rec)
+    if not meta or "config" not in meta:
         raise ReplayError(
-            f"{rec.path}: no hqm.twin metadata (twin config and seed); it was not recorded by "
-            "hqm run — pass --config/--seed to say which twin to replay"
+            f"{rec.path}: no hqm.twin metadata and no twin announcement (config and seed) in "
+            "it — pass --config/--seed to say which twin to replay"
         )
     try:
         cfg = TwinConfig.from_dict(json.loads(meta["config"]))
     except (ValueError, TypeError) as e:
         raise ReplayError(f"{rec.path}: hqm.twin config unreadable: {e}") from None
     return cfg
+
+
+def _announced(rec: Recording) -> dict[str, str] | None:
+    for m in rec.messages([c.topic for c in rec.channels.values() if c.kind == "announce"]):
+        try:
+            a = decode(m.data, expected="announce")
+        except MessageError:
+            continue
+        assert isinstance(a, Announce)
+        return {"config": a.config, "seed": str(a.seed)}
+    return None
 
 
 def obs_source(rec: Recording) -> Iterator[tuple[str, bytes]]:
@@ -135,7 +155,9 @@ def verify(path: str | Path, config: TwinConfig | None = None) -> VerifyResult:
         {t for t in set(recorded) | set(replayed) if t.rsplit("/", 1)[-1] in TWIN_KINDS}
     )
     # a recording cut by kill -9 holds fewer twin outputs than its obs make: compare what it has
-    cut = not rec.complete
+    # ... and so does a complete copy that `hqm recover` made of such a recording
+    recovered = rec.metadata.get("hqm.recover", {})
+    cut = not rec.complete or recovered.get("source_complete") == "false"
     for topic in topics:
         r, p = recorded.get(topic, []), replayed.get(topic, [])
         n = min(len(r), len(p)) if cut else max(len(r), len(p))
@@ -161,14 +183,44 @@ def verify(path: str | Path, config: TwinConfig | None = None) -> VerifyResult:
     )
 
 
-def what_if(
-    path: str | Path, out: str | Path, config: TwinConfig, *, note: str = ""
-) -> dict[str, Any]:
-    """What-if: the recorded obs through ``config``; a new recording + summary.json."""
-
-    rec = open_recording(path)
+def what_if_outputs(path: str | Path, out: str | Path) -> list[Path]:
+    """The files a what-if into ``out`` writes: the recording, ``<stem>.summary.json``, and
+    ``summary.json`` when the recording is a ``run.mcap`` or lives in another folder."""
     out = Path(out)
+    files = [out, out.parent / (out.stem + ".summary.json")]
+    if out.name == "run.mcap" or not same_file(out.parent, Path(path).parent):
+        files.append(out.parent / "summary.json")
+    return files
+
+
+def what_if(
+    path: str | Path,
+    out: str | Path,
+    config: TwinConfig,
+    *,
+    note: str = "",
+    force: bool = False,
+) -> dict[str, Any]:
+    """What-if: the recorded obs through ``config``; a new recording + summary.json.
+
+    ``out`` must not be the input; an existing output is refused unless ``force``. Every
+    file is written under a temporary name and renamed when the what-if succeeded."""
+    out = Path(out)
+    files = what_if_outputs(path, out)
+    check_output(out, inputs=[path], force=force, also=files[1:])
+    rec = open_recording(path)
     out.parent.mkdir(parents=True, exist_ok=True)
+    with replacing_file(out) as tmp:
+        summary = _what_if(rec, path, tmp, config, note)
+    for f in files[1:]:
+        with replacing_file(f) as tmp:
+            tmp.write_text(dumps(summary))
+    return summary
+
+
+def _what_if(
+    rec: Recording, path: str | Path, out: Path, config: TwinConfig, note: str
+) -> dict[str, Any]:
     meta = {k: dict(v) for k, v in rec.metadata.items() if k not in ("hqm.twin", "hqm.recorder")}
     meta["hqm.twin"] = {
         "config": json.dumps(config.to_dict(), sort_keys=True),
@@ -205,9 +257,6 @@ def what_if(
         "events": dict(core.events),
         "accepted": core.accepted,
     }
-    (out.parent / (out.stem + ".summary.json")).write_text(dumps(summary))
-    if out.name == "run.mcap" or out.parent != Path(path).parent:
-        (out.parent / "summary.json").write_text(dumps(summary))
     return summary
 
 
@@ -220,6 +269,40 @@ def _matches(topic: str, patterns: list[str]) -> bool:
     return any(k.intersects(zenoh.KeyExpr(p)) for p in patterns)
 
 
+_T_RE = re.compile(rb'"t"\s*:\s*(\d+)\s*[,}]')
+_DT_RE = re.compile(rb'"dt_s"\s*:\s*([0-9.eE+-]+)\s*[,}]')
+
+
+def sim_time_s(payload: bytes) -> float | None:
+    """t · dt_s of a payload [s of simulated time], or None when it carries no step."""
+    mt = _T_RE.search(payload)
+    md = _DT_RE.search(payload)
+    if mt is None or md is None:
+        return None
+    try:
+        return int(mt.group(1)) * float(md.group(1))
+    except ValueError:
+        return None
+
+
+def parse_remap(text: str) -> tuple[str, str]:
+    """``--remap FROM=TO``: a leading key prefix and its replacement (``hqm=replay``)."""
+    src, sep, dst = text.partition("=")
+    src, dst = src.strip().strip("/"), dst.strip().strip("/")
+    if not sep or not src or not dst:
+        raise UsageError(f"--remap {text!r}: expected FROM=TO, e.g. hqm=replay")
+    bus.key_expr(dst, "--remap")
+    return src, dst
+
+
+def remap_key(topic: str, rules: Iterable[tuple[str, str]]) -> str:
+    """``topic`` with the first matching leading prefix replaced (whole chunks only)."""
+    for src, dst in rules:
+        if topic == src or topic.startswith(src + "/"):
+            return dst + topic[len(src) :]
+    return topic
+
+
 def publish(
     session: Any,
     path: str | Path,
@@ -228,45 +311,76 @@ def publish(
     start_offset_s: float = 0.0,
     topics: Iterable[str] = (),
     wait_subscribers_s: float = 5.0,
+    loop: bool = False,
+    remap: Iterable[tuple[str, str]] = (),
+    stop: Any = None,
 ) -> dict[str, Any]:
-    """Put the recorded samples back on ``session``; ``rate=None`` is as fast as possible."""
+    """Put the recorded samples back on ``session``, paced by simulated time.
+
+    ``rate`` is simulated seconds per wall second (1: as the simulation ran in real time;
+    None: as fast as the bus takes it). A message's simulated time is its ``t · dt_s``; one
+    without a step goes out with the message before it. ``start_offset_s`` skips the first
+    simulated seconds. ``loop`` starts again at the end until ``stop`` (a
+    :class:`threading.Event`) is set or Ctrl-C. ``remap`` rewrites leading key prefixes
+    (``[("hqm", "replay")]``: ``replay/<section>/<kind>``), so a recording can be replayed
+    beside a live twin without mixing."""
     import zenoh
 
     rec = open_recording(path)
     pats = list(topics)
+    rules = list(remap)
     pubs: dict[str, Any] = {}
-    sent = 0
-    t_first: int | None = None
+    sent = passes = 0
     t0 = time.perf_counter()
-    for m in rec.messages():
-        if not _matches(m.topic, pats):
-            continue
-        if t_first is None:
-            t_first = m.log_time_ns
-        rel = (m.log_time_ns - t_first) / 1e9
-        if rel < start_offset_s:
-            continue
-        pub = pubs.get(m.topic)
-        if pub is None:
-            pub = session.declare_publisher(
-                m.topic,
-                reliability=zenoh.Reliability.RELIABLE,
-                congestion_control=zenoh.CongestionControl.BLOCK,
-            )
-            pubs[m.topic] = pub
-            bus.wait_matching(pub, wait_subscribers_s)
-        if rate is not None:
-            due = (rel - start_offset_s) / rate
-            lag = due - (time.perf_counter() - t0)
-            if lag > 0:
-                time.sleep(lag)
-        pub.put(m.data)
-        sent += 1
+    first_sim: float | None = None
+    while True:
+        passes += 1
+        pass_start = time.perf_counter()
+        sim = None
+        for m in rec.messages():
+            if not _matches(m.topic, pats):
+                continue
+            st = sim_time_s(m.data)
+            if st is not None:
+                sim = st
+            if sim is None:
+                sim_rel = 0.0
+            else:
+                if first_sim is None:
+                    first_sim = sim
+                sim_rel = sim - first_sim
+            if sim_rel < start_offset_s:
+                continue
+            key = remap_key(m.topic, rules)
+            pub = pubs.get(key)
+            if pub is None:
+                pub = session.declare_publisher(
+                    key,
+                    reliability=zenoh.Reliability.RELIABLE,
+                    congestion_control=zenoh.CongestionControl.BLOCK,
+                )
+                pubs[key] = pub
+                bus.wait_matching(pub, wait_subscribers_s)
+            if rate is not None:
+                lag = (sim_rel - start_offset_s) / rate - (time.perf_counter() - pass_start)
+                if lag > 0:
+                    if stop is not None:
+                        if stop.wait(lag):
+                            break
+                    else:
+                        time.sleep(lag)
+            if stop is not None and stop.is_set():
+                break
+            pub.put(m.data)
+            sent += 1
+        if not loop or (stop is not None and stop.is_set()) or sent == 0:
+            break
     for p in pubs.values():
         p.undeclare()
     return {
         "sent": sent,
         "topics": len(pubs),
+        "passes": passes,
         "wall_s": time.perf_counter() - t0,
         "recovery": rec.recovery.describe(),
     }
@@ -297,7 +411,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--out", metavar="NEW.mcap", help="what-if re-run into a new recording")
     g.add_argument("--publish", action="store_true", help="put the recording back on zenoh")
     g.add_argument("--info", action="store_true", help="what the file holds and what was lost")
-    parser.add_argument("--config", metavar="TRAINER.toml", help="trainer config (with --out)")
+    parser.add_argument(
+        "--force", action="store_true", help="with --out: overwrite an existing output"
+    )
+    parser.add_argument(
+        "--config",
+        metavar="NAME|FILE",
+        help="trainer config with --out: a shipped one by name (default, paper) or a TOML file",
+    )
     parser.add_argument(
         "--set",
         action="append",
@@ -306,11 +427,44 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="override one trainer knob (with --out; repeatable)",
     )
     parser.add_argument("--seed", type=int, default=None, help="twin seed override")
-    parser.add_argument(
-        "--rate", type=parse_rate, default=1.0, help="replay speed factor > 0, or 'max'"
+    pub = parser.add_argument_group("--publish")
+    pub.add_argument(
+        "--rate",
+        type=parse_rate,
+        default=1.0,
+        help="simulated seconds per wall second (1: the simulation's own pace), or 'max'",
     )
-    parser.add_argument("--start-offset", type=float, default=0.0, metavar="S")
-    parser.add_argument("--topics", nargs="+", default=[], metavar="KEYEXPR")
+    pub.add_argument(
+        "--start-offset",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="skip the first S simulated seconds",
+    )
+    pub.add_argument(
+        "--key",
+        nargs="+",
+        action="extend",
+        default=[],
+        metavar="KEYEXPR",
+        help="only these key expressions (default: everything recorded)",
+    )
+    pub.add_argument("--topics", nargs="+", action="extend", dest="key", help=argparse.SUPPRESS)
+    pub.add_argument("--loop", action="store_true", help="start again at the end, until Ctrl-C")
+    pub.add_argument(
+        "--remap",
+        action="append",
+        default=[],
+        metavar="FROM=TO",
+        help="rewrite a leading key prefix, e.g. hqm=replay (repeatable)",
+    )
+    pub.add_argument(
+        "--prefix",
+        default=None,
+        metavar="P",
+        help="publish on P/<section>/<kind> instead of hqm/...: beside a live twin "
+        "without mixing (same as --remap hqm=P)",
+    )
     bus.add_zenoh_args(parser)
 
 
@@ -364,7 +518,7 @@ def main(args: argparse.Namespace) -> int:
         return 1
     if args.out:
         cfg = _config_for(args, args.file)
-        s = what_if(args.file, args.out, cfg)
+        s = what_if(args.file, args.out, cfg, force=args.force)
         e = s["error"]
         wr = e["whole_run"]
         print(
@@ -373,19 +527,32 @@ def main(args: argparse.Namespace) -> int:
         )
         return 0
     if args.publish:
-        topics = [bus.key_expr(k, "--topics") for k in args.topics]
+        topics = [bus.key_expr(k, "--key") for k in args.key]
+        rules = [parse_remap(r) for r in args.remap]
+        if args.prefix:
+            rules.append(parse_remap(f"hqm={args.prefix}"))
+        if args.start_offset < 0 or not math.isfinite(args.start_offset):
+            raise UsageError(f"--start-offset {args.start_offset}: expected seconds >= 0")
+        open_recording(args.file)  # a bad file fails before zenoh starts
         with bus.open_session(bus.options_from_args(args)) as session:
-            s = publish(
-                session,
-                args.file,
-                rate=args.rate,
-                start_offset_s=args.start_offset,
-                topics=topics,
-            )
+            try:
+                s = publish(
+                    session,
+                    args.file,
+                    rate=args.rate,
+                    start_offset_s=args.start_offset,
+                    topics=topics,
+                    loop=args.loop,
+                    remap=rules,
+                )
+            except KeyboardInterrupt:
+                print("hqm replay: interrupted", file=sys.stderr)
+                return 130
             bus.linger()
+        loops = f", {s['passes']} passes" if args.loop else ""
         print(
             f"published {s['sent']} messages on {s['topics']} keys in "
-            f"{s['wall_s']:.2f} s ({s['recovery']})"
+            f"{s['wall_s']:.2f} s{loops} ({s['recovery']})"
         )
         return 0
     raise UsageError("give one of --verify, --out, --publish, --info")

@@ -19,7 +19,9 @@ USAGE = [
     (["record", "--out", "{tmp}/x.mcap", "--key", "hqm//x", "--duration", "1"], "--key"),
     (["replay", str(GOLDEN), "--publish", "--rate", "fast"], "--rate"),
     (["replay", str(GOLDEN), "--publish", "--rate", "-1"], "--rate"),
-    (["replay", str(GOLDEN), "--publish", "--topics", "hqm//x"], "--topics 'hqm//x'"),
+    (["replay", str(GOLDEN), "--publish", "--key", "hqm//x"], "--key 'hqm//x'"),
+    # the old spelling still works (a hidden alias)
+    (["replay", str(GOLDEN), "--publish", "--topics", "hqm//x"], "--key 'hqm//x'"),
     (["replay", "{tmp}/missing.mcap", "--verify"], "no such file"),
     (["view", "{tmp}/missing.mcap", "--save", "{tmp}/x.rrd"], "no such file"),
     (["view"], "FILE.mcap, or --live"),

@@ -1,0 +1,71 @@
+"""``hqm replay --publish`` paced by simulated time, with --loop and a key prefix."""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+import zenoh
+from hqm_twin.bus import session as bus
+from hqm_twin.replay.verb import publish, remap_key
+from zenoh_util import loopback_pair
+
+GOLDEN = Path(__file__).parent / "golden" / "run.mcap"  # 180 simulated s, 0.5 s of log time
+
+
+class Stamped:
+    def __init__(self, session, key_expr: str) -> None:
+        self.got: list[tuple[str, float]] = []
+        self.cv = threading.Condition()
+        self.sub = session.declare_subscriber(key_expr, self._on)
+
+    def _on(self, s) -> None:
+        with self.cv:
+            self.got.append((str(s.key_expr), time.monotonic()))
+            self.cv.notify_all()
+
+    def wait(self, n: int, timeout: float = 30.0) -> bool:
+        with self.cv:
+            return self.cv.wait_for(lambda: len(self.got) >= n, timeout)
+
+
+def test_rate_is_simulated_seconds_per_second_and_prefix_keeps_apart() -> None:
+    listen, connect = loopback_pair()
+    with zenoh.open(bus.make_config(listen)) as s_sub, zenoh.open(bus.make_config(connect)) as s:
+        replayed = Stamped(s_sub, "replay/**")
+        live = Stamped(s_sub, "hqm/**")
+        # 180 simulated seconds at 60 simulated s per s: about 3 s (the recording's own log
+        # times span 0.5 s: pacing by them would take 0.05 s)
+        r = publish(s, GOLDEN, rate=60.0, topics=["hqm/*/obs"], remap=[("hqm", "replay")])
+        assert r["sent"] == 180
+        assert replayed.wait(180)
+        obs = [t for k, t in replayed.got if k == "replay/stationary/obs"]
+        assert len(obs) == 180
+        span = obs[-1] - obs[0]
+        assert 179 / 60 * 0.9 < span < 179 / 60 + 1.5, span
+        assert not live.got  # nothing on hqm/**: a live twin beside it sees nothing
+
+
+def test_loop_starts_again_until_stopped() -> None:
+    listen, connect = loopback_pair()
+    with zenoh.open(bus.make_config(listen)) as s_sub, zenoh.open(bus.make_config(connect)) as s:
+        got = Stamped(s_sub, "hqm/*/obs")
+        stop = threading.Event()
+
+        def stopper() -> None:
+            got.wait(400, timeout=60)
+            stop.set()
+
+        th = threading.Thread(target=stopper)
+        th.start()
+        r = publish(s, GOLDEN, rate=None, topics=["hqm/*/obs"], loop=True, stop=stop)
+        th.join()
+        assert r["passes"] >= 3 and r["sent"] >= 400
+
+
+def test_remap_rewrites_whole_leading_chunks_only() -> None:
+    rules = [("hqm", "replay")]
+    assert remap_key("hqm/s1/obs", rules) == "replay/s1/obs"
+    assert remap_key("hqmx/s1/obs", rules) == "hqmx/s1/obs"
+    assert remap_key("hqm/s1/obs", [("hqm/s1", "hqm/s1-replay")]) == "hqm/s1-replay/obs"
