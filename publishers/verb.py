@@ -196,6 +196,7 @@ class _Progress:
     """A rich progress bar, refreshed at most every 0.2 s (cheap at full speed)."""
 
     def __init__(self, total: int, section: str) -> None:
+        from rich.console import Console
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
 
         self._p = Progress(
@@ -205,6 +206,7 @@ class _Progress:
             "{task.fields[info]}",
             TimeElapsedColumn(),
             transient=False,
+            console=Console(stderr=True),  # progress on stderr, results on stdout
         )
         self._task = self._p.add_task(f"publish {section}", total=total, info="")
         self._p.start()
@@ -295,7 +297,7 @@ def main(args: argparse.Namespace) -> int:
             scenario,
             realtime=args.realtime,
             control=not args.no_control,
-            progress=not args.no_progress,
+            progress=not args.no_progress and console.is_terminal,
             run_id=args.run_id,
             wait_subscribers_s=args.wait_subscribers,
             ready_key=args.ready_key,
@@ -304,7 +306,7 @@ def main(args: argparse.Namespace) -> int:
     if args.summary_json:
         Path(args.summary_json).write_text(json.dumps(s, indent=2, default=str) + "\n")
     if not args.no_summary:
-        _print_summary(console, s)
+        _print_summary(Console(), s)  # the result, on stdout
     return 130 if s.get("interrupted") else 0
 
 
@@ -319,7 +321,11 @@ def _print_summary(console: Any, s: dict[str, Any]) -> None:
         ("vehicles in (human/cav)", f"{vin.get('human', 0)} / {vin.get('cav', 0)}"),
         ("vehicles out (human/cav)", f"{vout.get('human', 0)} / {vout.get('cav', 0)}"),
         ("messages (obs)", s["messages"]["obs"]),
-        ("control accepted / rejected", f"{s['control']['accepted']} / {s['control']['rejected']}"),
+        (
+            "control accepted / rejected",
+            f"{s['control']['accepted']} / "
+            + (", ".join(f"{k} {v}" for k, v in s["control"]["rejected"].items()) or "0"),
+        ),
         ("collisions", s.get("collisions", 0)),
         ("teleports", s.get("teleports", 0)),
         ("wall time", f"{s['wall_s']:.2f} s"),

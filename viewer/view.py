@@ -5,7 +5,7 @@ Verbs::
     hqm view run.mcap [whatif.mcap ...] [--save OUT.rrd] [--spawn | --connect-viewer [URL]
                                                           | --serve-web]
     hqm view --live [--save OUT.rrd] [--spawn | --connect-viewer [URL] | --serve-web]
-                    [--duration S] [--max-messages N] [zenoh flags]
+                    [--for S] [--max-messages N] [zenoh flags]
 
 ``--save`` alone writes the .rrd headless; with a viewer flag it does both. No flag at all:
 spawn a native viewer (which needs a display).
@@ -657,12 +657,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--name", default=None, help="recording name")
     live = parser.add_argument_group("live")
     live.add_argument(
-        "--duration",
+        "--for",
+        dest="duration",
         type=float,
         default=None,
         metavar="S",
-        help="stop the live view after S seconds",
+        help="stop the live view after S wall-clock seconds",
     )
+    live.add_argument("--duration", dest="duration", type=float, help=argparse.SUPPRESS)
     live.add_argument(
         "--max-messages",
         type=int,
@@ -670,7 +672,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="N",
         help="stop the live view after N samples",
     )
-    live.add_argument("--key-expr", default="hqm/**", help="zenoh key expression")
+    live.add_argument(
+        "--key", dest="key_expr", default="hqm/**", metavar="KEYEXPR", help="what to show live"
+    )
+    live.add_argument("--key-expr", dest="key_expr", help=argparse.SUPPRESS)
     live.add_argument(
         "--file-flush",
         type=float,
