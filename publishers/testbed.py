@@ -52,6 +52,7 @@ from pathlib import Path
 from typing import Any
 
 from hqm_twin.publishers import demand as demand_mod
+from hqm_twin.publishers import sumo_files
 from hqm_twin.publishers.network import DROP_NODE, build_network
 from hqm_twin.publishers.scenario import Scenario
 from hqm_twin.twin.messages import Obs
@@ -121,12 +122,18 @@ class Testbed:
         run_id: str | None = None,
         additional_files: Sequence[str | Path] = (),
         sumo_args: Sequence[str] = (),
+        files_dir: str | Path | None = None,
+        fcd: bool = False,
+        tripinfo: bool = False,
     ) -> None:
         self.scenario = scenario
         self.run_id = run_id or f"{scenario.section}-s{scenario.seed}"
         self.headway_s = float(scenario.headway_s)
         self._additional = [str(p) for p in additional_files]
         self._extra_args = list(sumo_args)
+        # a run folder: net, routes, sumo.sumocfg, sumo.log (+ fcd.xml, tripinfo.xml) in it
+        self.files_dir = None if files_dir is None else Path(files_dir)
+        self._outputs = {"fcd": fcd, "tripinfo": tripinfo}
         self._workdir: Path | None = None
         self._started = False
         self._closed = False
@@ -172,13 +179,18 @@ class Testbed:
         sc = self.scenario
         net = build_network(sc.road, sc.speed_kmh(0.0) / 3.6)
         self._workdir = Path(tempfile.mkdtemp(prefix="hqm-testbed-"))
-        routes = self._workdir / "demand.rou.xml"
+        routes = (self.files_dir or self._workdir) / sumo_files.ROUTES
+        routes.parent.mkdir(parents=True, exist_ok=True)
         self.demand = demand_mod.write_routes(sc, routes)
         self._platoons = [
             _Platoon(k, [f"p{k}.{j}" for j in range(self.demand.platoon_size)])
             for k in range(len(self.demand.platoon_departs))
         ]
         self.sumo_cmd = sumo_command(sc, net.net, routes, self._additional) + self._extra_args
+        if self.files_dir is not None:
+            self.sumo_cmd = sumo_files.prepare(
+                self.sumo_cmd, sc, net.net, self.files_dir, **self._outputs
+            )
         try:
             libsumo.start(self.sumo_cmd)
         except Exception:

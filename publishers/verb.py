@@ -114,6 +114,9 @@ def publish(
     stop_event: threading.Event | None = None,
     wait_subscribers_s: float = 3.0,
     ready_key: str | None = None,
+    sumo_dir: str | Path | None = None,
+    fcd: bool = False,
+    tripinfo: bool = False,
 ) -> dict[str, Any]:
     """Run the testbed of ``scenario`` and publish every obs on ``session``; the summary."""
     import zenoh
@@ -142,7 +145,7 @@ def publish(
     wall0 = time.perf_counter()
     bar = _Progress(scenario.steps, scenario.section) if progress else None
     try:
-        with Testbed(scenario, run_id=run_id) as tb:
+        with Testbed(scenario, run_id=run_id, files_dir=sumo_dir, fcd=fcd, tripinfo=tripinfo) as tb:
             t_start = time.monotonic()
             while not tb.done:
                 if stop_event is not None and stop_event.is_set():
@@ -252,6 +255,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument(
+        "--sumo-dir",
+        default=None,
+        metavar="DIR",
+        help="write the net, the routes, sumo.sumocfg and sumo.log (SUMO's warnings) to DIR",
+    )
+    parser.add_argument("--fcd", action="store_true", help="with --sumo-dir: SUMO's fcd.xml")
+    parser.add_argument(
+        "--tripinfo", action="store_true", help="with --sumo-dir: SUMO's tripinfo.xml"
+    )
+    parser.add_argument(
         "--synthetic",
         type=int,
         default=None,
@@ -286,6 +299,8 @@ def main(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario).with_args(args)
     if args.realtime is not None and not args.realtime > 0:
         raise UsageError("--realtime: expected a factor > 0")
+    if (args.fcd or args.tripinfo) and not args.sumo_dir:
+        raise UsageError("--fcd and --tripinfo write into --sumo-dir DIR: give it")
     opts = options_from_args(args)
     console.print(
         f"publishing [bold]{scenario.section}[/bold] ({scenario.steps} steps, seed "
@@ -301,6 +316,9 @@ def main(args: argparse.Namespace) -> int:
             run_id=args.run_id,
             wait_subscribers_s=args.wait_subscribers,
             ready_key=args.ready_key,
+            sumo_dir=args.sumo_dir,
+            fcd=args.fcd,
+            tripinfo=args.tripinfo,
         )
         linger()
     if args.summary_json:

@@ -82,6 +82,10 @@ def versions() -> dict[str, str]:
 def media_type_of(name: str) -> str:
     if name.lower().endswith(".toml"):
         return "application/toml"
+    if name.lower().endswith((".xml", ".sumocfg")):
+        return "application/xml"
+    if name.lower().endswith(".log"):
+        return "text/plain"
     guessed, _ = mimetypes.guess_type(name)
     return guessed or "application/octet-stream"
 
@@ -261,6 +265,19 @@ class McapRecorder:
                 raise RecorderError(f"{self.path}: recorder is closed")
             try:
                 self._writer.add_metadata(name, string_map(values))
+            except OSError as e:
+                raise RecorderError(f"cannot write {self.path}: {e.strerror or e}") from None
+
+    def add_attachment(self, name: str, data: bytes, media_type: str | None = None) -> None:
+        """An attachment written now (files that exist only once the run is under way)."""
+        with self._lock:
+            if self.closed:
+                raise RecorderError(f"{self.path}: recorder is closed")
+            now = time.time_ns()
+            try:
+                self._writer.add_attachment(
+                    now, now, name, media_type or media_type_of(name), bytes(data)
+                )
             except OSError as e:
                 raise RecorderError(f"cannot write {self.path}: {e.strerror or e}") from None
 
