@@ -34,6 +34,7 @@ from typing import Any
 
 from hqm_twin.bus import session as bus
 from hqm_twin.bus.twin_service import TwinService, add_trainer_args
+from hqm_twin.publishers import sumo_files
 from hqm_twin.publishers.scenario import add_scenario_args, load_scenario
 from hqm_twin.recorder.service import Recorder
 from hqm_twin.recorder.writer import versions
@@ -68,11 +69,15 @@ class RunOptions:
     bus: bus.BusOptions = field(default_factory=bus.BusOptions)
     run_id: str | None = None
     force: bool = False  # replace the files of a run already in ``out``
+    fcd: bool = False  # SUMO's fcd.xml into the run folder
+    tripinfo: bool = False  # SUMO's tripinfo.xml into the run folder
 
 
 # what a run writes into its folder; with --force, those of an older run that this one did
 # not write are removed, so that old and new files never sit side by side
-RUN_FILES = ("run.mcap", "run.rrd", "summary.json")
+RUN_FILES = ("run.mcap", "run.rrd", "summary.json", *sumo_files.FILES)
+# SUMO's files of the run that go into the recording as attachments too
+ATTACHED = (sumo_files.CONFIG, sumo_files.NET, sumo_files.ROUTES, sumo_files.LOG)
 
 
 class LiveRerun:
@@ -308,6 +313,9 @@ def _run(
             *(["--realtime", repr(opts.realtime)] if opts.realtime else []),
             *([] if opts.close_loop else ["--no-control"]),
             "--no-progress",  # the run shows its own
+            "--sumo-dir", str(work),
+            *(["--fcd"] if opts.fcd else []),
+            *(["--tripinfo"] if opts.tripinfo else []),
             *_bus_flags(connect),
         ]  # fmt: skip
         # started first: it imports and starts SUMO while the roles here come up
@@ -338,6 +346,9 @@ def _run(
         n_obs = int(pub_summary.get("steps", steps))
         keys = {key_of(section, k): n_obs for k in ("obs", "pred", "params", "policy")}
         complete = recorder.wait_for(keys, timeout=60.0)
+        for name in ATTACHED:  # written by the publisher: in the recording too
+            if (work / name).is_file():
+                recorder.writer.add_attachment(f"sumo/{name}", (work / name).read_bytes())
         twin_summary = twin.stop()
         viewer_stats = None
         if viewer is not None:
@@ -387,6 +398,13 @@ def _run(
         "mcap": str(out / mcap_path.name),
         "rrd": str(out / rrd_path.name) if opts.rrd else None,
         "summary": str(out / summary_path.name),
+        "sumocfg": str(out / sumo_files.CONFIG),
+        **{
+            k: str(out / f)
+            for k, f in (("fcd", sumo_files.FCD), ("tripinfo", sumo_files.TRIPINFO))
+            if getattr(opts, k)
+        },
+        "sumo_log": str(out / sumo_files.LOG),
     }
     summary["checks"] = _checks(summary, n_obs, rec_summary)
     summary_path.write_text(dumps(summary))
@@ -407,47 +425,112 @@ def _checks(summary: dict[str, Any], n_obs: int, rec: dict[str, Any]) -> dict[st
     }
 
 
+def _pct(x: float | None) -> str:
+    return "—" if x is None else f"{100 * x:.2f} %"
+
+
+def _counts(d: dict[str, Any]) -> str:
+    return ", ".join(f"{k} {v:,}" for k, v in d.items() if v) or "none"
+
+
+def summary_rows(s: dict[str, Any]) -> list[tuple[str, str]]:
+    """The summary table's rows: readable figures, units in the labels."""
+    rows: list[tuple[str, str]] = []
+    e = s["error"]
+    rows.append(("error, whole run (nowcast)", _pct(e["whole_run"])))
+    rows.append((f"error after the {e['warmup_s']:.0f}-s warm-up", _pct(e["after_warmup"])))
+    for h in sorted(int(k[9:-1]) for k in e if k.startswith("forecast_")):
+        rows.append(
+            (
+                f"{h}-s forecast / persistence",
+                f"{_pct(e.get(f'forecast_{h}s'))} / {_pct(e.get(f'persistence_{h}s'))}",
+            )
+        )
+    th = s["theta"]
+    if th["T_s"] is not None:
+        nominal = s.get("nominal_T_s")
+        rows.append(
+            (
+                "θ (last): T / ρ / F / γ",
+                f"{th['T_s']:.0f} s / {th['rho']:.2f} / {th['F_veh_per_h']:,.0f} veh/h / "
+                f"{th['gamma']:.2f}" + (f"  (L/v = {nominal:.0f} s)" if nominal else ""),
+            )
+        )
+    d = s["delta_star_s"]
+    spread = s.get("delta_star_second_half")
+    txt = "no finite headway" if d is None else f"{d:.2f} s"
+    if spread:
+        txt += (
+            f"; 2nd half median {spread['median']:.2f} s "
+            f"(p10–p90 {spread['p10']:.2f}–{spread['p90']:.2f} s)"
+        )
+    rows.append(("Δ* (last)", txt))
+    p = s.get("publisher") or {}
+    ctl = p.get("control") or {}
+    if ctl.get("enabled"):
+        rows.append(
+            (
+                "control (closed loop)",
+                f"{s['messages'].get('control', 0):,} sent by the twin, {ctl.get('accepted', 0):,} "
+                f"accepted by the publisher, rejected {_counts(ctl.get('rejected') or {})}; "
+                f"last headway {p.get('headway_s', 0.0):.2f} s",
+            )
+        )
+    m = s["messages"]
+    main = " / ".join(f"{m.get(k, 0):,}" for k in ("obs", "pred", "params", "policy"))
+    other = {k: v for k, v in m.items() if k not in ("obs", "pred", "params", "policy")}
+    rows.append(
+        (
+            "messages obs / pred / params / policy",
+            main + (f"  (+ {_counts(other)})" if other else ""),
+        )
+    )
+    rows.append(("rejected by the twin", _counts((s.get("twin") or {}).get("rejected") or {})))
+    vin, vout = p.get("vehicles_in"), p.get("vehicles_out")
+    if isinstance(vin, dict) and isinstance(vout, dict):
+        rows.append(
+            (
+                "vehicles in / out (human, CAV)",
+                f"{vin.get('human', 0):,} + {vin.get('cav', 0):,} / "
+                f"{vout.get('human', 0):,} + {vout.get('cav', 0):,}",
+            )
+        )
+    if "collisions" in p:
+        rows.append(("collisions / teleports", f"{p['collisions']} / {p.get('teleports', 0)}"))
+    rows.append(
+        (
+            "checks",
+            ", ".join(
+                f"{k.replace('_', ' ')} {'ok' if v else 'FAIL'}" for k, v in s["checks"].items()
+            ),
+        )
+    )
+    wall = s["wall_s"]
+    sim = float((s.get("publisher") or {}).get("simulated_s") or s.get("steps", 0))
+    speed = f" ({sim / wall:,.0f}× real time)" if wall > 0 and sim else ""
+    rows.append(("wall time", f"{wall:.1f} s{speed}"))
+    return rows
+
+
 def print_summary(s: dict[str, Any]) -> None:
+    """The table (figures) and then the files, whole paths, on stdout."""
     from rich.console import Console
     from rich.table import Table
 
-    def pct(x: float | None) -> str:
-        return "—" if x is None else f"{100 * x:.2f} %"
-
-    t = Table(title=f"hqm run — {s['scenario']} seed {s['seed']}, {s['duration_s']:.0f} s")
-    t.add_column("figure")
-    t.add_column("value", justify="right")
-    e = s["error"]
-    t.add_row("error, whole run", pct(e["whole_run"]))
-    t.add_row(f"error, after {e['warmup_s']:.0f} s", pct(e["after_warmup"]))
-    for k in sorted(e):
-        if k.startswith(("forecast_", "persistence_")):
-            t.add_row(k.replace("_", " "), pct(e[k]))
-    th = s["theta"]
-    if th["T_s"] is not None:
-        t.add_row(
-            "θ: T / ρ / F / γ",
-            f"{th['T_s']:.0f} s / {th['rho']:.2f} / {th['F_veh_per_h']:.0f} veh/h / "
-            f"{th['gamma']:.2f}",
-        )
-    d = s["delta_star_s"]
-    t.add_row("Δ* (last)", "no finite headway" if d is None else f"{d:.2f} s")
-    t.add_row(
-        "messages obs / pred / params / policy",
-        " / ".join(str(s["messages"].get(k, 0)) for k in ("obs", "pred", "params", "policy")),
+    console = Console() if sys.stdout.isatty() else Console(width=120)
+    t = Table(
+        title=f"hqm run — {s['scenario']}, seed {s['seed']}, {s['duration_s']:,.0f} simulated s",
+        title_justify="left",
+        show_header=False,
     )
-    rej = s["twin"]["rejected"]
-    t.add_row("rejected by the twin", ", ".join(f"{k} {v}" for k, v in rej.items()) or "none")
-    t.add_row("checks", ", ".join(f"{k}={'ok' if v else 'FAIL'}" for k, v in s["checks"].items()))
-    p = s["publisher"]
-    for k in ("vehicles_in", "vehicles_out", "collisions", "teleports"):
-        if k in p:
-            t.add_row(k.replace("_", " "), str(p[k]))
-    t.add_row("wall time", f"{s['wall_s']:.1f} s")
-    for k, v in s["files"].items():
+    t.add_column("figure", no_wrap=True)
+    t.add_column("value", overflow="fold")
+    for k, v in summary_rows(s):
+        t.add_row(k, v)
+    console.print(t)
+    for k, v in s["files"].items():  # plain lines: a path is never cut
         if v:
-            t.add_row(k, v)
-    Console().print(t)
+            print(f"  {k + ':':<10} {Path(v).absolute()}")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -478,6 +561,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "viewer on 127.0.0.1 (serve-web)",
     )
     parser.add_argument("--no-rrd", action="store_true", help="do not write run.rrd")
+    parser.add_argument("--fcd", action="store_true", help="also write SUMO's fcd.xml (large)")
+    parser.add_argument("--tripinfo", action="store_true", help="also write SUMO's tripinfo.xml")
     parser.add_argument(
         "--force", action="store_true", help="replace the run already in --out (default: refuse)"
     )
@@ -506,6 +591,8 @@ def main(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         bus=bus.options_from_args(args),
         force=args.force,
+        fcd=args.fcd,
+        tripinfo=args.tripinfo,
     )
     check_output(out, force=args.force)  # before anything starts
     stop = threading.Event()

@@ -12,6 +12,7 @@ gives each one's own.
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
 import math
 from collections.abc import Iterable
@@ -22,6 +23,29 @@ import numpy as np
 from hqm_twin.twin.messages import MessageError, Obs, Params, Policy, Pred, decode
 
 WARMUP_S = 400.0
+SCHEMA = 1  # of summary.json; raised when a field changes meaning or goes away
+
+# units and definitions, written into every summary.json (DESIGN.md, CLI section)
+ABOUT: dict[str, str] = {
+    "units": "veh, s, km/h, veh/h as in the field names; errors are fractions (0.0625 = 6.25 %)",
+    "error.whole_run": "mean over steps t of |(m_hat+n_hat)-(m+n)|/(m+n), steps with m+n=0 "
+    "left out; the nowcast the twin published for t (model at t with theta*(t))",
+    "error.after_warmup": "the same over steps with t*dt >= warmup_s",
+    "error.forecast_Hs": "what the twin published at t for t+H (nothing known after t, the "
+    "recent inflows held) against the observed m+n at t+H",
+    "error.persistence_Hs": "the same error for 'm+n stays as it is at t', on the same steps",
+    "theta": "the last params message: T_s traverse time, rho non-CAV priority, F_veh_per_h "
+    "bottleneck capacity, gamma CAV scaling factor (not a median)",
+    "nominal_T_s": "L/v_free of the last obs",
+    "delta_star_s": "the last policy message's Delta* = (l/gamma)/(F-b) [s]; null when no "
+    "finite headway clears the bottleneck (delta_star_finite false)",
+    "delta_star_second_half": "p10 / median / p90 of the finite Delta* over the second half",
+    "b_veh_per_h": "the measured CAV inflow the last Delta* used",
+    "messages": "messages in the recording, per kind",
+    "n_hat": "CAVs counted as vehicles, not non-CAV equivalents",
+    "sections": "present only with several sections: each one's own figures (the top level "
+    "then pools their steps; theta and Delta* are the first section's)",
+}
 
 
 @dataclass
@@ -141,6 +165,9 @@ def summarize(
         err[f"persistence_{h}s"] = _mean(pers.get(h, []))
     first = secs[min(secs)] if secs else _Acc()
     out: dict[str, Any] = {
+        "schema": SCHEMA,
+        "hqm_version": _hqm_version(),
+        "about": ABOUT,
         "scenario": scenario,
         "duration_s": duration_s,
         "seed": seed,
@@ -149,9 +176,17 @@ def summarize(
         "messages": {k: counts.get(k, 0) for k in ("obs", "pred", "params", "policy")}
         | {k: v for k, v in counts.items() if k not in ("obs", "pred", "params", "policy")},
         "undecodable": undecodable,
-        "sections": per,
     }
+    if len(per) > 1:  # one section: its figures are the top-level ones, not repeated
+        out["sections"] = per
     return out
+
+
+def _hqm_version() -> str:
+    try:
+        return importlib.metadata.version("hqm-twin")
+    except importlib.metadata.PackageNotFoundError:  # pragma: no cover - a bare checkout
+        return "unknown"
 
 
 def _theta_policy(acc: _Acc) -> dict[str, Any]:

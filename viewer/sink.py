@@ -56,6 +56,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 from hqm_twin.twin import messages as M
+from rerun.encodings import TimeRange, TimeRangeBoundary
 
 # The paper's values (PAPER.md): nominal testbed and what it learned.
 PAPER_NOMINAL: dict[str, float] = {"T_s": 37.0, "rho": 0.5, "F_veh_per_h": 3600.0, "gamma": 2.0}
@@ -471,6 +472,23 @@ def _paths(roots: list[str], rel: str) -> list[str]:
     return [f"/{r}/{rel}" for r in roots]
 
 
+# every plot opens on the whole run (not a window behind the time cursor)
+_WHOLE_RUN = rrb.TimeAxis(
+    view_range=TimeRange(start=TimeRangeBoundary.infinite(), end=TimeRangeBoundary.infinite())
+)
+_LEGEND_HIDDEN = rrb.PlotLegend(visible=False)  # small plots: the legend would cover the data
+
+
+def _plot(name: str, contents: list[str], *, legend: bool = True) -> rrb.TimeSeriesView:
+    return rrb.TimeSeriesView(
+        name=name,
+        origin="/",
+        contents=contents,
+        axis_x=_WHOLE_RUN,
+        plot_legend=None if legend else _LEGEND_HIDDEN,
+    )
+
+
 def section_blueprint(
     section: str, prefixes: Iterable[str], status_roots: Iterable[str] = ()
 ) -> rrb.Container:
@@ -479,43 +497,31 @@ def section_blueprint(
     whose rejected counts belong in every section's rejected view."""
     prefixes = list(prefixes)
     roots = [section_root(p, section) for p in prefixes]
-    total = rrb.TimeSeriesView(
-        name=f"{section}: total m+n, observed vs predicted [veh]",
-        origin="/",
-        contents=[f"+ {p}/**" for p in _paths(roots, "total")],
+    total = _plot(
+        f"{section}: total m+n, observed vs predicted [veh]",
+        [f"+ {p}/**" for p in _paths(roots, "total")],
     )
-    error = rrb.TimeSeriesView(
-        name=f"{section}: prediction error |Δ(m+n)|/(m+n)",
-        origin="/",
-        contents=[f"+ {p}/**" for p in _paths(roots, "error")],
+    error = _plot(
+        f"{section}: prediction error |Δ(m+n)|/(m+n)",
+        [f"+ {p}/**" for p in _paths(roots, "error")],
     )
-    m = rrb.TimeSeriesView(
-        name=f"{section}: m against m̂ [veh]",
-        origin="/",
-        contents=[f"+ {p}/**" for p in _paths(roots, "m")],
-    )
-    n = rrb.TimeSeriesView(
-        name=f"{section}: n against n̂ [veh]",
-        origin="/",
-        contents=[f"+ {p}/**" for p in _paths(roots, "n")],
-    )
+    m = _plot(f"{section}: m against m̂ [veh]", [f"+ {p}/**" for p in _paths(roots, "m")])
+    n = _plot(f"{section}: n against n̂ [veh]", [f"+ {p}/**" for p in _paths(roots, "n")])
     theta = [
-        rrb.TimeSeriesView(
-            name=f"{section}: θ {THETA_LABEL[c]}",
-            origin="/",
-            contents=[f"+ {p}/**" for p in _paths(roots, f"theta/{c}")],
+        _plot(
+            f"{section}: θ {THETA_LABEL[c]} (orange learned, grey/black nominal)",
+            [f"+ {p}/**" for p in _paths(roots, f"theta/{c}")],
+            legend=False,
         )
         for c in THETA
     ]
-    headway = rrb.TimeSeriesView(
-        name=f"{section}: Δ* and applied headway [s]",
-        origin="/",
-        contents=[f"+ {p}/**" for p in _paths(roots, "headway")],
+    headway = _plot(
+        f"{section}: Δ* and applied headway [s]",
+        [f"+ {p}/**" for p in _paths(roots, "headway")],
     )
-    rejected = rrb.TimeSeriesView(
-        name=f"{section}: rejected messages",
-        origin="/",
-        contents=[f"+ {p}/**" for p in _paths([*roots, *status_roots], "rejected")]
+    rejected = _plot(
+        f"{section}: rejected messages",
+        [f"+ {p}/**" for p in _paths([*roots, *status_roots], "rejected")]
         + [f"+ /{section_root(p, VIEWER_ENTITY)}/**" for p in prefixes],
     )
     return rrb.Vertical(
