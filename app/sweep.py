@@ -51,6 +51,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import scipy.stats
 from hqm_twin.publishers import demand as demand_mod
 from hqm_twin.publishers.scenario import Scenario, add_scenario_args, load_scenario
 from hqm_twin.publishers.testbed import Testbed, mean_delay
@@ -58,20 +59,13 @@ from hqm_twin.replay.summary import clean_json
 from hqm_twin.twin.errors import UsageError
 
 CLASSES = ("all", "human", "cav")
-_T95 = (  # two-sided 95 % quantiles of Student's t, df = 1 .. 30
-    12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228,
-    2.201, 2.179, 2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086,
-    2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042,
-)  # fmt: skip
 
 
 def t95(df: int) -> float:
-    """Two-sided 95 % quantile of Student's t with ``df`` degrees of freedom."""
+    """Two-sided 95 % quantile of Student's t with ``df`` degrees of freedom (scipy)."""
     if df < 1:
         return math.nan
-    if df <= len(_T95):
-        return _T95[df - 1]
-    return 1.959964 + 2.3722 / df  # Cornish-Fisher, error < 1e-3 beyond df = 30
+    return float(scipy.stats.t.ppf(0.975, df))
 
 
 def parse_deltas(spec: str) -> tuple[float, ...]:
@@ -275,10 +269,27 @@ def _analyze_matrix(
         row["diff_vs_best_ci95_s"] = dh
         if i == best or not (math.isfinite(dh) and abs(dm) > dh):
             indist.append(deltas[i])
-    rng = np.random.default_rng(boot_seed)
-    idx = rng.integers(0, nc, size=(n_boot, nc))
-    boot_means = Dc[:, idx].mean(axis=2)  # (nΔ, n_boot)
-    arg = np.asarray(deltas)[np.argmin(boot_means, axis=0)]
+    grid = np.asarray(deltas)
+
+    def argmin_delta(x: np.ndarray, axis: int = -1) -> np.ndarray:
+        return grid[np.argmin(x.mean(axis=axis), axis=0)]
+
+    # scipy's bootstrap over replications: the columns of Dc are resampled together, so
+    # every Δ sees the same replications (the pairing is kept); percentile interval
+    if nc < 2:  # one replication: every resample is that one
+        arg = np.full(n_boot, deltas[best])
+    else:
+        boot = scipy.stats.bootstrap(
+            (Dc,),
+            argmin_delta,
+            n_resamples=n_boot,
+            axis=-1,
+            vectorized=True,
+            method="percentile",
+            confidence_level=0.95,
+            rng=np.random.default_rng(boot_seed),
+        )
+        arg = np.asarray(boot.bootstrap_distribution)
     share = {f"{d:g}": float(np.mean(arg == d)) for d in deltas}
     res["optimum"] = {
         "delta_s": deltas[best],

@@ -47,10 +47,12 @@ def test_parse_seeds() -> None:
 
 
 def test_t_quantiles() -> None:
-    assert t95(1) == pytest.approx(12.706)
-    assert t95(9) == pytest.approx(2.262)
-    assert t95(40) == pytest.approx(2.021, abs=2e-3)
-    assert t95(10_000) == pytest.approx(1.960, abs=1e-3)
+    # scipy's Student t: exact where the old table-plus-formula was off by -0.003 at df 31
+    assert t95(1) == pytest.approx(12.7062047, abs=1e-6)
+    assert t95(9) == pytest.approx(2.2621572, abs=1e-6)
+    assert t95(31) == pytest.approx(2.0395134, abs=1e-6)
+    assert t95(40) == pytest.approx(2.0210754, abs=1e-6)
+    assert t95(10_000) == pytest.approx(1.9602012, abs=1e-6)
     assert math.isnan(t95(0))
 
 
