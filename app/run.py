@@ -71,6 +71,7 @@ class RunOptions:
     force: bool = False  # replace the files of a run already in ``out``
     fcd: bool = False  # SUMO's fcd.xml into the run folder
     tripinfo: bool = False  # SUMO's tripinfo.xml into the run folder
+    sim_publish_time: bool = False  # MCAP publish_time = simulated time (hqm record --help)
 
 
 # what a run writes into its folder; with --force, those of an older run that this one did
@@ -320,7 +321,13 @@ def _run(
         ]  # fmt: skip
         # started first: it imports and starts SUMO while the roles here come up
         pub_proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err)
-        recorder = Recorder(s_rec, mcap_path, metadata=metadata, attachments=attachments).start()
+        recorder = Recorder(
+            s_rec,
+            mcap_path,
+            metadata=metadata,
+            attachments=attachments,
+            sim_publish_time=opts.sim_publish_time,
+        ).start()
         twin = TwinService(s_rec, twin_cfg).start()
         if opts.rrd or opts.viewer:
             viewer = LiveRerun(s_rec, rrd_path if opts.rrd else None, opts.viewer, f"{run_id}-live")
@@ -564,6 +571,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fcd", action="store_true", help="also write SUMO's fcd.xml (large)")
     parser.add_argument("--tripinfo", action="store_true", help="also write SUMO's tripinfo.xml")
     parser.add_argument(
+        "--publish-time",
+        choices=["bus", "sim"],
+        default="bus",
+        help="MCAP publish_time: zenoh's timestamp (bus) or the simulated time t*dt_s (sim)",
+    )
+    parser.add_argument(
         "--force", action="store_true", help="replace the run already in --out (default: refuse)"
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -593,6 +606,7 @@ def main(args: argparse.Namespace) -> int:
         force=args.force,
         fcd=args.fcd,
         tripinfo=args.tripinfo,
+        sim_publish_time=args.publish_time == "sim",
     )
     check_output(out, force=args.force)  # before anything starts
     stop = threading.Event()

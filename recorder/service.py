@@ -174,6 +174,21 @@ class SeqTracker:
         )
 
 
+_T_RE = re.compile(rb'"t"\s*:\s*(\d+)\s*[,}]')
+_DT_RE = re.compile(rb'"dt_s"\s*:\s*([0-9.eE+-]+)\s*[,}]')
+
+
+def sim_time_ns(payload: bytes) -> int | None:
+    """t · dt_s of a payload in ns (its simulated time), or None when it has no step."""
+    mt, md = _T_RE.search(payload), _DT_RE.search(payload)
+    if mt is None or md is None:
+        return None
+    try:
+        return round(int(mt.group(1)) * float(md.group(1)) * 1e9)
+    except (ValueError, OverflowError):
+        return None
+
+
 def _sample_times(sample: Any, now_ns: int) -> int:
     ts = sample.timestamp
     if ts is None:
@@ -198,8 +213,13 @@ class Recorder:
         chunk_size: int = DEFAULT_CHUNK_SIZE,
         flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S,
         fifo_capacity: int = FIFO_CAPACITY,
+        sim_publish_time: bool = False,
     ) -> None:
         self.session = session
+        # publish_time = the simulated time t·dt_s of the payload (ns from the simulation's
+        # start) instead of zenoh's timestamp: MCAP tools that order or plot by publish time
+        # (Foxglove's "publish time" ordering, mcap cat) then show the simulated timeline
+        self.sim_publish_time = sim_publish_time
         self.path = Path(path)
         self.key_expr = key_expr
         self.fifo_capacity = fifo_capacity
@@ -279,7 +299,12 @@ class Recorder:
                 if self._write_failed:
                     self.unwritten += 1
                     continue
-                publish = now if sample.timestamp is None else _sample_times(sample, now)
+                if self.sim_publish_time:
+                    publish = sim_time_ns(payload)
+                    if publish is None:
+                        publish = now if sample.timestamp is None else _sample_times(sample, now)
+                else:
+                    publish = now if sample.timestamp is None else _sample_times(sample, now)
                 write(key, payload, now, publish)
                 if key.endswith("/announce"):
                     self._announced(key, payload)

@@ -47,6 +47,7 @@ class RecordOptions:
     flush_interval_s: float
     summary_json: Path | None
     quiet: bool
+    sim_publish_time: bool = False
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -83,6 +84,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--summary-json", default=None, metavar="FILE", help="also write the summary as JSON"
+    )
+    parser.add_argument(
+        "--publish-time",
+        choices=["bus", "sim"],
+        default="bus",
+        help="each message's MCAP publish_time: zenoh's timestamp (bus, default) or its "
+        "simulated time t*dt_s from the start (sim: MCAP tools then show the simulated timeline)",
     )
     parser.add_argument("--quiet", action="store_true", help="no progress line")
     add_zenoh_args(parser)
@@ -124,6 +132,7 @@ def options(args: argparse.Namespace) -> RecordOptions:
         flush_interval_s=args.flush_interval,
         summary_json=Path(args.summary_json) if args.summary_json else None,
         quiet=args.quiet,
+        sim_publish_time=args.publish_time == "sim",
     )
 
 
@@ -166,6 +175,7 @@ def record(opts: RecordOptions) -> int:
                 metadata={"hqm.run": run_meta},
                 attachments=opts.attachments,
                 flush_interval_s=opts.flush_interval_s,
+                sim_publish_time=opts.sim_publish_time,
             )
             rec.start()
             err.print(

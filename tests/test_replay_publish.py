@@ -69,3 +69,19 @@ def test_remap_rewrites_whole_leading_chunks_only() -> None:
     assert remap_key("hqm/s1/obs", rules) == "replay/s1/obs"
     assert remap_key("hqmx/s1/obs", rules) == "hqmx/s1/obs"
     assert remap_key("hqm/s1/obs", [("hqm/s1", "hqm/s1-replay")]) == "hqm/s1-replay/obs"
+
+
+def test_recorder_can_give_mcap_tools_the_simulated_timeline(tmp_path: Path) -> None:
+    from hqm_twin.recorder.service import Recorder
+    from hqm_twin.replay.reader import open_recording
+
+    listen, connect = loopback_pair()
+    out = tmp_path / "sim.mcap"
+    with zenoh.open(bus.make_config(listen)) as s_rec, zenoh.open(bus.make_config(connect)) as s:
+        rec = Recorder(s_rec, out, sim_publish_time=True).start()
+        publish(s, GOLDEN, rate=None, topics=["hqm/*/obs"])
+        assert rec.wait_for({"hqm/stationary/obs": 180}, timeout=30)
+        rec.stop()
+    msgs = list(open_recording(out).messages())
+    assert [m.publish_time_ns for m in msgs] == [t * 1_000_000_000 for t in range(180)]
+    assert all(m.log_time_ns > 1e18 for m in msgs)  # log time stays the wall clock
