@@ -36,6 +36,7 @@ from typing import Any
 
 from hqm_twin.bus import session as bus
 from hqm_twin.recorder.writer import McapRecorder, versions
+from hqm_twin.replay.info import inspect, render
 from hqm_twin.replay.reader import Recording, open_recording
 from hqm_twin.replay.summary import dumps, summarize
 from hqm_twin.twin.config_file import load_trainer_config
@@ -410,7 +411,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     g.add_argument("--out", metavar="NEW.mcap", help="what-if re-run into a new recording")
     g.add_argument("--publish", action="store_true", help="put the recording back on zenoh")
-    g.add_argument("--info", action="store_true", help="what the file holds and what was lost")
+    g.add_argument("--info", action="store_true", help="what the file holds (as hqm info FILE)")
     parser.add_argument(
         "--force", action="store_true", help="with --out: overwrite an existing output"
     )
@@ -495,12 +496,10 @@ def _config_for(args: argparse.Namespace, rec_path: str) -> TwinConfig:
 
 
 def main(args: argparse.Namespace) -> int:
-    if args.info:
-        rec = open_recording(args.file)
-        print(f"{args.file}: {rec.recovery.describe()}")
-        for topic, n in sorted(rec.topic_counts.items()):
-            print(f"  {topic}: {n}")
-        return 0
+    if args.info:  # the same as `hqm info FILE`
+        info = inspect(args.file)
+        print(render(info))
+        return 1 if info["state"] == "damaged" else 0
     if args.verify:
         cfg = (
             _config_for(args, args.file)

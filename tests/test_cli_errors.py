@@ -113,7 +113,7 @@ def test_closed_pipe_ends_quietly(tmp_path: Path) -> None:
         p.stdout.close()  # the reader goes away after one line
         err = p.stderr.read().decode()
         status = p.wait(timeout=60)
-    assert first.startswith(str(big).encode())
+    assert str(big).encode() in first  # "path:  <file>"
     assert "Traceback" not in err and "Exception ignored" not in err, err
     assert status == 141, (status, err)
 

@@ -28,20 +28,23 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_core_pulls_in_no_adapter() -> None:
     code = (
         "import sys, json\n"
+        "import numpy, numba\n"
+        "base = set(sys.modules)\n"
         f"for m in {CORE!r}: __import__(m)\n"
-        "print(json.dumps(sorted(sys.modules)))\n"
+        "print(json.dumps([sorted(sys.modules), sorted(base)]))\n"
     )
     r = subprocess.run(
         [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True
     )
-    mods = json.loads(r.stdout)
+    mods, numba_own = json.loads(r.stdout)
     for m in CORE:
         assert m in mods
     bad = sorted({m.split(".")[0] for m in mods} & set(ADAPTERS))
     assert bad == [], f"core modules import adapters: {bad}"
     # every top-level package loaded is numpy, numba (with llvmlite), ours or the stdlib
     # (plus interpreter/packaging shims: the editable-install finder, cython runtime helpers)
-    others = {m.split(".")[0] for m in mods} - set(sys.stdlib_module_names)
+    # (what numba itself loads, e.g. scipy when it is installed, is numba's, not the core's)
+    others = {m.split(".")[0] for m in set(mods) - set(numba_own)} - set(sys.stdlib_module_names)
     others -= {"numpy", "numba", "llvmlite", "hqm_twin", "__main__", "_distutils_hack"}
     others = {m for m in others if not m.startswith(("__editable__", "_cython", "cython_"))}
     assert others == set(), others
