@@ -22,6 +22,7 @@ import importlib.metadata
 import json
 import logging
 import signal
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -266,7 +267,11 @@ def main(args: argparse.Namespace) -> int:
         svc = TwinService(
             session, cfg, key_expr=args.key, name=args.name, status_interval_s=args.status_interval
         ).start()
-        print(f"hqm twin: serving {args.key} on zenoh ({bus.describe(opts)}); Ctrl-C to stop")
+        print(
+            f"hqm twin: serving {args.key} on zenoh ({bus.describe(opts)}); Ctrl-C to stop",
+            file=sys.stderr,
+            flush=True,
+        )
         t0 = time.monotonic()
         last = -1
         while not stop.wait(1.0):
@@ -277,12 +282,17 @@ def main(args: argparse.Namespace) -> int:
                 print(
                     f"  sections {len(svc.core.sections)}  obs {svc.core.accepted}  "
                     f"rejected {sum(svc.core.rejected.values())}",
+                    file=sys.stderr,  # progress: stderr; the summary: stdout
                     flush=True,
                 )
         s = svc.stop()
+
+    def counts(d: dict[str, int]) -> str:
+        return ", ".join(f"{k} {v}" for k, v in sorted(d.items())) or "none"
+
     print(
         f"hqm twin: {s['accepted']} obs from {s['sections']} sections, "
-        f"{s['published']} messages out, rejected {s['rejected'] or 'none'}, "
-        f"events {s['events'] or 'none'}, {time.monotonic() - t0:.1f} s"
+        f"{s['published']} messages out, rejected: {counts(s['rejected'])}; "
+        f"events: {counts(s['events'])}; {time.monotonic() - t0:.1f} s"
     )
     return 0

@@ -166,3 +166,23 @@ def test_record_force_keeps_the_old_file_until_the_new_one_is_done(tmp_path: Pat
     rec = open_recording(out)
     assert rec.complete and rec.message_count == 0  # the new, empty recording replaced it
     assert not list(tmp_path.glob("*.partial"))
+
+
+def test_view_save_refuses_an_existing_rrd_and_its_input(tmp_path: Path) -> None:
+    rrd = tmp_path / "v.rrd"
+    rrd.write_bytes(b"old rrd")
+    p = hqm("view", str(GOLDEN), "--save", str(rrd))
+    assert p.returncode == 2 and "--force" in p.stderr
+    assert rrd.read_bytes() == b"old rrd"
+    rec = tmp_path / "x.mcap"
+    shutil.copy(GOLDEN, rec)
+    p = hqm("view", str(rec), "--save", str(rec), "--force")
+    assert p.returncode == 2 and "is the input" in p.stderr
+    assert rec.read_bytes() == GOLDEN.read_bytes()
+    p = hqm("view", str(GOLDEN), "--save", str(rrd), "--force")
+    assert p.returncode == 0, p.stderr
+    assert rrd.read_bytes()[:3] == b"RRF"
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["v.rrd", "x.mcap"]
+    plain = tmp_path / "plain"
+    plain.write_bytes(b"")  # the mode a plain open() gives, not the temporary file's 0600
+    assert rrd.stat().st_mode & 0o777 == plain.stat().st_mode & 0o777

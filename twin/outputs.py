@@ -62,6 +62,9 @@ def partial_name(path: Path) -> Path:
     """A fresh hidden name beside ``path`` for its in-progress version."""
     fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
     os.close(fd)
+    umask = os.umask(0)  # mkstemp makes it 0600; the output gets what a plain open() gives
+    os.umask(umask)
+    os.chmod(name, 0o666 & ~umask)
     return Path(name)
 
 

@@ -53,6 +53,7 @@ import rerun as rr
 from hqm_twin.bus import session as bus
 from hqm_twin.replay.reader import Recording, RecordingError, open_recording
 from hqm_twin.twin.errors import HqmError, UsageError
+from hqm_twin.twin.outputs import check_output, replacing_file
 from hqm_twin.viewer.sink import PayloadSink, RerunSink, default_blueprint
 
 __all__ = [
@@ -653,6 +654,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="1GiB",
         help="serve-web buffer limit; oldest data dropped beyond it",
     )
+    parser.add_argument("--force", action="store_true", help="overwrite an existing --save file")
     parser.add_argument("--application-id", default=APPLICATION_ID)
     parser.add_argument("--name", default=None, help="recording name")
     live = parser.add_argument_group("live")
@@ -710,6 +712,8 @@ def main(args: argparse.Namespace) -> int:
         raise UsageError("give recordings or --live, not both")
     if not args.live and not args.files:
         raise UsageError("give one or more FILE.mcap, or --live")
+    if args.save:  # never over an input, nor over an existing .rrd without --force
+        check_output(args.save, inputs=args.files, force=args.force, flag="--save")
     if args.files:
         return _main_files(args, mode)
     return _main_live(args, mode)
@@ -717,9 +721,10 @@ def main(args: argparse.Namespace) -> int:
 
 def _main_files(args: argparse.Namespace, mode: str) -> int:
     if mode == "save":
-        st = mcap_to_rrd(
-            args.files, args.save, application_id=args.application_id, recording_name=args.name
-        )
+        with replacing_file(args.save) as tmp:  # the old .rrd stays until the new one is done
+            st = mcap_to_rrd(
+                args.files, tmp, application_id=args.application_id, recording_name=args.name
+            )
         print(
             f"hqm view: {st['messages']} messages -> {args.save} in {st['wall_s']:.2f} s; "
             + _summary(st)
