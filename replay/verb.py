@@ -451,7 +451,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="only these key expressions (default: everything recorded)",
     )
     pub.add_argument("--topics", nargs="+", action="extend", dest="key", help=argparse.SUPPRESS)
-    pub.add_argument("--loop", action="store_true", help="start again at the end, until Ctrl-C")
+    pub.add_argument(
+        "--loop",
+        action="store_true",
+        help="start again at the end, until Ctrl-C (the same payloads: a viewer shows them "
+        "again, a twin rejects the repeated steps as out of order)",
+    )
     pub.add_argument(
         "--remap",
         action="append",
