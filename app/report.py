@@ -295,6 +295,7 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
                 progress=False,
                 bus=bus.BusOptions(listen=(ep,)),
                 run_id=f"{sc.name}-s{task['seed']}",
+                force=True,  # a stale run in this folder (another key) is replaced
             )
         )
         np.savez_compressed(out / "series.npz", **extract_series(out / "run.mcap"))
