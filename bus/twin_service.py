@@ -8,6 +8,15 @@ replay uses; only the source (a zenoh subscriber) and the sink (zenoh publishers
 A periodic ``status`` message (``hqm/<name>/status``, default name ``_twin``) reports samples
 received and accepted, rejections per reason and stream events. Status is the one place a
 wall clock enters (when to send it), and it is never part of replay's comparison.
+
+Never stalling zenoh: samples arrive through a callback that only appends to a bounded inbox
+(``queue_size`` samples); the processing thread drains it. When the inbox is full the sample
+is dropped and counted (``overflow`` in status' ``rejected`` and in the summary; the verb then
+exits 1): zenoh's receive thread never waits on the twin, so zenoh never closes the link
+("Unable to push non droppable network message ... Closing transport") behind our back.
+If the processing loop itself dies (it should not: :meth:`TwinCore.handle` turns any exception
+into a counted ``internal`` rejection), one last status carries ``events.loop_failed = 1``, the
+ticker stops (no frozen counters) and ``hqm twin`` exits 1.
 """
 
 from __future__ import annotations
@@ -15,8 +24,10 @@ from __future__ import annotations
 import argparse
 import logging
 import signal
+import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Iterator
 from typing import Any
 
@@ -50,7 +61,7 @@ class TwinService:
         key_expr: str = "hqm/*/obs",
         name: str = "_twin",
         status_interval_s: float = 1.0,
-        queue_size: int = 1 << 14,  # a full queue back-pressures the publishers (BLOCK)
+        queue_size: int = 1 << 14,  # inbox bound: beyond it samples are dropped and counted
     ) -> None:
         self.session = session
         self.core = TwinCore(config)
@@ -69,6 +80,10 @@ class TwinService:
         self._ticker: threading.Thread | None = None
         self.published = 0
         self.error: BaseException | None = None
+        self.dropped = 0  # samples refused because the inbox was full (overflow)
+        self._inbox: deque[tuple[str, bytes]] = deque()
+        self._cv = threading.Condition()
+        self._closing = False
 
     def _publisher(self, key: str) -> Any:
         import zenoh
@@ -87,27 +102,53 @@ class TwinService:
         self._publisher(key).put(payload)
         self.published += 1
 
-    def _source(self) -> Iterator[tuple[str, bytes]]:
-        for sample in self._sub:
-            yield str(sample.key_expr), sample.payload.to_bytes()
+    def _on_sample(self, sample: Any) -> None:
+        """On zenoh's receive thread: append or drop, never wait."""
+        item = (str(sample.key_expr), sample.payload.to_bytes())
+        with self._cv:
+            if len(self._inbox) >= self.queue_size:
+                self.dropped += 1
+                if self.dropped == 1:
+                    log.warning(
+                        "inbox full (%d samples): dropping and counting (overflow)",
+                        self.queue_size,
+                    )
+                return
+            self._inbox.append(item)
+            self._cv.notify()
 
-    def publish_status(self) -> None:
+    def _source(self) -> Iterator[tuple[str, bytes]]:
+        while True:
+            with self._cv:
+                while not self._inbox and not self._closing:
+                    self._cv.wait(0.5)
+                if not self._inbox:
+                    return  # closing and drained
+                item = self._inbox.popleft()
+            yield item
+
+    def status_message(self) -> Any:
         with self._lock:
             st = self.core.status(self.name, self._status_seq)
             self._status_seq += 1
-        self._status_pub.put(st.encode())
+        if self.dropped:
+            st.rejected["overflow"] = self.dropped
+        if self.error is not None:
+            st.events["loop_failed"] = 1
+        return st
+
+    def publish_status(self) -> None:
+        self._status_pub.put(self.status_message().encode())
 
     def _tick_loop(self) -> None:
         while not self._stop_ticker.wait(self.status_interval_s):
             self.publish_status()
+            if self.error is not None:
+                return  # said so once; never go on publishing frozen counters
 
     def start(self) -> TwinService:
-        import zenoh
-
         self._status_pub = self._publisher(key_of(self.name, "status", self.core.cfg.prefix))
-        self._sub = self.session.declare_subscriber(
-            self.key_expr, zenoh.handlers.FifoChannel(self.queue_size)
-        )
+        self._sub = self.session.declare_subscriber(self.key_expr, self._on_sample)
         self.publish_status()  # announce: a status with nothing received says "I am up"
         self._thread = threading.Thread(target=self._run, name="hqm-twin", daemon=True)
         self._thread.start()
@@ -118,14 +159,22 @@ class TwinService:
     def _run(self) -> None:
         try:
             drive(self._locked, self._source(), self._sink)
-        except BaseException as e:  # pragma: no cover - reported by stop()
+        except BaseException as e:  # reported by status, stop() and the exit status
             self.error = e
             log.exception("twin loop failed")
+            self.publish_status()
+
+    @property
+    def failed(self) -> bool:
+        return self.error is not None
 
     def stop(self) -> dict[str, Any]:
         if self._sub is not None:
             self._sub.undeclare()
             self._sub = None
+        with self._cv:
+            self._closing = True
+            self._cv.notify_all()
         if self._thread is not None:
             self._thread.join(timeout=30)
         self._stop_ticker.set()
@@ -147,6 +196,8 @@ class TwinService:
             "published": self.published,
             "rejected": dict(c.rejected),
             "events": dict(c.events),
+            "dropped": self.dropped,
+            "failed": None if self.error is None else f"{type(self.error).__name__}: {self.error}",
         }
 
 
@@ -165,7 +216,20 @@ def add_trainer_args(parser: argparse.ArgumentParser, seed_flag: str) -> None:
         metavar="KEY=VALUE",
         help="override one trainer knob (repeatable)",
     )
-    parser.add_argument(seed_flag, type=int, default=1, help="seed of the trainer's draws")
+    parser.add_argument(
+        seed_flag, type=twin_seed, default=1, help="seed of the trainer's draws (0 .. 2**63-1)"
+    )
+
+
+def twin_seed(text: str) -> int:
+    """A twin seed flag: an integer in [0, 2**63) (what TwinConfig accepts)."""
+    try:
+        x = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if not 0 <= x < 2**63:
+        raise argparse.ArgumentTypeError(f"{x} is outside [0, 2**63)")
+    return x
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -205,6 +269,8 @@ def main(args: argparse.Namespace) -> int:
         t0 = time.monotonic()
         last = -1
         while not stop.wait(1.0):
+            if svc.failed:
+                break
             if args.duration is not None and time.monotonic() - t0 >= args.duration:
                 break
             if svc.core.accepted != last:
@@ -218,6 +284,12 @@ def main(args: argparse.Namespace) -> int:
     print(
         f"hqm twin: {s['accepted']} obs from {s['sections']} sections, "
         f"{s['published']} messages out, rejected {s['rejected'] or 'none'}, "
-        f"events {s['events'] or 'none'}, {time.monotonic() - t0:.1f} s"
+        f"events {s['events'] or 'none'}, dropped {s['dropped']}, {time.monotonic() - t0:.1f} s"
     )
+    if s["failed"]:
+        print(f"hqm twin: the processing loop failed: {s['failed']}", file=sys.stderr)
+        return 1
+    if s["dropped"]:
+        print(f"hqm twin: {s['dropped']} samples dropped (inbox full)", file=sys.stderr)
+        return 1
     return 0

@@ -166,7 +166,17 @@ def bad_messages(i: int) -> list[tuple[str, str, bytes]]:
         ("type", key(), json.dumps(payload_dict(i, type="pred")).encode()),
         ("type", key(), json.dumps(payload_dict(i, type="bogus")).encode()),
         ("unknown_field", key(), json.dumps(payload_dict(i, extra=1)).encode()),
-        ("invalid", key(), json.dumps(payload_dict(i, l=0)).encode()),
+        ("range", key(), json.dumps(payload_dict(i, l=0)).encode()),
+        # finite absurdities (issue 16): each would have killed the loop or poisoned status
+        ("range", key(), json.dumps(payload_dict(i, a=10**400)).encode()),
+        ("range", key(), json.dumps(payload_dict(i, m=2**64)).encode()),
+        ("range", key(), json.dumps(payload_dict(i, l=10**30, b=0)).encode()),
+        ("range", key(), json.dumps(payload_dict(i, L_m=1e308)).encode()),
+        ("range", key(), json.dumps(payload_dict(i, t=10**4000)).encode()),
+        ("range", key(), json.dumps(payload_dict(i, seq=2**53 + 1)).encode()),
+        ("range", key(), json.dumps(payload_dict(i, dt_s=1e-9)).encode()),
+        ("range", key(), json.dumps(payload_dict(i, dt_s=5e-324)).encode()),
+        ("range", key(), json.dumps(payload_dict(i, run_id="r" * 10_000)).encode()),
         ("invalid", key(), json.dumps(payload_dict(i, section="bad name")).encode()),
         ("bad_key", key(kind="pred"), nxt.encode()),
         ("bad_key", "other/s1/obs", nxt.encode()),
@@ -203,6 +213,7 @@ REASONS = {
     "type",
     "unknown_field",
     "invalid",
+    "range",
     "bad_key",
     "key_mismatch",
     "foreign_run",
@@ -357,11 +368,11 @@ def test_absurd_step_length_is_rejected_not_allocated() -> None:
     # first obs of such a section, or a restart with it, is rejected and changes nothing.
     core = TwinCore()
     assert core.handle(key("x"), obs(0, section="x", dt_s=1e-7).encode()) == []
-    assert core.rejected == {"invalid": 1} and "x" not in core.sections
+    assert core.rejected == {"range": 1} and "x" not in core.sections
     feed(core, clean_stream(5))
     tr = core.sections["s1"].trainer
     assert core.handle(key(), obs(0, run_id="r9", dt_s=1e-7).encode()) == []
-    assert core.rejected["invalid"] == 2 and core.sections["s1"].trainer is tr
+    assert core.rejected["range"] == 2 and core.sections["s1"].trainer is tr
     assert "restart" not in core.events
     with pytest.raises(ValueError, match="too short"):
         Trainer(TrainerConfig(), np.random.default_rng(0), l=10, dt_s=1e-7)

@@ -12,9 +12,13 @@ changes any state.
 
 =================  ======================================================================
 not_json ...       decode errors: every :class:`~twin.messages.MessageError` code (not_json,
-                   missing, wrong_type, nan, negative, platoon, version, type, unknown_field,
-                   invalid) rejects the sample; so does (as ``invalid``) a first obs whose
-                   dt_s is too short for the trainer's history ring.
+                   missing, wrong_type, nan, negative, range, platoon, version, type,
+                   unknown_field, invalid) rejects the sample; so does (as ``range``) a first
+                   obs whose dt_s is too short for the trainer's history ring. ``range``: a
+                   value outside its physical range (messages.py: counts <= 10,000, dt_s in
+                   [0.1, 60] s, t and seq <= 2**53, L_m <= 100 km, speeds <= 300 km/h ...).
+internal           an exception while handling the sample: logged with its traceback, the
+                   section's state dropped (``section_reset`` event), the loop goes on.
 bad_key            the key is not ``<prefix>/<section>/obs``.
 key_mismatch       the payload's section is not the key's.
 foreign_run        a run_id other than the section's current run, with seq > 0.
@@ -65,6 +69,18 @@ class TwinConfig:
     close_loop: bool = False
     max_gap_s: float = 300.0
     prefix: str = "hqm"
+
+    def __post_init__(self) -> None:
+        errs = []
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
+            errs.append(f"seed: expected an integer, got {self.seed!r}")
+        elif not 0 <= self.seed < 2**63:
+            errs.append(f"seed: {self.seed} is outside [0, 2**63)")
+        g = self.max_gap_s
+        if isinstance(g, bool) or not isinstance(g, int | float) or not 0 < g <= 86400:
+            errs.append(f"max_gap_s: expected a number in (0, 86400], got {g!r}")
+        if errs:
+            raise ValueError("invalid twin config: " + "; ".join(errs))
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -170,8 +186,26 @@ class TwinCore:
 
     # ------------------------------------------------------------------ the step
     def handle(self, key: str, payload: bytes) -> list[tuple[str, bytes]]:
-        """One sample in; the messages to publish out (key, payload) — possibly none."""
+        """One sample in; the messages to publish out (key, payload) — possibly none.
+
+        Never raises for any input: an exception while processing one sample (a bug, or an
+        input the decoder's ranges did not foresee) rejects that sample as ``internal``, is
+        logged with its traceback, and drops the section's state (``section_reset`` event:
+        a half-done update must not leak into later outputs; its next obs starts it afresh).
+        """
         self.received += 1
+        try:
+            return self._handle(key, payload)
+        except Exception as e:  # one bad sample must never stop the loop
+            self.rejected["internal"] += 1
+            log.exception("rejected internal (key %s): %s: %s", key, type(e).__name__, e)
+            section = str(key).split("/")[1] if str(key).count("/") == 2 else None
+            if section in self.sections:
+                del self.sections[section]
+                self._event("section_reset")
+            return []
+
+    def _handle(self, key: str, payload: bytes) -> list[tuple[str, bytes]]:
         parts = str(key).split("/")
         if len(parts) != 3 or parts[0] != self.cfg.prefix or parts[2] != "obs":
             return self._reject("bad_key", key, None, "expected <prefix>/<section>/obs")
@@ -186,8 +220,8 @@ class TwinCore:
         if st is None:
             try:
                 st = self.sections[obs.section] = self._new_section(obs)
-            except ValueError as e:  # e.g. a dt_s too short for any history ring
-                return self._reject("invalid", key, obs.seq, str(e))
+            except ValueError as e:  # a config whose history ring this dt_s cannot hold
+                return self._reject("range", key, obs.seq, str(e))
             self._event("start")
         elif obs.run_id != st.run_id:
             if obs.seq != 0:
@@ -200,7 +234,7 @@ class TwinCore:
             try:
                 st = self.sections[obs.section] = self._new_section(obs)
             except ValueError as e:
-                return self._reject("invalid", key, obs.seq, str(e))
+                return self._reject("range", key, obs.seq, str(e))
             self._event("restart")
         if obs.l != st.l or obs.dt_s != st.dt_s:
             return self._reject("inconsistent", key, obs.seq, "l or dt_s changed within a run")

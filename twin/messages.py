@@ -25,6 +25,17 @@ from typing import Any, ClassVar
 from hqm_twin.twin.errors import HqmError
 
 SCHEMA_VERSION = 1
+# Physical and representational limits (DESIGN.md: every field has a range). A value outside
+# its range is rejected naming the field, so no finite absurdity (m = 2**64, t = 10**4000,
+# dt_s = 5e-324) reaches the model: counts fit a float exactly, times fit a double exactly.
+MAX_SAFE_INT = 2**53  # t, seq and every counter: exact in a JSON reader's double
+MAX_COUNT = 10_000  # vehicles per step or on a section (a few thousand at most on a real road)
+MAX_PLATOON = 100  # vehicles in one platoon
+DT_MIN_S, DT_MAX_S = 0.1, 60.0  # the step length a twin accepts
+MAX_SPEED_KMH = 300.0
+MAX_LENGTH_M = 100_000.0  # a section is at most 100 km
+MAX_HEADWAY_S = 600.0  # as a scenario's headway_s
+MAX_STR = 256  # run_id, reason, source, role: characters
 SECTION_RE = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
 KINDS = ("obs", "pred", "params", "policy", "control", "status")
 
@@ -52,6 +63,9 @@ class MessageError(HqmError, ValueError):
             ("infinite", "nan"),
             ("negative", "negative"),
             ("whole platoons", "platoon"),
+            ("above the maximum", "range"),
+            ("below the minimum", "range"),
+            ("characters of text", "range"),
             # value errors whose text says "expected": not a wrong type
             ("message type", "type"),
             ("characters of", "invalid"),
@@ -88,19 +102,19 @@ _COMMON = (
     _F("section", "section", doc="section name, the <section> of hqm/<section>/<kind>"),
     _F("seq", "int", minimum=0, doc="per-publisher, per-section sequence number"),
     _F("t", "int", minimum=0, doc="simulation step"),
-    _F("dt_s", "num", exclusive_minimum=0, doc="step length [s]"),
+    _F("dt_s", "num", minimum=DT_MIN_S, maximum=DT_MAX_S, doc="step length [s]"),
 )
 
 _SPECS: dict[str, tuple[_F, ...]] = {
     "obs": (
-        _F("a", "int", minimum=0, doc="non-CAVs that entered the section during step t [veh]"),
-        _F("b", "int", minimum=0, doc="CAVs that entered during step t [veh], whole platoons"),
-        _F("m", "int", minimum=0, doc="non-CAVs on the section at the end of step t [veh]"),
-        _F("n", "int", minimum=0, doc="CAVs on the section at the end of step t [veh]"),
-        _F("l", "int", minimum=1, doc="platoon size [veh]"),
-        _F("v_free_kmh", "num", exclusive_minimum=0, doc="current free-flow speed [km/h]"),
-        _F("L_m", "num", exclusive_minimum=0, doc="section length [m]"),
-        _F("headway_s", "num", minimum=0, doc="platoon headway the publisher applies [s]; 0=off"),
+        _F("a", "int", 0, None, MAX_COUNT, doc="non-CAVs that entered the section in step t [veh]"),
+        _F("b", "int", 0, None, MAX_COUNT, doc="CAVs that entered in step t [veh], whole platoons"),
+        _F("m", "int", 0, None, MAX_COUNT, doc="non-CAVs on the section at the end of t [veh]"),
+        _F("n", "int", 0, None, MAX_COUNT, doc="CAVs on the section at the end of t [veh]"),
+        _F("l", "int", 1, None, MAX_PLATOON, doc="platoon size [veh]"),
+        _F("v_free_kmh", "num", None, 0, MAX_SPEED_KMH, doc="current free-flow speed [km/h]"),
+        _F("L_m", "num", None, 0, MAX_LENGTH_M, doc="section length [m]"),
+        _F("headway_s", "num", 0, None, MAX_HEADWAY_S, doc="platoon headway applied [s]; 0=off"),
     ),
     "pred": (
         _F("obs_seq", "int", minimum=0, doc="seq of the obs this answers"),
@@ -139,7 +153,7 @@ _SPECS: dict[str, tuple[_F, ...]] = {
         _F("l", "int", minimum=1),
     ),
     "control": (
-        _F("headway_s", "num", minimum=0, doc="headway the platoon controller must apply [s]"),
+        _F("headway_s", "num", 0, None, MAX_HEADWAY_S, doc="headway the controller must apply [s]"),
         _F("source", "str", doc="who set it: twin or user"),
     ),
     "status": (
@@ -169,13 +183,14 @@ def _check_num(kind: str, name: str, x: Any, f: _F) -> float:
 
 def _check_range(kind: str, name: str, x: float, f: _F) -> None:
     if f.minimum is not None and x < f.minimum:
-        what = "negative" if f.minimum == 0 else f"below {f.minimum}"
+        what = "negative" if x < 0 else "below the minimum:"
         raise MessageError(name, f"{what} value {x!r} (must be >= {f.minimum})", kind)
     if f.exclusive_minimum is not None and x <= f.exclusive_minimum:
-        what = "negative or zero" if f.exclusive_minimum == 0 else "too small"
+        what = "negative or zero" if x <= 0 else "below the minimum:"
         raise MessageError(name, f"{what} value {x!r} (must be > {f.exclusive_minimum})", kind)
     if f.maximum is not None and x > f.maximum:
-        raise MessageError(name, f"value {x!r} above the maximum {f.maximum}", kind)
+        shown = repr(x) if len(repr(x)) <= 40 else f"of {len(str(x))} digits"
+        raise MessageError(name, f"value {shown} above the maximum {f.maximum}", kind)
 
 
 def _validate_field(kind: str, f: _F, x: Any) -> Any:
@@ -188,6 +203,8 @@ def _validate_field(kind: str, f: _F, x: Any) -> Any:
                 raise MessageError(name, "infinite values are not allowed", kind)
             raise MessageError(name, f"expected an integer, got {type(x).__name__}", kind)
         _check_range(kind, name, x, f)
+        if f.maximum is None and x > MAX_SAFE_INT:  # every integer fits a double exactly
+            raise MessageError(name, f"value above the maximum 2**53 ({len(str(x))} digits)", kind)
         return x
     if k == "num":
         return _check_num(kind, name, x, f)
@@ -196,6 +213,8 @@ def _validate_field(kind: str, f: _F, x: Any) -> Any:
     if k in ("str", "section"):
         if not isinstance(x, str):
             raise MessageError(name, f"expected a string, got {type(x).__name__}", kind)
+        if len(x) > MAX_STR:
+            raise MessageError(name, f"{len(x)} characters of text, above {MAX_STR}", kind)
         if k == "section" and not SECTION_RE.match(x):
             raise MessageError(name, "expected 1-64 characters of [A-Za-z0-9_-]", kind)
         if f.enum is not None and x not in f.enum:
@@ -433,12 +452,14 @@ def _schema_of(f: _F) -> dict[str, Any]:
     s: dict[str, Any]
     if k == "int":
         s = {"type": "integer"}
+        if f.maximum is None:
+            s["maximum"] = MAX_SAFE_INT
     elif k == "num":
         s = {"type": "number"}
     elif k == "num?":
         s = {"type": ["number", "null"]}
     elif k == "str":
-        s = {"type": "string"}
+        s = {"type": "string", "maxLength": MAX_STR}
     elif k == "section":
         s = {"type": "string", "pattern": SECTION_RE.pattern}
     elif k == "bool":
