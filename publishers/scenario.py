@@ -58,7 +58,7 @@ from pathlib import Path
 from typing import Any
 
 from hqm_twin.twin.errors import UsageError
-from hqm_twin.twin.messages import SECTION_RE
+from hqm_twin.twin.messages import DT_MAX_S, DT_MIN_S, MAX_HEADWAY_S, SECTION_RE
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 
@@ -171,11 +171,11 @@ class Scenario:
         """A copy with some top-level values replaced (validated like the file's)."""
         changes: dict[str, Any] = {}
         if duration_s is not None:
-            changes["duration_s"] = _num("duration_s", duration_s, gt=0)
+            changes["duration_s"] = _top("duration_s", duration_s, self.dt_s)
         if seed is not None:
-            changes["seed"] = _int("seed", seed, ge=0)
+            changes["seed"] = _top("seed", seed, self.dt_s)
         if headway_s is not None:
-            changes["headway_s"] = _num("headway_s", headway_s, ge=0)
+            changes["headway_s"] = _top("headway_s", headway_s, self.dt_s)
         if not changes:
             return self
         ov = dict(self.overrides)
@@ -218,6 +218,37 @@ def add_scenario_args(
 
 
 # --------------------------------------------------------------------------- validation
+
+
+# The top-level limits, one place for the file and the flags that override it.
+DURATION_MAX_S = 7 * 86400
+SEED_MAX = 2**31 - 1
+HEADWAY_MAX_S = MAX_HEADWAY_S
+
+
+def _top(name: str, x: Any, dt_s: float) -> Any:
+    """One top-level value (``duration_s``, ``seed``, ``headway_s``), from the file or a flag,
+    checked against the same limits. A duration must make at least one publish step."""
+    if name == "seed":
+        return _int("seed", x, ge=0, le=SEED_MAX)
+    if name == "headway_s":
+        return _num("headway_s", x, ge=0, le=HEADWAY_MAX_S)
+    d = _num("duration_s", x, gt=0, le=DURATION_MAX_S)
+    if math.floor(d / dt_s + 1e-9) < 1:
+        raise ScenarioError("duration_s", f"out of range: {d} s is less than one step ({dt_s} s)")
+    return d
+
+
+check_top = _top  # the flags of the synthetic corridor share these limits
+
+
+def check_realtime(x: float | None, flag: str = "--realtime") -> float | None:
+    """A pacing factor: None (as fast as possible) or a finite factor in (0, 1e6]."""
+    if x is None:
+        return None
+    if not (math.isfinite(x) and 0 < x <= 1e6):
+        raise ScenarioError(flag, f"expected a factor in (0, 1e6], got {x!r}")
+    return x
 
 
 def _int(name: str, x: Any, *, ge: int | None = None, le: int | None = None) -> int:
@@ -305,9 +336,6 @@ def from_dict(d: dict[str, Any], *, source_text: str = "", source: str = "") -> 
     if not SECTION_RE.match(section):
         raise ScenarioError("section", f"{section!r}: expected 1-64 characters of [A-Za-z0-9_-]")
     dflt = Scenario(section=section)
-    duration = _num("duration_s", d.get("duration_s", dflt.duration_s), gt=0, le=7 * 86400)
-    seed = _int("seed", d.get("seed", dflt.seed), ge=0, le=2**31 - 1)
-    headway = _num("headway_s", d.get("headway_s", dflt.headway_s), ge=0, le=600)
 
     r, r0 = _table(d, "road"), Road()
     road = Road(
@@ -359,7 +387,7 @@ def from_dict(d: dict[str, Any], *, source_text: str = "", source: str = "") -> 
     profile = _profile(sp["profile_kmh"]) if "profile_kmh" in sp else dflt.profile_kmh
     sm = _table(d, "sim")
     step = _num("sim.step_s", sm.get("step_s", dflt.step_s), gt=0, le=10)
-    dt = _num("sim.dt_s", sm.get("dt_s", dflt.dt_s), gt=0, le=60)
+    dt = _num("sim.dt_s", sm.get("dt_s", dflt.dt_s), ge=DT_MIN_S, le=DT_MAX_S)
     k = dt / step
     if abs(k - round(k)) > 1e-9 or round(k) < 1:
         raise ScenarioError(
@@ -373,6 +401,9 @@ def from_dict(d: dict[str, Any], *, source_text: str = "", source: str = "") -> 
         )
     if human.tau_s < step:
         raise ScenarioError("human.tau_s", f"impossible: {human.tau_s} s below step_s {step} s")
+    duration = _top("duration_s", d.get("duration_s", dflt.duration_s), dt)
+    seed = _top("seed", d.get("seed", dflt.seed), dt)
+    headway = _top("headway_s", d.get("headway_s", dflt.headway_s), dt)
     return Scenario(
         section=section,
         duration_s=duration,

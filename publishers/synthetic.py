@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 from hqm_twin.bus import session as bus
+from hqm_twin.publishers.scenario import check_realtime, check_top
 from hqm_twin.twin.errors import UsageError
 from hqm_twin.twin.hqm import Theta, simulate
 from hqm_twin.twin.messages import Obs, key_of
@@ -136,9 +137,11 @@ def main(args: argparse.Namespace) -> int:
     n = int(args.synthetic)
     if n < 1:
         raise UsageError("--synthetic needs N >= 1")
-    duration = getattr(args, "duration", None) or 600.0
+    duration = getattr(args, "duration", None)
+    duration = 600.0 if duration is None else check_top("duration_s", duration, 1.0)
     seed = getattr(args, "seed", None)
-    seed = 1 if seed is None else int(seed)
+    seed = 1 if seed is None else check_top("seed", seed, 1.0)
+    check_realtime(getattr(args, "realtime", None))
     run_id = getattr(args, "run_id", None) or f"synthetic-s{seed}"
     t0 = time.perf_counter()
     corridor = make_corridor(n, round(duration), seed)

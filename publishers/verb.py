@@ -34,14 +34,19 @@ from hqm_twin.bus.session import (
     options_from_args,
     wait_matching,
 )
-from hqm_twin.publishers.scenario import Scenario, add_scenario_args, load_scenario
+from hqm_twin.publishers.scenario import (
+    HEADWAY_MAX_S,
+    Scenario,
+    add_scenario_args,
+    check_realtime,
+    load_scenario,
+)
 from hqm_twin.publishers.synthetic import main as synthetic_main
 from hqm_twin.publishers.testbed import Testbed
-from hqm_twin.twin.errors import UsageError
 from hqm_twin.twin.messages import Control, MessageError, decode, key_of
 
 log = logging.getLogger("hqm_twin.publishers.verb")
-MAX_HEADWAY_S = 600.0  # same bound as a scenario's headway_s
+MAX_HEADWAY_S = HEADWAY_MAX_S  # the same bound as a scenario's headway_s
 
 
 class ControlInbox:
@@ -275,6 +280,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    check_realtime(args.realtime)
     if args.synthetic is not None:
         return int(synthetic_main(args) or 0)
     from rich.console import Console
@@ -282,8 +288,6 @@ def main(args: argparse.Namespace) -> int:
     console = Console(stderr=True)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     scenario = load_scenario(args.scenario).with_args(args)
-    if args.realtime is not None and not args.realtime > 0:
-        raise UsageError("--realtime: expected a factor > 0")
     opts = options_from_args(args)
     console.print(
         f"publishing [bold]{scenario.section}[/bold] ({scenario.steps} steps, seed "

@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from hqm_twin.bus import session as bus
+from hqm_twin.bus.twin_service import twin_seed
 from hqm_twin.recorder.writer import McapRecorder, versions
 from hqm_twin.replay.reader import Recording, open_recording
 from hqm_twin.replay.summary import dumps, summarize
@@ -305,7 +306,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="KEY=VALUE",
         help="override one trainer knob (with --out; repeatable)",
     )
-    parser.add_argument("--seed", type=int, default=None, help="twin seed override")
+    parser.add_argument("--seed", type=twin_seed, default=None, help="twin seed override")
     parser.add_argument(
         "--rate", type=parse_rate, default=1.0, help="replay speed factor > 0, or 'max'"
     )

@@ -31,6 +31,24 @@ USAGE = [
     (["twin", "--set", "no_such_knob=1", "--duration", "1"], "no_such_knob"),
     (["router", "--mode", "peer"], "router mode"),
     (["publish", "--synthetic", "0"], "--synthetic"),
+    # issue 16: trainer knobs checked once, naming the field; flags share the file's limits
+    (["twin", "--set", "window_s=nan", "--duration", "1"], "window_s"),
+    (["twin", "--set", "T_max_s=1e9", "--duration", "1"], "T_max_s"),
+    (["twin", "--set", "horizons_s=1000000000", "--duration", "1"], "horizons_s"),
+    (["twin", "--set", "b_window_s=1e9", "--duration", "1"], "b_window_s"),
+    (["twin", "--set", "alpha=0.99999999", "--duration", "1"], "history at dt_s"),
+    (["twin", "--config", "{tmp}/bad.toml", "--duration", "1"], "candidates"),
+    (["twin", "--seed", "-1", "--duration", "1"], "--seed"),
+    (["replay", str(GOLDEN), "--verify", "--seed", "99999999999999999999"], "--seed"),
+    (["publish", "--seed", "99999999999"], "seed"),
+    (["publish", "--headway", "1e9"], "headway_s"),
+    (["publish", "--duration", "0.4"], "duration_s"),
+    (["publish", "--duration", "nan"], "duration_s"),
+    (["publish", "--realtime", "-1"], "--realtime"),
+    (["publish", "--synthetic", "3", "--realtime", "-1"], "--realtime"),
+    (["publish", "--synthetic", "3", "--duration", "0.4"], "duration_s"),
+    (["publish", "--synthetic", "3", "--seed", "99999999999"], "seed"),
+    (["run", "--duration", "0.4", "--out", "{tmp}/r"], "duration_s"),
 ]
 
 
@@ -39,6 +57,7 @@ def test_usage_mistake_is_one_line_and_status_2(
     argv: list[str], needle: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+    (tmp_path / "bad.toml").write_text('[trainer]\ncandidates = "8"\n')
     try:
         status = cli.main(argv)
     except SystemExit as e:  # argparse's own usage errors

@@ -32,8 +32,35 @@ from typing import Any
 import numpy as np
 from hqm_twin.twin import _kernel
 from hqm_twin.twin.hqm import NOMINAL, RULES, Theta, rule_code
+from hqm_twin.twin.messages import DT_MIN_S
 
 MAX_RING = 1 << 20  # steps of history a fast-mode section may keep (12 columns of float64)
+
+_CHOICES = {"objective": ("J1", "J2"), "mode": ("fast", "exact"), "rule": RULES}
+# name: (low, low open?, high, high open?, integer?)
+_RANGES: dict[str, tuple[float, bool, float, bool, bool]] = {
+    "alpha": (0, True, 1, True, False),
+    "tail": (0, True, 1, True, False),
+    "window_s": (0, True, 86400, False, False),
+    "candidates": (1, False, 1000, False, True),
+    "max_iter": (0, False, 1000, False, True),
+    "eps_rel": (0, False, 1, False, False),
+    "p_perturb": (0, True, 1, False, False),
+    "step_T_s": (0, False, 3600, False, False),
+    "step_rho": (0, False, 1, False, False),
+    "step_F_rel": (0, False, 1, False, False),
+    "step_gamma": (0, False, 10, False, False),
+    "T_min_s": (1, False, 3600, False, False),
+    "T_max_s": (1, False, 3600, False, False),
+    "rho_min": (0, False, 1, False, False),
+    "rho_max": (0, False, 1, False, False),
+    "F_min_veh_per_h": (0, True, 100_000, False, False),
+    "F_max_veh_per_h": (0, True, 100_000, False, False),
+    "gamma_min": (1, False, 100, False, False),
+    "gamma_max": (1, False, 100, False, False),
+    "forecast_inflow_s": (0, True, 86400, False, False),
+    "b_window_s": (0, True, 86400, False, False),
+}
 
 
 @dataclass(frozen=True)
@@ -68,33 +95,66 @@ class TrainerConfig:
     b_window_s: float = 600.0  # CAV inflow b for Delta*: mean over this last stretch
 
     def __post_init__(self) -> None:
+        """One validation for every knob (from code, a TOML file or ``--set``): the type, a
+        finite value in its range, and consistency with every step length a twin accepts
+        (the history ring must fit at the shortest ``dt_s``). Each problem names its field."""
         errs = []
-        if self.objective not in ("J1", "J2"):
-            errs.append(f"objective must be J1 or J2, got {self.objective!r}")
-        if self.mode not in ("fast", "exact"):
-            errs.append(f"mode must be fast or exact, got {self.mode!r}")
-        if self.rule not in RULES:
-            errs.append(f"rule must be one of {RULES}, got {self.rule!r}")
-        if not 0 < self.alpha < 1:
-            errs.append(f"alpha must be in (0, 1), got {self.alpha}")
-        if not 0 < self.tail < 1:
-            errs.append(f"tail must be in (0, 1), got {self.tail}")
-        if self.candidates < 1 or self.max_iter < 0:
-            errs.append("candidates must be >= 1 and max_iter >= 0")
-        if self.window_s <= 0 or self.eps_rel < 0:
-            errs.append("window_s must be > 0 and eps_rel >= 0")
-        if not (1 <= self.T_min_s <= self.T_max_s):
-            errs.append("need 1 <= T_min_s <= T_max_s")
-        if not (0 <= self.rho_min <= self.rho_max <= 1):
-            errs.append("need 0 <= rho_min <= rho_max <= 1")
-        if not (0 < self.F_min_veh_per_h <= self.F_max_veh_per_h):
-            errs.append("need 0 < F_min_veh_per_h <= F_max_veh_per_h")
-        if not (1 <= self.gamma_min <= self.gamma_max):
-            errs.append("need 1 <= gamma_min <= gamma_max")
-        if len(self.theta0) != 4:
-            errs.append("theta0 is (T_s, rho, F_veh_per_h, gamma)")
+        for name, allowed in _CHOICES.items():
+            if getattr(self, name) not in allowed:
+                errs.append(f"{name}: expected one of {list(allowed)}, got {getattr(self, name)!r}")
+        for name, (lo, lo_open, hi, hi_open, integer) in _RANGES.items():
+            x = getattr(self, name)
+            kind = "an integer" if integer else "a number"
+            if isinstance(x, bool) or not isinstance(x, int if integer else int | float):
+                errs.append(f"{name}: expected {kind}, got {type(x).__name__} {x!r}")
+            elif not math.isfinite(x):
+                errs.append(f"{name}: expected a finite number, got {x!r}")
+            elif (x <= lo if lo_open else x < lo) or (x >= hi if hi_open else x > hi):
+                lb, hb = "(" if lo_open else "[", ")" if hi_open else "]"
+                errs.append(f"{name}: {x!r} is outside {lb}{lo}, {hi}{hb}")
+        if not errs:
+            if self.T_min_s > self.T_max_s:
+                errs.append("T_min_s: above T_max_s")
+            if self.rho_min > self.rho_max:
+                errs.append("rho_min: above rho_max")
+            if self.F_min_veh_per_h > self.F_max_veh_per_h:
+                errs.append("F_min_veh_per_h: above F_max_veh_per_h")
+            if self.gamma_min > self.gamma_max:
+                errs.append("gamma_min: above gamma_max")
+        th = self.theta0
+        if not isinstance(th, tuple | list) or len(th) != 4:
+            errs.append("theta0: expected (T_s, rho, F_veh_per_h, gamma)")
+        elif any(isinstance(x, bool) or not isinstance(x, int | float) for x in th):
+            errs.append(f"theta0: expected four numbers, got {list(th)!r}")
+        elif not all(math.isfinite(x) and 0 <= x <= 1e6 for x in th):
+            errs.append(f"theta0: expected four finite numbers in [0, 1e6], got {list(th)!r}")
+        hs = self.horizons_s
+        if not isinstance(hs, tuple | list) or len(hs) > 16:
+            errs.append("horizons_s: expected at most 16 horizons")
+        elif any(isinstance(h, bool) or not isinstance(h, int) or not 1 <= h <= 86400 for h in hs):
+            errs.append(f"horizons_s: expected whole seconds in [1, 86400], got {list(hs)!r}")
+        if not errs:
+            need = self.ring_steps(DT_MIN_S)
+            if need > MAX_RING:
+                errs.append(
+                    f"window_s/T_max_s/horizons_s/b_window_s/forecast_inflow_s/alpha/tail: "
+                    f"{need} steps of history at dt_s = {DT_MIN_S} s, above {MAX_RING}"
+                )
         if errs:
             raise ValueError("invalid trainer config: " + "; ".join(errs))
+
+    def ring_steps(self, dt_s: float) -> int:
+        """Steps of history (a power of two) a fast-mode section keeps at step ``dt_s``."""
+        H_max = max((max(1, round(h / dt_s)) for h in self.horizons_s), default=0)
+        need = (
+            self.window_steps(dt_s)
+            + max(1, round(self.T_max_s / dt_s))
+            + H_max
+            + max(1, round(self.b_window_s / dt_s))
+            + max(1, round(self.forecast_inflow_s / dt_s))
+            + 8
+        )
+        return 1 << (need - 1).bit_length()
 
     @staticmethod
     def paper() -> TrainerConfig:
@@ -115,10 +175,15 @@ class TrainerConfig:
         if bad:
             raise ValueError(f"unknown trainer config keys: {bad}")
         d = dict(d)
+        for name in ("theta0", "horizons_s"):
+            if name in d and not isinstance(d[name], list | tuple):
+                raise ValueError(f"invalid trainer config: {name}: expected a list")
         if "theta0" in d:
-            d["theta0"] = tuple(float(x) for x in d["theta0"])
+            th = d["theta0"]
+            ok = all(isinstance(x, int | float) and not isinstance(x, bool) for x in th)
+            d["theta0"] = tuple(float(x) for x in th) if ok else tuple(th)
         if "horizons_s" in d:
-            d["horizons_s"] = tuple(int(x) for x in d["horizons_s"])
+            d["horizons_s"] = tuple(d["horizons_s"])
         return TrainerConfig(**d)
 
     def with_set(self, assignments: list[str]) -> TrainerConfig:
@@ -209,8 +274,7 @@ class Trainer:
         self.n_fc = max(1, round(config.forecast_inflow_s / dt_s))
         self._fc_out = np.empty(max(1, max(self.H, default=1)))
         self.n_b = max(1, round(config.b_window_s / dt_s))
-        need = self.W + self.T_max + self.H_max + self.n_b + self.n_fc + 8
-        size = 1 << (need - 1).bit_length()
+        size = config.ring_steps(dt_s)
         if size > MAX_RING:  # e.g. dt_s = 1e-7 s from the wire: never allocate gigabytes
             raise ValueError(
                 f"dt_s={dt_s} s needs a history of {size} steps (> {MAX_RING}); "
