@@ -81,26 +81,97 @@ def resolve(opts: BusOptions) -> BusOptions:
     return BusOptions(opts.mode, (DEFAULT_ENDPOINT,), (), None, opts.extra)
 
 
-def make_config(opts: BusOptions) -> Any:
+_SECURE = ("tls/", "quic/")
+
+
+def _file_json(conf: Any, key: str) -> Any:
+    """A value of a config as JSON; None if unset or unknown to this zenoh build."""
     import zenoh
 
-    opts = resolve(opts)
     try:
-        conf = zenoh.Config.from_file(opts.config_file) if opts.config_file else zenoh.Config()
-    except (zenoh.ZError, OSError, ValueError) as e:
-        raise BusError(f"zenoh config {opts.config_file}: {str(e).split(' at /')[0]}") from None
-    if not opts.config_file or opts.mode != "peer":
+        return json.loads(conf.get_json(key))
+    except (zenoh.ZError, ValueError):
+        return None
+
+
+def make_config(opts: BusOptions) -> Any:
+    """The zenoh config for ``opts``: loopback unless told otherwise, also with a file.
+
+    Without a file: the embedded default (:func:`resolve`). With a file (``--zenoh-config``),
+    what the file names wins, and what it does not name gets our default, never zenoh's:
+
+    - multicast scouting stays off unless the file sets ``scouting/multicast/enabled``;
+    - a file that names no listen endpoints listens on loopback: ``tcp/127.0.0.1:7447`` for a
+      router, the embedded default for a peer that names nothing (listen on 7447 or connect to
+      it), ``tcp/127.0.0.1:0`` for a peer that only connects; a client listens nowhere;
+    - a secure file (its connect endpoints all ``tls/``/``quic/``, or ``transport/link/
+      protocols`` without ``tcp``) never gets a plain-TCP listener: it listens on
+      ``tls/127.0.0.1:…`` if it has a listen certificate, else nowhere.
+    """
+    import zenoh
+
+    file_conf = None
+    if opts.config_file:
+        try:
+            file_conf = zenoh.Config.from_file(opts.config_file)
+        except (zenoh.ZError, OSError, ValueError) as e:
+            raise BusError(f"zenoh config {opts.config_file}: {str(e).split(' at /')[0]}") from None
+    if file_conf is None:
+        opts = resolve(opts)
+        conf = zenoh.Config()
         conf.insert_json5("mode", json.dumps(opts.mode))
-    if not opts.config_file:
         conf.insert_json5("scouting/multicast/enabled", "false")
-    if opts.connect:
-        conf.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
-    if opts.listen:
-        conf.insert_json5("listen/endpoints", json.dumps(list(opts.listen)))
-    elif not opts.config_file and opts.mode != "client":
-        # zenoh's default for a peer is to listen on tcp/[::]:0 — every interface. Ours listen
-        # on loopback (a random port: gossip tells the other peers where), unless told otherwise.
-        conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
+        if opts.connect:
+            conf.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
+        listen = list(opts.listen)
+        if not listen and opts.mode != "client":
+            # zenoh's default for a peer is to listen on tcp/[::]:0 — every interface. Ours
+            # listen on loopback (a random port: gossip tells the other peers where).
+            listen = ["tcp/127.0.0.1:0"]
+        if listen:
+            conf.insert_json5("listen/endpoints", json.dumps(listen))
+    else:
+        conf = file_conf
+        file_mode = _file_json(conf, "mode")
+        mode = opts.mode if (opts.mode != "peer" or not file_mode) else file_mode
+        if opts.mode != "peer" or not file_mode:
+            conf.insert_json5("mode", json.dumps(mode))
+        if _file_json(conf, "scouting/multicast/enabled") is None:
+            conf.insert_json5("scouting/multicast/enabled", "false")
+        file_connect = _file_json(conf, "connect/endpoints")
+        file_connect = file_connect if isinstance(file_connect, list) else []
+        file_listen = _file_json(conf, "listen/endpoints")
+        named_listen = isinstance(file_listen, list)  # unset: zenoh's per-mode default dict
+        protocols = _file_json(conf, "transport/link/protocols")
+        secure = bool(file_connect) and all(str(e).startswith(_SECURE) for e in file_connect)
+        if isinstance(protocols, list) and "tcp" not in protocols:
+            secure = True
+        cert = _file_json(conf, "transport/link/tls/listen_certificate") or _file_json(
+            conf, "transport/link/tls/listen_certificate_base64"
+        )
+        scheme = "tls" if secure else "tcp"
+        connect = list(opts.connect)
+        listen = list(opts.listen)
+        if not listen and not named_listen and mode != "client":
+            if secure and not cert:
+                listen = []
+            elif mode == "router":
+                listen = [f"{scheme}/127.0.0.1:{DEFAULT_PORT}"]
+            elif not file_connect and not connect:
+                if port_free("127.0.0.1", DEFAULT_PORT):
+                    listen = [f"{scheme}/127.0.0.1:{DEFAULT_PORT}"]
+                else:
+                    connect = [f"{scheme}/127.0.0.1:{DEFAULT_PORT}"]
+                    listen = [f"{scheme}/127.0.0.1:0"]
+            else:
+                listen = [f"{scheme}/127.0.0.1:0"]
+            conf.insert_json5("listen/endpoints", json.dumps(listen))
+        elif listen:
+            conf.insert_json5("listen/endpoints", json.dumps(listen))
+        if not file_connect and not connect and mode == "client":
+            connect = [f"{scheme}/127.0.0.1:{DEFAULT_PORT}"]
+        if connect:
+            conf.insert_json5("connect/endpoints", json.dumps(connect))
     for k, v in opts.extra.items():
         conf.insert_json5(k, json.dumps(v))
     return conf
@@ -110,9 +181,25 @@ class BusError(HqmError):
     """Zenoh could not be set up as asked (a port in use, a bad endpoint or config file)."""
 
 
+_LOG_ON = False
+
+
+def zenoh_logging() -> None:
+    """Zenoh's own warnings and errors on stderr (``RUST_LOG`` overrides the level): a link
+    zenoh closes ("Unable to push non droppable network message ... Closing transport") must
+    show in our logs. Once per process."""
+    global _LOG_ON
+    import zenoh
+
+    if not _LOG_ON:
+        _LOG_ON = True
+        zenoh.init_log_from_env_or("warn")
+
+
 def open_session(opts: BusOptions) -> Any:
     import zenoh
 
+    zenoh_logging()
     try:
         return zenoh.open(make_config(opts))
     except zenoh.ZError as e:
