@@ -43,6 +43,7 @@ from hqm_twin.publishers.scenario import (
 )
 from hqm_twin.publishers.synthetic import main as synthetic_main
 from hqm_twin.publishers.testbed import Testbed
+from hqm_twin.twin.errors import UsageError
 from hqm_twin.twin.messages import Control, MessageError, decode, key_of
 
 log = logging.getLogger("hqm_twin.publishers.verb")
@@ -119,6 +120,9 @@ def publish(
     stop_event: threading.Event | None = None,
     wait_subscribers_s: float = 3.0,
     ready_key: str | None = None,
+    sumo_dir: str | Path | None = None,
+    fcd: bool = False,
+    tripinfo: bool = False,
 ) -> dict[str, Any]:
     """Run the testbed of ``scenario`` and publish every obs on ``session``; the summary."""
     import zenoh
@@ -147,7 +151,7 @@ def publish(
     wall0 = time.perf_counter()
     bar = _Progress(scenario.steps, scenario.section) if progress else None
     try:
-        with Testbed(scenario, run_id=run_id) as tb:
+        with Testbed(scenario, run_id=run_id, files_dir=sumo_dir, fcd=fcd, tripinfo=tripinfo) as tb:
             t_start = time.monotonic()
             while not tb.done:
                 if stop_event is not None and stop_event.is_set():
@@ -201,6 +205,7 @@ class _Progress:
     """A rich progress bar, refreshed at most every 0.2 s (cheap at full speed)."""
 
     def __init__(self, total: int, section: str) -> None:
+        from rich.console import Console
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
 
         self._p = Progress(
@@ -210,6 +215,7 @@ class _Progress:
             "{task.fields[info]}",
             TimeElapsedColumn(),
             transient=False,
+            console=Console(stderr=True),  # progress on stderr, results on stdout
         )
         self._task = self._p.add_task(f"publish {section}", total=total, info="")
         self._p.start()
@@ -255,6 +261,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument(
+        "--sumo-dir",
+        default=None,
+        metavar="DIR",
+        help="write the net, the routes, sumo.sumocfg and sumo.log (SUMO's warnings) to DIR",
+    )
+    parser.add_argument("--fcd", action="store_true", help="with --sumo-dir: SUMO's fcd.xml")
+    parser.add_argument(
+        "--tripinfo", action="store_true", help="with --sumo-dir: SUMO's tripinfo.xml"
+    )
+    parser.add_argument(
         "--synthetic",
         type=int,
         default=None,
@@ -288,6 +304,8 @@ def main(args: argparse.Namespace) -> int:
     console = Console(stderr=True)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     scenario = load_scenario(args.scenario).with_args(args)
+    if (args.fcd or args.tripinfo) and not args.sumo_dir:
+        raise UsageError("--fcd and --tripinfo write into --sumo-dir DIR: give it")
     opts = options_from_args(args)
     console.print(
         f"publishing [bold]{scenario.section}[/bold] ({scenario.steps} steps, seed "
@@ -299,16 +317,19 @@ def main(args: argparse.Namespace) -> int:
             scenario,
             realtime=args.realtime,
             control=not args.no_control,
-            progress=not args.no_progress,
+            progress=not args.no_progress and console.is_terminal,
             run_id=args.run_id,
             wait_subscribers_s=args.wait_subscribers,
             ready_key=args.ready_key,
+            sumo_dir=args.sumo_dir,
+            fcd=args.fcd,
+            tripinfo=args.tripinfo,
         )
         linger()
     if args.summary_json:
         Path(args.summary_json).write_text(json.dumps(s, indent=2, default=str) + "\n")
     if not args.no_summary:
-        _print_summary(console, s)
+        _print_summary(Console(), s)  # the result, on stdout
     return 130 if s.get("interrupted") else 0
 
 
@@ -323,7 +344,11 @@ def _print_summary(console: Any, s: dict[str, Any]) -> None:
         ("vehicles in (human/cav)", f"{vin.get('human', 0)} / {vin.get('cav', 0)}"),
         ("vehicles out (human/cav)", f"{vout.get('human', 0)} / {vout.get('cav', 0)}"),
         ("messages (obs)", s["messages"]["obs"]),
-        ("control accepted / rejected", f"{s['control']['accepted']} / {s['control']['rejected']}"),
+        (
+            "control accepted / rejected",
+            f"{s['control']['accepted']} / "
+            + (", ".join(f"{k} {v}" for k, v in s["control"]["rejected"].items()) or "0"),
+        ),
         ("collisions", s.get("collisions", 0)),
         ("teleports", s.get("teleports", 0)),
         ("wall time", f"{s['wall_s']:.2f} s"),
