@@ -36,6 +36,7 @@ MAX_SPEED_KMH = 300.0
 MAX_LENGTH_M = 100_000.0  # a section is at most 100 km
 MAX_HEADWAY_S = 600.0  # as a scenario's headway_s
 MAX_STR = 256  # run_id, reason, source, role: characters
+MAX_CONFIG = 65_536  # announce.config (a TwinConfig as JSON): characters
 SECTION_RE = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
 KINDS = ("obs", "pred", "params", "policy", "control", "status", "announce")
 
@@ -93,6 +94,7 @@ class _F:
     maximum: float | None = None
     enum: tuple[str, ...] | None = None
     doc: str = ""
+    max_len: int = MAX_STR  # "str" fields: characters
 
 
 _COMMON = (
@@ -169,7 +171,12 @@ _SPECS: dict[str, tuple[_F, ...]] = {
         _F("hqm_version", "str", doc="hqm-twin version of the announcing process"),
         _F("key_expr", "str", doc="the obs key expression it serves"),
         _F("seed", "int", minimum=0, doc="seed of the trainer's draws"),
-        _F("config", "str", doc="its complete config (TwinConfig) as a JSON object in a string"),
+        _F(
+            "config",
+            "str",
+            doc="its complete config (TwinConfig) as a JSON object in a string",
+            max_len=MAX_CONFIG,
+        ),
     ),
 }
 
@@ -220,8 +227,8 @@ def _validate_field(kind: str, f: _F, x: Any) -> Any:
     if k in ("str", "section"):
         if not isinstance(x, str):
             raise MessageError(name, f"expected a string, got {type(x).__name__}", kind)
-        if len(x) > MAX_STR:
-            raise MessageError(name, f"{len(x)} characters of text, above {MAX_STR}", kind)
+        if len(x) > f.max_len:
+            raise MessageError(name, f"{len(x)} characters of text, above {f.max_len}", kind)
         if k == "section" and not SECTION_RE.match(x):
             raise MessageError(name, "expected 1-64 characters of [A-Za-z0-9_-]", kind)
         if f.enum is not None and x not in f.enum:
@@ -482,7 +489,7 @@ def _schema_of(f: _F) -> dict[str, Any]:
     elif k == "num?":
         s = {"type": ["number", "null"]}
     elif k == "str":
-        s = {"type": "string", "maxLength": MAX_STR}
+        s = {"type": "string", "maxLength": f.max_len}
     elif k == "section":
         s = {"type": "string", "pattern": SECTION_RE.pattern}
     elif k == "bool":
