@@ -109,6 +109,8 @@ def test_round_trip(kind: str) -> None:
     assert decode(memoryview(payload)) == msg
     assert msg.key() == f"hqm/{msg.section}/{kind}" == key_of(msg.section, kind)
     assert parse_key(msg.key()) == (msg.section, kind)
+    assert parse_key(msg.key("run2"), "run2") == (msg.section, kind)
+    assert parse_key(msg.key(), "run2") is None
     assert schema_name(kind) == f"hqm.{kind}"
 
 
@@ -189,9 +191,18 @@ MALFORMED = [
     ("negative a", _obs(a=-1), "a", "negative"),
     ("negative m", _obs(m=-3), "m", "negative"),
     ("negative seq", _obs(seq=-1), "seq", "negative"),
-    ("zero dt_s", _obs(dt_s=0.0), "dt_s", "negative"),
+    ("zero dt_s", _obs(dt_s=0.0), "dt_s", "range"),
     ("b not whole platoons", _obs(b=25), "b", "platoon"),
-    ("l zero", _obs(l=0), "l", "invalid"),
+    ("l zero", _obs(l=0), "l", "range"),
+    ("a too large for a float", _obs(a=10**400), "a", "range"),
+    ("m = 2**64", _obs(m=2**64), "m", "range"),
+    ("t = 10**4000", _obs(t=10**4000), "t", "range"),
+    ("L_m = 1e308", _obs(L_m=1e308), "L_m", "range"),
+    ("dt_s = 1e-9", _obs(dt_s=1e-9), "dt_s", "range"),
+    ("dt_s = 5e-324", _obs(dt_s=5e-324), "dt_s", "range"),
+    ("dt_s = 61", _obs(dt_s=61.0), "dt_s", "range"),
+    ("v_free 1000 km/h", _obs(v_free_kmh=1000.0), "v_free_kmh", "range"),
+    ("long run_id", _obs(run_id="r" * 1000), "run_id", "range"),
     ("unknown version", _obs(v=2), "v", "version"),
     ("version zero", _obs(v=0), "v", "version"),
     ("unknown type", _obs(type="weather"), "type", "type"),
@@ -226,7 +237,7 @@ def test_malformed(payload: bytes, fld: str, code: str) -> None:
 
 def test_malformed_other_kinds() -> None:
     cases = [
-        ("params", {"rho": 1.5}, "rho", "invalid"),
+        ("params", {"rho": 1.5}, "rho", "range"),
         ("params", {"objective": "J3"}, "objective", "invalid"),
         ("params", {"mode": 3}, "mode", "wrong_type"),
         ("policy", {"finite": 1}, "finite", "wrong_type"),
@@ -287,15 +298,15 @@ def obs_msgs(draw):
         section=draw(sections),
         seq=draw(st.integers(0, 2**53)),
         t=draw(st.integers(0, 2**53)),
-        dt_s=draw(st.floats(1e-3, 10.0)),
-        a=draw(st.integers(0, 10**6)),
-        b=l * draw(st.integers(0, 1000)),
-        m=draw(st.integers(0, 10**6)),
-        n=draw(st.integers(0, 10**6)),
+        dt_s=draw(st.floats(0.1, 60.0)),
+        a=draw(st.integers(0, 10**4)),
+        b=l * draw(st.integers(0, 10**4 // l)),
+        m=draw(st.integers(0, 10**4)),
+        n=draw(st.integers(0, 10**4)),
         l=l,
         v_free_kmh=draw(st.floats(1e-3, 300.0)),
         L_m=draw(st.floats(1e-3, 1e5)),
-        headway_s=draw(finite),
+        headway_s=draw(st.floats(0.0, 60.0)),
     )
 
 

@@ -36,7 +36,7 @@ Initial state: the empty road (all cells zero, no credit), as the testbed starts
 The queue is a Lindley recursion on cumulative counts: with ``A(k)`` the cumulative arrivals
 through step k and ``D(t)`` the cumulative departures, the bottleneck holds
 ``A(t−T+1) − D(t)`` and the whole section ``A(t) − D(t)``. The compiled kernel in
-:mod:`twin._kernel` runs on that form (state = ``D``, ``DP`` platoon departures, credit ``c``)
+:mod:`._kernel` runs on that form (state = ``D``, ``DP`` platoon departures, credit ``c``)
 for K candidate parameter sets at once; :func:`simulate_cells` here is the cell-by-cell
 reference it is tested against.
 """
@@ -67,6 +67,8 @@ class Theta:
         return (self.T_s, self.rho, self.F_veh_per_h, self.gamma)
 
 
+# The paper's θ values, written down here only: the trainer's default θ₀, the viewer's
+# reference lines, the report's table, the tests and benchmarks import them.
 NOMINAL = Theta(37.0, 0.5, 3600.0, 2.0)  # the paper's nominal values
 PAPER_LEARNED = Theta(31.0, 0.9, 4000.0, 3.0)  # the paper's learned values
 
@@ -211,5 +213,6 @@ def simulate_many(
     ps = np.array([l / th.gamma for th in thetas])
     mh = np.empty((K, n))
     nh = np.empty((K, n))
-    _kernel.batch_trajectories(Ts, rhos, Fs, ps, float(l), rule_code(rule), A, BP, n, mh, nh)
+    model = (float(l), rule_code(rule), _kernel.OBJ_NONE, 1.0)
+    _kernel.batch_trajectories((Ts, rhos, Fs, ps), model, (A, BP, A), mh, nh)
     return mh, nh

@@ -25,6 +25,18 @@ from typing import Any, ClassVar
 from hqm_twin.twin.errors import HqmError
 
 SCHEMA_VERSION = 1
+# Physical and representational limits (DESIGN.md: every field has a range). A value outside
+# its range is rejected naming the field, so no finite absurdity (m = 2**64, t = 10**4000,
+# dt_s = 5e-324) reaches the model: counts fit a float exactly, times fit a double exactly.
+MAX_SAFE_INT = 2**53  # t, seq and every counter: exact in a JSON reader's double
+MAX_COUNT = 10_000  # vehicles per step or on a section (a few thousand at most on a real road)
+MAX_PLATOON = 100  # vehicles in one platoon
+DT_MIN_S, DT_MAX_S = 0.1, 60.0  # the step length a twin accepts
+MAX_SPEED_KMH = 300.0
+MAX_LENGTH_M = 100_000.0  # a section is at most 100 km
+MAX_HEADWAY_S = 600.0  # as a scenario's headway_s
+MAX_STR = 256  # run_id, reason, source, role: characters
+MAX_CONFIG = 65_536  # announce.config (a TwinConfig as JSON): characters
 SECTION_RE = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
 KINDS = ("obs", "pred", "params", "policy", "control", "status", "announce")
 
@@ -52,6 +64,9 @@ class MessageError(HqmError, ValueError):
             ("infinite", "nan"),
             ("negative", "negative"),
             ("whole platoons", "platoon"),
+            ("above the maximum", "range"),
+            ("below the minimum", "range"),
+            ("characters of text", "range"),
             # value errors whose text says "expected": not a wrong type
             ("message type", "type"),
             ("characters of", "invalid"),
@@ -79,6 +94,7 @@ class _F:
     maximum: float | None = None
     enum: tuple[str, ...] | None = None
     doc: str = ""
+    max_len: int = MAX_STR  # "str" fields: characters
 
 
 _COMMON = (
@@ -88,19 +104,19 @@ _COMMON = (
     _F("section", "section", doc="section name, the <section> of hqm/<section>/<kind>"),
     _F("seq", "int", minimum=0, doc="per-publisher, per-section sequence number"),
     _F("t", "int", minimum=0, doc="simulation step"),
-    _F("dt_s", "num", exclusive_minimum=0, doc="step length [s]"),
+    _F("dt_s", "num", minimum=DT_MIN_S, maximum=DT_MAX_S, doc="step length [s]"),
 )
 
 _SPECS: dict[str, tuple[_F, ...]] = {
     "obs": (
-        _F("a", "int", minimum=0, doc="non-CAVs that entered the section during step t [veh]"),
-        _F("b", "int", minimum=0, doc="CAVs that entered during step t [veh], whole platoons"),
-        _F("m", "int", minimum=0, doc="non-CAVs on the section at the end of step t [veh]"),
-        _F("n", "int", minimum=0, doc="CAVs on the section at the end of step t [veh]"),
-        _F("l", "int", minimum=1, doc="platoon size [veh]"),
-        _F("v_free_kmh", "num", exclusive_minimum=0, doc="current free-flow speed [km/h]"),
-        _F("L_m", "num", exclusive_minimum=0, doc="section length [m]"),
-        _F("headway_s", "num", minimum=0, doc="platoon headway the publisher applies [s]; 0=off"),
+        _F("a", "int", 0, None, MAX_COUNT, doc="non-CAVs that entered the section in step t [veh]"),
+        _F("b", "int", 0, None, MAX_COUNT, doc="CAVs that entered in step t [veh], whole platoons"),
+        _F("m", "int", 0, None, MAX_COUNT, doc="non-CAVs on the section at the end of t [veh]"),
+        _F("n", "int", 0, None, MAX_COUNT, doc="CAVs on the section at the end of t [veh]"),
+        _F("l", "int", 1, None, MAX_PLATOON, doc="platoon size [veh]"),
+        _F("v_free_kmh", "num", None, 0, MAX_SPEED_KMH, doc="current free-flow speed [km/h]"),
+        _F("L_m", "num", None, 0, MAX_LENGTH_M, doc="section length [m]"),
+        _F("headway_s", "num", 0, None, MAX_HEADWAY_S, doc="platoon headway applied [s]; 0=off"),
     ),
     "pred": (
         _F("obs_seq", "int", minimum=0, doc="seq of the obs this answers"),
@@ -139,11 +155,11 @@ _SPECS: dict[str, tuple[_F, ...]] = {
         _F("l", "int", minimum=1),
     ),
     "control": (
-        _F("headway_s", "num", minimum=0, doc="headway the platoon controller must apply [s]"),
+        _F("headway_s", "num", 0, None, MAX_HEADWAY_S, doc="headway the controller must apply [s]"),
         _F("source", "str", doc="who set it: twin or user"),
     ),
     "status": (
-        _F("role", "str", doc="twin, recorder, publisher"),
+        _F("role", "str", doc="who publishes it: twin (the only role that sends status)"),
         _F("sections", "int", minimum=0, doc="sections served"),
         _F("received", "int", minimum=0, doc="samples received"),
         _F("accepted", "int", minimum=0, doc="obs accepted and trained on"),
@@ -155,7 +171,12 @@ _SPECS: dict[str, tuple[_F, ...]] = {
         _F("hqm_version", "str", doc="hqm-twin version of the announcing process"),
         _F("key_expr", "str", doc="the obs key expression it serves"),
         _F("seed", "int", minimum=0, doc="seed of the trainer's draws"),
-        _F("config", "str", doc="its complete config (TwinConfig) as a JSON object in a string"),
+        _F(
+            "config",
+            "str",
+            doc="its complete config (TwinConfig) as a JSON object in a string",
+            max_len=MAX_CONFIG,
+        ),
     ),
 }
 
@@ -176,13 +197,14 @@ def _check_num(kind: str, name: str, x: Any, f: _F) -> float:
 
 def _check_range(kind: str, name: str, x: float, f: _F) -> None:
     if f.minimum is not None and x < f.minimum:
-        what = "negative" if f.minimum == 0 else f"below {f.minimum}"
+        what = "negative" if x < 0 else "below the minimum:"
         raise MessageError(name, f"{what} value {x!r} (must be >= {f.minimum})", kind)
     if f.exclusive_minimum is not None and x <= f.exclusive_minimum:
-        what = "negative or zero" if f.exclusive_minimum == 0 else "too small"
+        what = "negative or zero" if x <= 0 else "below the minimum:"
         raise MessageError(name, f"{what} value {x!r} (must be > {f.exclusive_minimum})", kind)
     if f.maximum is not None and x > f.maximum:
-        raise MessageError(name, f"value {x!r} above the maximum {f.maximum}", kind)
+        shown = repr(x) if len(repr(x)) <= 40 else f"of {len(str(x))} digits"
+        raise MessageError(name, f"value {shown} above the maximum {f.maximum}", kind)
 
 
 def _validate_field(kind: str, f: _F, x: Any) -> Any:
@@ -195,6 +217,8 @@ def _validate_field(kind: str, f: _F, x: Any) -> Any:
                 raise MessageError(name, "infinite values are not allowed", kind)
             raise MessageError(name, f"expected an integer, got {type(x).__name__}", kind)
         _check_range(kind, name, x, f)
+        if f.maximum is None and x > MAX_SAFE_INT:  # every integer fits a double exactly
+            raise MessageError(name, f"value above the maximum 2**53 ({len(str(x))} digits)", kind)
         return x
     if k == "num":
         return _check_num(kind, name, x, f)
@@ -203,6 +227,8 @@ def _validate_field(kind: str, f: _F, x: Any) -> Any:
     if k in ("str", "section"):
         if not isinstance(x, str):
             raise MessageError(name, f"expected a string, got {type(x).__name__}", kind)
+        if len(x) > f.max_len:
+            raise MessageError(name, f"{len(x)} characters of text, above {f.max_len}", kind)
         if k == "section" and not SECTION_RE.match(x):
             raise MessageError(name, "expected 1-64 characters of [A-Za-z0-9_-]", kind)
         if f.enum is not None and x not in f.enum:
@@ -262,7 +288,8 @@ class Message:
         return _ENCODER.encode(self.to_dict()).encode()
 
     def key(self, prefix: str = "hqm") -> str:
-        return f"{prefix}/{self.section}/{self.KIND}"
+        """The key this message is published on: :func:`key_of` its section and kind."""
+        return key_of(self.section, self.KIND, prefix)
 
 
 @dataclass(frozen=True)
@@ -455,12 +482,14 @@ def _schema_of(f: _F) -> dict[str, Any]:
     s: dict[str, Any]
     if k == "int":
         s = {"type": "integer"}
+        if f.maximum is None:
+            s["maximum"] = MAX_SAFE_INT
     elif k == "num":
         s = {"type": "number"}
     elif k == "num?":
         s = {"type": ["number", "null"]}
     elif k == "str":
-        s = {"type": "string"}
+        s = {"type": "string", "maxLength": f.max_len}
     elif k == "section":
         s = {"type": "string", "pattern": SECTION_RE.pattern}
     elif k == "bool":
@@ -515,12 +544,16 @@ def schema_name(kind: str) -> str:
 
 
 def key_of(section: str, kind: str, prefix: str = "hqm") -> str:
+    """``<prefix>/<section>/<kind>``: the one place a key is built."""
     return f"{prefix}/{section}/{kind}"
 
 
-def parse_key(key: str) -> tuple[str, str] | None:
-    """``hqm/<section>/<kind>`` -> (section, kind), or None for a key of another shape."""
+def parse_key(key: str, prefix: str | None = None) -> tuple[str, str] | None:
+    """``<prefix>/<section>/<kind>`` -> (section, kind), or None for a key of another shape
+    (with ``prefix`` given: also for another prefix). The one place a key is taken apart."""
     parts = str(key).split("/")
     if len(parts) != 3 or parts[2] not in KINDS:
+        return None
+    if prefix is not None and parts[0] != prefix:
         return None
     return parts[1], parts[2]

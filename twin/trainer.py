@@ -1,10 +1,13 @@
 """Online training of the HQM: the paper's Algorithm 1 (J₁) and its discounted variant (J₂).
 
-At every step t the search starts from θ*(t−1) (warm start), draws a set of K random
-perturbations from a passed-in ``numpy.random.Generator``, moves to the best neighbour while
-that improves the cost by at least ``eps_rel`` (relative), and stops otherwise. δ = 0 is
-always a member of the set, so a step never makes θ worse (the printed algorithm would move
-to a worse neighbour once before stopping).
+At every step t the search starts from θ*(t−1) (warm start) and first evaluates the cost of
+that current θ. Each iteration (at most ``max_iter``) draws a set of K random perturbations
+from a passed-in ``numpy.random.Generator`` (each moves at least one coordinate; clipping at
+a bound may give θ back) and moves to the best of them only if its cost is below the current
+θ's by at least ``eps_rel`` (relative) and strictly; otherwise, or once the cost is 0, the
+search stops. δ = 0 is not a member of the set: the guarantee that a step never makes the
+cost J(t; θ) worse comes from comparing every move with the current θ (the printed algorithm
+would move to a worse neighbour once before stopping).
 
 Cost evaluation — two modes over the same kernel:
 
@@ -32,8 +35,36 @@ from typing import Any
 import numpy as np
 from hqm_twin.twin import _kernel
 from hqm_twin.twin.hqm import NOMINAL, RULES, Theta, rule_code
+from hqm_twin.twin.messages import DT_MIN_S
 
 MAX_RING = 1 << 20  # steps of history a fast-mode section may keep (12 columns of float64)
+_NO_TRAJ = np.empty(0)  # run_one stores no trajectory
+
+_CHOICES = {"objective": ("J1", "J2"), "mode": ("fast", "exact"), "rule": RULES}
+# name: (low, low open?, high, high open?, integer?)
+_RANGES: dict[str, tuple[float, bool, float, bool, bool]] = {
+    "alpha": (0, True, 1, True, False),
+    "tail": (0, True, 1, True, False),
+    "window_s": (0, True, 86400, False, False),
+    "candidates": (1, False, 1000, False, True),
+    "max_iter": (0, False, 1000, False, True),
+    "eps_rel": (0, False, 1, False, False),
+    "p_perturb": (0, True, 1, False, False),
+    "step_T_s": (0, False, 3600, False, False),
+    "step_rho": (0, False, 1, False, False),
+    "step_F_rel": (0, False, 1, False, False),
+    "step_gamma": (0, False, 10, False, False),
+    "T_min_s": (1, False, 3600, False, False),
+    "T_max_s": (1, False, 3600, False, False),
+    "rho_min": (0, False, 1, False, False),
+    "rho_max": (0, False, 1, False, False),
+    "F_min_veh_per_h": (0, True, 100_000, False, False),
+    "F_max_veh_per_h": (0, True, 100_000, False, False),
+    "gamma_min": (1, False, 100, False, False),
+    "gamma_max": (1, False, 100, False, False),
+    "forecast_inflow_s": (0, True, 86400, False, False),
+    "b_window_s": (0, True, 86400, False, False),
+}
 
 
 @dataclass(frozen=True)
@@ -68,33 +99,66 @@ class TrainerConfig:
     b_window_s: float = 600.0  # CAV inflow b for Delta*: mean over this last stretch
 
     def __post_init__(self) -> None:
+        """One validation for every knob (from code, a TOML file or ``--set``): the type, a
+        finite value in its range, and consistency with every step length a twin accepts
+        (the history ring must fit at the shortest ``dt_s``). Each problem names its field."""
         errs = []
-        if self.objective not in ("J1", "J2"):
-            errs.append(f"objective must be J1 or J2, got {self.objective!r}")
-        if self.mode not in ("fast", "exact"):
-            errs.append(f"mode must be fast or exact, got {self.mode!r}")
-        if self.rule not in RULES:
-            errs.append(f"rule must be one of {RULES}, got {self.rule!r}")
-        if not 0 < self.alpha < 1:
-            errs.append(f"alpha must be in (0, 1), got {self.alpha}")
-        if not 0 < self.tail < 1:
-            errs.append(f"tail must be in (0, 1), got {self.tail}")
-        if self.candidates < 1 or self.max_iter < 0:
-            errs.append("candidates must be >= 1 and max_iter >= 0")
-        if self.window_s <= 0 or self.eps_rel < 0:
-            errs.append("window_s must be > 0 and eps_rel >= 0")
-        if not (1 <= self.T_min_s <= self.T_max_s):
-            errs.append("need 1 <= T_min_s <= T_max_s")
-        if not (0 <= self.rho_min <= self.rho_max <= 1):
-            errs.append("need 0 <= rho_min <= rho_max <= 1")
-        if not (0 < self.F_min_veh_per_h <= self.F_max_veh_per_h):
-            errs.append("need 0 < F_min_veh_per_h <= F_max_veh_per_h")
-        if not (1 <= self.gamma_min <= self.gamma_max):
-            errs.append("need 1 <= gamma_min <= gamma_max")
-        if len(self.theta0) != 4:
-            errs.append("theta0 is (T_s, rho, F_veh_per_h, gamma)")
+        for name, allowed in _CHOICES.items():
+            if getattr(self, name) not in allowed:
+                errs.append(f"{name}: expected one of {list(allowed)}, got {getattr(self, name)!r}")
+        for name, (lo, lo_open, hi, hi_open, integer) in _RANGES.items():
+            x = getattr(self, name)
+            kind = "an integer" if integer else "a number"
+            if isinstance(x, bool) or not isinstance(x, int if integer else int | float):
+                errs.append(f"{name}: expected {kind}, got {type(x).__name__} {x!r}")
+            elif not math.isfinite(x):
+                errs.append(f"{name}: expected a finite number, got {x!r}")
+            elif (x <= lo if lo_open else x < lo) or (x >= hi if hi_open else x > hi):
+                lb, hb = "(" if lo_open else "[", ")" if hi_open else "]"
+                errs.append(f"{name}: {x!r} is outside {lb}{lo}, {hi}{hb}")
+        if not errs:
+            if self.T_min_s > self.T_max_s:
+                errs.append("T_min_s: above T_max_s")
+            if self.rho_min > self.rho_max:
+                errs.append("rho_min: above rho_max")
+            if self.F_min_veh_per_h > self.F_max_veh_per_h:
+                errs.append("F_min_veh_per_h: above F_max_veh_per_h")
+            if self.gamma_min > self.gamma_max:
+                errs.append("gamma_min: above gamma_max")
+        th = self.theta0
+        if not isinstance(th, tuple | list) or len(th) != 4:
+            errs.append("theta0: expected (T_s, rho, F_veh_per_h, gamma)")
+        elif any(isinstance(x, bool) or not isinstance(x, int | float) for x in th):
+            errs.append(f"theta0: expected four numbers, got {list(th)!r}")
+        elif not all(math.isfinite(x) and 0 <= x <= 1e6 for x in th):
+            errs.append(f"theta0: expected four finite numbers in [0, 1e6], got {list(th)!r}")
+        hs = self.horizons_s
+        if not isinstance(hs, tuple | list) or len(hs) > 16:
+            errs.append("horizons_s: expected at most 16 horizons")
+        elif any(isinstance(h, bool) or not isinstance(h, int) or not 1 <= h <= 86400 for h in hs):
+            errs.append(f"horizons_s: expected whole seconds in [1, 86400], got {list(hs)!r}")
+        if not errs:
+            need = self.ring_steps(DT_MIN_S)
+            if need > MAX_RING:
+                errs.append(
+                    f"window_s/T_max_s/horizons_s/b_window_s/forecast_inflow_s/alpha/tail: "
+                    f"{need} steps of history at dt_s = {DT_MIN_S} s, above {MAX_RING}"
+                )
         if errs:
             raise ValueError("invalid trainer config: " + "; ".join(errs))
+
+    def ring_steps(self, dt_s: float) -> int:
+        """Steps of history (a power of two) a fast-mode section keeps at step ``dt_s``."""
+        H_max = max((max(1, round(h / dt_s)) for h in self.horizons_s), default=0)
+        need = (
+            self.window_steps(dt_s)
+            + max(1, round(self.T_max_s / dt_s))
+            + H_max
+            + max(1, round(self.b_window_s / dt_s))
+            + max(1, round(self.forecast_inflow_s / dt_s))
+            + 8
+        )
+        return 1 << (need - 1).bit_length()
 
     @staticmethod
     def paper() -> TrainerConfig:
@@ -115,10 +179,15 @@ class TrainerConfig:
         if bad:
             raise ValueError(f"unknown trainer config keys: {bad}")
         d = dict(d)
+        for name in ("theta0", "horizons_s"):
+            if name in d and not isinstance(d[name], list | tuple):
+                raise ValueError(f"invalid trainer config: {name}: expected a list")
         if "theta0" in d:
-            d["theta0"] = tuple(float(x) for x in d["theta0"])
+            th = d["theta0"]
+            ok = all(isinstance(x, int | float) and not isinstance(x, bool) for x in th)
+            d["theta0"] = tuple(float(x) for x in th) if ok else tuple(th)
         if "horizons_s" in d:
-            d["horizons_s"] = tuple(int(x) for x in d["horizons_s"])
+            d["horizons_s"] = tuple(d["horizons_s"])
         return TrainerConfig(**d)
 
     def with_set(self, assignments: list[str]) -> TrainerConfig:
@@ -209,8 +278,7 @@ class Trainer:
         self.n_fc = max(1, round(config.forecast_inflow_s / dt_s))
         self._fc_out = np.empty(max(1, max(self.H, default=1)))
         self.n_b = max(1, round(config.b_window_s / dt_s))
-        need = self.W + self.T_max + self.H_max + self.n_b + self.n_fc + 8
-        size = 1 << (need - 1).bit_length()
+        size = config.ring_steps(dt_s)
         if size > MAX_RING:  # e.g. dt_s = 1e-7 s from the wire: never allocate gigabytes
             raise ValueError(
                 f"dt_s={dt_s} s needs a history of {size} steps (> {MAX_RING}); "
@@ -223,8 +291,10 @@ class Trainer:
         self.rho = float(np.clip(rho, config.rho_min, config.rho_max))
         self.F = float(np.clip(F, config.F_min_veh_per_h, config.F_max_veh_per_h))
         self.gamma = float(np.clip(g, config.gamma_min, config.gamma_max))
-        self._obj = _kernel.OBJ_J1 if config.objective == "J1" else _kernel.OBJ_J2
-        self._rule = rule_code(config.rule)
+        obj = _kernel.OBJ_J1 if config.objective == "J1" else _kernel.OBJ_J2
+        rule = rule_code(config.rule)
+        self._model: _kernel.Model = (float(self.l), rule, obj, config.alpha)
+        self._model_traj: _kernel.Model = (float(self.l), rule, _kernel.OBJ_NONE, 1.0)
         self._out = np.empty((config.candidates + 1, 6))
         c = config
         self._steps = np.array(
@@ -248,31 +318,20 @@ class Trainer:
         i = self._i(s0 - 1)
         return float(c["D"][i]), float(c["DP"][i]), float(c["C"][i])
 
-    def _evaluate(self, Ts, rhos, Fs, gammas, s0: int) -> np.ndarray:
+    def _hist(self) -> _kernel.Hist:
         c = self.ring.cols
-        D0, DP0, c0 = self._state_before(s0)
+        return c["A"], c["BP"], c["TOT"]
+
+    def _evaluate(self, Ts, rhos, Fs, gammas, s0: int) -> np.ndarray:
         K = len(Ts)
         out = self._out[:K] if len(self._out) >= K else np.empty((K, 6))
-        _kernel.batch_cost(
+        ths = (
             np.asarray(Ts, dtype=np.int64),
             np.asarray(rhos, dtype=np.float64),
             np.asarray(Fs, dtype=np.float64) * (self.dt_s / 3600.0),
             self.l / np.asarray(gammas, dtype=np.float64),
-            float(self.l),
-            self._rule,
-            c["A"],
-            c["BP"],
-            c["TOT"],
-            self.ring.size,
-            s0,
-            self.t,
-            D0,
-            DP0,
-            c0,
-            self._obj,
-            self.cfg.alpha,
-            out,
         )
+        _kernel.batch_cost(ths, self._model, self._hist(), s0, self.t, self._state_before(s0), out)
         return out
 
     def _perturb(self, K: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -344,23 +403,24 @@ class Trainer:
         )
 
     # ------------------------------------------------------------------ forecasts
-    def _b_rate(self) -> float:
-        c, t = self.ring.cols, self.t
-        n = min(t + 1, self.n_b)
+    def _last(self, col: str, n: int) -> tuple[float, int]:
+        """What the cumulative column ``col`` gained over the last n steps (fewer at the
+        start), and that number of steps: ``gain / steps`` is the mean per step."""
+        X, t = self.ring.cols[col], self.t
+        n = min(t + 1, n)
         lo = t - n
-        BP_lo = c["BP"][self._i(lo)] if lo >= 0 else 0.0
-        platoons = c["BP"][self._i(t)] - BP_lo
+        return X[self._i(t)] - (X[self._i(lo)] if lo >= 0 else 0.0), n
+
+    def _b_rate(self) -> float:
+        platoons, n = self._last("BP", self.n_b)
         return float(platoons * self.l / (n * self.dt_s) * 3600.0)
 
     def recent_inflow(self) -> float:
         """Mean non-CAV arrivals per step over the last ``forecast_inflow_s`` (0 at the start)."""
-        c, t = self.ring.cols, self.t
-        if t < 0:
+        if self.t < 0:
             return 0.0
-        n = min(t + 1, self.n_fc)
-        lo = t - n
-        A_lo = c["A"][self._i(lo)] if lo >= 0 else 0.0
-        return float((c["A"][self._i(t)] - A_lo) / n)
+        arrived, n = self._last("A", self.n_fc)
+        return float(arrived / n)
 
     def _forecasts(self) -> tuple[float, ...]:
         """m̂+n̂ at t+H for each horizon, from the state at t with θ*(t), holding the mean
@@ -368,32 +428,15 @@ class Trainer:
         if not self.H:
             return ()
         c, t = self.ring.cols, self.t
-        H = self.H_max
-        n = min(t + 1, self.n_fc)
-        lo = t - n
-        A_t, BP_t = c["A"][self._i(t)], c["BP"][self._i(t)]
-        a_bar = (A_t - (c["A"][self._i(lo)] if lo >= 0 else 0.0)) / n
-        b_bar = (BP_t - (c["BP"][self._i(lo)] if lo >= 0 else 0.0)) / n
-        out = self._fc_out
+        arrived, n = self._last("A", self.n_fc)
+        platoons, _ = self._last("BP", self.n_fc)
+        a_bar, b_bar = arrived / n, platoons / n
+        out = self._fc_out  # H_max long
         i = self._i(t)
+        th = (self.T, self.rho, self.F * self.dt_s / 3600.0, self.l / self.gamma)
+        state = (float(c["D"][i]), float(c["DP"][i]), float(c["C"][i]))
         _kernel.forecast(
-            self.T,
-            self.rho,
-            self.F * self.dt_s / 3600.0,
-            self.l / self.gamma,
-            float(self.l),
-            self._rule,
-            c["A"],
-            c["BP"],
-            self.ring.size,
-            t,
-            H,
-            float(a_bar),
-            float(b_bar),
-            float(c["D"][i]),
-            float(c["DP"][i]),
-            float(c["C"][i]),
-            out,
+            th, self._model_traj, self._hist(), t, (float(a_bar), float(b_bar)), state, out
         )
         return tuple(float(out[h - 1]) for h in self.H)
 
@@ -408,29 +451,10 @@ class Trainer:
                 continue
             j = self._i(t - H)
             T, rho, F, g = int(c["T"][j]), c["RHO"][j], c["F"][j], c["P"][j]
-            mh = np.empty(1)
-            D, DP, cc = float(c["D"][j]), float(c["DP"][j]), float(c["C"][j])
+            th = (T, float(rho), float(F) * self.dt_s / 3600.0, self.l / float(g))
+            state = (float(c["D"][j]), float(c["DP"][j]), float(c["C"][j]))
             _, _, _, _, m, nn = _kernel.run_one(
-                T,
-                float(rho),
-                float(F) * self.dt_s / 3600.0,
-                self.l / float(g),
-                float(self.l),
-                self._rule,
-                c["A"],
-                c["BP"],
-                c["TOT"],
-                self.ring.size,
-                t - H + 1,
-                t,
-                D,
-                DP,
-                cc,
-                -1,
-                1.0,
-                mh,
-                mh,
-                False,
+                th, self._model_traj, self._hist(), t - H + 1, t, state, _NO_TRAJ, _NO_TRAJ
             )
             res.append(float(m + nn))
         return tuple(res)

@@ -26,7 +26,7 @@ per file when several recordings are shown together):
 ``error/time_average``              mean of the non-null pred.error so far (the summary's)
 ``error/rolling``                   mean of the non-null pred.error of the last 300 s
 ``theta/T_s/learned``               params.T_s [s]
-``theta/T_s/nominal``               obs L_m / (v_free_kmh / 3.6): L/v(t) [s]
+``theta/T_s/nominal``               obs.nominal_T_s: L/v(t) [s]
 ``theta/<c>/learned``               params rho, F_veh_per_h, gamma
 ``theta/<c>/paper_nominal``         the paper's nominal value (T 37 s, rho 0.5, F 3600, gamma 2)
 ``theta/<c>/paper_learned``         the paper's learned value (31 s, 0.9, 4000, 3)
@@ -55,13 +55,14 @@ from typing import Any, Protocol
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
+from hqm_twin.twin import hqm
 from hqm_twin.twin import messages as M
 from rerun.encodings import TimeRange, TimeRangeBoundary
 
-# The paper's values (PAPER.md): nominal testbed and what it learned.
-PAPER_NOMINAL: dict[str, float] = {"T_s": 37.0, "rho": 0.5, "F_veh_per_h": 3600.0, "gamma": 2.0}
-PAPER_LEARNED: dict[str, float] = {"T_s": 31.0, "rho": 0.9, "F_veh_per_h": 4000.0, "gamma": 3.0}
 THETA = ("T_s", "rho", "F_veh_per_h", "gamma")
+# The paper's values (PAPER.md), from the core: nominal testbed and what it learned.
+PAPER_NOMINAL: dict[str, float] = dict(zip(THETA, hqm.NOMINAL.as_tuple(), strict=True))
+PAPER_LEARNED: dict[str, float] = dict(zip(THETA, hqm.PAPER_LEARNED.as_tuple(), strict=True))
 THETA_LABEL = {
     "T_s": "T [s]",
     "rho": "ρ",
@@ -386,7 +387,7 @@ class RerunSink:
             send("total/observed", m_ + n_)
             send("m/observed", m_)
             send("n/observed", n_)
-            send("theta/T_s/nominal", col("L_m") / (col("v_free_kmh") / 3.6))
+            send("theta/T_s/nominal", col("nominal_T_s"))
             send("headway/applied", col("headway_s"))
         elif kind == "pred":
             mh, nh = col("m_hat"), col("n_hat")
