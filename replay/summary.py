@@ -13,7 +13,9 @@ twin has learned; pairs whose target has m+n = 0 are left out. ``hindcast_Hs`` s
 ``pred.verified_total`` (the state and θ of t−H run forward with the inflows that then
 arrived: it knows the future inflows, so it is no forecast) against m+n at t.
 With several sections, figures are over all their steps together, and ``sections`` gives
-each one's own.
+each one's own (with one section it is left out: it would repeat the top level). Every summary
+carries ``schema`` (:data:`SCHEMA`), ``hqm_version`` and ``about`` (:data:`ABOUT`: units and
+definitions).
 """
 
 from __future__ import annotations
@@ -37,9 +39,12 @@ ABOUT: dict[str, str] = {
     "error.whole_run": "mean over steps t of |(m_hat+n_hat)-(m+n)|/(m+n), steps with m+n=0 "
     "left out; the nowcast the twin published for t (model at t with theta*(t))",
     "error.after_warmup": "the same over steps with t*dt >= warmup_s",
-    "error.forecast_Hs": "what the twin published at t for t+H (nothing known after t, the "
-    "recent inflows held) against the observed m+n at t+H",
-    "error.persistence_Hs": "the same error for 'm+n stays as it is at t', on the same steps",
+    "error.forecast_Hs": "pred.forecast_total issued at t for t+H (nothing known after t) "
+    "against the observed m+n at t+H, over issue times after the warm-up",
+    "error.persistence_Hs": "the same error for 'm+n stays as it is at t', on the same pairs",
+    "error.hindcast_Hs": "pred.verified_total (the state and theta of t-H run forward with the "
+    "inflows that then arrived: it knows the future inflows, so it is no forecast) against m+n "
+    "at t",
     "theta": "the last params message: T_s traverse time, rho non-CAV priority, F_veh_per_h "
     "bottleneck capacity, gamma CAV scaling factor (not a median)",
     "nominal_T_s": "L/v_free of the last obs",
