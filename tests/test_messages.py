@@ -117,7 +117,7 @@ def test_round_trip(kind: str) -> None:
 def test_encoding_is_compact_and_ordered() -> None:
     p = EXAMPLES["control"].encode()
     assert p == (
-        b'{"v":1,"type":"control","run_id":"r1","section":"s-1_A","seq":7,"t":12,'
+        b'{"v":2,"type":"control","run_id":"r1","section":"s-1_A","seq":7,"t":12,'
         b'"dt_s":1.0,"headway_s":4.4,"source":"twin"}'
     )
 
@@ -203,7 +203,7 @@ MALFORMED = [
     ("dt_s = 61", _obs(dt_s=61.0), "dt_s", "range"),
     ("v_free 1000 km/h", _obs(v_free_kmh=1000.0), "v_free_kmh", "range"),
     ("long run_id", _obs(run_id="r" * 1000), "run_id", "range"),
-    ("unknown version", _obs(v=2), "v", "version"),
+    ("unknown version", _obs(v=3), "v", "version"),
     ("version zero", _obs(v=0), "v", "version"),
     ("unknown type", _obs(type="weather"), "type", "type"),
     ("type not a string", _obs(type=["obs"]), "type", "type"),

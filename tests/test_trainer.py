@@ -247,11 +247,17 @@ def test_verified_equals_nowcast_with_fixed_theta() -> None:
 
 
 def test_forecast_with_constant_inflow_is_exact() -> None:
-    # Constant inflow (0.5 veh/step, no platoons): the forecast holds the last minute's mean
-    # inflow, which is the inflow that then comes, so forecast(t -> t+H) = nowcast(t+H).
+    # Constant inflow (0.5 veh/step, no platoons): the hold_mean forecast holds the last
+    # minute's mean inflow, which is the inflow that then comes, so forecast(t -> t+H) =
+    # nowcast(t+H).
     n = 900
     series = (np.full(n, 0.5), np.zeros(n, dtype=np.int64), np.zeros(n), np.zeros(n))
-    cfg = TrainerConfig(max_iter=0, theta0=(31.0, 0.9, 1800.0, 3.0), horizons_s=(60, 300))
+    cfg = TrainerConfig(
+        max_iter=0,
+        theta0=(31.0, 0.9, 1800.0, 3.0),
+        horizons_s=(60, 300),
+        forecast_method="hold_mean",
+    )
     res, _ = run(cfg, series)
     for t in range(100, n - 300):
         assert res[t].forecast_total[0] == pytest.approx(res[t + 60].m_hat, abs=1e-9)

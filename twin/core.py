@@ -46,6 +46,7 @@ from typing import Any, Protocol
 
 import numpy as np
 from hqm_twin.twin.messages import (
+    SCHEMA_VERSION,
     Control,
     MessageError,
     Obs,
@@ -94,8 +95,13 @@ class TwinConfig:
 
     @staticmethod
     def from_dict(d: dict[str, Any]) -> TwinConfig:
+        """From ``to_dict`` (a recording's ``hqm.twin`` metadata, an announce). A stored trainer
+        config without ``forecast_method`` was written before it existed: that twin published
+        the ``hold_mean`` forecast, and replaying its recording must reproduce it."""
         d = dict(d)
-        tr = TrainerConfig.from_dict(d.pop("trainer", {}))
+        trd = dict(d.pop("trainer", {}))
+        trd.setdefault("forecast_method", "hold_mean")
+        tr = TrainerConfig.from_dict(trd)
         return TwinConfig(trainer=tr, **d)
 
 
@@ -137,6 +143,10 @@ class TwinCore:
         self._on_reject = on_reject or self._log_once
         self._logged: set[str] = set()
         self.last_t = 0
+        # the schema version of pred/params/policy/control: a twin configured with the
+        # forecast of recordings made before schema 2 (hold_mean, no intervals) writes them as
+        # those recordings hold them, so that they replay byte for byte
+        self.out_version = 1 if self.cfg.trainer.forecast_method == "hold_mean" else SCHEMA_VERSION
 
     # ------------------------------------------------------------------ bookkeeping
     def _log_once(self, reason: str, key: str, seq: Any, detail: str) -> None:
@@ -277,6 +287,7 @@ class TwinCore:
         seq = st.out_seq
         st.out_seq += 1
         common = {
+            "v": self.out_version,
             "run_id": obs.run_id,
             "section": obs.section,
             "seq": seq,
@@ -295,6 +306,8 @@ class TwinCore:
             forecast_h_s=tuple(self.cfg.trainer.horizons_s),
             forecast_total=tuple(max(0.0, x) for x in r.forecast_total),
             verified_total=tuple(None if x is None else max(0.0, x) for x in r.verified_total),
+            forecast_lo=tuple(max(0.0, x) for x in r.forecast_lo),
+            forecast_hi=tuple(max(0.0, x) for x in r.forecast_hi),
         )
         params = Params(
             **common,

@@ -24,7 +24,10 @@ from typing import Any, ClassVar
 
 from hqm_twin.twin.errors import HqmError
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # what this build writes (2: pred.forecast_lo / forecast_hi)
+READ_VERSIONS = (1, 2)  # what it reads: recordings made before still decode
+# the fields a version does not know (a v1 payload carrying them is rejected as unknown)
+_NEW_IN: dict[int, dict[str, set[str]]] = {2: {"pred": {"forecast_lo", "forecast_hi"}}}
 # Physical and representational limits (DESIGN.md: every field has a range). A value outside
 # its range is rejected naming the field, so no finite absurdity (m = 2**64, t = 10**4000,
 # dt_s = 5e-324) reaches the model: counts fit a float exactly, times fit a double exactly.
@@ -127,8 +130,10 @@ _SPECS: dict[str, tuple[_F, ...]] = {
         _F("error", "num?", minimum=0, doc="|(m_hat+n_hat)-(m+n)|/(m+n); null when m+n=0"),
         _F("cost", "num", minimum=0, doc="the trainer's cost J at theta*(t)"),
         _F("forecast_h_s", "ints", doc="forecast horizons [s]"),
-        _F("forecast_total", "nums", doc="m+n forecast for t+H, issued at t, recent inflows held"),
-        _F("verified_total", "nums?", doc="m+n for t issued at t-H with the inflows that came"),
+        _F("forecast_total", "nums", doc="m+n forecast for t+H issued at t [veh]"),
+        _F("verified_total", "nums?", doc="hindcast: m+n for t from t-H, inflows that came"),
+        _F("forecast_lo", "nums", doc="v2: lower end of the central 90 % interval for t+H [veh]"),
+        _F("forecast_hi", "nums", doc="v2: upper end of the central 90 % interval for t+H [veh]"),
     ),
     "params": (
         _F("obs_seq", "int", minimum=0),
@@ -275,11 +280,21 @@ class Message:
     seq: int
     t: int
     dt_s: float
+    # the schema version it is encoded with (a decoded message keeps its own); an older
+    # version leaves out the fields it does not know (they must then be empty)
+    v: int = field(default=SCHEMA_VERSION, kw_only=True)
 
     def to_dict(self) -> dict[str, Any]:
-        d: dict[str, Any] = {"v": SCHEMA_VERSION, "type": self.KIND}
+        d: dict[str, Any] = {"v": self.v, "type": self.KIND}
+        unknown = _unknown_in(self.v, self.KIND)
         for name in _names(type(self)):
+            if name == "v":
+                continue
             val = getattr(self, name)
+            if name in unknown:
+                if val:
+                    raise ValueError(f"{self.KIND}.{name}: not in schema version {self.v}")
+                continue
             d[name] = list(val) if isinstance(val, tuple) else val
         return d
 
@@ -327,6 +342,8 @@ class Pred(Message):
     forecast_h_s: tuple[int, ...] = ()
     forecast_total: tuple[float, ...] = ()
     verified_total: tuple[float | None, ...] = ()
+    forecast_lo: tuple[float, ...] = ()
+    forecast_hi: tuple[float, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -404,10 +421,19 @@ TYPES: dict[str, type[Message]] = {
 _ALL_SPECS = {kind: _COMMON + spec for kind, spec in _SPECS.items()}
 _OPTIONAL = {
     "obs": {"headway_s"},
-    "pred": {"forecast_h_s", "forecast_total", "verified_total"},
+    "pred": {"forecast_h_s", "forecast_total", "verified_total", "forecast_lo", "forecast_hi"},
     "control": {"source"},
     "status": {"rejected", "events"},
 }
+
+
+def _unknown_in(v: int, kind: str) -> set[str]:
+    """The fields of ``kind`` that schema version ``v`` does not have."""
+    out: set[str] = set()
+    for newer, by_kind in _NEW_IN.items():
+        if v < newer:
+            out |= by_kind.get(kind, set())
+    return out
 
 
 def from_dict(d: Any, expected: str | None = None) -> Message:
@@ -420,8 +446,8 @@ def from_dict(d: Any, expected: str | None = None) -> Message:
     v = d["v"]
     if isinstance(v, bool) or not isinstance(v, int):
         raise MessageError("v", f"expected an integer, got {type(v).__name__}")
-    if v != SCHEMA_VERSION:
-        raise MessageError("v", f"unknown version {v} (this build reads {SCHEMA_VERSION})")
+    if v not in READ_VERSIONS:
+        raise MessageError("v", f"unknown version {v} (this build reads {list(READ_VERSIONS)})")
     kind = d.get("type")
     if kind is None:
         raise MessageError("type", "missing field")
@@ -431,12 +457,14 @@ def from_dict(d: Any, expected: str | None = None) -> Message:
         raise MessageError("type", f"expected message type {expected!r}, got {kind!r}", kind)
     specs = _ALL_SPECS[kind]
     optional = _OPTIONAL.get(kind, set())
-    known = {f.name for f in specs}
+    known = {f.name for f in specs} - _unknown_in(v, kind)
     for k in d:
         if k not in known:
             raise MessageError(k, "unknown field", kind)
     kwargs: dict[str, Any] = {}
     for f in specs[2:]:
+        if f.name not in known:
+            continue
         if f.name not in d:
             if f.name in optional:
                 continue
@@ -449,10 +477,12 @@ def from_dict(d: Any, expected: str | None = None) -> Message:
             )
     if kind == "pred":
         nh = len(kwargs.get("forecast_h_s", ()))
-        for name in ("forecast_total", "verified_total"):
+        for name in ("forecast_total", "verified_total", "forecast_lo", "forecast_hi"):
             if name in kwargs and len(kwargs[name]) != nh:
+                if name in ("forecast_lo", "forecast_hi") and not kwargs[name]:
+                    continue  # a forecast without intervals
                 raise MessageError(name, f"expected {nh} entries, one per horizon", kind)
-    return TYPES[kind](**kwargs)
+    return TYPES[kind](**kwargs, v=v)
 
 
 # NaN/Infinity literals become floats here so that the field checks reject them naming the

@@ -33,14 +33,20 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
-from hqm_twin.twin import _kernel
+from hqm_twin.twin import _kernel, forecast
 from hqm_twin.twin.hqm import NOMINAL, RULES, Theta, rule_code
 from hqm_twin.twin.messages import DT_MIN_S
 
 MAX_RING = 1 << 20  # steps of history a fast-mode section may keep (12 columns of float64)
 _NO_TRAJ = np.empty(0)  # run_one stores no trajectory
 
-_CHOICES = {"objective": ("J1", "J2"), "mode": ("fast", "exact"), "rule": RULES}
+FORECAST_METHODS = ("hqm_ewa", "hold_mean")
+_CHOICES = {
+    "objective": ("J1", "J2"),
+    "mode": ("fast", "exact"),
+    "rule": RULES,
+    "forecast_method": FORECAST_METHODS,
+}
 # name: (low, low open?, high, high open?, integer?)
 _RANGES: dict[str, tuple[float, bool, float, bool, bool]] = {
     "alpha": (0, True, 1, True, False),
@@ -95,7 +101,12 @@ class TrainerConfig:
     gamma_max: float = 6.0
     theta0: tuple[float, float, float, float] = NOMINAL.as_tuple()  # (T_s, rho, F, gamma)
     horizons_s: tuple[int, ...] = (60, 300)  # forecast horizons
-    forecast_inflow_s: float = 60.0  # forecasts hold the mean inflow of this last stretch
+    # the published forecast (twin/forecast.py): "hqm_ewa" = the HQM from the nowcast state with
+    # EWMA inflows, blended with persistence and the level by EWA, with ACI conformal intervals;
+    # "hold_mean" = the model alone holding the mean inflow of the last forecast_inflow_s, no
+    # intervals (what recordings made before schema 2 used; their stored config lacks this key)
+    forecast_method: str = "hqm_ewa"
+    forecast_inflow_s: float = 60.0  # hold_mean: the stretch whose mean inflow is held
     b_window_s: float = 600.0  # CAV inflow b for Delta*: mean over this last stretch
 
     def __post_init__(self) -> None:
@@ -232,6 +243,8 @@ class StepResult:
     iterations: int
     evaluations: int
     forecast_total: tuple[float, ...]
+    forecast_lo: tuple[float, ...]  # empty for forecast_method "hold_mean"
+    forecast_hi: tuple[float, ...]
     verified_total: tuple[float | None, ...]
     b_veh_per_h: float
 
@@ -276,7 +289,6 @@ class Trainer:
         self.H = tuple(max(1, round(h / dt_s)) for h in config.horizons_s)
         self.H_max = max(self.H, default=0)
         self.n_fc = max(1, round(config.forecast_inflow_s / dt_s))
-        self._fc_out = np.empty(max(1, max(self.H, default=1)))
         self.n_b = max(1, round(config.b_window_s / dt_s))
         size = config.ring_steps(dt_s)
         if size > MAX_RING:  # e.g. dt_s = 1e-7 s from the wire: never allocate gigabytes
@@ -285,6 +297,10 @@ class Trainer:
                 "the step is too short for this config"
             )
         self.ring = _Ring(size)
+        self.fc_cfg = forecast.ForecastConfig(horizons_s=tuple(config.horizons_s), dt_s=self.dt_s)
+        self.fc_state = forecast.new_state(self.fc_cfg)
+        n_path = self.fc_cfg.path_steps() if config.forecast_method == "hqm_ewa" else self.H_max
+        self._fc_out = np.empty(max(1, n_path))
         self.t = -1  # internal step index of the last update
         T_s, rho, F, g = config.theta0
         self.T = int(np.clip(round(T_s / dt_s), self.T_min, self.T_max))
@@ -397,7 +413,7 @@ class Trainer:
             n_hat=nh,
             iterations=moves,
             evaluations=evals,
-            forecast_total=self._forecasts(),
+            **self._forecasts(a, b // self.l, m + n),
             verified_total=self._verified(),
             b_veh_per_h=self._b_rate(),
         )
@@ -422,23 +438,35 @@ class Trainer:
         arrived, n = self._last("A", self.n_fc)
         return float(arrived / n)
 
-    def _forecasts(self) -> tuple[float, ...]:
-        """m̂+n̂ at t+H for each horizon, from the state at t with θ*(t), holding the mean
-        inflow of the last ``forecast_inflow_s``."""
+    def _forecasts(self, a: float, platoons: int, y: float) -> dict[str, tuple[float, ...]]:
+        """The published forecast of m+n at t+H per horizon, issued at t (forecast_total) and,
+        for ``hqm_ewa``, its 90 % interval (forecast_lo, forecast_hi): see twin/forecast.py."""
         if not self.H:
-            return ()
+            return {"forecast_total": (), "forecast_lo": (), "forecast_hi": ()}
+        if self.cfg.forecast_method == "hold_mean":
+            arrived, n = self._last("A", self.n_fc)
+            got, _ = self._last("BP", self.n_fc)
+            path = self._run_forward(arrived / n, got / n)
+            fc = tuple(float(path[h - 1]) for h in self.H)
+            return {"forecast_total": fc, "forecast_lo": (), "forecast_hi": ()}
+        fs, fcfg = self.fc_state, self.fc_cfg
+        forecast.observe_inflow(fs, fcfg, a, platoons)
+        path = self._run_forward(*forecast.inflow_rates(fs))
+        fc, lo, hi = forecast.step(fs, fcfg, y, forecast.path_means(fcfg, path))
+        return {"forecast_total": fc, "forecast_lo": lo, "forecast_hi": hi}
+
+    def _run_forward(self, a_bar: float, b_bar: float) -> np.ndarray:
+        """m̂+n̂ at t+1 … t+len(out) from the state at t with θ*(t), holding the inflow rates
+        (non-CAVs and platoons per step)."""
         c, t = self.ring.cols, self.t
-        arrived, n = self._last("A", self.n_fc)
-        platoons, _ = self._last("BP", self.n_fc)
-        a_bar, b_bar = arrived / n, platoons / n
-        out = self._fc_out  # H_max long
+        out = self._fc_out
         i = self._i(t)
         th = (self.T, self.rho, self.F * self.dt_s / 3600.0, self.l / self.gamma)
         state = (float(c["D"][i]), float(c["DP"][i]), float(c["C"][i]))
         _kernel.forecast(
             th, self._model_traj, self._hist(), t, (float(a_bar), float(b_bar)), state, out
         )
-        return tuple(float(out[h - 1]) for h in self.H)
+        return out
 
     def _verified(self) -> tuple[float | None, ...]:
         """For each horizon H: m̂+n̂ at t as issued at t−H (state and θ of t−H) with the
