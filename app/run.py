@@ -440,12 +440,14 @@ def summary_rows(s: dict[str, Any]) -> list[tuple[str, str]]:
     rows.append(("error, whole run (nowcast)", _pct(e["whole_run"])))
     rows.append((f"error after the {e['warmup_s']:.0f}-s warm-up", _pct(e["after_warmup"])))
     for h in sorted(int(k[9:-1]) for k in e if k.startswith("forecast_")):
-        rows.append(
-            (
-                f"{h}-s forecast / persistence",
-                f"{_pct(e.get(f'forecast_{h}s'))} / {_pct(e.get(f'persistence_{h}s'))}",
-            )
-        )
+        fc, pers = e.get(f"forecast_{h}s"), e.get(f"persistence_{h}s")
+        txt = f"{_pct(fc)} / {_pct(pers)}"
+        if fc is not None and pers:
+            txt += f" ({100 * (1 - fc / pers):+.1f} % vs persistence)"
+        cov, width = e.get(f"coverage_{h}s"), e.get(f"width_{h}s")
+        if cov is not None and width is not None:
+            txt += f"; 90 % interval covers {100 * cov:.1f} %, mean width {width:.0f} veh"
+        rows.append((f"{h}-s forecast (published) / persistence", txt))
     th = s["theta"]
     if th["T_s"] is not None:
         nominal = s.get("nominal_T_s")

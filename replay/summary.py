@@ -7,9 +7,12 @@
 
 Forecasts are scored on what was published, with nothing from after the issue time:
 ``forecast_Hs`` is the error of ``pred.forecast_total`` issued at t for t+H against the
-observation at t+H; ``persistence_Hs`` is the error of "m+n stays as it is at t" on the same
-pairs (t, t+H). Both over issue times after the warm-up (t·dt ≥ ``warmup_s``), where the
-twin has learned; pairs whose target has m+n = 0 are left out. ``hindcast_Hs`` scores
+observation at t+H; ``coverage_Hs`` is the share of those pairs whose observation lies in the
+published 90 % interval [``forecast_lo``, ``forecast_hi``] and ``width_Hs`` its mean width
+(null for recordings without intervals); ``persistence_Hs`` is the error of "m+n stays as
+it is at t" on the same pairs (t, t+H). All over issue times after the warm-up
+(t·dt ≥ ``warmup_s``), where the twin has learned; pairs whose target has m+n = 0 are left
+out. ``hindcast_Hs`` scores
 ``pred.verified_total`` (the state and θ of t−H run forward with the inflows that then
 arrived: it knows the future inflows, so it is no forecast) against m+n at t.
 With several sections, figures are over all their steps together, and ``sections`` gives
@@ -37,9 +40,14 @@ ABOUT: dict[str, str] = {
     "error.whole_run": "mean over steps t of |(m_hat+n_hat)-(m+n)|/(m+n), steps with m+n=0 "
     "left out; the nowcast the twin published for t (model at t with theta*(t))",
     "error.after_warmup": "the same over steps with t*dt >= warmup_s",
-    "error.forecast_Hs": "what the twin published at t for t+H (nothing known after t, the "
-    "recent inflows held) against the observed m+n at t+H",
+    "error.forecast_Hs": "what the twin published at t for t+H (nothing known after t) "
+    "against the observed m+n at t+H",
     "error.persistence_Hs": "the same error for 'm+n stays as it is at t', on the same steps",
+    "error.hindcast_Hs": "NOT a forecast: the state and theta of t-H run forward with the "
+    "inflows that then arrived, against m+n at t",
+    "error.coverage_Hs": "share of the same pairs whose m+n at t+H lies in the published 90 % "
+    "interval [forecast_lo, forecast_hi] issued at t (null: no intervals published)",
+    "error.width_Hs": "mean width forecast_hi - forecast_lo of those intervals [veh]",
     "theta": "the last params message: T_s traverse time, rho non-CAV priority, F_veh_per_h "
     "bottleneck capacity, gamma CAV scaling factor (not a median)",
     "nominal_T_s": "L/v_free of the last obs",
@@ -77,6 +85,8 @@ def _error(
     pers: dict[int, list[float]],
     hind: dict[int, list[float]],
     warmup_s: float,
+    cov: dict[int, list[float]] | None = None,
+    width: dict[int, list[float]] | None = None,
 ) -> dict[str, Any]:
     """The ``error`` dict: the means of the nowcast errors (whole run, after the warm-up), of
     the published forecast's and persistence's errors per horizon (same pairs), and of the
@@ -90,6 +100,8 @@ def _error(
         err[f"forecast_{h}s"] = _mean(fc.get(h, []))
         err[f"persistence_{h}s"] = _mean(pers.get(h, []))
         err[f"hindcast_{h}s"] = _mean(hind.get(h, []))
+        err[f"coverage_{h}s"] = _mean((cov or {}).get(h, []))
+        err[f"width_{h}s"] = _mean((width or {}).get(h, []))
     return err
 
 
@@ -99,11 +111,15 @@ def _section_figures(acc: _Acc, warmup_s: float) -> dict[str, Any]:
     fc: dict[int, list[float]] = {}
     pers: dict[int, list[float]] = {}
     hind: dict[int, list[float]] = {}
+    cov: dict[int, list[float]] = {}
+    width: dict[int, list[float]] = {}
     for p in acc.preds:
         for h_s in p.forecast_h_s:
             fc.setdefault(h_s, [])
             pers.setdefault(h_s, [])
             hind.setdefault(h_s, [])
+            cov.setdefault(h_s, [])
+            width.setdefault(h_s, [])
         if p.error is not None:
             whole.append(p.error)
             if p.t * p.dt_s >= warmup_s:
@@ -115,13 +131,20 @@ def _section_figures(acc: _Acc, warmup_s: float) -> dict[str, Any]:
                 if target is not None and target > 0:
                     fc[h_s].append(abs(f - target) / target)
                     pers[h_s].append(abs(now - target) / target)
+            for h_s, lo, hi in zip(p.forecast_h_s, p.forecast_lo, p.forecast_hi, strict=False):
+                target = acc.obs_total.get(p.t + round(h_s / p.dt_s))
+                if target is not None and target > 0:  # the pairs the errors are scored on
+                    cov[h_s].append(float(lo <= target <= hi))
+                    width[h_s].append(hi - lo)
         if now > 0:
             for h_s, v in zip(p.forecast_h_s, p.verified_total, strict=False):
                 if v is not None:
                     hind[h_s].append(abs(v - now) / now)
     return {
-        "error": _error(whole, after, fc, pers, hind, warmup_s),
+        "error": _error(whole, after, fc, pers, hind, warmup_s, cov, width),
         "fc": fc,
+        "cov": cov,
+        "width": width,
         "pers": pers,
         "hind": hind,
         "whole": whole,
@@ -168,7 +191,9 @@ def summarize(
     per: dict[str, Any] = {}
     whole: list[float] = []
     after: list[float] = []
-    pooled: dict[str, dict[int, list[float]]] = {"fc": {}, "pers": {}, "hind": {}}
+    pooled: dict[str, dict[int, list[float]]] = {
+        k: {} for k in ("fc", "pers", "hind", "cov", "width")
+    }
     for name, acc in sorted(secs.items()):
         f = _section_figures(acc, warmup_s)
         whole += f["whole"]
@@ -177,7 +202,14 @@ def summarize(
             for h, v in f[which].items():
                 by_h.setdefault(h, []).extend(v)
         per[name] = {"error": f["error"], **_theta_policy(acc), "messages": acc.counts}
-    err = _error(whole, after, pooled["fc"], pooled["pers"], pooled["hind"], warmup_s)
+    err = _error(
+        whole,
+        after,
+        *(pooled[k] for k in ("fc", "pers", "hind")),
+        warmup_s,
+        pooled["cov"],
+        pooled["width"],
+    )
     first = secs[min(secs)] if secs else _Acc()
     out: dict[str, Any] = {
         "schema": SCHEMA,

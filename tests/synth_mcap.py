@@ -154,6 +154,8 @@ def write_synthetic(
                     cost=float(rng.random()),
                     forecast_h_s=(60, 300),
                     forecast_total=(tot + 1.0, tot + 2.0),
+                    forecast_lo=(tot - 3.0, tot - 5.0),
+                    forecast_hi=(tot + 4.0, tot + 9.0),
                     verified_total=(None, None),
                     **common,
                 )

@@ -194,6 +194,13 @@ def expected_series(rec: SynthRecording, prefix: str = "") -> dict[str, list[tup
             put("error/time_average", sum(e) / len(e) if e else None)
             w = [x for t, x in err_state[section] if t > now - 300.0]
             put("error/rolling", sum(w) / len(w) if w else None)
+            for k, h in enumerate(msg.forecast_h_s):  # logged at t+H, the time it is for
+                tgt = msg.t + round(h / msg.dt_s)
+                at = (tgt, round(tgt * msg.dt_s * 1e9), None)
+                put(f"forecast/{h}s/forecast", msg.forecast_total[k], idx=at)
+                if msg.forecast_lo:
+                    put(f"forecast/{h}s/lo", msg.forecast_lo[k], idx=at)
+                    put(f"forecast/{h}s/hi", msg.forecast_hi[k], idx=at)
         elif isinstance(msg, M.Params):
             for c in THETA:
                 put(f"theta/{c}/learned", getattr(msg, c))

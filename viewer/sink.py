@@ -30,6 +30,10 @@ per file when several recordings are shown together):
 ``theta/<c>/learned``               params rho, F_veh_per_h, gamma
 ``theta/<c>/paper_nominal``         the paper's nominal value (T 37 s, rho 0.5, F 3600, gamma 2)
 ``theta/<c>/paper_learned``         the paper's learned value (31 s, 0.9, 4000, 3)
+``forecast/<H>s/forecast``          pred.forecast_total issued at t, logged at t+H [veh]
+``forecast/<H>s/lo``, ``.../hi``    its 90 % interval (pred.forecast_lo/hi), at t+H: the band
+                                    drawn against ``total/observed`` (sim_time and step
+                                    timelines only: t+H has no log time yet)
 ``headway/delta_star``              policy.delta_star_s [s] (null: no finite headway -> a gap)
 ``headway/applied``                 obs.headway_s [s]
 ``headway/commanded``               control.headway_s [s]
@@ -57,6 +61,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 from hqm_twin.twin import hqm
 from hqm_twin.twin import messages as M
+from hqm_twin.twin.trainer import TrainerConfig
 from rerun.encodings import TimeRange, TimeRangeBoundary
 
 THETA = ("T_s", "rho", "F_veh_per_h", "gamma")
@@ -103,6 +108,21 @@ for _c in THETA:
         1.0,
     )
 _STYLE["theta/T_s/nominal"] = ("nominal L/v(t)", _OBSERVED, 1.5)
+_FORECAST = (20, 130, 60)
+FORECAST_H_S = TrainerConfig().horizons_s  # a plot each in the default blueprint
+
+
+def _forecast_style(rel: str) -> tuple[str, tuple[int, int, int], float] | None:
+    """forecast/<H>s/forecast|lo|hi: the published forecast and its band, at t+H."""
+    parts = rel.split("/")
+    if len(parts) != 3 or parts[0] != "forecast":
+        return None
+    h = parts[1]
+    if parts[2] == "forecast":
+        return (f"forecast issued t−{h}", _FORECAST, 1.5)
+    return (f"90 % interval {parts[2]} (issued t−{h})", (120, 190, 140), 1.0)
+
+
 # a second recording shown beside the first (a what-if beside its original): other colours
 _VARIANT = {_OBSERVED: (130, 130, 130), _PREDICTED: (20, 130, 220)}
 
@@ -327,7 +347,7 @@ class RerunSink:
         and so the file, does not depend on thread timing."""
         self._styled.add(path)
         label = f"{self.prefix}: " if self.prefix else ""
-        style = _STYLE.get(rel)
+        style = _STYLE.get(rel) or _forecast_style(rel)
         if style is None:  # rejected/<role>/<reason>, _viewer/rejected/<reason>
             cols = rr.SeriesLines.columns(names=[label + rel.replace("/", " ")])
         else:
@@ -350,6 +370,38 @@ class RerunSink:
             columns=rr.Scalars.columns(scalars=_f64([r[1] for r in rej])),
         )
         self.rows += len(rej)
+
+    def _send_forecasts(
+        self, root: str, msgs: list[Any], steps: np.ndarray, dts: np.ndarray
+    ) -> None:
+        """Each horizon's published forecast and its interval, logged at the time it is for
+        (t+H), so that the plot holds it against the observation it forecast."""
+        by_h: dict[tuple[int, str], list[int]] = {}
+        for i, m in enumerate(msgs):
+            for k, h in enumerate(m.forecast_h_s):
+                by_h.setdefault((h, "forecast"), []).append(i)
+                if k < len(m.forecast_lo):
+                    by_h.setdefault((h, "band"), []).append(i)
+        for (h, what), idx in sorted(by_h.items()):
+            ix = np.asarray(idx)
+            target = steps[ix] + np.rint(h / dts[ix]).astype(np.int64)
+            sim_ns = np.rint(target * dts[ix] * 1e9).astype(np.int64).astype("timedelta64[ns]")
+            sub = [
+                rr.TimeColumn(TIMELINE_SIM, duration=sim_ns),
+                rr.TimeColumn(TIMELINE_STEP, sequence=target),
+            ]
+            names = ("forecast",) if what == "forecast" else ("lo", "hi")
+            for name in names:
+                attr = {"forecast": "forecast_total", "lo": "forecast_lo", "hi": "forecast_hi"}
+                vals = _f64(
+                    [getattr(msgs[i], attr[name])[msgs[i].forecast_h_s.index(h)] for i in idx]
+                )
+                rel = f"forecast/{h}s/{name}"
+                path = f"{root}/{rel}"
+                if path not in self._styled:
+                    self._style(path, rel)
+                self.rec.send_columns(path, indexes=sub, columns=rr.Scalars.columns(scalars=vals))
+                self.rows += len(idx)
 
     def _send_kind(self, sec: str, kind: str, rows: _Rows) -> None:
         msgs = rows.msgs
@@ -413,6 +465,7 @@ class RerunSink:
             send("error/step", errors if None in errors else _f64(errors))
             send("error/time_average", avg if None in avg else _f64(avg))
             send("error/rolling", rolling if None in rolling else _f64(rolling))
+            self._send_forecasts(root, msgs, steps, dts)
         elif kind == "params":
             for c in THETA:
                 send(f"theta/{c}/learned", col(c))
@@ -516,6 +569,14 @@ def section_blueprint(
         )
         for c in THETA
     ]
+    forecasts = [
+        _plot(
+            f"{section}: {h}-s forecast and its 90 % band against the observed m+n [veh]",
+            [f"+ {p}/**" for p in _paths(roots, f"forecast/{h}s")]
+            + _paths(roots, "total/observed"),
+        )
+        for h in FORECAST_H_S
+    ]
     headway = _plot(
         f"{section}: Δ* and applied headway [s]",
         [f"+ {p}/**" for p in _paths(roots, "headway")],
@@ -527,9 +588,10 @@ def section_blueprint(
     )
     return rrb.Vertical(
         total,
+        rrb.Horizontal(*forecasts),
         rrb.Horizontal(error, m, n, column_shares=[2, 1, 1]),
         rrb.Horizontal(*theta, headway, rejected, column_shares=[1, 1, 1, 1, 1.5, 1]),
-        row_shares=[3, 2, 2],
+        row_shares=[3, 2, 2, 2],
         name=section,
     )
 
