@@ -126,6 +126,7 @@ def extract_series(mcap: Path) -> dict[str, np.ndarray]:
 
     obs_t, obs_tot, nom_T = [], [], []
     pred_t, pred_hat, pred_tot = [], [], []
+    fc: dict[str, list[float]] = {}  # fc_<H>, lo_<H>, hi_<H>: the published forecast at t
     par_t, T, F, g, rho = [], [], [], [], []
     pol_t, dstar = [], []
     for m in open_recording(mcap).messages():
@@ -140,6 +141,12 @@ def extract_series(mcap: Path) -> dict[str, np.ndarray]:
             pred_t.append(msg.t)
             pred_hat.append(msg.m_hat + msg.n_hat)
             pred_tot.append(msg.m + msg.n)
+            for k, h in enumerate(msg.forecast_h_s):
+                fc.setdefault(f"fc_{h}", []).append(msg.forecast_total[k])
+                lo = msg.forecast_lo[k] if msg.forecast_lo else math.nan
+                hi = msg.forecast_hi[k] if msg.forecast_hi else math.nan
+                fc.setdefault(f"lo_{h}", []).append(lo)
+                fc.setdefault(f"hi_{h}", []).append(hi)
         elif isinstance(msg, Params):
             par_t.append(msg.t)
             T.append(msg.T_s)
@@ -164,6 +171,7 @@ def extract_series(mcap: Path) -> dict[str, np.ndarray]:
         "rho": f(rho, dtype=float),
         "policy_t": f(pol_t, dtype=np.int64),
         "delta_star_s": f(dstar, dtype=float),
+        **{k: f(v, dtype=float) for k, v in fc.items() if len(v) == len(pred_t)},
     }
 
 
@@ -365,6 +373,12 @@ ERROR_KEYS = (
     "persistence_60s",
     "forecast_300s",
     "persistence_300s",
+    "hindcast_60s",
+    "hindcast_300s",
+    "coverage_60s",
+    "width_60s",
+    "coverage_300s",
+    "width_300s",
 )
 THETA_KEYS = ("T_s", "rho", "F_veh_per_h", "gamma")
 
@@ -553,7 +567,8 @@ def _scenario_info(sc: Any) -> dict[str, Any]:
 
 RUN_CSV = (
     "scenario", "seed", "variant", "whole_run", "after_warmup", "forecast_60s",
-    "persistence_60s", "forecast_300s", "persistence_300s", "T_s", "rho", "F_veh_per_h",
+    "persistence_60s", "forecast_300s", "persistence_300s", "hindcast_60s", "hindcast_300s",
+    "coverage_60s", "width_60s", "coverage_300s", "width_300s", "T_s", "rho", "F_veh_per_h",
     "gamma", "T_s_2nd_half_median", "delta_star_s", "delta_star_median_2nd_half", "b_veh_per_h",
     "wall_s",
 )  # fmt: skip

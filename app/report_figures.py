@@ -2,6 +2,9 @@
 
 - ``counts.png``: total vehicles m+n on the section, SUMO against the twin's nowcast m̂+n̂
   (defaults and the paper's trainer, both J₁ forms), first seed, one panel per scenario.
+- ``forecast.png``: the published forecast for t+H (issued at t, drawn at t+H) with its 90 %
+  interval as a band against the observed m+n, per horizon, first seed, one row per scenario;
+  titles carry the run's forecast / persistence error and coverage.
 - ``theta_T.png``: learned T against its nominal L/v(t), every seed, per scenario.
 - ``sweep.png``: average trip delay against Δ with 95 % intervals (top), the paired
   difference to Δ = 0 (bottom), the simulated optimum's bootstrap interval and the twin's Δ*
@@ -56,6 +59,45 @@ def counts_figure(path: Path, runs: list[dict[str, Any]], names: list[str]) -> N
         ax.grid(alpha=0.3)
     axes[-1, 0].set_xlabel("time [min]")
     axes[0, 0].legend(loc="upper left", fontsize=8, ncol=3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def forecast_figure(path: Path, runs: list[dict[str, Any]], names: list[str]) -> None:
+    plt = _plt()
+    first = {n: min((r for r in runs if r["scenario"] == n), key=lambda r: r["seed"])
+             for n in names if any(r["scenario"] == n for r in runs)}  # fmt: skip
+    hs = (60, 300)
+    fig, axes = plt.subplots(
+        len(first), len(hs), figsize=(12, 2.6 * len(first)), squeeze=False, sharex=True
+    )
+    for row, (n, r) in zip(axes, first.items(), strict=True):
+        d = _series(r, "defaults")
+        e = r["defaults"]["error"]
+        for ax, h in zip(row, hs, strict=True):
+            ax.plot(d["pred_t"] / 60.0, d["pred_total"], color="0.35", lw=0.7, label="SUMO m+n")
+            if f"fc_{h}" in d:
+                t = (d["pred_t"] + round(h / 1.0)) / 60.0  # drawn at the time it is for
+                lo, hi = d[f"lo_{h}"], d[f"hi_{h}"]
+                if np.isfinite(lo).any():
+                    ax.fill_between(t, lo, hi, color="tab:green", alpha=0.25, lw=0,
+                                    label="90 % interval")  # fmt: skip
+                ax.plot(t, d[f"fc_{h}"], color="tab:green", lw=0.8,
+                        label=f"forecast issued {h} s before")  # fmt: skip
+            fc, pers = e.get(f"forecast_{h}s"), e.get(f"persistence_{h}s")
+            cov = e.get(f"coverage_{h}s")
+            title = f"{n}, seed {r['seed']}, {h} s ahead"
+            if fc is not None and pers is not None:
+                title += f": error {100 * fc:.1f} % (persistence {100 * pers:.1f} %)"
+            if cov is not None:
+                title += f", coverage {100 * cov:.1f} %"
+            ax.set_title(title, fontsize=9)
+            ax.grid(alpha=0.3)
+        row[0].set_ylabel("vehicles")
+    for ax in axes[-1]:
+        ax.set_xlabel("time [min]")
+    axes[0, 0].legend(loc="upper left", fontsize=7, ncol=3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -154,6 +196,8 @@ def make_all(
     if runs:
         counts_figure(out / "counts.png", runs, names)
         figs["counts"] = "counts.png"
+        forecast_figure(out / "forecast.png", runs, names)
+        figs["forecast"] = "forecast.png"
         theta_figure(out / "theta_T.png", runs, names)
         figs["theta_T"] = "theta_T.png"
     if sweeps:

@@ -302,6 +302,41 @@ def _errors_section(results: dict[str, Any]) -> list[str]:
     return out
 
 
+def _forecast_section(results: dict[str, Any]) -> list[str]:
+    """The published forecast against persistence and the hindcast, with its intervals."""
+    agg = results["aggregate"]
+    out = [
+        "## 1b. The published forecast and its 90 % interval",
+        "",
+        "What the twin published at t for t+H against m+n at t+H, issue times after 400 s; "
+        "persistence on the same pairs; the hindcast (the state and θ of t−H run forward with "
+        "the inflows that then arrived: it knows the future inflows, so it is no forecast) "
+        "for comparison. Coverage: share of those pairs inside [forecast_lo, forecast_hi] "
+        "(nominal 90 %); width in vehicles. Mean ± sd over the seeds.",
+        "",
+        "| scenario | variant | H | forecast | persistence | gain | hindcast | coverage "
+        "| width [veh] |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for n, a in agg.items():
+        for var in VARIANTS:
+            e = a[var]["error"]
+            for h in (60, 300):
+                fc, pers = e.get(f"forecast_{h}s") or {}, e.get(f"persistence_{h}s") or {}
+                f, p = fc.get("mean"), pers.get("mean")
+                gain = "—" if f is None or not p else f"{100 * (1 - f / p):+.1f} %"
+                cells = [
+                    _pm(e.get(f"forecast_{h}s"), 2, 100),
+                    _pm(e.get(f"persistence_{h}s"), 2, 100),
+                    gain,
+                    _pm(e.get(f"hindcast_{h}s"), 2, 100),
+                    _pm(e.get(f"coverage_{h}s"), 1, 100),
+                    _pm(e.get(f"width_{h}s"), 0),
+                ]
+                out.append(f"| {n} | {VNAME[var]} | {h} s | " + " | ".join(cells) + " |")
+    return out
+
+
 def _theta_section(results: dict[str, Any]) -> list[str]:
     agg = results["aggregate"]
     out = [
@@ -440,8 +475,10 @@ METHOD = """\
   mode, where J₁ becomes a 600-s sliding-window mean; no SUMO involved.
 - **Errors** (DESIGN.md): mean over t of |(m̂+n̂) − (m+n)| / (m+n), steps with m+n = 0 left
   out; nowcast = the model at t with θ*(t) on the trajectory its cost is evaluated on.
-  Forecast H s ahead: from the state and θ at t, the inflows held at their mean of the last
-  60 s; persistence: m+n stays as it was H s before.
+  Forecast H s ahead: what the twin published at t for t+H (twin/forecast.py: the HQM from
+  its nowcast state with 900-s EWMA inflows, blended with persistence and a 900-s level by an
+  exponentially weighted aggregation; 90 % interval from split-conformal scores with
+  adaptive conformal inference); persistence: m+n stays as it was H s before.
 - **Δ*** = (l/γ)/(F − b) with the learned γ and F and the CAV inflow b measured over the last
   600 s, taken as the median over the second half of each run (its p10–p90 over all seeds is
   the spread); the twin runs without control (Δ = 0).
@@ -494,6 +531,7 @@ def render(results: dict[str, Any]) -> str:
         "",
     ]
     lines += [*_errors_section(results), ""]
+    lines += [*_forecast_section(results), ""]
     lines += [*_theta_section(results), ""]
     lines += _sweep_section(results)
     figs = results.get("figures", {})
@@ -501,6 +539,8 @@ def render(results: dict[str, Any]) -> str:
     for name, cap in (
         ("counts", "Total vehicles on the section m+n: SUMO against the twin's nowcast "
                    "(defaults and paper variant), first seed."),
+        ("forecast", "The published forecast for t+H, drawn at t+H, with its 90 % interval as "
+                     "a band, against SUMO's m+n; 60 s and 300 s ahead, first seed."),
         ("theta_T", "Learned traverse time T against its nominal L/v(t), every seed."),
         ("sweep", "Average trip delay against the platoon headway Δ (95 % intervals), paired "
                   "difference to Δ = 0, the simulated optimum's interval and the twin's Δ*."),

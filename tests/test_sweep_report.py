@@ -121,8 +121,8 @@ def tiny(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict, ReportOp
 
 def test_every_file_is_written(tiny) -> None:
     out, _, _ = tiny
-    for name in ("REPORT.md", "results.json", "runs.csv", "counts.png", "theta_T.png",
-                 "sweep.png", "scenarios/moderate.toml", "scenarios/low.toml",
+    for name in ("REPORT.md", "results.json", "runs.csv", "counts.png", "forecast.png",
+                 "theta_T.png", "sweep.png", "scenarios/moderate.toml", "scenarios/low.toml",
                  "scenarios/long.toml"):  # fmt: skip
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
     for sw in ("stationary", "low", "moderate"):
@@ -142,7 +142,7 @@ def test_figures_are_valid_pngs(tiny) -> None:
     import matplotlib.image as mpimg
 
     out, res, _ = tiny
-    assert set(res["figures"]) == {"counts", "theta_T", "sweep"}
+    assert set(res["figures"]) == {"counts", "forecast", "theta_T", "sweep"}
     for f in res["figures"].values():
         data = (out / f).read_bytes()
         assert data[:8] == PNG_MAGIC
@@ -261,6 +261,21 @@ def test_report_table_figures_are_the_json_results(tiny) -> None:
         assert nums[0] == pytest.approx(round(100 * fc, 2))
         assert nums[2] == pytest.approx(round(100 * pers, 2))
     assert re.search(r"^\| figure \| paper \|", md, re.M)
+    # the forecast table: published forecast, persistence, hindcast, coverage and width
+    e = st["defaults"]["error"]
+    row = re.search(r"^\| stationary \| [^|]+ \| 60 s \| (.+) \|$", md, re.M)
+    assert row is not None
+    cells = [c.strip() for c in row.group(1).split("|")]
+
+    def shown(x: float | None, d: int) -> str:  # a mean ± sd cell starts with the mean
+        return "—" if x is None else f"{100 * x:.{d}f} "
+
+    for i, (k, d) in enumerate(
+        (("forecast_60s", 2), ("persistence_60s", 2), (None, 0), ("hindcast_60s", 2),
+         ("coverage_60s", 1))
+    ):  # fmt: skip
+        if k is not None:
+            assert (cells[i] + " ").startswith(shown(e[k], d)), (k, cells[i])
 
 
 def test_runs_csv_matches_results(tiny) -> None:
