@@ -50,6 +50,7 @@ from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
+from hqm_twin.twin._kernel import njit
 
 
 @dataclass(frozen=True)
@@ -196,28 +197,110 @@ def path_means(cfg: ForecastConfig, path: np.ndarray) -> tuple[float, ...]:
     )
 
 
+@njit(cache=True, nogil=True)
 def _q(zs: np.ndarray, n: int, level: float) -> float:
     """Quantile ``level`` of the sorted zs[:n], linear interpolation (np.quantile's default)."""
     level = min(max(level, 0.0), 1.0)
     k = level * (n - 1)
     lo = math.floor(k)
     hi = min(lo + 1, n - 1)
-    return float(zs[lo] + (k - lo) * (zs[hi] - zs[lo]))
+    return zs[lo] + (k - lo) * (zs[hi] - zs[lo])
+
+
+@njit(cache=True, nogil=True)
+def _sorted_add(Z: np.ndarray, ZS: np.ndarray, nz: int, z: float) -> int:
+    """Put score z into the ring Z (oldest out once full) and into its sorted copy ZS[:n]:
+    a binary search and one shift each way. Returns the new count of scores seen."""
+    window = Z.shape[0]
+    n = min(nz, window)
+    if nz >= window:  # the ring is full: the oldest score leaves the sorted copy
+        i = np.searchsorted(ZS[:n], Z[nz % window])
+        for k in range(i, n - 1):
+            ZS[k] = ZS[k + 1]
+        n -= 1
+    j = np.searchsorted(ZS[:n], z)
+    for k in range(n, j, -1):
+        ZS[k] = ZS[k - 1]
+    ZS[j] = z
+    Z[nz % window] = z
+    return nz + 1
 
 
 def _add_score(hs: HorizonState, window: int, z: float) -> None:
-    n = min(hs.nz, window)
-    S = hs.ZS
-    if hs.nz >= window:  # the ring is full: the oldest score leaves the sorted copy
-        old = hs.Z[hs.nz % window]
-        i = int(np.searchsorted(S[:n], old))
-        S[i : n - 1] = S[i + 1 : n].copy()
-        n -= 1
-    j = int(np.searchsorted(S[:n], z))
-    S[j + 1 : n + 1] = S[j:n].copy()
-    S[j] = z
-    hs.Z[hs.nz % window] = z
-    hs.nz += 1
+    assert hs.Z.shape[0] == window
+    hs.nz = _sorted_add(hs.Z, hs.ZS, hs.nz, z)
+
+
+@njit(cache=True, nogil=True)
+def _horizon_step(
+    t: int,
+    y: float,
+    M: float,
+    level: float,
+    W: np.ndarray,
+    par: np.ndarray,
+    L: np.ndarray,
+    EX: np.ndarray,
+    PRED: np.ndarray,
+    LO: np.ndarray,
+    HI: np.ndarray,
+    VALID: np.ndarray,
+    Z: np.ndarray,
+    ZS: np.ndarray,
+    sc: np.ndarray,
+) -> tuple[float, float, float, int]:
+    """One horizon's step (see the module docstring). ``par``: g_e, beta, alpha, aci_gain,
+    score_from_s, dt_s, n_min, fallback_rel; ``sc`` (in/out): wsum, a_lo, a_hi, nz.
+    Returns (forecast, lo, hi, nz)."""
+    g_e, beta, alpha, aci_gain = par[0], par[1], par[2], par[3]
+    score_from_s, dt_s, n_min, fallback_rel = par[4], par[5], int(par[6]), par[7]
+    wsum, a_lo, a_hi, nz = sc[0], sc[1], sc[2], int(sc[3])
+    H = PRED.shape[0]
+    K = W.shape[0]
+    j = t % H  # slot j holds what was issued at s = t − H
+    a2 = alpha / 2
+    if t - H >= 0 and VALID[j, 0]:
+        if y > 0:  # expert losses (relative; only where y > 0)
+            for k in range(K):
+                L[k] = g_e * L[k] + (1 - g_e) * abs(EX[j, k] - y) / y
+            wsum = g_e * wsum + (1 - g_e)
+        if math.isfinite(HI[j]):  # ACI on the interval that was issued
+            gam = aci_gain / H
+            a_hi += gam * (a2 - (1.0 if y > HI[j] else 0.0))
+            a_lo += gam * (a2 - (1.0 if y < LO[j] else 0.0))
+        if VALID[j, 1]:
+            nz = _sorted_add(Z, ZS, nz, (y - PRED[j]) / math.sqrt(PRED[j] + 1.0))
+    for k in range(K):  # issue at t: the experts into slot j
+        EX[j, k] = y + W[k, 0] * (M - y) + W[k, 1] * (level - y)
+    if wsum > 0:
+        mn = L[0]
+        for k in range(1, K):
+            mn = min(mn, L[k])
+        mn = max(mn / wsum, 1e-9)
+        num, den = 0.0, 0.0
+        for k in range(K):
+            w = math.exp(-beta * (L[k] / wsum - mn) / mn)
+            num += w * EX[j, k]
+            den += w
+        pred = num / den
+    else:
+        pred = y
+    pred = max(0.0, pred)
+    n = min(nz, Z.shape[0])
+    if n >= n_min:
+        s = math.sqrt(pred + 1.0)
+        hi = pred + _q(ZS, n, max(1.0 - a_hi, 0.5)) * s
+        lo = max(0.0, pred + _q(ZS, n, min(a_lo, 0.5)) * s)
+    else:
+        hi, lo = pred * (1 + fallback_rel), pred * (1 - fallback_rel)
+    lo, hi = max(0.0, min(lo, pred)), max(hi, pred)  # the interval holds the point
+    PRED[j] = pred
+    LO[j] = lo
+    HI[j] = hi if n >= n_min else np.inf
+    VALID[j, 0] = True
+    VALID[j, 1] = t * dt_s >= score_from_s
+    sc[0], sc[1], sc[2], sc[3] = wsum, a_lo, a_hi, nz
+    return pred, lo, hi, nz
 
 
 def step(
@@ -234,47 +317,31 @@ def step(
     st.lev = g_l * st.lev + (1 - g_l) * y
     st.lev_w = g_l * st.lev_w + (1 - g_l)
     level = st.lev / st.lev_w
-    g_e = math.exp(-cfg.dt_s / cfg.tau_ewa_s)
     W = grid(cfg.grid_step)
-    a2 = cfg.alpha / 2
     fc, lo_out, hi_out = [], [], []
+    sc = np.empty(4)
     for hs, M in zip(st.hs, hqm, strict=True):
-        H, j = hs.H, t % hs.H  # slot j holds what was issued at s = t − H
-        if t - H >= 0 and hs.VALID[j, 0]:
-            if y > 0:  # expert losses (relative; only where y > 0)
-                hs.L = g_e * hs.L + (1 - g_e) * np.abs(hs.EX[j] - y) / y
-                hs.wsum = g_e * hs.wsum + (1 - g_e)
-            if np.isfinite(hs.HI[j]):  # ACI on the interval that was issued
-                gam = cfg.aci_gain / H
-                hs.a_hi += gam * (a2 - float(y > hs.HI[j]))
-                hs.a_lo += gam * (a2 - float(y < hs.LO[j]))
-            if hs.VALID[j, 1]:
-                _add_score(hs, cfg.score_window, (y - hs.PRED[j]) / math.sqrt(hs.PRED[j] + 1.0))
-        ex = y + W @ np.array([M - y, level - y])
-        if hs.wsum > 0:
-            Lb = hs.L / hs.wsum
-            mn = max(float(Lb.min()), 1e-9)
-            w = np.exp(-cfg.beta * (Lb - mn) / mn)
-            pred = float(w @ ex / w.sum())
-        else:
-            pred = y
-        pred = max(0.0, pred)
-        n = min(hs.nz, cfg.score_window)
-        n_min = max(cfg.min_scores, round(cfg.min_scores_per_H * H))
-        if n >= n_min:
-            sc = math.sqrt(pred + 1.0)
-            hi = pred + _q(hs.ZS, n, max(1.0 - hs.a_hi, 0.5)) * sc
-            lo = max(0.0, pred + _q(hs.ZS, n, min(hs.a_lo, 0.5)) * sc)
-        else:
-            hi, lo = pred * (1 + cfg.fallback_rel), pred * (1 - cfg.fallback_rel)
-        lo, hi = max(0.0, min(lo, pred)), max(hi, pred)  # the interval holds the point
-        hs.EX[j] = ex
-        hs.PRED[j] = pred
-        hs.LO[j] = lo
-        hs.HI[j] = hi if n >= n_min else np.inf
-        hs.VALID[j, 0] = True
-        hs.VALID[j, 1] = t * cfg.dt_s >= cfg.score_from_s
-        fc.append(pred)
-        lo_out.append(lo)
-        hi_out.append(hi)
+        par = _params(cfg, hs.H)
+        sc[0], sc[1], sc[2], sc[3] = hs.wsum, hs.a_lo, hs.a_hi, hs.nz
+        pred, lo, hi, nz = _horizon_step(
+            t, float(y), float(M), level, W, par, hs.L, hs.EX, hs.PRED, hs.LO, hs.HI,
+            hs.VALID, hs.Z, hs.ZS, sc,
+        )  # fmt: skip
+        hs.wsum, hs.a_lo, hs.a_hi, hs.nz = float(sc[0]), float(sc[1]), float(sc[2]), int(nz)
+        fc.append(float(pred))
+        lo_out.append(float(lo))
+        hi_out.append(float(hi))
     return tuple(fc), tuple(lo_out), tuple(hi_out)
+
+
+@functools.cache
+def _params(cfg: ForecastConfig, H: int) -> np.ndarray:
+    n_min = max(cfg.min_scores, round(cfg.min_scores_per_H * H))
+    p = np.array(
+        [
+            math.exp(-cfg.dt_s / cfg.tau_ewa_s), cfg.beta, cfg.alpha, cfg.aci_gain,
+            cfg.score_from_s, cfg.dt_s, float(n_min), cfg.fallback_rel,
+        ]
+    )  # fmt: skip
+    p.flags.writeable = False
+    return p
