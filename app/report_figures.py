@@ -78,12 +78,14 @@ def forecast_figure(path: Path, runs: list[dict[str, Any]], names: list[str]) ->
         for ax, h in zip(row, hs, strict=True):
             ax.plot(d["pred_t"] / 60.0, d["pred_total"], color="0.35", lw=0.7, label="SUMO m+n")
             if f"fc_{h}" in d:
-                t = (d["pred_t"] + round(h / 1.0)) / 60.0  # drawn at the time it is for
-                lo, hi = d[f"lo_{h}"], d[f"hi_{h}"]
+                tgt = d["pred_t"] + round(h / 1.0)  # drawn at the time it is for (1-s steps)
+                inside = tgt <= d["pred_t"][-1]  # targets the run observed
+                t = tgt[inside] / 60.0
+                lo, hi = d[f"lo_{h}"][inside], d[f"hi_{h}"][inside]
                 if np.isfinite(lo).any():
                     ax.fill_between(t, lo, hi, color="tab:green", alpha=0.25, lw=0,
                                     label="90 % interval")  # fmt: skip
-                ax.plot(t, d[f"fc_{h}"], color="tab:green", lw=0.8,
+                ax.plot(t, d[f"fc_{h}"][inside], color="tab:green", lw=0.8,
                         label=f"forecast issued {h} s before")  # fmt: skip
             fc, pers = e.get(f"forecast_{h}s"), e.get(f"persistence_{h}s")
             cov = e.get(f"coverage_{h}s")

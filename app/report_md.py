@@ -326,11 +326,11 @@ def _forecast_section(results: dict[str, Any]) -> list[str]:
                 f, p = fc.get("mean"), pers.get("mean")
                 gain = "—" if f is None or not p else f"{100 * (1 - f / p):+.1f} %"
                 cells = [
-                    _pm(e.get(f"forecast_{h}s"), 2, 100),
-                    _pm(e.get(f"persistence_{h}s"), 2, 100),
+                    _pm(e.get(f"forecast_{h}s"), 2, 100, " %"),
+                    _pm(e.get(f"persistence_{h}s"), 2, 100, " %"),
                     gain,
-                    _pm(e.get(f"hindcast_{h}s"), 2, 100),
-                    _pm(e.get(f"coverage_{h}s"), 1, 100),
+                    _pm(e.get(f"hindcast_{h}s"), 2, 100, " %"),
+                    _pm(e.get(f"coverage_{h}s"), 1, 100, " %"),
                     _pm(e.get(f"width_{h}s"), 0),
                 ]
                 out.append(f"| {n} | {VNAME[var]} | {h} s | " + " | ".join(cells) + " |")

@@ -116,17 +116,18 @@ def test_state_round_trips_bit_for_bit() -> None:
     y = rng.poisson(40, 1500).astype(float)
     M = [y + rng.normal(0, 3, len(y)), y + rng.normal(0, 6, len(y))]
     st = fc.new_state(cfg)
-    for k in range(1200):
+    for k in range(900):
         fc.observe_inflow(st, cfg, float(k % 3), k % 2)
         fc.step(st, cfg, y[k], (M[0][k], M[1][k]))
     d = st.to_dict()
-    back = fc.ForecastState.from_dict(json.loads(json.dumps(d)))
+    assert any(not np.isfinite(h.HI).all() for h in st.hs)  # an inf to carry: fallback bands
+    back = fc.ForecastState.from_dict(json.loads(json.dumps(d, allow_nan=False)))
     assert back.to_dict() == d
     for h1, h2 in zip(st.hs, back.hs, strict=True):
         for name in ("L", "EX", "PRED", "LO", "HI", "VALID", "Z", "ZS"):
             x1, x2 = getattr(h1, name), getattr(h2, name)
             assert x1.dtype == x2.dtype and x1.tobytes() == x2.tobytes(), name
-    for k in range(1200, 1500):  # and both go on identically
+    for k in range(900, 1500):  # and both go on identically (the score ring wraps)
         o1 = fc.step(st, cfg, y[k], (M[0][k], M[1][k]))
         o2 = fc.step(back, cfg, y[k], (M[0][k], M[1][k]))
         assert o1 == o2

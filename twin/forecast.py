@@ -112,7 +112,21 @@ class HorizonState:
 
 
 def _plain(x: Any) -> Any:
-    return x.tolist() if isinstance(x, np.ndarray) else x
+    """Arrays as lists; an infinite entry (HI of a fallback band) as None, so that the dict is
+    strict JSON (no Infinity literal) and still round-trips."""
+    if not isinstance(x, np.ndarray):
+        return x
+    if x.dtype == np.float64 and x.ndim == 1 and not np.isfinite(x).all():
+        return [v if math.isfinite(v) else None for v in x.tolist()]
+    return x.tolist()
+
+
+def _array(name: str, x: list[Any]) -> np.ndarray:
+    if name == "VALID":
+        return np.array(x, dtype=bool)
+    if x and not isinstance(x[0], list) and None in x:
+        return np.array([np.inf if v is None else v for v in x], dtype=np.float64)
+    return np.array(x, dtype=np.float64)
 
 
 @dataclass
@@ -126,7 +140,7 @@ class ForecastState:
     hs: list[HorizonState]
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain Python (lists, floats, ints, bools; inf as a float): JSON-able except inf, and
+        """Plain Python (lists, floats, ints, bools, None for inf): strict JSON, and
         :meth:`from_dict` gives back the same arrays bit for bit."""
         d: dict[str, Any] = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "hs"}
         d["hs"] = [{f.name: _plain(getattr(h, f.name)) for f in fields(h)} for h in self.hs]
@@ -140,7 +154,7 @@ class ForecastState:
             for f in fields(HorizonState):
                 x = hd[f.name]
                 if f.type == "np.ndarray":
-                    kw[f.name] = np.array(x, dtype=bool if f.name == "VALID" else np.float64)
+                    kw[f.name] = _array(f.name, x)
                 elif f.type == "int":
                     kw[f.name] = int(x)
                 else:
