@@ -6,15 +6,32 @@ One process serves any number of sections (each with its own trainer state insid
 replay uses; only the source (a zenoh subscriber) and the sink (zenoh publishers) are live here.
 
 A periodic ``status`` message (``hqm/<name>/status``, default name ``_twin``) reports samples
-received and accepted, rejections per reason and stream events. Status is the one place a
-wall clock enters (when to send it), and it is never part of replay's comparison.
+received and accepted, rejections per reason and stream events. ``hqm/<name>/announce`` carries
+the twin's config, seed and hqm version: published at start and every ``ANNOUNCE_EVERY`` status
+intervals, and answered to any query on that key (zenoh has no retained messages: a recorder
+started later asks). ``hqm record`` stores it as the recording's ``hqm.twin`` metadata, so a
+recording made in separate terminals replays with ``--verify`` and nothing but the file.
+Status and announce are the one place a wall clock enters (when to send them), and they are
+never part of replay's comparison.
+
+Never stalling zenoh: samples arrive through a callback that only appends to a bounded inbox
+(``queue_size`` samples); the processing thread drains it. When the inbox is full the sample
+is dropped and counted (``overflow`` in status' ``rejected`` and in the summary; the verb then
+exits 1): zenoh's receive thread never waits on the twin, so zenoh never closes the link
+("Unable to push non droppable network message ... Closing transport") behind our back.
+If the processing loop itself dies (it should not: :meth:`TwinCore.handle` turns any exception
+into a counted ``internal`` rejection), one last status carries ``events.loop_failed = 1``, the
+ticker stops (no frozen counters) and ``hqm twin`` exits 1.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
+import json
 import logging
 import signal
+import sys
 import threading
 import time
 from collections import deque
@@ -25,9 +42,17 @@ from hqm_twin.bus import session as bus
 from hqm_twin.twin.config_file import load_trainer_config
 from hqm_twin.twin.core import TwinConfig, TwinCore, drive
 from hqm_twin.twin.errors import HqmError, UsageError
-from hqm_twin.twin.messages import MessageError, Obs, decode, key_of, parse_key
+from hqm_twin.twin.messages import Announce, MessageError, Obs, decode, key_of, parse_key
 
 log = logging.getLogger("hqm.twin")
+ANNOUNCE_EVERY = 10  # status intervals between two announcements (also at start and on query)
+
+
+def hqm_version() -> str:
+    try:
+        return importlib.metadata.version("hqm-twin")
+    except importlib.metadata.PackageNotFoundError:  # pragma: no cover - a bare checkout
+        return "unknown"
 
 
 class _Locked:
@@ -52,7 +77,7 @@ class TwinService:
         key_expr: str = "hqm/*/obs",
         name: str = "_twin",
         status_interval_s: float = 1.0,
-        queue_size: int = 1 << 14,  # a full queue back-pressures the publishers (BLOCK)
+        queue_size: int = 1 << 14,  # inbox bound: beyond it samples are dropped and counted
     ) -> None:
         self.session = session
         self.core = TwinCore(config)
@@ -66,6 +91,10 @@ class TwinService:
         self._thread: threading.Thread | None = None
         self._status_seq = 0
         self._status_pub: Any = None
+        self._announce_pub: Any = None
+        self._announce_key = ""
+        self._announce_seq = 0
+        self._queryable: Any = None
         self._lock = threading.Lock()  # the loop's handle() and the status ticker
         self._stop_ticker = threading.Event()
         self._ticker: threading.Thread | None = None
@@ -78,6 +107,10 @@ class TwinService:
         # the latest snapshot of each section served, answered on <prefix>/*/state queries
         self._latest_state: dict[str, bytes] = {}
         self._state_queryable: Any = None
+        self.dropped = 0  # samples refused because the inbox was full (overflow)
+        self._inbox: deque[tuple[str, bytes]] = deque()
+        self._cv = threading.Condition()
+        self._closing = False
 
     def _publisher(self, key: str) -> Any:
         import zenoh
@@ -108,19 +141,81 @@ class TwinService:
             if want.intersects(zenoh.KeyExpr(key)):
                 query.reply(key, payload)
 
-    def _source(self) -> Iterator[tuple[str, bytes]]:
-        for sample in self._sub:
-            yield str(sample.key_expr), sample.payload.to_bytes()
+    def _on_sample(self, sample: Any) -> None:
+        """On zenoh's receive thread: append or drop, never wait."""
+        item = (str(sample.key_expr), sample.payload.to_bytes())
+        with self._cv:
+            if len(self._inbox) >= self.queue_size:
+                self.dropped += 1
+                if self.dropped == 1:
+                    log.warning(
+                        "inbox full (%d samples): dropping and counting (overflow)",
+                        self.queue_size,
+                    )
+                return
+            self._inbox.append(item)
+            self._cv.notify()
 
-    def publish_status(self) -> None:
+    def _source(self) -> Iterator[tuple[str, bytes]]:
+        while True:
+            with self._cv:
+                while not self._inbox and not self._closing:
+                    self._cv.wait(0.5)
+                if not self._inbox:
+                    return  # closing and drained
+                item = self._inbox.popleft()
+            yield item
+
+    def status_message(self) -> Any:
         with self._lock:
             st = self.core.status(self.name, self._status_seq)
             self._status_seq += 1
-        self._status_pub.put(st.encode())
+        if self.dropped:
+            st.rejected["overflow"] = self.dropped
+        if self.error is not None:
+            st.events["loop_failed"] = 1
+        return st
+
+    def publish_status(self) -> None:
+        self._status_pub.put(self.status_message().encode())
+
+    def announcement(self) -> Announce:
+        """The twin's config, seed and version, as ``hqm/<name>/announce`` carries them."""
+        cfg = self.core.cfg
+        return Announce(
+            run_id=self.name,
+            section=self.name,
+            seq=self._announce_seq,
+            t=self.core.last_t,
+            dt_s=1.0,
+            role="twin",
+            hqm_version=hqm_version(),
+            key_expr=self.key_expr,
+            seed=cfg.seed,
+            config=json.dumps(cfg.to_dict(), sort_keys=True),
+        )
+
+    def publish_announcement(self) -> None:
+        with self._lock:
+            payload = self.announcement().encode()
+            self._announce_seq += 1
+        self._announce_pub.put(payload)
+
+    def _on_query(self, query: Any) -> None:
+        # retained-style: a recorder or viewer that starts after the twin asks for it
+        with self._lock:
+            payload = self.announcement().encode()
+        query.reply(self._announce_key, payload)
 
     def _tick_loop(self) -> None:
+        ticks = 0
         while not self._stop_ticker.wait(self.status_interval_s):
             self.publish_status()
+            if self.error is not None:
+                return  # said so once; never go on publishing frozen counters
+            ticks += 1
+            if ticks % ANNOUNCE_EVERY == 0:
+                self.publish_announcement()
 
     # ------------------------------------------------------------------ resume
     @property
@@ -131,14 +226,12 @@ class TwinService:
         self._sink(key, payload)
 
     def pull_pending(self) -> int:
-        """Move what the subscriber holds into the pending buffer (catch-up peeks at it)."""
-        n = 0
-        while self._sub is not None:
-            sample = self._sub.try_recv()
-            if sample is None:
-                break
-            self._pending.append((str(sample.key_expr), sample.payload.to_bytes()))
-            n += 1
+        """Move what the inbox holds into the pending buffer (catch-up peeks at it, and the
+        bounded inbox is emptied while catch-up runs, so live samples are not dropped)."""
+        with self._cv:
+            n = len(self._inbox)
+            self._pending.extend(self._inbox)
+            self._inbox.clear()
         return n
 
     def first_pending_seq(self) -> dict[str, tuple[str, int]]:
@@ -183,18 +276,18 @@ class TwinService:
     ) -> TwinService:
         """Subscribe and run the loop. With ``catch_up`` (resume), the loop first calls it
         (it restores sections and re-handles recorded obs while live ones are buffered)."""
-        import zenoh
-
         self._catch_up = catch_up
+        prefix = self.core.cfg.prefix
         self._state_queryable = self.session.declare_queryable(
-            key_of("*", "state", self.core.cfg.prefix), self._answer_state
+            key_of("*", "state", prefix), self._answer_state
         )
-
-        self._status_pub = self._publisher(key_of(self.name, "status", self.core.cfg.prefix))
-        self._sub = self.session.declare_subscriber(
-            self.key_expr, zenoh.handlers.FifoChannel(self.queue_size)
-        )
-        self.publish_status()  # announce: a status with nothing received says "I am up"
+        self._status_pub = self._publisher(key_of(self.name, "status", prefix))
+        self._announce_key = key_of(self.name, "announce", prefix)
+        self._announce_pub = self._publisher(self._announce_key)
+        self._queryable = self.session.declare_queryable(self._announce_key, self._on_query)
+        self._sub = self.session.declare_subscriber(self.key_expr, self._on_sample)
+        self.publish_announcement()  # config, seed and version, for the recorders
+        self.publish_status()  # a status with nothing received says "I am up"
         self._thread = threading.Thread(target=self._run, name="hqm-twin", daemon=True)
         self._thread.start()
         self._ticker = threading.Thread(target=self._tick_loop, name="hqm-twin-status", daemon=True)
@@ -208,9 +301,14 @@ class TwinService:
                 drive(self._locked, self._resumed_source(done), self._sink)
                 return
             drive(self._locked, self._source(), self._sink)
-        except BaseException as e:  # pragma: no cover - reported by stop()
+        except BaseException as e:  # reported by status, stop() and the exit status
             self.error = e
             log.exception("twin loop failed")
+            self.publish_status()
+
+    @property
+    def failed(self) -> bool:
+        return self.error is not None
 
     def stop(self) -> dict[str, Any]:
         if self._state_queryable is not None:
@@ -219,6 +317,9 @@ class TwinService:
         if self._sub is not None:
             self._sub.undeclare()
             self._sub = None
+        with self._cv:
+            self._closing = True
+            self._cv.notify_all()
         if self._thread is not None:
             self._thread.join(timeout=30)
         self._stop_ticker.set()
@@ -226,6 +327,9 @@ class TwinService:
             self._ticker.join(timeout=30)
         if self.error is None:
             self.publish_status()
+        if self._queryable is not None:
+            self._queryable.undeclare()
+            self._queryable = None
         for p in self._pubs.values():
             p.undeclare()
         self._pubs.clear()
@@ -240,6 +344,8 @@ class TwinService:
             "published": self.published,
             "rejected": dict(c.rejected),
             "events": dict(c.events),
+            "dropped": self.dropped,
+            "failed": None if self.error is None else f"{type(self.error).__name__}: {self.error}",
         }
 
 
@@ -256,8 +362,8 @@ def add_trainer_args(parser: argparse.ArgumentParser, seed_flag: str) -> None:
     parser.add_argument(
         "--config",
         default=None,
-        metavar="TRAINER.toml",
-        help="trainer config (examples: twin/configs/default.toml, paper.toml)",
+        metavar="NAME|FILE",
+        help="trainer config: a shipped one by name (default, paper) or a TOML file",
     )
     parser.add_argument(
         "--set",
@@ -266,11 +372,27 @@ def add_trainer_args(parser: argparse.ArgumentParser, seed_flag: str) -> None:
         metavar="KEY=VALUE",
         help="override one trainer knob (repeatable)",
     )
-    parser.add_argument(seed_flag, type=int, default=1, help="seed of the trainer's draws")
+    parser.add_argument(
+        seed_flag, type=twin_seed, default=1, help="seed of the trainer's draws (0 .. 2**63-1)"
+    )
+
+
+def twin_seed(text: str) -> int:
+    """A twin seed flag: an integer in [0, 2**63) (what TwinConfig accepts)."""
+    try:
+        x = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if not 0 <= x < 2**63:
+        raise argparse.ArgumentTypeError(f"{x} is outside [0, 2**63)")
+    return x
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--key", default="hqm/*/obs", help="obs key expression to serve")
+    parser.add_argument(
+        "--key", default="hqm/*/obs", metavar="KEYEXPR", help="obs key expression to serve"
+    )
+    parser.add_argument("--key-expr", dest="key", help=argparse.SUPPRESS)
     add_trainer_args(parser, seed_flag="--seed")
     parser.add_argument(
         "--close-loop",
@@ -287,12 +409,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--name", default="_twin", help="status key hqm/<name>/status")
     parser.add_argument("--status-interval", type=float, default=1.0, metavar="S")
     parser.add_argument(
-        "--duration",
+        "--for",
+        dest="duration",
         type=float,
         default=None,
         metavar="S",
-        help="stop after S wall seconds (default: until SIGINT/SIGTERM)",
+        help="stop after S wall-clock seconds (default: until SIGINT/SIGTERM)",
     )
+    # the old spelling; --duration means simulated seconds everywhere else
+    parser.add_argument("--duration", dest="duration", type=float, help=argparse.SUPPRESS)
     bus.add_zenoh_args(parser)
 
 
@@ -321,13 +446,19 @@ def main(
         svc = TwinService(
             session, cfg, key_expr=args.key, name=args.name, status_interval_s=args.status_interval
         ).start(catch_up)
-        print(f"hqm twin: serving {args.key} on zenoh ({bus.describe(opts)}); Ctrl-C to stop")
+        print(
+            f"hqm twin: serving {args.key} on zenoh ({bus.describe(opts)}); Ctrl-C to stop",
+            file=sys.stderr,
+            flush=True,
+        )
         t0 = time.monotonic()
         last = -1
         while not stop.wait(1.0):
             if isinstance(svc.error, HqmError):  # e.g. a snapshot --resume cannot use
                 svc.stop()
                 raise svc.error
+            if svc.failed:
+                break
             if args.duration is not None and time.monotonic() - t0 >= args.duration:
                 break
             if svc.core.accepted != last:
@@ -335,12 +466,24 @@ def main(
                 print(
                     f"  sections {len(svc.core.sections)}  obs {svc.core.accepted}  "
                     f"rejected {sum(svc.core.rejected.values())}",
+                    file=sys.stderr,  # progress: stderr; the summary: stdout
                     flush=True,
                 )
         s = svc.stop()
+
+    def counts(d: dict[str, int]) -> str:
+        return ", ".join(f"{k} {v}" for k, v in sorted(d.items())) or "none"
+
     print(
         f"hqm twin: {s['accepted']} obs from {s['sections']} sections, "
-        f"{s['published']} messages out, rejected {s['rejected'] or 'none'}, "
-        f"events {s['events'] or 'none'}, {time.monotonic() - t0:.1f} s"
+        f"{s['published']} messages out, rejected: {counts(s['rejected'])}; "
+        f"events: {counts(s['events'])}; dropped {s['dropped']}; "
+        f"{time.monotonic() - t0:.1f} s"
     )
+    if s["failed"]:
+        print(f"hqm twin: the processing loop failed: {s['failed']}", file=sys.stderr)
+        return 1
+    if s["dropped"]:
+        print(f"hqm twin: {s['dropped']} samples dropped (inbox full)", file=sys.stderr)
+        return 1
     return 0

@@ -7,8 +7,9 @@ import json
 import pytest
 from hqm_twin.twin.messages import (
     KINDS,
-    TYPE_VERSION,
+    SCHEMA_VERSION,
     TYPES,
+    Announce,
     Control,
     MessageError,
     Obs,
@@ -81,6 +82,14 @@ EXAMPLES = {
         rejected={"duplicate": 1, "nan": 1},
         events={"start": 1},
     ),
+    "announce": Announce(
+        **COMMON,
+        role="twin",
+        hqm_version="0.1.0",
+        key_expr="hqm/*/obs",
+        seed=1,
+        config='{"seed": 1}',
+    ),
     "state": State(
         **COMMON,
         obs_seq=7,
@@ -98,6 +107,7 @@ EXAMPLES = {
         ring_size=2048,
         ring={"A": [1.0, 3.0], "D": [0.1 + 0.2, 1e-300]},
         rng="1f:2b:0:0",
+        forecast={"t": 7, "ew_a": 0.1 + 0.2, "hs": [{"H": 60, "HI": [None, 1.5]}]},
     ),
 }
 
@@ -127,7 +137,7 @@ def test_round_trip(kind: str) -> None:
 def test_encoding_is_compact_and_ordered() -> None:
     p = EXAMPLES["control"].encode()
     assert p == (
-        b'{"v":1,"type":"control","run_id":"r1","section":"s-1_A","seq":7,"t":12,'
+        b'{"v":2,"type":"control","run_id":"r1","section":"s-1_A","seq":7,"t":12,'
         b'"dt_s":1.0,"headway_s":4.4,"source":"twin"}'
     )
 
@@ -154,7 +164,7 @@ def test_encoded_validates_against_own_schema(kind: str) -> None:
     Draft202012Validator.check_schema(schema)
     v = Draft202012Validator(schema)
     v.validate(json.loads(EXAMPLES[kind].encode()))
-    assert schema["$id"] == f"hqm.{kind}.v{TYPE_VERSION[kind]}"
+    assert schema["$id"] == f"hqm.{kind}.v{SCHEMA_VERSION}"
     # the schema knows exactly the fields the decoder knows
     assert set(schema["properties"]) == set(EXAMPLES[kind].to_dict())
 
@@ -201,10 +211,19 @@ MALFORMED = [
     ("negative a", _obs(a=-1), "a", "negative"),
     ("negative m", _obs(m=-3), "m", "negative"),
     ("negative seq", _obs(seq=-1), "seq", "negative"),
-    ("zero dt_s", _obs(dt_s=0.0), "dt_s", "negative"),
+    ("zero dt_s", _obs(dt_s=0.0), "dt_s", "range"),
     ("b not whole platoons", _obs(b=25), "b", "platoon"),
-    ("l zero", _obs(l=0), "l", "invalid"),
-    ("unknown version", _obs(v=2), "v", "version"),
+    ("l zero", _obs(l=0), "l", "range"),
+    ("a too large for a float", _obs(a=10**400), "a", "range"),
+    ("m = 2**64", _obs(m=2**64), "m", "range"),
+    ("t = 10**4000", _obs(t=10**4000), "t", "range"),
+    ("L_m = 1e308", _obs(L_m=1e308), "L_m", "range"),
+    ("dt_s = 1e-9", _obs(dt_s=1e-9), "dt_s", "range"),
+    ("dt_s = 5e-324", _obs(dt_s=5e-324), "dt_s", "range"),
+    ("dt_s = 61", _obs(dt_s=61.0), "dt_s", "range"),
+    ("v_free 1000 km/h", _obs(v_free_kmh=1000.0), "v_free_kmh", "range"),
+    ("long run_id", _obs(run_id="r" * 1000), "run_id", "range"),
+    ("unknown version", _obs(v=3), "v", "version"),
     ("version zero", _obs(v=0), "v", "version"),
     ("unknown type", _obs(type="weather"), "type", "type"),
     ("type not a string", _obs(type=["obs"]), "type", "type"),
@@ -238,7 +257,7 @@ def test_malformed(payload: bytes, fld: str, code: str) -> None:
 
 def test_malformed_other_kinds() -> None:
     cases = [
-        ("params", {"rho": 1.5}, "rho", "invalid"),
+        ("params", {"rho": 1.5}, "rho", "range"),
         ("params", {"objective": "J3"}, "objective", "invalid"),
         ("params", {"mode": 3}, "mode", "wrong_type"),
         ("policy", {"finite": 1}, "finite", "wrong_type"),
@@ -299,15 +318,15 @@ def obs_msgs(draw):
         section=draw(sections),
         seq=draw(st.integers(0, 2**53)),
         t=draw(st.integers(0, 2**53)),
-        dt_s=draw(st.floats(1e-3, 10.0)),
-        a=draw(st.integers(0, 10**6)),
-        b=l * draw(st.integers(0, 1000)),
-        m=draw(st.integers(0, 10**6)),
-        n=draw(st.integers(0, 10**6)),
+        dt_s=draw(st.floats(0.1, 60.0)),
+        a=draw(st.integers(0, 10**4)),
+        b=l * draw(st.integers(0, 10**4 // l)),
+        m=draw(st.integers(0, 10**4)),
+        n=draw(st.integers(0, 10**4)),
         l=l,
         v_free_kmh=draw(st.floats(1e-3, 300.0)),
         L_m=draw(st.floats(1e-3, 1e5)),
-        headway_s=draw(finite),
+        headway_s=draw(st.floats(0.0, 60.0)),
     )
 
 
@@ -357,3 +376,29 @@ def test_arbitrary_values_in_fields_never_crash(value, kind: str) -> None:
             from_dict(d)
         except MessageError:
             pass
+
+
+def _state(**changes):
+    d = json.loads(EXAMPLES["state"].encode())
+    d.update(changes)
+    return json.dumps(d).encode()
+
+
+@pytest.mark.parametrize(
+    "changes, field, code",
+    [
+        ({"v": 1}, "v", "version"),  # state is new in schema version 2
+        ({"ring": {"A": [0.0] * ((1 << 20) + 1)}}, "ring.A", "range"),
+        ({"ring": {f"c{i}": [] for i in range(17)}}, "ring", "range"),
+        ({"config_sha256": "a" * 65}, "config_sha256", "range"),
+        ({"rng": "f" * 300}, "rng", "range"),
+        ({"l": 101}, "l", "range"),
+        ({"forecast": {"hs": [[[[[[[1.0]]]]]]]}}, "forecast.hs[0][0][0][0][0][0]", "range"),
+        ({"forecast": {"t": float("nan")}}, "forecast.t", "nan"),
+        ({"forecast": [1.0]}, "forecast", "wrong_type"),
+    ],
+)
+def test_state_fields_have_bounds(changes, field, code) -> None:
+    with pytest.raises(MessageError) as e:
+        decode(_state(**changes))
+    assert (e.value.field, e.value.code) == (field, code)

@@ -113,3 +113,42 @@ def test_old_stored_configs_have_snapshots_off() -> None:
     assert TwinConfig.from_dict(d).snapshot_s == 0.0
     out = _run(TwinCore(TwinConfig.from_dict(d)), _stream(1, 200))
     assert not [k for k, _ in out if k.endswith("/state")]
+
+
+def test_snapshot_carries_the_forecast_state() -> None:
+    """hqm_ewa: the forecast's EWMAs, rings, ACI levels and sorted score ring are state (its
+    future pred payloads depend on them): a snapshot holds them as ForecastState.to_dict()."""
+    core = TwinCore()
+    out = _run(core, _stream(1, 700))
+    p = [p for k, p in out if k.endswith("/state")][-1]
+    s = decode(p)
+    assert isinstance(s, State)
+    st = core.sections[s.section]
+    fd = s.forecast
+    assert [h["H"] for h in fd["hs"]] == list(st.trainer.H)
+    assert all(len(h["Z"]) == 7200 and h["nz"] > 0 for h in fd["hs"])
+    back = TwinCore()
+    back.restore(p)
+    assert back.sections[s.section].trainer.fc_state.to_dict() == fd
+    d = json.loads(p)
+    d["forecast"] = {}
+    with pytest.raises(SnapshotError, match="no forecast state"):
+        TwinCore().restore(json.dumps(d).encode())
+
+
+def test_hold_mean_snapshots_resume_too() -> None:
+    """A config stored before forecast_method (hold_mean, v1 outputs): no forecast state to
+    carry; resume is byte-identical all the same."""
+    d = TwinConfig().to_dict()
+    del d["trainer"]["forecast_method"]
+    cfg = TwinConfig.from_dict({**d, "snapshot_s": 60.0})
+    assert cfg.trainer.forecast_method == "hold_mean"
+    stream = _stream(1, 300)
+    ref = _run(TwinCore(cfg), stream)
+    p = [p for k, p in ref if k.endswith("/state")][1]
+    s = decode(p)
+    assert isinstance(s, State) and s.forecast == {} and s.v == 2
+    core = TwinCore(cfg)
+    core.restore(p)
+    tail = [(k, q) for k, q in stream if decode(q).t > s.t]
+    assert _run(core, tail) == [(k, q) for k, q in ref if decode(q).t > s.t]

@@ -12,9 +12,13 @@ changes any state.
 
 =================  ======================================================================
 not_json ...       decode errors: every :class:`~.messages.MessageError` code (not_json,
-                   missing, wrong_type, nan, negative, platoon, version, type, unknown_field,
-                   invalid) rejects the sample; so does (as ``invalid``) a first obs whose
-                   dt_s is too short for the trainer's history ring.
+                   missing, wrong_type, nan, negative, range, platoon, version, type,
+                   unknown_field, invalid) rejects the sample; so does (as ``range``) a first
+                   obs whose dt_s is too short for the trainer's history ring. ``range``: a
+                   value outside its physical range (messages.py: counts <= 10,000, dt_s in
+                   [0.1, 60] s, t and seq <= 2**53, L_m <= 100 km, speeds <= 300 km/h ...).
+internal           an exception while handling the sample: logged with its traceback, the
+                   section's state dropped (``section_reset`` event), the loop goes on.
 bad_key            the key is not ``<prefix>/<section>/obs``.
 key_mismatch       the payload's section is not the key's.
 foreign_run        a run_id other than the section's current run, with seq > 0.
@@ -43,6 +47,7 @@ from typing import Any, Protocol
 
 import numpy as np
 from hqm_twin.twin.messages import (
+    SCHEMA_VERSION,
     Control,
     MessageError,
     Obs,
@@ -72,6 +77,18 @@ class TwinConfig:
     # a ``state`` message per section every snapshot_s of simulated time (0: none)
     snapshot_s: float = 60.0
 
+    def __post_init__(self) -> None:
+        errs = []
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
+            errs.append(f"seed: expected an integer, got {self.seed!r}")
+        elif not 0 <= self.seed < 2**63:
+            errs.append(f"seed: {self.seed} is outside [0, 2**63)")
+        g = self.max_gap_s
+        if isinstance(g, bool) or not isinstance(g, int | float) or not 0 < g <= 86400:
+            errs.append(f"max_gap_s: expected a number in (0, 86400], got {g!r}")
+        if errs:
+            raise ValueError("invalid twin config: " + "; ".join(errs))
+
     def to_dict(self) -> dict[str, Any]:
         return {
             "trainer": self.trainer.to_dict(),
@@ -84,9 +101,14 @@ class TwinConfig:
 
     @staticmethod
     def from_dict(d: dict[str, Any]) -> TwinConfig:
-        """From a stored config; a config stored before snapshots existed has none (off)."""
+        """From ``to_dict`` (a recording's ``hqm.twin`` metadata, an announce). A stored trainer
+        config without ``forecast_method`` was written before it existed: that twin published
+        the ``hold_mean`` forecast, and replaying its recording must reproduce it. A config
+        stored before snapshots existed has no ``snapshot_s`` (off)."""
         d = dict(d)
-        tr = TrainerConfig.from_dict(d.pop("trainer", {}))
+        trd = dict(d.pop("trainer", {}))
+        trd.setdefault("forecast_method", "hold_mean")
+        tr = TrainerConfig.from_dict(trd)
         d.setdefault("snapshot_s", 0.0)
         return TwinConfig(trainer=tr, **d)
 
@@ -137,6 +159,10 @@ class TwinCore:
         self._logged: set[str] = set()
         self.last_t = 0
         self._digest = self.cfg.digest()
+        # the schema version of pred/params/policy/control: a twin configured with the
+        # forecast of recordings made before schema 2 (hold_mean, no intervals) writes them as
+        # those recordings hold them, so that they replay byte for byte
+        self.out_version = 1 if self.cfg.trainer.forecast_method == "hold_mean" else SCHEMA_VERSION
 
     # ------------------------------------------------------------------ bookkeeping
     def _log_once(self, reason: str, key: str, seq: Any, detail: str) -> None:
@@ -187,8 +213,27 @@ class TwinCore:
 
     # ------------------------------------------------------------------ the step
     def handle(self, key: str, payload: bytes) -> list[tuple[str, bytes]]:
-        """One sample in; the messages to publish out (key, payload) — possibly none."""
+        """One sample in; the messages to publish out (key, payload) — possibly none.
+
+        Never raises for any input: an exception while processing one sample (a bug, or an
+        input the decoder's ranges did not foresee) rejects that sample as ``internal``, is
+        logged with its traceback, and drops the section's state (``section_reset`` event:
+        a half-done update must not leak into later outputs; its next obs starts it afresh).
+        """
         self.received += 1
+        try:
+            return self._handle(key, payload)
+        except Exception as e:  # one bad sample must never stop the loop
+            self.rejected["internal"] += 1
+            log.exception("rejected internal (key %s): %s: %s", key, type(e).__name__, e)
+            parsed = parse_key(str(key), self.cfg.prefix)
+            section = parsed[0] if parsed is not None else None
+            if section in self.sections:
+                del self.sections[section]
+                self._event("section_reset")
+            return []
+
+    def _handle(self, key: str, payload: bytes) -> list[tuple[str, bytes]]:
         parsed = parse_key(key, self.cfg.prefix)
         if parsed is None or parsed[1] != "obs":
             return self._reject("bad_key", key, None, "expected <prefix>/<section>/obs")
@@ -203,8 +248,8 @@ class TwinCore:
         if st is None:
             try:
                 st = self.sections[obs.section] = self._new_section(obs)
-            except ValueError as e:  # e.g. a dt_s too short for any history ring
-                return self._reject("invalid", key, obs.seq, str(e))
+            except ValueError as e:  # a config whose history ring this dt_s cannot hold
+                return self._reject("range", key, obs.seq, str(e))
             self._event("start")
         elif obs.run_id != st.run_id:
             if obs.seq != 0:
@@ -217,7 +262,7 @@ class TwinCore:
             try:
                 st = self.sections[obs.section] = self._new_section(obs)
             except ValueError as e:
-                return self._reject("invalid", key, obs.seq, str(e))
+                return self._reject("range", key, obs.seq, str(e))
             self._event("restart")
         if obs.l != st.l or obs.dt_s != st.dt_s:
             return self._reject("inconsistent", key, obs.seq, "l or dt_s changed within a run")
@@ -259,6 +304,7 @@ class TwinCore:
         seq = st.out_seq
         st.out_seq += 1
         common = {
+            "v": self.out_version,
             "run_id": obs.run_id,
             "section": obs.section,
             "seq": seq,
@@ -277,6 +323,8 @@ class TwinCore:
             forecast_h_s=tuple(self.cfg.trainer.horizons_s),
             forecast_total=tuple(max(0.0, x) for x in r.forecast_total),
             verified_total=tuple(None if x is None else max(0.0, x) for x in r.verified_total),
+            forecast_lo=tuple(max(0.0, x) for x in r.forecast_lo),
+            forecast_hi=tuple(max(0.0, x) for x in r.forecast_hi),
         )
         params = Params(
             **common,

@@ -24,21 +24,32 @@ from typing import Any, ClassVar
 
 from hqm_twin.twin.errors import HqmError
 
-SCHEMA_VERSION = 2  # the schema's version: the highest version of any message type
+SCHEMA_VERSION = 2  # what this build writes (2: pred.forecast_lo / forecast_hi, state)
+READ_VERSIONS = (1, 2)  # what it reads: recordings made before still decode
+# the fields a version does not know (a v1 payload carrying them is rejected as unknown)
+_NEW_IN: dict[int, dict[str, set[str]]] = {2: {"pred": {"forecast_lo", "forecast_hi"}}}
+# the message types a version does not know: the snapshot (``state``) is new in version 2, so
+# a v1 ``state`` payload is refused (no v1 build wrote one); the other types are in every version
+_NEW_TYPES: dict[int, set[str]] = {2: {"state"}}
+# Physical and representational limits (DESIGN.md: every field has a range). A value outside
+# its range is rejected naming the field, so no finite absurdity (m = 2**64, t = 10**4000,
+# dt_s = 5e-324) reaches the model: counts fit a float exactly, times fit a double exactly.
+MAX_SAFE_INT = 2**53  # t, seq and every counter: exact in a JSON reader's double
+MAX_COUNT = 10_000  # vehicles per step or on a section (a few thousand at most on a real road)
+MAX_PLATOON = 100  # vehicles in one platoon
+DT_MIN_S, DT_MAX_S = 0.1, 60.0  # the step length a twin accepts
+MAX_SPEED_KMH = 300.0
+MAX_LENGTH_M = 100_000.0  # a section is at most 100 km
+MAX_HEADWAY_S = 600.0  # as a scenario's headway_s
+MAX_STR = 256  # run_id, reason, source, role: characters
+MAX_CONFIG = 65_536  # announce.config (a TwinConfig as JSON): characters
+# state (a snapshot): its history columns and its forecast state are big, and bounded too
+MAX_HISTORY = 1 << 20  # steps per history column (the trainer's MAX_RING)
+MAX_COLUMNS = 16  # history columns in a snapshot
+MAX_TREE = 1 << 22  # numbers in a snapshot's forecast state (score rings of 7200 per horizon)
+MAX_DEPTH = 6  # nesting of a snapshot's forecast state (hs[i].EX[s][k]: 5)
 SECTION_RE = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
-KINDS = ("obs", "pred", "params", "policy", "control", "status", "state")
-# The version each type is written with (its ``v``), raised when that type changes. Version 2
-# added ``state``; the types of version 1 are unchanged, so their payloads (and the JSON Schemas
-# stored in old recordings) stay byte for byte what they were.
-TYPE_VERSION: dict[str, int] = {
-    "obs": 1,
-    "pred": 1,
-    "params": 1,
-    "policy": 1,
-    "control": 1,
-    "status": 1,
-    "state": 2,
-}
+KINDS = ("obs", "pred", "params", "policy", "control", "status", "announce", "state")
 
 
 class MessageError(HqmError, ValueError):
@@ -64,6 +75,9 @@ class MessageError(HqmError, ValueError):
             ("infinite", "nan"),
             ("negative", "negative"),
             ("whole platoons", "platoon"),
+            ("above the maximum", "range"),
+            ("below the minimum", "range"),
+            ("characters of text", "range"),
             # value errors whose text says "expected": not a wrong type
             ("message type", "type"),
             ("characters of", "invalid"),
@@ -79,7 +93,8 @@ class MessageError(HqmError, ValueError):
 
 # --------------------------------------------------------------------------- field specs
 # kind: "int", "num", "str", "bool", "section", "num?" (number or null), "nums" (list of
-# numbers), "nums?" (list of number-or-null), "ints", "counts" (object str -> int >= 0)
+# numbers), "nums?" (list of number-or-null), "ints", "counts" (object str -> int >= 0),
+# "cols" (object str -> list of numbers, a snapshot's history), "tree" (bounded JSON object)
 
 
 @dataclass(frozen=True)
@@ -91,6 +106,7 @@ class _F:
     maximum: float | None = None
     enum: tuple[str, ...] | None = None
     doc: str = ""
+    max_len: int = MAX_STR  # "str" fields: characters
 
 
 _COMMON = (
@@ -100,19 +116,19 @@ _COMMON = (
     _F("section", "section", doc="section name, the <section> of hqm/<section>/<kind>"),
     _F("seq", "int", minimum=0, doc="per-publisher, per-section sequence number"),
     _F("t", "int", minimum=0, doc="simulation step"),
-    _F("dt_s", "num", exclusive_minimum=0, doc="step length [s]"),
+    _F("dt_s", "num", minimum=DT_MIN_S, maximum=DT_MAX_S, doc="step length [s]"),
 )
 
 _SPECS: dict[str, tuple[_F, ...]] = {
     "obs": (
-        _F("a", "int", minimum=0, doc="non-CAVs that entered the section during step t [veh]"),
-        _F("b", "int", minimum=0, doc="CAVs that entered during step t [veh], whole platoons"),
-        _F("m", "int", minimum=0, doc="non-CAVs on the section at the end of step t [veh]"),
-        _F("n", "int", minimum=0, doc="CAVs on the section at the end of step t [veh]"),
-        _F("l", "int", minimum=1, doc="platoon size [veh]"),
-        _F("v_free_kmh", "num", exclusive_minimum=0, doc="current free-flow speed [km/h]"),
-        _F("L_m", "num", exclusive_minimum=0, doc="section length [m]"),
-        _F("headway_s", "num", minimum=0, doc="platoon headway the publisher applies [s]; 0=off"),
+        _F("a", "int", 0, None, MAX_COUNT, doc="non-CAVs that entered the section in step t [veh]"),
+        _F("b", "int", 0, None, MAX_COUNT, doc="CAVs that entered in step t [veh], whole platoons"),
+        _F("m", "int", 0, None, MAX_COUNT, doc="non-CAVs on the section at the end of t [veh]"),
+        _F("n", "int", 0, None, MAX_COUNT, doc="CAVs on the section at the end of t [veh]"),
+        _F("l", "int", 1, None, MAX_PLATOON, doc="platoon size [veh]"),
+        _F("v_free_kmh", "num", None, 0, MAX_SPEED_KMH, doc="current free-flow speed [km/h]"),
+        _F("L_m", "num", None, 0, MAX_LENGTH_M, doc="section length [m]"),
+        _F("headway_s", "num", 0, None, MAX_HEADWAY_S, doc="platoon headway applied [s]; 0=off"),
     ),
     "pred": (
         _F("obs_seq", "int", minimum=0, doc="seq of the obs this answers"),
@@ -123,8 +139,10 @@ _SPECS: dict[str, tuple[_F, ...]] = {
         _F("error", "num?", minimum=0, doc="|(m_hat+n_hat)-(m+n)|/(m+n); null when m+n=0"),
         _F("cost", "num", minimum=0, doc="the trainer's cost J at theta*(t)"),
         _F("forecast_h_s", "ints", doc="forecast horizons [s]"),
-        _F("forecast_total", "nums", doc="m+n forecast for t+H, issued at t, recent inflows held"),
-        _F("verified_total", "nums?", doc="m+n for t issued at t-H with the inflows that came"),
+        _F("forecast_total", "nums", doc="m+n forecast for t+H issued at t [veh]"),
+        _F("verified_total", "nums?", doc="hindcast: m+n for t from t-H, inflows that came"),
+        _F("forecast_lo", "nums", doc="v2: lower end of the central 90 % interval for t+H [veh]"),
+        _F("forecast_hi", "nums", doc="v2: upper end of the central 90 % interval for t+H [veh]"),
     ),
     "params": (
         _F("obs_seq", "int", minimum=0),
@@ -151,7 +169,7 @@ _SPECS: dict[str, tuple[_F, ...]] = {
         _F("l", "int", minimum=1),
     ),
     "control": (
-        _F("headway_s", "num", minimum=0, doc="headway the platoon controller must apply [s]"),
+        _F("headway_s", "num", 0, None, MAX_HEADWAY_S, doc="headway the controller must apply [s]"),
         _F("source", "str", doc="who set it: twin or user"),
     ),
     "status": (
@@ -162,26 +180,45 @@ _SPECS: dict[str, tuple[_F, ...]] = {
         _F("rejected", "counts", doc="rejected samples by reason"),
         _F("events", "counts", doc="handled stream events by kind (gap, restart ...)"),
     ),
+    "announce": (
+        _F("role", "str", doc="who announces itself: twin"),
+        _F("hqm_version", "str", doc="hqm-twin version of the announcing process"),
+        _F("key_expr", "str", doc="the obs key expression it serves"),
+        _F("seed", "int", minimum=0, doc="seed of the trainer's draws"),
+        _F(
+            "config",
+            "str",
+            doc="its complete config (TwinConfig) as a JSON object in a string",
+            max_len=MAX_CONFIG,
+        ),
+    ),
     "state": (
         _F("obs_seq", "int", minimum=0, doc="seq of the last obs the section accepted"),
         _F("out_seq", "int", minimum=0, doc="seq the section's next outputs get"),
-        _F("l", "int", minimum=1, doc="platoon size [veh]"),
-        _F("last_total", "int", minimum=0, doc="m+n of the last obs [veh] (gap filling)"),
+        _F("l", "int", 1, None, MAX_PLATOON, doc="platoon size [veh]"),
+        _F("last_total", "int", 0, None, 2 * MAX_COUNT, doc="m+n of the last obs [veh] (gaps)"),
         _F("accepted", "int", minimum=0, doc="obs the section accepted so far"),
-        _F("config_sha256", "str", doc="sha256 of the twin config (canonical JSON)"),
+        _F("config_sha256", "str", doc="sha256 of the twin config (canonical JSON)", max_len=64),
         _F("theta0", "nums", doc="the trainer's start theta (T_s, rho, F_veh_per_h, gamma)"),
         _F("trainer_t", "int", minimum=-1, doc="the trainer's internal step (-1: none yet)"),
-        _F("T_steps", "int", minimum=1, doc="theta*: traverse time [steps]"),
+        _F("T_steps", "int", 1, None, MAX_HISTORY, doc="theta*: traverse time [steps]"),
         _F("rho", "num", minimum=0, maximum=1, doc="theta*: non-CAV priority"),
         _F("F_veh_per_h", "num", exclusive_minimum=0, doc="theta*: capacity [veh/h]"),
         _F("gamma", "num", minimum=1, doc="theta*: CAV scaling factor"),
-        _F("ring_size", "int", minimum=1, doc="length of the trainer's history ring [steps]"),
+        _F("ring_size", "int", 1, None, MAX_HISTORY, doc="length of the trainer's history ring"),
         _F(
             "ring",
             "cols",
             doc="history columns; each list holds the last len steps, ending at trainer_t",
+            max_len=MAX_HISTORY,
         ),
         _F("rng", "str", doc="the section generator: PCG64 state:inc:has_uint32:uinteger (hex)"),
+        _F(
+            "forecast",
+            "tree",
+            doc="the published forecast's state (ForecastState.to_dict); {} for hold_mean",
+            max_len=MAX_TREE,
+        ),
     ),
 }
 
@@ -202,13 +239,14 @@ def _check_num(kind: str, name: str, x: Any, f: _F) -> float:
 
 def _check_range(kind: str, name: str, x: float, f: _F) -> None:
     if f.minimum is not None and x < f.minimum:
-        what = "negative" if f.minimum == 0 else f"below {f.minimum}"
+        what = "negative" if x < 0 else "below the minimum:"
         raise MessageError(name, f"{what} value {x!r} (must be >= {f.minimum})", kind)
     if f.exclusive_minimum is not None and x <= f.exclusive_minimum:
-        what = "negative or zero" if f.exclusive_minimum == 0 else "too small"
+        what = "negative or zero" if x <= 0 else "below the minimum:"
         raise MessageError(name, f"{what} value {x!r} (must be > {f.exclusive_minimum})", kind)
     if f.maximum is not None and x > f.maximum:
-        raise MessageError(name, f"value {x!r} above the maximum {f.maximum}", kind)
+        shown = repr(x) if len(repr(x)) <= 40 else f"of {len(str(x))} digits"
+        raise MessageError(name, f"value {shown} above the maximum {f.maximum}", kind)
 
 
 def _validate_field(kind: str, f: _F, x: Any) -> Any:
@@ -221,6 +259,8 @@ def _validate_field(kind: str, f: _F, x: Any) -> Any:
                 raise MessageError(name, "infinite values are not allowed", kind)
             raise MessageError(name, f"expected an integer, got {type(x).__name__}", kind)
         _check_range(kind, name, x, f)
+        if f.maximum is None and x > MAX_SAFE_INT:  # every integer fits a double exactly
+            raise MessageError(name, f"value above the maximum 2**53 ({len(str(x))} digits)", kind)
         return x
     if k == "num":
         return _check_num(kind, name, x, f)
@@ -229,6 +269,8 @@ def _validate_field(kind: str, f: _F, x: Any) -> Any:
     if k in ("str", "section"):
         if not isinstance(x, str):
             raise MessageError(name, f"expected a string, got {type(x).__name__}", kind)
+        if len(x) > f.max_len:
+            raise MessageError(name, f"{len(x)} characters of text, above {f.max_len}", kind)
         if k == "section" and not SECTION_RE.match(x):
             raise MessageError(name, "expected 1-64 characters of [A-Za-z0-9_-]", kind)
         if f.enum is not None and x not in f.enum:
@@ -249,9 +291,24 @@ def _validate_field(kind: str, f: _F, x: Any) -> Any:
     if k == "cols":
         if not isinstance(x, dict):
             raise MessageError(name, f"expected an object, got {type(x).__name__}", kind)
-        return {
-            key: list(_validate_field(kind, _F(f"{name}.{key}", "nums"), e)) for key, e in x.items()
-        }
+        if len(x) > MAX_COLUMNS:
+            raise MessageError(name, f"{len(x)} columns, above the maximum {MAX_COLUMNS}", kind)
+        out_cols: dict[str, list[float]] = {}
+        for key, e in x.items():
+            if len(key) > 16:
+                raise MessageError(name, f"{len(key)} characters of text, above 16", kind)
+            if isinstance(e, list) and len(e) > f.max_len:
+                raise MessageError(
+                    f"{name}.{key}", f"{len(e)} entries, above the maximum {f.max_len}", kind
+                )
+            out_cols[key] = list(_validate_field(kind, _F(f"{name}.{key}", "nums"), e))
+        return out_cols
+    if k == "tree":
+        if not isinstance(x, dict):
+            raise MessageError(name, f"expected an object, got {type(x).__name__}", kind)
+        budget = [f.max_len]  # numbers, strings and containers
+        _check_tree(kind, name, x, 0, budget)
+        return x
     if k == "counts":
         if not isinstance(x, dict):
             raise MessageError(name, f"expected an object, got {type(x).__name__}", kind)
@@ -259,6 +316,45 @@ def _validate_field(kind: str, f: _F, x: Any) -> Any:
             _validate_field(kind, _F(f"{name}.{key}", "int", minimum=0), e)
         return dict(sorted(x.items()))
     raise AssertionError(k)  # pragma: no cover
+
+
+def _check_tree(kind: str, name: str, x: Any, depth: int, budget: list[int]) -> None:
+    """A JSON tree of bounded size and depth whose numbers are finite (null allowed: the
+    forecast state writes an infinite band edge as null)."""
+    if depth > MAX_DEPTH:
+        raise MessageError(name, f"nested deeper than {MAX_DEPTH}, above the maximum", kind)
+    budget[0] -= 1
+    if budget[0] < 0:
+        raise MessageError(name, f"entries above the maximum {MAX_TREE} of a snapshot", kind)
+    if x is None or isinstance(x, bool):
+        return
+    if isinstance(x, int | float):
+        if isinstance(x, float) and math.isnan(x):
+            raise MessageError(name, "NaN is not allowed", kind)
+        if isinstance(x, float) and math.isinf(x):
+            raise MessageError(name, "infinite values are not allowed", kind)
+        if isinstance(x, int) and abs(x) > MAX_SAFE_INT:
+            raise MessageError(name, f"value above the maximum 2**53 ({len(str(x))} digits)", kind)
+        return
+    if isinstance(x, str):
+        if len(x) > MAX_STR:
+            raise MessageError(name, f"{len(x)} characters of text, above {MAX_STR}", kind)
+        return
+    if isinstance(x, list):
+        budget[0] -= len(x)  # a long list is refused before it is walked
+        if budget[0] < 0:
+            raise MessageError(name, f"entries above the maximum {MAX_TREE} of a snapshot", kind)
+        budget[0] += len(x)
+        for i, e in enumerate(x):
+            _check_tree(kind, f"{name}[{i}]", e, depth + 1, budget)
+        return
+    if isinstance(x, dict):
+        for key, e in x.items():
+            if len(key) > 64:
+                raise MessageError(name, f"{len(key)} characters of text, above 64", kind)
+            _check_tree(kind, f"{name}.{key}", e, depth + 1, budget)
+        return
+    raise MessageError(name, f"expected JSON, got {type(x).__name__}", kind)  # pragma: no cover
 
 
 # --------------------------------------------------------------------------- dataclasses
@@ -281,11 +377,21 @@ class Message:
     seq: int
     t: int
     dt_s: float
+    # the schema version it is encoded with (a decoded message keeps its own); an older
+    # version leaves out the fields it does not know (they must then be empty)
+    v: int = field(default=SCHEMA_VERSION, kw_only=True)
 
     def to_dict(self) -> dict[str, Any]:
-        d: dict[str, Any] = {"v": TYPE_VERSION[self.KIND], "type": self.KIND}
+        d: dict[str, Any] = {"v": self.v, "type": self.KIND}
+        unknown = _unknown_in(self.v, self.KIND)
         for name in _names(type(self)):
+            if name == "v":
+                continue
             val = getattr(self, name)
+            if name in unknown:
+                if val:
+                    raise ValueError(f"{self.KIND}.{name}: not in schema version {self.v}")
+                continue
             d[name] = list(val) if isinstance(val, tuple) else val
         return d
 
@@ -333,6 +439,8 @@ class Pred(Message):
     forecast_h_s: tuple[int, ...] = ()
     forecast_total: tuple[float, ...] = ()
     verified_total: tuple[float | None, ...] = ()
+    forecast_lo: tuple[float, ...] = ()
+    forecast_hi: tuple[float, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -384,6 +492,20 @@ class Status(Message):
 
 
 @dataclass(frozen=True)
+class Announce(Message):
+    """What a live twin says about itself on ``hqm/<name>/announce`` (at start, every
+    status interval, and to any query): enough for a recording made by separate processes to
+    be replayed with nothing but the file. ``run_id`` and ``section`` are the twin's name."""
+
+    KIND: ClassVar[str] = "announce"
+    role: str
+    hqm_version: str
+    key_expr: str
+    seed: int
+    config: str
+
+
+@dataclass(frozen=True)
 class State(Message):
     """A section's complete twin state after step ``t`` (a snapshot): enough to resume it
     byte for byte (see :mod:`hqm_twin.twin.snapshot`). Floats are JSON numbers written with
@@ -405,6 +527,7 @@ class State(Message):
     ring_size: int
     ring: dict[str, list[float]]
     rng: str
+    forecast: dict[str, Any] = field(default_factory=dict)
 
 
 TYPES: dict[str, type[Message]] = {
@@ -414,16 +537,26 @@ TYPES: dict[str, type[Message]] = {
     "policy": Policy,
     "control": Control,
     "status": Status,
+    "announce": Announce,
     "state": State,
 }
 
 _ALL_SPECS = {kind: _COMMON + spec for kind, spec in _SPECS.items()}
 _OPTIONAL = {
     "obs": {"headway_s"},
-    "pred": {"forecast_h_s", "forecast_total", "verified_total"},
+    "pred": {"forecast_h_s", "forecast_total", "verified_total", "forecast_lo", "forecast_hi"},
     "control": {"source"},
     "status": {"rejected", "events"},
 }
+
+
+def _unknown_in(v: int, kind: str) -> set[str]:
+    """The fields of ``kind`` that schema version ``v`` does not have."""
+    out: set[str] = set()
+    for newer, by_kind in _NEW_IN.items():
+        if v < newer:
+            out |= by_kind.get(kind, set())
+    return out
 
 
 def from_dict(d: Any, expected: str | None = None) -> Message:
@@ -436,27 +569,28 @@ def from_dict(d: Any, expected: str | None = None) -> Message:
     v = d["v"]
     if isinstance(v, bool) or not isinstance(v, int):
         raise MessageError("v", f"expected an integer, got {type(v).__name__}")
-    if not 1 <= v <= SCHEMA_VERSION:
-        raise MessageError("v", f"unknown version {v} (this build reads 1..{SCHEMA_VERSION})")
+    if v not in READ_VERSIONS:
+        raise MessageError("v", f"unknown version {v} (this build reads {list(READ_VERSIONS)})")
     kind = d.get("type")
     if kind is None:
         raise MessageError("type", "missing field")
     if not isinstance(kind, str) or kind not in TYPES:  # a list/object is unhashable
         raise MessageError("type", f"unknown message type {kind!r}")
-    if v != TYPE_VERSION[kind]:
-        raise MessageError(
-            "v", f"unknown version {v} of {kind} (this build reads {kind} v{TYPE_VERSION[kind]})"
-        )
+    since = min((ver for ver, kinds in _NEW_TYPES.items() if kind in kinds), default=1)
+    if v < since:
+        raise MessageError("v", f"unknown version {v} of {kind} (it is new in version {since})")
     if expected is not None and kind != expected:
         raise MessageError("type", f"expected message type {expected!r}, got {kind!r}", kind)
     specs = _ALL_SPECS[kind]
     optional = _OPTIONAL.get(kind, set())
-    known = {f.name for f in specs}
+    known = {f.name for f in specs} - _unknown_in(v, kind)
     for k in d:
         if k not in known:
             raise MessageError(k, "unknown field", kind)
     kwargs: dict[str, Any] = {}
     for f in specs[2:]:
+        if f.name not in known:
+            continue
         if f.name not in d:
             if f.name in optional:
                 continue
@@ -469,10 +603,12 @@ def from_dict(d: Any, expected: str | None = None) -> Message:
             )
     if kind == "pred":
         nh = len(kwargs.get("forecast_h_s", ()))
-        for name in ("forecast_total", "verified_total"):
+        for name in ("forecast_total", "verified_total", "forecast_lo", "forecast_hi"):
             if name in kwargs and len(kwargs[name]) != nh:
+                if name in ("forecast_lo", "forecast_hi") and not kwargs[name]:
+                    continue  # a forecast without intervals
                 raise MessageError(name, f"expected {nh} entries, one per horizon", kind)
-    return TYPES[kind](**kwargs)
+    return TYPES[kind](**kwargs, v=v)
 
 
 # NaN/Infinity literals become floats here so that the field checks reject them naming the
@@ -502,12 +638,14 @@ def _schema_of(f: _F) -> dict[str, Any]:
     s: dict[str, Any]
     if k == "int":
         s = {"type": "integer"}
+        if f.maximum is None:
+            s["maximum"] = MAX_SAFE_INT
     elif k == "num":
         s = {"type": "number"}
     elif k == "num?":
         s = {"type": ["number", "null"]}
     elif k == "str":
-        s = {"type": "string"}
+        s = {"type": "string", "maxLength": f.max_len}
     elif k == "section":
         s = {"type": "string", "pattern": SECTION_RE.pattern}
     elif k == "bool":
@@ -523,8 +661,15 @@ def _schema_of(f: _F) -> dict[str, Any]:
     elif k == "cols":
         s = {
             "type": "object",
-            "additionalProperties": {"type": "array", "items": {"type": "number"}},
+            "maxProperties": MAX_COLUMNS,
+            "additionalProperties": {
+                "type": "array",
+                "items": {"type": "number"},
+                "maxItems": f.max_len,
+            },
         }
+    elif k == "tree":
+        s = {"type": "object"}
     else:  # pragma: no cover
         raise AssertionError(k)
     if f.minimum is not None:
@@ -544,12 +689,12 @@ def json_schema(kind: str) -> dict[str, Any]:
     """The JSON Schema (draft 2020-12) of one message type, as stored in MCAP."""
     specs = _ALL_SPECS[kind]
     props = {f.name: _schema_of(f) for f in specs}
-    props["v"] = {"const": TYPE_VERSION[kind], "description": "schema version"}
+    props["v"] = {"const": SCHEMA_VERSION, "description": "schema version"}
     props["type"] = {"const": kind, "description": "message type"}
     required = [f.name for f in specs if f.name not in _OPTIONAL.get(kind, set())]
     out: dict[str, Any] = {
         "$schema": "https://json-schema.org/draft/2020-12/schema",
-        "$id": f"hqm.{kind}.v{TYPE_VERSION[kind]}",
+        "$id": f"hqm.{kind}.v{SCHEMA_VERSION}",
         "title": f"hqm.{kind}",
         "type": "object",
         "properties": props,

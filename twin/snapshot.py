@@ -2,8 +2,11 @@
 
 Everything a section's future outputs depend on is in a snapshot: θ*(t), the trainer's
 start θ (it changes on a re-anchor), its internal step, the section generator's PCG64 state,
-and the part of the history ring that any later step can still read. Nothing else of the
-trainer is state: every other attribute is derived from the config, ``l`` and ``dt_s``.
+the part of the history ring that any later step can still read, and the published
+forecast's state (``hqm_ewa``: its inflow and level EWMAs, per horizon the experts' losses,
+the rings of issued forecasts and intervals, the ACI levels and the score ring with its sorted
+copy; :meth:`ForecastState.to_dict`, bit for bit). Nothing else of the trainer is state: every
+other attribute is derived from the config, ``l`` and ``dt_s``.
 
 The history window per column is the farthest any future read reaches back (fast mode):
 
@@ -27,6 +30,7 @@ import json
 from typing import Any
 
 import numpy as np
+from hqm_twin.twin import forecast
 from hqm_twin.twin.errors import HqmError
 from hqm_twin.twin.trainer import Trainer, TrainerConfig
 
@@ -100,7 +104,32 @@ def trainer_fields(tr: Trainer) -> dict[str, Any]:
         "ring_size": tr.ring.size,
         "ring": ring,
         "rng": _rng_text(tr.rng),
+        "forecast": tr.fc_state.to_dict() if tr.cfg.forecast_method == "hqm_ewa" else {},
     }
+
+
+def _forecast_from(tr: Trainer, d: dict[str, Any]) -> forecast.ForecastState:
+    """The forecast state a snapshot holds, checked against the shape this trainer's config
+    gives it (horizons, experts, score window). Raises :class:`SnapshotError`."""
+    fresh = tr.fc_state
+    try:
+        st = forecast.ForecastState.from_dict(d)
+    except (KeyError, TypeError, ValueError) as e:
+        raise SnapshotError(f"snapshot forecast state is not one: {e!r}") from None
+    if len(st.hs) != len(fresh.hs):
+        raise SnapshotError(
+            f"snapshot forecast has {len(st.hs)} horizons, this config {len(fresh.hs)}"
+        )
+    for h, f in zip(st.hs, fresh.hs, strict=True):
+        if h.H != f.H:
+            raise SnapshotError(f"snapshot forecast horizon of {h.H} steps, this config {f.H}")
+        for name in ("L", "EX", "PRED", "LO", "HI", "VALID", "Z", "ZS"):
+            got, want = getattr(h, name), getattr(f, name)
+            if got.shape != want.shape:
+                raise SnapshotError(
+                    f"snapshot forecast {name} of shape {got.shape}, this config {want.shape}"
+                )
+    return st
 
 
 def restore_trainer(
@@ -141,6 +170,20 @@ def restore_trainer(
                         f"the snapshot holds {have} steps of {name}; this config reads {need} "
                         "(another mode or a longer window): it cannot start from it"
                     )
+    if tcfg.forecast_method == "hqm_ewa" and t >= 0:
+        fd = getattr(s, "forecast", None) or {}
+        if fd:
+            try:
+                tr.fc_state = _forecast_from(tr, fd)
+            except SnapshotError:
+                if not check_windows:
+                    raise
+                # a what-if with other horizons or windows: its forecast starts afresh
+        elif not check_windows:
+            raise SnapshotError(
+                "the snapshot holds no forecast state (made with forecast_method hold_mean "
+                "or before snapshots carried it): this config's forecast cannot resume from it"
+            )
     if t >= 0:
         missing = [k for k in STORED if k not in s.ring]
         if missing:

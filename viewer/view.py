@@ -5,7 +5,7 @@ Verbs::
     hqm view run.mcap [whatif.mcap ...] [--save OUT.rrd] [--spawn | --connect-viewer [URL]
                                                           | --serve-web]
     hqm view --live [--save OUT.rrd] [--spawn | --connect-viewer [URL] | --serve-web]
-                    [--duration S] [--max-messages N] [zenoh flags]
+                    [--for S] [--max-messages N] [zenoh flags]
 
 ``--save`` alone writes the .rrd headless; with a viewer flag it does both. No flag at all:
 spawn a native viewer (which needs a display).
@@ -53,6 +53,7 @@ import rerun as rr
 from hqm_twin.bus import session as bus
 from hqm_twin.replay.reader import Recording, RecordingError, open_recording
 from hqm_twin.twin.errors import HqmError, UsageError
+from hqm_twin.twin.outputs import check_output, replacing_file
 from hqm_twin.viewer.sink import PayloadSink, RerunSink, default_blueprint
 
 __all__ = [
@@ -653,16 +654,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="1GiB",
         help="serve-web buffer limit; oldest data dropped beyond it",
     )
+    parser.add_argument("--force", action="store_true", help="overwrite an existing --save file")
     parser.add_argument("--application-id", default=APPLICATION_ID)
     parser.add_argument("--name", default=None, help="recording name")
     live = parser.add_argument_group("live")
     live.add_argument(
-        "--duration",
+        "--for",
+        dest="duration",
         type=float,
         default=None,
         metavar="S",
-        help="stop the live view after S seconds",
+        help="stop the live view after S wall-clock seconds",
     )
+    live.add_argument("--duration", dest="duration", type=float, help=argparse.SUPPRESS)
     live.add_argument(
         "--max-messages",
         type=int,
@@ -670,7 +674,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="N",
         help="stop the live view after N samples",
     )
-    live.add_argument("--key-expr", default="hqm/**", help="zenoh key expression")
+    live.add_argument(
+        "--key", dest="key_expr", default="hqm/**", metavar="KEYEXPR", help="what to show live"
+    )
+    live.add_argument("--key-expr", dest="key_expr", help=argparse.SUPPRESS)
     live.add_argument(
         "--file-flush",
         type=float,
@@ -705,6 +712,8 @@ def main(args: argparse.Namespace) -> int:
         raise UsageError("give recordings or --live, not both")
     if not args.live and not args.files:
         raise UsageError("give one or more FILE.mcap, or --live")
+    if args.save:  # never over an input, nor over an existing .rrd without --force
+        check_output(args.save, inputs=args.files, force=args.force, flag="--save")
     if args.files:
         return _main_files(args, mode)
     return _main_live(args, mode)
@@ -712,9 +721,10 @@ def main(args: argparse.Namespace) -> int:
 
 def _main_files(args: argparse.Namespace, mode: str) -> int:
     if mode == "save":
-        st = mcap_to_rrd(
-            args.files, args.save, application_id=args.application_id, recording_name=args.name
-        )
+        with replacing_file(args.save) as tmp:  # the old .rrd stays until the new one is done
+            st = mcap_to_rrd(
+                args.files, tmp, application_id=args.application_id, recording_name=args.name
+            )
         print(
             f"hqm view: {st['messages']} messages -> {args.save} in {st['wall_s']:.2f} s; "
             + _summary(st)
