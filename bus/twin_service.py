@@ -34,9 +34,16 @@ from typing import Any
 from hqm_twin.bus import session as bus
 from hqm_twin.twin.config_file import load_trainer_config
 from hqm_twin.twin.core import TwinConfig, TwinCore, drive
+from hqm_twin.twin.errors import UsageError
 from hqm_twin.twin.messages import key_of
 
 log = logging.getLogger("hqm.twin")
+
+
+def _block() -> Any:
+    import zenoh
+
+    return zenoh.CongestionControl.BLOCK
 
 
 class _Locked:
@@ -80,6 +87,7 @@ class TwinService:
         self._ticker: threading.Thread | None = None
         self.published = 0
         self.error: BaseException | None = None
+        self._block = _block()
         self.dropped = 0  # samples refused because the inbox was full (overflow)
         self._inbox: deque[tuple[str, bytes]] = deque()
         self._cv = threading.Condition()
@@ -99,8 +107,14 @@ class TwinService:
         return pub
 
     def _sink(self, key: str, payload: bytes) -> None:
-        self._publisher(key).put(payload)
+        # A plain session put: no declared publisher per section, so nothing per section
+        # lives in zenoh (sections come and go; zenoh 1.10 mis-routes samples once a session
+        # has declared and undeclared ~65k publishers). It costs ~0.5 µs more than a
+        # declared publisher's put.
+        self.session.put(key, payload, congestion_control=self._block)
         self.published += 1
+        if self.core.retired:
+            self.core.retired.clear()  # nothing to release: no per-section zenoh resources
 
     def _on_sample(self, sample: Any) -> None:
         """On zenoh's receive thread: append or drop, never wait."""
@@ -240,6 +254,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="also publish control (the headway the publisher must apply)",
     )
+    parser.add_argument(
+        "--max-sections",
+        type=int,
+        default=TwinConfig.max_sections,
+        metavar="N",
+        help="sections served at once; a new one beyond is refused and counted "
+        f"(default {TwinConfig.max_sections})",
+    )
+    parser.add_argument(
+        "--idle-rounds",
+        type=int,
+        default=TwinConfig.idle_rounds,
+        metavar="R",
+        help="retire a section silent for R rounds of the others (0: never; "
+        f"default {TwinConfig.idle_rounds})",
+    )
     parser.add_argument("--name", default="_twin", help="status key hqm/<name>/status")
     parser.add_argument("--status-interval", type=float, default=1.0, metavar="S")
     parser.add_argument(
@@ -256,7 +286,16 @@ def main(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     bus.key_expr(args.key, "--key")
     tcfg = load_trainer_config(args.config, args.set)
-    cfg = TwinConfig(trainer=tcfg, seed=args.seed, close_loop=args.close_loop)
+    try:
+        cfg = TwinConfig(
+            trainer=tcfg,
+            seed=args.seed,
+            close_loop=args.close_loop,
+            max_sections=args.max_sections,
+            idle_rounds=args.idle_rounds,
+        )
+    except ValueError as e:
+        raise UsageError(str(e)) from None
     opts = bus.options_from_args(args)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -29,6 +29,7 @@ from typing import Any
 from hqm_twin.recorder.writer import (
     DEFAULT_CHUNK_SIZE,
     DEFAULT_FLUSH_INTERVAL_S,
+    MAX_CHANNELS,
     McapRecorder,
     RecorderError,
 )
@@ -193,6 +194,7 @@ class Recorder:
         chunk_size: int = DEFAULT_CHUNK_SIZE,
         flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S,
         fifo_capacity: int = FIFO_CAPACITY,
+        max_channels: int = MAX_CHANNELS,
     ) -> None:
         self.session = session
         self.path = Path(path)
@@ -204,6 +206,7 @@ class Recorder:
             attachments=attachments,
             chunk_size=chunk_size,
             flush_interval_s=flush_interval_s,
+            max_channels=max_channels,
         )
         self.tracker = SeqTracker()
         self.error: str | None = None
@@ -367,8 +370,16 @@ class Recorder:
         summary["chunks"] = self.writer.chunks
         summary["messages_in_file"] = self.writer.messages_on_disk
         summary["file_bytes"] = self.path.stat().st_size if self.path.exists() else 0
+        refused = self.writer.refused
+        if refused and not self.error:
+            self.error = (
+                f"channel limit of {self.writer.max_channels} keys reached: {refused} samples "
+                f"on {self.writer.refused_keys} more keys not recorded"
+            )
         summary["error"] = self.error
-        summary["unwritten"] = self.unwritten
+        summary["refused"] = refused
+        summary["refused_keys"] = self.writer.refused_keys
+        summary["unwritten"] = self.unwritten + refused
         summary["sample_errors"] = self.sample_errors
         self._summary = summary
         return summary

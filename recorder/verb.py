@@ -170,7 +170,9 @@ def record(opts: RecordOptions) -> int:
             signal.signal(s, h)
         logging.getLogger("hqm").removeHandler(handler)
     summary["stopped_by"] = (
-        "error" if summary.get("error") and reason[0] == "duration" else reason[0]
+        "error"
+        if summary.get("error") and not summary.get("refused") and reason[0] == "duration"
+        else reason[0]
     )
     if summary.get("error"):
         summary["messages_in_file"] = _readable_count(opts.out, summary["messages_in_file"])

@@ -50,6 +50,7 @@ from hqm_twin.twin.messages import KINDS, json_schema, parse_key, schema_name
 PROFILE = ""  # no well-known MCAP profile fits JSON-over-zenoh; the layout is ours
 LIBRARY = "hqm-twin recorder"
 DEFAULT_CHUNK_SIZE = 1 << 20
+MAX_CHANNELS = 65_000  # MCAP channel ids are uint16; a few left for what a reader adds
 DEFAULT_FLUSH_INTERVAL_S = 1.0
 
 _DIST_NAMES = {
@@ -115,7 +116,13 @@ class McapRecorder:
         attachments: Iterable[tuple[str, bytes] | tuple[str, bytes, str]] = (),
         chunk_size: int = DEFAULT_CHUNK_SIZE,
         flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S,
+        max_channels: int = MAX_CHANNELS,
     ) -> None:
+        if not 1 <= max_channels <= MAX_CHANNELS:
+            raise ValueError(f"max_channels must be in [1, {MAX_CHANNELS}], got {max_channels}")
+        self.max_channels = int(max_channels)
+        self.refused = 0  # samples not written: their key would exceed max_channels
+        self._refused_keys: set[str] = set()  # distinct refused keys (counted up to a bound)
         if chunk_size <= 0:
             raise ValueError(f"chunk_size must be positive, got {chunk_size}")
         if not flush_interval_s > 0:
@@ -188,6 +195,11 @@ class McapRecorder:
     def keys(self) -> list[str]:
         return list(self._channels)
 
+    @property
+    def refused_keys(self) -> int:
+        """Distinct keys refused at the channel limit (counted up to 100,000)."""
+        return len(self._refused_keys)
+
     # ------------------------------------------------------------------ writing
     def write(
         self, key: str, payload: bytes, log_time_ns: int, publish_time_ns: int | None = None
@@ -198,6 +210,13 @@ class McapRecorder:
                 raise RecorderError(f"{self.path}: recorder is closed")
             cid = self._channels.get(key)
             if cid is None:
+                if len(self._channels) >= self.max_channels:
+                    # MCAP channel ids are 16-bit: at the limit a new key is refused, counted
+                    # and reported (summary, exit status), never dropped in silence
+                    self.refused += 1
+                    if len(self._refused_keys) < 100_000:
+                        self._refused_keys.add(key)
+                    return
                 cid = self.channel_id(key)
             seq = self._sequence[cid] + 1
             self._sequence[cid] = seq

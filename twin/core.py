@@ -17,6 +17,14 @@ not_json ...       decode errors: every :class:`~twin.messages.MessageError` cod
                    obs whose dt_s is too short for the trainer's history ring. ``range``: a
                    value outside its physical range (messages.py: counts <= 10,000, dt_s in
                    [0.1, 60] s, t and seq <= 2**53, L_m <= 100 km, speeds <= 300 km/h ...).
+section_cap        a new section while ``max_sections`` are served (a clear, counted refusal).
+retired (event)    a section silent for ``idle_rounds`` rounds (a round: as many well-formed
+                   obs, served or refused, as there are sections; the stream's clock, not the
+                   wall's; a flood far faster than the real sections ages them too) is retired and
+                   leaves a tombstone (run_id, last seq and t, output seq, θ; at most
+                   ``max_sections`` kept). ``resume`` (event): its run comes back; it starts
+                   from its last θ on the empty road (like ``reanchor``) and its output seq
+                   goes on, never reused. Seq and t must still move forward.
 internal           an exception while handling the sample: logged with its traceback, the
                    section's state dropped (``section_reset`` event), the loop goes on.
 bad_key            the key is not ``<prefix>/<section>/obs``.
@@ -39,7 +47,7 @@ from __future__ import annotations
 
 import logging
 import zlib
-from collections import Counter
+from collections import Counter, OrderedDict
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
@@ -69,6 +77,8 @@ class TwinConfig:
     close_loop: bool = False
     max_gap_s: float = 300.0
     prefix: str = "hqm"
+    max_sections: int = 5_000  # sections served at once (~200 kB each); beyond: refused
+    idle_rounds: int = 3600  # retire a section silent this many rounds (0: never)
 
     def __post_init__(self) -> None:
         errs = []
@@ -79,6 +89,10 @@ class TwinConfig:
         g = self.max_gap_s
         if isinstance(g, bool) or not isinstance(g, int | float) or not 0 < g <= 86400:
             errs.append(f"max_gap_s: expected a number in (0, 86400], got {g!r}")
+        for name, lo, hi in (("max_sections", 1, 10_000_000), ("idle_rounds", 0, 10**9)):
+            x = getattr(self, name)
+            if isinstance(x, bool) or not isinstance(x, int) or not lo <= x <= hi:
+                errs.append(f"{name}: expected an integer in [{lo}, {hi}], got {x!r}")
         if errs:
             raise ValueError("invalid twin config: " + "; ".join(errs))
 
@@ -89,6 +103,8 @@ class TwinConfig:
             "close_loop": self.close_loop,
             "max_gap_s": self.max_gap_s,
             "prefix": self.prefix,
+            "max_sections": self.max_sections,
+            "idle_rounds": self.idle_rounds,
         }
 
     @staticmethod
@@ -109,6 +125,19 @@ class Section:
     last_t: int
     last_total: int = 0
     out_seq: int = 0
+    last_clock: int = 0  # the core's stream clock (obs accepted) at this section's last obs
+
+
+@dataclass(frozen=True)
+class Tombstone:
+    """What a retired section leaves behind (a few numbers): enough for it to come back under
+    the same run without reusing an output seq, from its last θ."""
+
+    run_id: str
+    last_seq: int
+    last_t: int
+    out_seq: int
+    theta: tuple[float, float, float, float]
 
 
 def section_rng(seed: int, section: str, run_id: str) -> np.random.Generator:
@@ -136,6 +165,10 @@ class TwinCore:
         self._on_reject = on_reject or self._log_once
         self._logged: set[str] = set()
         self.last_t = 0
+        self.tombstones: OrderedDict[str, Tombstone] = OrderedDict()  # at most max_sections
+        self.retired: list[str] = []  # sections retired since the caller last cleared it
+        self.clock = 0  # well-formed obs seen (the idle clock)
+        self._next_sweep = 0
 
     # ------------------------------------------------------------------ bookkeeping
     def _log_once(self, reason: str, key: str, seq: Any, detail: str) -> None:
@@ -160,9 +193,10 @@ class TwinCore:
             log.info("stream event %s [logged once per kind]", name)
         self.events[name] += count
 
-    def _new_section(self, obs: Obs) -> Section:
+    def _new_section(self, obs: Obs, theta0: tuple[float, ...] | None = None) -> Section:
+        cfg = self.cfg.trainer if theta0 is None else replace(self.cfg.trainer, theta0=theta0)
         tr = Trainer(
-            self.cfg.trainer,
+            cfg,
             section_rng(self.cfg.seed, obs.section, obs.run_id),
             l=obs.l,
             dt_s=obs.dt_s,
@@ -216,13 +250,37 @@ class TwinCore:
         assert isinstance(obs, Obs)
         if obs.section != parts[1]:
             return self._reject("key_mismatch", key, obs.seq, f"payload section {obs.section!r}")
+        self.clock += 1  # the stream clock: every well-formed obs, served or not
+        if self.cfg.idle_rounds and self.clock >= self._next_sweep:
+            self._sweep_idle()
         st = self.sections.get(obs.section)
         if st is None:
-            try:
-                st = self.sections[obs.section] = self._new_section(obs)
-            except ValueError as e:  # a config whose history ring this dt_s cannot hold
-                return self._reject("range", key, obs.seq, str(e))
-            self._event("start")
+            if len(self.sections) >= self.cfg.max_sections:
+                return self._reject(
+                    "section_cap", key, obs.seq, f"{self.cfg.max_sections} sections served"
+                )
+            tomb = self.tombstones.get(obs.section)
+            if tomb is not None and tomb.run_id == obs.run_id:
+                if obs.seq <= tomb.last_seq or obs.t <= tomb.last_t:
+                    return self._reject(
+                        "out_of_order", key, obs.seq, f"after seq {tomb.last_seq} (retired)"
+                    )
+                try:
+                    st = self._new_section(obs, theta0=tomb.theta)
+                except ValueError as e:
+                    return self._reject("range", key, obs.seq, str(e))
+                st.out_seq = tomb.out_seq  # its output seq goes on, never reused
+                if obs.seq > tomb.last_seq + 1:
+                    self._event("seq_gap", obs.seq - tomb.last_seq - 1)
+                self._event("resume")
+            else:
+                try:
+                    st = self._new_section(obs)
+                except ValueError as e:  # a config whose history ring this dt_s cannot hold
+                    return self._reject("range", key, obs.seq, str(e))
+                self._event("start" if tomb is None else "restart")
+            self.tombstones.pop(obs.section, None)
+            self.sections[obs.section] = st
         elif obs.run_id != st.run_id:
             if obs.seq != 0:
                 return self._reject(
@@ -251,8 +309,31 @@ class TwinCore:
             self._fill_gap(st, gap)
         st.last_seq, st.last_t, st.last_total = obs.seq, obs.t, obs.m + obs.n
         self.accepted += 1
+        st.last_clock = self.clock
         self.last_t = max(self.last_t, obs.t)
         return self._train(st, obs)
+
+    def _sweep_idle(self) -> None:
+        """Retire the sections that missed ``idle_rounds`` rounds. The clock is the stream's
+        own (well-formed obs, over all sections, served or refused), never a wall clock or a
+        payload's t, so replay retires exactly as live did and no junk t can age the real
+        sections; a full cap of dead sections still drains, since refused obs tick it. A round
+        is as many obs as there are sections; one sweep per round keeps the cost O(1) per obs.
+        """
+        n = len(self.sections)
+        self._next_sweep = self.clock + max(64, n)
+        horizon = self.cfg.idle_rounds * max(1, n)
+        idle = [s for s in self.sections.values() if self.clock - s.last_clock > horizon]
+        for st in idle:
+            del self.sections[st.name]
+            self.tombstones[st.name] = Tombstone(
+                st.run_id, st.last_seq, st.last_t, st.out_seq, st.trainer.theta.as_tuple()
+            )
+            self.tombstones.move_to_end(st.name)
+            while len(self.tombstones) > self.cfg.max_sections:
+                self.tombstones.popitem(last=False)
+            self.retired.append(st.name)
+            self._event("retired")
 
     def _fill_gap(self, st: Section, gap: int) -> None:
         tr = st.trainer
