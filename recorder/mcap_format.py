@@ -68,6 +68,7 @@ _LITTLE = sys.byteorder == "little"
 
 OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK = 1, 2, 3, 4, 5, 6
 OP_METADATA, OP_ATTACHMENT, OP_STATISTICS, OP_DATA_END = 0x0C, 0x09, 0x0B, 0x0F
+OP_MESSAGE_INDEX = 0x07
 KNOWN_OPS = frozenset(range(0x01, 0x10))
 OP_NAMES = {
     1: "header",
@@ -432,6 +433,37 @@ class ScanSink(Protocol):
     def add(self, rec: Any) -> None: ...
     def count(self, cid: int, log_time: int) -> None: ...
     def segment(self, offset: int, length: int, chunk: bool) -> None: ...
+    def skip(self, offset: int, end: int, messages: int | None, reason: str) -> None: ...
+
+
+def index_entries(body: bytes) -> int | None:
+    """Messages a MessageIndex record body lists (channel u16, then a u32-prefixed array of
+    (log_time u64, offset u64)); None if the body is malformed."""
+    if len(body) < 6:
+        return None
+    (n,) = struct.unpack_from("<I", body, 2)
+    if n % 16 or 6 + n > len(body):
+        return None
+    return n // 16
+
+
+def chunk_index_count(f: BinaryIO, chunk_offset: int, chunk_length: int, size: int) -> int | None:
+    """Messages the message indexes right after a chunk list for it (how much a skipped chunk
+    held); None when they are absent or unreadable. Leaves the file position undefined."""
+    pos = chunk_offset + 9 + chunk_length
+    total, seen = 0, False
+    while pos + 9 <= size:
+        f.seek(pos)
+        op, length = RECORD_HEAD.unpack(f.read(9))
+        if op != OP_MESSAGE_INDEX or pos + 9 + length > size:
+            break
+        n = index_entries(f.read(length))
+        if n is None:
+            return None
+        total += n
+        seen = True
+        pos += 9 + length
+    return total if seen else None
 
 
 @dataclass(frozen=True)
@@ -445,7 +477,10 @@ class ScanEnd:
 
 def scan(f: BinaryIO, size: int, b: ScanSink) -> ScanEnd:
     """Record by record from the start (the crash-tolerant path, like ``mcap recover``);
-    stops at the first truncated or corrupt record. Every complete chunk before it counts.
+    a chunk whose content is corrupt (CRC, compression, inner records) but whose framing is
+    intact is skipped and reported to ``b.skip`` (with the message count its indexes give);
+    the scan stops at the first truncated record or broken framing. Every complete chunk
+    before it counts.
     Raises :class:`FormatError` when not even the header can be read."""
     pos = 8
     f.seek(pos)
@@ -487,12 +522,16 @@ def scan(f: BinaryIO, size: int, b: ScanSink) -> ScanEnd:
                         inner.append(rec)
                         if iop == OP_CHANNEL:
                             known.add(rec.id)
-            except FormatError as e:
-                reason = f"corrupt chunk at offset {pos}: {e}"
-                break
-            except Exception as e:  # a corrupt schema/channel record inside the chunk
-                reason = f"corrupt chunk at offset {pos}: {type(e).__name__}"
-                break
+            except Exception as e:
+                # The chunk's own framing is intact (its length fits the file): skip it, as
+                # ``mcap recover`` does, say what it held, and go on with the next record.
+                why = str(e) if isinstance(e, FormatError) else type(e).__name__
+                here = f.tell()
+                n = chunk_index_count(f, pos, length, size)
+                f.seek(here)
+                b.skip(pos, pos + 9 + length, n, f"corrupt chunk: {why}")
+                pos += 9 + length
+                continue
             for rec in inner:
                 b.add(rec)
             for cid, lt in found:
@@ -548,6 +587,9 @@ class _Counter:
         self.messages += 1
 
     def segment(self, offset: int, length: int, chunk: bool) -> None:
+        pass
+
+    def skip(self, offset: int, end: int, messages: int | None, reason: str) -> None:
         pass
 
 

@@ -122,6 +122,20 @@ class RecoveryReport:
         return text
 
 
+@dataclass(frozen=True)
+class SkippedChunk:
+    """A chunk that could not be read and was skipped (what ``mcap recover`` would drop)."""
+
+    offset: int  # of the chunk record
+    end: int  # one past its last byte
+    messages: int | None  # what its message indexes list; None when they do not say
+    reason: str
+
+    def describe(self) -> str:
+        n = "unknown number of" if self.messages is None else str(self.messages)
+        return f"chunk at bytes {self.offset}..{self.end} skipped ({n} messages): {self.reason}"
+
+
 @dataclass
 class _Segment:
     """A piece of the data section holding messages: a chunk, or one unchunked message."""
@@ -144,6 +158,24 @@ class Recording:
     recovery: RecoveryReport
     topic_counts: dict[str, int] = field(default_factory=dict)
     _segments: list[_Segment] = field(default_factory=list, repr=False)
+    # chunks skipped as unreadable: found by the scan at open, or while reading (a complete
+    # file's chunk fails its CRC only when read); complete after one full messages() pass
+    skipped: list[SkippedChunk] = field(default_factory=list)
+
+    @property
+    def skipped_messages(self) -> int:
+        return sum(s.messages or 0 for s in self.skipped)
+
+    def describe_skipped(self) -> list[str]:
+        return [s.describe() for s in self.skipped]
+
+    def _skip(self, f: BinaryIO, seg: _Segment, reason: str) -> None:
+        if any(s.offset == seg.offset for s in self.skipped):
+            return  # a second pass over the same file
+        size = os.fstat(f.fileno()).st_size
+        n = mcap_format.chunk_index_count(f, seg.offset, seg.length, size)
+        f.seek(0)
+        self.skipped.append(SkippedChunk(seg.offset, seg.offset + 9 + seg.length, n, reason))
 
     @property
     def message_count(self) -> int:
@@ -185,17 +217,15 @@ class Recording:
                     )
                 if seg.chunk:
                     try:
-                        records = chunk_records(body)
+                        # whole chunks or nothing: a chunk that fails half-way yields none
+                        msgs = list(_messages_in(chunk_records(body), info))
                     except FormatError as e:
-                        raise RecordingError(
-                            f"{self.path}: corrupt chunk at offset {seg.offset}: {e}"
-                        ) from None
-                    try:
-                        yield from _messages_in(records, info)
+                        self._skip(f, seg, f"corrupt chunk: {e}")
+                        continue
                     except struct.error:
-                        raise RecordingError(
-                            f"{self.path}: corrupt record inside the chunk at offset {seg.offset}"
-                        ) from None
+                        self._skip(f, seg, "corrupt record inside the chunk")
+                        continue
+                    yield from msgs
                 else:
                     cid, seq, lt, pt = MESSAGE_HEAD.unpack_from(body, 0)
                     t = info.get(cid)
@@ -238,6 +268,7 @@ class _Builder:
         self.metadata: dict[str, dict[str, str]] = {}
         self.attachments: list[tuple[str, str, bytes]] = []
         self.segments: list[_Segment] = []
+        self.skipped: list[SkippedChunk] = []
         self.topic_counts: dict[str, int] = {}
         self.counts: dict[int, int] = {}
         self.messages = 0
@@ -258,6 +289,9 @@ class _Builder:
 
     def segment(self, offset: int, length: int, chunk: bool) -> None:
         self.segments.append(_Segment(offset, length, chunk))
+
+    def skip(self, offset: int, end: int, messages: int | None, reason: str) -> None:
+        self.skipped.append(SkippedChunk(offset, end, messages, reason))
 
     def count(self, cid: int, log_time: int) -> None:
         self.messages += 1
@@ -311,6 +345,7 @@ class _Builder:
             recovery=report,
             topic_counts=topic_counts,
             _segments=self.segments,
+            skipped=list(self.skipped),
         )
 
 

@@ -26,7 +26,7 @@ import math
 import sys
 import time
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +49,11 @@ class ReplayError(HqmError):
 
 def twin_config_of(rec: Recording) -> TwinConfig:
     meta = rec.metadata.get("hqm.twin")
+    if (not meta or "config" not in meta) and rec.recovery.tail_cut and not rec.message_count:
+        raise ReplayError(
+            f"{rec.path}: truncated: {rec.recovery.file_size} bytes hold no message and no "
+            f"twin config ({rec.recovery.reason})"
+        )
     if not meta or "config" not in meta:
         raise ReplayError(
             f"{rec.path}: no hqm.twin metadata (twin config and seed); it was not recorded by "
@@ -114,6 +119,7 @@ class VerifyResult:
     recovery: str
     complete: bool
     wall_s: float
+    skipped: list[str] = field(default_factory=list)  # unreadable chunks skipped
 
 
 def verify(path: str | Path, config: TwinConfig | None = None) -> VerifyResult:
@@ -136,7 +142,7 @@ def verify(path: str | Path, config: TwinConfig | None = None) -> VerifyResult:
         {t for t in set(recorded) | set(replayed) if t.rsplit("/", 1)[-1] in TWIN_KINDS}
     )
     # a recording cut by kill -9 holds fewer twin outputs than its obs make: compare what it has
-    cut = not rec.complete
+    cut = not rec.complete or bool(rec.skipped)
     for topic in topics:
         r, p = recorded.get(topic, []), replayed.get(topic, [])
         n = min(len(r), len(p)) if cut else max(len(r), len(p))
@@ -159,6 +165,7 @@ def verify(path: str | Path, config: TwinConfig | None = None) -> VerifyResult:
         recovery=rec.recovery.describe(),
         complete=rec.complete,
         wall_s=time.perf_counter() - t0,
+        skipped=rec.describe_skipped(),
     )
 
 
@@ -200,6 +207,7 @@ def what_if(
         seed=int(seed) if seed is not None and str(seed).lstrip("-").isdigit() else None,
     )
     summary["whatif_of"] = str(path)
+    summary["skipped_chunks"] = rec.describe_skipped()
     summary["trainer"] = config.trainer.to_dict()
     summary["twin"] = {
         "rejected": dict(core.rejected),
@@ -270,6 +278,8 @@ def publish(
         "topics": len(pubs),
         "wall_s": time.perf_counter() - t0,
         "recovery": rec.recovery.describe(),
+        "skipped": rec.describe_skipped(),
+        "skipped_messages": rec.skipped_messages,
     }
 
 
@@ -338,6 +348,8 @@ def _config_for(args: argparse.Namespace, rec_path: str) -> TwinConfig:
         close_loop=base.close_loop,
         max_gap_s=base.max_gap_s,
         prefix=base.prefix,
+        max_sections=base.max_sections,
+        idle_rounds=base.idle_rounds,
     )
 
 
@@ -357,9 +369,12 @@ def main(args: argparse.Namespace) -> int:
         r = verify(args.file, cfg)
         if not r.complete:
             print(f"{args.file}: {r.recovery}; verifying what was recovered", file=sys.stderr)
+        for line in r.skipped:
+            print(f"{args.file}: {line}", file=sys.stderr)
         if r.identical:
-            print(f"identical: {r.compared} messages ({r.wall_s:.2f} s)")
-            return 0
+            what = "identical" if not r.skipped else "identical where readable"
+            print(f"{what}: {r.compared} messages ({r.wall_s:.2f} s)")
+            return 0 if not r.skipped else 1
         assert r.difference is not None
         print(f"differs: {r.difference.describe()} (after {r.compared} identical)")
         return 1
@@ -368,6 +383,8 @@ def main(args: argparse.Namespace) -> int:
         s = what_if(args.file, args.out, cfg)
         e = s["error"]
         wr = e["whole_run"]
+        for line in s["skipped_chunks"]:
+            print(f"{args.file}: {line}", file=sys.stderr)
         print(
             f"what-if written to {args.out}: {s['messages'].get('pred', 0)} predictions, "
             f"error whole run {'—' if wr is None else f'{100 * wr:.2f} %'}"
@@ -384,11 +401,13 @@ def main(args: argparse.Namespace) -> int:
                 topics=topics,
             )
             bus.linger()
+        for line in s["skipped"]:
+            print(f"{args.file}: {line}", file=sys.stderr)
         print(
             f"published {s['sent']} messages on {s['topics']} keys in "
             f"{s['wall_s']:.2f} s ({s['recovery']})"
         )
-        return 0
+        return 1 if s["skipped"] else 0
     raise UsageError("give one of --verify, --out, --publish, --info")
 
 

@@ -99,7 +99,9 @@ def test_cut_anywhere_recovers_a_prefix_and_never_raises_anything_else(recording
     assert header_end is not None and previous > 500
 
 
-def test_corrupt_chunk_stops_there_with_a_reason(recording, tmp_path):
+def test_corrupt_chunk_is_skipped_and_reported(recording, tmp_path):
+    # like `mcap recover`: a chunk whose content is corrupt but whose framing is intact is
+    # skipped (offset, byte range, the messages its indexes list) and the scan goes on
     path, sent = recording
     data = bytearray(path.read_bytes())
     rec = open_recording(path)
@@ -109,10 +111,13 @@ def test_corrupt_chunk_stops_there_with_a_reason(recording, tmp_path):
     bad.write_bytes(bytes(data[:-8]))  # no footer: force the scan
     rec = open_recording(bad)
     got = [m.data for m in rec.messages()]
-    assert got == [d for _k, d in sent[: len(got)]]
-    assert rec.recovery.chunks == 2
-    assert rec.recovery.tail_cut
-    assert "corrupt chunk" in rec.recovery.reason
+    assert [s.offset for s in rec.skipped] == [third]
+    lost = rec.skipped[0].messages
+    assert lost
+    assert len(got) + lost == len(sent)
+    assert set(got) <= {d for _k, d in sent}
+    assert rec.recovery.chunks == len(open_recording(path).chunk_offsets) - 1
+    assert "corrupt chunk" in rec.describe_skipped()[0]
 
 
 def test_a_foreign_unchunked_mcap_reads(tmp_path):
@@ -198,11 +203,14 @@ def test_a_wrong_chunk_crc_is_caught(recording, tmp_path):
     data[crc_at] ^= 0x01
     p = tmp_path / "crc.mcap"
     p.write_bytes(bytes(data))
-    with pytest.raises(RecordingError, match="CRC mismatch"):
-        list(open_recording(p).messages())  # complete file: found while reading
+    rec = open_recording(p)
+    list(rec.messages())  # complete file: found while reading, skipped, reported
+    assert [s.offset for s in rec.skipped] == [chunk_at]
+    assert "CRC mismatch" in rec.skipped[0].reason
     p.write_bytes(bytes(data[:-8]))
-    rec = open_recording(p)  # no footer: the scan stops before the bad chunk
-    assert rec.recovery.messages == 0 and "CRC mismatch" in rec.recovery.reason
+    rec = open_recording(p)  # no footer: the scan skips the bad chunk
+    assert [s.offset for s in rec.skipped] == [chunk_at]
+    assert "CRC mismatch" in rec.skipped[0].reason
 
 
 def test_a_summary_without_channels_is_read_by_scanning(tmp_path):

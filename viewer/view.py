@@ -354,8 +354,9 @@ def log_recordings(
             path=str(src.path),
             prefix=label,
             messages=read,
-            complete=src.complete,
+            complete=src.complete and not src.skipped,
             recovery=src.recovery.describe(),
+            skipped=src.describe_skipped(),
         )
         per_file.append(st)
         all_sources += [(label, s) for s in sink.data_sections]
@@ -751,11 +752,10 @@ def _main_files(args: argparse.Namespace, mode: str) -> int:
 
 def _warn_incomplete(st: dict[str, Any]) -> None:
     for f in st["files"]:
-        if not f["complete"]:
-            print(
-                f"hqm view: {f['path']}: incomplete, read up to the damage ({f['error']})",
-                file=sys.stderr,
-            )
+        for line in f.get("skipped", []):
+            print(f"hqm view: {f['path']}: {line}", file=sys.stderr)
+        if not f["complete"] and not f.get("skipped"):
+            print(f"hqm view: {f['path']}: {f['recovery']}", file=sys.stderr)
 
 
 def _main_live(args: argparse.Namespace, mode: str) -> int:
