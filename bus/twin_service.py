@@ -32,6 +32,7 @@ from collections.abc import Iterator
 from typing import Any
 
 from hqm_twin.bus import session as bus
+from hqm_twin.bus.flow import AckPublisher
 from hqm_twin.twin.config_file import load_trainer_config
 from hqm_twin.twin.core import TwinConfig, TwinCore, drive
 from hqm_twin.twin.errors import UsageError
@@ -88,6 +89,7 @@ class TwinService:
         self.published = 0
         self.error: BaseException | None = None
         self._block = _block()
+        self._ack: AckPublisher | None = None
         self.dropped = 0  # samples refused because the inbox was full (overflow)
         self._inbox: deque[tuple[str, bytes]] = deque()
         self._cv = threading.Condition()
@@ -162,6 +164,7 @@ class TwinService:
 
     def start(self) -> TwinService:
         self._status_pub = self._publisher(key_of(self.name, "status", self.core.cfg.prefix))
+        self._ack = AckPublisher(self.session, "twin")  # credit for producers at full speed
         self._sub = self.session.declare_subscriber(self.key_expr, self._on_sample)
         self.publish_status()  # announce: a status with nothing received says "I am up"
         self._thread = threading.Thread(target=self._run, name="hqm-twin", daemon=True)
@@ -172,11 +175,15 @@ class TwinService:
 
     def _run(self) -> None:
         try:
-            drive(self._locked, self._source(), self._sink)
+            drive(self._locked, self._source(), self._sink, self._acked)
         except BaseException as e:  # reported by status, stop() and the exit status
             self.error = e
             log.exception("twin loop failed")
             self.publish_status()
+
+    def _acked(self) -> None:
+        self._ack.processed += 1
+        self._ack.dropped = self.dropped
 
     @property
     def failed(self) -> bool:
@@ -196,6 +203,10 @@ class TwinService:
             self._ticker.join(timeout=30)
         if self.error is None:
             self.publish_status()
+        if self._ack is not None:
+            self._ack.dropped = self.dropped
+            self._ack.close()
+            self._ack = None
         for p in self._pubs.values():
             p.undeclare()
         self._pubs.clear()
@@ -270,6 +281,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="retire a section silent for R rounds of the others (0: never; "
         f"default {TwinConfig.idle_rounds})",
     )
+    parser.add_argument(
+        "--inbox",
+        type=int,
+        default=1 << 14,
+        metavar="N",
+        help="samples queued for processing; beyond, dropped and counted (default 16384)",
+    )
     parser.add_argument("--name", default="_twin", help="status key hqm/<name>/status")
     parser.add_argument("--status-interval", type=float, default=1.0, metavar="S")
     parser.add_argument(
@@ -285,6 +303,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     bus.key_expr(args.key, "--key")
+    if not 1 <= args.inbox <= 1 << 24:
+        raise UsageError(f"--inbox: expected 1..{1 << 24}, got {args.inbox}")
     tcfg = load_trainer_config(args.config, args.set)
     try:
         cfg = TwinConfig(
@@ -302,7 +322,12 @@ def main(args: argparse.Namespace) -> int:
         signal.signal(sig, lambda *_: stop.set())
     with bus.open_session(opts) as session:
         svc = TwinService(
-            session, cfg, key_expr=args.key, name=args.name, status_interval_s=args.status_interval
+            session,
+            cfg,
+            key_expr=args.key,
+            name=args.name,
+            status_interval_s=args.status_interval,
+            queue_size=args.inbox,
         ).start()
         print(f"hqm twin: serving {args.key} on zenoh ({bus.describe(opts)}); Ctrl-C to stop")
         t0 = time.monotonic()

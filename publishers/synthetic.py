@@ -10,6 +10,7 @@ rounding noise on m. The obs are ordinary obs messages — the twin cannot tell 
 from __future__ import annotations
 
 import argparse
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -17,6 +18,7 @@ from typing import Any
 
 import numpy as np
 from hqm_twin.bus import session as bus
+from hqm_twin.bus.flow import DEFAULT_WINDOW, CreditGate
 from hqm_twin.publishers.scenario import check_realtime, check_top
 from hqm_twin.twin.errors import UsageError
 from hqm_twin.twin.hqm import Theta, simulate
@@ -88,6 +90,7 @@ def publish_corridor(
     stop_event: threading.Event | None = None,
     wait_subscribers_s: float = 5.0,
     progress: bool = False,
+    window: int = DEFAULT_WINDOW,
 ) -> dict[str, Any]:
     """Publish every section's obs, step by step; ``realtime`` paces steps at 1/FACTOR s."""
     import zenoh
@@ -100,8 +103,12 @@ def publish_corridor(
         )
         for s in corridor
     ]
-    if pubs:
-        bus.wait_matching(pubs[-1], wait_subscribers_s)
+    matched = bus.wait_matching(pubs[-1], wait_subscribers_s) if pubs else False
+    # at full speed: paced by the slowest consumer's acks (bus/flow.py), never ahead of it by
+    # more than its window; at a real-time factor the pace is the clock's
+    gate = CreditGate(session, window=window) if not realtime and window > 0 else None
+    if gate is not None and matched:
+        gate.wait_consumers(min(1.0, wait_subscribers_s))
     steps = len(corridor[0].a) if corridor else 0
     t0 = time.perf_counter()
     lag_max = 0.0
@@ -118,10 +125,17 @@ def publish_corridor(
             else:
                 lag_max = max(lag_max, -lag)
         for s, pub in zip(corridor, pubs, strict=True):
+            if gate is not None:
+                gate.acquire()
             pub.put(s.obs(t, run_id).encode())
             sent += 1
         if progress and t % 60 == 0:
             print(f"  t={t}  sent {sent}", flush=True)
+    flow: dict[str, Any] = {"paced": False}
+    if gate is not None:
+        gate.drain(timeout_s=60.0)  # every consumer has taken all of it (bounded)
+        flow = gate.summary()
+        gate.close()
     for p in pubs:
         p.undeclare()
     return {
@@ -130,6 +144,7 @@ def publish_corridor(
         "messages": sent,
         "wall_s": time.perf_counter() - t0,
         "max_lag_s": lag_max,
+        "flow": flow,
     }
 
 
@@ -159,6 +174,7 @@ def main(args: argparse.Namespace) -> int:
                 realtime=getattr(args, "realtime", None),
                 stop_event=stop,
                 progress=True,
+                window=getattr(args, "flow_window", DEFAULT_WINDOW),
             )
         except KeyboardInterrupt:
             stop.set()
@@ -168,4 +184,20 @@ def main(args: argparse.Namespace) -> int:
         f"hqm publish: {s['messages']} obs for {s['sections']} sections over {s['steps']} "
         f"steps in {s['wall_s']:.1f} s (max lag behind the pace {s['max_lag_s']:.3f} s)"
     )
-    return 0
+    return _flow_verdict(s["flow"])
+
+
+def _flow_verdict(flow: dict[str, Any]) -> int:
+    """Print the flow-control figures; 1 when a consumer dropped, went away or lagged."""
+    if not flow.get("paced"):
+        return 0
+    print(
+        f"hqm publish: paced by {flow['consumers']} consumers (window {flow['window']}, "
+        f"waited {flow['waits']} times); still outstanding {flow['outstanding']}, "
+        f"consumers lost {flow['consumers_lost']}, dropped by consumers "
+        f"{flow['consumer_dropped']}"
+    )
+    bad = flow["outstanding"] > 0 or flow["consumers_lost"] or flow["consumer_dropped"]
+    if bad:
+        print("hqm publish: not everything was delivered (see above)", file=sys.stderr)
+    return 1 if bad else 0

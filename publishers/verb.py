@@ -26,6 +26,7 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
+from hqm_twin.bus.flow import DEFAULT_WINDOW
 from hqm_twin.bus.session import (
     add_zenoh_args,
     describe,
@@ -43,6 +44,7 @@ from hqm_twin.publishers.scenario import (
 )
 from hqm_twin.publishers.synthetic import main as synthetic_main
 from hqm_twin.publishers.testbed import Testbed
+from hqm_twin.twin.errors import UsageError
 from hqm_twin.twin.messages import Control, MessageError, decode, key_of
 
 log = logging.getLogger("hqm_twin.publishers.verb")
@@ -255,6 +257,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument(
+        "--flow-window",
+        type=int,
+        default=DEFAULT_WINDOW,
+        metavar="N",
+        help="at full speed: at most N samples ahead of the slowest acknowledging consumer "
+        f"(bus/flow.py; default {DEFAULT_WINDOW}; 0 = unpaced)",
+    )
+    parser.add_argument(
         "--synthetic",
         type=int,
         default=None,
@@ -281,6 +291,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     check_realtime(args.realtime)
+    if not 0 <= args.flow_window <= 1_000_000:
+        raise UsageError(f"--flow-window: expected 0..1000000, got {args.flow_window}")
     if args.synthetic is not None:
         return int(synthetic_main(args) or 0)
     from rich.console import Console

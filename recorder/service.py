@@ -26,6 +26,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from hqm_twin.bus.flow import AckPublisher
 from hqm_twin.recorder.writer import (
     DEFAULT_CHUNK_SIZE,
     DEFAULT_FLUSH_INTERVAL_S,
@@ -223,12 +224,14 @@ class Recorder:
         self._wall_s: float | None = None
         self._summary: dict[str, Any] | None = None
         self._lock = threading.Lock()
+        self._ack: AckPublisher | None = None
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> Recorder:
         import zenoh
 
         self._t0 = time.monotonic()
+        self._ack = AckPublisher(self.session, "recorder")  # credit for full-speed producers
         self._subscriber = self.session.declare_subscriber(
             self.key_expr, zenoh.handlers.FifoChannel(self.fifo_capacity)
         )
@@ -261,7 +264,10 @@ class Recorder:
             log.debug("recorder drain ended: %s", e)
 
     def _drain_from(self, handler: Any, write: Any, observe: Any) -> None:
+        ack = self._ack
         for sample in handler:
+            if ack is not None:
+                ack.processed += 1  # counted as taken: a sample that fails is counted too
             try:
                 now = time.time_ns()
                 key = str(sample.key_expr)
@@ -342,6 +348,12 @@ class Recorder:
         self.receiving = False
         if self._drain is not None:
             self._drain.join()
+        if self._ack is not None:
+            try:
+                self._ack.close()
+            except Exception as e:  # the session went away: producers see it go stale
+                log.debug("ack close: %s", e)
+            self._ack = None
         self._stopping.set()
         if self._ticker is not None:
             self._ticker.join()

@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from hqm_twin.bus import session as bus
+from hqm_twin.bus.flow import CreditGate
 from hqm_twin.bus.twin_service import twin_seed
 from hqm_twin.recorder.writer import McapRecorder, versions
 from hqm_twin.replay.reader import Recording, open_recording
@@ -245,6 +246,7 @@ def publish(
     pats = list(topics)
     pubs: dict[str, Any] = {}
     sent = 0
+    gate = CreditGate(session) if rate is None else None  # at max: paced by consumers' acks
     t_first: int | None = None
     t0 = time.perf_counter()
     for m in rec.messages():
@@ -263,14 +265,23 @@ def publish(
                 congestion_control=zenoh.CongestionControl.BLOCK,
             )
             pubs[m.topic] = pub
-            bus.wait_matching(pub, wait_subscribers_s)
+            matched = bus.wait_matching(pub, wait_subscribers_s)
+            if gate is not None and matched and len(pubs) == 1:
+                gate.wait_consumers(min(1.0, wait_subscribers_s))
         if rate is not None:
             due = (rel - start_offset_s) / rate
             lag = due - (time.perf_counter() - t0)
             if lag > 0:
                 time.sleep(lag)
+        if gate is not None:
+            gate.acquire()
         pub.put(m.data)
         sent += 1
+    flow: dict[str, Any] = {"paced": False}
+    if gate is not None:
+        gate.drain(timeout_s=60.0)
+        flow = gate.summary()
+        gate.close()
     for p in pubs.values():
         p.undeclare()
     return {
@@ -280,6 +291,7 @@ def publish(
         "recovery": rec.recovery.describe(),
         "skipped": rec.describe_skipped(),
         "skipped_messages": rec.skipped_messages,
+        "flow": flow,
     }
 
 
@@ -407,7 +419,17 @@ def main(args: argparse.Namespace) -> int:
             f"published {s['sent']} messages on {s['topics']} keys in "
             f"{s['wall_s']:.2f} s ({s['recovery']})"
         )
-        return 1 if s["skipped"] else 0
+        fl = s["flow"]
+        lost = fl.get("paced") and (
+            fl["outstanding"] > 0 or fl["consumers_lost"] or fl["consumer_dropped"]
+        )
+        if fl.get("paced"):
+            print(
+                f"paced by {fl['consumers']} consumers (window {fl['window']}): outstanding "
+                f"{fl['outstanding']}, consumers lost {fl['consumers_lost']}, dropped by "
+                f"consumers {fl['consumer_dropped']}"
+            )
+        return 1 if s["skipped"] or lost else 0
     raise UsageError("give one of --verify, --out, --publish, --info")
 
 

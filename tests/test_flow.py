@@ -1,0 +1,80 @@
+"""Flow control at full speed (issue 16, point 1): real ``hqm twin`` and ``hqm publish``
+processes on a private loopback port. With a twin inbox far smaller than the burst, a paced
+publisher (credit from the twin's acks, bus/flow.py) gets every obs answered; unpaced, the
+twin drops, counts it in its summary and exits 1 — never in silence, never stalling zenoh.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+
+import pytest
+from hqm_twin.bus import session as bus
+
+HQM = [sys.executable, "-m", "hqm_twin.cli"]
+SECTIONS, STEPS = 200, 40  # 8,000 obs
+
+
+def _run(window: int) -> tuple[str, int, str, int]:
+    ep = f"tcp/127.0.0.1:{bus.free_port()}"
+    env = {**os.environ, "CI": "1"}
+    twin = subprocess.Popen(
+        [*HQM, "twin", "--listen", ep, "--inbox", "300", "--status-interval", "0.2"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=env,
+    )
+    try:
+        line = twin.stdout.readline()  # "hqm twin: serving ..." once its session is up
+        assert "serving" in line, line
+        pub = subprocess.run(
+            [
+                *HQM,
+                "publish",
+                "--synthetic",
+                str(SECTIONS),
+                "--duration",
+                str(STEPS),
+                "--connect",
+                ep,
+                "--flow-window",
+                str(window),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=300,
+            env=env,
+        )
+    finally:
+        twin.send_signal(signal.SIGINT)
+        out = twin.communicate(timeout=120)[0]
+    return pub.stdout + pub.stderr, pub.returncode, out, twin.returncode
+
+
+def _twin_counts(out: str) -> tuple[int, int]:
+    m = re.search(r"hqm twin: (\d+) obs from .* dropped (\d+)", out)
+    assert m, out
+    return int(m.group(1)), int(m.group(2))
+
+
+def test_paced_publisher_gets_every_obs_answered() -> None:
+    pub_out, pub_rc, twin_out, twin_rc = _run(window=128)
+    accepted, dropped = _twin_counts(twin_out)
+    assert pub_rc == 0, pub_out
+    assert "paced by 1 consumers" in pub_out and "dropped by consumers 0" in pub_out
+    assert (accepted, dropped) == (SECTIONS * STEPS, 0), twin_out
+    assert twin_rc == 0, twin_out
+
+
+@pytest.mark.parametrize("window", [0])
+def test_unpaced_overload_is_counted_not_silent(window: int) -> None:
+    _pub_out, _pub_rc, twin_out, twin_rc = _run(window=window)
+    accepted, dropped = _twin_counts(twin_out)
+    assert dropped > 0, twin_out  # the inbox of 300 cannot hold an 8,000-obs burst
+    assert accepted + dropped == SECTIONS * STEPS, twin_out
+    assert twin_rc == 1 and "samples dropped" in twin_out
