@@ -10,6 +10,7 @@ rounding noise on m. The obs are ordinary obs messages — the twin cannot tell 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import threading
 import time
@@ -157,7 +158,7 @@ def main(args: argparse.Namespace) -> int:
     seed = getattr(args, "seed", None)
     seed = 1 if seed is None else check_top("seed", seed, 1.0)
     check_realtime(getattr(args, "realtime", None))
-    run_id = getattr(args, "run_id", None) or f"synthetic-s{seed}"
+    run_id = getattr(args, "run_id", None) or f"synthetic-s{seed}-{os.urandom(3).hex()}"
     t0 = time.perf_counter()
     corridor = make_corridor(n, round(duration), seed)
     print(

@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import threading
 import time
 from collections import Counter
@@ -103,6 +104,12 @@ class ControlInbox:
 
     def close(self) -> None:
         self.subscriber.undeclare()
+
+
+def unique_run_id(section: str, seed: int) -> str:
+    """A run id no rerun of the same command repeats (scenario and seed stay readable in it;
+    they are in every obs' section and in the recording's metadata as well)."""
+    return f"{section}-s{seed}-{os.urandom(3).hex()}"
 
 
 def wait_for_subscribers(publisher: Any, timeout_s: float) -> bool:
@@ -244,7 +251,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="FACTOR",
         help="pace at FACTOR x real time (default: as fast as possible)",
     )
-    parser.add_argument("--run-id", default=None, help="run id (default <section>-s<seed>)")
+    parser.add_argument(
+        "--run-id",
+        default=None,
+        help="run id (default <section>-s<seed>-<6 random hex>: a rerun is a new run)",
+    )
     parser.add_argument(
         "--no-control", action="store_true", help="ignore control messages (open loop)"
     )
@@ -312,7 +323,7 @@ def main(args: argparse.Namespace) -> int:
             realtime=args.realtime,
             control=not args.no_control,
             progress=not args.no_progress,
-            run_id=args.run_id,
+            run_id=args.run_id or unique_run_id(scenario.section, scenario.seed),
             wait_subscribers_s=args.wait_subscribers,
             ready_key=args.ready_key,
         )

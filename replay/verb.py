@@ -67,9 +67,25 @@ def twin_config_of(rec: Recording) -> TwinConfig:
     return cfg
 
 
-def obs_source(rec: Recording) -> Iterator[tuple[str, bytes]]:
+def obs_source(
+    rec: Recording, join_at: dict[str, int] | None = None
+) -> Iterator[tuple[str, bytes]]:
+    """The recorded obs; with ``join_at``, a section's obs only from the seq at which the live
+    twin joined it (a twin started after its publisher), and none of a section it never
+    answered."""
     for m in rec.messages():
         if m.kind == "obs":
+            if join_at is not None and m.section is not None:
+                at = join_at.get(m.section)
+                if at is None:
+                    continue
+                if at > 0:
+                    try:
+                        seq = json.loads(m.data).get("seq", 0)
+                    except (ValueError, AttributeError):
+                        seq = 0
+                    if isinstance(seq, int) and seq < at:
+                        continue
             yield m.topic, m.data
 
 
@@ -121,6 +137,7 @@ class VerifyResult:
     complete: bool
     wall_s: float
     skipped: list[str] = field(default_factory=list)  # unreadable chunks skipped
+    coverage: list[str] = field(default_factory=list)  # sections verified only in part
 
 
 def verify(path: str | Path, config: TwinConfig | None = None) -> VerifyResult:
@@ -128,15 +145,35 @@ def verify(path: str | Path, config: TwinConfig | None = None) -> VerifyResult:
     rec = open_recording(path)
     cfg = config or twin_config_of(rec)
     recorded: dict[str, list[bytes]] = {}
+    join_at: dict[str, int] = {}  # section -> obs seq of the live twin's first answer
+    first_obs: dict[str, int] = {}
     for m in rec.messages():
         if m.kind in TWIN_KINDS:
             recorded.setdefault(m.topic, []).append(m.data)
+        if m.section is None or m.kind not in ("pred", "obs"):
+            continue
+        target = join_at if m.kind == "pred" else first_obs
+        if m.section not in target:
+            try:
+                d = json.loads(m.data)
+                target[m.section] = int(d["obs_seq" if m.kind == "pred" else "seq"])
+            except (ValueError, KeyError, TypeError):
+                pass
+    coverage = []
+    for sec in sorted(first_obs):
+        if sec not in join_at:
+            coverage.append(f"section {sec}: never answered by the live twin; not verified")
+        elif join_at[sec] > first_obs[sec]:
+            coverage.append(
+                f"section {sec}: the live twin joined at obs seq {join_at[sec]} (the recording "
+                f"starts at {first_obs[sec]}); verified from there"
+            )
     replayed: dict[str, list[bytes]] = {}
 
     def sink(k: str, p: bytes) -> None:
         replayed.setdefault(k, []).append(p)
 
-    drive(TwinCore(cfg), obs_source(rec), sink)
+    drive(TwinCore(cfg), obs_source(rec, join_at if coverage else None), sink)
     diff: Difference | None = None
     compared = 0
     topics = sorted(
@@ -167,6 +204,7 @@ def verify(path: str | Path, config: TwinConfig | None = None) -> VerifyResult:
         complete=rec.complete,
         wall_s=time.perf_counter() - t0,
         skipped=rec.describe_skipped(),
+        coverage=coverage,
     )
 
 
@@ -381,7 +419,7 @@ def main(args: argparse.Namespace) -> int:
         r = verify(args.file, cfg)
         if not r.complete:
             print(f"{args.file}: {r.recovery}; verifying what was recovered", file=sys.stderr)
-        for line in r.skipped:
+        for line in r.skipped + r.coverage:
             print(f"{args.file}: {line}", file=sys.stderr)
         if r.identical:
             what = "identical" if not r.skipped else "identical where readable"

@@ -354,7 +354,9 @@ def test_huge_gap_reanchors() -> None:
 def test_first_obs_may_start_anywhere() -> None:
     core = TwinCore()
     out = feed(core, [(key(), obs(i, seq=i + 50, t=i + 1000).encode()) for i in range(5)])
-    assert len(out) == 15 and core.events == {"start": 1}
+    # it may, but a first seq > 0 says the twin joined the run late (issue 16: never silent)
+    assert len(out) == 15
+    assert core.events == {"start": 1, "joined_late": 1, "missed_before_join": 50}
     assert core.sections["s1"].trainer.t == 4
 
 
