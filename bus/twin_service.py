@@ -14,6 +14,10 @@ Never stalling zenoh: samples arrive through a callback that only appends to a b
 is dropped and counted (``overflow`` in status' ``rejected`` and in the summary; the verb then
 exits 1): zenoh's receive thread never waits on the twin, so zenoh never closes the link
 ("Unable to push non droppable network message ... Closing transport") behind our back.
+Credit: the service acknowledges every sample it has handled on ``hqm-flow/<id>``
+(:class:`~hqm_twin.bus.flow.AckPublisher`), so producers at full speed keep a bounded window
+against it and the inbox does not overflow (bus/flow.py has the protocol). Outputs go out as
+plain session puts: no zenoh publisher is kept per section.
 If the processing loop itself dies (it should not: :meth:`TwinCore.handle` turns any exception
 into a counted ``internal`` rejection), one last status carries ``events.loop_failed = 1``, the
 ticker stops (no frozen counters) and ``hqm twin`` exits 1.
