@@ -358,6 +358,8 @@ def test_first_obs_may_start_anywhere() -> None:
     assert len(out) == 15
     assert core.events == {"start": 1, "joined_late": 1, "missed_before_join": 50}
     assert core.sections["s1"].trainer.t == 4
+    # a twin restarted without state: its output seq starts past any the one before it used
+    assert [decode(p).seq for k, p in out if k.endswith("/pred")] == list(range(50, 55))
 
 
 def test_twin_config_round_trip() -> None:
@@ -413,5 +415,7 @@ def test_any_mangled_stream_is_handled(ops: list[str]) -> None:
     assert core.received == core.accepted + sum(core.rejected.values())
     preds = decoded(out, "pred")
     assert len(out) == 3 * core.accepted == 3 * len(preds)
-    assert [p.seq for p in preds] == list(range(len(preds)))
+    # consecutive from the first answered obs seq (0 unless the twin joined the run late)
+    s0 = preds[0].obs_seq if preds else 0
+    assert [p.seq for p in preds] == list(range(s0, s0 + len(preds)))
     assert all(b.obs_seq > a.obs_seq for a, b in itertools.pairwise(preds))

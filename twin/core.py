@@ -17,8 +17,10 @@ not_json ...       decode errors: every :class:`~twin.messages.MessageError` cod
                    obs whose dt_s is too short for the trainer's history ring. ``range``: a
                    value outside its physical range (messages.py: counts <= 10,000, dt_s in
                    [0.1, 60] s, t and seq <= 2**53, L_m <= 100 km, speeds <= 300 km/h ...).
-joined_late        (event) a section's first obs has seq > 0: this twin joined its run late;
-                   ``missed_before_join`` counts the seqs before it (never silently lost).
+joined_late        (event) a section's first obs has seq > 0: this twin joined its run late
+                   (or restarted without state); ``missed_before_join`` counts the seqs before
+                   it (never silently lost), and its output seq starts at that obs seq, so it
+                   never reuses one a twin before it published in the same run.
 section_cap        a new section while ``max_sections`` are served (a clear, counted refusal).
 retired (event)    a section silent for ``idle_rounds`` rounds (a round: as many well-formed
                    obs, served or refused, as there are sections; the stream's clock, not the
@@ -284,6 +286,10 @@ class TwinCore:
                 if obs.seq > 0 and tomb is None:  # we joined a run already under way
                     self._event("joined_late")
                     self._event("missed_before_join", obs.seq)
+                    # a twin restarted without state must not reuse the output seqs of the
+                    # one before it: those answered obs seqs below this one, one output seq
+                    # per obs at most, so starting at the obs seq cannot collide
+                    st.out_seq = obs.seq
             self.tombstones.pop(obs.section, None)
             self.sections[obs.section] = st
         elif obs.run_id != st.run_id:
