@@ -19,6 +19,10 @@ Never stalling zenoh: samples arrive through a callback that only appends to a b
 is dropped and counted (``overflow`` in status' ``rejected`` and in the summary; the verb then
 exits 1): zenoh's receive thread never waits on the twin, so zenoh never closes the link
 ("Unable to push non droppable network message ... Closing transport") behind our back.
+Credit: the service acknowledges every sample it has handled on ``hqm-flow/<id>``
+(:class:`~hqm_twin.bus.flow.AckPublisher`), so producers at full speed keep a bounded window
+against it and the inbox does not overflow (bus/flow.py has the protocol). Outputs go out as
+plain session puts: no zenoh publisher is kept per section.
 If the processing loop itself dies (it should not: :meth:`TwinCore.handle` turns any exception
 into a counted ``internal`` rejection), one last status carries ``events.loop_failed = 1``, the
 ticker stops (no frozen counters) and ``hqm twin`` exits 1.
@@ -39,8 +43,10 @@ from collections.abc import Iterator
 from typing import Any
 
 from hqm_twin.bus import session as bus
+from hqm_twin.bus.flow import AckPublisher
 from hqm_twin.twin.config_file import load_trainer_config
 from hqm_twin.twin.core import TwinConfig, TwinCore, drive
+from hqm_twin.twin.errors import UsageError
 from hqm_twin.twin.messages import Announce, key_of
 
 log = logging.getLogger("hqm.twin")
@@ -52,6 +58,12 @@ def hqm_version() -> str:
         return importlib.metadata.version("hqm-twin")
     except importlib.metadata.PackageNotFoundError:  # pragma: no cover - a bare checkout
         return "unknown"
+
+
+def _block() -> Any:
+    import zenoh
+
+    return zenoh.CongestionControl.BLOCK
 
 
 class _Locked:
@@ -99,6 +111,8 @@ class TwinService:
         self._ticker: threading.Thread | None = None
         self.published = 0
         self.error: BaseException | None = None
+        self._block = _block()
+        self._ack: AckPublisher | None = None
         self.dropped = 0  # samples refused because the inbox was full (overflow)
         self._inbox: deque[tuple[str, bytes]] = deque()
         self._cv = threading.Condition()
@@ -118,8 +132,14 @@ class TwinService:
         return pub
 
     def _sink(self, key: str, payload: bytes) -> None:
-        self._publisher(key).put(payload)
+        # A plain session put: no declared publisher per section, so nothing per section
+        # lives in zenoh (sections come and go; zenoh 1.10 mis-routes samples once a session
+        # has declared and undeclared ~65k publishers). It costs ~0.5 µs more than a
+        # declared publisher's put.
+        self.session.put(key, payload, congestion_control=self._block)
         self.published += 1
+        if self.core.retired:
+            self.core.retired.clear()  # nothing to release: no per-section zenoh resources
 
     def _on_sample(self, sample: Any) -> None:
         """On zenoh's receive thread: append or drop, never wait."""
@@ -203,6 +223,7 @@ class TwinService:
         self._announce_key = key_of(self.name, "announce", prefix)
         self._announce_pub = self._publisher(self._announce_key)
         self._queryable = self.session.declare_queryable(self._announce_key, self._on_query)
+        self._ack = AckPublisher(self.session, "twin")  # credit for producers at full speed
         self._sub = self.session.declare_subscriber(self.key_expr, self._on_sample)
         self.publish_announcement()  # config, seed and version, for the recorders
         self.publish_status()  # a status with nothing received says "I am up"
@@ -214,11 +235,15 @@ class TwinService:
 
     def _run(self) -> None:
         try:
-            drive(self._locked, self._source(), self._sink)
+            drive(self._locked, self._source(), self._sink, self._acked)
         except BaseException as e:  # reported by status, stop() and the exit status
             self.error = e
             log.exception("twin loop failed")
             self.publish_status()
+
+    def _acked(self) -> None:
+        self._ack.processed += 1
+        self._ack.dropped = self.dropped
 
     @property
     def failed(self) -> bool:
@@ -241,6 +266,10 @@ class TwinService:
         if self._queryable is not None:
             self._queryable.undeclare()
             self._queryable = None
+        if self._ack is not None:
+            self._ack.dropped = self.dropped
+            self._ack.close()
+            self._ack = None
         for p in self._pubs.values():
             p.undeclare()
         self._pubs.clear()
@@ -302,6 +331,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="also publish control (the headway the publisher must apply)",
     )
+    parser.add_argument(
+        "--max-sections",
+        type=int,
+        default=TwinConfig.max_sections,
+        metavar="N",
+        help="sections served at once; a new one beyond is refused and counted "
+        f"(default {TwinConfig.max_sections})",
+    )
+    parser.add_argument(
+        "--idle-rounds",
+        type=int,
+        default=TwinConfig.idle_rounds,
+        metavar="R",
+        help="retire a section silent for R rounds of the others (0: never; "
+        f"default {TwinConfig.idle_rounds})",
+    )
+    parser.add_argument(
+        "--inbox",
+        type=int,
+        default=1 << 14,
+        metavar="N",
+        help="samples queued for processing; beyond, dropped and counted (default 16384)",
+    )
     parser.add_argument("--name", default="_twin", help="status key hqm/<name>/status")
     parser.add_argument("--status-interval", type=float, default=1.0, metavar="S")
     parser.add_argument(
@@ -320,15 +372,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     bus.key_expr(args.key, "--key")
+    if not 1 <= args.inbox <= 1 << 24:
+        raise UsageError(f"--inbox: expected 1..{1 << 24}, got {args.inbox}")
     tcfg = load_trainer_config(args.config, args.set)
-    cfg = TwinConfig(trainer=tcfg, seed=args.seed, close_loop=args.close_loop)
+    try:
+        cfg = TwinConfig(
+            trainer=tcfg,
+            seed=args.seed,
+            close_loop=args.close_loop,
+            max_sections=args.max_sections,
+            idle_rounds=args.idle_rounds,
+        )
+    except ValueError as e:
+        raise UsageError(str(e)) from None
     opts = bus.options_from_args(args)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     with bus.open_session(opts) as session:
         svc = TwinService(
-            session, cfg, key_expr=args.key, name=args.name, status_interval_s=args.status_interval
+            session,
+            cfg,
+            key_expr=args.key,
+            name=args.name,
+            status_interval_s=args.status_interval,
+            queue_size=args.inbox,
         ).start()
         print(
             f"hqm twin: serving {args.key} on zenoh ({bus.describe(opts)}); Ctrl-C to stop",

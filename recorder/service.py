@@ -30,9 +30,11 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from hqm_twin.bus.flow import AckPublisher
 from hqm_twin.recorder.writer import (
     DEFAULT_CHUNK_SIZE,
     DEFAULT_FLUSH_INTERVAL_S,
+    MAX_CHANNELS,
     McapRecorder,
     RecorderError,
 )
@@ -214,6 +216,7 @@ class Recorder:
         flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S,
         fifo_capacity: int = FIFO_CAPACITY,
         sim_publish_time: bool = False,
+        max_channels: int = MAX_CHANNELS,
     ) -> None:
         self.session = session
         # publish_time = the simulated time t·dt_s of the payload (ns from the simulation's
@@ -229,6 +232,7 @@ class Recorder:
             attachments=attachments,
             chunk_size=chunk_size,
             flush_interval_s=flush_interval_s,
+            max_channels=max_channels,
         )
         self.tracker = SeqTracker()
         self._twin_meta_given = "hqm.twin" in (metadata or {})
@@ -247,12 +251,14 @@ class Recorder:
         self._wall_s: float | None = None
         self._summary: dict[str, Any] | None = None
         self._lock = threading.Lock()
+        self._ack: AckPublisher | None = None
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> Recorder:
         import zenoh
 
         self._t0 = time.monotonic()
+        self._ack = AckPublisher(self.session, "recorder")  # credit for full-speed producers
         self._subscriber = self.session.declare_subscriber(
             self.key_expr, zenoh.handlers.FifoChannel(self.fifo_capacity)
         )
@@ -288,7 +294,10 @@ class Recorder:
             log.debug("recorder drain ended: %s", e)
 
     def _drain_from(self, handler: Any, write: Any, observe: Any) -> None:
+        ack = self._ack
         for sample in handler:
+            if ack is not None:
+                ack.processed += 1  # counted as taken: a sample that fails is counted too
             try:
                 now = time.time_ns()
                 key = str(sample.key_expr)
@@ -427,6 +436,12 @@ class Recorder:
         self.receiving = False
         if self._drain is not None:
             self._drain.join()
+        if self._ack is not None:
+            try:
+                self._ack.close()
+            except Exception as e:  # the session went away: producers see it go stale
+                log.debug("ack close: %s", e)
+            self._ack = None
         self._stopping.set()
         if self._ticker is not None:
             self._ticker.join()
@@ -455,8 +470,16 @@ class Recorder:
         summary["chunks"] = self.writer.chunks
         summary["messages_in_file"] = self.writer.messages_on_disk
         summary["file_bytes"] = self.path.stat().st_size if self.path.exists() else 0
+        refused = self.writer.refused
+        if refused and not self.error:
+            self.error = (
+                f"channel limit of {self.writer.max_channels} keys reached: {refused} samples "
+                f"on {self.writer.refused_keys} more keys not recorded"
+            )
         summary["error"] = self.error
-        summary["unwritten"] = self.unwritten
+        summary["refused"] = refused
+        summary["refused_keys"] = self.writer.refused_keys
+        summary["unwritten"] = self.unwritten + refused
         summary["sample_errors"] = self.sample_errors
         self._summary = summary
         return summary

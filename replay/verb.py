@@ -30,11 +30,12 @@ import re
 import sys
 import time
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from hqm_twin.bus import session as bus
+from hqm_twin.bus.flow import CreditGate
 from hqm_twin.bus.twin_service import twin_seed
 from hqm_twin.recorder.writer import McapRecorder, versions
 from hqm_twin.replay.info import inspect, render
@@ -57,6 +58,11 @@ def twin_config_of(rec: Recording) -> TwinConfig:
     """The twin that made the recording: its ``hqm.twin`` metadata (``hqm run``, or what a
     live twin announced to ``hqm record``), else the first announcement in the stream."""
     meta = rec.metadata.get("hqm.twin")
+    if (not meta or "config" not in meta) and rec.recovery.tail_cut and not rec.message_count:
+        raise ReplayError(
+            f"{rec.path}: truncated: {rec.recovery.file_size} bytes hold no message and no "
+            f"twin config ({rec.recovery.reason})"
+        )
     if not meta or "config" not in meta:
         meta = _announced(rec)
     if not meta or "config" not in meta:
@@ -82,9 +88,25 @@ def _announced(rec: Recording) -> dict[str, str] | None:
     return None
 
 
-def obs_source(rec: Recording) -> Iterator[tuple[str, bytes]]:
+def obs_source(
+    rec: Recording, join_at: dict[str, int] | None = None
+) -> Iterator[tuple[str, bytes]]:
+    """The recorded obs; with ``join_at``, a section's obs only from the seq at which the live
+    twin joined it (a twin started after its publisher), and none of a section it never
+    answered."""
     for m in rec.messages():
         if m.kind == "obs":
+            if join_at is not None and m.section is not None:
+                at = join_at.get(m.section)
+                if at is None:
+                    continue
+                if at > 0:
+                    try:
+                        seq = json.loads(m.data).get("seq", 0)
+                    except (ValueError, AttributeError):
+                        seq = 0
+                    if isinstance(seq, int) and seq < at:
+                        continue
             yield m.topic, m.data
 
 
@@ -135,6 +157,8 @@ class VerifyResult:
     recovery: str
     complete: bool
     wall_s: float
+    skipped: list[str] = field(default_factory=list)  # unreadable chunks skipped
+    coverage: list[str] = field(default_factory=list)  # sections verified only in part
 
 
 def verify(path: str | Path, config: TwinConfig | None = None) -> VerifyResult:
@@ -142,15 +166,35 @@ def verify(path: str | Path, config: TwinConfig | None = None) -> VerifyResult:
     rec = open_recording(path)
     cfg = config or twin_config_of(rec)
     recorded: dict[str, list[bytes]] = {}
+    join_at: dict[str, int] = {}  # section -> obs seq of the live twin's first answer
+    first_obs: dict[str, int] = {}
     for m in rec.messages():
         if m.kind in TWIN_KINDS:
             recorded.setdefault(m.topic, []).append(m.data)
+        if m.section is None or m.kind not in ("pred", "obs"):
+            continue
+        target = join_at if m.kind == "pred" else first_obs
+        if m.section not in target:
+            try:
+                d = json.loads(m.data)
+                target[m.section] = int(d["obs_seq" if m.kind == "pred" else "seq"])
+            except (ValueError, KeyError, TypeError):
+                pass
+    coverage = []
+    for sec in sorted(first_obs):
+        if sec not in join_at:
+            coverage.append(f"section {sec}: never answered by the live twin; not verified")
+        elif join_at[sec] > first_obs[sec]:
+            coverage.append(
+                f"section {sec}: the live twin joined at obs seq {join_at[sec]} (the recording "
+                f"starts at {first_obs[sec]}); verified from there"
+            )
     replayed: dict[str, list[bytes]] = {}
 
     def sink(k: str, p: bytes) -> None:
         replayed.setdefault(k, []).append(p)
 
-    drive(TwinCore(cfg), obs_source(rec), sink)
+    drive(TwinCore(cfg), obs_source(rec, join_at if coverage else None), sink)
     diff: Difference | None = None
     compared = 0
     topics = sorted(
@@ -159,7 +203,7 @@ def verify(path: str | Path, config: TwinConfig | None = None) -> VerifyResult:
     # a recording cut by kill -9 holds fewer twin outputs than its obs make: compare what it has
     # ... and so does a complete copy that `hqm recover` made of such a recording
     recovered = rec.metadata.get("hqm.recover", {})
-    cut = not rec.complete or recovered.get("source_complete") == "false"
+    cut = not rec.complete or recovered.get("source_complete") == "false" or bool(rec.skipped)
     for topic in topics:
         r, p = recorded.get(topic, []), replayed.get(topic, [])
         n = min(len(r), len(p)) if cut else max(len(r), len(p))
@@ -182,6 +226,8 @@ def verify(path: str | Path, config: TwinConfig | None = None) -> VerifyResult:
         recovery=rec.recovery.describe(),
         complete=rec.complete,
         wall_s=time.perf_counter() - t0,
+        skipped=rec.describe_skipped(),
+        coverage=coverage,
     )
 
 
@@ -253,6 +299,7 @@ def _what_if(
         seed=int(seed) if seed is not None and str(seed).lstrip("-").isdigit() else None,
     )
     summary["whatif_of"] = str(path)
+    summary["skipped_chunks"] = rec.describe_skipped()
     summary["trainer"] = config.trainer.to_dict()
     summary["twin"] = {
         "rejected": dict(core.rejected),
@@ -333,6 +380,7 @@ def publish(
     rules = list(remap)
     pubs: dict[str, Any] = {}
     sent = passes = 0
+    gate = CreditGate(session) if rate is None else None  # at max: paced by consumers' acks
     t0 = time.perf_counter()
     first_sim: float | None = None
     while True:
@@ -362,7 +410,9 @@ def publish(
                     congestion_control=zenoh.CongestionControl.BLOCK,
                 )
                 pubs[key] = pub
-                bus.wait_matching(pub, wait_subscribers_s)
+                matched = bus.wait_matching(pub, wait_subscribers_s)
+                if gate is not None and matched and len(pubs) == 1:
+                    gate.wait_consumers(min(1.0, wait_subscribers_s))
             if rate is not None:
                 lag = (sim_rel - start_offset_s) / rate - (time.perf_counter() - pass_start)
                 if lag > 0:
@@ -373,10 +423,17 @@ def publish(
                         time.sleep(lag)
             if stop is not None and stop.is_set():
                 break
+            if gate is not None:
+                gate.acquire()
             pub.put(m.data)
             sent += 1
         if not loop or (stop is not None and stop.is_set()) or sent == 0:
             break
+    flow: dict[str, Any] = {"paced": False}
+    if gate is not None:
+        gate.drain(timeout_s=60.0)
+        flow = gate.summary()
+        gate.close()
     for p in pubs.values():
         p.undeclare()
     return {
@@ -385,6 +442,9 @@ def publish(
         "passes": passes,
         "wall_s": time.perf_counter() - t0,
         "recovery": rec.recovery.describe(),
+        "skipped": rec.describe_skipped(),
+        "skipped_messages": rec.skipped_messages,
+        "flow": flow,
     }
 
 
@@ -498,6 +558,8 @@ def _config_for(args: argparse.Namespace, rec_path: str) -> TwinConfig:
         close_loop=base.close_loop,
         max_gap_s=base.max_gap_s,
         prefix=base.prefix,
+        max_sections=base.max_sections,
+        idle_rounds=base.idle_rounds,
     )
 
 
@@ -515,9 +577,12 @@ def main(args: argparse.Namespace) -> int:
         r = verify(args.file, cfg)
         if not r.complete:
             print(f"{args.file}: {r.recovery}; verifying what was recovered", file=sys.stderr)
+        for line in r.skipped + r.coverage:
+            print(f"{args.file}: {line}", file=sys.stderr)
         if r.identical:
-            print(f"identical: {r.compared} messages ({r.wall_s:.2f} s)")
-            return 0
+            what = "identical" if not r.skipped else "identical where readable"
+            print(f"{what}: {r.compared} messages ({r.wall_s:.2f} s)")
+            return 0 if not r.skipped else 1
         assert r.difference is not None
         print(f"differs: {r.difference.describe()} (after {r.compared} identical)")
         return 1
@@ -526,6 +591,8 @@ def main(args: argparse.Namespace) -> int:
         s = what_if(args.file, args.out, cfg, force=args.force)
         e = s["error"]
         wr = e["whole_run"]
+        for line in s["skipped_chunks"]:
+            print(f"{args.file}: {line}", file=sys.stderr)
         print(
             f"what-if written to {args.out}: {s['messages'].get('pred', 0)} predictions, "
             f"error whole run {'—' if wr is None else f'{100 * wr:.2f} %'}"
@@ -555,11 +622,23 @@ def main(args: argparse.Namespace) -> int:
                 return 130
             bus.linger()
         loops = f", {s['passes']} passes" if args.loop else ""
+        for line in s["skipped"]:
+            print(f"{args.file}: {line}", file=sys.stderr)
         print(
             f"published {s['sent']} messages on {s['topics']} keys in "
             f"{s['wall_s']:.2f} s{loops} ({s['recovery']})"
         )
-        return 0
+        fl = s["flow"]
+        lost = fl.get("paced") and (
+            fl["outstanding"] > 0 or fl["consumers_lost"] or fl["consumer_dropped"]
+        )
+        if fl.get("paced"):
+            print(
+                f"paced by {fl['consumers']} consumers (window {fl['window']}): outstanding "
+                f"{fl['outstanding']}, consumers lost {fl['consumers_lost']}, dropped by "
+                f"consumers {fl['consumer_dropped']}"
+            )
+        return 1 if s["skipped"] or lost else 0
     raise UsageError("give one of --verify, --out, --publish, --info")
 
 
