@@ -73,6 +73,8 @@ def inspect(path: str | Path) -> dict[str, Any]:
         damage = str(e).removeprefix(f"{p}: ")
     rc = rec.recovery
     reason = rc.reason
+    if not damage and rec.skipped:  # the reader skipped unreadable chunks and went on
+        damage = "; ".join(rec.describe_skipped())
     if damage or (reason and ("corrupt" in reason or "invalid" in reason)):
         state = "damaged"
     elif rec.complete:
@@ -178,7 +180,7 @@ def render(info: dict[str, Any]) -> str:
             + "; `hqm recover` writes a complete copy"
         )
     else:
-        st = f"damaged: {info['problem']}; {info['messages']:,} messages read before it"
+        st = f"damaged: {info['problem']}; {info['messages']:,} messages in the file"
     row("state", st)
     row("size", _bytes(info["bytes"]))
     row("library", info["library"] or "—")

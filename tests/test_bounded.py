@@ -120,7 +120,7 @@ def test_live_twin_under_junk_sections_stays_bounded() -> None:
 
         assert status.wait(counted, timeout=60)
         st = next(x for _, p in status.samples if (x := decode(p)).received == total)
-        n_pubs = len(svc._pubs)  # declared publishers: status only
+        n_pubs = len(svc._pubs)  # declared publishers: status and announce only
         summary = svc.stop()
         col.close()
         status.close()
@@ -128,7 +128,7 @@ def test_live_twin_under_junk_sections_stays_bounded() -> None:
     assert st.rejected.get("section_cap", 0) > 0
     assert st.events.get("retired", 0) > 0
     assert st.accepted + sum(st.rejected.values()) == total
-    assert n_pubs == 1  # no zenoh publisher per section, only status
+    assert n_pubs == 2  # no zenoh publisher per section: only status and announce
     assert summary["dropped"] == 0
     assert [decode(p).obs_seq for p in col.of("/pred")] == list(range(len(real)))
 
