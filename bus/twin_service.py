@@ -19,6 +19,10 @@ Never stalling zenoh: samples arrive through a callback that only appends to a b
 is dropped and counted (``overflow`` in status' ``rejected`` and in the summary; the verb then
 exits 1): zenoh's receive thread never waits on the twin, so zenoh never closes the link
 ("Unable to push non droppable network message ... Closing transport") behind our back.
+Credit: the service acknowledges every sample it has handled on ``hqm-flow/<id>``
+(:class:`~hqm_twin.bus.flow.AckPublisher`), so producers at full speed keep a bounded window
+against it and the inbox does not overflow (bus/flow.py has the protocol). Outputs go out as
+plain session puts: no zenoh publisher is kept per section.
 If the processing loop itself dies (it should not: :meth:`TwinCore.handle` turns any exception
 into a counted ``internal`` rejection), one last status carries ``events.loop_failed = 1``, the
 ticker stops (no frozen counters) and ``hqm twin`` exits 1.
@@ -39,6 +43,7 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 from hqm_twin.bus import session as bus
+from hqm_twin.bus.flow import AckPublisher
 from hqm_twin.twin.config_file import load_trainer_config
 from hqm_twin.twin.core import TwinConfig, TwinCore, drive
 from hqm_twin.twin.errors import HqmError, UsageError
@@ -53,6 +58,12 @@ def hqm_version() -> str:
         return importlib.metadata.version("hqm-twin")
     except importlib.metadata.PackageNotFoundError:  # pragma: no cover - a bare checkout
         return "unknown"
+
+
+def _block() -> Any:
+    import zenoh
+
+    return zenoh.CongestionControl.BLOCK
 
 
 class _Locked:
@@ -107,6 +118,8 @@ class TwinService:
         # the latest snapshot of each section served, answered on <prefix>/*/state queries
         self._latest_state: dict[str, bytes] = {}
         self._state_queryable: Any = None
+        self._block = _block()
+        self._ack: AckPublisher | None = None
         self.dropped = 0  # samples refused because the inbox was full (overflow)
         self._inbox: deque[tuple[str, bytes]] = deque()
         self._cv = threading.Condition()
@@ -128,8 +141,18 @@ class TwinService:
     def _sink(self, key: str, payload: bytes) -> None:
         if key.endswith("/state"):  # before the put: whoever saw it can query it
             self._latest_state[key] = payload
-        self._publisher(key).put(payload)
+        # A plain session put: no declared publisher per section, so nothing per section
+        # lives in zenoh (sections come and go; zenoh 1.10 mis-routes samples once a session
+        # has declared and undeclared ~65k publishers). It costs ~0.5 µs more than a
+        # declared publisher's put.
+        self.session.put(key, payload, congestion_control=self._block)
         self.published += 1
+        if self.core.retired:
+            # no per-section zenoh resources to release; a retired section's latest snapshot
+            # goes (it is no longer served, and the held snapshots stay bounded)
+            for name in self.core.retired:
+                self._latest_state.pop(key_of(name, "state", self.core.cfg.prefix), None)
+            self.core.retired.clear()
 
     def _answer_state(self, query: Any) -> None:
         """A ``get`` on ``hqm/<section>/state`` (wildcards allowed): the latest snapshot of
@@ -259,6 +282,7 @@ class TwinService:
             run_id, seq = skip[o.section]
             if o.run_id == run_id and o.seq <= seq:
                 self.skipped += 1
+                self._acked()  # handled by catch-up: processed, as flow control counts it
                 return False
             del skip[o.section]
             return True
@@ -285,6 +309,7 @@ class TwinService:
         self._announce_key = key_of(self.name, "announce", prefix)
         self._announce_pub = self._publisher(self._announce_key)
         self._queryable = self.session.declare_queryable(self._announce_key, self._on_query)
+        self._ack = AckPublisher(self.session, "twin")  # credit for producers at full speed
         self._sub = self.session.declare_subscriber(self.key_expr, self._on_sample)
         self.publish_announcement()  # config, seed and version, for the recorders
         self.publish_status()  # a status with nothing received says "I am up"
@@ -298,13 +323,17 @@ class TwinService:
         try:
             if self._catch_up is not None:
                 done = self._catch_up(self)
-                drive(self._locked, self._resumed_source(done), self._sink)
+                drive(self._locked, self._resumed_source(done), self._sink, self._acked)
                 return
-            drive(self._locked, self._source(), self._sink)
+            drive(self._locked, self._source(), self._sink, self._acked)
         except BaseException as e:  # reported by status, stop() and the exit status
             self.error = e
             log.exception("twin loop failed")
             self.publish_status()
+
+    def _acked(self) -> None:
+        self._ack.processed += 1
+        self._ack.dropped = self.dropped
 
     @property
     def failed(self) -> bool:
@@ -330,6 +359,10 @@ class TwinService:
         if self._queryable is not None:
             self._queryable.undeclare()
             self._queryable = None
+        if self._ack is not None:
+            self._ack.dropped = self.dropped
+            self._ack.close()
+            self._ack = None
         for p in self._pubs.values():
             p.undeclare()
         self._pubs.clear()
@@ -406,6 +439,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="S",
         help="a state snapshot per section every S simulated seconds (0: none)",
     )
+    parser.add_argument(
+        "--max-sections",
+        type=int,
+        default=TwinConfig.max_sections,
+        metavar="N",
+        help="sections served at once; a new one beyond is refused and counted "
+        f"(default {TwinConfig.max_sections})",
+    )
+    parser.add_argument(
+        "--idle-rounds",
+        type=int,
+        default=TwinConfig.idle_rounds,
+        metavar="R",
+        help="retire a section silent for R rounds of the others (0: never; "
+        f"default {TwinConfig.idle_rounds})",
+    )
+    parser.add_argument(
+        "--inbox",
+        type=int,
+        default=1 << 14,
+        metavar="N",
+        help="samples queued for processing; beyond, dropped and counted (default 16384)",
+    )
     parser.add_argument("--name", default="_twin", help="status key hqm/<name>/status")
     parser.add_argument("--status-interval", type=float, default=1.0, metavar="S")
     parser.add_argument(
@@ -422,12 +478,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> TwinConfig:
-    """The TwinConfig ``hqm twin`` runs with these flags."""
+    """The TwinConfig ``hqm twin`` runs with these flags (validated once, here)."""
     tcfg = load_trainer_config(args.config, args.set)
     snap = getattr(args, "snapshot_s", 60.0)
     if not (snap >= 0 and snap < float("inf")):
         raise UsageError(f"--snapshot-s: expected S >= 0, got {snap}")
-    return TwinConfig(trainer=tcfg, seed=args.seed, close_loop=args.close_loop, snapshot_s=snap)
+    try:
+        return TwinConfig(
+            trainer=tcfg,
+            seed=args.seed,
+            close_loop=args.close_loop,
+            max_sections=getattr(args, "max_sections", TwinConfig.max_sections),
+            idle_rounds=getattr(args, "idle_rounds", TwinConfig.idle_rounds),
+            snapshot_s=snap,
+        )
+    except ValueError as e:
+        raise UsageError(str(e)) from None
 
 
 def main(
@@ -437,6 +503,8 @@ def main(
     """``hqm twin``; ``catch_up`` is what ``--resume`` passes (see hqm_twin.twin_verb)."""
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     bus.key_expr(args.key, "--key")
+    if not 1 <= args.inbox <= 1 << 24:
+        raise UsageError(f"--inbox: expected 1..{1 << 24}, got {args.inbox}")
     cfg = config_from_args(args)
     opts = bus.options_from_args(args)
     stop = threading.Event()
@@ -444,7 +512,12 @@ def main(
         signal.signal(sig, lambda *_: stop.set())
     with bus.open_session(opts) as session:
         svc = TwinService(
-            session, cfg, key_expr=args.key, name=args.name, status_interval_s=args.status_interval
+            session,
+            cfg,
+            key_expr=args.key,
+            name=args.name,
+            status_interval_s=args.status_interval,
+            queue_size=args.inbox,
         ).start(catch_up)
         print(
             f"hqm twin: serving {args.key} on zenoh ({bus.describe(opts)}); Ctrl-C to stop",

@@ -20,12 +20,14 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import threading
 import time
 from collections import Counter
 from pathlib import Path
 from typing import Any
 
+from hqm_twin.bus.flow import DEFAULT_WINDOW
 from hqm_twin.bus.session import (
     add_zenoh_args,
     describe,
@@ -102,6 +104,12 @@ class ControlInbox:
 
     def close(self) -> None:
         self.subscriber.undeclare()
+
+
+def unique_run_id(section: str, seed: int) -> str:
+    """A run id no rerun of the same command repeats (scenario and seed stay readable in it;
+    they are in every obs' section and in the recording's metadata as well)."""
+    return f"{section}-s{seed}-{os.urandom(3).hex()}"
 
 
 def wait_for_subscribers(publisher: Any, timeout_s: float) -> bool:
@@ -248,7 +256,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="FACTOR",
         help="pace at FACTOR x real time (default: as fast as possible)",
     )
-    parser.add_argument("--run-id", default=None, help="run id (default <section>-s<seed>)")
+    parser.add_argument(
+        "--run-id",
+        default=None,
+        help="run id (default <section>-s<seed>-<6 random hex>: a rerun is a new run)",
+    )
     parser.add_argument(
         "--no-control", action="store_true", help="ignore control messages (open loop)"
     )
@@ -269,6 +281,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fcd", action="store_true", help="with --sumo-dir: SUMO's fcd.xml")
     parser.add_argument(
         "--tripinfo", action="store_true", help="with --sumo-dir: SUMO's tripinfo.xml"
+    )
+    parser.add_argument(
+        "--flow-window",
+        type=int,
+        default=DEFAULT_WINDOW,
+        metavar="N",
+        help="at full speed: at most N samples ahead of the slowest acknowledging consumer "
+        f"(bus/flow.py; default {DEFAULT_WINDOW}; 0 = unpaced)",
     )
     parser.add_argument(
         "--synthetic",
@@ -297,6 +317,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     check_realtime(args.realtime)
+    if not 0 <= args.flow_window <= 1_000_000:
+        raise UsageError(f"--flow-window: expected 0..1000000, got {args.flow_window}")
     if args.synthetic is not None:
         return int(synthetic_main(args) or 0)
     from rich.console import Console
@@ -318,7 +340,7 @@ def main(args: argparse.Namespace) -> int:
             realtime=args.realtime,
             control=not args.no_control,
             progress=not args.no_progress and console.is_terminal,
-            run_id=args.run_id,
+            run_id=args.run_id or unique_run_id(scenario.section, scenario.seed),
             wait_subscribers_s=args.wait_subscribers,
             ready_key=args.ready_key,
             sumo_dir=args.sumo_dir,
