@@ -37,9 +37,9 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from hqm_twin.publishers.scenario import Road
+from hqm_twin.publishers.scenario import CAV_SRC_M, Road
 
-SRC_M = 200.0  # length of each departure edge
+SRC_M = CAV_SRC_M  # length of each departure edge (a hard platoon must fit on cav_src)
 SECTION_EDGES = ("sec", "bn")  # plus the internal edges of junction "drop"
 DROP_NODE = "drop"
 ROUTE_HUMAN = ("hum_src", "approach", "sec", "bn", "down")

@@ -34,6 +34,14 @@ Example (all keys; every key but ``section`` has the default shown)::
     [cav]
     tau_s = 0.5                   # in-platoon headway of the CAV car-following model [s]
     speed_dev = 0.0               # CAV desired-speed spread (0 keeps platoons together)
+    platoons = "soft"             # "hard": SUMO's CACC, one lane, no lane changes, inserted
+                                  # as one string; needs step_s <= 0.1 (CACC's gains are per
+                                  # 0.1-s step). "soft": Krauss, any free lane (the first
+                                  # build's platoons). The shipped scenarios say "hard".
+    lane = 1                      # hard only: the platoons' lane, 0 = the ending (rightmost)
+                                  # lane; must continue through the drop:
+                                  # lanes_up - lanes_down <= lane <= lanes_up - 1
+                                  # (default: lanes_up - lanes_down, next to the ending lane)
 
     [human]
     tau_s = 1.0                   # SUMO defaults for passenger cars
@@ -105,6 +113,32 @@ class VClass:
     speed_dev: float = 0.1
 
 
+PLATOON_KINDS = ("hard", "soft")
+HARD_STEP_MAX_S = 0.1  # SUMO's CACC law is tuned per 0.1-s step (0.5 s: hundreds of collisions)
+# hard platoons: CACC minGap and the slack added to each member's insertion gap [m]
+CACC_MIN_GAP_M = 2.0
+INSERT_SLACK_M = 0.5
+CAV_SRC_M = 200.0  # the CAV departure edge (publishers/network.SRC_M; the string must fit)
+VEH_LENGTH_M = 5.0
+
+
+@dataclass(frozen=True)
+class Platoons:
+    """How CAV platoons travel: ``kind`` "hard" (CACC string in ``lane``) or "soft"."""
+
+    kind: str = "soft"
+    lane: int = 1
+
+    @property
+    def hard(self) -> bool:
+        return self.kind == "hard"
+
+
+def platoon_spacing_m(tau_s: float, v_ms: float) -> float:
+    """Front-to-front spacing of a hard platoon's members at speed ``v_ms``."""
+    return VEH_LENGTH_M + CACC_MIN_GAP_M + tau_s * v_ms + INSERT_SLACK_M
+
+
 @dataclass(frozen=True)
 class Scenario:
     section: str
@@ -115,6 +149,7 @@ class Scenario:
     demand: Demand = field(default_factory=Demand)
     cav: VClass = field(default_factory=lambda: VClass(tau_s=0.5, speed_dev=0.0))
     human: VClass = field(default_factory=VClass)
+    platoons: Platoons = field(default_factory=Platoons)
     profile_kmh: tuple[tuple[float, float], ...] = ((0.0, 100.0),)
     step_s: float = 0.5
     dt_s: float = 1.0
@@ -287,7 +322,7 @@ _TOP = {"section", "duration_s", "seed", "headway_s"}
 _TABLES: dict[str, set[str]] = {
     "road": {f for f in Road.__dataclass_fields__},
     "demand": {f for f in Demand.__dataclass_fields__},
-    "cav": {"tau_s", "speed_dev"},
+    "cav": {"tau_s", "speed_dev", "platoons", "lane"},
     "human": {"tau_s", "speed_dev"},
     "speed": {"profile_kmh"},
     "sim": {"step_s", "dt_s"},
@@ -383,6 +418,21 @@ def from_dict(d: dict[str, Any], *, source_text: str = "", source: str = "") -> 
         )
 
     cav, human = vclass("cav", dflt.cav), vclass("human", dflt.human)
+    ct = _table(d, "cav")
+    kind = ct.get("platoons", "soft")
+    if kind not in PLATOON_KINDS:
+        raise ScenarioError("cav.platoons", f"expected one of {PLATOON_KINDS}, got {kind!r}")
+    lane_lo, lane_hi = road.lanes_up - road.lanes_down, road.lanes_up - 1
+    lane = _int("cav.lane", ct.get("lane", lane_lo), ge=0, le=7)
+    if not lane_lo <= lane <= lane_hi:
+        raise ScenarioError(
+            "cav.lane",
+            f"out of range: {lane} (the lanes that continue through the drop are "
+            f"{lane_lo}..{lane_hi}; 0 = the rightmost, ending lane)",
+        )
+    if "lane" in ct and kind != "hard":
+        raise ScenarioError("cav.lane", 'only meaningful with platoons = "hard"')
+    platoons = Platoons(kind=kind, lane=lane)
     sp = _table(d, "speed")
     profile = _profile(sp["profile_kmh"]) if "profile_kmh" in sp else dflt.profile_kmh
     sm = _table(d, "sim")
@@ -401,6 +451,22 @@ def from_dict(d: dict[str, Any], *, source_text: str = "", source: str = "") -> 
         )
     if human.tau_s < step:
         raise ScenarioError("human.tau_s", f"impossible: {human.tau_s} s below step_s {step} s")
+    if platoons.hard:
+        if step > HARD_STEP_MAX_S + 1e-9:
+            raise ScenarioError(
+                "sim.step_s",
+                f'impossible: {step} s with platoons = "hard" (SUMO\'s CACC is written for '
+                f"steps <= {HARD_STEP_MAX_S} s; at 0.5 s it collides)",
+            )
+        v_max = max(v for _t, v in profile) / 3.6
+        need = (demand.platoon_size - 1) * platoon_spacing_m(cav.tau_s, v_max) + VEH_LENGTH_M
+        if need > CAV_SRC_M - 1.0:
+            raise ScenarioError(
+                "demand.platoon_size",
+                f"impossible: a hard platoon of {demand.platoon_size} at "
+                f"{v_max * 3.6:.0f} km/h needs {need:.0f} m, the CAV departure edge is "
+                f"{CAV_SRC_M:.0f} m (fewer members, a smaller cav.tau_s, or soft platoons)",
+            )
     duration = _top("duration_s", d.get("duration_s", dflt.duration_s), dt)
     seed = _top("seed", d.get("seed", dflt.seed), dt)
     headway = _top("headway_s", d.get("headway_s", dflt.headway_s), dt)
@@ -413,6 +479,7 @@ def from_dict(d: dict[str, Any], *, source_text: str = "", source: str = "") -> 
         demand=demand,
         cav=cav,
         human=human,
+        platoons=platoons,
         profile_kmh=profile,
         step_s=step,
         dt_s=dt,

@@ -10,8 +10,10 @@ as ``sumo.sumocfg`` with relative paths (``sumo --save-configuration``), so
 
 shows the run's road and demand, and ``sumo -c`` runs them to the same vehicles. What the file
 cannot hold is said in a comment at its top: the platoon headway controller and a changing
-free-flow speed act through libsumo during the run (a scenario with Δ = 0 and one speed, the
-shipped ``stationary``, is reproduced exactly).
+free-flow speed act through libsumo during the run, and so does a hard platoon's
+laneChangeMode 0 (set on every CAV at departure; SUMO has no route-file attribute for it).
+A scenario with soft platoons, Δ = 0 and one speed is reproduced exactly; a hard-platoon run
+is not (its CAVs are left to the vType's lane-change parameters).
 """
 
 from __future__ import annotations
@@ -93,7 +95,13 @@ def write_config(cmd: Sequence[str], scenario: Scenario, path: Path) -> None:
         f"{scenario.duration_s:g} s. Open with: sumo-gui -c {path.name}. This file holds the road "
         f"and the demand of the run; the platoon headway controller (headway "
         f"{scenario.headway_s:g} s at the start) and the free-flow speed profile act through "
-        f"libsumo during the run and are not in it. -->\n"
+        f"libsumo during the run and are not in it"
+        + (
+            ", nor is the laneChangeMode 0 the run sets on every CAV (hard platoons)"
+            if scenario.platoons.hard
+            else ""
+        )
+        + ". -->\n"
     )
     head, sep, rest = text.partition("?>\n")
     path.write_text(head + sep + note + rest if sep else note + text)

@@ -2,8 +2,8 @@
 
 ``Testbed(scenario)`` is a context manager that owns the (one per process) libsumo
 simulation: it builds the net (:mod:`hqm_twin.publishers.network`), draws the demand
-(:mod:`hqm_twin.publishers.demand`), starts SUMO at ``step_s`` (0.5 s) sub-steps and, per publish
-step of ``dt_s`` (1 s), returns one :class:`hqm_twin.twin.messages.Obs`.
+(:mod:`hqm_twin.publishers.demand`), starts SUMO at ``step_s`` sub-steps (0.1 s for hard
+platoons) and, per publish step of ``dt_s`` (1 s), returns one :class:`hqm_twin.twin.messages.Obs`.
 
 Counting (exact bookkeeping). A vehicle is *on the section* while its front is on a lane
 of ``sec``, of the lane-drop junction's internal edges, or of ``bn`` (see
@@ -12,7 +12,7 @@ every publish step (every sub-step if dt > 1 s, so that no vehicle can cross the
 section unseen); a vehicle is *in* at the first reading that finds it on the section and
 *out* at the first that does not any more (it went on to ``down``, or was teleported
 away); entry and exit times in :meth:`Testbed.outcomes` have that resolution (1 s). The
-lane-drop passing times are read every 0.5-s sub-step. Step t covers simulated time
+lane-drop passing times are read every sub-step. Step t covers simulated time
 (t·dt, (t+1)·dt]; obs.t = t starts at 0.
 
 - ``a(t)``: non-CAVs in during step t; ``m(t)``: non-CAVs on the section at its end.
@@ -39,10 +39,21 @@ from ``control`` messages) acts on the platoons still upstream. A platoon's pass
 is the first instant one of its members is past the lane drop, so measured head-to-head
 gaps between consecutive platoons are ≥ Δ up to the 0.5-s sub-step and the car following.
 Δ = 0 switches the regulation off (all platoons at the free-flow speed).
+
+Hard platoons (``[cav] platoons = "hard"``, see :mod:`hqm_twin.publishers.demand`): every CAV
+gets laneChangeMode 0 at departure (no lane change of its own, so members keep their lane
+and order), the guideline speed caps only the platoon's front member (CACC followers keep
+their own free speed and track it; capping them all disables CACC's gap closing), and the
+whole platoon is released when its first member passes the lane drop (else the released
+front runs away from the still-capped members and the string breaks). SUMO also checks
+collisions on junctions (``--collision.check-junctions``). :meth:`Testbed.platoon_check`
+reads the formation of the platoons before the lane drop (one lane, consecutive, in order,
+at the gap) from SUMO's per-step lane lists.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 import shutil
 import tempfile
@@ -59,6 +70,25 @@ from hqm_twin.twin.messages import Obs
 
 _ACTIVE: list[Testbed] = []
 QUEUE_SPEED_SHARE = 0.6  # a step "has a queue" when sec's mean speed is below 60 % of v_free
+# a hard platoon's pair is "at the gap" when |gap - (minGap + tau v)| <= max(1 m, 0.3 s * v)
+GAP_TOL_M = 1.0
+GAP_TOL_S = 0.3
+
+
+@dataclass(frozen=True)
+class Formation:
+    """One platoon with >= 2 members on ``sec`` (before the lane drop), at one step."""
+
+    k: int
+    members: int  # members on sec
+    one_lane: bool
+    consecutive: bool  # no other vehicle between them in that lane, and in member order
+    worst_gap_err_m: float  # max |gap - (minGap + tau v)| over consecutive pairs (nan if split)
+    at_gap: bool
+
+    @property
+    def ok(self) -> bool:
+        return self.one_lane and self.consecutive and self.at_gap
 
 
 @dataclass(frozen=True)
@@ -379,6 +409,8 @@ class Testbed:
         return d if d >= 0 else None
 
     def _on_depart(self, vid: str, now: float) -> None:
+        if self.scenario.platoons.hard:
+            self._lib.vehicle.setLaneChangeMode(vid, 0)
         _, k, _ = _parse_vid(vid)
         p = self._platoons[k]
         if p.departed_s is None:
@@ -396,9 +428,11 @@ class Testbed:
         p = self._platoons[k]
         if p.passed_s is None:
             p.passed_s = now
-        if vid in self._regulated:
-            self._regulated.discard(vid)
-            self._lib.vehicle.setMaxSpeed(vid, demand_mod.MAX_SPEED_MS)
+        # hard platoons: release the whole string when its first member passes
+        for m in p.members if self.scenario.platoons.hard else (vid,):
+            if m in self._regulated:
+                self._regulated.discard(m)
+                self._lib.vehicle.setMaxSpeed(m, demand_mod.MAX_SPEED_MS)
 
     def _regulate(self, now: float, only: _Platoon | None = None) -> None:
         """Refresh targets and guideline speeds of the platoons still upstream."""
@@ -440,9 +474,44 @@ class Testbed:
                 continue
             left = target - now
             v = v_free if left <= 1e-6 else min(v_free, max(1.0, d / left))
-            for vid in members:
+            # hard platoons: only the front member is capped, CACC spaces the others
+            for vid in members[:1] if self.scenario.platoons.hard else members:
                 lib.vehicle.setMaxSpeed(vid, v)
                 self._regulated.add(vid)
+
+    # ------------------------------------------------------------------ formation
+    def platoon_check(self) -> list[Formation]:
+        """The formation, now, of every platoon with >= 2 members on ``sec``."""
+        lib = self._lib
+        tau = self.scenario.cav.tau_s
+        seen: dict[int, list[tuple[int, int, int, float, str]]] = {}
+        for i in range(self.scenario.road.lanes_up):
+            ids = lib.lane.getLastStepVehicleIDs(f"sec_{i}")
+            order = sorted(((lib.vehicle.getLanePosition(v), v) for v in ids), reverse=True)
+            for rank, (pos, vid) in enumerate(order):
+                if vid[0] == "p":
+                    _, k, j = _parse_vid(vid)
+                    seen.setdefault(k, []).append((i, rank, j, pos, vid))
+        out: list[Formation] = []
+        for k, ms in sorted(seen.items()):
+            if len(ms) < 2:
+                continue
+            one_lane = len({m[0] for m in ms}) == 1
+            ms.sort(key=lambda m: (m[0], m[1]))
+            ranks, js = [m[1] for m in ms], [m[2] for m in ms]
+            consecutive = one_lane and ranks == list(range(ranks[0], ranks[0] + len(ms)))
+            consecutive = consecutive and js == list(range(js[0], js[0] + len(ms)))
+            worst, at_gap = math.nan, False
+            if consecutive:
+                worst, at_gap = 0.0, True
+                for (_, _, _, pa, _), (_, _, _, pb, vb) in itertools.pairwise(ms):
+                    v = lib.vehicle.getSpeed(vb)
+                    gap = pa - demand_mod.VEH_LENGTH_M - pb
+                    err = abs(gap - lib.vehicle.getMinGap(vb) - tau * v)
+                    worst = max(worst, err)
+                    at_gap = at_gap and err <= max(GAP_TOL_M, GAP_TOL_S * v)
+            out.append(Formation(k, len(ms), one_lane, consecutive, worst, at_gap))
+        return out
 
     # ------------------------------------------------------------------ results
     def on_section(self) -> dict[str, float]:
@@ -516,6 +585,8 @@ def sumo_command(
         "--no-warnings", "true",
         "--xml-validation", "never",
     ]  # fmt: skip
+    if scenario.platoons.hard:
+        cmd += ["--collision.check-junctions", "true"]
     if additional:
         cmd += ["--additional-files", ",".join(additional)]
     return cmd

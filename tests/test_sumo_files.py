@@ -23,13 +23,19 @@ def trips(path: Path) -> list[tuple[str, str, str]]:
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("sumo") / "run"
+    # soft platoons: a hard platoon's laneChangeMode 0 is set through libsumo at departure,
+    # which a bare `sumo -c sumo.sumocfg` cannot repeat (see publishers/sumo_files.py)
+    base = tmp_path_factory.mktemp("sumo")
+    scen = base / "soft.toml"
+    scen.write_text('section = "stationary"\n[cav]\nplatoons = "soft"\n[sim]\nstep_s = 0.5\n')
+    out = base / "run"
     p = subprocess.run(
-        [*HQM, "run", "--duration", "240", "--tripinfo", "--no-rrd", "--quiet", "--out", str(out)],
+        [*HQM, "run", "--scenario", str(scen), "--duration", "240", "--tripinfo", "--no-rrd",
+         "--quiet", "--out", str(out)],
         capture_output=True,
         text=True,
         timeout=300,
-    )
+    )  # fmt: skip
     assert p.returncode == 0, p.stdout + p.stderr
     return out
 

@@ -24,6 +24,14 @@ def test_shipped_scenarios_load_with_the_paper_figures() -> None:
     assert ns.speed_kmh(3600) == pytest.approx(80)
     assert ns.speed_kmh(7200) == pytest.approx(60)
     assert ns.speed_kmh(9000) == pytest.approx(60)
+    # hard platoons by default in every shipped scenario (and the three in more/), at 0.1 s
+    more = sorted((Path(st.source).parent / "more").glob("*.toml"))
+    assert len(more) == 3
+    for sc in [st, ns, *map(load_scenario, more)]:
+        assert (sc.platoons.kind, sc.platoons.lane, sc.step_s) == ("hard", 1, 0.1), sc.source
+    # a file without the key keeps the first build's soft platoons
+    old = parse_scenario('section = "old"\n')
+    assert (old.platoons.kind, old.step_s) == ("soft", 0.5)
 
 
 def test_load_by_path_and_overrides(tmp_path: Path) -> None:
@@ -68,6 +76,25 @@ def test_load_by_path_and_overrides(tmp_path: Path) -> None:
             'section = "x"\n[speed]\nprofile_kmh = [[0, -1]]\n',
             "speed.profile_kmh[0][1]",
             "out of range",
+        ),
+        ('section = "x"\n[cav]\nplatoons = "rigid"\n', "cav.platoons", "expected one of"),
+        ('section = "x"\n[cav]\nplatoons = "hard"\n', "sim.step_s", "impossible"),
+        (
+            'section = "x"\n[cav]\nplatoons = "hard"\nlane = 0\n[sim]\nstep_s = 0.1\n',
+            "cav.lane",
+            "out of range",
+        ),
+        (
+            'section = "x"\n[cav]\nplatoons = "hard"\nlane = 3\n[sim]\nstep_s = 0.1\n',
+            "cav.lane",
+            "out of range",
+        ),
+        ('section = "x"\n[cav]\nlane = 1\n', "cav.lane", "only meaningful"),
+        (
+            'section = "x"\n[demand]\nplatoon_size = 12\n[cav]\nplatoons = "hard"\n'
+            "[sim]\nstep_s = 0.1\n",
+            "demand.platoon_size",
+            "departure edge",
         ),
         ('section = "a b"\n', "section", "expected 1-64"),
         ("duration_s = 60\n", "section", "missing"),

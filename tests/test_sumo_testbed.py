@@ -6,6 +6,7 @@ Each shipped scenario runs for 10 simulated minutes (about 1-2 s of wall time ea
 from __future__ import annotations
 
 import itertools
+import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import numpy as np
@@ -212,3 +213,38 @@ def test_a_shorter_run_is_the_beginning_of_a_longer_one() -> None:
         short = [o.encode() for o in tb]
     assert len(short) == 150 and short == long[:150]
     assert any(b'"b":10' in o for o in long[:150])  # platoons arrived in the prefix
+
+
+def _hard_run(tmp_path: Path, headway_s: float, duration_s: float = 300.0) -> tuple:
+    """A short stationary run with SUMO's lane-change output; per-step formations."""
+    sc = load_scenario("stationary").with_overrides(duration_s=duration_s, headway_s=headway_s)
+    assert sc.platoons.hard and sc.step_s == 0.1
+    lc = tmp_path / "lanechanges.xml"
+    forms = []
+    with Testbed(sc, sumo_args=["--lanechange-output", str(lc)]) as tb:
+        for _ in tb:
+            forms += tb.platoon_check()
+        s = tb.summary()
+        passed = len(tb.platoon_passing_times())
+    changes = [
+        el.attrib for _e, el in ET.iterparse(lc) if el.tag == "change"
+    ]  # SUMO's own record of every lane change
+    return forms, s, passed, changes
+
+
+@pytest.mark.parametrize("headway_s", [0.0, 8.0])
+def test_hard_platoons_stay_whole_in_one_lane_with_nobody_between(
+    tmp_path: Path, headway_s: float
+) -> None:
+    """Integrity: in >= 99 % of the steps where >= 2 members of a platoon are on ``sec``
+    (before the lane drop) they are in one lane, consecutive, in order and at the gap.
+    Lane discipline: SUMO's lane-change output has no CAV change, and no other vehicle is
+    ever between two members on ``sec`` (per-step lane lists). Regulated too (Δ = 8 s:
+    the leader-only cap and the whole-platoon release)."""
+    forms, s, passed, changes = _hard_run(tmp_path, headway_s)
+    assert s["collisions"] == 0 and s["teleports"] == 0
+    assert passed >= 5 and len(forms) > 200
+    assert sum(f.ok for f in forms) / len(forms) >= 0.99
+    assert all(f.one_lane and f.consecutive for f in forms)
+    assert [c for c in changes if c["id"].startswith("p")] == []
+    assert any(c["id"].startswith("h") for c in changes)  # humans do merge across them
