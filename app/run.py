@@ -61,6 +61,7 @@ class RunOptions:
     trainer: TrainerConfig = field(default_factory=TrainerConfig)
     twin_seed: int = 1
     close_loop: bool = False
+    decision: str = "guarded"  # TwinConfig.decision: "guarded" or "closed_form"
     headway_s: float | None = None
     rrd: bool = True
     viewer: str | None = None  # None, "spawn", "serve-web" or "connect"
@@ -262,7 +263,12 @@ def _run(
     stop_event: threading.Event | None,
 ) -> dict[str, Any]:
     mcap_path, rrd_path, summary_path = work / "run.mcap", work / "run.rrd", work / "summary.json"
-    twin_cfg = TwinConfig(trainer=opts.trainer, seed=opts.twin_seed, close_loop=opts.close_loop)
+    twin_cfg = TwinConfig(
+        trainer=opts.trainer,
+        seed=opts.twin_seed,
+        close_loop=opts.close_loop,
+        decision=opts.decision,
+    )
     steps = round(scen.duration_s / scen.dt_s)
     run_id = opts.run_id or f"{scen.name}-s{scen.seed}"
     section = scen.section
@@ -549,7 +555,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--close-loop",
         action="store_true",
-        help="the twin's Δ* drives the publisher's headway controller",
+        help="the twin's decision drives the publisher's headway controller",
+    )
+    parser.add_argument(
+        "--decision",
+        choices=("guarded", "closed_form"),
+        default="guarded",
+        help="guarded (default): apply Δ* only when the twin is sure, else 0, and say why in "
+        "policy; closed_form: Δ* as computed (the first build's)",
     )
     parser.add_argument(
         "--realtime",
@@ -597,6 +610,7 @@ def main(args: argparse.Namespace) -> int:
         trainer=load_trainer_config(args.config, args.set),
         twin_seed=args.twin_seed,
         close_loop=args.close_loop,
+        decision=args.decision,
         headway_s=args.headway,
         rrd=not args.no_rrd,
         viewer=args.viewer,

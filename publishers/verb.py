@@ -175,6 +175,8 @@ def publish(
                         else:
                             time.sleep(wait)
             summary = tb.summary()
+            # the measured head-to-head gaps of the platoons at the lane drop come from these
+            summary["platoon_passing_s"] = tb.platoon_passing_times()
     except KeyboardInterrupt:
         interrupted = True
         summary = {}

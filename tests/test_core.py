@@ -120,12 +120,36 @@ def test_sections_are_independent() -> None:
 
 
 def test_close_loop_publishes_control() -> None:
-    out = feed(TwinCore(TwinConfig(close_loop=True)), clean_stream(20))
+    # the first build's decision: control carries the closed form (policy v1)
+    out = feed(TwinCore(TwinConfig(close_loop=True, decision="closed_form")), clean_stream(20))
     ctl = [decode(p) for k, p in out if k == "hqm/s1/control"]
     pol = decoded(out, "policy")
     assert len(ctl) == 20
     assert [c.headway_s for c in ctl] == [p.delta_star_s for p in pol]
     assert all(c.source == "twin" for c in ctl)
+    assert all(p.applied_s is None and b'"v":1' in p.encode() for p in pol)
+
+
+def test_guarded_close_loop_keeps_zero_while_unsure_and_says_why() -> None:
+    # the default decision: 20 s of θ is a warm-up, so Δ = 0 applied, Δ* published beside it
+    out = feed(TwinCore(TwinConfig(close_loop=True)), clean_stream(20))
+    ctl = [decode(p) for k, p in out if k == "hqm/s1/control"]
+    pol = decoded(out, "policy")
+    assert len(ctl) == len(pol) == 20
+    assert [c.headway_s for c in ctl] == [p.applied_s for p in pol] == [0.0] * 20
+    assert all(p.decision in ("warm_up", "F_le_b") and p.decision_reason for p in pol)
+    assert any(p.delta_star_s is not None for p in pol)
+    assert all(p.encode().startswith(b'{"v":2,') for p in pol)
+    assert [decode(p.encode()) for p in pol] == pol  # v2 round trip
+
+
+def test_twin_config_without_decision_is_the_first_builds() -> None:
+    d = TwinConfig().to_dict()
+    assert d["decision"] == "guarded"
+    del d["decision"]
+    assert TwinConfig.from_dict(d).decision == "closed_form"
+    with pytest.raises(ValueError, match="decision"):
+        TwinConfig(decision="maybe")
 
 
 def test_status() -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import pytest
 from hqm_twin.twin.messages import (
@@ -70,6 +71,11 @@ EXAMPLES = {
         F_veh_per_h=4000.0,
         gamma=3.0,
         l=10,
+        applied_s=0.0,
+        decision="below_string_passing_time",
+        decision_reason="Delta* 4.4 s is below the platoon's own passing time 7.7 s",
+        theta_change=0.01,
+        string_pass_s=7.7,
     ),
     "control": Control(**COMMON, headway_s=4.4, source="twin"),
     "status": Status(
@@ -144,7 +150,7 @@ def test_encoded_validates_against_own_schema(kind: str) -> None:
     Draft202012Validator.check_schema(schema)
     v = Draft202012Validator(schema)
     v.validate(json.loads(EXAMPLES[kind].encode()))
-    assert schema["$id"] == f"hqm.{kind}.v{SCHEMA_VERSION}"
+    assert schema["$id"] == f"hqm.{kind}.v{SCHEMA_VERSION if kind == 'policy' else 1}"
     # the schema knows exactly the fields the decoder knows
     assert set(schema["properties"]) == set(EXAMPLES[kind].to_dict())
 
@@ -356,3 +362,20 @@ def test_arbitrary_values_in_fields_never_crash(value, kind: str) -> None:
             from_dict(d)
         except MessageError:
             pass
+
+
+def test_policy_v1_still_decodes_and_v2_fields_need_v2() -> None:
+    v1 = replace(EXAMPLES["policy"], applied_s=None, decision="", decision_reason="")
+    v1 = replace(v1, theta_change=None, string_pass_s=None)
+    b = v1.encode()
+    assert b.startswith(b'{"v":1,') and b"applied_s" not in b
+    assert decode(b) == v1
+    d = json.loads(EXAMPLES["policy"].encode())
+    d["v"] = 1  # v1 with the decision's fields
+    with pytest.raises(MessageError) as e:
+        decode(json.dumps(d))
+    assert e.value.field == "applied_s" and "unknown field" in str(e.value)
+    c = json.loads(EXAMPLES["control"].encode())
+    c["v"] = 2  # control has no v2
+    with pytest.raises(MessageError, match="only v1"):
+        decode(json.dumps(c))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 
 import pytest
-from hqm_twin.twin.policy import delta_star
+from hqm_twin.twin.policy import decide, delta_star, string_passing_s
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -57,3 +57,31 @@ def test_properties(l: int, gamma: float, F: float, frac: float) -> None:
     # more CAV inflow -> longer headway; more capacity -> shorter
     assert delta_star(l, gamma, F, b * 0.5).delta_star_s <= hp.delta_star_s
     assert delta_star(l, gamma, F * 1.1, b).delta_star_s <= hp.delta_star_s
+
+
+# ------------------------------------------------------------------------------ decision
+STEADY = [(4000.0, 3.0)] * 301  # 300 s of a settled θ
+
+
+def test_decision_keeps_zero_when_unsure_and_says_why() -> None:
+    sure = delta_star(10, 3.0, 3000.0, 1270.0)  # 6.9 s
+    big = delta_star(10, 1.0, 3000.0, 1270.0)  # 20.8 s, above the string's passing time
+    # F <= b: no finite headway
+    d = decide(delta_star(10, 3.0, 1000.0, 1270.0), STEADY, 300.0, 10, 100.0)
+    assert (d.applied_s, d.closed_form_s, d.code) == (0.0, None, "F_le_b") and d.reason
+    # θ seen for less than the window
+    d = decide(big, STEADY[:100], 99.0, 10, 100.0)
+    assert (d.applied_s, d.code) == (0.0, "warm_up") and d.closed_form_s == big.delta_star_s
+    # θ still moving: F 8 % lower 300 s ago
+    moving = [(4320.0, 1.0)] + [(4000.0, 1.0)] * 300
+    d = decide(big, moving, 300.0, 10, 100.0)
+    assert (d.applied_s, d.code) == (0.0, "theta_moving") and d.theta_change > 0.05
+    # below the platoon's own passing time: 10 * (7.5 + 0.5 * 27.8) / 27.8 = 7.7 s
+    assert string_passing_s(10, 100.0) == pytest.approx(10 * (7.5 + 0.5 * 100 / 3.6) / (100 / 3.6))
+    d = decide(sure, STEADY, 300.0, 10, 100.0)
+    assert (d.applied_s, d.code) == (0.0, "below_string_passing_time")
+    assert d.closed_form_s == pytest.approx(6.93, abs=0.01)
+    assert d.closed_form_s < d.string_pass_s
+    # sure: the closed form is applied
+    d = decide(big, STEADY, 300.0, 10, 100.0)
+    assert d.sure and d.applied_s == d.closed_form_s == big.delta_star_s and d.reason == ""

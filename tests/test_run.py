@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import jsonschema
@@ -14,6 +16,7 @@ from hqm_twin.replay.reader import open_recording
 from hqm_twin.replay.verb import verify
 from hqm_twin.run import RunOptions, run
 from hqm_twin.twin.messages import decode
+from hqm_twin.twin.trainer import TrainerConfig
 
 DURATION = 240
 
@@ -135,22 +138,35 @@ def test_cli_bad_scenario_is_a_clear_error(tmp_path: Path) -> None:
     assert "duration_s" in p.stderr and "Traceback" not in p.stderr
 
 
-def test_close_loop_applies_the_twins_headway(tmp_path: Path) -> None:
+def _loop_run(tmp_path: Path, close_loop: bool, decision: str, duration_s: float = 200, **trainer):
     ep = f"tcp/127.0.0.1:{bus.free_port()}"
-    s = run(
+    return run(
         RunOptions(
+            trainer=replace(TrainerConfig(), **trainer),
             scenario="stationary",
-            duration_s=200,
+            duration_s=duration_s,
             seed=4,
             out=tmp_path,
             progress=False,
             rrd=False,
-            close_loop=True,
+            close_loop=close_loop,
+            decision=decision,
             bus=bus.BusOptions(listen=(ep,)),
         )
     )
+
+
+def test_close_loop_applies_the_twins_headway(tmp_path: Path) -> None:
+    """Control messages reach the controller and change the measured headways: the closed
+    form's Δ* (decision closed_form) is what the publisher applies, and the platoons' gaps
+    at the lane drop (hard platoons) are no shorter than it once it is on, where the same
+    seed without control has shorter ones. The twin's F is held at most 2000 veh/h and γ at 1
+    (Δ* 18-50 s), so that its Δ* exceeds a hard platoon's own passing time (7.7 s), below
+    which a head-to-head headway changes nothing (the learned Δ* is about 4 s here)."""
+    bounds = {"theta0": (37.0, 0.5, 2000.0, 1.0), "F_max_veh_per_h": 2000.0, "gamma_max": 1.0}
+    s = _loop_run(tmp_path / "loop", True, "closed_form", 600, **bounds)
     assert all(s["checks"].values())
-    rec = open_recording(tmp_path / "run.mcap")
+    rec = open_recording(tmp_path / "loop" / "run.mcap")
     controls = [decode(m.data) for m in rec.messages() if m.kind == "control"]
     obs = [decode(m.data) for m in rec.messages() if m.kind == "obs"]
     assert len(controls) > 100
@@ -160,3 +176,27 @@ def test_close_loop_applies_the_twins_headway(tmp_path: Path) -> None:
     commanded = {round(c.headway_s, 9) for c in controls}
     late = [round(h, 9) for h in applied[-50:]]
     assert all(h in commanded for h in late), "the publisher applies the twin's Δ*"
+    # the measured headways: consecutive platoons at the lane drop, after 60 s of control
+    free = _loop_run(tmp_path / "free", False, "closed_form", 600)
+    lo = min(c.headway_s for c in controls[60:])
+
+    def gaps(summary: dict) -> list[float]:
+        p = [t for t in summary["publisher"]["platoon_passing_s"] if t > 120]
+        return [b - a for a, b in itertools.pairwise(p)]
+
+    assert len(gaps(s)) >= 5 and len(gaps(free)) >= 5
+    assert min(gaps(s)) >= lo - 1.0, (gaps(s), lo)
+    assert min(gaps(free)) < lo - 1.0, (gaps(free), lo)
+
+
+def test_guarded_close_loop_keeps_zero_while_unsure(tmp_path: Path) -> None:
+    s = _loop_run(tmp_path, True, "guarded", 200)
+    assert all(s["checks"].values())
+    rec = open_recording(tmp_path / "run.mcap")
+    controls = [decode(m.data) for m in rec.messages() if m.kind == "control"]
+    policy = [decode(m.data) for m in rec.messages() if m.kind == "policy"]
+    obs = [decode(m.data) for m in rec.messages() if m.kind == "obs"]
+    assert len(controls) > 100 and all(c.headway_s == 0.0 for c in controls)
+    assert all(p.applied_s == 0.0 and p.decision != "sure" for p in policy)
+    assert {p.decision for p in policy} <= {"warm_up", "F_le_b"}  # 200 s < the 300-s window
+    assert all(o.headway_s == 0.0 for o in obs)

@@ -39,13 +39,14 @@ from __future__ import annotations
 
 import logging
 import zlib
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import numpy as np
 from hqm_twin.twin.messages import (
+    MAX_HEADWAY_S,
     Control,
     MessageError,
     Obs,
@@ -57,10 +58,11 @@ from hqm_twin.twin.messages import (
     key_of,
     parse_key,
 )
-from hqm_twin.twin.policy import delta_star
+from hqm_twin.twin.policy import THETA_WINDOW_S, decide, delta_star
 from hqm_twin.twin.trainer import Trainer, TrainerConfig
 
 log = logging.getLogger("hqm.twin")
+DECISIONS = ("guarded", "closed_form")
 
 
 @dataclass(frozen=True)
@@ -70,6 +72,10 @@ class TwinConfig:
     close_loop: bool = False
     max_gap_s: float = 300.0
     prefix: str = "hqm"
+    # "guarded": apply Δ* only when sure (twin/policy.decide), publish both (policy v2);
+    # "closed_form": the first build's, Δ* as computed (policy v1). A config without the
+    # key (every recording before v2) is "closed_form", so it replays byte for byte.
+    decision: str = "guarded"
 
     def __post_init__(self) -> None:
         errs = []
@@ -80,6 +86,8 @@ class TwinConfig:
         g = self.max_gap_s
         if isinstance(g, bool) or not isinstance(g, int | float) or not 0 < g <= 86400:
             errs.append(f"max_gap_s: expected a number in (0, 86400], got {g!r}")
+        if self.decision not in DECISIONS:
+            errs.append(f"decision: expected one of {DECISIONS}, got {self.decision!r}")
         if errs:
             raise ValueError("invalid twin config: " + "; ".join(errs))
 
@@ -90,11 +98,13 @@ class TwinConfig:
             "close_loop": self.close_loop,
             "max_gap_s": self.max_gap_s,
             "prefix": self.prefix,
+            "decision": self.decision,
         }
 
     @staticmethod
     def from_dict(d: dict[str, Any]) -> TwinConfig:
         d = dict(d)
+        d.setdefault("decision", "closed_form")  # absent = the behaviour before it existed
         tr = TrainerConfig.from_dict(d.pop("trainer", {}))
         return TwinConfig(trainer=tr, **d)
 
@@ -110,6 +120,8 @@ class Section:
     last_t: int
     last_total: int = 0
     out_seq: int = 0
+    # (t, F, γ) of the last THETA_WINDOW_S, for the decision (guarded)
+    theta_hist: deque[tuple[int, float, float]] = field(default_factory=deque)
 
 
 def section_rng(seed: int, section: str, run_id: str) -> np.random.Generator:
@@ -312,6 +324,23 @@ class TwinCore:
             rule=self.cfg.trainer.rule,
         )
         hp = delta_star(obs.l, th.gamma, th.F_veh_per_h, r.b_veh_per_h)
+        extra: dict[str, Any] = {}
+        applied = hp.delta_star_s
+        if self.cfg.decision == "guarded":
+            h = st.theta_hist
+            h.append((obs.t, th.F_veh_per_h, th.gamma))
+            while len(h) > 1 and (obs.t - h[1][0]) * obs.dt_s >= THETA_WINDOW_S:
+                h.popleft()  # the oldest kept is the last one at least a window old
+            span_s = (obs.t - h[0][0]) * obs.dt_s
+            dec = decide(hp, [(f, g) for _, f, g in h], span_s, obs.l, obs.v_free_kmh)
+            applied = dec.applied_s
+            extra = {
+                "applied_s": dec.applied_s,
+                "decision": dec.code,
+                "decision_reason": dec.reason,
+                "theta_change": dec.theta_change,
+                "string_pass_s": dec.string_pass_s,
+            }
         policy = Policy(
             **common,
             obs_seq=obs.seq,
@@ -322,6 +351,7 @@ class TwinCore:
             F_veh_per_h=th.F_veh_per_h,
             gamma=th.gamma,
             l=obs.l,
+            **extra,
         )
         p = self.cfg.prefix
         out = [
@@ -329,8 +359,8 @@ class TwinCore:
             (key_of(obs.section, "params", p), params.encode()),
             (key_of(obs.section, "policy", p), policy.encode()),
         ]
-        if self.cfg.close_loop and hp.delta_star_s is not None:
-            ctl = Control(**common, headway_s=hp.delta_star_s, source="twin")
+        if self.cfg.close_loop and applied is not None:
+            ctl = Control(**common, headway_s=min(applied, MAX_HEADWAY_S), source="twin")
             out.append((key_of(obs.section, "control", p), ctl.encode()))
         return out
 

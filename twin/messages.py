@@ -24,7 +24,14 @@ from typing import Any, ClassVar
 
 from hqm_twin.twin.errors import HqmError
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # the newest: v2 added the twin's headway decision to ``policy``
+READ_VERSIONS = (1, 2)
+# fields a kind gained after v1: a message writes v2 (with them) only when it carries them,
+# so a twin configured as before (``TwinConfig.decision = "closed_form"``) writes v1 bytes
+# byte for byte, and v1 recordings decode unchanged
+V2_FIELDS: dict[str, tuple[str, ...]] = {
+    "policy": ("applied_s", "decision", "decision_reason", "theta_change", "string_pass_s"),
+}
 # Physical and representational limits (DESIGN.md: every field has a range). A value outside
 # its range is rejected naming the field, so no finite absurdity (m = 2**64, t = 10**4000,
 # dt_s = 5e-324) reaches the model: counts fit a float exactly, times fit a double exactly.
@@ -153,6 +160,17 @@ _SPECS: dict[str, tuple[_F, ...]] = {
         _F("F_veh_per_h", "num", exclusive_minimum=0),
         _F("gamma", "num", minimum=1),
         _F("l", "int", minimum=1),
+        # v2: the decision (absent in v1)
+        _F("applied_s", "num", minimum=0, doc="headway the twin applies [s] (0: none)"),
+        _F(
+            "decision",
+            "str",
+            enum=("sure", "warm_up", "theta_moving", "F_le_b", "below_string_passing_time"),
+            doc="sure: applied = delta_star_s; else why the twin keeps 0",
+        ),
+        _F("decision_reason", "str", doc="the decision in words (empty when sure)"),
+        _F("theta_change", "num?", minimum=0, doc="max relative change of F, gamma in window"),
+        _F("string_pass_s", "num", minimum=0, doc="a platoon's own passing time l(s+tau v)/v"),
     ),
     "control": (
         _F("headway_s", "num", 0, None, MAX_HEADWAY_S, doc="headway the controller must apply [s]"),
@@ -276,9 +294,18 @@ class Message:
     t: int
     dt_s: float
 
+    def version(self) -> int:
+        """The lowest schema version that holds this message (1 unless it uses v2 fields)."""
+        new = V2_FIELDS.get(self.KIND, ())
+        return 2 if new and getattr(self, new[0]) is not None else 1
+
     def to_dict(self) -> dict[str, Any]:
-        d: dict[str, Any] = {"v": SCHEMA_VERSION, "type": self.KIND}
+        v = self.version()
+        skip = V2_FIELDS.get(self.KIND, ()) if v == 1 else ()
+        d: dict[str, Any] = {"v": v, "type": self.KIND}
         for name in _names(type(self)):
+            if name in skip:
+                continue
             val = getattr(self, name)
             d[name] = list(val) if isinstance(val, tuple) else val
         return d
@@ -357,6 +384,12 @@ class Policy(Message):
     F_veh_per_h: float
     gamma: float
     l: int
+    # v2 (None/"" in a v1 message; see V2_FIELDS)
+    applied_s: float | None = None
+    decision: str = ""
+    decision_reason: str = ""
+    theta_change: float | None = None
+    string_pass_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -420,8 +453,8 @@ def from_dict(d: Any, expected: str | None = None) -> Message:
     v = d["v"]
     if isinstance(v, bool) or not isinstance(v, int):
         raise MessageError("v", f"expected an integer, got {type(v).__name__}")
-    if v != SCHEMA_VERSION:
-        raise MessageError("v", f"unknown version {v} (this build reads {SCHEMA_VERSION})")
+    if v not in READ_VERSIONS:
+        raise MessageError("v", f"unknown version {v} (this build reads {READ_VERSIONS})")
     kind = d.get("type")
     if kind is None:
         raise MessageError("type", "missing field")
@@ -430,6 +463,11 @@ def from_dict(d: Any, expected: str | None = None) -> Message:
     if expected is not None and kind != expected:
         raise MessageError("type", f"expected message type {expected!r}, got {kind!r}", kind)
     specs = _ALL_SPECS[kind]
+    new = V2_FIELDS.get(kind, ())
+    if v == 1:  # a v1 message has none of the later fields
+        specs = tuple(f for f in specs if f.name not in new)
+    elif not new:
+        raise MessageError("v", f"unknown version {v} for {kind} (it has only v1)", kind)
     optional = _OPTIONAL.get(kind, set())
     known = {f.name for f in specs}
     for k in d:
@@ -521,18 +559,30 @@ def json_schema(kind: str) -> dict[str, Any]:
     """The JSON Schema (draft 2020-12) of one message type, as stored in MCAP."""
     specs = _ALL_SPECS[kind]
     props = {f.name: _schema_of(f) for f in specs}
-    props["v"] = {"const": SCHEMA_VERSION, "description": "schema version"}
+    new = V2_FIELDS.get(kind, ())
+    version = 2 if new else 1
+    props["v"] = (
+        {"enum": list(READ_VERSIONS), "description": f"schema version (v1 lacks {', '.join(new)})"}
+        if new
+        else {"const": 1, "description": "schema version"}
+    )
     props["type"] = {"const": kind, "description": "message type"}
-    required = [f.name for f in specs if f.name not in _OPTIONAL.get(kind, set())]
+    required = [
+        f.name for f in specs if f.name not in _OPTIONAL.get(kind, set()) and f.name not in new
+    ]
     out: dict[str, Any] = {
         "$schema": "https://json-schema.org/draft/2020-12/schema",
-        "$id": f"hqm.{kind}.v{SCHEMA_VERSION}",
+        "$id": f"hqm.{kind}.v{version}",
         "title": f"hqm.{kind}",
         "type": "object",
         "properties": props,
         "required": required,
         "additionalProperties": False,
     }
+    if new:
+        out["if"] = {"properties": {"v": {"const": 2}}}
+        out["then"] = {"required": list(new)}
+        out["else"] = {"not": {"anyOf": [{"required": [n]} for n in new]}}
     if kind == "obs":
         out["description"] = "One step of a section. b is a multiple of l (whole platoons)."
     return out

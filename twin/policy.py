@@ -34,3 +34,107 @@ def delta_star(l: int, gamma: float, F_veh_per_h: float, b_veh_per_h: float) -> 
             f"F={F_veh_per_h:.0f} veh/h: no finite headway",
         )
     return HeadwayPolicy((l / gamma) / spare * 3600.0, True, "")
+
+
+# ------------------------------------------------------------------------------ decision
+# A twin that is unsure keeps Δ = 0. The rules are physical, the same for every scenario:
+#
+# - F <= b: the closed form has no finite value (see delta_star).
+# - θ still moving: over the last THETA_WINDOW_S of simulated time, F or γ moved by more
+#   than THETA_MAX_REL_CHANGE relative to its current value (or less than that window
+#   has been seen). 300 s holds about ten platoon arrivals at the paper's demand: a model
+#   that has not settled over ten arrivals does not know the bottleneck it would act on.
+# - Δ* shorter than the string's own passing time l·(spacing + τ·v)/v: consecutive
+#   platoons are then head-to-head at least that far apart anyway (a string cannot be
+#   passed by the next one in its lane), so a head-to-head headway below it separates
+#   nothing and only slows platoon leaders. spacing = vehicle length + standstill gap of
+#   the deployed CACC (5 m + 2 m, + 0.5 m insertion slack), τ its time gap (0.5 s): the
+#   operator knows its own platoons' controller.
+THETA_WINDOW_S = 300.0
+THETA_MAX_REL_CHANGE = 0.05
+PLATOON_SPACING_M = 7.5
+PLATOON_TIME_GAP_S = 0.5
+
+SURE = "sure"
+UNSURE_WARMUP = "warm_up"
+UNSURE_MOVING = "theta_moving"
+UNSURE_NO_SPARE = "F_le_b"
+BELOW_STRING = "below_string_passing_time"
+REASONS = (SURE, UNSURE_WARMUP, UNSURE_MOVING, UNSURE_NO_SPARE, BELOW_STRING)
+
+
+@dataclass(frozen=True)
+class Decision:
+    """The headway the twin applies, beside the closed form, and why."""
+
+    applied_s: float
+    closed_form_s: float | None
+    code: str  # one of REASONS; SURE = applied is the closed form
+    reason: str  # one readable sentence ("" when sure)
+    theta_change: float | None  # max relative change of F, γ over the window (None: warm-up)
+    string_pass_s: float
+
+    @property
+    def sure(self) -> bool:
+        return self.code == SURE
+
+
+def string_passing_s(l: int, v_free_kmh: float) -> float:
+    """Time a string of l platoon members takes to pass a point at the free-flow speed [s]."""
+    v = max(v_free_kmh, 1.0) / 3.6
+    return l * (PLATOON_SPACING_M + PLATOON_TIME_GAP_S * v) / v
+
+
+def theta_change(history: list[tuple[float, float]]) -> float:
+    """Max relative change of F and γ over ``history`` [(F, γ), oldest first] vs the last."""
+    f_now, g_now = history[-1]
+    return max(max(abs(f - f_now) / f_now, abs(g - g_now) / g_now) for f, g in history)
+
+
+def decide(
+    hp: HeadwayPolicy,
+    history: list[tuple[float, float]],
+    history_s: float,
+    l: int,
+    v_free_kmh: float,
+) -> Decision:
+    """Apply the closed form only when the twin is sure (see the rules above).
+
+    ``history``: (F, γ) of the steps in the last :data:`THETA_WINDOW_S` (oldest first, the
+    current one last); ``history_s``: the simulated time it covers."""
+    passing = string_passing_s(l, v_free_kmh)
+    change = theta_change(history) if history else None
+    if not hp.finite:
+        return Decision(0.0, None, UNSURE_NO_SPARE, hp.reason, change, passing)
+    assert hp.delta_star_s is not None
+    ds = hp.delta_star_s
+    if history_s < THETA_WINDOW_S or change is None:
+        return Decision(
+            0.0,
+            ds,
+            UNSURE_WARMUP,
+            f"theta seen for {history_s:.0f} s < {THETA_WINDOW_S:.0f} s: keeping 0",
+            change,
+            passing,
+        )
+    if change > THETA_MAX_REL_CHANGE:
+        return Decision(
+            0.0,
+            ds,
+            UNSURE_MOVING,
+            f"F or gamma moved {change:.1%} in {THETA_WINDOW_S:.0f} s "
+            f"(> {THETA_MAX_REL_CHANGE:.0%}): keeping 0",
+            change,
+            passing,
+        )
+    if ds < passing:
+        return Decision(
+            0.0,
+            ds,
+            BELOW_STRING,
+            f"Delta* {ds:.1f} s is below the platoon's own passing time {passing:.1f} s: "
+            "it would separate nothing; keeping 0",
+            change,
+            passing,
+        )
+    return Decision(ds, ds, SURE, "", change, passing)
