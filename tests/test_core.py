@@ -120,14 +120,14 @@ def test_sections_are_independent() -> None:
 
 
 def test_close_loop_publishes_control() -> None:
-    # the first build's decision: control carries the closed form (policy v1)
+    # the first build's decision: control carries the closed form (schema 2, no decision)
     out = feed(TwinCore(TwinConfig(close_loop=True, decision="closed_form")), clean_stream(20))
     ctl = [decode(p) for k, p in out if k == "hqm/s1/control"]
     pol = decoded(out, "policy")
     assert len(ctl) == 20
     assert [c.headway_s for c in ctl] == [p.delta_star_s for p in pol]
     assert all(c.source == "twin" for c in ctl)
-    assert all(p.applied_s is None and b'"v":1' in p.encode() for p in pol)
+    assert all(p.applied_s is None and p.encode().startswith(b'{"v":2,') for p in pol)
 
 
 def test_guarded_close_loop_keeps_zero_while_unsure_and_says_why() -> None:
@@ -139,8 +139,8 @@ def test_guarded_close_loop_keeps_zero_while_unsure_and_says_why() -> None:
     assert [c.headway_s for c in ctl] == [p.applied_s for p in pol] == [0.0] * 20
     assert all(p.decision in ("warm_up", "F_le_b") and p.decision_reason for p in pol)
     assert any(p.delta_star_s is not None for p in pol)
-    assert all(p.encode().startswith(b'{"v":2,') for p in pol)
-    assert [decode(p.encode()) for p in pol] == pol  # v2 round trip
+    assert all(p.encode().startswith(b'{"v":3,') for p in pol)
+    assert [decode(p.encode()) for p in pol] == pol  # v3 round trip
 
 
 def test_twin_config_without_decision_is_the_first_builds() -> None:
@@ -378,8 +378,12 @@ def test_huge_gap_reanchors() -> None:
 def test_first_obs_may_start_anywhere() -> None:
     core = TwinCore()
     out = feed(core, [(key(), obs(i, seq=i + 50, t=i + 1000).encode()) for i in range(5)])
-    assert len(out) == 15 and core.events == {"start": 1}
+    # it may, but a first seq > 0 says the twin joined the run late (issue 16: never silent)
+    assert len(out) == 15
+    assert core.events == {"start": 1, "joined_late": 1, "missed_before_join": 50}
     assert core.sections["s1"].trainer.t == 4
+    # a twin restarted without state: its output seq starts past any the one before it used
+    assert [decode(p).seq for k, p in out if k.endswith("/pred")] == list(range(50, 55))
 
 
 def test_twin_config_round_trip() -> None:
@@ -435,5 +439,7 @@ def test_any_mangled_stream_is_handled(ops: list[str]) -> None:
     assert core.received == core.accepted + sum(core.rejected.values())
     preds = decoded(out, "pred")
     assert len(out) == 3 * core.accepted == 3 * len(preds)
-    assert [p.seq for p in preds] == list(range(len(preds)))
+    # consecutive from the first answered obs seq (0 unless the twin joined the run late)
+    s0 = preds[0].obs_seq if preds else 0
+    assert [p.seq for p in preds] == list(range(s0, s0 + len(preds)))
     assert all(b.obs_seq > a.obs_seq for a, b in itertools.pairwise(preds))

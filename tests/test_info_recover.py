@@ -42,7 +42,7 @@ def files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     cut.write_bytes(data[: rec.chunk_offsets[-3] + 100])
     damaged = d / "damaged.mcap"  # bytes flipped inside the fourth chunk
     bad = bytearray(data)
-    at = rec.chunk_offsets[3] + 200
+    at = (rec.chunk_offsets[3] + rec.chunk_offsets[4]) // 2  # mid-chunk: the compressed data
     bad[at : at + 8] = b"\xff" * 8
     damaged.write_bytes(bytes(bad))
     return {"complete": complete, "cut": cut, "damaged": damaged}

@@ -123,7 +123,7 @@ def test_round_trip(kind: str) -> None:
 def test_encoding_is_compact_and_ordered() -> None:
     p = EXAMPLES["control"].encode()
     assert p == (
-        b'{"v":1,"type":"control","run_id":"r1","section":"s-1_A","seq":7,"t":12,'
+        b'{"v":3,"type":"control","run_id":"r1","section":"s-1_A","seq":7,"t":12,'
         b'"dt_s":1.0,"headway_s":4.4,"source":"twin"}'
     )
 
@@ -150,7 +150,7 @@ def test_encoded_validates_against_own_schema(kind: str) -> None:
     Draft202012Validator.check_schema(schema)
     v = Draft202012Validator(schema)
     v.validate(json.loads(EXAMPLES[kind].encode()))
-    assert schema["$id"] == f"hqm.{kind}.v{SCHEMA_VERSION if kind == 'policy' else 1}"
+    assert schema["$id"] == f"hqm.{kind}.v{SCHEMA_VERSION}"
     # the schema knows exactly the fields the decoder knows
     assert set(schema["properties"]) == set(EXAMPLES[kind].to_dict())
 
@@ -209,7 +209,7 @@ MALFORMED = [
     ("dt_s = 61", _obs(dt_s=61.0), "dt_s", "range"),
     ("v_free 1000 km/h", _obs(v_free_kmh=1000.0), "v_free_kmh", "range"),
     ("long run_id", _obs(run_id="r" * 1000), "run_id", "range"),
-    ("unknown version", _obs(v=2), "v", "version"),
+    ("unknown version", _obs(v=4), "v", "version"),
     ("version zero", _obs(v=0), "v", "version"),
     ("unknown type", _obs(type="weather"), "type", "type"),
     ("type not a string", _obs(type=["obs"]), "type", "type"),
@@ -364,18 +364,17 @@ def test_arbitrary_values_in_fields_never_crash(value, kind: str) -> None:
             pass
 
 
-def test_policy_v1_still_decodes_and_v2_fields_need_v2() -> None:
-    v1 = replace(EXAMPLES["policy"], applied_s=None, decision="", decision_reason="")
-    v1 = replace(v1, theta_change=None, string_pass_s=None)
-    b = v1.encode()
-    assert b.startswith(b'{"v":1,') and b"applied_s" not in b
-    assert decode(b) == v1
-    d = json.loads(EXAMPLES["policy"].encode())
-    d["v"] = 1  # v1 with the decision's fields
-    with pytest.raises(MessageError) as e:
-        decode(json.dumps(d))
-    assert e.value.field == "applied_s" and "unknown field" in str(e.value)
-    c = json.loads(EXAMPLES["control"].encode())
-    c["v"] = 2  # control has no v2
-    with pytest.raises(MessageError, match="only v1"):
-        decode(json.dumps(c))
+def test_policy_before_v3_still_decodes_and_the_decision_needs_v3() -> None:
+    for v in (1, 2):
+        old = replace(EXAMPLES["policy"], applied_s=None, decision="", decision_reason="")
+        old = replace(old, theta_change=None, string_pass_s=None, v=v)
+        b = old.encode()
+        assert b.startswith(b'{"v":%d,' % v) and b"applied_s" not in b
+        assert decode(b) == old
+        d = json.loads(EXAMPLES["policy"].encode())
+        d["v"] = v  # an older version carrying the decision's fields
+        with pytest.raises(MessageError) as e:
+            decode(json.dumps(d))
+        assert e.value.field == "applied_s" and "unknown field" in str(e.value)
+    new = EXAMPLES["policy"]
+    assert new.encode().startswith(b'{"v":3,') and decode(new.encode()) == new

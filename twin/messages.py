@@ -24,13 +24,14 @@ from typing import Any, ClassVar
 
 from hqm_twin.twin.errors import HqmError
 
-SCHEMA_VERSION = 2  # the newest: v2 added the twin's headway decision to ``policy``
-READ_VERSIONS = (1, 2)
-# fields a kind gained after v1: a message writes v2 (with them) only when it carries them,
-# so a twin configured as before (``TwinConfig.decision = "closed_form"``) writes v1 bytes
-# byte for byte, and v1 recordings decode unchanged
-V2_FIELDS: dict[str, tuple[str, ...]] = {
-    "policy": ("applied_s", "decision", "decision_reason", "theta_change", "string_pass_s"),
+SCHEMA_VERSION = 3  # what this build writes (2: pred.forecast_lo / forecast_hi;
+# 3: the twin's headway decision in policy: applied_s, decision, decision_reason, ...)
+READ_VERSIONS = (1, 2, 3)  # what it reads: recordings made before still decode
+POLICY_V3 = ("applied_s", "decision", "decision_reason", "theta_change", "string_pass_s")
+# the fields a version does not know (a v1 payload carrying them is rejected as unknown)
+_NEW_IN: dict[int, dict[str, set[str]]] = {
+    2: {"pred": {"forecast_lo", "forecast_hi"}},
+    3: {"policy": set(POLICY_V3)},
 }
 # Physical and representational limits (DESIGN.md: every field has a range). A value outside
 # its range is rejected naming the field, so no finite absurdity (m = 2**64, t = 10**4000,
@@ -134,8 +135,10 @@ _SPECS: dict[str, tuple[_F, ...]] = {
         _F("error", "num?", minimum=0, doc="|(m_hat+n_hat)-(m+n)|/(m+n); null when m+n=0"),
         _F("cost", "num", minimum=0, doc="the trainer's cost J at theta*(t)"),
         _F("forecast_h_s", "ints", doc="forecast horizons [s]"),
-        _F("forecast_total", "nums", doc="m+n forecast for t+H, issued at t, recent inflows held"),
-        _F("verified_total", "nums?", doc="m+n for t issued at t-H with the inflows that came"),
+        _F("forecast_total", "nums", doc="m+n forecast for t+H issued at t [veh]"),
+        _F("verified_total", "nums?", doc="hindcast: m+n for t from t-H, inflows that came"),
+        _F("forecast_lo", "nums", doc="v2: lower end of the central 90 % interval for t+H [veh]"),
+        _F("forecast_hi", "nums", doc="v2: upper end of the central 90 % interval for t+H [veh]"),
     ),
     "params": (
         _F("obs_seq", "int", minimum=0),
@@ -160,17 +163,17 @@ _SPECS: dict[str, tuple[_F, ...]] = {
         _F("F_veh_per_h", "num", exclusive_minimum=0),
         _F("gamma", "num", minimum=1),
         _F("l", "int", minimum=1),
-        # v2: the decision (absent in v1)
-        _F("applied_s", "num", minimum=0, doc="headway the twin applies [s] (0: none)"),
+        # v3: the decision (absent before)
+        _F("applied_s", "num", minimum=0, doc="v3: headway the twin applies [s] (0: none)"),
         _F(
             "decision",
             "str",
             enum=("sure", "warm_up", "theta_moving", "F_le_b", "below_string_passing_time"),
-            doc="sure: applied = delta_star_s; else why the twin keeps 0",
+            doc="v3: sure = applied_s is delta_star_s; else why the twin keeps 0",
         ),
-        _F("decision_reason", "str", doc="the decision in words (empty when sure)"),
-        _F("theta_change", "num?", minimum=0, doc="max relative change of F, gamma in window"),
-        _F("string_pass_s", "num", minimum=0, doc="a platoon's own passing time l(s+tau v)/v"),
+        _F("decision_reason", "str", doc="v3: the decision in words (empty when sure)"),
+        _F("theta_change", "num?", minimum=0, doc="v3: max relative change of F, gamma"),
+        _F("string_pass_s", "num", minimum=0, doc="v3: a platoon's own passing time [s]"),
     ),
     "control": (
         _F("headway_s", "num", 0, None, MAX_HEADWAY_S, doc="headway the controller must apply [s]"),
@@ -293,20 +296,21 @@ class Message:
     seq: int
     t: int
     dt_s: float
-
-    def version(self) -> int:
-        """The lowest schema version that holds this message (1 unless it uses v2 fields)."""
-        new = V2_FIELDS.get(self.KIND, ())
-        return 2 if new and getattr(self, new[0]) is not None else 1
+    # the schema version it is encoded with (a decoded message keeps its own); an older
+    # version leaves out the fields it does not know (they must then be empty)
+    v: int = field(default=SCHEMA_VERSION, kw_only=True)
 
     def to_dict(self) -> dict[str, Any]:
-        v = self.version()
-        skip = V2_FIELDS.get(self.KIND, ()) if v == 1 else ()
-        d: dict[str, Any] = {"v": v, "type": self.KIND}
+        d: dict[str, Any] = {"v": self.v, "type": self.KIND}
+        unknown = _unknown_in(self.v, self.KIND)
         for name in _names(type(self)):
-            if name in skip:
+            if name == "v":
                 continue
             val = getattr(self, name)
+            if name in unknown:
+                if val:
+                    raise ValueError(f"{self.KIND}.{name}: not in schema version {self.v}")
+                continue
             d[name] = list(val) if isinstance(val, tuple) else val
         return d
 
@@ -354,6 +358,8 @@ class Pred(Message):
     forecast_h_s: tuple[int, ...] = ()
     forecast_total: tuple[float, ...] = ()
     verified_total: tuple[float | None, ...] = ()
+    forecast_lo: tuple[float, ...] = ()
+    forecast_hi: tuple[float, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -384,7 +390,7 @@ class Policy(Message):
     F_veh_per_h: float
     gamma: float
     l: int
-    # v2 (None/"" in a v1 message; see V2_FIELDS)
+    # v3 (None / "" in an older message)
     applied_s: float | None = None
     decision: str = ""
     decision_reason: str = ""
@@ -437,10 +443,19 @@ TYPES: dict[str, type[Message]] = {
 _ALL_SPECS = {kind: _COMMON + spec for kind, spec in _SPECS.items()}
 _OPTIONAL = {
     "obs": {"headway_s"},
-    "pred": {"forecast_h_s", "forecast_total", "verified_total"},
+    "pred": {"forecast_h_s", "forecast_total", "verified_total", "forecast_lo", "forecast_hi"},
     "control": {"source"},
     "status": {"rejected", "events"},
 }
+
+
+def _unknown_in(v: int, kind: str) -> set[str]:
+    """The fields of ``kind`` that schema version ``v`` does not have."""
+    out: set[str] = set()
+    for newer, by_kind in _NEW_IN.items():
+        if v < newer:
+            out |= by_kind.get(kind, set())
+    return out
 
 
 def from_dict(d: Any, expected: str | None = None) -> Message:
@@ -454,7 +469,7 @@ def from_dict(d: Any, expected: str | None = None) -> Message:
     if isinstance(v, bool) or not isinstance(v, int):
         raise MessageError("v", f"expected an integer, got {type(v).__name__}")
     if v not in READ_VERSIONS:
-        raise MessageError("v", f"unknown version {v} (this build reads {READ_VERSIONS})")
+        raise MessageError("v", f"unknown version {v} (this build reads {list(READ_VERSIONS)})")
     kind = d.get("type")
     if kind is None:
         raise MessageError("type", "missing field")
@@ -463,18 +478,15 @@ def from_dict(d: Any, expected: str | None = None) -> Message:
     if expected is not None and kind != expected:
         raise MessageError("type", f"expected message type {expected!r}, got {kind!r}", kind)
     specs = _ALL_SPECS[kind]
-    new = V2_FIELDS.get(kind, ())
-    if v == 1:  # a v1 message has none of the later fields
-        specs = tuple(f for f in specs if f.name not in new)
-    elif not new:
-        raise MessageError("v", f"unknown version {v} for {kind} (it has only v1)", kind)
     optional = _OPTIONAL.get(kind, set())
-    known = {f.name for f in specs}
+    known = {f.name for f in specs} - _unknown_in(v, kind)
     for k in d:
         if k not in known:
             raise MessageError(k, "unknown field", kind)
     kwargs: dict[str, Any] = {}
     for f in specs[2:]:
+        if f.name not in known:
+            continue
         if f.name not in d:
             if f.name in optional:
                 continue
@@ -487,10 +499,12 @@ def from_dict(d: Any, expected: str | None = None) -> Message:
             )
     if kind == "pred":
         nh = len(kwargs.get("forecast_h_s", ()))
-        for name in ("forecast_total", "verified_total"):
+        for name in ("forecast_total", "verified_total", "forecast_lo", "forecast_hi"):
             if name in kwargs and len(kwargs[name]) != nh:
+                if name in ("forecast_lo", "forecast_hi") and not kwargs[name]:
+                    continue  # a forecast without intervals
                 raise MessageError(name, f"expected {nh} entries, one per horizon", kind)
-    return TYPES[kind](**kwargs)
+    return TYPES[kind](**kwargs, v=v)
 
 
 # NaN/Infinity literals become floats here so that the field checks reject them naming the
@@ -559,30 +573,18 @@ def json_schema(kind: str) -> dict[str, Any]:
     """The JSON Schema (draft 2020-12) of one message type, as stored in MCAP."""
     specs = _ALL_SPECS[kind]
     props = {f.name: _schema_of(f) for f in specs}
-    new = V2_FIELDS.get(kind, ())
-    version = 2 if new else 1
-    props["v"] = (
-        {"enum": list(READ_VERSIONS), "description": f"schema version (v1 lacks {', '.join(new)})"}
-        if new
-        else {"const": 1, "description": "schema version"}
-    )
+    props["v"] = {"const": SCHEMA_VERSION, "description": "schema version"}
     props["type"] = {"const": kind, "description": "message type"}
-    required = [
-        f.name for f in specs if f.name not in _OPTIONAL.get(kind, set()) and f.name not in new
-    ]
+    required = [f.name for f in specs if f.name not in _OPTIONAL.get(kind, set())]
     out: dict[str, Any] = {
         "$schema": "https://json-schema.org/draft/2020-12/schema",
-        "$id": f"hqm.{kind}.v{version}",
+        "$id": f"hqm.{kind}.v{SCHEMA_VERSION}",
         "title": f"hqm.{kind}",
         "type": "object",
         "properties": props,
         "required": required,
         "additionalProperties": False,
     }
-    if new:
-        out["if"] = {"properties": {"v": {"const": 2}}}
-        out["then"] = {"required": list(new)}
-        out["else"] = {"not": {"anyOf": [{"required": [n]} for n in new]}}
     if kind == "obs":
         out["description"] = "One step of a section. b is a multiple of l (whole platoons)."
     return out

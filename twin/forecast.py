@@ -1,0 +1,361 @@
+"""The published forecast of the total count m+n at fixed horizons, with a central interval.
+
+Pure numpy, no clock, no RNG: the output at t is a function of the inputs up to t only. The
+whole state is one :class:`ForecastState` of arrays and numbers (``to_dict``/``from_dict``
+round-trip it bit for bit, so a state snapshot can carry it).
+
+Per horizon H (steps), at every step t the module is given
+
+* ``y(t) = m(t) + n(t)``, the observed total (vehicles);
+* ``M_H(t)``, the HQM's own forecast: the twin's model run forward from its nowcast state at t
+  with θ*(t), holding the inflow rates this module supplies (:func:`inflow_rates`: EWMAs of
+  a(t) and of platoon arrivals b(t)/l with time constant ``tau_inflow_s``), averaged over the
+  model path at t+H−w … t+H+w, w = max(30 s, H/5) (the HQM oscillates more than SUMO; the
+  path mean damps it). The trainer computes it with ``_kernel.forecast`` out to H_max + w_max.
+
+and returns the point forecast ŷ_H(t) and a central (1−α) interval [lo_H(t), hi_H(t)].
+
+Point forecast — exponentially weighted aggregation (EWA) of a fixed grid of blends:
+  three base forecasts  P = y(t) (persistence), M = M_H(t) (HQM), L = EWMA_τL(y)(t) (level),
+  experts  e_k = y + u_k (M − y) + v_k (L − y)  for (u_k, v_k) on the simplex grid of step
+  ``grid_step`` (u, v ≥ 0, u + v ≤ 1; k = 0 is persistence; 21 experts at 0.2);
+  loss  ℓ_k(s) = |e_k(s) − y(s+H)| / y(s+H), known at t = s+H (only then; y > 0 only),
+  discounted mean loss  L̄_k(t) = Σ g^{t−s−H} ℓ_k(s) / Σ g^{…},  g = exp(−dt/τ_ewa),
+  weights  w_k ∝ exp(−β (L̄_k − min L̄) / min L̄)   (scale-free: relative excess loss),
+  ŷ_H(t) = max(0, Σ_k w_k e_k(t)).   Before any loss is known: persistence.
+
+Interval — split-conformal quantiles of past normalised errors with adaptive conformal
+inference (ACI, Gibbs & Candès 2021) on each side, made safe for the H-step feedback delay:
+  score  z(s) = (y(s+H) − ŷ_H(s)) / sqrt(ŷ_H(s) + 1)  (known at s+H), kept for issues
+  s·dt ≥ ``score_from_s`` in a ring of the last ``score_window`` scores (and a sorted copy of
+  it, so a quantile is one read: O(log n) search plus one memmove per step, no partition);
+  side levels  a_hi, a_lo  start at α/2 and move when the interval issued at s = t−H resolves:
+  a_hi ← a_hi + γ (α/2 − 1{y(t) > hi_H(s)}),  a_lo likewise with 1{y(t) < lo_H(s)},
+  γ = ``aci_gain`` / H (no clipping of the levels themselves; gain ∝ 1/H keeps the delayed
+  loop from oscillating),
+  hi_H(t) = ŷ + Q_{1−a_hi}(z) sqrt(ŷ+1),  lo_H(t) = max(0, ŷ + Q_{a_lo}(z) sqrt(ŷ+1)),
+  levels clipped to [½, 1] / [0, ½] only when reading the quantile (linear interpolation, as
+  ``np.quantile``). With fewer than max(``min_scores``, ``min_scores_per_H``·H) scores: the
+  fallback band ŷ (1 ± ``fallback_rel``), not ACI-scored.
+
+Per-step cost: O(K) per horizon for the experts, O(log n) + one shift of the sorted scores;
+memory: rings of H issued experts / intervals per horizon and the score rings. Flat in t.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass, fields
+from typing import Any
+
+import numpy as np
+from hqm_twin.twin._kernel import njit
+
+
+@dataclass(frozen=True)
+class ForecastConfig:
+    horizons_s: tuple[int, ...] = (60, 300)
+    dt_s: float = 1.0
+    tau_inflow_s: float = 900.0  # EWMA of a(t) and platoon arrivals, for the HQM run-forward
+    tau_level_s: float = 900.0  # EWMA level of y
+    grid_step: float = 0.2  # simplex grid of blend weights (21 experts)
+    tau_ewa_s: float = 3600.0  # memory of the experts' losses
+    beta: float = 30.0  # sharpness of the expert weights (on relative excess loss)
+    alpha: float = 0.1  # 1 − nominal coverage
+    aci_gain: float = 0.2  # γ = aci_gain / H
+    score_window: int = 7200  # scores kept for the conformal quantiles
+    score_from_s: float = 200.0  # scores from issues before this are not kept (road filling)
+    min_scores: int = 30
+    min_scores_per_H: float = 1.0  # and at least this many horizons' worth of scores
+    fallback_rel: float = 0.5
+
+    def steps(self) -> tuple[int, ...]:
+        return tuple(max(1, round(h / self.dt_s)) for h in self.horizons_s)
+
+    def halfwidths(self) -> tuple[int, ...]:
+        """w per horizon in steps: the HQM path is averaged over t+H−w … t+H+w."""
+        return tuple(round(max(30.0, h / 5.0) / self.dt_s) for h in self.horizons_s)
+
+    def path_steps(self) -> int:
+        """How far the HQM must be run forward: max over horizons of H + w."""
+        return max((H + w for H, w in zip(self.steps(), self.halfwidths(), strict=True)), default=1)
+
+
+@functools.cache
+def grid(step: float) -> np.ndarray:
+    """The (u, v) blend weights, row 0 = (0, 0): persistence (read-only)."""
+    n = round(1.0 / step)
+    g = [(i * step, j * step) for i in range(n + 1) for j in range(n + 1 - i)]
+    a = np.array(g, dtype=np.float64)
+    a.flags.writeable = False
+    return a
+
+
+@dataclass
+class HorizonState:
+    """One horizon's state. Rings of length H are indexed by issue step s % H."""
+
+    H: int
+    L: np.ndarray  # (K,) discounted loss sums of the experts
+    wsum: float  # the discount's normaliser
+    EX: np.ndarray  # (H, K) experts issued at s
+    PRED: np.ndarray  # (H,) point issued at s
+    LO: np.ndarray  # (H,)
+    HI: np.ndarray  # (H,) inf: a fallback band (not ACI-scored)
+    VALID: np.ndarray  # (H, 2) bool: issued at all / its score is kept
+    a_lo: float
+    a_hi: float
+    Z: np.ndarray  # (score_window,) ring of scores, in arrival order
+    ZS: np.ndarray  # (score_window,) the first min(nz, window) of it, sorted
+    nz: int  # scores seen
+
+
+def _plain(x: Any) -> Any:
+    """Arrays as lists; an infinite entry (HI of a fallback band) as None, so that the dict is
+    strict JSON (no Infinity literal) and still round-trips."""
+    if not isinstance(x, np.ndarray):
+        return x
+    if x.dtype == np.float64 and x.ndim == 1 and not np.isfinite(x).all():
+        return [v if math.isfinite(v) else None for v in x.tolist()]
+    return x.tolist()
+
+
+def _array(name: str, x: list[Any]) -> np.ndarray:
+    if name == "VALID":
+        return np.array(x, dtype=bool)
+    if x and not isinstance(x[0], list) and None in x:
+        return np.array([np.inf if v is None else v for v in x], dtype=np.float64)
+    return np.array(x, dtype=np.float64)
+
+
+@dataclass
+class ForecastState:
+    t: int
+    ew_a: float
+    ew_b: float  # platoons per step
+    ew_w: float
+    lev: float
+    lev_w: float
+    hs: list[HorizonState]
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain Python (lists, floats, ints, bools, None for inf): strict JSON, and
+        :meth:`from_dict` gives back the same arrays bit for bit."""
+        d: dict[str, Any] = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "hs"}
+        d["hs"] = [{f.name: _plain(getattr(h, f.name)) for f in fields(h)} for h in self.hs]
+        return d
+
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> ForecastState:
+        hs = []
+        for hd in d["hs"]:
+            kw: dict[str, Any] = {}
+            for f in fields(HorizonState):
+                x = hd[f.name]
+                if f.type == "np.ndarray":
+                    kw[f.name] = _array(f.name, x)
+                elif f.type == "int":
+                    kw[f.name] = int(x)
+                else:
+                    kw[f.name] = float(x)
+            hs.append(HorizonState(**kw))
+        rest = {f.name: d[f.name] for f in fields(ForecastState) if f.name != "hs"}
+        return ForecastState(hs=hs, **rest)
+
+
+def new_state(cfg: ForecastConfig) -> ForecastState:
+    K = len(grid(cfg.grid_step))
+    hs = []
+    for H in cfg.steps():
+        hs.append(
+            HorizonState(
+                H=H,
+                L=np.zeros(K),
+                wsum=0.0,
+                EX=np.zeros((H, K)),
+                PRED=np.zeros(H),
+                LO=np.zeros(H),
+                HI=np.full(H, np.inf),
+                VALID=np.zeros((H, 2), dtype=bool),
+                a_lo=cfg.alpha / 2,
+                a_hi=cfg.alpha / 2,
+                Z=np.zeros(cfg.score_window),
+                ZS=np.zeros(cfg.score_window),
+                nz=0,
+            )
+        )
+    return ForecastState(t=-1, ew_a=0.0, ew_b=0.0, ew_w=0.0, lev=0.0, lev_w=0.0, hs=hs)
+
+
+def inflow_rates(st: ForecastState) -> tuple[float, float]:
+    """(non-CAVs per step, platoons per step) for the HQM run-forward at t."""
+    if st.ew_w <= 0:
+        return 0.0, 0.0
+    return st.ew_a / st.ew_w, st.ew_b / st.ew_w
+
+
+def observe_inflow(st: ForecastState, cfg: ForecastConfig, a: float, platoons: int) -> None:
+    """Fold a(t), b(t)/l into the inflow EWMAs. Call before the model is run forward at t."""
+    g = math.exp(-cfg.dt_s / cfg.tau_inflow_s)
+    st.ew_a = g * st.ew_a + (1 - g) * a
+    st.ew_b = g * st.ew_b + (1 - g) * platoons
+    st.ew_w = g * st.ew_w + (1 - g)
+
+
+def path_means(cfg: ForecastConfig, path: np.ndarray) -> tuple[float, ...]:
+    """M_H from the model path (path[k] = m̂+n̂ at t+k+1): the mean over t+H−w … t+H+w."""
+    return tuple(
+        float(path[H - w - 1 : H + w].mean())
+        for H, w in zip(cfg.steps(), cfg.halfwidths(), strict=True)
+    )
+
+
+@njit(cache=True, nogil=True)
+def _q(zs: np.ndarray, n: int, level: float) -> float:
+    """Quantile ``level`` of the sorted zs[:n], linear interpolation (np.quantile's default)."""
+    level = min(max(level, 0.0), 1.0)
+    k = level * (n - 1)
+    lo = math.floor(k)
+    hi = min(lo + 1, n - 1)
+    return zs[lo] + (k - lo) * (zs[hi] - zs[lo])
+
+
+@njit(cache=True, nogil=True)
+def _sorted_add(Z: np.ndarray, ZS: np.ndarray, nz: int, z: float) -> int:
+    """Put score z into the ring Z (oldest out once full) and into its sorted copy ZS[:n]:
+    a binary search and one shift each way. Returns the new count of scores seen."""
+    window = Z.shape[0]
+    n = min(nz, window)
+    if nz >= window:  # the ring is full: the oldest score leaves the sorted copy
+        i = np.searchsorted(ZS[:n], Z[nz % window])
+        for k in range(i, n - 1):
+            ZS[k] = ZS[k + 1]
+        n -= 1
+    j = np.searchsorted(ZS[:n], z)
+    for k in range(n, j, -1):
+        ZS[k] = ZS[k - 1]
+    ZS[j] = z
+    Z[nz % window] = z
+    return nz + 1
+
+
+def _add_score(hs: HorizonState, window: int, z: float) -> None:
+    assert hs.Z.shape[0] == window
+    hs.nz = _sorted_add(hs.Z, hs.ZS, hs.nz, z)
+
+
+@njit(cache=True, nogil=True)
+def _horizon_step(
+    t: int,
+    y: float,
+    M: float,
+    level: float,
+    W: np.ndarray,
+    par: np.ndarray,
+    L: np.ndarray,
+    EX: np.ndarray,
+    PRED: np.ndarray,
+    LO: np.ndarray,
+    HI: np.ndarray,
+    VALID: np.ndarray,
+    Z: np.ndarray,
+    ZS: np.ndarray,
+    sc: np.ndarray,
+) -> tuple[float, float, float, int]:
+    """One horizon's step (see the module docstring). ``par``: g_e, beta, alpha, aci_gain,
+    score_from_s, dt_s, n_min, fallback_rel; ``sc`` (in/out): wsum, a_lo, a_hi, nz.
+    Returns (forecast, lo, hi, nz)."""
+    g_e, beta, alpha, aci_gain = par[0], par[1], par[2], par[3]
+    score_from_s, dt_s, n_min, fallback_rel = par[4], par[5], int(par[6]), par[7]
+    wsum, a_lo, a_hi, nz = sc[0], sc[1], sc[2], int(sc[3])
+    H = PRED.shape[0]
+    K = W.shape[0]
+    j = t % H  # slot j holds what was issued at s = t − H
+    a2 = alpha / 2
+    if t - H >= 0 and VALID[j, 0]:
+        if y > 0:  # expert losses (relative; only where y > 0)
+            for k in range(K):
+                L[k] = g_e * L[k] + (1 - g_e) * abs(EX[j, k] - y) / y
+            wsum = g_e * wsum + (1 - g_e)
+        if math.isfinite(HI[j]):  # ACI on the interval that was issued
+            gam = aci_gain / H
+            a_hi += gam * (a2 - (1.0 if y > HI[j] else 0.0))
+            a_lo += gam * (a2 - (1.0 if y < LO[j] else 0.0))
+        if VALID[j, 1]:
+            nz = _sorted_add(Z, ZS, nz, (y - PRED[j]) / math.sqrt(PRED[j] + 1.0))
+    for k in range(K):  # issue at t: the experts into slot j
+        EX[j, k] = y + W[k, 0] * (M - y) + W[k, 1] * (level - y)
+    if wsum > 0:
+        mn = L[0]
+        for k in range(1, K):
+            mn = min(mn, L[k])
+        mn = max(mn / wsum, 1e-9)
+        num, den = 0.0, 0.0
+        for k in range(K):
+            w = math.exp(-beta * (L[k] / wsum - mn) / mn)
+            num += w * EX[j, k]
+            den += w
+        pred = num / den
+    else:
+        pred = y
+    pred = max(0.0, pred)
+    n = min(nz, Z.shape[0])
+    if n >= n_min:
+        s = math.sqrt(pred + 1.0)
+        hi = pred + _q(ZS, n, max(1.0 - a_hi, 0.5)) * s
+        lo = max(0.0, pred + _q(ZS, n, min(a_lo, 0.5)) * s)
+    else:
+        hi, lo = pred * (1 + fallback_rel), pred * (1 - fallback_rel)
+    lo, hi = max(0.0, min(lo, pred)), max(hi, pred)  # the interval holds the point
+    PRED[j] = pred
+    LO[j] = lo
+    HI[j] = hi if n >= n_min else np.inf
+    VALID[j, 0] = True
+    VALID[j, 1] = t * dt_s >= score_from_s
+    sc[0], sc[1], sc[2], sc[3] = wsum, a_lo, a_hi, nz
+    return pred, lo, hi, nz
+
+
+def step(
+    st: ForecastState, cfg: ForecastConfig, y: float, hqm: tuple[float, ...]
+) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
+    """One step at t = st.t + 1: y(t) and the HQM path means M_H(t) (one per horizon).
+
+    Returns (forecast_total, forecast_lo, forecast_hi), aligned with ``cfg.horizons_s``.
+    First resolves everything issued at t − H (losses, scores, ACI), then issues at t.
+    """
+    st.t += 1
+    t = st.t
+    g_l = math.exp(-cfg.dt_s / cfg.tau_level_s)
+    st.lev = g_l * st.lev + (1 - g_l) * y
+    st.lev_w = g_l * st.lev_w + (1 - g_l)
+    level = st.lev / st.lev_w
+    W = grid(cfg.grid_step)
+    fc, lo_out, hi_out = [], [], []
+    sc = np.empty(4)
+    for hs, M in zip(st.hs, hqm, strict=True):
+        par = _params(cfg, hs.H)
+        sc[0], sc[1], sc[2], sc[3] = hs.wsum, hs.a_lo, hs.a_hi, hs.nz
+        pred, lo, hi, nz = _horizon_step(
+            t, float(y), float(M), level, W, par, hs.L, hs.EX, hs.PRED, hs.LO, hs.HI,
+            hs.VALID, hs.Z, hs.ZS, sc,
+        )  # fmt: skip
+        hs.wsum, hs.a_lo, hs.a_hi, hs.nz = float(sc[0]), float(sc[1]), float(sc[2]), int(nz)
+        fc.append(float(pred))
+        lo_out.append(float(lo))
+        hi_out.append(float(hi))
+    return tuple(fc), tuple(lo_out), tuple(hi_out)
+
+
+@functools.cache
+def _params(cfg: ForecastConfig, H: int) -> np.ndarray:
+    n_min = max(cfg.min_scores, round(cfg.min_scores_per_H * H))
+    p = np.array(
+        [
+            math.exp(-cfg.dt_s / cfg.tau_ewa_s), cfg.beta, cfg.alpha, cfg.aci_gain,
+            cfg.score_from_s, cfg.dt_s, float(n_min), cfg.fallback_rel,
+        ]
+    )  # fmt: skip
+    p.flags.writeable = False
+    return p
