@@ -72,6 +72,7 @@ def write_synthetic(
     finish: bool = True,
     chunk_size: int = 1 << 20,
     speed_drop: bool = True,
+    decision: bool = False,
 ) -> SynthRecording:
     """Write ``steps`` steps of obs, pred, params, policy per section (+ status, control and,
     with ``malformed``, a few bad payloads). ``finish=False`` leaves the file without footer,
@@ -195,6 +196,18 @@ def write_synthetic(
                     gamma=gamma,
                     l=l_,
                     **common,
+                    # schema 3: the guarded decision (sure when finite, else F <= b)
+                    **(
+                        {
+                            "applied_s": delta if finite else 0.0,
+                            "decision": "sure" if finite else "F_le_b",
+                            "decision_reason": "" if finite else "F <= b: keeps 0",
+                            "theta_change": 0.01,
+                            "string_pass_s": 1.0,
+                        }
+                        if decision
+                        else {}
+                    ),
                 )
                 put(policy.key(), "policy", policy.encode(), ns + 400)
                 if t % 60 == 0:

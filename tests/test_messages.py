@@ -7,7 +7,9 @@ from dataclasses import replace
 
 import pytest
 from hqm_twin.twin.messages import (
+    _NEW_IN,
     KINDS,
+    READ_VERSIONS,
     SCHEMA_VERSION,
     TYPES,
     Announce,
@@ -378,3 +380,34 @@ def test_policy_before_v3_still_decodes_and_the_decision_needs_v3() -> None:
         assert e.value.field == "applied_s" and "unknown field" in str(e.value)
     new = EXAMPLES["policy"]
     assert new.encode().startswith(b'{"v":3,') and decode(new.encode()) == new
+
+
+def test_schema_accepts_every_version_this_build_reads() -> None:
+    """The JSON Schema stored in MCAP validates every version the decoder reads, and rejects a
+    field an older version does not have, and a decision that is not whole."""
+    schema = Draft202012Validator(json_schema("policy"))
+    new = json.loads(EXAMPLES["policy"].encode())
+    assert schema.is_valid(new)
+    for v in READ_VERSIONS:
+        old = replace(EXAMPLES["policy"], applied_s=None, decision="", decision_reason="")
+        old = replace(old, theta_change=None, string_pass_s=None, v=v)
+        assert schema.is_valid(json.loads(old.encode())), v  # v3: without the decision
+        assert decode(old.encode()) == old
+        if v < 3:
+            assert not schema.is_valid({**new, "v": v})
+    partial = {k: x for k, x in new.items() if k != "string_pass_s"}
+    assert not schema.is_valid(partial)
+    with pytest.raises(MessageError) as e:
+        decode(json.dumps(partial))
+    assert e.value.field == "string_pass_s"
+    pred = Draft202012Validator(json_schema("pred"))
+    d = json.loads(EXAMPLES["pred"].encode())
+    assert pred.is_valid(d)
+    v1 = {k: x for k, x in d.items() if k not in ("forecast_lo", "forecast_hi")}
+    assert pred.is_valid({**v1, "v": 1}) and not pred.is_valid({**d, "v": 1})
+    for kind in KINDS:
+        one = json.loads(EXAMPLES[kind].encode())
+        for by_kind in _NEW_IN.values():
+            for k in by_kind.get(kind, set()):
+                one.pop(k, None)
+        assert Draft202012Validator(json_schema(kind)).is_valid({**one, "v": 1}), kind

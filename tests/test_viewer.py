@@ -208,6 +208,8 @@ def expected_series(rec: SynthRecording, prefix: str = "") -> dict[str, list[tup
                 put(f"theta/{c}/paper_learned", PAPER_LEARNED[c])
         elif isinstance(msg, M.Policy):
             put("headway/delta_star", msg.delta_star_s)
+            if msg.applied_s is not None:  # v3: the twin's decision beside Δ*
+                put("headway/decided", msg.applied_s)
         elif isinstance(msg, M.Control):
             put("headway/commanded", msg.headway_s)
         elif isinstance(msg, M.Status):
@@ -293,6 +295,19 @@ def test_entities_rows_and_values_equal_the_payloads(converted, short_recording)
     # styling is static, one SeriesLines per series
     assert got["static"]["/s1/total/observed"]["SeriesLines:names"] == ["observed m+n"]
     assert got["blueprints"] == 1
+
+
+def test_v3_policy_logs_the_decided_headway_beside_delta_star(tmp_path):
+    rec = write_synthetic(tmp_path / "run.mcap", steps=120, seed=3, dt_s=2.0, decision=True)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("CI", "1")
+        stats = mcap_to_rrd(rec.path, tmp_path / "run.rrd")
+    got = read_rrd(tmp_path / "run.rrd")
+    assert_rows_equal(got["rows"], expected_series(rec))
+    decided = got["rows"]["/s1/headway/decided"]
+    assert len(decided) == len(got["rows"]["/s1/headway/delta_star"]) == 120
+    assert all(r[3] for r in decided)  # applied_s is never null: 0 when the twin keeps none
+    assert "wrong_type" not in stats["rejected"]
 
 
 def test_default_blueprint_lays_out_every_section(converted):

@@ -303,6 +303,9 @@ class Message:
     def to_dict(self) -> dict[str, Any]:
         d: dict[str, Any] = {"v": self.v, "type": self.KIND}
         unknown = _unknown_in(self.v, self.KIND)
+        if isinstance(self, Policy) and self.applied_s is None:
+            # a policy without the decision (the closed form only) leaves its fields out
+            unknown = unknown | set(POLICY_V3)
         for name in _names(type(self)):
             if name == "v":
                 continue
@@ -444,6 +447,7 @@ _ALL_SPECS = {kind: _COMMON + spec for kind, spec in _SPECS.items()}
 _OPTIONAL = {
     "obs": {"headway_s"},
     "pred": {"forecast_h_s", "forecast_total", "verified_total", "forecast_lo", "forecast_hi"},
+    "policy": set(POLICY_V3),  # all or none (v3): a policy without the decision has none
     "control": {"source"},
     "status": {"rejected", "events"},
 }
@@ -497,6 +501,11 @@ def from_dict(d: Any, expected: str | None = None) -> Message:
             raise MessageError(
                 "b", f"{kwargs['b']} CAVs is not whole platoons of l={kwargs['l']}", kind
             )
+    if kind == "policy":
+        have = [n for n in POLICY_V3 if n in d]
+        if have and len(have) != len(POLICY_V3):
+            miss = next(n for n in POLICY_V3 if n not in d)
+            raise MessageError(miss, "missing field (the decision comes whole)", kind)
     if kind == "pred":
         nh = len(kwargs.get("forecast_h_s", ()))
         for name in ("forecast_total", "verified_total", "forecast_lo", "forecast_hi"):
@@ -573,9 +582,23 @@ def json_schema(kind: str) -> dict[str, Any]:
     """The JSON Schema (draft 2020-12) of one message type, as stored in MCAP."""
     specs = _ALL_SPECS[kind]
     props = {f.name: _schema_of(f) for f in specs}
-    props["v"] = {"const": SCHEMA_VERSION, "description": "schema version"}
+    # every version this build reads validates: a field new in version n is absent below n
+    props["v"] = {"enum": list(READ_VERSIONS), "description": "schema version"}
     props["type"] = {"const": kind, "description": "message type"}
     required = [f.name for f in specs if f.name not in _OPTIONAL.get(kind, set())]
+    per_version: list[dict[str, Any]] = []
+    for newer, by_kind in sorted(_NEW_IN.items()):
+        new = sorted(by_kind.get(kind, set()))
+        if not new:
+            continue
+        older = [v for v in READ_VERSIONS if v < newer]
+        if older:
+            per_version.append(
+                {
+                    "if": {"properties": {"v": {"enum": older}}},
+                    "then": {"not": {"anyOf": [{"required": [n]} for n in new]}},
+                }
+            )
     out: dict[str, Any] = {
         "$schema": "https://json-schema.org/draft/2020-12/schema",
         "$id": f"hqm.{kind}.v{SCHEMA_VERSION}",
@@ -585,6 +608,10 @@ def json_schema(kind: str) -> dict[str, Any]:
         "required": required,
         "additionalProperties": False,
     }
+    if per_version:
+        out["allOf"] = per_version
+    if kind == "policy":  # the decision comes whole or not at all
+        out["dependentRequired"] = {n: [m for m in POLICY_V3 if m != n] for n in POLICY_V3}
     if kind == "obs":
         out["description"] = "One step of a section. b is a multiple of l (whole platoons)."
     return out

@@ -35,6 +35,8 @@ per file when several recordings are shown together):
                                     drawn against ``total/observed`` (sim_time and step
                                     timelines only: t+H has no log time yet)
 ``headway/delta_star``              policy.delta_star_s [s] (null: no finite headway -> a gap)
+``headway/decided``                 policy.applied_s [s]: the headway the twin decided
+                                    (schema 3, guarded decision; logged only when present)
 ``headway/applied``                 obs.headway_s [s]
 ``headway/commanded``               control.headway_s [s]
 ``rejected/<role>/total``           sum of status.rejected (0 when nothing was rejected)
@@ -96,6 +98,7 @@ _STYLE: dict[str, tuple[str, tuple[int, int, int], float]] = {
     "error/time_average": ("time-averaged error", (20, 20, 160), 2.0),
     "error/rolling": (f"running error ({ROLLING_WINDOW_S:g} s mean)", (200, 130, 0), 1.5),
     "headway/delta_star": ("Δ* model headway", _PREDICTED, 2.0),
+    "headway/decided": ("twin's decided headway", (150, 60, 200), 1.5),
     "headway/applied": ("applied headway", _OBSERVED, 1.5),
     "headway/commanded": ("commanded headway", (60, 140, 60), 1.0),
 }
@@ -474,6 +477,10 @@ class RerunSink:
         elif kind == "policy":
             d: list[float | None] = [m.delta_star_s for m in msgs]  # type: ignore[attr-defined]
             send("headway/delta_star", d if None in d else _f64(d))
+            # v3 (guarded decision): what the twin chose beside the closed form Δ*
+            a: list[float | None] = [getattr(m, "applied_s", None) for m in msgs]
+            if any(x is not None for x in a):
+                send("headway/decided", a if None in a else _f64(a))
         elif kind == "control":
             send("headway/commanded", col("headway_s"))
         elif kind == "status":
