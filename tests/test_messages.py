@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import pytest
 from hqm_twin.twin.messages import (
+    _NEW_IN,
     KINDS,
+    READ_VERSIONS,
     SCHEMA_VERSION,
     TYPES,
     Announce,
@@ -71,6 +74,11 @@ EXAMPLES = {
         F_veh_per_h=4000.0,
         gamma=3.0,
         l=10,
+        applied_s=0.0,
+        decision="below_string_passing_time",
+        decision_reason="Delta* 4.4 s is below the platoon's own passing time 7.7 s",
+        theta_change=0.01,
+        string_pass_s=7.7,
     ),
     "control": Control(**COMMON, headway_s=4.4, source="twin"),
     "status": Status(
@@ -137,7 +145,7 @@ def test_round_trip(kind: str) -> None:
 def test_encoding_is_compact_and_ordered() -> None:
     p = EXAMPLES["control"].encode()
     assert p == (
-        b'{"v":2,"type":"control","run_id":"r1","section":"s-1_A","seq":7,"t":12,'
+        b'{"v":3,"type":"control","run_id":"r1","section":"s-1_A","seq":7,"t":12,'
         b'"dt_s":1.0,"headway_s":4.4,"source":"twin"}'
     )
 
@@ -223,7 +231,7 @@ MALFORMED = [
     ("dt_s = 61", _obs(dt_s=61.0), "dt_s", "range"),
     ("v_free 1000 km/h", _obs(v_free_kmh=1000.0), "v_free_kmh", "range"),
     ("long run_id", _obs(run_id="r" * 1000), "run_id", "range"),
-    ("unknown version", _obs(v=3), "v", "version"),
+    ("unknown version", _obs(v=4), "v", "version"),
     ("version zero", _obs(v=0), "v", "version"),
     ("unknown type", _obs(type="weather"), "type", "type"),
     ("type not a string", _obs(type=["obs"]), "type", "type"),
@@ -402,3 +410,50 @@ def test_state_fields_have_bounds(changes, field, code) -> None:
     with pytest.raises(MessageError) as e:
         decode(_state(**changes))
     assert (e.value.field, e.value.code) == (field, code)
+
+
+def test_policy_before_v3_still_decodes_and_the_decision_needs_v3() -> None:
+    for v in (1, 2):
+        old = replace(EXAMPLES["policy"], applied_s=None, decision="", decision_reason="")
+        old = replace(old, theta_change=None, string_pass_s=None, v=v)
+        b = old.encode()
+        assert b.startswith(b'{"v":%d,' % v) and b"applied_s" not in b
+        assert decode(b) == old
+        d = json.loads(EXAMPLES["policy"].encode())
+        d["v"] = v  # an older version carrying the decision's fields
+        with pytest.raises(MessageError) as e:
+            decode(json.dumps(d))
+        assert e.value.field == "applied_s" and "unknown field" in str(e.value)
+    new = EXAMPLES["policy"]
+    assert new.encode().startswith(b'{"v":3,') and decode(new.encode()) == new
+
+
+def test_schema_accepts_every_version_this_build_reads() -> None:
+    """The JSON Schema stored in MCAP validates every version the decoder reads, and rejects a
+    field an older version does not have, and a decision that is not whole."""
+    schema = Draft202012Validator(json_schema("policy"))
+    new = json.loads(EXAMPLES["policy"].encode())
+    assert schema.is_valid(new)
+    for v in READ_VERSIONS:
+        old = replace(EXAMPLES["policy"], applied_s=None, decision="", decision_reason="")
+        old = replace(old, theta_change=None, string_pass_s=None, v=v)
+        assert schema.is_valid(json.loads(old.encode())), v  # v3: without the decision
+        assert decode(old.encode()) == old
+        if v < 3:
+            assert not schema.is_valid({**new, "v": v})
+    partial = {k: x for k, x in new.items() if k != "string_pass_s"}
+    assert not schema.is_valid(partial)
+    with pytest.raises(MessageError) as e:
+        decode(json.dumps(partial))
+    assert e.value.field == "string_pass_s"
+    pred = Draft202012Validator(json_schema("pred"))
+    d = json.loads(EXAMPLES["pred"].encode())
+    assert pred.is_valid(d)
+    v1 = {k: x for k, x in d.items() if k not in ("forecast_lo", "forecast_hi")}
+    assert pred.is_valid({**v1, "v": 1}) and not pred.is_valid({**d, "v": 1})
+    for kind in KINDS:
+        one = json.loads(EXAMPLES[kind].encode())
+        for by_kind in _NEW_IN.values():
+            for k in by_kind.get(kind, set()):
+                one.pop(k, None)
+        assert Draft202012Validator(json_schema(kind)).is_valid({**one, "v": 1}), kind

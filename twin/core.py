@@ -52,13 +52,14 @@ from __future__ import annotations
 import logging
 import math
 import zlib
-from collections import Counter, OrderedDict
+from collections import Counter, OrderedDict, deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import numpy as np
 from hqm_twin.twin.messages import (
+    MAX_HEADWAY_S,
     SCHEMA_VERSION,
     Control,
     MessageError,
@@ -72,11 +73,12 @@ from hqm_twin.twin.messages import (
     key_of,
     parse_key,
 )
-from hqm_twin.twin.policy import delta_star
+from hqm_twin.twin.policy import THETA_WINDOW_S, decide, delta_star
 from hqm_twin.twin.snapshot import SnapshotError, config_digest, restore_trainer, trainer_fields
 from hqm_twin.twin.trainer import Trainer, TrainerConfig
 
 log = logging.getLogger("hqm.twin")
+DECISIONS = ("guarded", "closed_form")
 
 
 @dataclass(frozen=True)
@@ -90,6 +92,10 @@ class TwinConfig:
     idle_rounds: int = 3600  # retire a section silent this many rounds (0: never)
     # a ``state`` message per section every snapshot_s of simulated time (0: none)
     snapshot_s: float = 60.0
+    # "guarded": apply Δ* only when sure (twin/policy.decide), publish both (schema 3);
+    # "closed_form": the first build's, Δ* as computed. A config without the key (every
+    # recording before schema 3) is "closed_form", so it replays byte for byte.
+    decision: str = "guarded"
 
     def __post_init__(self) -> None:
         errs = []
@@ -104,6 +110,8 @@ class TwinConfig:
             x = getattr(self, name)
             if isinstance(x, bool) or not isinstance(x, int) or not lo <= x <= hi:
                 errs.append(f"{name}: expected an integer in [{lo}, {hi}], got {x!r}")
+        if self.decision not in DECISIONS:
+            errs.append(f"decision: expected one of {DECISIONS}, got {self.decision!r}")
         if errs:
             raise ValueError("invalid twin config: " + "; ".join(errs))
 
@@ -117,15 +125,18 @@ class TwinConfig:
             "max_sections": self.max_sections,
             "idle_rounds": self.idle_rounds,
             "snapshot_s": self.snapshot_s,
+            "decision": self.decision,
         }
 
     @staticmethod
     def from_dict(d: dict[str, Any]) -> TwinConfig:
         """From ``to_dict`` (a recording's ``hqm.twin`` metadata, an announce). A stored trainer
         config without ``forecast_method`` was written before it existed: that twin published
-        the ``hold_mean`` forecast, and replaying its recording must reproduce it. A config
-        stored before snapshots existed has no ``snapshot_s`` (off)."""
+        the ``hold_mean`` forecast, and replaying its recording must reproduce it; one without
+        ``decision`` applied the closed-form Δ* (``closed_form``). A config stored before
+        snapshots existed has no ``snapshot_s`` (off)."""
         d = dict(d)
+        d.setdefault("decision", "closed_form")  # absent = the behaviour before it existed
         trd = dict(d.pop("trainer", {}))
         trd.setdefault("forecast_method", "hold_mean")
         tr = TrainerConfig.from_dict(trd)
@@ -152,6 +163,8 @@ class Section:
     snap_k: int = -1  # the snapshot period of the last state (or of the first obs)
     snap_seq: int = 0  # seq of the section's next state message (its own stream)
     last_clock: int = 0  # the core's stream clock (obs accepted) at this section's last obs
+    # (t, F, γ) of the last THETA_WINDOW_S, for the decision (guarded)
+    theta_hist: deque[tuple[int, float, float]] = field(default_factory=deque)
 
 
 @dataclass(frozen=True)
@@ -195,7 +208,13 @@ class TwinCore:
         # the schema version of pred/params/policy/control: a twin configured with the
         # forecast of recordings made before schema 2 (hold_mean, no intervals) writes them as
         # those recordings hold them, so that they replay byte for byte
-        self.out_version = 1 if self.cfg.trainer.forecast_method == "hold_mean" else SCHEMA_VERSION
+        # ... and one with the closed-form decision writes them without the decision (schema 2)
+        if self.cfg.decision == "guarded":
+            self.out_version = SCHEMA_VERSION
+        elif self.cfg.trainer.forecast_method == "hold_mean":
+            self.out_version = 1
+        else:
+            self.out_version = 2
         self.tombstones: OrderedDict[str, Tombstone] = OrderedDict()  # at most max_sections
         self.retired: list[str] = []  # sections retired since the caller last cleared it
         self.clock = 0  # well-formed obs seen (the idle clock)
@@ -434,6 +453,23 @@ class TwinCore:
             rule=self.cfg.trainer.rule,
         )
         hp = delta_star(obs.l, th.gamma, th.F_veh_per_h, r.b_veh_per_h)
+        extra: dict[str, Any] = {}
+        applied = hp.delta_star_s
+        if self.cfg.decision == "guarded":
+            h = st.theta_hist
+            h.append((obs.t, th.F_veh_per_h, th.gamma))
+            while len(h) > 1 and (obs.t - h[1][0]) * obs.dt_s >= THETA_WINDOW_S:
+                h.popleft()  # the oldest kept is the last one at least a window old
+            span_s = (obs.t - h[0][0]) * obs.dt_s
+            dec = decide(hp, [(f, g) for _, f, g in h], span_s, obs.l, obs.v_free_kmh)
+            applied = dec.applied_s
+            extra = {
+                "applied_s": dec.applied_s,
+                "decision": dec.code,
+                "decision_reason": dec.reason,
+                "theta_change": dec.theta_change,
+                "string_pass_s": dec.string_pass_s,
+            }
         policy = Policy(
             **common,
             obs_seq=obs.seq,
@@ -444,6 +480,7 @@ class TwinCore:
             F_veh_per_h=th.F_veh_per_h,
             gamma=th.gamma,
             l=obs.l,
+            **extra,
         )
         p = self.cfg.prefix
         out = [
@@ -451,8 +488,8 @@ class TwinCore:
             (key_of(obs.section, "params", p), params.encode()),
             (key_of(obs.section, "policy", p), policy.encode()),
         ]
-        if self.cfg.close_loop and hp.delta_star_s is not None:
-            ctl = Control(**common, headway_s=hp.delta_star_s, source="twin")
+        if self.cfg.close_loop and applied is not None:
+            ctl = Control(**common, headway_s=min(applied, MAX_HEADWAY_S), source="twin")
             out.append((key_of(obs.section, "control", p), ctl.encode()))
         if self.cfg.snapshot_s > 0:
             k = self._period(obs.t, obs.dt_s)
@@ -473,6 +510,9 @@ class TwinCore:
         Its seq numbers the section's snapshots (0, 1, 2 ...: a stream of its own, so that
         the recorder sees no gaps); ``out_seq`` is the seq of the section's next outputs."""
         return State(
+            # the version the other outputs are written with, and at least the one that has
+            # ``state`` (2): a recording replays with its own snapshots byte for byte
+            v=max(2, self.out_version),
             run_id=st.run_id,
             section=st.name,
             seq=st.snap_seq,

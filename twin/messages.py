@@ -24,10 +24,15 @@ from typing import Any, ClassVar
 
 from hqm_twin.twin.errors import HqmError
 
-SCHEMA_VERSION = 2  # what this build writes (2: pred.forecast_lo / forecast_hi, state)
-READ_VERSIONS = (1, 2)  # what it reads: recordings made before still decode
+SCHEMA_VERSION = 3  # what this build writes (2: pred.forecast_lo / forecast_hi, state;
+# 3: the twin's headway decision in policy: applied_s, decision, decision_reason, ...)
+READ_VERSIONS = (1, 2, 3)  # what it reads: recordings made before still decode
+POLICY_V3 = ("applied_s", "decision", "decision_reason", "theta_change", "string_pass_s")
 # the fields a version does not know (a v1 payload carrying them is rejected as unknown)
-_NEW_IN: dict[int, dict[str, set[str]]] = {2: {"pred": {"forecast_lo", "forecast_hi"}}}
+_NEW_IN: dict[int, dict[str, set[str]]] = {
+    2: {"pred": {"forecast_lo", "forecast_hi"}},
+    3: {"policy": set(POLICY_V3)},
+}
 # the message types a version does not know: the snapshot (``state``) is new in version 2, so
 # a v1 ``state`` payload is refused (no v1 build wrote one); the other types are in every version
 _NEW_TYPES: dict[int, set[str]] = {2: {"state"}}
@@ -167,6 +172,17 @@ _SPECS: dict[str, tuple[_F, ...]] = {
         _F("F_veh_per_h", "num", exclusive_minimum=0),
         _F("gamma", "num", minimum=1),
         _F("l", "int", minimum=1),
+        # v3: the decision (absent before)
+        _F("applied_s", "num", minimum=0, doc="v3: headway the twin applies [s] (0: none)"),
+        _F(
+            "decision",
+            "str",
+            enum=("sure", "warm_up", "theta_moving", "F_le_b", "below_string_passing_time"),
+            doc="v3: sure = applied_s is delta_star_s; else why the twin keeps 0",
+        ),
+        _F("decision_reason", "str", doc="v3: the decision in words (empty when sure)"),
+        _F("theta_change", "num?", minimum=0, doc="v3: max relative change of F, gamma"),
+        _F("string_pass_s", "num", minimum=0, doc="v3: a platoon's own passing time [s]"),
     ),
     "control": (
         _F("headway_s", "num", 0, None, MAX_HEADWAY_S, doc="headway the controller must apply [s]"),
@@ -384,6 +400,9 @@ class Message:
     def to_dict(self) -> dict[str, Any]:
         d: dict[str, Any] = {"v": self.v, "type": self.KIND}
         unknown = _unknown_in(self.v, self.KIND)
+        if isinstance(self, Policy) and self.applied_s is None:
+            # a policy without the decision (the closed form only) leaves its fields out
+            unknown = unknown | set(POLICY_V3)
         for name in _names(type(self)):
             if name == "v":
                 continue
@@ -471,6 +490,12 @@ class Policy(Message):
     F_veh_per_h: float
     gamma: float
     l: int
+    # v3 (None / "" in an older message)
+    applied_s: float | None = None
+    decision: str = ""
+    decision_reason: str = ""
+    theta_change: float | None = None
+    string_pass_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -545,6 +570,7 @@ _ALL_SPECS = {kind: _COMMON + spec for kind, spec in _SPECS.items()}
 _OPTIONAL = {
     "obs": {"headway_s"},
     "pred": {"forecast_h_s", "forecast_total", "verified_total", "forecast_lo", "forecast_hi"},
+    "policy": set(POLICY_V3),  # all or none (v3): a policy without the decision has none
     "control": {"source"},
     "status": {"rejected", "events"},
 }
@@ -601,6 +627,11 @@ def from_dict(d: Any, expected: str | None = None) -> Message:
             raise MessageError(
                 "b", f"{kwargs['b']} CAVs is not whole platoons of l={kwargs['l']}", kind
             )
+    if kind == "policy":
+        have = [n for n in POLICY_V3 if n in d]
+        if have and len(have) != len(POLICY_V3):
+            miss = next(n for n in POLICY_V3 if n not in d)
+            raise MessageError(miss, "missing field (the decision comes whole)", kind)
     if kind == "pred":
         nh = len(kwargs.get("forecast_h_s", ()))
         for name in ("forecast_total", "verified_total", "forecast_lo", "forecast_hi"):
@@ -689,9 +720,23 @@ def json_schema(kind: str) -> dict[str, Any]:
     """The JSON Schema (draft 2020-12) of one message type, as stored in MCAP."""
     specs = _ALL_SPECS[kind]
     props = {f.name: _schema_of(f) for f in specs}
-    props["v"] = {"const": SCHEMA_VERSION, "description": "schema version"}
+    # every version this build reads validates: a field new in version n is absent below n
+    props["v"] = {"enum": list(READ_VERSIONS), "description": "schema version"}
     props["type"] = {"const": kind, "description": "message type"}
     required = [f.name for f in specs if f.name not in _OPTIONAL.get(kind, set())]
+    per_version: list[dict[str, Any]] = []
+    for newer, by_kind in sorted(_NEW_IN.items()):
+        new = sorted(by_kind.get(kind, set()))
+        if not new:
+            continue
+        older = [v for v in READ_VERSIONS if v < newer]
+        if older:
+            per_version.append(
+                {
+                    "if": {"properties": {"v": {"enum": older}}},
+                    "then": {"not": {"anyOf": [{"required": [n]} for n in new]}},
+                }
+            )
     out: dict[str, Any] = {
         "$schema": "https://json-schema.org/draft/2020-12/schema",
         "$id": f"hqm.{kind}.v{SCHEMA_VERSION}",
@@ -701,6 +746,10 @@ def json_schema(kind: str) -> dict[str, Any]:
         "required": required,
         "additionalProperties": False,
     }
+    if per_version:
+        out["allOf"] = per_version
+    if kind == "policy":  # the decision comes whole or not at all
+        out["dependentRequired"] = {n: [m for m in POLICY_V3 if m != n] for n in POLICY_V3}
     if kind == "obs":
         out["description"] = "One step of a section. b is a multiple of l (whole platoons)."
     return out
