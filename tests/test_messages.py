@@ -8,6 +8,7 @@ from dataclasses import replace
 import pytest
 from hqm_twin.twin.messages import (
     _NEW_IN,
+    _NEW_TYPES,
     KINDS,
     READ_VERSIONS,
     SCHEMA_VERSION,
@@ -452,8 +453,11 @@ def test_schema_accepts_every_version_this_build_reads() -> None:
     v1 = {k: x for k, x in d.items() if k not in ("forecast_lo", "forecast_hi")}
     assert pred.is_valid({**v1, "v": 1}) and not pred.is_valid({**d, "v": 1})
     for kind in KINDS:
+        # the first version that has the type (state is new in 2), without any later field
+        first = next((v for v, kinds in sorted(_NEW_TYPES.items()) if kind in kinds), 1)
         one = json.loads(EXAMPLES[kind].encode())
-        for by_kind in _NEW_IN.values():
-            for k in by_kind.get(kind, set()):
-                one.pop(k, None)
-        assert Draft202012Validator(json_schema(kind)).is_valid({**one, "v": 1}), kind
+        for newer, by_kind in _NEW_IN.items():
+            if newer > first:
+                for k in by_kind.get(kind, set()):
+                    one.pop(k, None)
+        assert Draft202012Validator(json_schema(kind)).is_valid({**one, "v": first}), kind

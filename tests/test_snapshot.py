@@ -98,7 +98,7 @@ def test_snapshot_of_another_config_or_version_is_refused() -> None:
     with pytest.raises(SnapshotError, match="another twin config"):
         TwinCore(TwinConfig(trainer=TrainerConfig(candidates=3))).restore(p)
     d = json.loads(p)
-    d["v"] = 3
+    d["v"] = 4
     with pytest.raises(SnapshotError, match="unknown version"):
         TwinCore().restore(json.dumps(d).encode())
     d["v"] = 1  # a state of version 1 never existed
@@ -147,7 +147,8 @@ def test_hold_mean_snapshots_resume_too() -> None:
     ref = _run(TwinCore(cfg), stream)
     p = [p for k, p in ref if k.endswith("/state")][1]
     s = decode(p)
-    assert isinstance(s, State) and s.forecast == {} and s.v == 2
+    # the version of the twin's other outputs (3 with the guarded decision), at least 2
+    assert isinstance(s, State) and s.forecast == {} and s.v == max(2, TwinCore(cfg).out_version)
     core = TwinCore(cfg)
     core.restore(p)
     tail = [(k, q) for k, q in stream if decode(q).t > s.t]

@@ -525,7 +525,19 @@ class TwinCore:
             accepted=st.accepted,
             config_sha256=self._digest,
             **trainer_fields(st.trainer),
+            decision_hist=self._decision_hist(st),
         )
+
+    def _decision_hist(self, st: Section) -> dict[str, list[float]]:
+        """The guarded decision's θ window (what its next decisions read), for a snapshot."""
+        if self.out_version < 3:
+            return {}  # no decision state in a schema before 3 (closed_form reads none)
+        h = st.theta_hist
+        return {
+            "t": [float(t) for t, _, _ in h],
+            "F_veh_per_h": [f for _, f, _ in h],
+            "gamma": [g for _, _, g in h],
+        }
 
     def restore(self, payload: bytes | State, *, any_config: bool = False) -> Section:
         """Put a section back in the state a ``state`` message (bytes or decoded) holds;
@@ -555,6 +567,16 @@ class TwinCore:
             raise SnapshotError(f"{where}: {e}") from None
         st = Section(s.section, s.run_id, s.l, s.dt_s, tr, s.obs_seq, s.t)
         st.last_total, st.out_seq, st.accepted = s.last_total, s.out_seq, s.accepted
+        dh = s.decision_hist
+        if dh:
+            st.theta_hist.extend(
+                zip(
+                    (int(t) for t in dh.get("t", [])),
+                    dh.get("F_veh_per_h", []),
+                    dh.get("gamma", []),
+                    strict=True,
+                )
+            )
         # the idle clock is this core's own: a restored section counts as just seen
         st.last_clock = self.clock
         self.tombstones.pop(s.section, None)

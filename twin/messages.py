@@ -31,7 +31,7 @@ POLICY_V3 = ("applied_s", "decision", "decision_reason", "theta_change", "string
 # the fields a version does not know (a v1 payload carrying them is rejected as unknown)
 _NEW_IN: dict[int, dict[str, set[str]]] = {
     2: {"pred": {"forecast_lo", "forecast_hi"}},
-    3: {"policy": set(POLICY_V3)},
+    3: {"policy": set(POLICY_V3), "state": {"decision_hist"}},
 }
 # the message types a version does not know: the snapshot (``state``) is new in version 2, so
 # a v1 ``state`` payload is refused (no v1 build wrote one); the other types are in every version
@@ -234,6 +234,12 @@ _SPECS: dict[str, tuple[_F, ...]] = {
             "tree",
             doc="the published forecast's state (ForecastState.to_dict); {} for hold_mean",
             max_len=MAX_TREE,
+        ),
+        _F(
+            "decision_hist",
+            "cols",
+            doc="the guarded decision's window: t, F_veh_per_h and gamma of its last steps",
+            max_len=MAX_HISTORY,
         ),
     ),
 }
@@ -553,6 +559,7 @@ class State(Message):
     ring: dict[str, list[float]]
     rng: str
     forecast: dict[str, Any] = field(default_factory=dict)
+    decision_hist: dict[str, list[float]] = field(default_factory=dict)
 
 
 TYPES: dict[str, type[Message]] = {
@@ -573,6 +580,7 @@ _OPTIONAL = {
     "policy": set(POLICY_V3),  # all or none (v3): a policy without the decision has none
     "control": {"source"},
     "status": {"rejected", "events"},
+    "state": {"forecast", "decision_hist"},
 }
 
 
