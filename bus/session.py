@@ -45,6 +45,20 @@ def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--zenoh-config", default=None, metavar="FILE", help="zenoh JSON5 config file")
 
 
+def add_wall_duration_args(parser: Any, what: str) -> None:
+    """``--for S`` (wall-clock seconds) for the verbs that run until stopped; the old
+    ``--duration`` spelling stays as a hidden alias (it means simulated seconds elsewhere)."""
+    parser.add_argument(
+        "--for",
+        dest="duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help=f"stop {what} after S wall-clock seconds (default: until Ctrl-C / SIGTERM)",
+    )
+    parser.add_argument("--duration", dest="duration", type=float, help=argparse.SUPPRESS)
+
+
 def options_from_args(args: argparse.Namespace, default_mode: str = "peer") -> BusOptions:
     return BusOptions(
         mode=args.mode or default_mode,

@@ -464,16 +464,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--name", default="_twin", help="status key hqm/<name>/status")
     parser.add_argument("--status-interval", type=float, default=1.0, metavar="S")
-    parser.add_argument(
-        "--for",
-        dest="duration",
-        type=float,
-        default=None,
-        metavar="S",
-        help="stop after S wall-clock seconds (default: until SIGINT/SIGTERM)",
-    )
-    # the old spelling; --duration means simulated seconds everywhere else
-    parser.add_argument("--duration", dest="duration", type=float, help=argparse.SUPPRESS)
+    bus.add_wall_duration_args(parser, "the twin")
     bus.add_zenoh_args(parser)
 
 

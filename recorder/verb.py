@@ -22,6 +22,7 @@ from typing import Any
 
 from hqm_twin.bus.session import (
     BusOptions,
+    add_wall_duration_args,
     add_zenoh_args,
     describe,
     key_expr,
@@ -54,16 +55,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, metavar="FILE.mcap", help="recording to write")
     parser.add_argument("--key", default="hqm/**", metavar="KEYEXPR", help="what to record")
     parser.add_argument("--key-expr", dest="key", help=argparse.SUPPRESS)
-    parser.add_argument(
-        "--for",
-        dest="duration",
-        type=float,
-        default=None,
-        metavar="S",
-        help="stop after S wall-clock seconds (default: until Ctrl-C / SIGTERM)",
-    )
-    # the old spelling; --duration means simulated seconds everywhere else
-    parser.add_argument("--duration", dest="duration", type=float, help=argparse.SUPPRESS)
+    add_wall_duration_args(parser, "recording")
     parser.add_argument(
         "--meta",
         action="append",

@@ -659,15 +659,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--application-id", default=APPLICATION_ID)
     parser.add_argument("--name", default=None, help="recording name")
     live = parser.add_argument_group("live")
-    live.add_argument(
-        "--for",
-        dest="duration",
-        type=float,
-        default=None,
-        metavar="S",
-        help="stop the live view after S wall-clock seconds",
-    )
-    live.add_argument("--duration", dest="duration", type=float, help=argparse.SUPPRESS)
+    bus.add_wall_duration_args(live, "the live view")
     live.add_argument(
         "--max-messages",
         type=int,
