@@ -403,6 +403,7 @@ def _run(
             "duplicates",
             "reorders",
             "file_bytes",
+            "overflow",
             "error",
         )
     }
@@ -426,7 +427,15 @@ def _run(
 
 def _checks(summary: dict[str, Any], n_obs: int, rec: dict[str, Any]) -> dict[str, Any]:
     m = summary["messages"]
+    flow = (summary.get("publisher") or {}).get("flow") or {}
     return {
+        # the publisher was paced by the twin's and the recorder's acks (bus/flow.py) and
+        # nobody dropped: not the twin's inbox, not the recorder's, no consumer went away
+        "nothing_dropped": not (summary.get("twin") or {}).get("dropped")
+        and not rec.get("overflow")
+        and not flow.get("consumer_dropped")
+        and not flow.get("consumers_lost")
+        and not flow.get("outstanding"),
         "every_step_once": m.get("obs") == n_obs,
         "one_pred_params_policy_per_obs": m.get("pred")
         == m.get("params")
@@ -501,6 +510,17 @@ def summary_rows(s: dict[str, Any]) -> list[tuple[str, str]]:
         )
     )
     rows.append(("rejected by the twin", _counts((s.get("twin") or {}).get("rejected") or {})))
+    f = p.get("flow") or {}
+    rows.append(
+        (
+            "flow (publisher paced / consumers / lost)",
+            f"paced by {f.get('consumers', 0)} consumers (window {f.get('window')}, waited "
+            f"{f.get('waits', 0):,} times), consumers lost {f.get('consumers_lost', 0)}, "
+            f"dropped {f.get('consumer_dropped', 0):,}"
+            if f.get("paced")
+            else "not paced (real time, or no acknowledging consumer)",
+        )
+    )
     vin, vout = p.get("vehicles_in"), p.get("vehicles_out")
     if isinstance(vin, dict) and isinstance(vout, dict):
         rows.append(

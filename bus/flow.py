@@ -10,15 +10,20 @@ Protocol
 --------
 - **Ack key**: ``hqm-flow/<consumer-id>`` (outside ``hqm/**``, so recordings do not hold
   it). Payload: compact JSON ``{"consumer": ID, "role": "twin"|"recorder", "processed": N,
-  "dropped": D}``: N samples of its key expression taken off its inbox and handled since it
-  started, D refused because its inbox was full. A consumer publishes it every
+  "dropped": D, "backlog": B}``: N samples of its key expression taken off its inbox and
+  handled since it started, D refused because its inbox was full, B waiting in its inbox now
+  (optional). A consumer publishes it every
   ``interval_s`` (default 20 ms) while N moves and every 0.2 s while idle (a heartbeat), and
   once more when it stops (``"closing": true``).
 - **Window**: a producer waits (bounded, ``wait_consumers_s``) for the first ack of at least
   one consumer, remembers each consumer's N at first sight (its base), and before each put
   blocks while ``sent − (N − base) ≥ window`` for the slowest live consumer. ``window``
-  (default 2,048 samples) must stay below every consumer's inbox (the twin's: 16,384), so a
-  paced consumer never drops.
+  (default 2,048 samples) must stay below every consumer's inbox (the twin's: 16,384, the
+  recorder's: 262,144), so a paced consumer never drops. A consumer that also takes other
+  traffic (the recorder takes the twin's outputs as well as the obs) has an N that runs ahead
+  of this producer's share; its backlog B bounds it too: the producer also waits while
+  ``B + (sent since that ack came) ≥ window``, so its inbox stays below the window plus
+  what others put in it between two acks.
 - **Liveness**: a consumer whose acks stop for ``stale_s`` (default 5 s) or that says
   ``closing`` leaves the set; the producer goes on and counts it (``consumers_lost``). A
   producer with no consumer at all runs unpaced and says so (``paced: false``).
@@ -36,6 +41,7 @@ import json
 import os
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 ACK_PREFIX = "hqm-flow"
@@ -50,7 +56,13 @@ class AckPublisher:
     """Consumer side: publish ``processed``/``dropped`` on ``hqm-flow/<id>`` as they move."""
 
     def __init__(
-        self, session: Any, role: str, *, interval_s: float = 0.02, heartbeat_s: float = 0.2
+        self,
+        session: Any,
+        role: str,
+        *,
+        interval_s: float = 0.02,
+        heartbeat_s: float = 0.2,
+        backlog: Callable[[], int] | None = None,
     ) -> None:
         self.id = consumer_id(role)
         self.role = role
@@ -58,7 +70,8 @@ class AckPublisher:
         self._pub = session.declare_publisher(self.key)
         self.processed = 0
         self.dropped = 0
-        self._sent = (-1, -1)
+        self._backlog = backlog  # samples waiting in the consumer's inbox now
+        self._sent = (-1, -1, -1)
         self._interval = interval_s
         self._heartbeat = heartbeat_s
         self._stop = threading.Event()
@@ -73,6 +86,8 @@ class AckPublisher:
             "processed": self.processed,
             "dropped": self.dropped,
         }
+        if self._backlog is not None:
+            d["backlog"] = int(self._backlog())
         if closing:
             d["closing"] = True
         self._pub.put(json.dumps(d, separators=(",", ":")).encode())
@@ -81,7 +96,7 @@ class AckPublisher:
         last = time.monotonic()
         while not self._stop.wait(self._interval):
             now = time.monotonic()
-            cur = (self.processed, self.dropped)
+            cur = (self.processed, self.dropped, self._backlog() if self._backlog else 0)
             if cur != self._sent or now - last >= self._heartbeat:
                 self._sent = cur
                 last = now
@@ -132,6 +147,9 @@ class CreditGate:
                 c = self._cons[cid] = {"base": n if self.sent == 0 else 0, "processed": n}
             c["processed"] = max(c["processed"], n)
             c["dropped"] = int(d.get("dropped", 0))
+            b = d.get("backlog")
+            # what waits in its inbox, plus what this producer sent since: its inbox now
+            c["backlog"] = (int(b), self.sent) if isinstance(b, int) and b >= 0 else None
             c["seen"] = time.monotonic()
             self._cv.notify_all()
 
@@ -158,7 +176,14 @@ class CreditGate:
         live = self._live()
         if not live:
             return 0
-        return max(self.sent - (c["processed"] - c["base"]) for c in live)
+        return max(self._one_outstanding(c) for c in live)
+
+    def _one_outstanding(self, c: dict[str, Any]) -> int:
+        n = self.sent - (c["processed"] - c["base"])
+        b = c.get("backlog")
+        if b is not None:  # its inbox holds other traffic too: bounded by what it reports
+            n = max(n, b[0] + self.sent - b[1])
+        return n
 
     def acquire(self, n: int = 1) -> None:
         """Block until ``n`` more samples fit in the window of the slowest live consumer."""

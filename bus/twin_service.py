@@ -124,6 +124,8 @@ class TwinService:
         self._inbox: deque[tuple[str, bytes]] = deque()
         self._cv = threading.Condition()
         self._closing = False
+        self._status_once = threading.Lock()
+        self._failure_said = False  # the one loop_failed status went out
 
     def _publisher(self, key: str) -> Any:
         import zenoh
@@ -200,7 +202,12 @@ class TwinService:
         return st
 
     def publish_status(self) -> None:
-        self._status_pub.put(self.status_message().encode())
+        with self._status_once:
+            if self._failure_said:
+                return  # the loop died and status said so once: no frozen counters after it
+            st = self.status_message()
+            self._failure_said = "loop_failed" in st.events
+            self._status_pub.put(st.encode())
 
     def announcement(self) -> Announce:
         """The twin's config, seed and version, as ``hqm/<name>/announce`` carries them."""
@@ -235,7 +242,7 @@ class TwinService:
         while not self._stop_ticker.wait(self.status_interval_s):
             self.publish_status()
             if self.error is not None:
-                return  # said so once; never go on publishing frozen counters
+                return  # said so once (here or in _run); never go on with frozen counters
             ticks += 1
             if ticks % ANNOUNCE_EVERY == 0:
                 self.publish_announcement()
@@ -309,7 +316,8 @@ class TwinService:
         self._announce_key = key_of(self.name, "announce", prefix)
         self._announce_pub = self._publisher(self._announce_key)
         self._queryable = self.session.declare_queryable(self._announce_key, self._on_query)
-        self._ack = AckPublisher(self.session, "twin")  # credit for producers at full speed
+        # credit for producers at full speed: what the loop handled, what waits in the inbox
+        self._ack = AckPublisher(self.session, "twin", backlog=self._inbox.__len__)
         self._sub = self.session.declare_subscriber(self.key_expr, self._on_sample)
         self.publish_announcement()  # config, seed and version, for the recorders
         self.publish_status()  # a status with nothing received says "I am up"

@@ -188,10 +188,10 @@ def main(args: argparse.Namespace) -> int:
         f"hqm publish: {s['messages']} obs for {s['sections']} sections over {s['steps']} "
         f"steps in {s['wall_s']:.1f} s (max lag behind the pace {s['max_lag_s']:.3f} s)"
     )
-    return _flow_verdict(s["flow"])
+    return flow_verdict(s["flow"])
 
 
-def _flow_verdict(flow: dict[str, Any]) -> int:
+def flow_verdict(flow: dict[str, Any]) -> int:
     """Print the flow-control figures; 1 when a consumer dropped, went away or lagged."""
     if not flow.get("paced"):
         return 0

@@ -8,7 +8,11 @@ own) with ``--ready-key`` (its barrier) and ``--summary-json``.
   publisher waits rather than drops when zenoh's queue towards a subscriber is full (zenoh
   has no end-to-end flow control beyond that). Before step 0 the publisher waits (bounded by
   ``wait_subscribers_s``) until a subscriber matches, so one started first sees step 0.
-- As fast as possible by default; ``realtime=FACTOR`` paces one step per dt/FACTOR wall s.
+- As fast as possible by default, credit-paced (bus/flow.py): never more than ``window``
+  obs ahead of the slowest consumer that acknowledges (``hqm twin``, ``hqm record``, the
+  twin and recorder inside ``hqm run``); at the end it waits until they have taken all, and
+  ``main`` exits 1 if one dropped, went away or still lagged. ``realtime=FACTOR`` paces one
+  step per dt/FACTOR wall s instead (the clock's pace; no credit).
 - Closed loop: with ``control=True`` it subscribes to ``hqm/<section>/control`` and applies
   every valid ``control`` message's ``headway_s`` to the platoon controller before the next
   step. A malformed control message (not JSON, wrong type, NaN, negative, above 600 s,
@@ -27,7 +31,7 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
-from hqm_twin.bus.flow import DEFAULT_WINDOW
+from hqm_twin.bus.flow import DEFAULT_WINDOW, CreditGate
 from hqm_twin.bus.session import (
     add_zenoh_args,
     describe,
@@ -43,6 +47,7 @@ from hqm_twin.publishers.scenario import (
     check_realtime,
     load_scenario,
 )
+from hqm_twin.publishers.synthetic import flow_verdict
 from hqm_twin.publishers.synthetic import main as synthetic_main
 from hqm_twin.publishers.testbed import Testbed
 from hqm_twin.twin.errors import UsageError
@@ -131,8 +136,13 @@ def publish(
     sumo_dir: str | Path | None = None,
     fcd: bool = False,
     tripinfo: bool = False,
+    window: int = DEFAULT_WINDOW,
 ) -> dict[str, Any]:
-    """Run the testbed of ``scenario`` and publish every obs on ``session``; the summary."""
+    """Run the testbed of ``scenario`` and publish every obs on ``session``; the summary.
+
+    At full speed (``realtime`` None) and ``window`` > 0, each put waits for credit from the
+    consumers' acks (bus/flow.py); the summary's ``flow`` says whether it was paced, by how
+    many consumers, and what they lost."""
     import zenoh
 
     if realtime is not None and not realtime > 0:
@@ -154,6 +164,10 @@ def publish(
     matched = wait_for_subscribers(pub, wait_subscribers_s)
     if not matched:
         log.info("no subscriber on %s after %.1f s; publishing anyway", key, wait_subscribers_s)
+    gate = CreditGate(session, window=window) if realtime is None and window > 0 else None
+    if gate is not None and matched:
+        gate.wait_consumers(min(1.0, wait_subscribers_s))  # their first acks
+    flow: dict[str, Any] = {"paced": False}
     sent = 0
     interrupted = False
     wall0 = time.perf_counter()
@@ -170,6 +184,8 @@ def publish(
                     if h is not None and h != tb.headway_s:
                         tb.set_headway(h)
                 obs = tb.step()
+                if gate is not None:
+                    gate.acquire()
                 pub.put(obs.encode())
                 sent += 1
                 if bar is not None:
@@ -191,6 +207,11 @@ def publish(
     finally:
         if bar is not None:
             bar.close()
+        if gate is not None:
+            if not interrupted:
+                gate.drain(timeout_s=60.0)  # every consumer has taken all of it (bounded)
+            flow = gate.summary()
+            gate.close()
         if inbox is not None:
             inbox.close()
         pub.undeclare()
@@ -206,6 +227,7 @@ def publish(
                 "rejected": dict(sorted(inbox.rejected.items())) if inbox else {},
             },
             "wall_s": round(time.perf_counter() - wall0, 3),
+            "flow": flow,
         }
     )
     return summary
@@ -348,13 +370,26 @@ def main(args: argparse.Namespace) -> int:
             sumo_dir=args.sumo_dir,
             fcd=args.fcd,
             tripinfo=args.tripinfo,
+            window=args.flow_window,
         )
         linger()
     if args.summary_json:
         Path(args.summary_json).write_text(json.dumps(s, indent=2, default=str) + "\n")
     if not args.no_summary:
         _print_summary(Console(), s)  # the result, on stdout
-    return 130 if s.get("interrupted") else 0
+    if s.get("interrupted"):
+        return 130
+    return flow_verdict(s["flow"])
+
+
+def _flow_row(f: dict[str, Any]) -> str:
+    if not f.get("paced"):
+        return "not paced (real time, --flow-window 0 or no acknowledging consumer)"
+    return (
+        f"paced by {f['consumers']} consumers (window {f['window']}, waited {f['waits']}); "
+        f"consumers lost {f['consumers_lost']}, dropped by them {f['consumer_dropped']}, "
+        f"outstanding {f['outstanding']}"
+    )
 
 
 def _print_summary(console: Any, s: dict[str, Any]) -> None:
@@ -375,6 +410,7 @@ def _print_summary(console: Any, s: dict[str, Any]) -> None:
         ),
         ("collisions", s.get("collisions", 0)),
         ("teleports", s.get("teleports", 0)),
+        ("flow", _flow_row(s.get("flow") or {})),
         ("wall time", f"{s['wall_s']:.2f} s"),
     ]
     for k, v in rows:

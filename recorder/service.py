@@ -1,9 +1,14 @@
 """The recorder service: every sample on ``hqm/**`` into an MCAP file, verbatim.
 
-``Recorder(session, path, ...)`` declares one subscriber with a large FIFO channel (a full
-FIFO blocks zenoh's receive path instead of dropping, and zenoh subscribers are RELIABLE,
-so backpressure reaches the publishers rather than losing samples) and drains it on a
-background thread into :class:`hqm_twin.recorder.writer.McapRecorder`. A second thread ticks the
+``Recorder(session, path, ...)`` declares one subscriber whose zenoh callback only appends
+to a bounded inbox (``inbox`` samples, default 2¹⁸) and never waits: a slow disk must not
+stall zenoh's receive thread (that would stall every other subscriber of the session and,
+through zenoh's queues, close the link). A sample that finds the inbox full is dropped and
+counted (``overflow`` in the summary; ``hqm record`` then exits 1: recording everything is
+its job). A background thread drains the inbox into
+:class:`hqm_twin.recorder.writer.McapRecorder` and acknowledges what it took off the inbox
+on ``hqm-flow/<id>`` (bus/flow.py, with its backlog), so producers at full speed stay a
+bounded window ahead and never overflow it. A second thread ticks the
 writer so a quiet stream still gets its last chunk to disk within ``flush_interval_s``.
 
 It never decodes-and-rejects: every sample is written as it came. It only scans each
@@ -25,7 +30,8 @@ import os
 import re
 import threading
 import time
-from collections.abc import Iterable, Mapping
+from collections import deque
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -43,7 +49,7 @@ from hqm_twin.twin.messages import Announce, MessageError, decode
 
 log = logging.getLogger("hqm.recorder")
 
-FIFO_CAPACITY = 1 << 18  # samples; a full FIFO blocks zenoh (backpressure), never drops
+INBOX_CAPACITY = 1 << 18  # samples; beyond, dropped and counted (overflow), zenoh never waits
 MAX_MISSING_TRACKED = 100_000  # per key: seqs remembered to tell a late arrival from a dup
 
 _SEQ_RE = re.compile(rb'"seq"\s*:\s*(\d+)\s*[,}]')
@@ -215,7 +221,7 @@ class Recorder:
         attachments: Iterable[tuple[str, bytes] | tuple[str, bytes, str]] = (),
         chunk_size: int = DEFAULT_CHUNK_SIZE,
         flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S,
-        fifo_capacity: int = FIFO_CAPACITY,
+        inbox: int = INBOX_CAPACITY,
         sim_publish_time: bool = False,
         max_channels: int = MAX_CHANNELS,
     ) -> None:
@@ -226,7 +232,9 @@ class Recorder:
         self.sim_publish_time = sim_publish_time
         self.path = Path(path)
         self.key_expr = key_expr
-        self.fifo_capacity = fifo_capacity
+        if not 1 <= inbox <= 1 << 24:
+            raise ValueError(f"inbox: expected 1..{1 << 24} samples, got {inbox}")
+        self.inbox_capacity = inbox
         self.writer = McapRecorder(
             path,
             metadata=metadata,
@@ -256,16 +264,17 @@ class Recorder:
         self.resume_cache = ResumeCache()
         self._queryable: Any = None
         self._ack: AckPublisher | None = None
+        self._inbox: deque[tuple[str, bytes, int | None]] = deque()
+        self._cv = threading.Condition()
+        self._closing = False
+        self.overflow = 0  # samples dropped because the inbox was full
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> Recorder:
-        import zenoh
-
         self._t0 = time.monotonic()
-        self._ack = AckPublisher(self.session, "recorder")  # credit for full-speed producers
-        self._subscriber = self.session.declare_subscriber(
-            self.key_expr, zenoh.handlers.FifoChannel(self.fifo_capacity)
-        )
+        # credit for full-speed producers: what the drain took, what waits, what was dropped
+        self._ack = AckPublisher(self.session, "recorder", backlog=self._inbox.__len__)
+        self._subscriber = self.session.declare_subscriber(self.key_expr, self._on_sample)
         self._drain = threading.Thread(target=self._drain_loop, name="hqm-recorder", daemon=True)
         self._ticker = threading.Thread(
             target=self._tick_loop, name="hqm-recorder-flush", daemon=True
@@ -287,28 +296,58 @@ class Recorder:
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
+    def _on_sample(self, sample: Any) -> None:
+        """On zenoh's receive thread: append or drop (counted), never wait."""
+        try:
+            ts = None if sample.timestamp is None else _sample_times(sample, 0) or None
+            item = (str(sample.key_expr), sample.payload.to_bytes(), ts)
+        except Exception as e:  # an unreadable sample: counted, never raised into zenoh
+            with self._lock:
+                self.sample_errors += 1
+                self.unwritten += 1
+            log.debug("unreadable sample: %s", e)
+            return
+        with self._cv:
+            if len(self._inbox) >= self.inbox_capacity:
+                self.overflow += 1
+                if self._ack is not None:
+                    self._ack.dropped = self.overflow
+                if self.overflow == 1:
+                    log.error(
+                        "recorder inbox full (%d samples): dropping and counting (overflow)",
+                        self.inbox_capacity,
+                    )
+                return
+            self._inbox.append(item)
+            self._cv.notify()
+
+    def _source(self) -> Iterator[tuple[str, bytes, int | None]]:
+        """The inbox, until stop() closed it and it is empty."""
+        while True:
+            with self._cv:
+                while not self._inbox and not self._closing:
+                    self._cv.wait(0.5)
+                if not self._inbox:
+                    return
+                item = self._inbox.popleft()
+            yield item
+
     def _drain_loop(self) -> None:
         # Once the file cannot be written (disk full ...), samples are still drained and
-        # counted as ``unwritten``: a stalled FIFO would block zenoh and, through
-        # backpressure, every publisher on the bus.
-        write = self.writer.write
-        observe = self.tracker.observe
-        # The handler (the FIFO's receiving end), not the subscriber: after undeclare() it
-        # still yields what was queued, then ends.
+        # counted as ``unwritten``, so the inbox does not fill and drop what others need.
         try:
-            self._drain_from(self._subscriber.handler, write, observe)
-        except Exception as e:  # the session went away under us: nothing more will come
-            log.debug("recorder drain ended: %s", e)
+            self._drain_from(self._source(), self.writer.write, self.tracker.observe)
+        except Exception as e:  # pragma: no cover - the drain itself failed: say so
+            self.error = self.error or f"recorder drain failed: {type(e).__name__}: {e}"
+            log.exception("recorder drain failed")
 
-    def _drain_from(self, handler: Any, write: Any, observe: Any) -> None:
+    def _drain_from(self, source: Any, write: Any, observe: Any) -> None:
         ack = self._ack
-        for sample in handler:
+        for key, payload, ts in source:
             if ack is not None:
                 ack.processed += 1  # counted as taken: a sample that fails is counted too
             try:
                 now = time.time_ns()
-                key = str(sample.key_expr)
-                payload = sample.payload.to_bytes()
                 with self._lock:
                     observe(key, payload)
                     self.received += 1
@@ -316,12 +355,9 @@ class Recorder:
                 if self._write_failed:
                     self.unwritten += 1
                     continue
-                if self.sim_publish_time:
-                    publish = sim_time_ns(payload)
-                    if publish is None:
-                        publish = now if sample.timestamp is None else _sample_times(sample, now)
-                else:
-                    publish = now if sample.timestamp is None else _sample_times(sample, now)
+                publish = sim_time_ns(payload) if self.sim_publish_time else None
+                if publish is None:
+                    publish = now if ts is None else ts
                 write(key, payload, now, publish)
                 if key.endswith("/announce"):
                     self._announced(key, payload)
@@ -444,9 +480,12 @@ class Recorder:
             self._queryable = None
         if self._subscriber is not None:
             try:
-                self._subscriber.undeclare()  # ends the drain loop once the FIFO is empty
+                self._subscriber.undeclare()
             except Exception as e:  # an already-closed session: nothing more will come
                 log.debug("undeclare: %s", e)
+        with self._cv:  # the drain loop ends once the inbox is empty
+            self._closing = True
+            self._cv.notify_all()
         self.receiving = False
         if self._drain is not None:
             self._drain.join()
@@ -472,6 +511,7 @@ class Recorder:
                     "duplicates": summary["duplicates"],
                     "reorders": summary["reorders"],
                     "restarts": summary["restarts"],
+                    **({"overflow": self.overflow} if self.overflow else {}),
                     "wall_s": f"{self._wall_s:.3f}",
                 },
             )
@@ -495,6 +535,14 @@ class Recorder:
         summary["refused_keys"] = self.writer.refused_keys
         summary["unwritten"] = self.unwritten + refused
         summary["sample_errors"] = self.sample_errors
+        summary["overflow"] = self.overflow
+        summary["inbox"] = self.inbox_capacity
+        if self.overflow and not self.error:
+            self.error = (
+                f"inbox full ({self.inbox_capacity} samples): {self.overflow} samples dropped, "
+                "not recorded (overflow)"
+            )
+            summary["error"] = self.error
         self._summary = summary
         return summary
 

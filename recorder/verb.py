@@ -198,7 +198,10 @@ def record(opts: RecordOptions) -> int:
         logging.getLogger("hqm").removeHandler(handler)
     summary["stopped_by"] = (
         "error"
-        if summary.get("error") and not summary.get("refused") and reason[0] == "duration"
+        if summary.get("error")
+        and not summary.get("refused")
+        and not summary.get("overflow")
+        and reason[0] == "duration"
         else reason[0]
     )
     if summary.get("error"):
@@ -302,6 +305,13 @@ def _print_summary(console: Any, summary: dict[str, Any]) -> None:
         highlight=False,
         soft_wrap=True,
     )
+    if summary.get("overflow"):
+        console.print(
+            f"DROPPED: {summary['overflow']:,} samples found the recorder's inbox "
+            f"({summary['inbox']:,}) full and were not recorded (overflow)",
+            highlight=False,
+            soft_wrap=True,
+        )
     if summary["gaps"] or summary["duplicates"] or summary["reorders"]:
         console.print(
             f"stream problems: {summary['gaps']} gaps ({summary['missing']} missing), "
