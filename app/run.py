@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from hqm_twin.bus import session as bus
+from hqm_twin.bus.flow import DEFAULT_WINDOW
 from hqm_twin.bus.twin_service import TwinService, add_trainer_args
 from hqm_twin.publishers import sumo_files
 from hqm_twin.publishers.scenario import add_scenario_args, load_scenario
@@ -73,6 +74,9 @@ class RunOptions:
     fcd: bool = False  # SUMO's fcd.xml into the run folder
     tripinfo: bool = False  # SUMO's tripinfo.xml into the run folder
     sim_publish_time: bool = False  # MCAP publish_time = simulated time (hqm record --help)
+    # at full speed the publisher stays at most this many obs ahead of the twin and the
+    # recorder (their acks, bus/flow.py); 0 = unpaced (benchmarks/bench_run.py compares)
+    flow_window: int = DEFAULT_WINDOW
 
 
 # what a run writes into its folder; with --force, those of an older run that this one did
@@ -318,6 +322,7 @@ def _run(
             "--ready-key", ready_key,
             "--summary-json", str(pub_json), "--no-summary",
             *(["--realtime", repr(opts.realtime)] if opts.realtime else []),
+            "--flow-window", str(opts.flow_window),
             *([] if opts.close_loop else ["--no-control"]),
             "--no-progress",  # the run shows its own
             "--sumo-dir", str(work),

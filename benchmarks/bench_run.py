@@ -2,6 +2,11 @@
 
     .venv/bin/python benchmarks/bench_run.py                 # 2 h stationary (target <= 1.3)
     .venv/bin/python benchmarks/bench_run.py --duration 900
+    .venv/bin/python benchmarks/bench_run.py --unpaced   # + the run with --flow-window 0
+
+With ``--unpaced`` each repeat also runs the whole job with the publisher not credit-paced
+(``RunOptions.flow_window = 0``, what ``hqm run`` did before issue 16) and prints the
+ratio paced / unpaced: what the flow control costs the main job.
 
 The bare side builds the same net and routes and only calls ``simulationStep`` (see
 bench_publisher.py); the run side is the whole main job (publisher + twin + recorder + .rrd
@@ -19,6 +24,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 
 from bench_publisher import bare
+from hqm_twin.bus.flow import DEFAULT_WINDOW
 from hqm_twin.bus.session import BusOptions, free_port
 from hqm_twin.publishers.scenario import load_scenario
 from hqm_twin.run import RunOptions, run
@@ -30,31 +36,41 @@ def main() -> int:
     p.add_argument("--duration", type=float, default=None)
     p.add_argument("--repeat", type=int, default=1)
     p.add_argument("--no-rrd", action="store_true")
+    p.add_argument("--unpaced", action="store_true", help="also run with --flow-window 0")
     a = p.parse_args()
     sc = load_scenario(a.scenario)
     if a.duration:
         sc = sc.with_overrides(duration_s=a.duration)
-    bares, runs = [], []
-    for _ in range(a.repeat):
+    bares: list[float] = []
+    runs: dict[int, list[float]] = {DEFAULT_WINDOW: [], 0: []}
+    windows = (DEFAULT_WINDOW, 0) if a.unpaced else (DEFAULT_WINDOW,)
+    for i in range(a.repeat):
         bares.append(bare(sc)["wall"])
-        with tempfile.TemporaryDirectory() as d:
-            s = run(
-                RunOptions(
-                    scenario=a.scenario,
-                    duration_s=sc.duration_s,
-                    out=Path(d),
-                    rrd=not a.no_rrd,
-                    progress=False,
-                    bus=BusOptions(listen=(f"tcp/127.0.0.1:{free_port()}",)),
+        for w in windows if i % 2 == 0 else windows[::-1]:  # alternate the order
+            with tempfile.TemporaryDirectory() as d:
+                s = run(
+                    RunOptions(
+                        scenario=a.scenario,
+                        duration_s=sc.duration_s,
+                        out=Path(d),
+                        rrd=not a.no_rrd,
+                        progress=False,
+                        bus=BusOptions(listen=(f"tcp/127.0.0.1:{free_port()}",)),
+                        flow_window=w,
+                    )
                 )
-            )
-            runs.append(s["wall_s"])
+            runs[w].append(s["wall_s"])
             assert all(s["checks"].values()), s["checks"]
-    b, r = statistics.median(bares), statistics.median(runs)
+            assert s["publisher"]["flow"]["paced"] == (w > 0), s["publisher"]["flow"]
+    b, r = statistics.median(bares), statistics.median(runs[DEFAULT_WINDOW])
     print(f"scenario {sc.name}, {sc.duration_s:.0f} s simulated, {a.repeat} repeat(s)")
     print(f"bare libsumo stepping : {b:8.2f} s")
-    print(f"hqm run (whole job)   : {r:8.2f} s")
+    print(f"hqm run (whole job)   : {r:8.2f} s   (credit-paced, window {DEFAULT_WINDOW})")
     print(f"ratio run / bare      : {r / b:8.3f}   (target <= 1.3)")
+    if a.unpaced:
+        u = statistics.median(runs[0])
+        print(f"hqm run, unpaced      : {u:8.2f} s   (--flow-window 0)")
+        print(f"ratio paced / unpaced : {r / u:8.3f}")
     return 0
 
 

@@ -72,6 +72,12 @@ def test_summary_has_every_field_with_sane_values(short_run) -> None:
     }
     assert on_disk["wall_s"] > 0
     assert all(on_disk["checks"].values()), on_disk["checks"]
+    # at full speed the publisher is credit-paced by the twin's and the recorder's acks
+    flow = on_disk["publisher"]["flow"]
+    assert flow["paced"] and flow["consumers"] == 2, flow
+    assert flow["consumers_lost"] == flow["consumer_dropped"] == flow["outstanding"] == 0
+    assert on_disk["recorder"]["overflow"] == 0 and on_disk["twin"]["dropped"] == 0
+    assert on_disk["checks"]["nothing_dropped"] is True
     assert on_disk["publisher"]["collisions"] == 0 and on_disk["publisher"]["teleports"] == 0
 
 

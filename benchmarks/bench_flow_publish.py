@@ -1,0 +1,97 @@
+"""What credit pacing costs the SUMO publisher: ``hqm publish --scenario S`` at full speed,
+paced (``--flow-window 2048``: the default) against unpaced (``--flow-window 0``), into the
+same real ``hqm twin`` and ``hqm record`` processes on a private loopback port, interleaved,
+in one command.
+
+    nice -n 10 .venv/bin/python benchmarks/bench_flow_publish.py                 # 1 h, 3 repeats
+    nice -n 10 .venv/bin/python benchmarks/bench_flow_publish.py --duration 900 --repeat 5
+
+The figure is the publisher's own ``wall_s`` (its summary JSON: SUMO stepping, encoding, the
+puts, and for the paced side the credit waits and the final drain until both consumers have
+taken every obs), the median over the repeats; printed: ratio paced / unpaced. Every paced
+run must have been paced by 2 consumers with nothing lost, every run must exit 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+from hqm_twin.bus.session import free_port
+
+HQM = [sys.executable, "-m", "hqm_twin.cli"]
+
+
+def _up(proc: subprocess.Popen[str], word: str) -> None:
+    assert proc.stderr is not None
+    for line in proc.stderr:
+        if word in line:
+            return
+    raise SystemExit(f"a consumer did not come up (waited for {word!r})")
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--scenario", default="stationary")
+    p.add_argument("--duration", type=float, default=3600.0)
+    p.add_argument("--repeat", type=int, default=3)
+    a = p.parse_args()
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    env = {**os.environ, "CI": "1"}
+    walls: dict[int, list[float]] = {2048: [], 0: []}
+    with tempfile.TemporaryDirectory() as d:
+        twin = subprocess.Popen(
+            [*HQM, "twin", "--listen", ep],
+            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env,
+        )  # fmt: skip
+        rec = subprocess.Popen(
+            [*HQM, "record", "--out", f"{d}/r.mcap", "--connect", ep, "--quiet"],
+            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env,
+        )  # fmt: skip
+        try:
+            _up(twin, "serving")
+            _up(rec, "recording")
+            for i in range(a.repeat):
+                for w in (2048, 0) if i % 2 == 0 else (0, 2048):
+                    js = Path(d) / f"pub-{i}-{w}.json"
+                    r = subprocess.run(
+                        [*HQM, "publish", "--scenario", a.scenario, "--duration",
+                         repr(a.duration), "--connect", ep, "--flow-window", str(w),
+                         "--no-progress", "--no-control", "--no-summary",
+                         "--summary-json", str(js)],
+                        capture_output=True, text=True, env=env,
+                    )  # fmt: skip
+                    assert r.returncode == 0, r.stdout + r.stderr
+                    s = json.loads(js.read_text())
+                    f = s["flow"]
+                    if w:
+                        assert f["paced"] and f["consumers"] == 2, f
+                        assert not (f["consumers_lost"] or f["consumer_dropped"]), f
+                        assert f["outstanding"] == 0, f
+                    else:
+                        assert not f["paced"], f
+                    walls[w].append(s["wall_s"])
+                    n, waits = s["messages"]["obs"], f.get("waits", 0)
+                    line = f"  repeat {i} window {w:4d}: {s['wall_s']:7.2f} s"
+                    print(f"{line} ({n} obs, waits {waits})", flush=True)
+        finally:
+            for proc in (twin, rec):
+                proc.send_signal(signal.SIGINT)
+                proc.wait(timeout=120)
+    paced, unpaced = statistics.median(walls[2048]), statistics.median(walls[0])
+    print(f"scenario {a.scenario}, {a.duration:.0f} s simulated, {a.repeat} repeat(s)")
+    print(f"hqm publish, paced (window 2048) : {paced:8.2f} s")
+    print(f"hqm publish, unpaced (window 0)  : {unpaced:8.2f} s")
+    print(f"ratio paced / unpaced            : {paced / unpaced:8.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
