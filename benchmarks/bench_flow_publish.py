@@ -8,7 +8,12 @@ in one command.
 
 The figure is the publisher's own ``wall_s`` (its summary JSON: SUMO stepping, encoding, the
 puts, and for the paced side the credit waits and the final drain until both consumers have
-taken every obs), the median over the repeats; printed: ratio paced / unpaced. Every paced
+taken every obs), the median over the repeats. The unpaced publisher stops its clock at its
+last put, whatever its consumers still have to take, so the like-for-like figure is the paced
+one without its final drain (``flow.drain_s``): what the credit waits cost the producer.
+Printed: ratios paced / unpaced of wall time with and without the drain, and of the publisher
+process's CPU time (user + sys, from ``getrusage(RUSAGE_CHILDREN)``; on a
+shared machine the steadier of the two). Every paced
 run must have been paced by 2 consumers with nothing lost, every run must exit 0.
 """
 
@@ -17,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import signal
 import statistics
 import subprocess
@@ -46,6 +52,8 @@ def main() -> int:
     ep = f"tcp/127.0.0.1:{free_port()}"
     env = {**os.environ, "CI": "1"}
     walls: dict[int, list[float]] = {2048: [], 0: []}
+    cpus: dict[int, list[float]] = {2048: [], 0: []}
+    drains: list[float] = []
     with tempfile.TemporaryDirectory() as d:
         twin = subprocess.Popen(
             [*HQM, "twin", "--listen", ep],
@@ -61,6 +69,7 @@ def main() -> int:
             for i in range(a.repeat):
                 for w in (2048, 0) if i % 2 == 0 else (0, 2048):
                     js = Path(d) / f"pub-{i}-{w}.json"
+                    ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
                     r = subprocess.run(
                         [*HQM, "publish", "--scenario", a.scenario, "--duration",
                          repr(a.duration), "--connect", ep, "--flow-window", str(w),
@@ -68,6 +77,8 @@ def main() -> int:
                          "--summary-json", str(js)],
                         capture_output=True, text=True, env=env,
                     )  # fmt: skip
+                    ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+                    cpu = ru1.ru_utime + ru1.ru_stime - ru0.ru_utime - ru0.ru_stime
                     assert r.returncode == 0, r.stdout + r.stderr
                     s = json.loads(js.read_text())
                     f = s["flow"]
@@ -78,9 +89,13 @@ def main() -> int:
                     else:
                         assert not f["paced"], f
                     walls[w].append(s["wall_s"])
+                    if w:
+                        drains.append(f["drain_s"])
+                    cpus[w].append(cpu)
                     n, waits = s["messages"]["obs"], f.get("waits", 0)
-                    line = f"  repeat {i} window {w:4d}: {s['wall_s']:7.2f} s"
-                    print(f"{line} ({n} obs, waits {waits})", flush=True)
+                    line = f"  repeat {i} window {w:4d}: {s['wall_s']:7.2f} s, CPU {cpu:6.2f} s"
+                    drain = f" drain {f['drain_s']:.2f} s" if w else ""
+                    print(f"{line} ({n} obs, waits {waits}{drain})", flush=True)
         finally:
             for proc in (twin, rec):
                 proc.send_signal(signal.SIGINT)
@@ -90,6 +105,11 @@ def main() -> int:
     print(f"hqm publish, paced (window 2048) : {paced:8.2f} s")
     print(f"hqm publish, unpaced (window 0)  : {unpaced:8.2f} s")
     print(f"ratio paced / unpaced            : {paced / unpaced:8.3f}")
+    to_last = statistics.median(w - d for w, d in zip(walls[2048], drains, strict=True))
+    print(f"paced, to the last put (no drain): {to_last:8.2f} s")
+    print(f"ratio paced / unpaced, last put  : {to_last / unpaced:8.3f}")
+    cp, cu = statistics.median(cpus[2048]), statistics.median(cpus[0])
+    print(f"publisher CPU paced / unpaced    : {cp:8.2f} s / {cu:8.2f} s = {cp / cu:.3f}")
     return 0
 
 

@@ -208,9 +208,11 @@ def publish(
         if bar is not None:
             bar.close()
         if gate is not None:
+            t_drain = time.perf_counter()
             if not interrupted:
                 gate.drain(timeout_s=60.0)  # every consumer has taken all of it (bounded)
             flow = gate.summary()
+            flow["drain_s"] = round(time.perf_counter() - t_drain, 3)  # after the last put
             gate.close()
         if inbox is not None:
             inbox.close()
