@@ -4,9 +4,11 @@ A publisher subprocess (its own interpreter, so its GIL is not ours) connects to
 recorder's peer session on loopback and puts realistic ~300-byte obs/pred payloads
 (RELIABLE, CongestionControl.BLOCK) at increasing paced rates, then as fast as it can. The
 recorder runs in this process, exactly as ``hqm record`` runs it, writing a real MCAP file.
-For each stage it prints the rate asked for, the rate the publisher achieved (BLOCK means
-a slow recorder slows the publisher down instead of losing samples), the recorder's
-receive rate, the lag to drain, and the loss (sent - recorded, checked per key).
+For each stage it prints the rate asked for, the rate the publisher achieved, the
+recorder's receive rate, the lag to drain, and the loss (sent - recorded, checked per key).
+The recorder's zenoh callback never blocks (a bounded inbox of 2^18 samples): a publisher
+that is not credit-paced (this one is not, on purpose) and outruns it by more than that
+loses samples, which the recorder counts as ``overflow``.
 
 A paced stage is "sustained" when the publisher achieved >= 95 % of the asked rate, the
 recorder recorded at >= 95 % of it (sent / (send time + time to drain the backlog)), and
