@@ -264,7 +264,8 @@ class Recorder:
         self.resume_cache = ResumeCache()
         self._queryable: Any = None
         self._ack: AckPublisher | None = None
-        self._inbox: deque[tuple[str, bytes, int | None]] = deque()
+        self._inbox: deque[Any] = deque()  # zenoh samples, taken off by the drain thread
+        self._idle = False  # the drain thread waits for a sample (the callback wakes it)
         self._cv = threading.Condition()
         self._closing = False
         self.overflow = 0  # samples dropped because the inbox was full
@@ -297,39 +298,50 @@ class Recorder:
         self.stop()
 
     def _on_sample(self, sample: Any) -> None:
-        """On zenoh's receive thread: append or drop (counted), never wait."""
-        try:
-            ts = None if sample.timestamp is None else _sample_times(sample, 0) or None
-            item = (str(sample.key_expr), sample.payload.to_bytes(), ts)
-        except Exception as e:  # an unreadable sample: counted, never raised into zenoh
-            with self._lock:
-                self.sample_errors += 1
-                self.unwritten += 1
-            log.debug("unreadable sample: %s", e)
-            return
-        with self._cv:
-            if len(self._inbox) >= self.inbox_capacity:
+        """On zenoh's receive thread: append or drop (counted), never wait. The sample
+        itself is queued (no conversion here) and the drain is woken only when it sleeps."""
+        inbox = self._inbox
+        if len(inbox) >= self.inbox_capacity:
+            with self._cv:
                 self.overflow += 1
                 if self._ack is not None:
                     self._ack.dropped = self.overflow
-                if self.overflow == 1:
-                    log.error(
-                        "recorder inbox full (%d samples): dropping and counting (overflow)",
-                        self.inbox_capacity,
-                    )
-                return
-            self._inbox.append(item)
-            self._cv.notify()
+            if self.overflow == 1:
+                log.error(
+                    "recorder inbox full (%d samples): dropping and counting (overflow)",
+                    self.inbox_capacity,
+                )
+            return
+        inbox.append(sample)  # deque.append: atomic, one producer (zenoh's callback)
+        if self._idle:
+            with self._cv:
+                self._cv.notify()
 
     def _source(self) -> Iterator[tuple[str, bytes, int | None]]:
         """The inbox, until stop() closed it and it is empty."""
+        inbox = self._inbox
         while True:
-            with self._cv:
-                while not self._inbox and not self._closing:
-                    self._cv.wait(0.5)
-                if not self._inbox:
-                    return
-                item = self._inbox.popleft()
+            try:
+                sample = inbox.popleft()
+            except IndexError:
+                with self._cv:
+                    self._idle = True  # set before the re-check: an append after it notifies
+                    while not inbox and not self._closing:
+                        self._cv.wait(0.05)
+                    self._idle = False
+                    if not inbox:
+                        return  # closing and drained
+                continue
+            try:
+                ts = None if sample.timestamp is None else _sample_times(sample, -1)
+                item = (str(sample.key_expr), sample.payload.to_bytes(), None if ts == -1 else ts)
+            except Exception as e:  # an unreadable sample: counted (and taken), goes on
+                self.sample_errors += 1
+                self.unwritten += 1
+                if self._ack is not None:
+                    self._ack.processed += 1
+                log.debug("unreadable sample: %s", e)
+                continue
             yield item
 
     def _drain_loop(self) -> None:
