@@ -6,8 +6,9 @@ own) with ``--ready-key`` (its barrier) and ``--summary-json``.
 
 - Key: ``hqm/<section>/obs``, published reliably with congestion control BLOCK: the
   publisher waits rather than drops when zenoh's queue towards a subscriber is full (zenoh
-  has no end-to-end flow control beyond that). Before step 0 the publisher waits (bounded by
-  ``wait_subscribers_s``) until a subscriber matches, so one started first sees step 0.
+  has no end-to-end flow control beyond that: the credit gate below adds it). Before step 0
+  the publisher waits (bounded by ``wait_subscribers_s``) until a subscriber matches, so one
+  started first sees step 0.
 - As fast as possible by default, credit-paced (bus/flow.py): never more than ``window``
   obs ahead of the slowest consumer that acknowledges (``hqm twin``, ``hqm record``, the
   twin and recorder inside ``hqm run``); at the end it waits until they have taken all, and
