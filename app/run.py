@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from hqm_twin.bus import session as bus
+from hqm_twin.bus.flow import DEFAULT_WINDOW
 from hqm_twin.bus.twin_service import TwinService, add_trainer_args
 from hqm_twin.publishers import sumo_files
 from hqm_twin.publishers.scenario import add_scenario_args, load_scenario
@@ -73,6 +74,9 @@ class RunOptions:
     fcd: bool = False  # SUMO's fcd.xml into the run folder
     tripinfo: bool = False  # SUMO's tripinfo.xml into the run folder
     sim_publish_time: bool = False  # MCAP publish_time = simulated time (hqm record --help)
+    # at full speed the publisher stays at most this many obs ahead of the twin and the
+    # recorder (their acks, bus/flow.py); 0 = unpaced (benchmarks/bench_run.py compares)
+    flow_window: int = DEFAULT_WINDOW
 
 
 # what a run writes into its folder; with --force, those of an older run that this one did
@@ -318,6 +322,7 @@ def _run(
             "--ready-key", ready_key,
             "--summary-json", str(pub_json), "--no-summary",
             *(["--realtime", repr(opts.realtime)] if opts.realtime else []),
+            "--flow-window", str(opts.flow_window),
             *([] if opts.close_loop else ["--no-control"]),
             "--no-progress",  # the run shows its own
             "--sumo-dir", str(work),
@@ -403,6 +408,7 @@ def _run(
             "duplicates",
             "reorders",
             "file_bytes",
+            "overflow",
             "error",
         )
     }
@@ -426,7 +432,15 @@ def _run(
 
 def _checks(summary: dict[str, Any], n_obs: int, rec: dict[str, Any]) -> dict[str, Any]:
     m = summary["messages"]
+    flow = (summary.get("publisher") or {}).get("flow") or {}
     return {
+        # the publisher was paced by the twin's and the recorder's acks (bus/flow.py) and
+        # nobody dropped: not the twin's inbox, not the recorder's, no consumer went away
+        "nothing_dropped": not (summary.get("twin") or {}).get("dropped")
+        and not rec.get("overflow")
+        and not flow.get("consumer_dropped")
+        and not flow.get("consumers_lost")
+        and not flow.get("outstanding"),
         "every_step_once": m.get("obs") == n_obs,
         "one_pred_params_policy_per_obs": m.get("pred")
         == m.get("params")
@@ -501,6 +515,17 @@ def summary_rows(s: dict[str, Any]) -> list[tuple[str, str]]:
         )
     )
     rows.append(("rejected by the twin", _counts((s.get("twin") or {}).get("rejected") or {})))
+    f = p.get("flow") or {}
+    rows.append(
+        (
+            "flow (publisher paced / consumers / lost)",
+            f"paced by {f.get('consumers', 0)} consumers (window {f.get('window')}, waited "
+            f"{f.get('waits', 0):,} times), consumers lost {f.get('consumers_lost', 0)}, "
+            f"dropped {f.get('consumer_dropped', 0):,}"
+            if f.get("paced")
+            else "not paced (real time, or no acknowledging consumer)",
+        )
+    )
     vin, vout = p.get("vehicles_in"), p.get("vehicles_out")
     if isinstance(vin, dict) and isinstance(vout, dict):
         rows.append(
