@@ -56,12 +56,10 @@ def _record(tmp_path: Any, *, paced: bool) -> tuple[dict[str, Any], dict[str, An
         gate = CreditGate(s_pub, window=32) if paced else None
         if gate is not None:
             assert gate.wait_consumers(5.0) == 1
-        t0 = time.monotonic()
         for seq in range(N):
             if gate is not None:
                 gate.acquire()
             pub.put(_obs(seq))
-        put_s = time.monotonic() - t0
         flow = None
         if gate is not None:
             assert gate.drain(timeout_s=60)
@@ -71,10 +69,8 @@ def _record(tmp_path: Any, *, paced: bool) -> tuple[dict[str, Any], dict[str, An
             time.sleep(0.5)
         pub.undeclare()
         summary = rec.stop()
-    # unpaced, the 1,500 puts took far less than the 1.5 s the slow disk needs: the zenoh
-    # callback did not wait on the disk
-    if not paced:
-        assert put_s < 1.0, put_s
+    # (no timing assert: that the callback did not wait on the disk shows in the counts — a
+    # blocking callback would have recorded all 1,500 and dropped none)
     n_file = sum(1 for _ in open_recording(tmp_path / "r.mcap").messages())
     return summary, flow, n_file
 
