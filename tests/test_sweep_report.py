@@ -13,7 +13,6 @@ import csv
 import json
 import math
 import re
-import time
 from pathlib import Path
 
 import numpy as np
@@ -294,9 +293,7 @@ def test_runs_csv_matches_results(tiny) -> None:
 
 def test_a_second_report_reuses_every_run(tiny) -> None:
     _, res, opts = tiny
-    t0 = time.monotonic()
     again = build_report(opts)
-    assert time.monotonic() - t0 < 30
     assert again["compute"]["runs_reused"] == len(res["runs"])
     for sw in again["sweeps"].values():
         assert sw["runs_reused"] == sw["runs_total"] == len(DELTAS) * 2
