@@ -10,9 +10,10 @@ Forecasts are scored on what was published, with nothing from after the issue ti
 observation at t+H; ``coverage_Hs`` is the share of those pairs whose observation lies in the
 published 90 % interval [``forecast_lo``, ``forecast_hi``] and ``width_Hs`` its mean width
 (null for recordings without intervals); ``persistence_Hs`` is the error of "m+n stays as
-it is at t" on the same pairs (t, t+H). All over issue times after the warm-up
-(t·dt ≥ ``warmup_s``), where the twin has learned; pairs whose target has m+n = 0 are left
-out. ``hindcast_Hs`` scores
+it is at t" on the same pairs (t, t+H), and ``recent_mean_Hs`` that of "m+n at t+H is the
+mean of m+n over the last ``RECENT_S`` seconds up to t" (the other honest baseline). All
+over issue times after the warm-up (t·dt ≥ ``warmup_s``), where the twin has learned; pairs
+whose target has m+n = 0 are left out. ``hindcast_Hs`` scores
 ``pred.verified_total`` (the state and θ of t−H run forward with the inflows that then
 arrived: it knows the future inflows, so it is no forecast) against m+n at t.
 With several sections, figures are over all their steps together, and ``sections`` gives
@@ -34,6 +35,7 @@ import numpy as np
 from hqm_twin.twin.messages import MessageError, Obs, Params, Policy, Pred, decode
 
 WARMUP_S = 400.0
+RECENT_S = 300.0  # the window of the recent-mean baseline (recent_mean_Hs)
 SCHEMA = 1  # of summary.json; raised when a field changes meaning or goes away
 
 # units and definitions, written into every summary.json (DESIGN.md, CLI section)
@@ -45,6 +47,8 @@ ABOUT: dict[str, str] = {
     "error.forecast_Hs": "pred.forecast_total issued at t for t+H (nothing known after t) "
     "against the observed m+n at t+H, over issue times after the warm-up",
     "error.persistence_Hs": "the same error for 'm+n stays as it is at t', on the same pairs",
+    "error.recent_mean_Hs": "the same error for 'm+n at t+H is the mean of the observed m+n "
+    "over the last 300 s up to t' (the steps observed in (t-300 s, t]), on the same pairs",
     "error.hindcast_Hs": "pred.verified_total (the state and theta of t-H run forward with the "
     "inflows that then arrived: it knows the future inflows, so it is no forecast) against m+n "
     "at t",
@@ -90,6 +94,7 @@ def _error(
     warmup_s: float,
     cov: dict[int, list[float]] | None = None,
     width: dict[int, list[float]] | None = None,
+    recent: dict[int, list[float]] | None = None,
 ) -> dict[str, Any]:
     """The ``error`` dict: the means of the nowcast errors (whole run, after the warm-up), of
     the published forecast's and persistence's errors per horizon (same pairs), and of the
@@ -102,10 +107,33 @@ def _error(
     for h in sorted(set(fc) | set(pers) | set(hind)):
         err[f"forecast_{h}s"] = _mean(fc.get(h, []))
         err[f"persistence_{h}s"] = _mean(pers.get(h, []))
+        err[f"recent_mean_{h}s"] = _mean((recent or {}).get(h, []))
         err[f"hindcast_{h}s"] = _mean(hind.get(h, []))
         err[f"coverage_{h}s"] = _mean((cov or {}).get(h, []))
         err[f"width_{h}s"] = _mean((width or {}).get(h, []))
     return err
+
+
+def _recent_means(obs_total: dict[int, int], preds: list[Pred]) -> dict[int, float]:
+    """t -> the mean of m+n at the steps in (t − RECENT_S, t] (a pred's step dt_s), for every t
+    a pred was issued at. m+n at a step is the recorded obs, else the pred's own m+n (what the
+    twin was given at t: so the baseline is there on every pair persistence is scored on).
+    One pass over the steps in order (a two-pointer window): linear in the run's length."""
+    dt = {p.t: p.dt_s for p in preds}
+    tot = {p.t: p.m + p.n for p in preds} | obs_total
+    ts = sorted(tot)
+    out: dict[int, float] = {}
+    lo, total = 0, 0.0
+    for i, t in enumerate(ts):
+        total += tot[t]
+        if t not in dt:
+            continue
+        w = max(1, round(RECENT_S / dt[t]))
+        while ts[lo] <= t - w:
+            total -= tot[ts[lo]]
+            lo += 1
+        out[t] = total / (i + 1 - lo)
+    return out
 
 
 def _section_figures(acc: _Acc, warmup_s: float) -> dict[str, Any]:
@@ -116,8 +144,11 @@ def _section_figures(acc: _Acc, warmup_s: float) -> dict[str, Any]:
     hind: dict[int, list[float]] = {}
     cov: dict[int, list[float]] = {}
     width: dict[int, list[float]] = {}
+    recent: dict[int, list[float]] = {}
+    mean_at = _recent_means(acc.obs_total, acc.preds)
     for p in acc.preds:
         for h_s in p.forecast_h_s:
+            recent.setdefault(h_s, [])
             fc.setdefault(h_s, [])
             pers.setdefault(h_s, [])
             hind.setdefault(h_s, [])
@@ -134,6 +165,7 @@ def _section_figures(acc: _Acc, warmup_s: float) -> dict[str, Any]:
                 if target is not None and target > 0:
                     fc[h_s].append(abs(f - target) / target)
                     pers[h_s].append(abs(now - target) / target)
+                    recent[h_s].append(abs(mean_at[p.t] - target) / target)
             for h_s, lo, hi in zip(p.forecast_h_s, p.forecast_lo, p.forecast_hi, strict=False):
                 target = acc.obs_total.get(p.t + round(h_s / p.dt_s))
                 if target is not None and target > 0:  # the pairs the errors are scored on
@@ -144,8 +176,9 @@ def _section_figures(acc: _Acc, warmup_s: float) -> dict[str, Any]:
                 if v is not None:
                     hind[h_s].append(abs(v - now) / now)
     return {
-        "error": _error(whole, after, fc, pers, hind, warmup_s, cov, width),
+        "error": _error(whole, after, fc, pers, hind, warmup_s, cov, width, recent),
         "fc": fc,
+        "recent": recent,
         "cov": cov,
         "width": width,
         "pers": pers,
@@ -195,7 +228,7 @@ def summarize(
     whole: list[float] = []
     after: list[float] = []
     pooled: dict[str, dict[int, list[float]]] = {
-        k: {} for k in ("fc", "pers", "hind", "cov", "width")
+        k: {} for k in ("fc", "pers", "hind", "cov", "width", "recent")
     }
     for name, acc in sorted(secs.items()):
         f = _section_figures(acc, warmup_s)
@@ -212,6 +245,7 @@ def summarize(
         warmup_s,
         pooled["cov"],
         pooled["width"],
+        pooled["recent"],
     )
     first = secs[min(secs)] if secs else _Acc()
     out: dict[str, Any] = {

@@ -55,3 +55,44 @@ def test_a_forecast_that_is_persistence_scores_as_persistence() -> None:
     e = summarize(_stream(totals, persist), warmup_s=400.0)["error"]
     for h in (60, 300):
         assert e[f"forecast_{h}s"] == e[f"persistence_{h}s"] > 0
+
+
+def test_recent_mean_baseline_is_the_mean_of_the_last_300_s_up_to_t() -> None:
+    """recent_mean_Hs: |mean(m+n over (t−300 s, t]) − (m+n)(t+H)| / (m+n)(t+H), on the pairs
+    forecast and persistence are scored on — computed here the slow way, by hand."""
+    totals = [30 + (t * 13) % 71 + (t // 500) * 40 for t in range(1300)]  # steps up every 500 s
+    persist = lambda t: (float(totals[t]), float(totals[t]))  # noqa: E731
+    e = summarize(_stream(totals, persist), warmup_s=400.0)["error"]
+    for h in (60, 300):
+        errs = []
+        for t in range(400, 1300 - h):
+            window = totals[t - 299 : t + 1]
+            errs.append(abs(sum(window) / len(window) - totals[t + h]) / totals[t + h])
+        want = sum(errs) / len(errs)
+        assert abs(e[f"recent_mean_{h}s"] - want) < 1e-12
+        assert e[f"recent_mean_{h}s"] != e[f"persistence_{h}s"]
+    # a constant series: the recent mean is exact, as persistence is
+    flat = summarize(_stream([57] * 900, lambda t: (57.0, 57.0)), warmup_s=400.0)["error"]
+    assert flat["recent_mean_60s"] == flat["persistence_60s"] == 0.0
+
+
+def test_recent_mean_uses_only_the_steps_observed_before_t() -> None:
+    """A gap in the recorded obs (the preds of it are there): the window takes m+n from the
+    preds there, nothing after t, and the baseline is scored on every pair persistence is."""
+    totals = [20 + t % 50 for t in range(1000)]
+    stream = [
+        x for t, tot in enumerate(totals) for x in (("obs", _obs(t, tot).encode()),
+        ("pred", _pred(t, tot, (float(tot), float(tot)), (None, None)).encode()))
+        if not (500 <= t < 600 and x[0] == "obs")
+    ]  # fmt: skip
+    e = summarize(stream, warmup_s=400.0)["error"]
+    errs = []
+    for t in range(400, 1000 - 60):
+        if 500 <= t + 60 < 600:
+            continue  # no obs at t+60: no target
+        window = totals[t - 299 : t + 1]
+        errs.append(abs(sum(window) / len(window) - totals[t + 60]) / totals[t + 60])
+    assert abs(e["recent_mean_60s"] - sum(errs) / len(errs)) < 1e-12
+    pers = [abs(totals[t] - totals[t + 60]) / totals[t + 60] for t in range(400, 940)
+            if not 500 <= t + 60 < 600]  # fmt: skip
+    assert abs(e["persistence_60s"] - sum(pers) / len(pers)) < 1e-12  # the same pairs
