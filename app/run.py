@@ -457,6 +457,8 @@ def summary_rows(s: dict[str, Any]) -> list[tuple[str, str]]:
         txt = f"{_pct(fc)} / {_pct(pers)}"
         if fc is not None and pers:
             txt += f" ({100 * (1 - fc / pers):+.1f} % vs persistence)"
+        if e.get(f"recent_mean_{h}s") is not None:
+            txt += f"; recent mean {_pct(e[f'recent_mean_{h}s'])}"
         cov, width = e.get(f"coverage_{h}s"), e.get(f"width_{h}s")
         if cov is not None and width is not None:
             txt += f"; 90 % interval covers {100 * cov:.1f} %, mean width {width:.0f} veh"

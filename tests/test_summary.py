@@ -5,6 +5,7 @@ hindcast, never called a forecast."""
 from __future__ import annotations
 
 from hqm_twin.replay.summary import summarize
+from hqm_twin.run import summary_rows
 from hqm_twin.twin.messages import Obs, Pred
 
 DT = 1.0
@@ -96,3 +97,13 @@ def test_recent_mean_uses_only_the_steps_observed_before_t() -> None:
     pers = [abs(totals[t] - totals[t + 60]) / totals[t + 60] for t in range(400, 940)
             if not 500 <= t + 60 < 600]  # fmt: skip
     assert abs(e["persistence_60s"] - sum(pers) / len(pers)) < 1e-12  # the same pairs
+
+
+def test_run_table_prints_the_recent_mean_beside_persistence() -> None:
+    totals = [30 + (t * 13) % 71 for t in range(1000)]
+    s = summarize(_stream(totals, lambda t: (float(totals[t]), float(totals[t]))), warmup_s=400.0)
+    extra = {"theta": {"T_s": None}, "delta_star_s": None, "checks": {}, "wall_s": 1.0}
+    rows = dict(summary_rows(s | extra))
+    for h in (60, 300):
+        txt = rows[f"{h}-s forecast (published) / persistence"]
+        assert f"recent mean {100 * s['error'][f'recent_mean_{h}s']:.2f} %" in txt
