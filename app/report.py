@@ -380,6 +380,8 @@ ERROR_KEYS = (
     "width_60s",
     "coverage_300s",
     "width_300s",
+    "recent_mean_60s",
+    "recent_mean_300s",
 )
 THETA_KEYS = ("T_s", "rho", "F_veh_per_h", "gamma")
 
@@ -569,7 +571,8 @@ def _scenario_info(sc: Any) -> dict[str, Any]:
 RUN_CSV = (
     "scenario", "seed", "variant", "whole_run", "after_warmup", "forecast_60s",
     "persistence_60s", "forecast_300s", "persistence_300s", "hindcast_60s", "hindcast_300s",
-    "coverage_60s", "width_60s", "coverage_300s", "width_300s", "T_s", "rho", "F_veh_per_h",
+    "coverage_60s", "width_60s", "coverage_300s", "width_300s", "recent_mean_60s",
+    "recent_mean_300s", "T_s", "rho", "F_veh_per_h",
     "gamma", "T_s_2nd_half_median", "delta_star_s", "delta_star_median_2nd_half", "b_veh_per_h",
     "wall_s",
 )  # fmt: skip

@@ -309,14 +309,15 @@ def _forecast_section(results: dict[str, Any]) -> list[str]:
         "## 1b. The published forecast and its 90 % interval",
         "",
         "What the twin published at t for t+H against m+n at t+H, issue times after 400 s; "
-        "persistence on the same pairs; the hindcast (the state and θ of t−H run forward with "
+        "persistence and the recent mean (m+n over the last 300 s up to t) on the same pairs; "
+        "the hindcast (the state and θ of t−H run forward with "
         "the inflows that then arrived: it knows the future inflows, so it is no forecast) "
         "for comparison. Coverage: share of those pairs inside [forecast_lo, forecast_hi] "
         "(nominal 90 %); width in vehicles. Mean ± sd over the seeds.",
         "",
-        "| scenario | variant | H | forecast | persistence | gain | hindcast | coverage "
-        "| width [veh] |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| scenario | variant | H | forecast | persistence | gain | recent mean | hindcast "
+        "| coverage | width [veh] |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for n, a in agg.items():
         for var in VARIANTS:
@@ -329,6 +330,7 @@ def _forecast_section(results: dict[str, Any]) -> list[str]:
                     _pm(e.get(f"forecast_{h}s"), 2, 100, " %"),
                     _pm(e.get(f"persistence_{h}s"), 2, 100, " %"),
                     gain,
+                    _pm(e.get(f"recent_mean_{h}s"), 2, 100, " %"),
                     _pm(e.get(f"hindcast_{h}s"), 2, 100, " %"),
                     _pm(e.get(f"coverage_{h}s"), 1, 100, " %"),
                     _pm(e.get(f"width_{h}s"), 0),

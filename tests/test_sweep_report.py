@@ -263,7 +263,7 @@ def test_report_table_figures_are_the_json_results(tiny) -> None:
         assert nums[0] == pytest.approx(round(100 * fc, 2))
         assert nums[2] == pytest.approx(round(100 * pers, 2))
     assert re.search(r"^\| figure \| paper \|", md, re.M)
-    # the forecast table: published forecast, persistence, hindcast, coverage and width
+    # the forecast table: published forecast, persistence, recent mean, hindcast, coverage, width
     e = st["defaults"]["error"]
     row = re.search(r"^\| stationary \| [^|]+ \| 60 s \| (.+) \|$", md, re.M)
     assert row is not None
@@ -273,8 +273,8 @@ def test_report_table_figures_are_the_json_results(tiny) -> None:
         return "—" if x is None else f"{100 * x:.{d}f} "
 
     for i, (k, d) in enumerate(
-        (("forecast_60s", 2), ("persistence_60s", 2), (None, 0), ("hindcast_60s", 2),
-         ("coverage_60s", 1))
+        (("forecast_60s", 2), ("persistence_60s", 2), (None, 0), ("recent_mean_60s", 2),
+         ("hindcast_60s", 2), ("coverage_60s", 1))
     ):  # fmt: skip
         if k is not None:
             assert (cells[i] + " ").startswith(shown(e[k], d)), (k, cells[i])
