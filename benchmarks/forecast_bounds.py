@@ -65,7 +65,7 @@ def load(path: Path) -> tuple[dict, dict[str, np.ndarray]]:
         if kind == "obs":
             o = decode(data, expected="obs")
             assert isinstance(o, Obs)
-            O[o.t] = (o.a, o.b, o.m + o.n, o.b, o.L_m / (o.v_free_kmh / 3.6))
+            O[o.t] = (o.a, o.b, o.m + o.n, o.L_m / (o.v_free_kmh / 3.6))
         elif kind == "pred":
             p = decode(data, expected="pred")
             assert isinstance(p, Pred)
@@ -74,7 +74,7 @@ def load(path: Path) -> tuple[dict, dict[str, np.ndarray]]:
     if ts != list(range(ts[0], ts[0] + len(ts))) or set(P) != set(O):
         raise SystemExit(f"{path}: obs/pred with gaps: the bounds need every step")
     o = np.array([O[t] for t in ts], float)
-    d = dict(a=o[:, 0], b=o[:, 1], y=o[:, 2], trav=o[:, 4], pub=np.array([P[t] for t in ts]))
+    d = dict(a=o[:, 0], b=o[:, 1], y=o[:, 2], trav=o[:, 3], pub=np.array([P[t] for t in ts]))
     return summary, d
 
 
