@@ -64,15 +64,24 @@ from typing import Any
 
 from hqm_twin.publishers import demand as demand_mod
 from hqm_twin.publishers import sumo_files
-from hqm_twin.publishers.network import DROP_NODE, build_network
+from hqm_twin.publishers.network import DROP_NODE, SRC_M, build_network
 from hqm_twin.publishers.scenario import Scenario
-from hqm_twin.twin.messages import Obs
+from hqm_twin.twin.messages import MAX_UP_BINS, Obs
 
 _ACTIVE: list[Testbed] = []
 QUEUE_SPEED_SHARE = 0.6  # a step "has a queue" when sec's mean speed is below 60 % of v_free
 # a hard platoon's pair is "at the gap" when |gap - (minGap + tau v)| <= max(1 m, 0.3 s * v)
 GAP_TOL_M = 1.0
 GAP_TOL_S = 0.3
+# The roadside unit on the approach (obs.up_eta_*): every vehicle upstream of ``sec`` at the end
+# of a step, binned by its distance to the section entrance / its own speed then (at least
+# UP_MIN_SPEED_MS), in bins of UP_BIN_S; as many bins as a vehicle inserted now at the
+# free-flow speed needs to reach the section from the human departure edge (SUMO's insertion
+# point of non-CAVs, the nearer one), so that every bin published is complete up to the
+# vehicles faster than the free-flow speed; at most MAX_UP_BINS.
+UP_BIN_S = 5.0
+UP_MIN_SPEED_MS = 0.5
+UP_EDGES = ("cav_src", "hum_src", "approach")
 
 
 @dataclass(frozen=True)
@@ -242,6 +251,12 @@ class Testbed:
             2,
         )
         self.sec_length_m = libsumo.lane.getLength("sec_0")
+        # the approach as the roadside unit sees it: the departure edges, the approach and
+        # the junctions between them (n1..n3)
+        self._up_edges = UP_EDGES + tuple(
+            e for e in libsumo.edge.getIDList() if e.startswith((":n1_", ":n2_", ":n3_"))
+        )
+        self._up_reach_m = sc.road.upstream_m - SRC_M  # from the human departure point
         # Membership is read once per publish step when no vehicle can cross the whole
         # section within one (section >= 90 m, dt <= 1 s, speeds <= 250 km/h); else per
         # sub-step. Lane-drop passings are read every sub-step either way.
@@ -343,9 +358,26 @@ class Testbed:
             v_free_kmh=round(v_kmh, 6),
             L_m=self.L_m,
             headway_s=self.headway_s,
+            **self._up_eta(v_kmh / 3.6),
         )
         self.t += 1
         return obs
+
+    def _up_eta(self, v_free_ms: float) -> dict[str, Any]:
+        """obs.up_eta_*: the vehicles upstream of the section now, by distance / own speed."""
+        lib = self._lib
+        k = min(MAX_UP_BINS, math.floor(self._up_reach_m / max(v_free_ms, 1e-9) / UP_BIN_S))
+        ca, cb = [0] * k, [0] * k
+        veh = lib.vehicle
+        for e in self._up_edges:
+            for vid in lib.edge.getLastStepVehicleIDs(e):
+                d = veh.getDrivingDistance(vid, "sec", 0.0)
+                if not (d >= 0.0 and math.isfinite(d)):  # not on its way into sec (cannot be)
+                    continue
+                j = math.floor(d / max(veh.getSpeed(vid), UP_MIN_SPEED_MS) / UP_BIN_S)
+                if j < k:
+                    (cb if vid[0] == "p" else ca)[j] += 1
+        return {"up_eta_bin_s": UP_BIN_S, "up_eta_a": tuple(ca), "up_eta_b": tuple(cb)}
 
     def _watch_bottleneck(self, now: float) -> list[str]:
         """Vehicles past the lane drop and still on the section; notes first passings."""

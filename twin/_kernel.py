@@ -233,6 +233,61 @@ def forecast(
 
 
 @njit(cache=True, nogil=True)
+def _cum_known(X: np.ndarray, k: int, t: int, known: np.ndarray, rate: float, whole: bool) -> float:
+    """Cumulative value at k: recorded up to t, then ``known[j]`` = what is known to arrive over
+    t+1 … t+j+1 (j < len(known)), then growing at ``rate`` per step beyond."""
+    if k < 0:
+        return 0.0
+    R = X.shape[0]
+    if k <= t:
+        return X[k % R]
+    E = known.shape[0]
+    d = k - t
+    if d <= E:
+        v = known[d - 1]
+    else:
+        v = (known[E - 1] if E > 0 else 0.0) + (d - E) * rate
+    if whole:
+        v = math.floor(v + 1e-9)
+    return X[t % R] + v
+
+
+@njit(cache=True, nogil=True)
+def forecast_known(
+    th: ThetaK,
+    model: Model,
+    hist: Hist,
+    t: int,
+    inflow: tuple[float, float],
+    known_a: np.ndarray,
+    known_bp: np.ndarray,
+    state: State,
+    out: np.ndarray,
+) -> None:
+    """As :func:`forecast`, but the arrivals over t+1 … t+E are the known ones: ``known_a[j]``
+    non-CAVs and ``known_bp[j]`` platoons (cumulative, fractional; counted whole once complete)
+    over t+1 … t+j+1 (E = len(known_a) = len(known_bp)); the rates ``inflow`` beyond."""
+    A, BP, _ = hist
+    T = th[0]
+    a_bar, b_bar = inflow
+    for tau in range(t + 1, t + out.shape[0] + 1):
+        state, m, nn = step(
+            state,
+            (
+                _cum_known(A, tau - T, t, known_a, a_bar, False),
+                _cum_known(BP, tau - T, t, known_bp, b_bar, True),
+            ),
+            (
+                _cum_known(A, tau, t, known_a, a_bar, False),
+                _cum_known(BP, tau, t, known_bp, b_bar, True),
+            ),
+            th,
+            model,
+        )
+        out[tau - t - 1] = m + nn
+
+
+@njit(cache=True, nogil=True)
 def perturb(
     u: np.ndarray,
     theta: np.ndarray,

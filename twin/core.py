@@ -58,9 +58,9 @@ from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import numpy as np
+from hqm_twin.twin import forecast
 from hqm_twin.twin.messages import (
     MAX_HEADWAY_S,
-    SCHEMA_VERSION,
     Control,
     MessageError,
     Obs,
@@ -209,8 +209,9 @@ class TwinCore:
         # forecast of recordings made before schema 2 (hold_mean, no intervals) writes them as
         # those recordings hold them, so that they replay byte for byte
         # ... and one with the closed-form decision writes them without the decision (schema 2)
+        # (schema 4 adds only obs fields, which a twin reads and never writes: its outputs stay 3)
         if self.cfg.decision == "guarded":
-            self.out_version = SCHEMA_VERSION
+            self.out_version = 3
         elif self.cfg.trainer.forecast_method == "hold_mean":
             self.out_version = 1
         else:
@@ -408,7 +409,10 @@ class TwinCore:
             tr.update(a_bar, 0, float(st.last_total), 0.0)
 
     def _train(self, st: Section, obs: Obs) -> list[tuple[str, bytes]]:
-        r = st.trainer.update(float(obs.a), obs.b, float(obs.m), float(obs.n))
+        up = None
+        if obs.up_eta_bin_s is not None:
+            up = forecast.Upstream(obs.up_eta_bin_s, obs.up_eta_a, obs.up_eta_b)
+        r = st.trainer.update(float(obs.a), obs.b, float(obs.m), float(obs.n), up)
         th = r.theta
         total = obs.m + obs.n
         err = abs(r.m_hat + r.n_hat - total) / total if total > 0 else None

@@ -38,6 +38,11 @@ inference (ACI, Gibbs & Candès 2021) on each side, made safe for the H-step fee
   ``np.quantile``). With fewer than max(``min_scores``, ``min_scores_per_H``·H) scores: the
   fallback band ŷ (1 ± ``fallback_rel``), not ACI-scored.
 
+``hqm_ewa_up`` (the same module, another M_H): the HQM run-forward takes, for the first E
+steps, the arrivals a roadside unit on the approach announces at t (:func:`known_arrivals`:
+vehicles upstream by distance / own speed, binned; E = the stretch its bins cover, ~45 s on
+the testbed), and the EWMA rates only beyond. Without such obs it is ``hqm_ewa`` exactly.
+
 Per-step cost: O(K) per horizon for the experts, O(log n) + one shift of the sorted scores;
 memory: rings of H issued experts / intervals per horizon and the score rings. Flat in t.
 """
@@ -201,6 +206,34 @@ def observe_inflow(st: ForecastState, cfg: ForecastConfig, a: float, platoons: i
     st.ew_a = g * st.ew_a + (1 - g) * a
     st.ew_b = g * st.ew_b + (1 - g) * platoons
     st.ew_w = g * st.ew_w + (1 - g)
+
+
+@dataclass(frozen=True)
+class Upstream:
+    """What a roadside unit on the approach sees at the end of step t (obs.up_eta_*): the
+    non-CAVs ``a`` and CAVs ``b`` (vehicles) whose distance to the section entrance / own speed
+    lies in [k·bin_s, (k+1)·bin_s), k = 0 … len(a)−1."""
+
+    bin_s: float
+    a: tuple[int, ...]
+    b: tuple[int, ...]
+
+
+def known_arrivals(up: Upstream, l: int, dt_s: float, n_max: int) -> tuple[np.ndarray, np.ndarray]:
+    """The arrivals the roadside unit announces, cumulative per step: ``(A, P)`` with A[j] the
+    non-CAVs and P[j] the platoons (CAVs / l, fractional) expected over t+1 … t+j+1, for
+    j < E = min(n_max, ⌊len·bin_s / dt_s⌋) — the stretch the bins cover. Each bin's count is
+    spread evenly over its time (linear cumulative between the bin edges). A function of
+    what is seen at t only."""
+    k = len(up.a)
+    E = min(int(n_max), math.floor(k * up.bin_s / dt_s + 1e-9))
+    if E <= 0:
+        return np.zeros(0), np.zeros(0)
+    edges = np.arange(k + 1, dtype=np.float64) * up.bin_s
+    ca = np.concatenate(([0.0], np.cumsum(np.asarray(up.a, dtype=np.float64))))
+    cb = np.concatenate(([0.0], np.cumsum(np.asarray(up.b, dtype=np.float64)))) / float(l)
+    ts = np.arange(1, E + 1, dtype=np.float64) * dt_s
+    return np.interp(ts, edges, ca), np.interp(ts, edges, cb)
 
 
 def path_means(cfg: ForecastConfig, path: np.ndarray) -> tuple[float, ...]:

@@ -24,14 +24,17 @@ from typing import Any, ClassVar
 
 from hqm_twin.twin.errors import HqmError
 
-SCHEMA_VERSION = 3  # what this build writes (2: pred.forecast_lo / forecast_hi, state;
-# 3: the twin's headway decision in policy: applied_s, decision, decision_reason, ...)
-READ_VERSIONS = (1, 2, 3)  # what it reads: recordings made before still decode
+SCHEMA_VERSION = 4  # what this build writes (2: pred.forecast_lo / forecast_hi, state;
+# 3: the twin's headway decision in policy: applied_s, decision, decision_reason, ...;
+# 4: obs.up_eta_*: the approach's vehicles by time to the section entrance)
+READ_VERSIONS = (1, 2, 3, 4)  # what it reads: recordings made before still decode
+OBS_UP_ETA = ("up_eta_bin_s", "up_eta_a", "up_eta_b")  # v4, optional: all or none
 POLICY_V3 = ("applied_s", "decision", "decision_reason", "theta_change", "string_pass_s")
 # the fields a version does not know (a v1 payload carrying them is rejected as unknown)
 _NEW_IN: dict[int, dict[str, set[str]]] = {
     2: {"pred": {"forecast_lo", "forecast_hi"}},
     3: {"policy": set(POLICY_V3), "state": {"decision_hist"}},
+    4: {"obs": set(OBS_UP_ETA)},
 }
 # the message types a version does not know: the snapshot (``state``) is new in version 2, so
 # a v1 ``state`` payload is refused (no v1 build wrote one); the other types are in every version
@@ -52,6 +55,7 @@ MAX_CONFIG = 65_536  # announce.config (a TwinConfig as JSON): characters
 MAX_HISTORY = 1 << 20  # steps per history column (the trainer's MAX_RING)
 MAX_COLUMNS = 16  # history columns in a snapshot
 MAX_TREE = 1 << 22  # numbers in a snapshot's forecast state (score rings of 7200 per horizon)
+MAX_UP_BINS = 64  # obs.up_eta_a / up_eta_b: bins of time to the section entrance
 MAX_DEPTH = 6  # nesting of a snapshot's forecast state (hs[i].EX[s][k]: 5)
 SECTION_RE = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
 KINDS = ("obs", "pred", "params", "policy", "control", "status", "announce", "state")
@@ -112,6 +116,7 @@ class _F:
     enum: tuple[str, ...] | None = None
     doc: str = ""
     max_len: int = MAX_STR  # "str" fields: characters
+    max_items: int | None = None  # list fields: entries (minimum / maximum then bound each)
 
 
 _COMMON = (
@@ -134,6 +139,32 @@ _SPECS: dict[str, tuple[_F, ...]] = {
         _F("v_free_kmh", "num", None, 0, MAX_SPEED_KMH, doc="current free-flow speed [km/h]"),
         _F("L_m", "num", None, 0, MAX_LENGTH_M, doc="section length [m]"),
         _F("headway_s", "num", 0, None, MAX_HEADWAY_S, doc="platoon headway applied [s]; 0=off"),
+        # v4, optional, all three or none: what a roadside unit on the approach sees at the end
+        # of t (positions and speeds then, nothing later)
+        _F(
+            "up_eta_bin_s",
+            "num",
+            exclusive_minimum=0,
+            maximum=DT_MAX_S,
+            doc="v4: width of the up_eta bins [s]",
+        ),
+        _F(
+            "up_eta_a",
+            "ints",
+            minimum=0,
+            maximum=MAX_COUNT,
+            max_items=MAX_UP_BINS,
+            doc="v4: non-CAVs on the approach whose distance to the section / own speed is in "
+            "[k, k+1) bins; as many bins as the approach reaches at the free-flow speed [veh]",
+        ),
+        _F(
+            "up_eta_b",
+            "ints",
+            minimum=0,
+            maximum=MAX_COUNT,
+            max_items=MAX_UP_BINS,
+            doc="v4: CAVs likewise (vehicles, not platoons) [veh]",
+        ),
     ),
     "pred": (
         _F("obs_seq", "int", minimum=0, doc="seq of the obs this answers"),
@@ -305,9 +336,14 @@ def _validate_field(kind: str, f: _F, x: Any) -> Any:
     if k in ("nums", "nums?", "ints"):
         if not isinstance(x, list):
             raise MessageError(name, f"expected a list, got {type(x).__name__}", kind)
+        if f.max_items is not None and len(x) > f.max_items:
+            raise MessageError(name, f"{len(x)} entries, above the maximum {f.max_items}", kind)
         out = []
+        bounds: dict[str, Any] = {}
+        if f.max_items is not None:  # a bounded list bounds its entries too
+            bounds = {"minimum": f.minimum, "maximum": f.maximum}
         for i, e in enumerate(x):
-            sub = _F(f"{name}[{i}]", {"nums": "num", "nums?": "num?", "ints": "int"}[k])
+            sub = _F(f"{name}[{i}]", {"nums": "num", "nums?": "num?", "ints": "int"}[k], **bounds)
             out.append(_validate_field(kind, sub, e))
         return tuple(out)
     if k == "cols":
@@ -409,6 +445,8 @@ class Message:
         if isinstance(self, Policy) and self.applied_s is None:
             # a policy without the decision (the closed form only) leaves its fields out
             unknown = unknown | set(POLICY_V3)
+        if isinstance(self, Obs) and self.up_eta_bin_s is None:
+            unknown = unknown | set(OBS_UP_ETA)  # no roadside unit: the fields are left out
         for name in _names(type(self)):
             if name == "v":
                 continue
@@ -440,6 +478,10 @@ class Obs(Message):
     v_free_kmh: float
     L_m: float
     headway_s: float = 0.0
+    # v4 (None / () when there is no roadside unit: left out of the payload)
+    up_eta_bin_s: float | None = None
+    up_eta_a: tuple[int, ...] = ()
+    up_eta_b: tuple[int, ...] = ()
 
     @property
     def total(self) -> int:
@@ -575,7 +617,7 @@ TYPES: dict[str, type[Message]] = {
 
 _ALL_SPECS = {kind: _COMMON + spec for kind, spec in _SPECS.items()}
 _OPTIONAL = {
-    "obs": {"headway_s"},
+    "obs": {"headway_s", *OBS_UP_ETA},
     "pred": {"forecast_h_s", "forecast_total", "verified_total", "forecast_lo", "forecast_hi"},
     "policy": set(POLICY_V3),  # all or none (v3): a policy without the decision has none
     "control": {"source"},
@@ -634,6 +676,17 @@ def from_dict(d: Any, expected: str | None = None) -> Message:
         if kwargs["b"] % kwargs["l"] != 0:
             raise MessageError(
                 "b", f"{kwargs['b']} CAVs is not whole platoons of l={kwargs['l']}", kind
+            )
+        have = [n for n in OBS_UP_ETA if n in d]
+        if have and len(have) != len(OBS_UP_ETA):
+            miss = next(n for n in OBS_UP_ETA if n not in d)
+            raise MessageError(miss, "missing field (the approach's counts come whole)", kind)
+        if have and len(kwargs["up_eta_a"]) != len(kwargs["up_eta_b"]):
+            raise MessageError(
+                "up_eta_b",
+                f"{len(kwargs['up_eta_b'])} entries for the {len(kwargs['up_eta_a'])} bins "
+                "of up_eta_a (one per bin)",
+                kind,
             )
     if kind == "policy":
         have = [n for n in POLICY_V3 if n in d]
@@ -711,6 +764,14 @@ def _schema_of(f: _F) -> dict[str, Any]:
         s = {"type": "object"}
     else:  # pragma: no cover
         raise AssertionError(k)
+    if f.max_items is not None:  # a bounded list: its entries carry the bounds
+        s["maxItems"] = f.max_items
+        for key, val in (("minimum", f.minimum), ("maximum", f.maximum)):
+            if val is not None:
+                s["items"][key] = val
+        if f.doc:
+            s["description"] = f.doc
+        return s
     if f.minimum is not None:
         s["minimum"] = f.minimum
     if f.exclusive_minimum is not None:
@@ -758,6 +819,8 @@ def json_schema(kind: str) -> dict[str, Any]:
         out["allOf"] = per_version
     if kind == "policy":  # the decision comes whole or not at all
         out["dependentRequired"] = {n: [m for m in POLICY_V3 if m != n] for n in POLICY_V3}
+    if kind == "obs":  # the approach's counts likewise
+        out["dependentRequired"] = {n: [m for m in OBS_UP_ETA if m != n] for n in OBS_UP_ETA}
     if kind == "obs":
         out["description"] = "One step of a section. b is a multiple of l (whole platoons)."
     return out

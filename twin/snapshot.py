@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 from hqm_twin.twin import forecast
 from hqm_twin.twin.errors import HqmError
-from hqm_twin.twin.trainer import Trainer, TrainerConfig
+from hqm_twin.twin.trainer import EWA_METHODS, Trainer, TrainerConfig
 
 STORED = ("A", "BP", "TOT", "D", "DP", "C", "T", "RHO", "F", "P")
 MARGIN = 2  # steps kept beyond the farthest read
@@ -104,7 +104,7 @@ def trainer_fields(tr: Trainer) -> dict[str, Any]:
         "ring_size": tr.ring.size,
         "ring": ring,
         "rng": _rng_text(tr.rng),
-        "forecast": tr.fc_state.to_dict() if tr.cfg.forecast_method == "hqm_ewa" else {},
+        "forecast": tr.fc_state.to_dict() if tr.cfg.forecast_method in EWA_METHODS else {},
     }
 
 
@@ -170,7 +170,7 @@ def restore_trainer(
                         f"the snapshot holds {have} steps of {name}; this config reads {need} "
                         "(another mode or a longer window): it cannot start from it"
                     )
-    if tcfg.forecast_method == "hqm_ewa" and t >= 0:
+    if tcfg.forecast_method in EWA_METHODS and t >= 0:
         fd = getattr(s, "forecast", None) or {}
         if fd:
             try:

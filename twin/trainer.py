@@ -40,7 +40,8 @@ from hqm_twin.twin.messages import DT_MIN_S
 MAX_RING = 1 << 20  # steps of history a fast-mode section may keep (12 columns of float64)
 _NO_TRAJ = np.empty(0)  # run_one stores no trajectory
 
-FORECAST_METHODS = ("hqm_ewa", "hold_mean")
+FORECAST_METHODS = ("hqm_ewa", "hold_mean", "hqm_ewa_up")
+EWA_METHODS = ("hqm_ewa", "hqm_ewa_up")  # the ones with twin/forecast.py's state and intervals
 _CHOICES = {
     "objective": ("J1", "J2"),
     "mode": ("fast", "exact"),
@@ -104,7 +105,10 @@ class TrainerConfig:
     # the published forecast (twin/forecast.py): "hqm_ewa" = the HQM from the nowcast state with
     # EWMA inflows, blended with persistence and the level by EWA, with ACI conformal intervals;
     # "hold_mean" = the model alone holding the mean inflow of the last forecast_inflow_s, no
-    # intervals (what recordings made before schema 2 used; their stored config lacks this key)
+    # intervals (what recordings made before schema 2 used; their stored config lacks this key);
+    # "hqm_ewa_up" = hqm_ewa whose HQM run-forward takes the arrivals the roadside unit on the
+    # approach announces (obs.up_eta_*) for the stretch they cover, the EWMA rates beyond (no
+    # roadside unit: exactly hqm_ewa)
     forecast_method: str = "hqm_ewa"
     forecast_inflow_s: float = 60.0  # hold_mean: the stretch whose mean inflow is held
     b_window_s: float = 600.0  # CAV inflow b for Delta*: mean over this last stretch
@@ -299,7 +303,7 @@ class Trainer:
         self.ring = _Ring(size)
         self.fc_cfg = forecast.ForecastConfig(horizons_s=tuple(config.horizons_s), dt_s=self.dt_s)
         self.fc_state = forecast.new_state(self.fc_cfg)
-        n_path = self.fc_cfg.path_steps() if config.forecast_method == "hqm_ewa" else self.H_max
+        n_path = self.fc_cfg.path_steps() if config.forecast_method in EWA_METHODS else self.H_max
         self._fc_out = np.empty(max(1, n_path))
         self.t = -1  # internal step index of the last update
         T_s, rho, F, g = config.theta0
@@ -362,8 +366,12 @@ class Trainer:
         return Ts, rhos, Fs, gs
 
     # ------------------------------------------------------------------ the step
-    def update(self, a: float, b: int, m: float, n: float) -> StepResult:
-        """Take obs (a(t), b(t), m(t), n(t)); return θ*(t), the nowcast and the forecasts."""
+    def update(
+        self, a: float, b: int, m: float, n: float, up: forecast.Upstream | None = None
+    ) -> StepResult:
+        """Take obs (a(t), b(t), m(t), n(t)) and what the roadside unit on the approach sees at
+        t (``up``, if any; only ``hqm_ewa_up`` reads it); return θ*(t), the nowcast and the
+        forecasts."""
         cfg = self.cfg
         if b % self.l:
             raise ValueError(f"b={b} is not whole platoons of l={self.l}")
@@ -413,7 +421,7 @@ class Trainer:
             n_hat=nh,
             iterations=moves,
             evaluations=evals,
-            **self._forecasts(a, b // self.l, m + n),
+            **self._forecasts(a, b // self.l, m + n, up),
             verified_total=self._verified(),
             b_veh_per_h=self._b_rate(),
         )
@@ -438,9 +446,12 @@ class Trainer:
         arrived, n = self._last("A", self.n_fc)
         return float(arrived / n)
 
-    def _forecasts(self, a: float, platoons: int, y: float) -> dict[str, tuple[float, ...]]:
+    def _forecasts(
+        self, a: float, platoons: int, y: float, up: forecast.Upstream | None = None
+    ) -> dict[str, tuple[float, ...]]:
         """The published forecast of m+n at t+H per horizon, issued at t (forecast_total) and,
-        for ``hqm_ewa``, its 90 % interval (forecast_lo, forecast_hi): see twin/forecast.py."""
+        for ``hqm_ewa``/``hqm_ewa_up``, its 90 % interval (forecast_lo, forecast_hi): see
+        twin/forecast.py."""
         if not self.H:
             return {"forecast_total": (), "forecast_lo": (), "forecast_hi": ()}
         if self.cfg.forecast_method == "hold_mean":
@@ -451,21 +462,32 @@ class Trainer:
             return {"forecast_total": fc, "forecast_lo": (), "forecast_hi": ()}
         fs, fcfg = self.fc_state, self.fc_cfg
         forecast.observe_inflow(fs, fcfg, a, platoons)
-        path = self._run_forward(*forecast.inflow_rates(fs))
+        rates = forecast.inflow_rates(fs)
+        if self.cfg.forecast_method == "hqm_ewa_up" and up is not None:
+            known = forecast.known_arrivals(up, self.l, self.dt_s, len(self._fc_out))
+            path = self._run_forward(*rates, known=known)
+        else:
+            path = self._run_forward(*rates)
         fc, lo, hi = forecast.step(fs, fcfg, y, forecast.path_means(fcfg, path))
         return {"forecast_total": fc, "forecast_lo": lo, "forecast_hi": hi}
 
-    def _run_forward(self, a_bar: float, b_bar: float) -> np.ndarray:
+    def _run_forward(
+        self, a_bar: float, b_bar: float, known: tuple[np.ndarray, np.ndarray] | None = None
+    ) -> np.ndarray:
         """m̂+n̂ at t+1 … t+len(out) from the state at t with θ*(t), holding the inflow rates
-        (non-CAVs and platoons per step)."""
+        (non-CAVs and platoons per step); with ``known`` (cumulative non-CAVs, platoons over
+        t+1 … t+E), those arrivals first and the rates beyond."""
         c, t = self.ring.cols, self.t
         out = self._fc_out
         i = self._i(t)
         th = (self.T, self.rho, self.F * self.dt_s / 3600.0, self.l / self.gamma)
         state = (float(c["D"][i]), float(c["DP"][i]), float(c["C"][i]))
-        _kernel.forecast(
-            th, self._model_traj, self._hist(), t, (float(a_bar), float(b_bar)), state, out
-        )
+        rates = (float(a_bar), float(b_bar))
+        if known is None:
+            _kernel.forecast(th, self._model_traj, self._hist(), t, rates, state, out)
+        else:
+            kh = self._hist()
+            _kernel.forecast_known(th, self._model_traj, kh, t, rates, *known, state, out)
         return out
 
     def _verified(self) -> tuple[float | None, ...]:
