@@ -36,7 +36,10 @@ from jsonschema import Draft202012Validator
 COMMON = {"run_id": "r1", "section": "s-1_A", "seq": 7, "t": 12, "dt_s": 1.0}
 
 EXAMPLES = {
-    "obs": Obs(**COMMON, a=2, b=20, m=31, n=40, l=10, v_free_kmh=100.0, L_m=860.0, headway_s=4.4),
+    "obs": Obs(
+        **COMMON, a=2, b=20, m=31, n=40, l=10, v_free_kmh=100.0, L_m=860.0, headway_s=4.4,
+        up_eta_bin_s=5.0, up_eta_a=(3, 0, 4), up_eta_b=(0, 10, 0),
+    ),  # fmt: skip
     "pred": Pred(
         **COMMON,
         obs_seq=7,
@@ -146,7 +149,7 @@ def test_round_trip(kind: str) -> None:
 def test_encoding_is_compact_and_ordered() -> None:
     p = EXAMPLES["control"].encode()
     assert p == (
-        b'{"v":3,"type":"control","run_id":"r1","section":"s-1_A","seq":7,"t":12,'
+        b'{"v":4,"type":"control","run_id":"r1","section":"s-1_A","seq":7,"t":12,'
         b'"dt_s":1.0,"headway_s":4.4,"source":"twin"}'
     )
 
@@ -232,7 +235,7 @@ MALFORMED = [
     ("dt_s = 61", _obs(dt_s=61.0), "dt_s", "range"),
     ("v_free 1000 km/h", _obs(v_free_kmh=1000.0), "v_free_kmh", "range"),
     ("long run_id", _obs(run_id="r" * 1000), "run_id", "range"),
-    ("unknown version", _obs(v=4), "v", "version"),
+    ("unknown version", _obs(v=5), "v", "version"),
     ("version zero", _obs(v=0), "v", "version"),
     ("unknown type", _obs(type="weather"), "type", "type"),
     ("type not a string", _obs(type=["obs"]), "type", "type"),
@@ -426,7 +429,7 @@ def test_policy_before_v3_still_decodes_and_the_decision_needs_v3() -> None:
             decode(json.dumps(d))
         assert e.value.field == "applied_s" and "unknown field" in str(e.value)
     new = EXAMPLES["policy"]
-    assert new.encode().startswith(b'{"v":3,') and decode(new.encode()) == new
+    assert new.encode().startswith(b'{"v":4,') and decode(new.encode()) == new
 
 
 def test_schema_accepts_every_version_this_build_reads() -> None:
