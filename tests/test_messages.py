@@ -37,9 +37,19 @@ COMMON = {"run_id": "r1", "section": "s-1_A", "seq": 7, "t": 12, "dt_s": 1.0}
 
 EXAMPLES = {
     "obs": Obs(
-        **COMMON, a=2, b=20, m=31, n=40, l=10, v_free_kmh=100.0, L_m=860.0, headway_s=4.4,
-        up_eta_bin_s=5.0, up_eta_a=(3, 0, 4), up_eta_b=(0, 10, 0),
-    ),  # fmt: skip
+        **COMMON,
+        a=2,
+        b=20,
+        m=31,
+        n=40,
+        l=10,
+        v_free_kmh=100.0,
+        L_m=860.0,
+        headway_s=4.4,
+        up_eta_bin_s=5.0,
+        up_eta_a=(3, 0, 4),
+        up_eta_b=(0, 10, 0),
+    ),
     "pred": Pred(
         **COMMON,
         obs_seq=7,
