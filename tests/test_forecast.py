@@ -159,4 +159,4 @@ def test_old_recording_replays_with_the_old_forecast() -> None:
     preds = [decode(m.data) for m in rec.messages() if m.kind == "pred"]
     assert preds and all(p.v == 1 and p.forecast_lo == () for p in preds)
     assert verify(GOLDEN).identical
-    assert TwinConfig().trainer.forecast_method == "hqm_ewa"  # what a new twin publishes
+    assert TwinConfig().trainer.forecast_method == "hqm_ewa_up"  # what a new twin publishes

@@ -109,7 +109,7 @@ class TrainerConfig:
     # "hqm_ewa_up" = hqm_ewa whose HQM run-forward takes the arrivals the roadside unit on the
     # approach announces (obs.up_eta_*) for the stretch they cover, the EWMA rates beyond (no
     # roadside unit: exactly hqm_ewa)
-    forecast_method: str = "hqm_ewa"
+    forecast_method: str = "hqm_ewa_up"
     forecast_inflow_s: float = 60.0  # hold_mean: the stretch whose mean inflow is held
     b_window_s: float = 600.0  # CAV inflow b for Delta*: mean over this last stretch
 
