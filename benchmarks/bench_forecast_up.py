@@ -8,8 +8,8 @@ through TwinCore twice, with the recording's twin config and ``forecast_method``
 Printed per horizon: the error of the published forecast and of persistence (mean
 |f − y(t+H)| / y(t+H) over issue times t ≥ 400 s with y(t+H) > 0, as in summary.json), the
 coverage of the 90 % interval; and the CPU time per step of each pass (``time.process_time``
-around ``handle``; ratio up / ewa in the same command), with the up pass's time per step over
-its first and last quarter (a flat cost has a ratio near 1).
+around ``handle``; ratio up / ewa in the same command), with each pass's time per step over
+its last quarter / its first (the road fills in the first: both twins' cost grows with it).
 """
 
 from __future__ import annotations
@@ -88,8 +88,8 @@ def main(argv: list[str] | None = None) -> int:
         q = len(d1) // 4
         print(
             f"  CPU per step: hqm_ewa {d0.mean() * 1e3:.3f} ms, hqm_ewa_up {d1.mean() * 1e3:.3f} ms"
-            f" (ratio {d1.mean() / d0.mean():.2f}); up last/first quarter "
-            f"{d1[-q:].mean() / d1[:q].mean():.2f}"
+            f" (ratio {d1.mean() / d0.mean():.2f}); last/first quarter: hqm_ewa "
+            f"{d0[-q:].mean() / d0[:q].mean():.2f}, hqm_ewa_up {d1[-q:].mean() / d1[:q].mean():.2f}"
         )
     return 0
 
