@@ -7,6 +7,7 @@ from dataclasses import replace
 
 import pytest
 from hqm_twin.twin.messages import (
+    READ_VERSIONS,
     _NEW_IN,
     _NEW_TYPES,
     KINDS,
@@ -174,8 +175,13 @@ def test_encoded_validates_against_own_schema(kind: str) -> None:
     v = Draft202012Validator(schema)
     v.validate(json.loads(EXAMPLES[kind].encode()))
     assert schema["$id"] == f"hqm.{kind}.v{SCHEMA_VERSION}"
-    # the schema knows exactly the fields the decoder knows
-    assert set(schema["properties"]) == set(EXAMPLES[kind].to_dict())
+    # the schema knows exactly the fields the decoder knows (a v4 sharded status: its
+    # shard field too, which a status at SCHEMA_VERSION leaves out)
+    top = EXAMPLES[kind]
+    if kind == "status":
+        top = replace(top, v=max(READ_VERSIONS), shard={"members": ["a"], "owned": 1})
+        v.validate(json.loads(top.encode()))
+    assert set(schema["properties"]) == set(top.to_dict())
 
 
 # ----------------------------------------------------------------------------- malformed
@@ -232,7 +238,7 @@ MALFORMED = [
     ("dt_s = 61", _obs(dt_s=61.0), "dt_s", "range"),
     ("v_free 1000 km/h", _obs(v_free_kmh=1000.0), "v_free_kmh", "range"),
     ("long run_id", _obs(run_id="r" * 1000), "run_id", "range"),
-    ("unknown version", _obs(v=4), "v", "version"),
+    ("unknown version", _obs(v=max(READ_VERSIONS) + 1), "v", "version"),
     ("version zero", _obs(v=0), "v", "version"),
     ("unknown type", _obs(type="weather"), "type", "type"),
     ("type not a string", _obs(type=["obs"]), "type", "type"),

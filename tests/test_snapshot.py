@@ -98,7 +98,7 @@ def test_snapshot_of_another_config_or_version_is_refused() -> None:
     with pytest.raises(SnapshotError, match="another twin config"):
         TwinCore(TwinConfig(trainer=TrainerConfig(candidates=3))).restore(p)
     d = json.loads(p)
-    d["v"] = 4
+    d["v"] = 99
     with pytest.raises(SnapshotError, match="unknown version"):
         TwinCore().restore(json.dumps(d).encode())
     d["v"] = 1  # a state of version 1 never existed

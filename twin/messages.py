@@ -26,12 +26,15 @@ from hqm_twin.twin.errors import HqmError
 
 SCHEMA_VERSION = 3  # what this build writes (2: pred.forecast_lo / forecast_hi, state;
 # 3: the twin's headway decision in policy: applied_s, decision, decision_reason, ...)
-READ_VERSIONS = (1, 2, 3)  # what it reads: recordings made before still decode
+READ_VERSIONS = (1, 2, 3, 4)  # what it reads: recordings made before still decode
+# 4: status.shard (a sharded twin's owners, handoffs, takeovers and lag; only a sharded twin
+# writes a v4 status, every other message stays at SCHEMA_VERSION)
 POLICY_V3 = ("applied_s", "decision", "decision_reason", "theta_change", "string_pass_s")
 # the fields a version does not know (a v1 payload carrying them is rejected as unknown)
 _NEW_IN: dict[int, dict[str, set[str]]] = {
     2: {"pred": {"forecast_lo", "forecast_hi"}},
     3: {"policy": set(POLICY_V3), "state": {"decision_hist"}},
+    4: {"status": {"shard"}},
 }
 # the message types a version does not know: the snapshot (``state``) is new in version 2, so
 # a v1 ``state`` payload is refused (no v1 build wrote one); the other types are in every version
@@ -195,6 +198,13 @@ _SPECS: dict[str, tuple[_F, ...]] = {
         _F("accepted", "int", minimum=0, doc="obs accepted and trained on"),
         _F("rejected", "counts", doc="rejected samples by reason"),
         _F("events", "counts", doc="handled stream events by kind (gap, restart ...)"),
+        _F(
+            "shard",
+            "tree",
+            doc="v4, a sharded twin (hqm twin --shard): members it sees, sections it owns, "
+            "handoffs, takeovers, late and suppressed outputs, lag",
+            max_len=1 << 16,
+        ),
     ),
     "announce": (
         _F("role", "str", doc="who announces itself: twin"),
@@ -520,6 +530,7 @@ class Status(Message):
     accepted: int
     rejected: dict[str, int] = field(default_factory=dict)
     events: dict[str, int] = field(default_factory=dict)
+    shard: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -579,7 +590,7 @@ _OPTIONAL = {
     "pred": {"forecast_h_s", "forecast_total", "verified_total", "forecast_lo", "forecast_hi"},
     "policy": set(POLICY_V3),  # all or none (v3): a policy without the decision has none
     "control": {"source"},
-    "status": {"rejected", "events"},
+    "status": {"rejected", "events", "shard"},
     "state": {"forecast", "decision_hist"},
 }
 
