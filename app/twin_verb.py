@@ -32,6 +32,8 @@ def main(args: argparse.Namespace) -> int:
     catch_up: Catchup | None = None
     if args.resume is not None and args.resume_bus:
         raise UsageError("give --resume FILE.mcap or --resume-bus, not both")
+    if getattr(args, "shard", False) and (args.resume is not None or args.resume_bus):
+        raise UsageError("--shard takes its sections over from the other twins: no --resume")
     if args.resume_bus:
         catch_up = BusCatchup()
     if args.resume is not None:

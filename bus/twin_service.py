@@ -34,20 +34,31 @@ import argparse
 import importlib.metadata
 import json
 import logging
+import os
 import signal
 import sys
 import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterator
+from dataclasses import replace
 from typing import Any
 
 from hqm_twin.bus import session as bus
 from hqm_twin.bus.flow import AckPublisher
+from hqm_twin.bus.shards import OUT_KINDS, ShardRouter, member_key, shard_prefix
 from hqm_twin.twin.config_file import load_trainer_config
 from hqm_twin.twin.core import TwinConfig, TwinCore, drive
 from hqm_twin.twin.errors import HqmError, UsageError
-from hqm_twin.twin.messages import Announce, MessageError, Obs, decode, key_of, parse_key
+from hqm_twin.twin.messages import (
+    SECTION_RE,
+    Announce,
+    MessageError,
+    Obs,
+    decode,
+    key_of,
+    parse_key,
+)
 
 log = logging.getLogger("hqm.twin")
 ANNOUNCE_EVERY = 10  # status intervals between two announcements (also at start and on query)
@@ -89,6 +100,7 @@ class TwinService:
         name: str = "_twin",
         status_interval_s: float = 1.0,
         queue_size: int = 1 << 14,  # inbox bound: beyond it samples are dropped and counted
+        shard: bool = False,  # share the sections with the other --shard twins (bus/shards.py)
     ) -> None:
         self.session = session
         self.core = TwinCore(config)
@@ -124,6 +136,11 @@ class TwinService:
         self._inbox: deque[tuple[str, bytes]] = deque()
         self._cv = threading.Condition()
         self._closing = False
+        # --shard (bus/shards.py): the router, the live members, the liveliness entities
+        self.shard = shard
+        self.router: ShardRouter | None = None
+        self._members: set[str] = set()
+        self._shard_entities: list[Any] = []
 
     def _publisher(self, key: str) -> Any:
         import zenoh
@@ -193,6 +210,8 @@ class TwinService:
         with self._lock:
             st = self.core.status(self.name, self._status_seq)
             self._status_seq += 1
+            if self.router is not None:  # a sharded twin's status is schema 4
+                st = replace(st, v=4, shard=self.router.status(lag=len(self._inbox)))
         if self.dropped:
             st.rejected["overflow"] = self.dropped
         if self.error is not None:
@@ -311,9 +330,14 @@ class TwinService:
         self._queryable = self.session.declare_queryable(self._announce_key, self._on_query)
         self._ack = AckPublisher(self.session, "twin")  # credit for producers at full speed
         self._sub = self.session.declare_subscriber(self.key_expr, self._on_sample)
+        if self.shard:
+            if catch_up is not None:
+                raise UsageError("--shard takes over from the other twins: no --resume with it")
+            self._start_shard()
         self.publish_announcement()  # config, seed and version, for the recorders
         self.publish_status()  # a status with nothing received says "I am up"
-        self._thread = threading.Thread(target=self._run, name="hqm-twin", daemon=True)
+        run = self._run_sharded if self.shard else self._run
+        self._thread = threading.Thread(target=run, name="hqm-twin", daemon=True)
         self._thread.start()
         self._ticker = threading.Thread(target=self._tick_loop, name="hqm-twin-status", daemon=True)
         self._ticker.start()
@@ -340,6 +364,9 @@ class TwinService:
         return self.error is not None
 
     def stop(self) -> dict[str, Any]:
+        for e in self._shard_entities:  # the token first: the others take over at once
+            e.undeclare()
+        self._shard_entities.clear()
         if self._state_queryable is not None:
             self._state_queryable.undeclare()
             self._state_queryable = None
@@ -379,7 +406,84 @@ class TwinService:
             "events": dict(c.events),
             "dropped": self.dropped,
             "failed": None if self.error is None else f"{type(self.error).__name__}: {self.error}",
+            "shard": None if self.router is None else self.router.status(lag=len(self._inbox)),
         }
+
+    # ------------------------------------------------------------------ shards (--shard)
+    MEMBERS_ITEM = "\x00members"  # inbox item: the live members changed (payload: JSON)
+    JOIN_WAIT_S = 1.0  # before the token: let the publishers route the obs to us first
+
+    def _start_shard(self) -> None:
+        """Subscribe to every twin's outputs and the shard traffic, learn the live members,
+        then declare this twin's liveliness token (the others then hand sections over)."""
+        prefix = self.core.cfg.prefix
+        self.router = ShardRouter(self.core, self.name, self._sink, self._shard_put)
+        subs = [key_of("*", k, prefix) for k in OUT_KINDS] + [f"{shard_prefix(prefix)}/**"]
+        for ke in subs:
+            self._shard_entities.append(self.session.declare_subscriber(ke, self._on_sample))
+        live = self.session.liveliness()
+        everyone = member_key(prefix, "*")
+        self._shard_entities.append(live.declare_subscriber(everyone, self._on_member))
+        for r in live.get(everyone, timeout=5.0):
+            if r.ok is not None:
+                self._members.add(str(r.ok.key_expr).rsplit("/", 1)[-1])
+        self.router.set_members(self._members)
+        deadline = time.monotonic() + self.JOIN_WAIT_S
+        while time.monotonic() < deadline and not self._inbox:
+            time.sleep(0.02)
+        self._shard_entities.insert(0, live.declare_token(member_key(prefix, self.name)))
+        log.info("shard member %s; live members %s", self.name, sorted(self._members))
+
+    def _shard_put(self, key: str, payload: bytes) -> None:
+        self.session.put(key, payload, congestion_control=self._block)
+
+    def _on_member(self, sample: Any) -> None:
+        """On zenoh's thread: a token came or went; the loop sees it in stream order."""
+        import zenoh
+
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self._cv:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                self._members.discard(name)
+            else:
+                self._members.add(name)
+            # never dropped (it is not a sample of the stream): membership must not be lost
+            self._inbox.append((self.MEMBERS_ITEM, json.dumps(sorted(self._members)).encode()))
+            self._cv.notify()
+
+    def _shard_source(self) -> Iterator[tuple[str, bytes]]:
+        """The inbox, with an empty item when idle (the router's handoff timeouts)."""
+        while True:
+            with self._cv:
+                if not self._inbox and not self._closing:
+                    self._cv.wait(0.5)
+                if not self._inbox:
+                    if self._closing:
+                        return
+                    item = ("", b"")
+                else:
+                    item = self._inbox.popleft()
+            yield item
+
+    def _run_sharded(self) -> None:
+        router = self.router
+        assert router is not None
+        try:
+            for key, payload in self._shard_source():
+                with self._lock:
+                    if key == self.MEMBERS_ITEM:
+                        router.set_members(json.loads(payload))
+                        continue
+                    if not key:
+                        router.tick()
+                        continue
+                    is_obs = router.handle(key, payload)
+                if is_obs:
+                    self._acked()
+        except BaseException as e:  # reported by status, stop() and the exit status
+            self.error = e
+            log.exception("twin loop failed")
+            self.publish_status()
 
 
 def _obs_or_none(payload: bytes) -> Obs | None:
@@ -462,7 +566,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="N",
         help="samples queued for processing; beyond, dropped and counted (default 16384)",
     )
-    parser.add_argument("--name", default="_twin", help="status key hqm/<name>/status")
+    parser.add_argument(
+        "--shard",
+        action="store_true",
+        help="share the sections with the other --shard twins on the bus (rendezvous hashing "
+        "over the live ones; a twin that dies is taken over, one that joins is handed its "
+        "sections): see bus/shards.py",
+    )
+    parser.add_argument(
+        "--name",
+        default="_twin",
+        help="status key hqm/<name>/status (with --shard: the member name, unique per twin; "
+        "default twin-<pid>)",
+    )
     parser.add_argument("--status-interval", type=float, default=1.0, metavar="S")
     bus.add_wall_duration_args(parser, "the twin")
     bus.add_zenoh_args(parser)
@@ -497,6 +613,12 @@ def main(
     if not 1 <= args.inbox <= 1 << 24:
         raise UsageError(f"--inbox: expected 1..{1 << 24}, got {args.inbox}")
     cfg = config_from_args(args)
+    shard = getattr(args, "shard", False)
+    name = args.name
+    if shard and name == "_twin":
+        name = f"twin-{os.getpid()}"
+    if not SECTION_RE.match(name):
+        raise UsageError(f"--name: {name!r} is not a key chunk (letters, digits, _ and -)")
     opts = bus.options_from_args(args)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -506,9 +628,10 @@ def main(
             session,
             cfg,
             key_expr=args.key,
-            name=args.name,
+            name=name,
             status_interval_s=args.status_interval,
             queue_size=args.inbox,
+            shard=shard,
         ).start(catch_up)
         print(
             f"hqm twin: serving {args.key} on zenoh ({bus.describe(opts)}); Ctrl-C to stop",
@@ -544,6 +667,24 @@ def main(
         f"events: {counts(s['events'])}; dropped {s['dropped']}; "
         f"{time.monotonic() - t0:.1f} s"
     )
+    if s["shard"] is not None:
+        sh = s["shard"]
+        print(
+            f"hqm twin: shard {sh['me']} of {len(sh['members'])} live: owns {sh['owned']}, "
+            + ", ".join(
+                f"{k} {sh.get(k, 0)}"
+                for k in (
+                    "handoffs_out",
+                    "handoffs_in",
+                    "takeover",
+                    "cold",
+                    "late",
+                    "suppressed",
+                    "handoff_timeout",
+                    "standby_overflow",
+                )
+            )
+        )
     if s["failed"]:
         print(f"hqm twin: the processing loop failed: {s['failed']}", file=sys.stderr)
         return 1

@@ -7,7 +7,6 @@ from dataclasses import replace
 
 import pytest
 from hqm_twin.twin.messages import (
-    READ_VERSIONS,
     _NEW_IN,
     _NEW_TYPES,
     KINDS,
