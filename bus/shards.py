@@ -23,8 +23,11 @@ section and output kind, the last output t any twin published.
   each one's current snapshot on ``<prefix>-shard/handoff/<section>`` and stops serving it, then
   says so on ``<prefix>-shard/done/<name>`` (the members it saw and the sections it handed).
   The new owner buffers the section's obs until the handoff arrives, then resumes from it; a
-  section the old owner did not serve (``done`` does not list it) starts from the buffer. A
-  handoff snapshot does not count as one of the section's periodic snapshots (its seq is the
+  section the old owner did not serve (``done`` does not list it) starts from the buffer. The
+  owners also publish a snapshot of every section they keep on ``<prefix>-shard/sync/<section>``
+  (``syncs_out``), so the newcomer holds a standby of every section at once, not only after
+  the next periodic snapshot (a newcomer has seen none of them). A handoff or sync snapshot
+  does not count as one of the section's periodic snapshots (its seq is the
   next periodic one's), so the ``state`` stream stays that of an uninterrupted run.
 
 From the takeover or handoff on, the section's outputs are byte for byte those of one twin that
@@ -67,6 +70,10 @@ def member_key(prefix: str, name: str) -> str:
 
 def handoff_key(prefix: str, section: str) -> str:
     return f"{shard_prefix(prefix)}/handoff/{section}"
+
+
+def sync_key(prefix: str, section: str) -> str:
+    return f"{shard_prefix(prefix)}/sync/{section}"
 
 
 def done_key(prefix: str, name: str) -> str:
@@ -167,10 +174,15 @@ class ShardRouter:
         self.counts["views"] += 1
         log.info("shard members %s (was %s)", sorted(new), sorted(old))
         handed = []
+        joined = bool(new - old - {self.me})
         for section in list(self.core.sections):
             if owner(new, section) != self.me:
                 self._hand_off(section)
                 handed.append(section)
+            elif joined:  # the newcomer gets a standby of what it would take over
+                snap = self.core.snapshot(self.core.sections[section]).encode()
+                self.announce(sync_key(self.prefix, section), snap)
+                self.counts["syncs_out"] += 1
         payload = json.dumps({"from": self.me, "members": sorted(new), "handed": handed})
         self.announce(done_key(self.prefix, self.me), payload.encode())
         for section in list(self.standby):
@@ -334,7 +346,10 @@ class ShardRouter:
 
     def _shard_msg(self, rest: str, payload: bytes) -> None:
         kind, _, name = rest.partition("/")
-        if kind == "handoff":
+        if kind == "sync":  # a standby snapshot (a twin joined): its owner goes on serving
+            if name not in self.core.sections:
+                self._keep_state(name, payload, handoff=True)
+        elif kind == "handoff":
             if name in self.core.sections:
                 return  # our own, echoed back (we no longer serve it: cannot happen) or stale
             self._keep_state(name, payload, handoff=True)
@@ -355,7 +370,8 @@ class ShardRouter:
                     self._activate(section, "handoff_none")  # it did not serve it
 
     # ------------------------------------------------------------------ status
-    def status(self, lag: int) -> dict[str, Any]:
+    def status(self, backlog: int) -> dict[str, Any]:
+        """``backlog``: samples waiting in the twin's inbox (how far it lags the bus)."""
         owned = sorted(self.core.sections)
         return {
             "members": sorted(self.members),
@@ -364,6 +380,6 @@ class ShardRouter:
             "owned_sections": owned[:200],
             "pending": len(self.pending),
             "standby": len(self.standby),
-            "lag": lag,
+            "backlog": backlog,
             **{k: int(v) for k, v in sorted(self.counts.items())},
         }

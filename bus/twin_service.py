@@ -211,7 +211,7 @@ class TwinService:
             st = self.core.status(self.name, self._status_seq)
             self._status_seq += 1
             if self.router is not None:  # a sharded twin's status is schema 4
-                st = replace(st, v=4, shard=self.router.status(lag=len(self._inbox)))
+                st = replace(st, v=4, shard=self.router.status(backlog=len(self._inbox)))
         if self.dropped:
             st.rejected["overflow"] = self.dropped
         if self.error is not None:
@@ -406,7 +406,7 @@ class TwinService:
             "events": dict(c.events),
             "dropped": self.dropped,
             "failed": None if self.error is None else f"{type(self.error).__name__}: {self.error}",
-            "shard": None if self.router is None else self.router.status(lag=len(self._inbox)),
+            "shard": None if self.router is None else self.router.status(backlog=len(self._inbox)),
         }
 
     # ------------------------------------------------------------------ shards (--shard)

@@ -1,0 +1,172 @@
+"""``hqm twin --shard``: three real twin processes share 20 sections over loopback zenoh.
+
+Two twins start; a third joins mid-run (its sections are handed over to it); one owner is
+killed with kill -9 (the survivors take its sections over from the snapshots and obs they kept
+on standby). The recording a real ``hqm record`` made must hold every output of an uninterrupted
+single twin, byte for byte, none twice and none lost. Plus the pure ownership rules."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+from collections import Counter
+from pathlib import Path
+
+import zenoh
+from hqm_twin.bus.session import BusOptions, free_port, open_session
+from hqm_twin.bus.shards import owner, weight
+from hqm_twin.publishers.synthetic import make_corridor
+from hqm_twin.replay.reader import open_recording
+from hqm_twin.twin.core import TwinConfig, TwinCore
+from hqm_twin.twin.messages import decode, key_of
+from zenoh_util import Collector, wait_until
+
+HQM = [sys.executable, "-m", "hqm_twin.cli"]
+ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "RERUN_ANALYTICS": "0", "CI": "1"}
+SECTIONS = 20
+STEPS = 200
+RATE = 10.0  # steps per second
+JOIN_AT = 45  # the third twin joins (handoff)
+KILL_AT = 97  # an owner dies (takeover), mid-way between the snapshots at 60 and 120
+OUTS = ("pred", "params", "policy", "state")
+
+
+def _spawn(*args: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        [*HQM, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=ENV, text=True
+    )
+
+
+def test_rendezvous_owner_moves_only_the_sections_of_the_member_that_changes() -> None:
+    sections = [f"s-{i}" for i in range(300)]
+    two = {s: owner(["a", "b"], s) for s in sections}
+    three = {s: owner(["a", "b", "c"], s) for s in sections}
+    moved = [s for s in sections if two[s] != three[s]]
+    assert moved and all(three[s] == "c" for s in moved)  # only to the newcomer
+    assert 60 <= len(moved) <= 140  # about a third
+    gone = {s: owner(["a", "c"], s) for s in sections}  # b dies
+    assert all(gone[s] == three[s] for s in sections if three[s] != "b")
+    assert owner([], "x") is None
+    assert weight("a", "x") == weight("a", "x") != weight("b", "x")
+
+
+class Paced(threading.Thread):
+    def __init__(self, session: zenoh.Session) -> None:
+        super().__init__(daemon=True)
+        self.cor = make_corridor(SECTIONS, STEPS, 13)
+        self.pubs = [
+            session.declare_publisher(
+                key_of(s.name, "obs"),
+                reliability=zenoh.Reliability.RELIABLE,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+            )
+            for s in self.cor
+        ]
+        self.t = -1
+        self.stop = threading.Event()
+
+    def run(self) -> None:
+        for t in range(STEPS):
+            if self.stop.wait(1.0 / RATE):
+                return
+            for s, p in zip(self.cor, self.pubs, strict=True):
+                p.put(s.obs(t, "shard-run").encode())
+            self.t = t
+
+
+def _last_status(status: Collector, name: str) -> dict:
+    mine = [json.loads(p) for k, p in status.samples if k == f"hqm/{name}/status"]
+    return mine[-1] if mine else {}
+
+
+def test_three_twins_hand_over_and_take_over_byte_for_byte(tmp_path: Path) -> None:
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    mcap = tmp_path / "run.mcap"
+    rec = _spawn("record", "--out", str(mcap), "--listen", ep, "--quiet")
+    session = open_session(BusOptions(connect=(ep,)))
+    twins: dict[str, subprocess.Popen] = {}
+    outs: dict[str, str] = {}
+    try:
+        status = Collector(session, "hqm/*/status")
+        preds = Collector(session, "hqm/*/pred")
+
+        def start_twin(name: str) -> None:
+            twins[name] = _spawn(
+                "twin", "--shard", "--name", name, "--connect", ep, "--status-interval", "0.25"
+            )
+            up = status.wait(lambda s: any(k == f"hqm/{name}/status" for k, _ in s), 60)
+            assert up, twins[name].communicate()[1] if twins[name].poll() is not None else ""
+            ok = status.wait(lambda _s: name in _last_status(status, name)["shard"]["members"])
+            assert ok
+
+        start_twin("ta")
+        start_twin("tb")
+        assert wait_until(mcap.exists, 30) and rec.poll() is None, rec.communicate()
+        pub = Paced(session)
+        assert wait_until(lambda: pub.pubs[-1].matching_status.matching, 30)
+        pub.start()
+        assert wait_until(lambda: pub.t >= JOIN_AT, 60)
+        start_twin("tc")
+        assert wait_until(lambda: pub.t >= KILL_AT, 60)
+        # kill the owner of the most sections (of the three, after the handoff)
+        owned = {n: _last_status(status, n)["shard"]["owned"] for n in twins}
+        victim = max(owned, key=lambda n: owned[n])
+        assert owned[victim] > 0 and owned["tc"] > 0, owned
+        twins[victim].send_signal(signal.SIGKILL)
+        outs[victim] = twins.pop(victim).communicate(timeout=10)[0]
+        pub.join(120)
+        assert wait_until(lambda: len(preds.samples) >= SECTIONS * STEPS, 60)
+        settle = {n: _last_status(status, n)["shard"] for n in twins}
+        for name, p in twins.items():
+            p.send_signal(signal.SIGTERM)
+            outs[name], err = p.communicate(timeout=30)
+            assert p.returncode == 0, err
+    finally:
+        for p in twins.values():
+            if p.poll() is None:
+                p.kill()
+                p.communicate(timeout=10)
+        status.close()
+        preds.close()
+        session.close()
+    rec.send_signal(signal.SIGTERM)
+    rec.communicate(timeout=30)
+
+    counts = Counter()
+    for sh in settle.values():
+        counts.update({k: v for k, v in sh.items() if isinstance(v, int)})
+    assert counts["takeover"] >= 1 and counts["handoffs_in"] >= 1, settle
+    assert counts["cold"] == 0 and counts["standby_overflow"] == 0, json.dumps(settle)
+    assert counts["owned"] == SECTIONS, settle  # every section served once by the survivors
+    assert all(set(sh["members"]) == set(twins) for sh in settle.values()), settle
+
+    r = open_recording(mcap)
+    obs = [(m.topic, m.data) for m in r.messages() if m.kind == "obs"]
+    assert len(obs) == SECTIONS * STEPS
+    want: dict[str, list[bytes]] = {}
+    core = TwinCore(TwinConfig())
+    for k, p in obs:
+        for ko, po in core.handle(k, p):
+            want.setdefault(ko, []).append(po)
+    got: dict[str, dict[int, bytes]] = {}
+    dups = 0
+    for m in r.messages():
+        if m.kind in OUTS:
+            seq = decode(m.data).seq
+            old = got.setdefault(m.topic, {}).get(seq)
+            assert old is None or old == m.data, f"{m.topic} seq {seq} published twice, differing"
+            dups += old is not None
+            got[m.topic][seq] = m.data
+    assert sorted(got) == sorted(want)
+    lost = 0
+    for topic, payloads in want.items():
+        lost += len(set(range(len(payloads))) - set(got[topic]))
+        assert [got[topic].get(s) for s in range(len(payloads))] == payloads, topic
+    assert lost == 0 and dups == 0, (lost, dups)
+    print(f"killed {victim} after t={KILL_AT}; shard counts {dict(counts)}; 0 lost, 0 twice")
+    assert all("hqm twin: shard" in outs[n] for n in twins), outs  # the survivors' summaries
