@@ -177,9 +177,11 @@ def main() -> int:
         for wall, sec, t in preds:
             if sec in owned and wall > t_kill and t > t_obs_kill and sec not in served:
                 served[sec] = wall - t_kill
-        for n, p in twins.items():
+        for n, p in twins.items():  # all at once: each hands its sections to the others
             if n != victim:
                 p.send_signal(signal.SIGTERM)
+        for n, p in twins.items():
+            if n != victim:
                 p.wait(60)
         w.close()
         session.close()

@@ -44,6 +44,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import re
 import time
 from collections import Counter, deque
 from collections.abc import Callable, Iterable
@@ -56,6 +57,10 @@ from hqm_twin.twin.snapshot import SnapshotError
 
 log = logging.getLogger("hqm.twin")
 OUT_KINDS = ("pred", "params", "policy", "control", "state")
+# the outputs a twin watches on the bus: per obs an owner puts pred, params, policy, then
+# control and state, in that order on one session, so a policy seen means its pred and params
+# went out before it (a third of the traffic to look at)
+TRACKED = ("policy", "control", "state")
 HANDOFF_WAIT_S = 5.0  # a handoff the old owner never sends: start from the standby after this
 
 
@@ -94,6 +99,23 @@ def owner(members: Iterable[str], section: str) -> str | None:
         if best is None or w > best:
             best = w
     return None if best is None else best[1]
+
+
+_HEAD = re.compile(
+    rb'"run_id":"([^"\\]{0,256})","section":"[^"]*","seq":\d+,"t":(\d+),"dt_s":[^,]*'
+    rb'(?:,"obs_seq":(\d+))?'
+)
+
+
+def _head(payload: bytes) -> tuple[str, int, int | None] | None:
+    """(run_id, t, obs_seq) of a twin output as :meth:`Message.encode` writes it (fixed field
+    order), read off its first bytes: the standby looks at every output of every twin, and a
+    500 kB state need not be parsed for three numbers. None for anything else."""
+    m = _HEAD.search(payload, 0, 512)
+    if m is None:
+        return None
+    obs_seq = m.group(3)
+    return m.group(1).decode(), int(m.group(2)), None if obs_seq is None else int(obs_seq)
 
 
 @dataclass
@@ -210,6 +232,12 @@ class ShardRouter:
         sb.set_state(payload, st.run_id, st.last_seq, handoff=True)
         self.counts["handoffs_out"] += 1
 
+    def leave(self) -> None:
+        """This twin stops: hand every section it serves over (to whoever owns it without
+        this twin; the snapshot goes to everyone, as standby)."""
+        for section in list(self.core.sections):
+            self._hand_off(section)
+
     def _activate(self, section: str, how: str) -> None:
         """Serve a section from its standby: restore the snapshot, re-handle the obs after it,
         publish only what no twin published yet."""
@@ -250,10 +278,11 @@ class ShardRouter:
         for k, p in self.core.handle(key, payload):
             parsed = parse_key(k, self.prefix)
             if parsed is not None and parsed[1] in OUT_KINDS:
-                seen = self.last_out.get(parsed)
-                if seen is not None:
-                    d = json.loads(p)
-                    if d["run_id"] == seen[0] and d["t"] <= seen[1]:
+                sec, kind = parsed
+                seen = self.last_out.get((sec, kind if kind in TRACKED else "policy"))
+                head = None if seen is None else _head(p)
+                if head is not None and seen is not None:
+                    if head[0] == seen[0] and head[1] <= seen[1]:
                         self.counts["suppressed"] += 1  # the owner before published it
                         continue
                 if catch_up:
@@ -280,7 +309,7 @@ class ShardRouter:
         if kind == "obs":
             self._obs(section, key, payload)
             return True
-        if kind in OUT_KINDS:
+        if kind in TRACKED:
             self._output(section, kind, payload)
         return False
 
@@ -320,27 +349,23 @@ class ShardRouter:
         self.standby.setdefault(section, Standby()).add_obs(key, payload, o, self.standby_obs)
 
     def _output(self, section: str, kind: str, payload: bytes) -> None:
-        try:
-            d = json.loads(payload)
-            run_id, t = d["run_id"], d["t"]
-            if not isinstance(run_id, str) or not isinstance(t, int):
-                raise TypeError
-        except (ValueError, KeyError, TypeError):
+        head = _head(payload)
+        if head is None:
             self.bad += 1
             return
+        run_id, t, obs_seq = head
         seen = self.last_out.get((section, kind))
         if seen is None or seen[0] != run_id or t > seen[1]:
             self.last_out[(section, kind)] = (run_id, t)
-        if kind == "state" and section not in self.core.sections:
-            self._keep_state(section, payload, handoff=False)
+        if kind == "state" and section not in self.core.sections and obs_seq is not None:
+            self.standby.setdefault(section, Standby()).set_state(payload, run_id, obs_seq, False)
 
     def _keep_state(self, section: str, payload: bytes, handoff: bool) -> bool:
-        try:
-            d = json.loads(payload)
-            run_id, obs_seq = d["run_id"], d["obs_seq"]
-        except (ValueError, KeyError, TypeError):
+        head = _head(payload)
+        if head is None or head[2] is None:
             self.bad += 1
             return False
+        run_id, _t, obs_seq = head
         sb = self.standby.setdefault(section, Standby())
         return sb.set_state(payload, run_id, obs_seq, handoff)
 

@@ -46,7 +46,7 @@ from typing import Any
 
 from hqm_twin.bus import session as bus
 from hqm_twin.bus.flow import AckPublisher
-from hqm_twin.bus.shards import OUT_KINDS, ShardRouter, member_key, shard_prefix
+from hqm_twin.bus.shards import TRACKED, ShardRouter, member_key, shard_prefix
 from hqm_twin.twin.config_file import load_trainer_config
 from hqm_twin.twin.core import TwinConfig, TwinCore, drive
 from hqm_twin.twin.errors import HqmError, UsageError
@@ -141,6 +141,7 @@ class TwinService:
         self.router: ShardRouter | None = None
         self._members: set[str] = set()
         self._shard_entities: list[Any] = []
+        self._token: Any = None
 
     def _publisher(self, key: str) -> Any:
         import zenoh
@@ -364,7 +365,7 @@ class TwinService:
         return self.error is not None
 
     def stop(self) -> dict[str, Any]:
-        for e in self._shard_entities:  # the token first: the others take over at once
+        for e in self._shard_entities:  # nothing more in: the inbox drains, then we leave
             e.undeclare()
         self._shard_entities.clear()
         if self._state_queryable is not None:
@@ -378,6 +379,7 @@ class TwinService:
             self._cv.notify_all()
         if self._thread is not None:
             self._thread.join(timeout=30)
+        self._leave_shard()
         self._stop_ticker.set()
         if self._ticker is not None:
             self._ticker.join(timeout=30)
@@ -418,7 +420,7 @@ class TwinService:
         then declare this twin's liveliness token (the others then hand sections over)."""
         prefix = self.core.cfg.prefix
         self.router = ShardRouter(self.core, self.name, self._sink, self._shard_put)
-        subs = [key_of("*", k, prefix) for k in OUT_KINDS] + [f"{shard_prefix(prefix)}/**"]
+        subs = [key_of("*", k, prefix) for k in TRACKED] + [f"{shard_prefix(prefix)}/**"]
         for ke in subs:
             self._shard_entities.append(self.session.declare_subscriber(ke, self._on_sample))
         live = self.session.liveliness()
@@ -431,8 +433,19 @@ class TwinService:
         deadline = time.monotonic() + self.JOIN_WAIT_S
         while time.monotonic() < deadline and not self._inbox:
             time.sleep(0.02)
-        self._shard_entities.insert(0, live.declare_token(member_key(prefix, self.name)))
+        self._token = live.declare_token(member_key(prefix, self.name))
         log.info("shard member %s; live members %s", self.name, sorted(self._members))
+
+    def _leave_shard(self) -> None:
+        """A twin that stops (not one that dies) hands every section it serves to the owner
+        it gets without this twin, then drops its token: they resume from the handoff."""
+        if self._token is None:
+            return
+        if self.router is not None and self.error is None:
+            with self._lock:
+                self.router.leave()
+        self._token.undeclare()
+        self._token = None
 
     def _shard_put(self, key: str, payload: bytes) -> None:
         self.session.put(key, payload, congestion_control=self._block)

@@ -122,8 +122,9 @@ def test_three_twins_hand_over_and_take_over_byte_for_byte(tmp_path: Path) -> No
         pub.join(120)
         assert wait_until(lambda: len(preds.samples) >= SECTIONS * STEPS, 60)
         settle = {n: _last_status(status, n)["shard"] for n in twins}
-        for name, p in twins.items():
+        for p in twins.values():  # at once: no survivor takes over from the other
             p.send_signal(signal.SIGTERM)
+        for name, p in twins.items():
             outs[name], err = p.communicate(timeout=30)
             assert p.returncode == 0, err
     finally:
@@ -154,19 +155,20 @@ def test_three_twins_hand_over_and_take_over_byte_for_byte(tmp_path: Path) -> No
         for ko, po in core.handle(k, p):
             want.setdefault(ko, []).append(po)
     got: dict[str, dict[int, bytes]] = {}
-    dups = 0
+    dups = []
     for m in r.messages():
         if m.kind in OUTS:
             seq = decode(m.data).seq
             old = got.setdefault(m.topic, {}).get(seq)
             assert old is None or old == m.data, f"{m.topic} seq {seq} published twice, differing"
-            dups += old is not None
+            if old is not None:
+                dups.append((m.topic, decode(m.data).t))
             got[m.topic][seq] = m.data
     assert sorted(got) == sorted(want)
     lost = 0
     for topic, payloads in want.items():
         lost += len(set(range(len(payloads))) - set(got[topic]))
         assert [got[topic].get(s) for s in range(len(payloads))] == payloads, topic
-    assert lost == 0 and dups == 0, (lost, dups)
+    assert lost == 0 and not dups, (lost, dups, json.dumps(settle))
     print(f"killed {victim} after t={KILL_AT}; shard counts {dict(counts)}; 0 lost, 0 twice")
     assert all("hqm twin: shard" in outs[n] for n in twins), outs  # the survivors' summaries
