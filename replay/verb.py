@@ -162,6 +162,19 @@ class VerifyResult:
     coverage: list[str] = field(default_factory=list)  # sections verified only in part
 
 
+def _states_as_recorded(core: TwinCore, states: list[bytes]) -> None:
+    """A recording made before schema 4 holds its states in the full encoding: the replaying
+    core writes them the same way, so that they compare byte for byte."""
+    for payload in states:
+        try:
+            v = json.loads(payload)["v"]
+        except (ValueError, KeyError, TypeError):
+            continue
+        if isinstance(v, int):
+            core.write_states_as(v)
+            return
+
+
 def verify(path: str | Path, config: TwinConfig | None = None) -> VerifyResult:
     t0 = time.perf_counter()
     rec = open_recording(path)
@@ -195,7 +208,9 @@ def verify(path: str | Path, config: TwinConfig | None = None) -> VerifyResult:
     def sink(k: str, p: bytes) -> None:
         replayed.setdefault(k, []).append(p)
 
-    drive(TwinCore(cfg), obs_source(rec, join_at if coverage else None), sink)
+    core = TwinCore(cfg)
+    _states_as_recorded(core, [ps[0] for k, ps in recorded.items() if k.endswith("/state")])
+    drive(core, obs_source(rec, join_at if coverage else None), sink)
     diff, compared = _compare(recorded, replayed, _is_cut(rec))
     return VerifyResult(
         identical=diff is None,
@@ -257,6 +272,7 @@ def verify_from(path: str | Path, T: int, config: TwinConfig | None = None) -> F
     cfg = config or twin_config_of(rec)
     p = seek.plan(rec, T)
     core = TwinCore(cfg)
+    _states_as_recorded(core, list(p.states.values()))
     for payload in p.states.values():
         core.restore(payload)
     recorded: dict[str, list[bytes]] = {}

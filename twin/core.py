@@ -61,6 +61,7 @@ import numpy as np
 from hqm_twin.twin.messages import (
     MAX_HEADWAY_S,
     SCHEMA_VERSION,
+    STATE_COMPACT_VERSION,
     Control,
     MessageError,
     Obs,
@@ -215,6 +216,9 @@ class TwinCore:
             self.out_version = 1
         else:
             self.out_version = 2
+        # the schema version of ``state``: 4 (compact: the score rings' filled part, no sorted
+        # copy); replay of a recording whose states are older writes them as it holds them
+        self.state_version = STATE_COMPACT_VERSION
         self.tombstones: OrderedDict[str, Tombstone] = OrderedDict()  # at most max_sections
         self.retired: list[str] = []  # sections retired since the caller last cleared it
         self.clock = 0  # well-formed obs seen (the idle clock)
@@ -505,14 +509,21 @@ class TwinCore:
     def _period(self, t: int, dt_s: float) -> int:
         return math.floor(t * dt_s / self.cfg.snapshot_s)
 
+    def write_states_as(self, v: int) -> None:
+        """Write ``state`` messages at schema version ``v`` (a recording's own: before 4, the
+        full encoding at the outputs' version, so that replay compares them byte for byte)."""
+        self.state_version = STATE_COMPACT_VERSION if v >= STATE_COMPACT_VERSION else 0
+
     def snapshot(self, st: Section) -> State:
         """The section's complete state after its last accepted obs (a ``state`` message).
         Its seq numbers the section's snapshots (0, 1, 2 ...: a stream of its own, so that
         the recorder sees no gaps); ``out_seq`` is the seq of the section's next outputs."""
+        compact = self.state_version >= STATE_COMPACT_VERSION
         return State(
-            # the version the other outputs are written with, and at least the one that has
-            # ``state`` (2): a recording replays with its own snapshots byte for byte
-            v=max(2, self.out_version),
+            # 4 (compact), or before it the version the other outputs are written with, and
+            # at least the one that has ``state`` (2): a recording replays with its own
+            # snapshots byte for byte
+            v=self.state_version if compact else max(2, self.out_version),
             run_id=st.run_id,
             section=st.name,
             seq=st.snap_seq,
@@ -524,7 +535,7 @@ class TwinCore:
             last_total=st.last_total,
             accepted=st.accepted,
             config_sha256=self._digest,
-            **trainer_fields(st.trainer),
+            **trainer_fields(st.trainer, compact=compact),
             decision_hist=self._decision_hist(st),
         )
 

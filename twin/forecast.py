@@ -139,19 +139,41 @@ class ForecastState:
     lev_w: float
     hs: list[HorizonState]
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self, compact: bool = False) -> dict[str, Any]:
         """Plain Python (lists, floats, ints, bools, None for inf): strict JSON, and
-        :meth:`from_dict` gives back the same arrays bit for bit."""
+        :meth:`from_dict` gives back the same arrays bit for bit.
+
+        ``compact`` (a state of schema 4): each score ring ``Z`` holds only its filled part
+        (the first min(nz, window) entries; ``window`` gives its length) and the sorted copy
+        ``ZS`` is left out: :meth:`from_dict` sorts the ring again (the same multiset of
+        doubles in ascending order: the copy bit for bit)."""
         d: dict[str, Any] = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "hs"}
-        d["hs"] = [{f.name: _plain(getattr(h, f.name)) for f in fields(h)} for h in self.hs]
+        hs = []
+        for h in self.hs:
+            if not compact:  # every field in order, as schemas before 4 wrote it
+                hs.append({f.name: _plain(getattr(h, f.name)) for f in fields(h)})
+                continue
+            hd: dict[str, Any] = {}
+            for f in fields(h):
+                if f.name == "Z":
+                    hd["Z"] = h.Z[: min(h.nz, h.Z.shape[0])].tolist()
+                    hd["window"] = int(h.Z.shape[0])
+                elif f.name != "ZS":
+                    hd[f.name] = _plain(getattr(h, f.name))
+            hs.append(hd)
+        d["hs"] = hs
         return d
 
     @staticmethod
     def from_dict(d: dict[str, Any]) -> ForecastState:
+        """From :meth:`to_dict`, either form. Raises KeyError, TypeError or ValueError for a
+        dict that is not one."""
         hs = []
         for hd in d["hs"]:
             kw: dict[str, Any] = {}
             for f in fields(HorizonState):
+                if f.name in ("Z", "ZS"):
+                    continue
                 x = hd[f.name]
                 if f.type == "np.ndarray":
                     kw[f.name] = _array(f.name, x)
@@ -159,6 +181,18 @@ class ForecastState:
                     kw[f.name] = int(x)
                 else:
                     kw[f.name] = float(x)
+            if "ZS" in hd:
+                kw["Z"], kw["ZS"] = _array("Z", hd["Z"]), _array("ZS", hd["ZS"])
+            else:  # compact: the filled part of the ring; the sorted copy is derived
+                window, filled = int(hd["window"]), _array("Z", hd["Z"])
+                n = min(kw["nz"], window)
+                if not 0 < window <= 1 << 22 or filled.shape != (n,):
+                    raise ValueError(f"score ring of {filled.shape} for nz={kw['nz']}, {window}")
+                if not np.isfinite(filled).all():
+                    raise ValueError("score ring holds a value that is not finite")
+                kw["Z"], kw["ZS"] = np.zeros(window), np.zeros(window)
+                kw["Z"][:n] = filled
+                kw["ZS"][:n] = np.sort(filled, kind="stable")
             hs.append(HorizonState(**kw))
         rest = {f.name: d[f.name] for f in fields(ForecastState) if f.name != "hs"}
         return ForecastState(hs=hs, **rest)

@@ -27,6 +27,9 @@ from hqm_twin.twin.errors import HqmError
 SCHEMA_VERSION = 3  # what this build writes (2: pred.forecast_lo / forecast_hi, state;
 # 3: the twin's headway decision in policy: applied_s, decision, decision_reason, ...)
 READ_VERSIONS = (1, 2, 3, 4)  # what it reads: recordings made before still decode
+STATE_COMPACT_VERSION = 4  # a state of version 4: the forecast's score rings compact (no new
+# field: the filled part of each ring and no sorted copy, twin/forecast.py); a twin writes its
+# states at 4, replay of an older recording writes them as the recording holds them
 # 4: status.shard (a sharded twin's owners, handoffs, takeovers and lag; only a sharded twin
 # writes a v4 status, every other message stays at SCHEMA_VERSION)
 POLICY_V3 = ("applied_s", "decision", "decision_reason", "theta_change", "string_pass_s")

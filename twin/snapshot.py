@@ -4,8 +4,9 @@ Everything a section's future outputs depend on is in a snapshot: θ*(t), the tr
 start θ (it changes on a re-anchor), its internal step, the section generator's PCG64 state,
 the part of the history ring that any later step can still read, and the published
 forecast's state (``hqm_ewa``: its inflow and level EWMAs, per horizon the experts' losses,
-the rings of issued forecasts and intervals, the ACI levels and the score ring with its sorted
-copy; :meth:`ForecastState.to_dict`, bit for bit). Nothing else of the trainer is state: every
+the rings of issued forecasts and intervals, the ACI levels and the score ring; schema 4 keeps
+only the ring's filled part and sorts it again on restore instead of carrying the sorted copy;
+:meth:`ForecastState.to_dict`, bit for bit). Nothing else of the trainer is state: every
 other attribute is derived from the config, ``l`` and ``dt_s``.
 
 The history window per column is the farthest any future read reaches back (fast mode):
@@ -83,8 +84,9 @@ def _rng_from(text: str) -> np.random.Generator:
     return np.random.Generator(bg)
 
 
-def trainer_fields(tr: Trainer) -> dict[str, Any]:
-    """The trainer's part of a ``state`` message (field name -> value)."""
+def trainer_fields(tr: Trainer, *, compact: bool = True) -> dict[str, Any]:
+    """The trainer's part of a ``state`` message (field name -> value); ``compact``: the
+    forecast state as schema 4 writes it (:meth:`ForecastState.to_dict`)."""
     t = tr.t
     ring: dict[str, list[float]] = {}
     if t >= 0:
@@ -104,7 +106,7 @@ def trainer_fields(tr: Trainer) -> dict[str, Any]:
         "ring_size": tr.ring.size,
         "ring": ring,
         "rng": _rng_text(tr.rng),
-        "forecast": tr.fc_state.to_dict() if tr.cfg.forecast_method == "hqm_ewa" else {},
+        "forecast": tr.fc_state.to_dict(compact) if tr.cfg.forecast_method == "hqm_ewa" else {},
     }
 
 
