@@ -79,11 +79,11 @@ class Watch:
             s.undeclare()
 
 
-def compare(mcap: Path) -> dict:
+def compare(mcap: Path, cfg: TwinConfig) -> dict:
     rec = open_recording(mcap)
     obs = [(m.topic, m.data) for m in rec.messages() if m.kind == "obs"]
     want: dict[str, list[bytes]] = {}
-    core = TwinCore(TwinConfig())
+    core = TwinCore(cfg)
     for k, p in obs:
         for ko, po in core.handle(k, p):
             want.setdefault(ko, []).append(po)
@@ -125,6 +125,12 @@ def main() -> int:
     ap.add_argument("--kill-between", type=float, nargs=2, default=(70.0, 110.0), metavar="S")
     ap.add_argument("--seed", type=int, default=None, help="of the kill time (default random)")
     ap.add_argument("--keep", default=None, help="keep the recording and logs in this folder")
+    ap.add_argument(
+        "--snapshot-s",
+        type=float,
+        default=60.0,
+        help="the twins' snapshot period: a takeover re-handles up to this many s of obs",
+    )
     a = ap.parse_args()
     rnd = random.Random(a.seed)
     kill_after = rnd.uniform(*a.kill_between)
@@ -139,10 +145,8 @@ def main() -> int:
         session = open_session(BusOptions(connect=(ep,)))
         w = Watch(session)
         names = [f"tw{i}" for i in range(a.twins)]
-        twins = {
-            n: spawn("twin", "--shard", "--name", n, "--connect", ep, log=d / f"{n}.log")
-            for n in names
-        }
+        twin_args = ("twin", "--shard", "--connect", ep, "--snapshot-s", str(a.snapshot_s))
+        twins = {n: spawn(*twin_args, "--name", n, log=d / f"{n}.log") for n in names}
         t_up = time.monotonic()
         while time.monotonic() - t_up < 60:
             with w.lock:
@@ -187,7 +191,7 @@ def main() -> int:
         session.close()
         rec.send_signal(signal.SIGTERM)
         rec.wait(120)
-        cmp_ = compare(mcap)
+        cmp_ = compare(mcap, TwinConfig(snapshot_s=a.snapshot_s))
         verify = subprocess.run(
             [*HQM, "replay", str(mcap), "--verify"], capture_output=True, text=True, env=ENV
         )
@@ -198,6 +202,7 @@ def main() -> int:
                     counts[k] = counts.get(k, 0) + v
         report = {
             "sections": a.sections,
+            "snapshot_s": a.snapshot_s,
             "twins": a.twins,
             "duration_s": a.duration,
             "killed": victim,
