@@ -126,10 +126,21 @@ def test_snapshot_carries_the_forecast_state() -> None:
     st = core.sections[s.section]
     fd = s.forecast
     assert [h["H"] for h in fd["hs"]] == list(st.trainer.H)
-    assert all(len(h["Z"]) == 7200 and h["nz"] > 0 for h in fd["hs"])
+    # schema 4: the filled part of each score ring, its length, no sorted copy
+    assert s.v == 4 and all(0 < len(h["Z"]) == min(h["nz"], 7200) for h in fd["hs"])
+    assert all(h["window"] == 7200 and "ZS" not in h for h in fd["hs"])
     back = TwinCore()
     back.restore(p)
-    assert back.sections[s.section].trainer.fc_state.to_dict() == fd
+    fc = back.sections[s.section].trainer.fc_state
+    assert fc.to_dict(compact=True) == fd
+    # the sorted copy it rebuilt is the live one, bit for bit (and so is the whole ring):
+    # a snapshot of the live section now, restored, against the live section
+    now = TwinCore()
+    fc = now.restore(core.snapshot(st).encode()).trainer.fc_state
+    live = st.trainer.fc_state
+    for a, b in zip(fc.hs, live.hs, strict=True):
+        assert a.ZS.tobytes() == b.ZS.tobytes() and a.Z.tobytes() == b.Z.tobytes()
+    assert fc.to_dict() == live.to_dict()  # the full encoding (schemas before 4) too
     d = json.loads(p)
     d["forecast"] = {}
     with pytest.raises(SnapshotError, match="no forecast state"):
