@@ -158,8 +158,13 @@ def test_hold_mean_snapshots_resume_too() -> None:
     ref = _run(TwinCore(cfg), stream)
     p = [p for k, p in ref if k.endswith("/state")][1]
     s = decode(p)
-    # the version of the twin's other outputs (3 with the guarded decision), at least 2
-    assert isinstance(s, State) and s.forecast == {} and s.v == max(2, TwinCore(cfg).out_version)
+    # schema 4 (compact states); replaying a recording of older states writes them at the
+    # version of the twin's other outputs (3 with the guarded decision), at least 2
+    assert isinstance(s, State) and s.forecast == {} and s.v == 4
+    old = TwinCore(cfg)
+    old.write_states_as(3)
+    p_old = [p for k, p in _run(old, stream) if k.endswith("/state")][1]
+    assert decode(p_old).v == max(2, old.out_version) and decode(p_old).t == s.t
     core = TwinCore(cfg)
     core.restore(p)
     tail = [(k, q) for k, q in stream if decode(q).t > s.t]
