@@ -169,3 +169,22 @@ def test_hold_mean_snapshots_resume_too() -> None:
     core.restore(p)
     tail = [(k, q) for k, q in stream if decode(q).t > s.t]
     assert _run(core, tail) == [(k, q) for k, q in ref if decode(q).t > s.t]
+
+
+def test_a_state_of_schema_3_still_restores_into_a_schema_4_twin() -> None:
+    """An older (full) state, sorted copy of the score rings included, restores into this
+    build; from there on the outputs, schema-4 states included, are those of a twin that
+    never stopped."""
+    stream = _stream(1, 300)
+    ref = _run(TwinCore(), stream)
+    old = TwinCore()
+    old.write_states_as(3)
+    p3 = [p for k, p in _run(old, stream) if k.endswith("/state")][1]
+    s3 = decode(p3)
+    assert s3.v == 3 and all("ZS" in h for h in s3.forecast["hs"])
+    core = TwinCore()
+    core.restore(p3)
+    tail = [(k, q) for k, q in stream if decode(q).t > s3.t]
+    got = _run(core, tail)
+    want = [(k, q) for k, q in ref if decode(q).t > s3.t]
+    assert got == want and any(k.endswith("/state") for k, _ in got)
