@@ -98,7 +98,7 @@ def test_snapshot_of_another_config_or_version_is_refused() -> None:
     with pytest.raises(SnapshotError, match="another twin config"):
         TwinCore(TwinConfig(trainer=TrainerConfig(candidates=3))).restore(p)
     d = json.loads(p)
-    d["v"] = 5
+    d["v"] = 99
     with pytest.raises(SnapshotError, match="unknown version"):
         TwinCore().restore(json.dumps(d).encode())
     d["v"] = 1  # a state of version 1 never existed
@@ -126,10 +126,21 @@ def test_snapshot_carries_the_forecast_state() -> None:
     st = core.sections[s.section]
     fd = s.forecast
     assert [h["H"] for h in fd["hs"]] == list(st.trainer.H)
-    assert all(len(h["Z"]) == 7200 and h["nz"] > 0 for h in fd["hs"])
+    # schema 4: the filled part of each score ring, its length, no sorted copy
+    assert s.v == 4 and all(0 < len(h["Z"]) == min(h["nz"], 7200) for h in fd["hs"])
+    assert all(h["window"] == 7200 and "ZS" not in h for h in fd["hs"])
     back = TwinCore()
     back.restore(p)
-    assert back.sections[s.section].trainer.fc_state.to_dict() == fd
+    fc = back.sections[s.section].trainer.fc_state
+    assert fc.to_dict(compact=True) == fd
+    # the sorted copy it rebuilt is the live one, bit for bit (and so is the whole ring):
+    # a snapshot of the live section now, restored, against the live section
+    now = TwinCore()
+    fc = now.restore(core.snapshot(st).encode()).trainer.fc_state
+    live = st.trainer.fc_state
+    for a, b in zip(fc.hs, live.hs, strict=True):
+        assert a.ZS.tobytes() == b.ZS.tobytes() and a.Z.tobytes() == b.Z.tobytes()
+    assert fc.to_dict() == live.to_dict()  # the full encoding (schemas before 4) too
     d = json.loads(p)
     d["forecast"] = {}
     with pytest.raises(SnapshotError, match="no forecast state"):
@@ -147,9 +158,33 @@ def test_hold_mean_snapshots_resume_too() -> None:
     ref = _run(TwinCore(cfg), stream)
     p = [p for k, p in ref if k.endswith("/state")][1]
     s = decode(p)
-    # the version of the twin's other outputs (3 with the guarded decision), at least 2
-    assert isinstance(s, State) and s.forecast == {} and s.v == max(2, TwinCore(cfg).out_version)
+    # schema 4 (compact states); replaying a recording of older states writes them at the
+    # version of the twin's other outputs (3 with the guarded decision), at least 2
+    assert isinstance(s, State) and s.forecast == {} and s.v == 4
+    old = TwinCore(cfg)
+    old.write_states_as(3)
+    p_old = [p for k, p in _run(old, stream) if k.endswith("/state")][1]
+    assert decode(p_old).v == max(2, old.out_version) and decode(p_old).t == s.t
     core = TwinCore(cfg)
     core.restore(p)
     tail = [(k, q) for k, q in stream if decode(q).t > s.t]
     assert _run(core, tail) == [(k, q) for k, q in ref if decode(q).t > s.t]
+
+
+def test_a_state_of_schema_3_still_restores_into_a_schema_4_twin() -> None:
+    """An older (full) state, sorted copy of the score rings included, restores into this
+    build; from there on the outputs, schema-4 states included, are those of a twin that
+    never stopped."""
+    stream = _stream(1, 300)
+    ref = _run(TwinCore(), stream)
+    old = TwinCore()
+    old.write_states_as(3)
+    p3 = [p for k, p in _run(old, stream) if k.endswith("/state")][1]
+    s3 = decode(p3)
+    assert s3.v == 3 and all("ZS" in h for h in s3.forecast["hs"])
+    core = TwinCore()
+    core.restore(p3)
+    tail = [(k, q) for k, q in stream if decode(q).t > s3.t]
+    got = _run(core, tail)
+    want = [(k, q) for k, q in ref if decode(q).t > s3.t]
+    assert got == want and any(k.endswith("/state") for k, _ in got)

@@ -26,15 +26,19 @@ from hqm_twin.twin.errors import HqmError
 
 SCHEMA_VERSION = 4  # what this build writes (2: pred.forecast_lo / forecast_hi, state;
 # 3: the twin's headway decision in policy: applied_s, decision, decision_reason, ...;
-# 4: obs.up_eta_*: the approach's vehicles by time to the section entrance)
+# 4: obs.up_eta_*: the approach's vehicles by time to the section entrance; status.shard: a
+# sharded twin's owners, handoffs, takeovers and lag; states with compact forecast rings)
 READ_VERSIONS = (1, 2, 3, 4)  # what it reads: recordings made before still decode
 OBS_UP_ETA = ("up_eta_bin_s", "up_eta_a", "up_eta_b")  # v4, optional: all or none
+STATE_COMPACT_VERSION = 4  # a state of version 4: the forecast's score rings compact (no new
+# field: the filled part of each ring and no sorted copy, twin/forecast.py); a twin writes its
+# states at 4, replay of an older recording writes them as the recording holds them
 POLICY_V3 = ("applied_s", "decision", "decision_reason", "theta_change", "string_pass_s")
 # the fields a version does not know (a v1 payload carrying them is rejected as unknown)
 _NEW_IN: dict[int, dict[str, set[str]]] = {
     2: {"pred": {"forecast_lo", "forecast_hi"}},
     3: {"policy": set(POLICY_V3), "state": {"decision_hist"}},
-    4: {"obs": set(OBS_UP_ETA)},
+    4: {"obs": set(OBS_UP_ETA), "status": {"shard"}},
 }
 # the message types a version does not know: the snapshot (``state``) is new in version 2, so
 # a v1 ``state`` payload is refused (no v1 build wrote one); the other types are in every version
@@ -226,6 +230,13 @@ _SPECS: dict[str, tuple[_F, ...]] = {
         _F("accepted", "int", minimum=0, doc="obs accepted and trained on"),
         _F("rejected", "counts", doc="rejected samples by reason"),
         _F("events", "counts", doc="handled stream events by kind (gap, restart ...)"),
+        _F(
+            "shard",
+            "tree",
+            doc="v4, a sharded twin (hqm twin --shard): members it sees, sections it owns, "
+            "handoffs, takeovers, late and suppressed outputs, lag",
+            max_len=1 << 16,
+        ),
     ),
     "announce": (
         _F("role", "str", doc="who announces itself: twin"),
@@ -562,6 +573,7 @@ class Status(Message):
     accepted: int
     rejected: dict[str, int] = field(default_factory=dict)
     events: dict[str, int] = field(default_factory=dict)
+    shard: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -621,7 +633,7 @@ _OPTIONAL = {
     "pred": {"forecast_h_s", "forecast_total", "verified_total", "forecast_lo", "forecast_hi"},
     "policy": set(POLICY_V3),  # all or none (v3): a policy without the decision has none
     "control": {"source"},
-    "status": {"rejected", "events"},
+    "status": {"rejected", "events", "shard"},
     "state": {"forecast", "decision_hist"},
 }
 
