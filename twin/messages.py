@@ -340,6 +340,62 @@ def _validate_field(kind: str, f: _F, x: Any) -> Any:
     raise AssertionError(k)  # pragma: no cover
 
 
+def _fast_check(f: _F) -> Any:
+    """A quick test that a value passes ``f`` unchanged (or, for lists, as a tuple): True for
+    every common valid value, never True for an invalid one. Anything else (an invalid value,
+    an unusual type, the kinds without a fast test) goes through :func:`_validate_field`, which
+    raises the exact error or returns what the fast test declined. Decoding is on the twin's
+    hot path (one obs per section per step) and on every read-back of a recording."""
+    k = f.kind
+    inf = math.inf
+    lo = -inf if f.minimum is None else f.minimum
+    xlo = -inf if f.exclusive_minimum is None else f.exclusive_minimum
+    if k == "int":
+        hi_i = MAX_SAFE_INT if f.maximum is None else f.maximum
+
+        def ok_int(x: Any) -> bool:
+            return type(x) is int and lo <= x <= hi_i and x > xlo
+
+        return ok_int
+    if k in ("num", "num?", "nums", "nums?"):
+        hi = inf if f.maximum is None else f.maximum
+        nullable = k.endswith("?")
+
+        def ok_num(x: Any) -> bool:  # NaN fails every comparison
+            if x is None:
+                return nullable
+            t = type(x)
+            return (t is float or t is int) and lo <= x <= hi and x > xlo and -inf < x < inf
+
+        if k in ("num", "num?"):
+            return ok_num
+
+        def ok_nums(x: Any) -> bool:
+            return type(x) is list and all(ok_num(e) for e in x)
+
+        return ok_nums
+    if k == "ints":
+        return lambda x: (
+            type(x) is list
+            and all(type(e) is int and -MAX_SAFE_INT <= e <= MAX_SAFE_INT for e in x)
+        )
+    if k in ("str", "section"):
+        n, enum, sec = f.max_len, f.enum, k == "section"
+
+        def ok_str(x: Any) -> bool:
+            return (
+                type(x) is str
+                and len(x) <= n
+                and (enum is None or x in enum)
+                and (not sec or SECTION_RE.match(x) is not None)
+            )
+
+        return ok_str
+    if k == "bool":
+        return lambda x: type(x) is bool
+    return None  # cols, tree, counts: always the full check
+
+
 def _check_tree(kind: str, name: str, x: Any, depth: int, budget: list[int]) -> None:
     """A JSON tree of bounded size and depth whose numbers are finite (null allowed: the
     forecast state writes an infinite band edge as null)."""
@@ -593,6 +649,15 @@ def _unknown_in(v: int, kind: str) -> set[str]:
     return out
 
 
+@functools.cache
+def _plan(kind: str, v: int) -> tuple[frozenset[str], tuple[tuple[_F, Any], ...]]:
+    """The fields version ``v`` of ``kind`` knows, and (field, fast check) for those after
+    ``v`` and ``type``, in spec order."""
+    specs = _ALL_SPECS[kind]
+    known = frozenset({f.name for f in specs} - _unknown_in(v, kind))
+    return known, tuple((f, _fast_check(f)) for f in specs[2:] if f.name in known)
+
+
 def from_dict(d: Any, expected: str | None = None) -> Message:
     """Validate a decoded JSON object and build its message. Raises :class:`MessageError`."""
     if not isinstance(d, dict):
@@ -615,21 +680,23 @@ def from_dict(d: Any, expected: str | None = None) -> Message:
         raise MessageError("v", f"unknown version {v} of {kind} (it is new in version {since})")
     if expected is not None and kind != expected:
         raise MessageError("type", f"expected message type {expected!r}, got {kind!r}", kind)
-    specs = _ALL_SPECS[kind]
+    known, checks = _plan(kind, v)
     optional = _OPTIONAL.get(kind, set())
-    known = {f.name for f in specs} - _unknown_in(v, kind)
     for k in d:
         if k not in known:
             raise MessageError(k, "unknown field", kind)
     kwargs: dict[str, Any] = {}
-    for f in specs[2:]:
-        if f.name not in known:
-            continue
-        if f.name not in d:
-            if f.name in optional:
+    for f, ok in checks:
+        name = f.name
+        if name not in d:
+            if name in optional:
                 continue
-            raise MessageError(f.name, "missing field", kind)
-        kwargs[f.name] = _validate_field(kind, f, d[f.name])
+            raise MessageError(name, "missing field", kind)
+        x = d[name]
+        if ok is not None and ok(x):
+            kwargs[name] = tuple(x) if type(x) is list else x
+        else:
+            kwargs[name] = _validate_field(kind, f, x)
     if kind == "obs":
         if kwargs["b"] % kwargs["l"] != 0:
             raise MessageError(
