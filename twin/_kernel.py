@@ -165,14 +165,51 @@ def batch_cost(
     state: State,
     out: np.ndarray,
 ) -> None:
-    """Cost and end state of K candidates. ``out`` has shape (K, 6): cost, D, DP, c, m̂, n̂."""
+    """Cost and end state of K candidates. ``out`` has shape (K, 6): cost, D, DP, c, m̂, n̂.
+
+    Each candidate goes through exactly :func:`run_one`'s operations (the same :func:`step`,
+    the same sums in the same order), so every row is bit for bit run_one's; the loop is
+    turned inside out (steps outside, candidates inside) so that what the candidates share at
+    a step is read once (the inflow entered, the observed total, the J₂ weight α^(t−τ)) and
+    the K independent recurrences overlap in the CPU. A ring whose length is a power of two
+    (the trainer's) is indexed with a mask instead of a division."""
+    A, BP, TOT = hist
     Ts, rhos, Fs, ps = ths
-    dummy = np.empty(0)
-    for j in range(Ts.shape[0]):
-        th = (Ts[j], rhos[j], Fs[j], ps[j])
-        r = run_one(th, model, hist, s0, t, state, dummy, dummy)
-        for i in range(6):
-            out[j, i] = r[i]
+    K = Ts.shape[0]
+    objective, alpha = model[2], model[3]
+    nsteps = t - s0 + 1
+    D, DP, C = np.empty(K), np.empty(K), np.empty(K)
+    M, N, cost = np.zeros(K), np.zeros(K), np.zeros(K)
+    for j in range(K):
+        D[j], DP[j], C[j] = state
+    R = A.shape[0]
+    mask = R - 1
+    pow2 = (R & mask) == 0
+    for tau in range(s0, t + 1):
+        entered = (_cum(A, tau), _cum(BP, tau))
+        y = TOT[tau % TOT.shape[0]]
+        w = alpha ** (t - tau) if objective == OBJ_J2 else 0.0
+        for j in range(K):
+            T = Ts[j]
+            k = tau - T
+            if k < 0:
+                arrived = (0.0, 0.0)
+            else:
+                ik = (k & mask) if pow2 else k % R
+                arrived = (A[ik], BP[ik])
+            (d, dp, c), m, nn = step(
+                (D[j], DP[j], C[j]), arrived, entered, (T, rhos[j], Fs[j], ps[j]), model
+            )
+            D[j], DP[j], C[j], M[j], N[j] = d, dp, c, m, nn
+            if objective >= 0:
+                e = m + nn - y
+                if objective == OBJ_J1:
+                    cost[j] += e * e / nsteps
+                else:
+                    cost[j] += w * e * e
+    for j in range(K):
+        out[j, 0], out[j, 1], out[j, 2] = cost[j], D[j], DP[j]
+        out[j, 3], out[j, 4], out[j, 5] = C[j], M[j], N[j]
 
 
 @njit(cache=True, nogil=True)
@@ -275,3 +312,73 @@ def perturb(
         Fs[j] = min(hi[2], max(lo[2], F))
         g = theta[3] + ((2.0 * u[j, 8] - 1.0) * steps[3] if m3 else 0.0)
         gs[j] = min(hi[3], max(lo[3], g))
+
+
+@njit(cache=True, nogil=True)
+def search(
+    rng: np.random.Generator,
+    theta: np.ndarray,
+    conf: np.ndarray,
+    steps: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    model: Model,
+    hist: Hist,
+    s0: int,
+    t: int,
+    state: State,
+    out: np.ndarray,
+    best: np.ndarray,
+) -> tuple[int, int]:
+    """One step of the online search (trainer.py's Algorithm 1) in one compiled call.
+
+    ``theta`` = (T steps, rho, F veh/h, gamma), updated in place to θ*(t); ``conf`` =
+    (candidates K, max_iter, eps_rel, p_perturb, F scale dt_s/3600, l); ``out`` (K, 6) is
+    scratch, ``best`` (6,) gets the cost and end state of θ*(t) (as :func:`batch_cost`'s
+    rows). The draws are ``rng.random((K, 9))`` per iteration from the section's own
+    generator, in the order the per-iteration Python loop made them, and every number goes
+    through the same operations: the outputs are the same bit for bit. Returns (moves,
+    evaluations)."""
+    K, max_iter = int(conf[0]), int(conf[1])
+    eps_rel, p_perturb, fscale, l = conf[2], conf[3], conf[4], conf[5]
+    T, rho, F, g = int(theta[0]), theta[1], theta[2], theta[3]
+    one = (
+        np.full(1, T, dtype=np.int64),
+        np.full(1, rho),
+        np.full(1, F * fscale),
+        np.full(1, l / g),
+    )
+    batch_cost(one, model, hist, s0, t, state, out)
+    for i in range(6):
+        best[i] = out[0, i]
+    evals, moves = 1, 0
+    Ts = np.empty(K, dtype=np.int64)
+    rhos, Fs, gs = np.empty(K), np.empty(K), np.empty(K)
+    Fk, pk = np.empty(K), np.empty(K)
+    cur = np.empty(4)
+    for _ in range(max_iter):
+        if best[0] <= 0.0:
+            break
+        u = rng.random((K, 9))
+        cur[0], cur[1], cur[2], cur[3] = T, rho, F, g
+        perturb(u, cur, steps, lo, hi, p_perturb, Ts, rhos, Fs, gs)
+        for j in range(K):
+            Fk[j] = Fs[j] * fscale
+            pk[j] = l / gs[j]
+        batch_cost((Ts, rhos, Fk, pk), model, hist, s0, t, state, out)
+        evals += K
+        j = 0  # np.argmin: the first minimum, or the first NaN
+        for k in range(1, K):
+            if out[j, 0] != out[j, 0]:
+                break
+            if out[k, 0] < out[j, 0] or out[k, 0] != out[k, 0]:
+                j = k
+        if out[j, 0] <= best[0] * (1.0 - eps_rel) and out[j, 0] < best[0]:
+            T, rho, F, g = int(Ts[j]), rhos[j], Fs[j], gs[j]
+            for i in range(6):
+                best[i] = out[j, i]
+            moves += 1
+        else:
+            break
+    theta[0], theta[1], theta[2], theta[3] = T, rho, F, g
+    return moves, evals

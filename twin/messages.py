@@ -640,13 +640,14 @@ _OPTIONAL = {
 }
 
 
-def _unknown_in(v: int, kind: str) -> set[str]:
-    """The fields of ``kind`` that schema version ``v`` does not have."""
+@functools.cache
+def _unknown_in(v: int, kind: str) -> frozenset[str]:
+    """The fields of ``kind`` that schema version ``v`` does not have (every encode asks)."""
     out: set[str] = set()
     for newer, by_kind in _NEW_IN.items():
         if v < newer:
             out |= by_kind.get(kind, set())
-    return out
+    return frozenset(out)
 
 
 @functools.cache

@@ -318,6 +318,12 @@ class Trainer:
         )
         self._lo = np.array([self.T_min, c.rho_min, c.F_min_veh_per_h, c.gamma_min], float)
         self._hi = np.array([self.T_max, c.rho_max, c.F_max_veh_per_h, c.gamma_max], float)
+        # the search in one compiled call (_kernel.search): its knobs and buffers
+        self._conf = np.array(
+            [c.candidates, c.max_iter, c.eps_rel, c.p_perturb, self.dt_s / 3600.0, self.l], float
+        )
+        self._theta_buf = np.empty(4)
+        self._best = np.empty(6)
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -382,26 +388,14 @@ class Trainer:
         c["TOT"][i] = m + n
         s0 = 0 if cfg.mode == "exact" else max(0, t - self.W + 1)
 
-        best = self._evaluate([self.T], [self.rho], [self.F], [self.gamma], s0)[0].copy()
-        evals, moves = 1, 0
-        for _ in range(cfg.max_iter):
-            if best[0] <= 0.0:
-                break
-            Ts, rhos, Fs, gs = self._perturb(cfg.candidates)
-            out = self._evaluate(Ts, rhos, Fs, gs, s0)
-            evals += len(Ts)
-            j = int(np.argmin(out[:, 0]))
-            if out[j, 0] <= best[0] * (1.0 - cfg.eps_rel) and out[j, 0] < best[0]:
-                self.T, self.rho, self.F, self.gamma = (
-                    int(Ts[j]),
-                    float(rhos[j]),
-                    float(Fs[j]),
-                    float(gs[j]),
-                )
-                best = out[j].copy()
-                moves += 1
-            else:
-                break
+        th = self._theta_buf
+        th[0], th[1], th[2], th[3] = self.T, self.rho, self.F, self.gamma
+        best = self._best
+        moves, evals = _kernel.search(
+            self.rng, th, self._conf, self._steps, self._lo, self._hi, self._model,
+            self._hist(), s0, t, self._state_before(s0), self._out, best,
+        )  # fmt: skip
+        self.T, self.rho, self.F, self.gamma = int(th[0]), float(th[1]), float(th[2]), float(th[3])
         cost, D, DP, cc, mh, nh = (float(x) for x in best)
         c["D"][i], c["DP"][i], c["C"][i] = D, DP, cc
         c["T"][i], c["RHO"][i], c["F"][i], c["P"][i] = self.T, self.rho, self.F, self.gamma
