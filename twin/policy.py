@@ -88,7 +88,13 @@ def string_passing_s(l: int, v_free_kmh: float) -> float:
 def theta_change(history: list[tuple[float, float]]) -> float:
     """Max relative change of F and γ over ``history`` [(F, γ), oldest first] vs the last."""
     f_now, g_now = history[-1]
-    return max(max(abs(f - f_now) / f_now, abs(g - g_now) / g_now) for f, g in history)
+    # = max over the history of max(|f − f_now| / f_now, |g − g_now| / g_now), bit for bit
+    # (rounding is monotone and symmetric, and f_now, g_now > 0 lie within the history's
+    # range), from the extremes alone: a few C loops instead of one Python step per entry
+    fs, gs = zip(*history, strict=True)
+    df = max(max(fs) - f_now, f_now - min(fs)) / f_now
+    dg = max(max(gs) - g_now, g_now - min(gs)) / g_now
+    return max(df, dg)
 
 
 def decide(
