@@ -45,12 +45,13 @@ from typing import Any
 from hqm_twin.bus import session as bus
 from hqm_twin.bus.flow import AckPublisher
 from hqm_twin.twin.config_file import load_trainer_config
-from hqm_twin.twin.core import TwinConfig, TwinCore, drive
+from hqm_twin.twin.core import TwinConfig, TwinCore, drive, drive_batches
 from hqm_twin.twin.errors import HqmError, UsageError
 from hqm_twin.twin.messages import Announce, MessageError, Obs, decode, key_of, parse_key
 
 log = logging.getLogger("hqm.twin")
 ANNOUNCE_EVERY = 10  # status intervals between two announcements (also at start and on query)
+BATCH = 256  # samples drained from the inbox and handled per lock (and per acknowledgement)
 
 
 def hqm_version() -> str:
@@ -75,6 +76,10 @@ class _Locked:
     def handle(self, key: str, payload: bytes) -> list[tuple[str, bytes]]:
         with self.svc._lock:
             return self.svc.core.handle(key, payload)
+
+    def handle_batch(self, samples: list[tuple[str, bytes]]) -> list[tuple[str, bytes]]:
+        with self.svc._lock:
+            return self.svc.core.handle_batch(samples)
 
 
 class TwinService:
@@ -178,6 +183,18 @@ class TwinService:
                 return
             self._inbox.append(item)
             self._cv.notify()
+
+    def _batches(self) -> Iterator[list[tuple[str, bytes]]]:
+        """What the inbox holds, up to ``BATCH`` samples at a time, taken under one lock."""
+        while True:
+            with self._cv:
+                while not self._inbox and not self._closing:
+                    self._cv.wait(0.5)
+                if not self._inbox:
+                    return  # closing and drained
+                box = self._inbox
+                batch = [box.popleft() for _ in range(min(BATCH, len(box)))]
+            yield batch
 
     def _source(self) -> Iterator[tuple[str, bytes]]:
         while True:
@@ -325,14 +342,14 @@ class TwinService:
                 done = self._catch_up(self)
                 drive(self._locked, self._resumed_source(done), self._sink, self._acked)
                 return
-            drive(self._locked, self._source(), self._sink, self._acked)
+            drive_batches(self._locked, self._batches(), self._sink, self._acked)
         except BaseException as e:  # reported by status, stop() and the exit status
             self.error = e
             log.exception("twin loop failed")
             self.publish_status()
 
-    def _acked(self) -> None:
-        self._ack.processed += 1
+    def _acked(self, n: int = 1) -> None:
+        self._ack.processed += n
         self._ack.dropped = self.dropped
 
     @property

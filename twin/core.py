@@ -290,6 +290,17 @@ class TwinCore:
                 self._event("section_reset")
             return []
 
+    def handle_batch(self, samples: Iterable[tuple[str, bytes]]) -> list[tuple[str, bytes]]:
+        """Samples in, in order; the outputs of all of them, in order: exactly the
+        concatenation of :meth:`handle` per sample (the same state changes, the same bytes),
+        in one call, so that a live twin drains its inbox a batch at a time (one lock, one
+        call, one acknowledgement per batch instead of per sample)."""
+        out: list[tuple[str, bytes]] = []
+        handle = self.handle
+        for key, payload in samples:
+            out += handle(key, payload)
+        return out
+
     def _handle(self, key: str, payload: bytes) -> list[tuple[str, bytes]]:
         parsed = parse_key(key, self.cfg.prefix)
         if parsed is None or parsed[1] != "obs":
@@ -592,6 +603,30 @@ class Handler(Protocol):
     """What drive() needs: a TwinCore, or a wrapper of one (the live service locks it)."""
 
     def handle(self, key: str, payload: bytes) -> list[tuple[str, bytes]]: ...
+
+
+class BatchHandler(Protocol):
+    """What drive_batches() needs: a TwinCore, or a wrapper of one."""
+
+    def handle_batch(self, samples: Iterable[tuple[str, bytes]]) -> list[tuple[str, bytes]]: ...
+
+
+def drive_batches(
+    core: BatchHandler,
+    batches: Iterable[list[tuple[str, bytes]]],
+    sink: Callable[[str, bytes], None],
+    tick: Callable[[int], None] | None = None,
+) -> int:
+    """:func:`drive` a batch at a time: the same outputs in the same order (``handle_batch``
+    is ``handle`` per sample), ``tick(n)`` once per batch of n. Returns the samples consumed."""
+    n = 0
+    for batch in batches:
+        for k, p in core.handle_batch(batch):
+            sink(k, p)
+        n += len(batch)
+        if tick is not None:
+            tick(len(batch))
+    return n
 
 
 def drive(
