@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/bench_twin.py latency                 # obs -> pred p50/p99
     .venv/bin/python benchmarks/bench_twin.py sections --n 1000 --duration 600
+    .venv/bin/python benchmarks/bench_twin.py sections --n 10000 --twins 2 --duration 600
     .venv/bin/python benchmarks/bench_twin.py memory --n 20 --steps 7200
 
 ``latency``: a twin in this process, obs for one section at 100 Hz from another session; the
@@ -18,6 +19,7 @@ of the run (target: flat).
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shutil
 import signal
@@ -104,8 +106,18 @@ def _proc(args: list[str], core: int) -> subprocess.Popen:
     )
 
 
-def sections(n: int, duration: int, rate: float | None, label: str) -> dict:
-    """Twin subprocess on core 1; recorder subprocess and this publisher on core 0."""
+def sections(
+    n: int,
+    duration: int,
+    rate: float | None,
+    label: str,
+    twins: int = 1,
+    snapshot_s: float | None = None,
+) -> dict:
+    """Twin subprocess(es) on core 1 (then 0, 1 ...); recorder and this publisher on core 0.
+
+    With ``twins`` > 1 the sections are named ``g<k>-<i>`` (k = i mod twins) and twin k
+    serves ``hqm/g<k>-$*/obs``: a key-expression split, one process per share."""
     from hqm_twin.replay.reader import open_recording
 
     ep = f"tcp/127.0.0.1:{bus.free_port()}"
@@ -113,22 +125,37 @@ def sections(n: int, duration: int, rate: float | None, label: str) -> dict:
     rec_path = tmp / "load.mcap"
     recorder = _proc(["record", "--out", str(rec_path), "--listen", ep], 0)
     time.sleep(1.0)
-    twin = _proc(["twin", "--connect", ep, "--status-interval", "5"], 1)
+    snap = [] if snapshot_s is None else ["--snapshot-s", repr(snapshot_s)]
+    ncpu = os.cpu_count() or 1
+    procs = []
+    for k in range(twins):
+        key = ["--key", f"hqm/g{k}-$*/obs"] if twins > 1 else []
+        args = ["twin", "--connect", ep, "--status-interval", "5", "--name", f"_twin{k}"]
+        procs.append(_proc([*args, *key, *snap], (1 + k) % ncpu))
     rss: list[float] = []
+    rss_all: list[list[float]] = [[] for _ in procs]
     try:
         corridor = make_corridor(n, duration, seed=11)
+        if twins > 1:
+            corridor = [replace(c, name=f"g{i % twins}-{i:05d}") for i, c in enumerate(corridor)]
         with zenoh.open(bus.make_config(bus.BusOptions(connect=(ep,)))) as s:
-            up = threading.Event()
-            st = s.declare_subscriber("hqm/_twin/status", lambda _s: up.set())
-            if not up.wait(60):
-                raise RuntimeError("the twin did not come up")
-            st.undeclare()
+            ups = [threading.Event() for _ in procs]
+            sts = [
+                s.declare_subscriber(f"hqm/_twin{k}/status", lambda _s, e=e: e.set())
+                for k, e in enumerate(ups)
+            ]
+            if not all(e.wait(60) for e in ups):
+                raise RuntimeError("a twin did not come up")
+            for st in sts:
+                st.undeclare()
             time.sleep(0.5)
             stop = threading.Event()
 
             def sample_rss() -> None:
                 while not stop.wait(5):
-                    rss.append(rss_mb(twin.pid))
+                    for k, p in enumerate(procs):
+                        rss_all[k].append(rss_mb(p.pid))
+                    rss.append(sum(r[-1] for r in rss_all))
 
             th = threading.Thread(target=sample_rss, daemon=True)
             th.start()
@@ -159,6 +186,8 @@ def sections(n: int, duration: int, rate: float | None, label: str) -> dict:
             "lost": int(n * duration - got.sum()),
             "publisher": summary,
             "rss_mb": [round(r, 1) for r in rss],
+            "rss_mb_per_twin": [[round(r, 1) for r in x] for x in rss_all],
+            "twins": twins,
         }
         if rate:
             step_ns = t0_ns + (np.arange(duration) / rate * 1e9).astype(np.int64)
@@ -175,7 +204,7 @@ def sections(n: int, duration: int, rate: float | None, label: str) -> dict:
             out["wall_s"] = (int(last_ns.max()) - t0_ns) / 1e9
         return out
     finally:
-        for p in (twin, recorder):
+        for p in (*procs, recorder):
             if p.poll() is None:
                 p.terminate()
                 p.wait(30)
@@ -188,6 +217,9 @@ def main() -> int:
     p.add_argument("--n", type=int, default=None)
     p.add_argument("--duration", type=int, default=600)
     p.add_argument("--steps", type=int, default=7200)
+    p.add_argument("--twins", type=int, default=1, help="sections: twin processes (key split)")
+    p.add_argument("--snapshot-s", type=float, default=None, help="the twins' --snapshot-s")
+    p.add_argument("--json", default=None, help="sections: write the figures to this file")
     p.add_argument("--rate", type=float, default=100.0, help="latency: obs per second")
     p.add_argument(
         "--realtime",
@@ -200,10 +232,14 @@ def main() -> int:
         latency(a.n or 2000, a.rate)
     elif a.what == "sections":
         n = a.n or 1000
-        r = sections(n, a.duration, 1.0, "rt")
+        r = sections(n, a.duration, 1.0, "rt", twins=a.twins, snapshot_s=a.snapshot_s)
         rss = r["rss_mb"]
+        if a.json:
+            Path(a.json).write_text(json.dumps(r, default=str))
+        where = "on one core" if a.twins == 1 else f"on {a.twins} twins"
+        per = f"; RSS per section {rss[-1] / n * 1024:.0f} kB" if rss else ""
         print(
-            f"{n} sections at 1 Hz for {a.duration} s on one core: lost {r['lost']} preds; "
+            f"{n} sections at 1 Hz for {a.duration} s {where}: lost {r['lost']} preds{per}; "
             f"lag step->last pred p50 {r['lag_p50_s']:.3f} s, p99 {r['lag_p99_s']:.3f} s, "
             f"max {r['lag_max_s']:.3f} s; twin RSS first {rss[0] if rss else '?'} MB, "
             f"last {rss[-1] if rss else '?'} MB"

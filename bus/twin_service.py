@@ -77,10 +77,6 @@ class _Locked:
         with self.svc._lock:
             return self.svc.core.handle(key, payload)
 
-    def handle_batch(self, samples: list[tuple[str, bytes]]) -> list[tuple[str, bytes]]:
-        with self.svc._lock:
-            return self.svc.core.handle_batch(samples)
-
 
 class TwinService:
     """A TwinCore on a zenoh session, draining its own subscriber on a thread."""

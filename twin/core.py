@@ -605,24 +605,21 @@ class Handler(Protocol):
     def handle(self, key: str, payload: bytes) -> list[tuple[str, bytes]]: ...
 
 
-class BatchHandler(Protocol):
-    """What drive_batches() needs: a TwinCore, or a wrapper of one."""
-
-    def handle_batch(self, samples: Iterable[tuple[str, bytes]]) -> list[tuple[str, bytes]]: ...
-
-
 def drive_batches(
-    core: BatchHandler,
+    core: Handler,
     batches: Iterable[list[tuple[str, bytes]]],
     sink: Callable[[str, bytes], None],
     tick: Callable[[int], None] | None = None,
 ) -> int:
-    """:func:`drive` a batch at a time: the same outputs in the same order (``handle_batch``
-    is ``handle`` per sample), ``tick(n)`` once per batch of n. Returns the samples consumed."""
+    """:func:`drive` over a source that yields what it holds a batch at a time (the live
+    twin's inbox, drained under one lock): each sample's outputs go to ``sink`` as soon as it
+    is handled (a batch never holds back its first outputs), ``tick(n)`` once per batch of
+    n. The same outputs in the same order as drive(). Returns the samples consumed."""
     n = 0
     for batch in batches:
-        for k, p in core.handle_batch(batch):
-            sink(k, p)
+        for key, payload in batch:
+            for k, p in core.handle(key, payload):
+                sink(k, p)
         n += len(batch)
         if tick is not None:
             tick(len(batch))
