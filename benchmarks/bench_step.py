@@ -1,0 +1,85 @@
+"""Steady-state cost of one obs through ``TwinCore.handle``, split into its parts.
+
+    .venv/bin/python benchmarks/bench_step.py                       # 20 sections, t 500..1200
+    .venv/bin/python benchmarks/bench_step.py --sections 50 --steps 1500
+
+``bench_twin.py sections`` runs 120 s by default, when the J2 window (459 steps) is not yet
+full and the per-obs cost is far below its steady value; this one measures past the window.
+Reported (CPU time of this process, so a busy machine inflates it less than wall time): µs
+per obs without snapshots and with ``snapshot_s`` = 60 (the default of ``hqm twin``), the
+cost of one snapshot (build and encode, and its size), the parts of the step (the search,
+forecasts, the decision, encoding), and the sections one core could keep at 1 Hz from each
+(10⁶ / µs per obs; the bus and the recorder come on top).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+from hqm_twin.publishers.synthetic import make_corridor
+from hqm_twin.twin.core import TwinConfig, TwinCore
+from hqm_twin.twin.messages import key_of
+
+
+def payloads(corridor, t0: int, t1: int) -> list[tuple[str, bytes]]:
+    return [
+        (key_of(s.name, "obs"), s.obs(t, "r1").encode()) for t in range(t0, t1) for s in corridor
+    ]
+
+
+def per_obs(corridor, warm: int, steps: int, snapshot_s: float) -> tuple[float, TwinCore]:
+    core = TwinCore(TwinConfig(snapshot_s=snapshot_s))
+    for k, p in payloads(corridor, 0, warm):
+        core.handle(k, p)
+    msgs = payloads(corridor, warm, steps)
+    c0 = time.process_time()
+    for k, p in msgs:
+        core.handle(k, p)
+    return (time.process_time() - c0) / len(msgs) * 1e6, core
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--sections", type=int, default=20)
+    ap.add_argument("--steps", type=int, default=1200)
+    ap.add_argument("--warm", type=int, default=500, help="steps before timing (window: 459)")
+    a = ap.parse_args()
+    corridor = make_corridor(a.sections, a.steps, seed=11)
+    bare, core = per_obs(corridor, a.warm, a.steps, 0.0)
+    snap, _ = per_obs(corridor, a.warm, a.steps, 60.0)
+    st = next(iter(core.sections.values()))
+    c0 = time.process_time()
+    for _ in range(10):
+        m = core.snapshot(st)
+    c1 = time.process_time()
+    for _ in range(10):
+        b = m.encode()
+    c2 = time.process_time()
+    build, enc = (c1 - c0) / 10 * 1e3, (c2 - c1) / 10 * 1e3
+    # the parts, on one section's trainer (its own copy of the state is not needed: timing)
+    tr = st.trainer
+    obs = corridor[0]
+    t = tr.t
+    c0 = time.process_time()
+    n = 200
+    for i in range(n):
+        k = (t + 1 + i) % a.steps
+        tr.update(float(obs.a[k]), int(obs.b[k]), float(obs.m[k]), float(obs.n[k]))
+    upd = (time.process_time() - c0) / n * 1e6
+    c0 = time.process_time()
+    for _ in range(n):
+        tr._forecasts(1.0, 0, 20.0)
+    fc = (time.process_time() - c0) / n * 1e6
+    print(f"{a.sections} sections, steps {a.warm}..{a.steps} (steady state, CPU time):")
+    print(f"  per obs, no snapshots        : {bare:7.1f} us  -> {1e6 / bare:6.0f} sections/core")
+    print(f"  per obs, snapshot_s = 60     : {snap:7.1f} us  -> {1e6 / snap:6.0f} sections/core")
+    print(
+        f"  one snapshot                 : build {build:.2f} ms + encode {enc:.2f} ms, {len(b)} B"
+    )
+    print(f"  Trainer.update (search + fc) : {upd:7.1f} us   of which forecasts {fc:.1f} us")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
