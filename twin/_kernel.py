@@ -24,21 +24,61 @@ same functions run as plain Python, much slower and with identical results.
 
 from __future__ import annotations
 
+import functools
+import importlib.util
 import math
+import threading
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
-try:  # pragma: no cover - exercised implicitly
-    from numba import njit
+HAVE_NUMBA = importlib.util.find_spec("numba") is not None
+_LAZY: list[_Lazy] = []
+_REAL = False
+_LOCK = threading.Lock()
 
-    HAVE_NUMBA = True
-except ImportError:  # pragma: no cover
-    HAVE_NUMBA = False
 
-    def njit(*args, **kwargs):  # type: ignore[no-redef]
-        if args and callable(args[0]):
-            return args[0]
-        return lambda f: f
+class _Lazy:
+    """A kernel numba compiles, imported and decorated on the first call of any kernel: a
+    process that never runs one (the SUMO publisher, which reaches this module through
+    publishers.synthetic; the recorder) never imports numba, about 0.2 s of CPU at each start.
+    The first call rebinds every kernel's module global to its numba dispatcher (or, without
+    numba, to the plain function), so kernels calling kernels, and callers that look them up
+    as ``_kernel.name``, reach the compiled ones directly."""
+
+    def __init__(self, f: Callable[..., Any], options: dict[str, Any]) -> None:
+        self.f, self.options = f, options
+        functools.update_wrapper(self, f)
+        _LAZY.append(self)
+
+    def __call__(self, *args: Any, **kwargs: Any) -> Any:
+        if not _REAL:
+            _realize()
+        return self.f.__globals__[self.f.__name__](*args, **kwargs)
+
+
+def _realize() -> None:
+    global _REAL
+    with _LOCK:
+        if _REAL:
+            return
+        if HAVE_NUMBA:
+            import numba  # not one of our modules: a deferred third-party import
+
+            for z in _LAZY:
+                z.f.__globals__[z.f.__name__] = numba.njit(**z.options)(z.f)
+        else:  # pragma: no cover
+            for z in _LAZY:
+                z.f.__globals__[z.f.__name__] = z.f
+        _REAL = True
+
+
+def njit(*args: Any, **options: Any) -> Any:
+    """``numba.njit``, deferred (see :class:`_Lazy`)."""
+    if args and callable(args[0]):
+        return _Lazy(args[0], {})
+    return lambda f: _Lazy(f, options)
 
 
 OBJ_NONE = -1
