@@ -295,6 +295,17 @@ class TwinCore:
                 self._event("section_reset")
             return []
 
+    def handle_batch(self, samples: Iterable[tuple[str, bytes]]) -> list[tuple[str, bytes]]:
+        """Samples in, in order; the outputs of all of them, in order: exactly the
+        concatenation of :meth:`handle` per sample (the same state changes, the same bytes),
+        in one call, so that a live twin drains its inbox a batch at a time (one lock, one
+        call, one acknowledgement per batch instead of per sample)."""
+        out: list[tuple[str, bytes]] = []
+        handle = self.handle
+        for key, payload in samples:
+            out += handle(key, payload)
+        return out
+
     def _handle(self, key: str, payload: bytes) -> list[tuple[str, bytes]]:
         parsed = parse_key(key, self.cfg.prefix)
         if parsed is None or parsed[1] != "obs":
@@ -607,6 +618,27 @@ class Handler(Protocol):
     """What drive() needs: a TwinCore, or a wrapper of one (the live service locks it)."""
 
     def handle(self, key: str, payload: bytes) -> list[tuple[str, bytes]]: ...
+
+
+def drive_batches(
+    core: Handler,
+    batches: Iterable[list[tuple[str, bytes]]],
+    sink: Callable[[str, bytes], None],
+    tick: Callable[[int], None] | None = None,
+) -> int:
+    """:func:`drive` over a source that yields what it holds a batch at a time (the live
+    twin's inbox, drained under one lock): each sample's outputs go to ``sink`` as soon as it
+    is handled (a batch never holds back its first outputs), ``tick(n)`` once per batch of
+    n. The same outputs in the same order as drive(). Returns the samples consumed."""
+    n = 0
+    for batch in batches:
+        for key, payload in batch:
+            for k, p in core.handle(key, payload):
+                sink(k, p)
+        n += len(batch)
+        if tick is not None:
+            tick(len(batch))
+    return n
 
 
 def drive(
