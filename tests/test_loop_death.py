@@ -3,14 +3,15 @@
 
 A real ``hqm twin`` process and a real zenoh session on a private loopback port. FAULT
 INJECTION: the process is started through a two-line wrapper that replaces
-``TwinService._acked`` — which :func:`~hqm_twin.twin.core.drive` calls after each sample,
-outside the per-sample ``try`` of ``TwinCore.handle`` — by one that raises on the 5th sample.
+``TwinService._acked`` — which the loop calls after each batch of samples, outside the
+per-sample ``try`` of ``TwinCore.handle`` — by one that raises once 5 samples are handled.
 Nothing else is patched.
 """
 
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 import time
@@ -27,11 +28,11 @@ from hqm_twin.cli import main
 real = twin_service.TwinService._acked
 calls = [0]
 
-def acked(self):  # FAULT INJECTION: the loop itself dies at the 5th sample
-    calls[0] += 1
-    if calls[0] == 5:
-        raise RuntimeError("injected: the loop's per-sample tick failed")
-    real(self)
+def acked(self, n=1):  # FAULT INJECTION: the loop itself dies once 5 samples are handled
+    calls[0] += n
+    if calls[0] >= 5:
+        raise RuntimeError(f"injected: the loop's per-batch tick failed after {calls[0]} samples")
+    real(self, n)
 
 twin_service.TwinService._acked = acked
 sys.exit(main(sys.argv[1:]))
@@ -71,6 +72,9 @@ def test_loop_death_says_so_once_stops_the_ticker_and_exits_1() -> None:
     failed = [x for x in statuses if x.events.get("loop_failed")]
     assert len(failed) == 1, [(x.seq, x.events) for x in statuses]
     assert statuses[-1] is failed[0]  # the last one: the ticker stopped, no frozen counters
-    assert failed[0].accepted == 5 and failed[0].received == 5, failed[0]
+    m = re.search(r"tick failed after (\d+) samples", err)
+    assert m is not None, err
+    assert failed[0].accepted == int(m.group(1)) >= 5, failed[0]  # what was handled, counted
+    assert failed[0].received >= failed[0].accepted, failed[0]
     assert "the processing loop failed: RuntimeError: injected" in err, err
     assert "twin loop failed" in err  # logged with its traceback
