@@ -1,10 +1,11 @@
 """Nowcast error and θ tracking of ``hqm run`` folders (their run.mcap and summary.json).
 
-    python benchmarks/theta_tracking.py RUN1 RUN2 ..
+    python benchmarks/theta_tracking.py RUN1 RUN2 .. [WHATIF.mcap ..]
 
-Per run: the whole-run nowcast error (summary.json), and after 400 s the correlation of the
-learned T (params) with the nominal L/v(t) (obs), the share of steps with T < L/(2v), and
-γ and ρ as median with p10-p90.
+Per run (an ``hqm run`` folder, or a recording such as an ``hqm replay --out`` what-if): the
+whole-run nowcast error (the folder's summary.json, else summarized from the recording), and
+after 400 s the correlation of the learned T (params) with the nominal L/v(t) (obs), the share
+of steps with T < L/(2v), and γ and ρ as median with p10-p90.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 from hqm_twin.replay.reader import open_recording
+from hqm_twin.replay.summary import summarize
 from hqm_twin.twin.messages import decode
 
 WARM_S = 400.0
@@ -24,8 +26,12 @@ def main(runs: list[str]) -> None:
     print("| run | error whole run | corr(T, L/v) | T < L/2v | γ p50 (p10-p90) | ρ p50 (p10-p90) |")
     print("|---|---|---|---|---|---|")
     for r in map(Path, runs):
-        s = json.loads((r / "summary.json").read_text())
-        rec = open_recording(r / "run.mcap")
+        mcap = r if r.suffix == ".mcap" else r / "run.mcap"
+        rec = open_recording(mcap)
+        if r.suffix == ".mcap":
+            s = summarize((m.kind, m.data) for m in open_recording(mcap).messages())
+        else:
+            s = json.loads((r / "summary.json").read_text())
         nom: dict[int, float] = {}
         th: dict[int, tuple[float, float, float]] = {}
         for m in rec.messages():
@@ -46,8 +52,9 @@ def main(runs: list[str]) -> None:
             a, b, c = np.quantile(x, [0.1, 0.5, 0.9])
             return f"{b:.2f} ({a:.2f}-{c:.2f})"
 
+        name = f"{r.parent.name}/{r.name}" if r.suffix == ".mcap" else r.name
         print(
-            f"| {r.name} | {s['error']['whole_run']:.2%} | {corr:.2f} | "
+            f"| {name} | {s['error']['whole_run']:.2%} | {corr:.2f} | "
             f"{float((T < Lv / 2).mean()):.1%} | {q(g)} | {q(rho)} |"
         )
 

@@ -112,8 +112,9 @@ def test_core_equals_a_bare_trainer() -> None:
     out = feed(core, clean_stream(200))
     tr = Trainer(TrainerConfig(), section_rng(1, "s1", "r1"), l=10)
     a, b, m, n = SERIES
+    free_T = BASE["L_m"] / (BASE["v_free_kmh"] / 3.6)  # the obs' L/v_free (T_free_band)
     for i, pa in enumerate(decoded(out, "params")):
-        r = tr.update(float(a[i]), int(b[i]), float(m[i]), float(n[i]))
+        r = tr.update(float(a[i]), int(b[i]), float(m[i]), float(n[i]), free_T)
         assert (pa.T_s, pa.rho, pa.F_veh_per_h, pa.gamma) == r.theta.as_tuple()
 
 
@@ -157,6 +158,10 @@ def test_twin_config_without_decision_is_the_first_builds() -> None:
     assert TwinConfig.from_dict(d).decision == "closed_form"
     with pytest.raises(ValueError, match="decision"):
         TwinConfig(decision="maybe")
+    # a stored trainer config without T_free_band searched T in T_min_s..T_max_s only
+    assert d["trainer"]["T_free_band"] == 0.85
+    del d["trainer"]["T_free_band"]
+    assert TwinConfig.from_dict(d).trainer.T_free_band == 0.0
 
 
 def test_status() -> None:
@@ -347,13 +352,14 @@ def test_t_gap_is_filled() -> None:
     # last minute, no platoons, the last observed count), then the obs
     tr = Trainer(cfg.trainer, section_rng(cfg.seed, "s1", "r1"), l=10)
     a, b, m, n = SERIES
+    free_T = BASE["L_m"] / (BASE["v_free_kmh"] / 3.6)  # the obs' L/v_free (T_free_band)
     for i in range(100):
-        tr.update(float(a[i]), int(b[i]), float(m[i]), float(n[i]))
+        tr.update(float(a[i]), int(b[i]), float(m[i]), float(n[i]), free_T)
     a_bar = tr.recent_inflow()
     assert a_bar == pytest.approx(float(np.mean(a[40:100])))
     for _ in range(5):
-        tr.update(a_bar, 0, float(m[99] + n[99]), 0.0)
-    r = tr.update(float(a[100]), int(b[100]), float(m[100]), float(n[100]))
+        tr.update(a_bar, 0, float(m[99] + n[99]), 0.0, free_T)
+    r = tr.update(float(a[100]), int(b[100]), float(m[100]), float(n[100]), free_T)
     pr, pa = decoded(out, "pred")[0], decoded(out, "params")[0]
     assert core.sections["s1"].trainer.t == tr.t == 105
     assert (pr.m_hat, pr.n_hat) == (max(0.0, r.m_hat), max(0.0, r.n_hat))

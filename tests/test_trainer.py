@@ -316,3 +316,42 @@ def test_theta0_is_clipped_to_bounds() -> None:
     cfg = TrainerConfig(theta0=(500.0, 0.0, 1e6, 9.0))
     tr = Trainer(cfg, np.random.default_rng(0), l=L)
     assert tr.theta == Theta(200.0, 0.05, 18000.0, 6.0)
+
+
+# ----------------------------------------------------------------------------- T_free_band
+def test_free_band_keeps_T_near_the_obs_free_traverse_time() -> None:
+    """T_free_band: T is searched in [band · L/v, L/v / band] of each step's obs; the band
+    follows L/v(t) when the speed limit changes; without a nominal (or band 0) nothing is
+    bounded beyond T_min_s..T_max_s. Data: TRUE's HQM (T = 31 s), the trainer told a free
+    traverse of 50 s, then 40 s: it cannot fit T = 31 s and is held at the band's edge."""
+    series = hqm_series(600, seed=3)
+    a, b, m, n = series
+    cfg = TrainerConfig()
+    assert cfg.T_free_band == 0.85
+    tr = Trainer(cfg, np.random.default_rng(0), l=L)
+    Ts = []
+    for i in range(600):
+        nom = 50.0 if i < 300 else 40.0
+        Ts.append(tr.update(float(a[i]), int(b[i]), float(m[i]), float(n[i]), nom).theta.T_s)
+    Ts = np.asarray(Ts)
+    assert (Ts[:300] >= math.ceil(0.85 * 50.0)).all() and (Ts[:300] <= 50 / 0.85).all()
+    assert (Ts[300:] >= math.ceil(0.85 * 40.0)).all() and (Ts[300:] <= 40 / 0.85).all()
+    assert Ts[299] == 43  # held at the lower edge, toward the true 31 s ...
+    assert Ts[-1] < 43  # ... and it moves down as soon as the band lets it
+    # no nominal, or band 0: the unbounded search finds the true T as before
+    free, _ = run(cfg, series)
+    off, _ = run(replace(cfg, T_free_band=0.0), series)
+    assert theta_path(free).tolist() == theta_path(off).tolist()
+    tr0 = Trainer(replace(cfg, T_free_band=0.0), np.random.default_rng(0), l=L)
+    path0 = [tr0.update(float(a[i]), int(b[i]), float(m[i]), float(n[i]), 50.0) for i in range(600)]
+    assert theta_path(path0).tolist() == theta_path(off).tolist()
+    # a band narrower than one step still leaves one T: round(L/v) inside T_min..T_max
+    trn = Trainer(replace(cfg, T_free_band=0.999), np.random.default_rng(0), l=L)
+    assert trn.update(1.0, 0, 1.0, 0.0, 40.4).theta.T_s == 41.0
+
+
+def test_free_band_is_validated_and_absent_means_off() -> None:
+    for bad in (-0.1, 1.0, 1.5, math.nan):
+        with pytest.raises(ValueError, match="T_free_band"):
+            TrainerConfig(T_free_band=bad)
+    assert TrainerConfig().with_set(["T_free_band=0"]).T_free_band == 0.0

@@ -139,6 +139,7 @@ class TwinConfig:
         d.setdefault("decision", "closed_form")  # absent = the behaviour before it existed
         trd = dict(d.pop("trainer", {}))
         trd.setdefault("forecast_method", "hold_mean")
+        trd.setdefault("T_free_band", 0.0)  # absent: T searched in T_min_s..T_max_s only
         tr = TrainerConfig.from_dict(trd)
         d.setdefault("snapshot_s", 0.0)
         return TwinConfig(trainer=tr, **d)
@@ -177,6 +178,11 @@ class Tombstone:
     last_t: int
     out_seq: int
     theta: tuple[float, float, float, float]
+
+
+def _free_T(obs: Obs) -> float | None:
+    """L/v_free(t) of an obs [s], None at v_free = 0 (the trainer's ``T_free_band`` input)."""
+    return obs.nominal_T_s if obs.v_free_kmh > 0 else None
 
 
 def section_rng(seed: int, section: str, run_id: str) -> np.random.Generator:
@@ -364,7 +370,7 @@ class TwinCore:
             self._event("seq_gap", obs.seq - st.last_seq - 1)
         gap = obs.t - st.last_t - 1
         if gap > 0:
-            self._fill_gap(st, gap)
+            self._fill_gap(st, gap, _free_T(obs))
         st.last_seq, st.last_t, st.last_total = obs.seq, obs.t, obs.m + obs.n
         st.accepted += 1
         self.accepted += 1
@@ -394,7 +400,7 @@ class TwinCore:
             self.retired.append(st.name)
             self._event("retired")
 
-    def _fill_gap(self, st: Section, gap: int) -> None:
+    def _fill_gap(self, st: Section, gap: int, nominal_T_s: float | None) -> None:
         tr = st.trainer
         if gap * st.dt_s > self.cfg.max_gap_s:
             self._event("reanchor")
@@ -405,10 +411,10 @@ class TwinCore:
         self._event("t_gap", gap)
         a_bar = tr.recent_inflow()
         for _ in range(gap):
-            tr.update(a_bar, 0, float(st.last_total), 0.0)
+            tr.update(a_bar, 0, float(st.last_total), 0.0, nominal_T_s)
 
     def _train(self, st: Section, obs: Obs) -> list[tuple[str, bytes]]:
-        r = st.trainer.update(float(obs.a), obs.b, float(obs.m), float(obs.n))
+        r = st.trainer.update(float(obs.a), obs.b, float(obs.m), float(obs.n), _free_T(obs))
         th = r.theta
         total = obs.m + obs.n
         err = abs(r.m_hat + r.n_hat - total) / total if total > 0 else None

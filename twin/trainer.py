@@ -70,6 +70,7 @@ _RANGES: dict[str, tuple[float, bool, float, bool, bool]] = {
     "gamma_max": (1, False, 100, False, False),
     "forecast_inflow_s": (0, True, 86400, False, False),
     "b_window_s": (0, True, 86400, False, False),
+    "T_free_band": (0, False, 1, True, False),
 }
 
 
@@ -108,6 +109,11 @@ class TrainerConfig:
     forecast_method: str = "hqm_ewa"
     forecast_inflow_s: float = 60.0  # hold_mean: the stretch whose mean inflow is held
     b_window_s: float = 600.0  # CAV inflow b for Delta*: mean over this last stretch
+    # T from what a roadside unit knows, the free-flow traverse time L/v_free(t) of the obs:
+    # T is searched in [T_free_band · L/v, L/v / T_free_band] (inside T_min_s..T_max_s), the
+    # band read from each step's obs alone. 0 = off (T_min_s..T_max_s only): what a stored
+    # config without this key (recordings made before it) replays as.
+    T_free_band: float = 0.85
 
     def __post_init__(self) -> None:
         """One validation for every knob (from code, a TOML file or ``--set``): the type, a
@@ -362,11 +368,29 @@ class Trainer:
         return Ts, rhos, Fs, gs
 
     # ------------------------------------------------------------------ the step
-    def update(self, a: float, b: int, m: float, n: float) -> StepResult:
-        """Take obs (a(t), b(t), m(t), n(t)); return θ*(t), the nowcast and the forecasts."""
+    def _free_band(self, nominal_T_s: float | None) -> None:
+        """Bound T's search by the free-flow traverse time L/v_free(t) of the obs
+        (``T_free_band``; stateless: the band comes from this step's obs alone)."""
+        band = self.cfg.T_free_band
+        if band <= 0.0 or nominal_T_s is None or not math.isfinite(nominal_T_s):
+            return
+        if nominal_T_s <= 0.0:
+            return
+        nom = nominal_T_s / self.dt_s
+        lo = min(max(self.T_min, math.ceil(band * nom)), self.T_max)
+        hi = max(min(self.T_max, math.floor(nom / band)), lo)
+        self._lo[0], self._hi[0] = lo, hi
+        self.T = int(min(max(self.T, lo), hi))
+
+    def update(
+        self, a: float, b: int, m: float, n: float, nominal_T_s: float | None = None
+    ) -> StepResult:
+        """Take obs (a(t), b(t), m(t), n(t)); return θ*(t), the nowcast and the forecasts.
+        ``nominal_T_s`` = L/v_free(t) of the obs, read only with ``T_free_band`` > 0."""
         cfg = self.cfg
         if b % self.l:
             raise ValueError(f"b={b} is not whole platoons of l={self.l}")
+        self._free_band(nominal_T_s)
         self.t += 1
         t = self.t
         if cfg.mode == "exact" and t >= self.ring.size:
