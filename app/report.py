@@ -38,7 +38,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from hqm_twin import report_figures, report_md
+from hqm_twin import report_figures, report_md, report_platoons
 from hqm_twin.bus import session as bus
 from hqm_twin.publishers import demand
 from hqm_twin.publishers.scenario import SCENARIO_DIR, load_scenario
@@ -701,12 +701,30 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--no-extra", action="store_true", help="skip the 'long' scenario (moderate stays)"
     )
     parser.add_argument("--quiet", action="store_true", help="no progress output")
+    parser.add_argument(
+        "--platoons",
+        default=None,
+        metavar="RUNS",
+        help="only the hard-platoon section, from runs already made under RUNS "
+        "(sweep-*/, soft/sweep-*/, cl/, mech/, theta/: see hqm_twin.report_platoons); "
+        "replaces that section of OUT/REPORT.md and leaves the rest as it is",
+    )
 
 
 def main(args: argparse.Namespace) -> int:
     import logging
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    if args.platoons is not None:
+        res = report_platoons.build(Path(args.platoons), Path(args.out))
+        cl = res["closed_loop"]
+        print(
+            f"platoons section of {Path(args.out) / 'REPORT.md'} from {args.platoons}: sweeps "
+            + ", ".join(k for k, v in res["sweeps_hard"].items() if v)
+            + f"; closed loop {len(cl['rows']) if cl else 0} seeds; figures "
+            + ", ".join(res["figures"].values())
+        )
+        return 0
     seeds = parse_seeds(args.seeds)
     deltas = parse_deltas(args.deltas)
     sweep_reps = parse_sweep_reps(args.sweep_reps)

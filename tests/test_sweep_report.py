@@ -13,13 +13,18 @@ import csv
 import json
 import math
 import re
+import shutil
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from hqm_twin.bus import session as bus
 from hqm_twin.report import ReportOptions, build_report, parse_seeds
 from hqm_twin.report_md import NUM_RE, parse_table
+from hqm_twin.report_platoons import BEGIN, END, build, gain_capture, trip_delay
+from hqm_twin.run import RunOptions
+from hqm_twin.run import run as hqm_run
 from hqm_twin.sweep import analyze, contains, parse_deltas, t95
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -316,3 +321,61 @@ def test_hqm_sweep_cli(tmp_path: Path) -> None:
     assert [r["delta_s"] for r in data["runs"]] == [0.0, 3.0]
     assert data["stats"]["optimum"]["delta_s"] in (0.0, 3.0)
     assert main(["sweep", "--deltas", "x", "--out", str(tmp_path)]) == 2
+
+
+# --------------------------------------------------------------------------- hqm report --platoons
+def test_platoons_section_from_runs_already_made(tiny, tmp_path: Path) -> None:
+    """``hqm report --platoons RUNS``: the section is built from the runs under RUNS (here the
+    tiny report's sweeps and recordings, and a real 120-s free/closed-loop pair with SUMO's
+    tripinfo), its numbers are those files' numbers, a part that is missing is said to be
+    missing, and a second call replaces the section, leaving the rest of REPORT.md as it is."""
+    rep, _, _ = tiny
+    runs = tmp_path / "runs"
+    for n in ("stationary", "low"):
+        (runs / f"sweep-{n}").mkdir(parents=True)
+        shutil.copy(rep / f"sweep-{n}" / "sweep.json", runs / f"sweep-{n}" / "sweep.json")
+    (runs / "theta").mkdir()
+    ns = rep / "runs" / "nonstationary-s1" / "run.mcap"
+    shutil.copy(ns, runs / "theta" / "nonstationary_s1_band.mcap")
+    for kind, loop in (("free", False), ("loop", True)):
+        ep, d = f"tcp/127.0.0.1:{bus.free_port()}", runs / "cl" / f"{kind}-s1"
+        hqm_run(
+            RunOptions(scenario="stationary", duration_s=120, seed=1, out=d,
+                       progress=False, rrd=False, close_loop=loop, tripinfo=True,
+                       bus=bus.BusOptions(listen=(ep,)))
+        )  # fmt: skip
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "REPORT.md").write_text("# the first build\n\nkept as it is\n")
+    res = build(runs, out)
+    md = (out / "REPORT.md").read_text()
+    assert md.startswith("# the first build\n\nkept as it is\n")
+    assert md.count(BEGIN) == md.count(END) == 1
+    sw = json.loads((runs / "sweep-stationary" / "sweep.json").read_text())
+    opt = sw["stats"]["optimum"]
+    assert res["sweeps_hard"]["stationary"]["optimum"] == opt
+    near = ", ".join(f"{d:g}" for d in opt["indistinguishable_s"])
+    assert f"the near-optimal set): {near} s." in md
+    assert "soft platoons" in md and "no sweep in the runs directory" in md  # no soft/ given
+    assert "(no `mech/*.json` in the runs directory: not shown)" in md
+    cl = res["closed_loop"]
+    assert cl["seeds"] == [1]
+    free, _ = trip_delay(runs / "cl" / "free-s1")
+    assert cl["rows"][0]["free_s"] == free and f"| 1 | {free:.2f} |" in md
+    assert cl["rows"][0]["loop"]["decision"] == "guarded"
+    assert cl["rows"][0]["loop"]["applied_share"] == 0.0  # 120 s: still warming up
+    th = res["theta"]["nonstationary"]["band"][1]
+    assert 0 <= th["error_whole_run"] < 1 and th["gamma_q"][0] <= th["gamma_q"][2]
+    for name in res["figures"].values():
+        assert (out / name).read_bytes()[:8] == PNG_MAGIC
+    assert set(res["figures"]) == {"sweep", "theta"}
+    assert json.loads((out / "platoons.json").read_text())["closed_loop"]["seeds"] == [1]
+    build(runs, out)  # again: the section is replaced, not appended
+    assert (out / "REPORT.md").read_text().count(BEGIN) == 1
+    # the share of a gain: only where the best fixed Δ > 0 is significantly better than 0
+    s = {"best_positive": {"delta_s": 6.0, "diff_s": -2.0, "ci95_s": 1.0, "significant": True}}
+    c = {"paired_diff_s": [-1.5, 0.5]}
+    assert gain_capture(s, c) == {"gain_s": 2.0, "captured_s": 1.5, "share": 0.75,
+                                  "ci95_share": 0.25}  # fmt: skip
+    s["best_positive"]["significant"] = False
+    assert gain_capture(s, c) is None
