@@ -41,6 +41,8 @@ from scipy import stats
 
 BEGIN = "<!-- platoons: begin (hqm report --platoons) -->"
 END = "<!-- platoons: end -->"
+NOTE_BEGIN = "<!-- builds: begin -->"
+NOTE_END = "<!-- builds: end -->"
 WARM_S = 400.0
 SWEEPS = ("stationary", "low")
 NEAR_PCT = 2.0  # the closed loop's "no harm" bound on seeds 1-4 [%]
@@ -227,6 +229,24 @@ def theta(d: Path) -> dict[str, dict[str, dict[int, dict[str, Any]]]]:
     return out
 
 
+def _with_builds_note(md: str, created: str) -> str:
+    """Say at the top which parts of REPORT.md come from which build (replaced each call)."""
+    if NOTE_BEGIN in md and NOTE_END in md:
+        md = md[: md.index(NOTE_BEGIN)] + md[md.index(NOTE_END) + len(NOTE_END) + 1 :]
+    head, sep, rest = md.partition("\n")
+    if not head.startswith("# ") or md.startswith(BEGIN):
+        return md
+    note = (
+        f"{NOTE_BEGIN}\n> **Two builds in this file.** Everything above the section *Hard "
+        "platoons (issue 11) — this build* is from the build and the `hqm report` command named "
+        "in the next paragraph, whatever its platoons then were; that section (figures "
+        f"`platoons_*.png`, numbers `platoons.json`) was made on {created} UTC by `hqm report "
+        "--platoons` from the hard-platoon runs it lists.\n"
+        f"{NOTE_END}\n"
+    )
+    return head + sep + note + rest
+
+
 def build(runs_dir: Path, out: Path) -> dict[str, Any]:
     if not runs_dir.is_dir():
         raise UsageError(f"--platoons {runs_dir}: no such directory")
@@ -253,7 +273,7 @@ def build(runs_dir: Path, out: Path) -> dict[str, Any]:
         new = old[: old.index(BEGIN)] + md + old[old.index(END) + len(END) :]
     else:
         new = old.rstrip("\n") + ("\n\n" if old else "") + md + "\n"
-    rep.write_text(new)
+    rep.write_text(_with_builds_note(new, res["created_utc"]))
     res["wall_s"] = time.perf_counter() - t0
     (out / "platoons.json").write_text(json.dumps(clean_json(res), indent=1))
     return res

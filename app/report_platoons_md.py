@@ -171,7 +171,10 @@ def figures(out: Path, res: dict[str, Any]) -> dict[str, str]:
                         gq.append(r["gamma_q"])
                         rq.append(r["rho_q"])
         for ax, q, name, ref in ((axes[1], gq, "γ", (2.5, 3.0)), (axes[2], rq, "ρ", None)):
-            q = np.asarray(q)
+            q = np.asarray(q, float).reshape(-1, 3)
+            if not len(q):
+                ax.set_title(f"{name}: no step after 400 s", fontsize=9)
+                continue
             x = np.arange(len(q))
             ax.errorbar(x, q[:, 1], yerr=[q[:, 1] - q[:, 0], q[:, 2] - q[:, 1]], fmt="o",
                         capsize=3)  # fmt: skip

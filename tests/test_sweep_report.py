@@ -349,7 +349,8 @@ def test_platoons_section_from_runs_already_made(tiny, tmp_path: Path) -> None:
     (out / "REPORT.md").write_text("# the first build\n\nkept as it is\n")
     res = build(runs, out)
     md = (out / "REPORT.md").read_text()
-    assert md.startswith("# the first build\n\nkept as it is\n")
+    assert md.startswith("# the first build\n<!-- builds: begin -->\n> **Two builds in this")
+    assert "<!-- builds: end -->\n\nkept as it is\n" in md
     assert md.count(BEGIN) == md.count(END) == 1
     sw = json.loads((runs / "sweep-stationary" / "sweep.json").read_text())
     opt = sw["stats"]["optimum"]
@@ -365,13 +366,16 @@ def test_platoons_section_from_runs_already_made(tiny, tmp_path: Path) -> None:
     assert cl["rows"][0]["loop"]["decision"] == "guarded"
     assert cl["rows"][0]["loop"]["applied_share"] == 0.0  # 120 s: still warming up
     th = res["theta"]["nonstationary"]["band"][1]
-    assert 0 <= th["error_whole_run"] < 1 and th["gamma_q"][0] <= th["gamma_q"][2]
+    assert 0 <= th["error_whole_run"] < 1 and len(th["series"]["t"]) == 15  # every 10th of 150
+    assert th["gamma_q"] is None and th["corr_T_Lv"] is None  # nothing after 400 s in 150 s
+    assert "| nonstationary | band | 1 |" in md
     for name in res["figures"].values():
         assert (out / name).read_bytes()[:8] == PNG_MAGIC
     assert set(res["figures"]) == {"sweep", "theta"}
     assert json.loads((out / "platoons.json").read_text())["closed_loop"]["seeds"] == [1]
     build(runs, out)  # again: the section is replaced, not appended
-    assert (out / "REPORT.md").read_text().count(BEGIN) == 1
+    again = (out / "REPORT.md").read_text()
+    assert again.count(BEGIN) == again.count("<!-- builds: begin -->") == 1
     # the share of a gain: only where the best fixed Δ > 0 is significantly better than 0
     s = {"best_positive": {"delta_s": 6.0, "diff_s": -2.0, "ci95_s": 1.0, "significant": True}}
     c = {"paired_diff_s": [-1.5, 0.5]}
