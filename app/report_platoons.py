@@ -11,9 +11,10 @@ optional; a missing one is named in the section, never invented):
   ``stationary``, ``low``); ``DIR/soft/sweep-<name>/sweep.json``: the same for soft platoons
   (the first build's sweeps), drawn side by side;
 - ``DIR/cl/free-s<N>`` and ``DIR/cl/loop-s<N>``: ``hqm run --scenario stationary --seed N
-  --tripinfo`` without and with ``--close-loop``: mean trip delay (SUMO tripinfo, timeLoss +
-  departDelay of every arrived vehicle) per seed, the paired difference with its 95 %
-  t-interval, the twin's decisions and applied headways, and its closed-form Δ*;
+  --tripinfo`` without and with ``--close-loop`` (``DIR/cl_low/``: the same on ``low``):
+  mean trip delay (SUMO tripinfo, timeLoss + departDelay of every arrived vehicle) per seed,
+  the paired difference with its 95 % t-interval, the twin's decisions and applied headways,
+  and its closed-form Δ*;
 - ``DIR/mech/<kind>-s<N>.json``: ``benchmarks/mechanism.py`` (SUMO's instant induction loops
   over the lane drop), ``kind`` = ``hard`` or ``soft``;
 - ``DIR/theta/<scenario>_s<N>_<variant>.mcap``: recordings (``hqm run`` or ``hqm replay
@@ -45,6 +46,7 @@ NOTE_BEGIN = "<!-- builds: begin -->"
 NOTE_END = "<!-- builds: end -->"
 WARM_S = 400.0
 SWEEPS = ("stationary", "low")
+CL_DIRS = {"stationary": "cl", "low": "cl_low"}  # closed-loop pairs per sweep demand
 NEAR_PCT = 2.0  # the closed loop's "no harm" bound on seeds 1-4 [%]
 
 
@@ -113,10 +115,13 @@ def closed_loop(cl: Path) -> dict[str, Any] | None:
              "trips": [nf, nl], "loop": pol, "free_closed_form_s": free_pol["closed_form_s"]}
         )  # fmt: skip
     d = [r["loop_s"] - r["free_s"] for r in rows]
+    durs = {json.loads((cl / f"loop-s{s}" / "summary.json").read_text()).get("duration_s")
+            for s in seeds}  # fmt: skip
     mean, h = _ci(d)
     first4 = [r for r in rows if r["seed"] <= 4]
     return {
         "seeds": seeds,
+        "duration_s": durs.pop() if len(durs) == 1 else None,
         "rows": rows,
         "paired_diff_s": [mean, h],
         "within_pct_seeds_1_4": bool(first4) and all(abs(r["rel_pct"]) <= NEAR_PCT for r in first4),
@@ -253,14 +258,15 @@ def build(runs_dir: Path, out: Path) -> dict[str, Any]:
     t0 = time.perf_counter()
     hard = {n: sweep_summary(runs_dir / f"sweep-{n}" / "sweep.json") for n in SWEEPS}
     soft = {n: sweep_summary(runs_dir / "soft" / f"sweep-{n}" / "sweep.json") for n in SWEEPS}
-    cl = closed_loop(runs_dir / "cl")
+    cls = {n: closed_loop(runs_dir / CL_DIRS[n]) for n in SWEEPS}
     res = {
         "runs_dir": str(runs_dir),
         "created_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
         "sweeps_hard": hard,
         "sweeps_soft": soft,
-        "closed_loop": cl,
-        "gain_capture": gain_capture(hard["stationary"], cl),
+        "closed_loop": cls["stationary"],
+        "closed_loops": cls,
+        "gain_capture": {n: gain_capture(hard[n], cls[n]) for n in SWEEPS},
         "mechanism": mechanism(runs_dir / "mech"),
         "theta": theta(runs_dir / "theta"),
     }

@@ -37,10 +37,12 @@ def _q(v: list[float] | None, d: int = 2) -> str:
     return "—" if not v else f"{v[1]:.{d}f} ({v[0]:.{d}f}–{v[2]:.{d}f})"
 
 
-def _marks(res: dict[str, Any]) -> tuple[list[float] | None, dict[str, float] | None]:
+def _marks(
+    res: dict[str, Any], name: str = "stationary"
+) -> tuple[list[float] | None, dict[str, float] | None]:
     """The twin's closed-form Δ* (p10, p50, p90 over the free runs' medians) and the closed
-    loop's applied Δ (share of steps > 0, median of those, max)."""
-    cl = res.get("closed_loop")
+    loop's applied Δ (share of steps > 0, median of those, max), for one sweep demand."""
+    cl = (res.get("closed_loops") or {}).get(name)
     if not cl:
         return None, None
     cf = [r["free_closed_form_s"] for r in cl["rows"] if r["free_closed_form_s"]]
@@ -59,7 +61,6 @@ def _marks(res: dict[str, Any]) -> tuple[list[float] | None, dict[str, float] | 
 def figures(out: Path, res: dict[str, Any]) -> dict[str, str]:
     figs: dict[str, str] = {}
     plt = _plt()
-    ds, ap = _marks(res)
     panels = [
         (k, n, res[f"sweeps_{k}"][n]) for n in ("stationary", "low") for k in ("soft", "hard")
     ]
@@ -89,10 +90,11 @@ def figures(out: Path, res: dict[str, Any]) -> dict[str, str]:
             near = opt["indistinguishable_s"] if opt else []
             bot.plot(near, [0.0] * len(near), "s", color="tab:green", ms=5, alpha=0.6,
                      label="not significantly worse than the optimum")  # fmt: skip
+            ds, ap = _marks(res, name)
             for ax in (top, bot):
                 if opt:
                     ax.axvline(opt["delta_s"], color="tab:green", lw=1.2, label="simulated optimum")
-                if kind == "hard" and name == "stationary":
+                if kind == "hard":
                     if ds is not None:
                         ax.axvspan(ds[0], ds[2], color="tab:blue", alpha=0.10,
                                    label="twin's closed-form Δ* p10–p90")  # fmt: skip
@@ -265,7 +267,6 @@ def section(res: dict[str, Any], begin: str, end: str) -> str:
         L += ["(no `mech/*.json` in the runs directory: not shown)", ""]
     # ---------------------------------------------------------------- sweeps
     L += ["### The headway sweep, both platoon kinds", ""]
-    ds, ap = _marks(res)
     for n in ("stationary", "low"):
         for kind, kname in KINDS:
             sw = res[f"sweeps_{kind}"][n]
@@ -297,24 +298,33 @@ def section(res: dict[str, Any], begin: str, end: str) -> str:
                 ),
                 "",
             ]
-    if ds is not None:
-        L += [
-            f"The twin's closed-form Δ* = (l/γ)/(F − b) on the stationary runs (median of the "
-            f"per-seed second-half medians): {ds[1]:.2f} s (p10–p90 {ds[0]:.2f}–{ds[2]:.2f} s); "
-            f"the closed loop applied Δ > 0 in {ap['share']:.1%} of its steps (median of those "
-            f"{ap['median_s']:.2f} s, at most {ap['max_s']:.2f} s), else 0.",
-            "",
-        ]
+        ds, ap = _marks(res, n)
+        if ds is not None:
+            L += [
+                f"The twin's closed-form Δ* = (l/γ)/(F − b) on the {n} closed-loop pairs' free "
+                f"runs (median of the per-seed second-half medians): {ds[1]:.2f} s (p10–p90 "
+                f"{ds[0]:.2f}–{ds[2]:.2f} s); the closed loop applied Δ > 0 in {ap['share']:.1%} "
+                f"of its steps (median of those {ap['median_s']:.2f} s, at most "
+                f"{ap['max_s']:.2f} s), else 0.",
+                "",
+            ]
     if "sweep" in figs:
         L += [f"![sweep]({figs['sweep']})", ""]
-    # ---------------------------------------------------------------- closed loop
-    cl = res.get("closed_loop")
-    L += ["### Closed loop against no control (stationary, 2 h)", ""]
+    for n in ("stationary", "low"):
+        L += _closed_loop_md(res, n)
+    return _theta_md(res, L, figs, end)
+
+
+def _closed_loop_md(res: dict[str, Any], n: str) -> list[str]:
+    cl = (res.get("closed_loops") or {}).get(n)
+    L = [f"### Closed loop against no control ({n})", ""]
     if cl:
+        dur = cl.get("duration_s")
         L += [
-            "`hqm run --scenario stationary --seed N --tripinfo [--close-loop]`, trainer and "
-            "decision defaults (guarded); mean trip delay = timeLoss + departDelay of every "
-            "vehicle in SUMO's tripinfo.",
+            f"`hqm run --scenario {n} --seed N --tripinfo [--close-loop]`"
+            + (f" ({dur:g} s)" if dur else "")
+            + ", trainer and decision defaults (guarded); mean trip delay = timeLoss + "
+            "departDelay of every vehicle in SUMO's tripinfo.",
             "",
             "| seed | no control [s] | closed loop [s] | change | steps with Δ > 0 | "
             "decisions | twin T_free_band |",
@@ -337,8 +347,8 @@ def section(res: dict[str, Any], begin: str, end: str) -> str:
             f"{'yes' if cl['no_worse_pct_seeds_1_4'] else 'NO'}. Over all seeds the change "
             f"runs from {cl['min_rel_pct']:+.2f} % to {cl['max_rel_pct']:+.2f} %.",
         ]
-        gc = res.get("gain_capture")
-        sw = res["sweeps_hard"]["stationary"]
+        gc = (res.get("gain_capture") or {}).get(n)
+        sw = res["sweeps_hard"][n]
         if gc:
             L.append(
                 f"The sweep's best fixed Δ gains {gc['gain_s']:.2f} s over Δ = 0; the closed loop "
@@ -353,8 +363,11 @@ def section(res: dict[str, Any], begin: str, end: str) -> str:
             )
         L.append("")
     else:
-        L += ["(no `cl/free-sN` + `cl/loop-sN` pairs in the runs directory)", ""]
-    # ---------------------------------------------------------------- theta
+        L += ["(no `free-sN` + `loop-sN` pairs in the runs directory)", ""]
+    return L
+
+
+def _theta_md(res: dict[str, Any], L: list[str], figs: dict[str, str], end: str) -> str:
     th = res.get("theta") or {}
     L += ["### θ: T tracking, γ and ρ with their spread", ""]
     if th:
