@@ -103,7 +103,7 @@ def figures(out: Path, res: dict[str, Any]) -> dict[str, str]:
                     if ap is not None:
                         ax.axvline(ap["median_s"], color="tab:orange", lw=2, ls="-.",
                                    label=f"closed loop's Δ: {ap['median_s']:.1f} s in "
-                                   f"{ap['share']:.1%} of steps, else 0")  # fmt: skip
+                                   f"{ap['share']:.2%} of steps, else 0")  # fmt: skip
                 if name == "stationary":
                     ax.axvline(4.5, color="tab:purple", lw=0.8, ls=":", label="paper's 4.5 s")
             dem = sw["demand"]
@@ -303,7 +303,7 @@ def section(res: dict[str, Any], begin: str, end: str) -> str:
             L += [
                 f"The twin's closed-form Δ* = (l/γ)/(F − b) on the {n} closed-loop pairs' free "
                 f"runs (median of the per-seed second-half medians): {ds[1]:.2f} s (p10–p90 "
-                f"{ds[0]:.2f}–{ds[2]:.2f} s); the closed loop applied Δ > 0 in {ap['share']:.1%} "
+                f"{ds[0]:.2f}–{ds[2]:.2f} s); the closed loop applied Δ > 0 in {ap['share']:.2%} "
                 f"of its steps (median of those {ap['median_s']:.2f} s, at most "
                 f"{ap['max_s']:.2f} s), else 0.",
                 "",
