@@ -16,8 +16,9 @@ Protocol
   ``interval_s`` (default 20 ms) while N moves and every 0.2 s while idle (a heartbeat), and
   once more when it stops (``"closing": true``).
 - **Window**: a producer waits (bounded, ``wait_consumers_s``) for the first ack of at least
-  one consumer, remembers each consumer's N at first sight (its base), and before each put
-  blocks while ``sent − (N − base) ≥ window`` for the slowest live consumer. ``window``
+  one consumer and then until no new one is heard for ``SETTLE_S`` (0.5 s; consumers declare
+  their subscriber before their first ack, so an ack heard means the puts reach them),
+  remembers each consumer's N at first sight (its base), and before each put blocks while ``sent − (N − base) ≥ window`` for the slowest live consumer. ``window``
   (default 2,048 samples) must stay below every consumer's inbox (the twin's: 16,384, the
   recorder's: 262,144), so a paced consumer never drops. A consumer that also takes other
   traffic (the recorder takes the twin's outputs as well as the obs) has an N that runs ahead
@@ -46,6 +47,7 @@ from typing import Any
 
 ACK_PREFIX = "hqm-flow"
 DEFAULT_WINDOW = 2048
+SETTLE_S = 0.5  # after the first ack, wait until no new consumer is heard for this long
 
 
 def consumer_id(role: str) -> str:
@@ -153,10 +155,24 @@ class CreditGate:
             c["seen"] = time.monotonic()
             self._cv.notify_all()
 
-    def wait_consumers(self, timeout_s: float) -> int:
-        """Wait (bounded) until at least one consumer acknowledged; how many are known."""
+    def wait_consumers(self, timeout_s: float, settle_s: float = SETTLE_S) -> int:
+        """Wait (bounded) until at least one consumer acknowledged, then until no new one has
+        appeared for ``settle_s`` (every live consumer heartbeats within 0.2 s, so the others
+        already running are heard too, not just the first); how many are known."""
+        deadline = time.monotonic() + timeout_s
         with self._cv:
             self._cv.wait_for(lambda: bool(self._live()), timeout=timeout_s)
+            n = len(self._live())
+            quiet_until = time.monotonic() + settle_s
+            while n:
+                now = time.monotonic()
+                if now >= quiet_until:
+                    break
+                self._cv.wait(timeout=quiet_until - now)
+                m = len(self._live())
+                if m != n:  # one more: the consumers have not all been heard yet
+                    n = m
+                    quiet_until = min(time.monotonic() + settle_s, deadline + settle_s)
             return len(self._live())
 
     def _live(self) -> list[dict[str, Any]]:

@@ -349,9 +349,11 @@ class TwinService:
         self._announce_key = key_of(self.name, "announce", prefix)
         self._announce_pub = self._publisher(self._announce_key)
         self._queryable = self.session.declare_queryable(self._announce_key, self._on_query)
+        # the subscriber before the first ack (see recorder.service): a producer that saw an
+        # ack knows its puts reach this subscriber; the callback only fills the inbox
+        self._sub = self.session.declare_subscriber(self.key_expr, self._on_sample)
         # credit for producers at full speed: what the loop handled, what waits in the inbox
         self._ack = AckPublisher(self.session, "twin", backlog=self._inbox.__len__)
-        self._sub = self.session.declare_subscriber(self.key_expr, self._on_sample)
         if self.shard:
             if catch_up is not None:
                 raise UsageError("--shard takes over from the other twins: no --resume with it")

@@ -273,9 +273,11 @@ class Recorder:
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> Recorder:
         self._t0 = time.monotonic()
+        # the subscriber first: its declaration then travels ahead of the first ack on the same
+        # link, so a producer that saw an ack knows its puts reach this subscriber
+        self._subscriber = self.session.declare_subscriber(self.key_expr, self._on_sample)
         # credit for full-speed producers: what the drain took, what waits, what was dropped
         self._ack = AckPublisher(self.session, "recorder", backlog=self._inbox.__len__)
-        self._subscriber = self.session.declare_subscriber(self.key_expr, self._on_sample)
         self._drain = threading.Thread(target=self._drain_loop, name="hqm-recorder", daemon=True)
         self._ticker = threading.Thread(
             target=self._tick_loop, name="hqm-recorder-flush", daemon=True
