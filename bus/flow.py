@@ -18,7 +18,8 @@ Protocol
 - **Window**: a producer waits (bounded, ``wait_consumers_s``) for the first ack of at least
   one consumer and then until no new one is heard for ``SETTLE_S`` (0.5 s; consumers declare
   their subscriber before their first ack, so an ack heard means the puts reach them),
-  remembers each consumer's N at first sight (its base), and before each put blocks while ``sent − (N − base) ≥ window`` for the slowest live consumer. ``window``
+  remembers each consumer's N at first sight (its base), and before each put blocks while
+  ``sent − (N − base) ≥ window`` for the slowest live consumer. ``window``
   (default 2,048 samples) must stay below every consumer's inbox (the twin's: 16,384, the
   recorder's: 262,144), so a paced consumer never drops. A consumer that also takes other
   traffic (the recorder takes the twin's outputs as well as the obs) has an N that runs ahead
