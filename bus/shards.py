@@ -57,10 +57,10 @@ from hqm_twin.twin.snapshot import SnapshotError
 
 log = logging.getLogger("hqm.twin")
 OUT_KINDS = ("pred", "params", "policy", "control", "state")
-# the outputs a twin watches on the bus: per obs an owner puts pred, params, policy, then
-# control and state, in that order on one session, so a policy seen means its pred and params
-# went out before it (a third of the traffic to look at)
-TRACKED = ("policy", "control", "state")
+# the outputs a twin watches on the bus, each kind on its own: an owner killed between its pred
+# and its policy of one step has published the pred and not the policy, so a policy seen cannot
+# stand for the pred (a survivor that inferred it published that pred a second time)
+TRACKED = OUT_KINDS
 HANDOFF_WAIT_S = 5.0  # a handoff the old owner never sends: start from the standby after this
 
 
@@ -279,7 +279,7 @@ class ShardRouter:
             parsed = parse_key(k, self.prefix)
             if parsed is not None and parsed[1] in OUT_KINDS:
                 sec, kind = parsed
-                seen = self.last_out.get((sec, kind if kind in TRACKED else "policy"))
+                seen = self.last_out.get((sec, kind))
                 head = None if seen is None else _head(p)
                 if head is not None and seen is not None:
                     if head[0] == seen[0] and head[1] <= seen[1]:

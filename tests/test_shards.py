@@ -18,7 +18,7 @@ from pathlib import Path
 
 import zenoh
 from hqm_twin.bus.session import BusOptions, free_port, open_session
-from hqm_twin.bus.shards import owner, weight
+from hqm_twin.bus.shards import ShardRouter, owner, weight
 from hqm_twin.publishers.synthetic import make_corridor
 from hqm_twin.replay.reader import open_recording
 from hqm_twin.twin.core import TwinConfig, TwinCore
@@ -172,3 +172,53 @@ def test_three_twins_hand_over_and_take_over_byte_for_byte(tmp_path: Path) -> No
     assert lost == 0 and not dups, (lost, dups, json.dumps(settle))
     print(f"killed {victim} after t={KILL_AT}; shard counts {dict(counts)}; 0 lost, 0 twice")
     assert all("hqm twin: shard" in outs[n] for n in twins), outs  # the survivors' summaries
+
+
+def test_an_owner_killed_between_its_pred_and_its_policy_is_not_answered_twice() -> None:
+    """The takeover publishes what the dead owner did not, per kind: an owner killed after
+    its pred of step K and before its policy of K has its params/policy of K published by the
+    survivor, its pred of K not again. Two ShardRouters in one process, the bus played by
+    hand (FAULT INJECTION: a's outputs of step K are cut after its pred)."""
+    K = 17
+    cor = make_corridor(6, 30, 5)
+    cfg = TwinConfig(snapshot_s=10.0)
+    got: dict[str, list[tuple[str, bytes]]] = {"a": [], "b": []}
+    routers: dict[str, ShardRouter] = {}
+    for me in ("a", "b"):
+        routers[me] = ShardRouter(
+            TwinCore(cfg), me, lambda k, p, me=me: got[me].append((k, p)), lambda k, p: None
+        )
+        routers[me].set_members(["a", "b"])
+    a_secs = [s.name for s in cor if owner(["a", "b"], s.name) == "a"]
+    assert a_secs, "no section for a"
+    for t in range(K + 1):
+        for s in cor:
+            key, payload = key_of(s.name, "obs"), s.obs(t, "kill-run").encode()
+            n = {me: len(got[me]) for me in got}
+            for r in routers.values():
+                r.handle(key, payload)
+            for me, other in (("a", "b"), ("b", "a")):
+                out = got[me][n[me] :]
+                if me == "a" and t == K:  # killed right after its pred of step K
+                    out = [(k, p) for k, p in out if k.endswith("/pred")]
+                for k, p in out:
+                    routers[other].handle(k, p)
+    dead = {
+        (k, p) for k, p in got["a"] if not (json.loads(p)["t"] == K and not k.endswith("/pred"))
+    }
+    mark = len(got["b"])
+    routers["b"].set_members(["b"])  # a's token is gone: b takes a's sections over
+    after = got["b"][mark:]
+    assert routers["b"].counts["takeover"] == len(a_secs)
+    want = TwinCore(cfg)
+    expect: set[tuple[str, bytes]] = set()
+    for t in range(K + 1):
+        for s in cor:
+            if s.name in a_secs:
+                expect |= set(want.handle(key_of(s.name, "obs"), s.obs(t, "kill-run").encode()))
+    published = dead | set(after)
+    assert expect <= published  # nothing of a's sections lost, byte for byte
+    twice = [k for k, p in after if (k, p) in dead]
+    assert not twice, twice  # the pred of K a published is not published again
+    late = {k.rsplit("/", 1)[1] for k, p in after if json.loads(p)["t"] == K}
+    assert {"params", "policy"} <= late and "pred" not in late, late
