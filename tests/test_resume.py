@@ -9,7 +9,6 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 from pathlib import Path
 
 import pytest
@@ -21,7 +20,7 @@ from hqm_twin.recorder.writer import McapRecorder
 from hqm_twin.replay.reader import open_recording
 from hqm_twin.twin.core import TwinConfig, TwinCore
 from hqm_twin.twin.messages import key_of
-from zenoh_util import Collector, loopback_pair, wait_until
+from zenoh_util import Collector, PacedCorridor, loopback_pair, wait_until
 
 HQM = [sys.executable, "-m", "hqm_twin.cli"]
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "RERUN_ANALYTICS": "0", "CI": "1"}
@@ -38,28 +37,8 @@ def _spawn(*args: str) -> subprocess.Popen:
     )
 
 
-class Paced(threading.Thread):
-    def __init__(self, session: zenoh.Session) -> None:
-        super().__init__(daemon=True)
-        self.cor = make_corridor(SECTIONS, STEPS, 11)
-        self.pubs = [
-            session.declare_publisher(
-                key_of(s.name, "obs"),
-                reliability=zenoh.Reliability.RELIABLE,
-                congestion_control=zenoh.CongestionControl.BLOCK,
-            )
-            for s in self.cor
-        ]
-        self.t = -1
-        self.stop = threading.Event()
-
-    def run(self) -> None:
-        for t in range(STEPS):
-            if self.stop.wait(1.0 / RATE):
-                return
-            for s, p in zip(self.cor, self.pubs, strict=True):
-                p.put(s.obs(t, "resume-run").encode())
-            self.t = t
+def Paced(session: zenoh.Session) -> PacedCorridor:
+    return PacedCorridor(session, SECTIONS, STEPS, 11, RATE, "resume-run")
 
 
 def _max_t(col: Collector) -> int:

@@ -12,7 +12,6 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 from collections import Counter
 from pathlib import Path
 
@@ -23,7 +22,7 @@ from hqm_twin.publishers.synthetic import make_corridor
 from hqm_twin.replay.reader import open_recording
 from hqm_twin.twin.core import TwinConfig, TwinCore
 from hqm_twin.twin.messages import decode, key_of
-from zenoh_util import Collector, wait_until
+from zenoh_util import Collector, PacedCorridor, wait_until
 
 HQM = [sys.executable, "-m", "hqm_twin.cli"]
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "RERUN_ANALYTICS": "0", "CI": "1"}
@@ -54,28 +53,8 @@ def test_rendezvous_owner_moves_only_the_sections_of_the_member_that_changes() -
     assert weight("a", "x") == weight("a", "x") != weight("b", "x")
 
 
-class Paced(threading.Thread):
-    def __init__(self, session: zenoh.Session) -> None:
-        super().__init__(daemon=True)
-        self.cor = make_corridor(SECTIONS, STEPS, 13)
-        self.pubs = [
-            session.declare_publisher(
-                key_of(s.name, "obs"),
-                reliability=zenoh.Reliability.RELIABLE,
-                congestion_control=zenoh.CongestionControl.BLOCK,
-            )
-            for s in self.cor
-        ]
-        self.t = -1
-        self.stop = threading.Event()
-
-    def run(self) -> None:
-        for t in range(STEPS):
-            if self.stop.wait(1.0 / RATE):
-                return
-            for s, p in zip(self.cor, self.pubs, strict=True):
-                p.put(s.obs(t, "shard-run").encode())
-            self.t = t
+def Paced(session: zenoh.Session) -> PacedCorridor:
+    return PacedCorridor(session, SECTIONS, STEPS, 13, RATE, "shard-run")
 
 
 def _last_status(status: Collector, name: str) -> dict:

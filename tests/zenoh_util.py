@@ -9,6 +9,8 @@ from typing import Any
 
 import zenoh
 from hqm_twin.bus import session as bus
+from hqm_twin.publishers.synthetic import make_corridor
+from hqm_twin.twin.messages import key_of
 
 
 def loopback_pair() -> tuple[bus.BusOptions, bus.BusOptions]:
@@ -63,3 +65,33 @@ def wait_matching(pub: Any, timeout: float = 10.0) -> None:
     """Wait until zenoh reports a subscriber matching the publisher."""
     if not wait_until(lambda: pub.matching_status.matching, timeout, poll_s=0.002):
         raise TimeoutError("no matching subscriber")
+
+
+class PacedCorridor(threading.Thread):
+    """A synthetic corridor published at ``rate`` steps per second (real zenoh publishers, one
+    per section); ``t`` is the last step put, ``stop`` ends it early."""
+
+    def __init__(
+        self, session: Any, sections: int, steps: int, seed: int, rate: float, run_id: str
+    ) -> None:
+        super().__init__(daemon=True)
+        self.cor = make_corridor(sections, steps, seed)
+        self.steps, self.rate, self.run_id = steps, rate, run_id
+        self.pubs = [
+            session.declare_publisher(
+                key_of(s.name, "obs"),
+                reliability=zenoh.Reliability.RELIABLE,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+            )
+            for s in self.cor
+        ]
+        self.t = -1
+        self.stop = threading.Event()
+
+    def run(self) -> None:
+        for t in range(self.steps):
+            if self.stop.wait(1.0 / self.rate):
+                return
+            for s, p in zip(self.cor, self.pubs, strict=True):
+                p.put(s.obs(t, self.run_id).encode())
+            self.t = t
