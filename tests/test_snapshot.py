@@ -10,7 +10,7 @@ import pytest
 from hqm_twin.publishers.synthetic import make_corridor
 from hqm_twin.twin.core import TwinConfig, TwinCore
 from hqm_twin.twin.messages import State, decode, key_of
-from hqm_twin.twin.snapshot import SnapshotError
+from hqm_twin.twin.snapshot import SnapshotError, config_digest
 from hqm_twin.twin.trainer import TrainerConfig
 
 STEPS = 700
@@ -188,3 +188,23 @@ def test_a_state_of_schema_3_still_restores_into_a_schema_4_twin() -> None:
     got = _run(core, tail)
     want = [(k, q) for k, q in ref if decode(q).t > s3.t]
     assert got == want and any(k.endswith("/state") for k, _ in got)
+
+
+def test_a_config_stored_before_a_key_existed_keeps_its_digest() -> None:
+    """A recording made before ``T_free_band`` existed stores a trainer config without it;
+    read back, the key gets its "absent" value (off), to_dict() now names it — but the states
+    of that recording carry the digest its live twin computed of the dict as stored, and a
+    replay must give that digest, not one of the dict with the key filled in."""
+    cfg = TwinConfig(trainer=TrainerConfig(T_free_band=0.0))
+    old = cfg.to_dict()
+    del old["trainer"]["T_free_band"]  # what a build before the key wrote
+    live_digest = config_digest(old)
+    assert live_digest != cfg.digest()  # the key changes the dict's digest...
+    back = TwinConfig.from_dict(json.loads(json.dumps(old)))
+    assert back == cfg and back.to_dict()["trainer"]["T_free_band"] == 0.0
+    assert back.digest() == live_digest  # ...but not the one of the stored config
+    out = _run(TwinCore(back), _stream(1, 200))
+    states = [decode(p) for k, p in out if k.endswith("/state")]
+    assert states and all(s.config_sha256 == live_digest for s in states)
+    # a config built in code (or changed by --set) has the digest of its own to_dict()
+    assert TwinConfig(trainer=TrainerConfig(T_free_band=0.0)).digest() == cfg.digest()

@@ -97,6 +97,11 @@ class TwinConfig:
     # "closed_form": the first build's, Δ* as computed. A config without the key (every
     # recording before schema 3) is "closed_form", so it replays byte for byte.
     decision: str = "guarded"
+    # the digest of the dict this config was read from (``from_dict``: a recording's own
+    # config), so that a recording made before a key existed keeps the digest its live twin
+    # computed: a key added later, filled with its "absent" value, changes to_dict() but not
+    # what that twin hashed. Not a field of the config: not compared, not in to_dict().
+    stored_digest: str | None = field(default=None, init=False, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         errs = []
@@ -136,6 +141,7 @@ class TwinConfig:
         the ``hold_mean`` forecast, and replaying its recording must reproduce it; one without
         ``decision`` applied the closed-form Δ* (``closed_form``). A config stored before
         snapshots existed has no ``snapshot_s`` (off)."""
+        stored = d
         d = dict(d)
         d.setdefault("decision", "closed_form")  # absent = the behaviour before it existed
         trd = dict(d.pop("trainer", {}))
@@ -143,10 +149,15 @@ class TwinConfig:
         trd.setdefault("T_free_band", 0.0)  # absent: T searched in T_min_s..T_max_s only
         tr = TrainerConfig.from_dict(trd)
         d.setdefault("snapshot_s", 0.0)
-        return TwinConfig(trainer=tr, **d)
+        cfg = TwinConfig(trainer=tr, **d)
+        object.__setattr__(cfg, "stored_digest", config_digest(stored))
+        return cfg
 
     def digest(self) -> str:
-        """sha256 of the config (what a snapshot must have been made with to be restored)."""
+        """sha256 of the config (what a snapshot must have been made with to be restored):
+        of the stored dict for a config read by ``from_dict``, else of ``to_dict()``."""
+        if self.stored_digest is not None:
+            return self.stored_digest
         return config_digest(self.to_dict())
 
 
