@@ -300,7 +300,9 @@ def _run(
     # recorder, twin and viewer share one session: the publisher (a subprocess, so that SUMO
     # does not share a GIL with the twin) connects to it and, on that one link, learns every
     # subscriber before its first step
+    marks: dict[str, float] = {"start": t_start}  # the summary's timeline
     s_rec = bus.open_session(listen)
+    marks["session"] = time.monotonic()
     viewer: LiveRerun | None = None
     pub_proc: subprocess.Popen[bytes] | None = None
     tmp = Path(tempfile.mkdtemp(prefix="hqm-run-"))
@@ -323,6 +325,8 @@ def _run(
             "--summary-json", str(pub_json), "--no-summary",
             *(["--realtime", repr(opts.realtime)] if opts.realtime else []),
             "--flow-window", str(opts.flow_window),
+            # the twin and the recorder below acknowledge (bus/flow.py)
+            *(["--expect-consumers", "2"] if opts.flow_window > 0 else []),
             *([] if opts.close_loop else ["--no-control"]),
             "--no-progress",  # the run shows its own
             "--sumo-dir", str(work),
@@ -332,6 +336,7 @@ def _run(
         ]  # fmt: skip
         # started first: it imports and starts SUMO while the roles here come up
         pub_proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err)
+        marks["publisher_spawned"] = time.monotonic()
         recorder = Recorder(
             s_rec,
             mcap_path,
@@ -345,10 +350,13 @@ def _run(
             if opts.viewer and opts.progress:
                 print(f"hqm run: viewer {viewer.where}", flush=True)
         ready = s_rec.declare_subscriber(ready_key, lambda _s: None)  # last: the barrier
+        marks["roles_up"] = time.monotonic()
         if opts.progress:
             bar = RunProgress(s_rec, section, steps, scen.dt_s)
         obs_key = key_of(section, "obs")
-        while pub_proc.poll() is None:
+        # until the publisher's summary is there (written just before it closes its
+        # session and exits: the rest of its exit overlaps what follows) or it exited
+        while pub_proc.poll() is None and not pub_json.exists():
             if stop_event is not None and stop_event.wait(0.05):
                 pub_proc.send_signal(signal.SIGINT)
                 pub_proc.wait()
@@ -356,6 +364,7 @@ def _run(
                 time.sleep(0.05)
             if bar is not None:
                 bar.update(recorder.counts().get(obs_key, 0))
+        marks["publisher_done"] = time.monotonic()
         ready.undeclare()
         if not pub_json.exists():
             tail = " ".join((tmp / "publisher.err").read_text()[-2000:].split())
@@ -364,6 +373,7 @@ def _run(
         n_obs = int(pub_summary.get("steps", steps))
         keys = {key_of(section, k): n_obs for k in ("obs", "pred", "params", "policy")}
         complete = recorder.wait_for(keys, timeout=60.0)
+        marks["recorded"] = time.monotonic()
         for name in ATTACHED:  # written by the publisher: in the recording too
             if (work / name).is_file():
                 recorder.writer.add_attachment(f"sumo/{name}", (work / name).read_bytes())
@@ -377,10 +387,17 @@ def _run(
                 viewer.close()
             viewer = None
         rec_summary = recorder.stop()
+        marks["stopped"] = time.monotonic()
     finally:
         if pub_proc is not None and pub_proc.poll() is None:
-            pub_proc.kill()
-            pub_proc.wait()
+            try:  # it wrote its summary and is closing: let it (bounded)
+                if pub_json.exists():
+                    pub_proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                pass
+            if pub_proc.poll() is None:
+                pub_proc.kill()
+                pub_proc.wait()
         if bar is not None:
             bar.close()
         err.close()
@@ -391,8 +408,17 @@ def _run(
 
     rec = open_recording(mcap_path)
     msgs = [(m.kind or "", m.data) for m in rec.messages()]
+    marks["read_back"] = time.monotonic()
     summary = summarize(msgs, scenario=scen.name, duration_s=scen.duration_s, seed=scen.seed)
+    marks["summarized"] = time.monotonic()
     summary["wall_s"] = time.monotonic() - t_start
+    # each phase's end, s since the run started; publisher.* from its own summary (the same
+    # machine clock)
+    pub_marks = {f"publisher.{k}": v for k, v in (pub_summary.pop("timeline", None) or {}).items()}
+    summary["timeline_s"] = {
+        k: round(v - t_start, 3)
+        for k, v in sorted({**marks, **pub_marks}.items(), key=lambda kv: kv[1])
+    }
     summary["run_id"] = run_id
     summary["steps"] = n_obs
     summary["complete"] = complete

@@ -17,7 +17,9 @@ Protocol
   once more when it stops (``"closing": true``).
 - **Window**: a producer waits (bounded, ``wait_consumers_s``) for the first ack of at least
   one consumer and then until no new one is heard for ``SETTLE_S`` (0.5 s; consumers declare
-  their subscriber before their first ack, so an ack heard means the puts reach them),
+  their subscriber before their first ack, so an ack heard means the puts reach them; a
+  producer told how many consumers to expect, as ``hqm run``'s publisher is, waits for that
+  many instead of settling),
   remembers each consumer's N at first sight (its base), and before each put blocks while
   ``sent − (N − base) ≥ window`` for the slowest live consumer. ``window``
   (default 2,048 samples) must stay below every consumer's inbox (the twin's: 16,384, the
@@ -156,13 +158,26 @@ class CreditGate:
             c["seen"] = time.monotonic()
             self._cv.notify_all()
 
-    def wait_consumers(self, timeout_s: float, settle_s: float = SETTLE_S) -> int:
+    def wait_consumers(
+        self, timeout_s: float, settle_s: float = SETTLE_S, expect: int | None = None
+    ) -> int:
         """Wait (bounded) until at least one consumer acknowledged, then until no new one has
         appeared for ``settle_s`` (every live consumer heartbeats within 0.2 s, so the others
-        already running are heard too, not just the first); how many are known."""
+        already running are heard too, not just the first); how many are known.
+
+        ``expect``: the caller knows how many consumers there are (``hqm run`` starts its
+        twin and recorder before the publisher's barrier): return as soon as that many are
+        live, no settling (still bounded by ``timeout_s``; if fewer come, the settle rule
+        above applies to those heard); 0 returns at once."""
+        if expect is not None and expect <= 0:
+            return len(self._live_locked())
         deadline = time.monotonic() + timeout_s
         with self._cv:
-            self._cv.wait_for(lambda: bool(self._live()), timeout=timeout_s)
+            if expect is not None:
+                if self._cv.wait_for(lambda: len(self._live()) >= expect, timeout=timeout_s):
+                    return len(self._live())
+            else:
+                self._cv.wait_for(lambda: bool(self._live()), timeout=timeout_s)
             n = len(self._live())
             quiet_until = time.monotonic() + settle_s
             while n:
@@ -175,6 +190,10 @@ class CreditGate:
                     n = m
                     quiet_until = min(time.monotonic() + settle_s, deadline + settle_s)
             return len(self._live())
+
+    def _live_locked(self) -> list[dict[str, Any]]:
+        with self._cv:
+            return self._live()
 
     def _live(self) -> list[dict[str, Any]]:
         now = time.monotonic()

@@ -138,12 +138,18 @@ def publish(
     fcd: bool = False,
     tripinfo: bool = False,
     window: int = DEFAULT_WINDOW,
+    expect_consumers: int | None = None,
 ) -> dict[str, Any]:
     """Run the testbed of ``scenario`` and publish every obs on ``session``; the summary.
 
     At full speed (``realtime`` None) and ``window`` > 0, each put waits for credit from the
     consumers' acks (bus/flow.py); the summary's ``flow`` says whether it was paced, by how
-    many consumers, and what they lost."""
+    many consumers, and what they lost. ``expect_consumers``: the caller knows how many
+    acknowledging consumers there are (``hqm run``: the twin and the recorder): the first
+    put waits until that many have acknowledged (bounded) instead of settling
+    (:meth:`~hqm_twin.bus.flow.CreditGate.wait_consumers`); 0 = do not wait for any. The
+    summary's ``timeline`` holds ``time.monotonic()`` at each phase (SUMO started, barrier,
+    consumers heard, last put, drained)."""
     import zenoh
 
     if realtime is not None and not realtime > 0:
@@ -155,26 +161,39 @@ def publish(
         congestion_control=zenoh.CongestionControl.BLOCK,
     )
     inbox = ControlInbox(session, scenario.section) if control else None
-    if ready_key:
-        # a barrier: the caller declares a subscriber on ready_key after all the others on
-        # its session; declarations travel in order, so once this one matches, all do
-        barrier = session.declare_publisher(ready_key)
-        if not wait_for_subscribers(barrier, wait_subscribers_s):
-            log.warning("nobody declared %s within %.1f s", ready_key, wait_subscribers_s)
-        barrier.undeclare()
-    matched = wait_for_subscribers(pub, wait_subscribers_s)
-    if not matched:
-        log.info("no subscriber on %s after %.1f s; publishing anyway", key, wait_subscribers_s)
+    marks: dict[str, float] = {"publish": time.monotonic()}  # the summary's timeline
+    # declared before SUMO starts: the consumers' acks (heartbeats) are heard meanwhile
     gate = CreditGate(session, window=window) if realtime is None and window > 0 else None
-    if gate is not None and matched:
-        gate.wait_consumers(min(1.0, wait_subscribers_s))  # their first acks
+    matched = False
     flow: dict[str, Any] = {"paced": False}
     sent = 0
     interrupted = False
     wall0 = time.perf_counter()
-    bar = _Progress(scenario.steps, scenario.section) if progress else None
+    bar: _Progress | None = None
     try:
+        # SUMO starts first: its start-up overlaps the consumers coming up (nothing is put
+        # before the barrier, the match and the consumers' first acks below)
         with Testbed(scenario, run_id=run_id, files_dir=sumo_dir, fcd=fcd, tripinfo=tripinfo) as tb:
+            marks["sumo_started"] = time.monotonic()
+            if ready_key:
+                # a barrier: the caller declares a subscriber on ready_key after all the
+                # others on its session; declarations travel in order, so once this one
+                # matches, all do
+                barrier = session.declare_publisher(ready_key)
+                if not wait_for_subscribers(barrier, wait_subscribers_s):
+                    log.warning("nobody declared %s within %.1f s", ready_key, wait_subscribers_s)
+                barrier.undeclare()
+                marks["barrier"] = time.monotonic()
+            matched = wait_for_subscribers(pub, wait_subscribers_s)
+            if not matched:
+                log.info(
+                    "no subscriber on %s after %.1f s; publishing anyway", key, wait_subscribers_s
+                )
+            if gate is not None and matched:  # their first acks
+                gate.wait_consumers(min(1.0, wait_subscribers_s), expect=expect_consumers)
+            marks["consumers"] = time.monotonic()
+            wall0 = time.perf_counter()
+            bar = _Progress(scenario.steps, scenario.section) if progress else None
             t_start = time.monotonic()
             while not tb.done:
                 if stop_event is not None and stop_event.is_set():
@@ -199,6 +218,7 @@ def publish(
                             stop_event.wait(wait)
                         else:
                             time.sleep(wait)
+            marks["last_put"] = time.monotonic()
             summary = tb.summary()
             # the measured head-to-head gaps of the platoons at the lane drop come from these
             summary["platoon_passing_s"] = tb.platoon_passing_times()
@@ -215,6 +235,7 @@ def publish(
             flow = gate.summary()
             flow["drain_s"] = round(time.perf_counter() - t_drain, 3)  # after the last put
             gate.close()
+            marks["drained"] = time.monotonic()
         if inbox is not None:
             inbox.close()
         pub.undeclare()
@@ -231,6 +252,8 @@ def publish(
             },
             "wall_s": round(time.perf_counter() - wall0, 3),
             "flow": flow,
+            # time.monotonic() (the machine's clock, shared by its processes) at each phase
+            "timeline": marks,
         }
     )
     return summary
@@ -331,6 +354,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="before step 0, wait until a subscriber on this key appears (hqm run's barrier)",
     )
     parser.add_argument(
+        "--expect-consumers",
+        type=int,
+        default=None,
+        metavar="N",
+        help="N acknowledging consumers will come (hqm run: its twin and recorder): start "
+        "as soon as N acknowledged instead of settling 0.5 s (bus/flow.py); and when they "
+        "have acknowledged every obs at the end, close at once (no linger)",
+    )
+    parser.add_argument(
         "--no-summary", action="store_true", help="no closing summary table (hqm run has its own)"
     )
     parser.add_argument(
@@ -374,10 +406,27 @@ def main(args: argparse.Namespace) -> int:
             fcd=args.fcd,
             tripinfo=args.tripinfo,
             window=args.flow_window,
+            expect_consumers=args.expect_consumers,
         )
-        linger()
-    if args.summary_json:
-        Path(args.summary_json).write_text(json.dumps(s, indent=2, default=str) + "\n")
+        f = s["flow"]
+        # every expected consumer acknowledged every obs: nothing of ours is still queued
+        # (hqm run's subscribers all sit on the one session those consumers share)
+        acked = (
+            args.expect_consumers is not None
+            and f.get("paced")
+            and f.get("consumers", 0) >= args.expect_consumers
+            and not f.get("outstanding")
+            and not f.get("consumers_lost")
+        )
+        if not acked:
+            linger()
+        if args.summary_json:
+            # before the session closes and the process exits: hqm run goes on as soon as
+            # the file is there (written whole, then renamed: never seen half-written)
+            out = Path(args.summary_json)
+            part = out.with_name(out.name + ".part")
+            part.write_text(json.dumps(s, indent=2, default=str) + "\n")
+            part.replace(out)
     if not args.no_summary:
         _print_summary(Console(), s)  # the result, on stdout
     if s.get("interrupted"):
