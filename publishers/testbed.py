@@ -320,19 +320,27 @@ class Testbed:
         a = b = 0
         sim = lib.simulation
         last = self._substeps - 1
+        # the per-sub-step calls, bound once (a sub-step is SUMO's 0.1 s: every call counts)
+        sim_step, get_time = lib.simulationStep, sim.getTime
+        colliding, teleporting = sim.getCollidingVehiclesNumber, sim.getStartingTeleportNumber
+        departed, watch = sim.getDepartedIDList, self._watch_bottleneck
+        every = self._count_every_substep
+        collisions = teleports = 0
         for i in range(self._substeps):
-            lib.simulationStep()
-            now = sim.getTime()
-            self.collisions += sim.getCollidingVehiclesNumber()
-            self.teleports += sim.getStartingTeleportNumber()
-            for vid in sim.getDepartedIDList():
+            sim_step()
+            now = get_time()
+            collisions += colliding()
+            teleports += teleporting()
+            for vid in departed():
                 if vid[0] == "p":
                     self._on_depart(vid, now)
-            in_bneck = self._watch_bottleneck(now)
-            if self._count_every_substep or i == last:
+            in_bneck = watch(now)
+            if every or i == last:
                 da, db = self._count(now, in_bneck)
                 a += da
                 b += db
+        self.collisions += collisions
+        self.teleports += teleports
         self.max_pending_insertion = max(
             self.max_pending_insertion, len(lib.simulation.getPendingVehicles())
         )
@@ -364,17 +372,24 @@ class Testbed:
         return obs
 
     def _up_eta(self, v_free_ms: float) -> dict[str, Any]:
-        """obs.up_eta_*: the vehicles upstream of the section now, by distance / own speed."""
+        """obs.up_eta_*: the vehicles upstream of the section now, by distance / own speed.
+
+        Two libsumo calls per upstream vehicle (its driving distance to ``sec``, its speed),
+        bound once; the arithmetic is exactly ``floor(d / max(v, UP_MIN_SPEED_MS) / UP_BIN_S)``
+        (``max(v, m)`` is ``m if v < m else v``, NaN included)."""
         lib = self._lib
         k = min(MAX_UP_BINS, math.floor(self._up_reach_m / max(v_free_ms, 1e-9) / UP_BIN_S))
         ca, cb = [0] * k, [0] * k
-        veh = lib.vehicle
+        dist, speed = lib.vehicle.getDrivingDistance, lib.vehicle.getSpeed
+        ids, isfinite, floor = lib.edge.getLastStepVehicleIDs, math.isfinite, math.floor
+        v_min, bin_s = UP_MIN_SPEED_MS, UP_BIN_S
         for e in self._up_edges:
-            for vid in lib.edge.getLastStepVehicleIDs(e):
-                d = veh.getDrivingDistance(vid, "sec", 0.0)
-                if not (d >= 0.0 and math.isfinite(d)):  # not on its way into sec (cannot be)
+            for vid in ids(e):
+                d = dist(vid, "sec", 0.0)
+                if not (d >= 0.0 and isfinite(d)):  # not on its way into sec (cannot be)
                     continue
-                j = math.floor(d / max(veh.getSpeed(vid), UP_MIN_SPEED_MS) / UP_BIN_S)
+                v = speed(vid)
+                j = floor(d / (v_min if v < v_min else v) / bin_s)
                 if j < k:
                     (cb if vid[0] == "p" else ca)[j] += 1
         return {"up_eta_bin_s": UP_BIN_S, "up_eta_a": tuple(ca), "up_eta_b": tuple(cb)}
