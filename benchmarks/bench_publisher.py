@@ -9,7 +9,11 @@ Both sides write the same route file and start SUMO with the same command line
 bare side only calls ``simulationStep``. Two placements of the subscriber are measured:
 ``same-session`` (a subscriber on the publisher's own zenoh session: local delivery) and
 ``second-session`` (a second session in this process, connected over loopback TCP, as a
-separate twin process would be). ``--repeat`` runs every side that many times, interleaved.
+separate twin process would be). The subscriber acknowledges like ``hqm twin`` does
+(bus/flow.py), so the publisher is credit-paced and told to expect one consumer; with
+``--plain`` it is a bare subscriber (the publisher then waits 1 s for acks before step 0
+and runs unpaced: the figure before issue 14). ``--repeat`` runs every side that many
+times, interleaved.
 
 Printed per placement: the wall-time ratio publisher / bare (medians and minima; target
 <= 1.15), the process CPU ratio (includes zenoh's threads) and the main-thread CPU ratio
@@ -29,6 +33,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from hqm_twin.bus.flow import AckPublisher
 from hqm_twin.bus.session import BusOptions, free_port, open_session
 from hqm_twin.publishers import demand as demand_mod
 from hqm_twin.publishers.network import build_network
@@ -59,27 +64,44 @@ def bare(sc: Scenario) -> dict[str, float]:
     return {"wall": time.perf_counter() - t0, "cpu": cpu, "main": cpu}
 
 
-def published(sc: Scenario, placement: str) -> tuple[dict[str, float], dict[str, Any]]:
+def published(
+    sc: Scenario, placement: str, plain: bool = False
+) -> tuple[dict[str, float], dict[str, Any]]:
     ep = f"tcp/127.0.0.1:{free_port()}"
     with open_session(BusOptions(listen=(ep,))) as a, open_session(BusOptions(connect=(ep,))) as b:
         got = 0
         done = threading.Event()
+        sub_session = a if placement == "same-session" else b
+        # an acknowledging consumer, as ``hqm twin`` is (bus/flow.py): the publisher is
+        # credit-paced by it and starts as soon as it is heard; --plain: a bare subscriber
+        # (the publisher then waits up to 1 s for an ack that never comes, and runs unpaced)
+        ack = None if plain else AckPublisher(sub_session, "bench")
 
         def on_obs(_sample: object) -> None:
             nonlocal got
             got += 1
+            if ack is not None:
+                ack.processed = got
             if got == sc.steps:
                 done.set()
 
-        sub_session = a if placement == "same-session" else b
         sub = sub_session.declare_subscriber(key_of(sc.section, "obs"), on_obs)
         t0, c0, m0 = time.perf_counter(), time.process_time(), time.thread_time()
-        s = publish(a, sc, progress=False, control=True, wait_subscribers_s=10)
+        s = publish(
+            a,
+            sc,
+            progress=False,
+            control=True,
+            wait_subscribers_s=10,
+            expect_consumers=None if plain else 1,
+        )
         main_cpu = time.thread_time() - m0
         if not done.wait(30):
             raise RuntimeError(f"subscriber got {got} of {sc.steps} obs")
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         sub.undeclare()
+        if ack is not None:
+            ack.close()
     s["received"] = got
     return {"wall": wall, "cpu": cpu, "main": main_cpu}, s
 
@@ -90,6 +112,11 @@ def main() -> int:
     p.add_argument("--duration", type=float, default=None, help="simulated s (default: file)")
     p.add_argument("--repeat", type=int, default=3, help="interleaved runs per side")
     p.add_argument("--placement", choices=[*PLACEMENTS, "both"], default="both")
+    p.add_argument(
+        "--plain",
+        action="store_true",
+        help="a subscriber that does not acknowledge (the measurement before issue 14)",
+    )
     args = p.parse_args()
     sc = load_scenario(args.scenario).with_overrides(duration_s=args.duration)
     placements = PLACEMENTS if args.placement == "both" else (args.placement,)
@@ -100,7 +127,7 @@ def main() -> int:
     for _ in range(max(1, args.repeat)):
         runs["bare"].append(bare(sc))
         for pl in placements:
-            r, summary = published(sc, pl)
+            r, summary = published(sc, pl, args.plain)
             runs[pl].append(r)
 
     def med(side: str, key: str) -> float:
@@ -126,6 +153,7 @@ def main() -> int:
     print(
         f"obs sent {summary['messages']['obs']}, received {summary['received']}, "
         f"collisions {summary['collisions']}, teleports {summary['teleports']}, "
+        f"credit-paced {summary['flow']['paced']}, "
         f"simulated speed-up {sc.steps * sc.dt_s / med(placements[-1], 'wall'):.0f}x real time"
     )
     return 0
