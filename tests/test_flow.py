@@ -11,9 +11,11 @@ import re
 import signal
 import subprocess
 import sys
+import threading
 
 import pytest
 from hqm_twin.bus import session as bus
+from hqm_twin.bus.flow import AckPublisher, CreditGate
 
 HQM = [sys.executable, "-m", "hqm_twin.cli"]
 SECTIONS, STEPS = 200, 40  # 8,000 obs
@@ -78,3 +80,25 @@ def test_unpaced_overload_is_counted_not_silent(window: int) -> None:
     assert dropped > 0, twin_out  # the inbox of 300 cannot hold an 8,000-obs burst
     assert accepted + dropped == SECTIONS * STEPS, twin_out
     assert twin_rc == 1 and "samples dropped" in twin_out
+
+
+def test_wait_consumers_expect_waits_for_that_many_and_no_more() -> None:
+    """``expect``: the gate waits until that many consumers acknowledged — the second
+    comes 0.3 s after the first and is still counted — and ``expect=0`` does not wait."""
+    ep = f"tcp/127.0.0.1:{bus.free_port()}"
+    with (
+        bus.open_session(bus.BusOptions(listen=(ep,))) as s_cons,
+        bus.open_session(bus.BusOptions(connect=(ep,))) as s_pub,
+    ):
+        gate = CreditGate(s_pub, window=8)
+        assert gate.wait_consumers(5.0, expect=0) == 0  # nobody yet, and no wait for one
+        acks = [AckPublisher(s_cons, "twin")]
+        late = threading.Timer(0.3, lambda: acks.append(AckPublisher(s_cons, "recorder")))
+        late.start()
+        try:
+            assert gate.wait_consumers(10.0, expect=2) == 2
+        finally:
+            late.join()
+            for a in acks:
+                a.close()
+            gate.close()

@@ -78,6 +78,29 @@ def test_summary_has_every_field_with_sane_values(short_run) -> None:
     assert flow["consumers_lost"] == flow["consumer_dropped"] == flow["outstanding"] == 0
     assert on_disk["recorder"]["overflow"] == 0 and on_disk["twin"]["dropped"] == 0
     assert on_disk["checks"]["nothing_dropped"] is True
+    # the timeline: SUMO starts before the barrier and the consumers' acks (it overlaps
+    # the roles coming up), the first put waits for both consumers, phases in order
+    tl = on_disk["timeline_s"]
+    order = [
+        "start",
+        "session",
+        "publisher_spawned",
+        "publisher.publish",
+        "publisher.sumo_started",
+        "publisher.barrier",
+        "publisher.consumers",
+        "publisher.last_put",
+        "publisher.drained",
+        "publisher_done",
+        "recorded",
+        "stopped",
+        "read_back",
+        "summarized",
+    ]
+    assert set(order) | {"roles_up"} == set(tl), tl
+    assert [tl[k] for k in order] == sorted(tl[k] for k in order), tl
+    assert tl["roles_up"] <= tl["publisher.barrier"], tl
+    assert "timeline" not in on_disk["publisher"]  # moved into timeline_s
     assert on_disk["publisher"]["collisions"] == 0 and on_disk["publisher"]["teleports"] == 0
 
 

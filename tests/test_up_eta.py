@@ -6,13 +6,15 @@
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import replace
 
+import libsumo
 import numpy as np
 import pytest
 from core_data import hqm_series
 from hqm_twin.publishers.scenario import load_scenario
-from hqm_twin.publishers.testbed import UP_BIN_S, Testbed
+from hqm_twin.publishers.testbed import UP_BIN_S, UP_MIN_SPEED_MS, Testbed
 from hqm_twin.twin import forecast as fc
 from hqm_twin.twin.core import TwinConfig, TwinCore
 from hqm_twin.twin.messages import (
@@ -116,6 +118,36 @@ def test_testbed_announces_the_arrivals_that_then_come() -> None:
     assert np.corrcoef(said_a, came_a)[0, 1] > 0.8
     assert any(sum(o.up_eta_b) > 0 for o in obs)  # platoons are seen on the approach too
     assert decode(obs[150].encode()) == obs[150]
+
+
+def _up_eta_reference(tb: Testbed, v_free_ms: float) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """The roadside unit as first written (one lookup per call, ``max``): the reference the
+    bound-call version in the testbed must match bin for bin."""
+    k = min(MAX_UP_BINS, math.floor(tb._up_reach_m / max(v_free_ms, 1e-9) / UP_BIN_S))
+    ca, cb = [0] * k, [0] * k
+    for e in tb._up_edges:
+        for vid in libsumo.edge.getLastStepVehicleIDs(e):
+            d = libsumo.vehicle.getDrivingDistance(vid, "sec", 0.0)
+            if not (d >= 0.0 and math.isfinite(d)):
+                continue
+            j = math.floor(d / max(libsumo.vehicle.getSpeed(vid), UP_MIN_SPEED_MS) / UP_BIN_S)
+            if j < k:
+                (cb if vid[0] == "p" else ca)[j] += 1
+    return tuple(ca), tuple(cb)
+
+
+def test_testbed_up_eta_is_the_reference_bin_for_bin() -> None:
+    """Every step of a hard-platoon run: the obs' up_eta_* equal the plain per-vehicle
+    computation on the same SUMO state, and some bins are full (it is not all zeros)."""
+    sc = load_scenario("stationary").with_overrides(duration_s=150)
+    seen = 0
+    with Testbed(sc) as tb:
+        for _ in range(sc.steps):
+            o = tb.step()
+            ref = _up_eta_reference(tb, sc.speed_kmh(o.t * sc.dt_s) / 3.6)
+            assert (o.up_eta_a, o.up_eta_b) == ref, o.t
+            seen += sum(ref[0]) + sum(ref[1])
+    assert seen > 1000
 
 
 # --------------------------------------------------------------------------- the forecast
