@@ -37,14 +37,15 @@ from hqm_twin.bus.flow import DEFAULT_WINDOW
 from hqm_twin.bus.twin_service import TwinService, add_trainer_args
 from hqm_twin.publishers import sumo_files
 from hqm_twin.publishers.scenario import add_scenario_args, load_scenario
+from hqm_twin.recorder import mcap_format
 from hqm_twin.recorder.service import Recorder
 from hqm_twin.recorder.writer import versions
 from hqm_twin.replay.reader import open_recording
 from hqm_twin.replay.summary import dumps, summarize
 from hqm_twin.twin.config_file import load_trainer_config
-from hqm_twin.twin.core import TwinConfig
+from hqm_twin.twin.core import TwinConfig, TwinCore
 from hqm_twin.twin.errors import HqmError
-from hqm_twin.twin.messages import key_of
+from hqm_twin.twin.messages import Obs, key_of
 from hqm_twin.twin.outputs import check_output, replacing_dir
 from hqm_twin.twin.trainer import TrainerConfig
 from hqm_twin.viewer.view import LiveFeed, LiveView
@@ -205,6 +206,46 @@ class RunProgress:
             self._sub.undeclare()
 
 
+WARM_STEPS = 40  # obs through a throwaway twin: every compiled kernel the twin reaches
+
+
+def _warm_up(cfg: TwinConfig, section: str) -> threading.Thread:
+    """Load the twin's compiled kernels (numba's cache, ~0.6 s of CPU at the first obs) and
+    the read-back's (:func:`mcap_format.warm_up`) in a thread of this process while the
+    publisher imports and starts SUMO, so that neither the live twin's first obs nor the
+    read-back for summary.json pays it after the publisher's first put. A throwaway
+    :class:`TwinCore` on made-up obs of another run id: the kernels are pure, nothing of it
+    reaches the bus or the live twin's state."""
+
+    def warm() -> None:
+        core = TwinCore(cfg)
+        key = key_of(section, "obs")
+        for t in range(WARM_STEPS):
+            o = Obs(
+                run_id="hqm-run-warm-up",
+                section=section,
+                seq=t,
+                t=t,
+                dt_s=1.0,
+                a=1 + t % 3,
+                b=5 * (t % 7 == 0),
+                m=10 + t % 5,
+                n=t % 4,
+                l=5,
+                v_free_kmh=100.0,
+                L_m=1000.0,
+                up_eta_bin_s=5.0,
+                up_eta_a=(1, 0, 2, 1),
+                up_eta_b=(0, 5, 0, 0),
+            )
+            core.handle(key, o.encode())
+        mcap_format.warm_up()
+
+    th = threading.Thread(target=warm, name="hqm-warm-up", daemon=True)
+    th.start()
+    return th
+
+
 def _bus_flags(o: bus.BusOptions) -> list[str]:
     """The command-line flags of a role that connects as ``o`` says."""
     out = ["--mode", o.mode]
@@ -351,6 +392,7 @@ def _run(
                 print(f"hqm run: viewer {viewer.where}", flush=True)
         ready = s_rec.declare_subscriber(ready_key, lambda _s: None)  # last: the barrier
         marks["roles_up"] = time.monotonic()
+        warm = _warm_up(twin_cfg, section)  # while the publisher starts SUMO
         if opts.progress:
             bar = RunProgress(s_rec, section, steps, scen.dt_s)
         obs_key = key_of(section, "obs")
@@ -365,6 +407,7 @@ def _run(
             if bar is not None:
                 bar.update(recorder.counts().get(obs_key, 0))
         marks["publisher_done"] = time.monotonic()
+        warm.join()  # long done (it takes well under a second)
         ready.undeclare()
         if not pub_json.exists():
             tail = " ".join((tmp / "publisher.err").read_text()[-2000:].split())

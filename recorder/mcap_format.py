@@ -730,6 +730,12 @@ def _record_table(buf: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, 
     return ops[:k], bodies[:k], ends[:k], True
 
 
+def warm_up() -> None:
+    """Load the compiled summary walk from numba's cache now (a few tenths of a second of
+    CPU at its first call): ``hqm run`` does it while SUMO starts, not at its read-back."""
+    _record_table(np.empty(0, np.uint8))
+
+
 def records_at(f: BinaryIO, offsets: list[int], size: int) -> Iterator[Any]:
     """The records (metadata, attachments) at these file offsets."""
     for off in offsets:
