@@ -87,14 +87,9 @@ def published(
 
         sub = sub_session.declare_subscriber(key_of(sc.section, "obs"), on_obs)
         t0, c0, m0 = time.perf_counter(), time.process_time(), time.thread_time()
-        s = publish(
-            a,
-            sc,
-            progress=False,
-            control=True,
-            wait_subscribers_s=10,
-            expect_consumers=None if plain else 1,
-        )
+        # (--plain passes nothing new: the same call runs against an older publisher)
+        more: dict[str, Any] = {} if plain else {"expect_consumers": 1}
+        s = publish(a, sc, progress=False, control=True, wait_subscribers_s=10, **more)
         main_cpu = time.thread_time() - m0
         if not done.wait(30):
             raise RuntimeError(f"subscriber got {got} of {sc.steps} obs")

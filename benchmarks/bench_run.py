@@ -11,11 +11,16 @@ ratio paced / unpaced: what the flow control costs the main job.
 The bare side builds the same net and routes and only calls ``simulationStep`` (see
 bench_publisher.py); the run side is the whole main job (publisher + twin + recorder + .rrd
 viewer, every message through zenoh, summary.json from the read-back recording).
+
+Besides wall time it prints CPU seconds, which a shared machine disturbs far less: the bare
+side's, and the run's publisher subprocess (SUMO, counting, encoding, puts: the critical
+path) and this process (twin, recorder, viewer, read-back) apart, from ``getrusage``.
 """
 
 from __future__ import annotations
 
 import argparse
+import resource
 import statistics
 import sys
 import tempfile
@@ -30,6 +35,11 @@ from hqm_twin.publishers.scenario import load_scenario
 from hqm_twin.run import RunOptions, run
 
 
+def _cpu(who: int) -> float:
+    r = resource.getrusage(who)
+    return r.ru_utime + r.ru_stime
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--scenario", default="stationary")
@@ -42,11 +52,17 @@ def main() -> int:
     if a.duration:
         sc = sc.with_overrides(duration_s=a.duration)
     bares: list[float] = []
+    bare_cpu: list[float] = []
+    pub_cpu: list[float] = []
+    main_cpu: list[float] = []
     runs: dict[int, list[float]] = {DEFAULT_WINDOW: [], 0: []}
     windows = (DEFAULT_WINDOW, 0) if a.unpaced else (DEFAULT_WINDOW,)
     for i in range(a.repeat):
-        bares.append(bare(sc)["wall"])
+        b0 = bare(sc)
+        bares.append(b0["wall"])
+        bare_cpu.append(b0["cpu"])
         for w in windows if i % 2 == 0 else windows[::-1]:  # alternate the order
+            c0, k0 = _cpu(resource.RUSAGE_SELF), _cpu(resource.RUSAGE_CHILDREN)
             with tempfile.TemporaryDirectory() as d:
                 s = run(
                     RunOptions(
@@ -60,6 +76,9 @@ def main() -> int:
                     )
                 )
             runs[w].append(s["wall_s"])
+            if w == DEFAULT_WINDOW:
+                main_cpu.append(_cpu(resource.RUSAGE_SELF) - c0)
+                pub_cpu.append(_cpu(resource.RUSAGE_CHILDREN) - k0)
             assert all(s["checks"].values()), s["checks"]
             assert s["publisher"]["flow"]["paced"] == (w > 0), s["publisher"]["flow"]
     b, r = statistics.median(bares), statistics.median(runs[DEFAULT_WINDOW])
@@ -67,6 +86,16 @@ def main() -> int:
     print(f"bare libsumo stepping : {b:8.2f} s")
     print(f"hqm run (whole job)   : {r:8.2f} s   (credit-paced, window {DEFAULT_WINDOW})")
     print(f"ratio run / bare      : {r / b:8.3f}   (target <= 1.3)")
+    print(
+        f"walls bare {', '.join(f'{x:.2f}' for x in bares)}; "
+        f"run {', '.join(f'{x:.2f}' for x in runs[DEFAULT_WINDOW])}; "
+        f"best/best {min(runs[DEFAULT_WINDOW]) / min(bares):.3f}"
+    )
+    bc, pc, mc = (statistics.median(x) for x in (bare_cpu, pub_cpu, main_cpu))
+    print(
+        f"cpu s: bare {bc:.2f}; run: publisher {pc:.2f} (ratio {pc / bc:.3f}), "
+        f"this process (twin, recorder, viewer, read-back) {mc:.2f}"
+    )
     if a.unpaced:
         u = statistics.median(runs[0])
         print(f"hqm run, unpaced      : {u:8.2f} s   (--flow-window 0)")
