@@ -37,14 +37,15 @@ from hqm_twin.bus.flow import DEFAULT_WINDOW
 from hqm_twin.bus.twin_service import TwinService, add_trainer_args
 from hqm_twin.publishers import sumo_files
 from hqm_twin.publishers.scenario import add_scenario_args, load_scenario
+from hqm_twin.recorder import mcap_format
 from hqm_twin.recorder.service import Recorder
 from hqm_twin.recorder.writer import versions
 from hqm_twin.replay.reader import open_recording
 from hqm_twin.replay.summary import dumps, summarize
 from hqm_twin.twin.config_file import load_trainer_config
-from hqm_twin.twin.core import TwinConfig
+from hqm_twin.twin.core import TwinConfig, TwinCore
 from hqm_twin.twin.errors import HqmError
-from hqm_twin.twin.messages import key_of
+from hqm_twin.twin.messages import Obs, key_of
 from hqm_twin.twin.outputs import check_output, replacing_dir
 from hqm_twin.twin.trainer import TrainerConfig
 from hqm_twin.viewer.view import LiveFeed, LiveView
@@ -205,6 +206,46 @@ class RunProgress:
             self._sub.undeclare()
 
 
+WARM_STEPS = 40  # obs through a throwaway twin: every compiled kernel the twin reaches
+
+
+def _warm_up(cfg: TwinConfig, section: str) -> threading.Thread:
+    """Load the twin's compiled kernels (numba's cache, ~0.6 s of CPU at the first obs) and
+    the read-back's (:func:`mcap_format.warm_up`) in a thread of this process while the
+    publisher imports and starts SUMO, so that neither the live twin's first obs nor the
+    read-back for summary.json pays it after the publisher's first put. A throwaway
+    :class:`TwinCore` on made-up obs of another run id: the kernels are pure, nothing of it
+    reaches the bus or the live twin's state."""
+
+    def warm() -> None:
+        core = TwinCore(cfg)
+        key = key_of(section, "obs")
+        for t in range(WARM_STEPS):
+            o = Obs(
+                run_id="hqm-run-warm-up",
+                section=section,
+                seq=t,
+                t=t,
+                dt_s=1.0,
+                a=1 + t % 3,
+                b=5 * (t % 7 == 0),
+                m=10 + t % 5,
+                n=t % 4,
+                l=5,
+                v_free_kmh=100.0,
+                L_m=1000.0,
+                up_eta_bin_s=5.0,
+                up_eta_a=(1, 0, 2, 1),
+                up_eta_b=(0, 5, 0, 0),
+            )
+            core.handle(key, o.encode())
+        mcap_format.warm_up()
+
+    th = threading.Thread(target=warm, name="hqm-warm-up", daemon=True)
+    th.start()
+    return th
+
+
 def _bus_flags(o: bus.BusOptions) -> list[str]:
     """The command-line flags of a role that connects as ``o`` says."""
     out = ["--mode", o.mode]
@@ -300,7 +341,9 @@ def _run(
     # recorder, twin and viewer share one session: the publisher (a subprocess, so that SUMO
     # does not share a GIL with the twin) connects to it and, on that one link, learns every
     # subscriber before its first step
+    marks: dict[str, float] = {"start": t_start}  # the summary's timeline
     s_rec = bus.open_session(listen)
+    marks["session"] = time.monotonic()
     viewer: LiveRerun | None = None
     pub_proc: subprocess.Popen[bytes] | None = None
     tmp = Path(tempfile.mkdtemp(prefix="hqm-run-"))
@@ -323,6 +366,8 @@ def _run(
             "--summary-json", str(pub_json), "--no-summary",
             *(["--realtime", repr(opts.realtime)] if opts.realtime else []),
             "--flow-window", str(opts.flow_window),
+            # the twin and the recorder below acknowledge (bus/flow.py)
+            *(["--expect-consumers", "2"] if opts.flow_window > 0 else []),
             *([] if opts.close_loop else ["--no-control"]),
             "--no-progress",  # the run shows its own
             "--sumo-dir", str(work),
@@ -332,6 +377,7 @@ def _run(
         ]  # fmt: skip
         # started first: it imports and starts SUMO while the roles here come up
         pub_proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err)
+        marks["publisher_spawned"] = time.monotonic()
         recorder = Recorder(
             s_rec,
             mcap_path,
@@ -345,10 +391,14 @@ def _run(
             if opts.viewer and opts.progress:
                 print(f"hqm run: viewer {viewer.where}", flush=True)
         ready = s_rec.declare_subscriber(ready_key, lambda _s: None)  # last: the barrier
+        marks["roles_up"] = time.monotonic()
+        warm = _warm_up(twin_cfg, section)  # while the publisher starts SUMO
         if opts.progress:
             bar = RunProgress(s_rec, section, steps, scen.dt_s)
         obs_key = key_of(section, "obs")
-        while pub_proc.poll() is None:
+        # until the publisher's summary is there (written just before it closes its
+        # session and exits: the rest of its exit overlaps what follows) or it exited
+        while pub_proc.poll() is None and not pub_json.exists():
             if stop_event is not None and stop_event.wait(0.05):
                 pub_proc.send_signal(signal.SIGINT)
                 pub_proc.wait()
@@ -356,6 +406,8 @@ def _run(
                 time.sleep(0.05)
             if bar is not None:
                 bar.update(recorder.counts().get(obs_key, 0))
+        marks["publisher_done"] = time.monotonic()
+        warm.join()  # long done (it takes well under a second)
         ready.undeclare()
         if not pub_json.exists():
             tail = " ".join((tmp / "publisher.err").read_text()[-2000:].split())
@@ -364,6 +416,7 @@ def _run(
         n_obs = int(pub_summary.get("steps", steps))
         keys = {key_of(section, k): n_obs for k in ("obs", "pred", "params", "policy")}
         complete = recorder.wait_for(keys, timeout=60.0)
+        marks["recorded"] = time.monotonic()
         for name in ATTACHED:  # written by the publisher: in the recording too
             if (work / name).is_file():
                 recorder.writer.add_attachment(f"sumo/{name}", (work / name).read_bytes())
@@ -377,10 +430,17 @@ def _run(
                 viewer.close()
             viewer = None
         rec_summary = recorder.stop()
+        marks["stopped"] = time.monotonic()
     finally:
         if pub_proc is not None and pub_proc.poll() is None:
-            pub_proc.kill()
-            pub_proc.wait()
+            try:  # it wrote its summary and is closing: let it (bounded)
+                if pub_json.exists():
+                    pub_proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                pass
+            if pub_proc.poll() is None:
+                pub_proc.kill()
+                pub_proc.wait()
         if bar is not None:
             bar.close()
         err.close()
@@ -391,8 +451,17 @@ def _run(
 
     rec = open_recording(mcap_path)
     msgs = [(m.kind or "", m.data) for m in rec.messages()]
+    marks["read_back"] = time.monotonic()
     summary = summarize(msgs, scenario=scen.name, duration_s=scen.duration_s, seed=scen.seed)
+    marks["summarized"] = time.monotonic()
     summary["wall_s"] = time.monotonic() - t_start
+    # each phase's end, s since the run started; publisher.* from its own summary (the same
+    # machine clock)
+    pub_marks = {f"publisher.{k}": v for k, v in (pub_summary.pop("timeline", None) or {}).items()}
+    summary["timeline_s"] = {
+        k: round(v - t_start, 3)
+        for k, v in sorted({**marks, **pub_marks}.items(), key=lambda kv: kv[1])
+    }
     summary["run_id"] = run_id
     summary["steps"] = n_obs
     summary["complete"] = complete
