@@ -3,9 +3,19 @@
 from __future__ import annotations
 
 import math
+from collections import deque
 
+import numpy as np
 import pytest
-from hqm_twin.twin.policy import decide, delta_star, string_passing_s
+from hqm_twin.twin.policy import (
+    THETA_WINDOW_S,
+    ThetaWindow,
+    decide,
+    decide_with,
+    delta_star,
+    string_passing_s,
+    theta_change,
+)
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -85,3 +95,33 @@ def test_decision_keeps_zero_when_unsure_and_says_why() -> None:
     # sure: the closed form is applied
     d = decide(big, STEADY, 300.0, 10, 100.0)
     assert d.sure and d.applied_s == d.closed_form_s == big.delta_star_s and d.reason == ""
+
+
+@pytest.mark.parametrize("dt_s", [1.0, 0.5, 7.0])
+def test_theta_window_is_the_full_pass_bit_for_bit(dt_s: float) -> None:
+    """The sliding extremes give the per-step pass over the window's entries exactly (the
+    same span, the same change, the same decision), with ties, plateaus, jumps in t (gaps)
+    and a restore of the window half-way."""
+    rng = np.random.default_rng(5)
+    w = ThetaWindow()
+    ref: deque[tuple[int, float, float]] = deque()
+    t = 0
+    hp = delta_star(10, 3.0, 4000.0, 1270.0)
+    for i in range(3000):
+        t += 1 if rng.random() < 0.9 else int(rng.integers(2, 90))
+        # coarse values: many exact ties; runs up, down and flat
+        f = float(3000 + 10 * int(rng.integers(0, 40)) * (1 if i % 500 < 250 else -1) + i)
+        g = float(np.round(2.0 + rng.random(), 2))
+        ref.append((t, f, g))
+        while len(ref) > 1 and (t - ref[1][0]) * dt_s >= THETA_WINDOW_S:
+            ref.popleft()
+        span_ref = (t - ref[0][0]) * dt_s
+        hist = [(a, b) for _, a, b in ref]
+        span, change = w.push(t, f, g, dt_s)
+        assert span == span_ref
+        assert change == theta_change(hist)
+        assert decide_with(hp, change, span, 10, 100.0) == decide(hp, hist, span, 10, 100.0)
+        assert list(w) == list(ref)
+        if i == 1700:  # a restore: the window rebuilt from its entries
+            w = ThetaWindow()
+            w.extend(ref)

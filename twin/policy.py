@@ -8,6 +8,8 @@ converted to seconds. When F ≤ b no finite headway clears the bottleneck: the 
 
 from __future__ import annotations
 
+from collections import deque
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 
 
@@ -97,6 +99,73 @@ def theta_change(history: list[tuple[float, float]]) -> float:
     return max(df, dg)
 
 
+class ThetaWindow:
+    """(t, F, γ) of a section's last :data:`THETA_WINDOW_S` (what its decisions read), with
+    the window's extremes of F and γ kept as it slides (four monotone deques), so that
+    :meth:`push` gives :func:`theta_change` of the window bit for bit (the same max and min
+    values) in O(1) amortised instead of a pass over the ~600 entries per step."""
+
+    __slots__ = ("_fmax", "_fmin", "_gmax", "_gmin", "hist")
+
+    def __init__(self) -> None:
+        self.hist: deque[tuple[int, float, float]] = deque()
+        self._fmax: deque[tuple[int, float]] = deque()
+        self._fmin: deque[tuple[int, float]] = deque()
+        self._gmax: deque[tuple[int, float]] = deque()
+        self._gmin: deque[tuple[int, float]] = deque()
+
+    def __len__(self) -> int:
+        return len(self.hist)
+
+    def __iter__(self) -> Iterator[tuple[int, float, float]]:
+        return iter(self.hist)
+
+    def _add(self, t: int, f: float, g: float) -> None:
+        self.hist.append((t, f, g))
+        q = self._fmax
+        while q and q[-1][1] <= f:
+            q.pop()
+        q.append((t, f))
+        q = self._fmin
+        while q and q[-1][1] >= f:
+            q.pop()
+        q.append((t, f))
+        q = self._gmax
+        while q and q[-1][1] <= g:
+            q.pop()
+        q.append((t, g))
+        q = self._gmin
+        while q and q[-1][1] >= g:
+            q.pop()
+        q.append((t, g))
+
+    def extend(self, entries: Iterable[tuple[int, float, float]]) -> None:
+        """Append entries as they are (a restored snapshot's window, oldest first)."""
+        for t, f, g in entries:
+            self._add(t, f, g)
+
+    def push(self, t: int, f: float, g: float, dt_s: float) -> tuple[float, float]:
+        """Add the step at t, drop what fell out of the window (the oldest kept is the last
+        one at least a window old); returns (the span it covers [s], theta_change)."""
+        self._add(t, f, g)
+        h = self.hist
+        while len(h) > 1 and (t - h[1][0]) * dt_s >= THETA_WINDOW_S:
+            h.popleft()
+        t0 = h[0][0]
+        fmax, fmin, gmax, gmin = self._fmax, self._fmin, self._gmax, self._gmin
+        while fmax[0][0] < t0:
+            fmax.popleft()
+        while fmin[0][0] < t0:
+            fmin.popleft()
+        while gmax[0][0] < t0:
+            gmax.popleft()
+        while gmin[0][0] < t0:
+            gmin.popleft()
+        df = max(self._fmax[0][1] - f, f - self._fmin[0][1]) / f
+        dg = max(self._gmax[0][1] - g, g - self._gmin[0][1]) / g
+        return (t - t0) * dt_s, max(df, dg)
+
+
 def decide(
     hp: HeadwayPolicy,
     history: list[tuple[float, float]],
@@ -108,8 +177,19 @@ def decide(
 
     ``history``: (F, γ) of the steps in the last :data:`THETA_WINDOW_S` (oldest first, the
     current one last); ``history_s``: the simulated time it covers."""
+    return decide_with(hp, theta_change(history) if history else None, history_s, l, v_free_kmh)
+
+
+def decide_with(
+    hp: HeadwayPolicy,
+    change: float | None,
+    history_s: float,
+    l: int,
+    v_free_kmh: float,
+) -> Decision:
+    """:func:`decide` from the window's :func:`theta_change` (None: no history), as
+    :meth:`ThetaWindow.push` gives it."""
     passing = string_passing_s(l, v_free_kmh)
-    change = theta_change(history) if history else None
     if not hp.finite:
         return Decision(0.0, None, UNSURE_NO_SPARE, hp.reason, change, passing)
     assert hp.delta_star_s is not None
