@@ -48,7 +48,7 @@ from hqm_twin.bus import session as bus
 from hqm_twin.bus.flow import AckPublisher
 from hqm_twin.bus.shards import TRACKED, ShardRouter, member_key, shard_prefix
 from hqm_twin.twin.config_file import load_trainer_config
-from hqm_twin.twin.core import TwinConfig, TwinCore, drive, drive_batches
+from hqm_twin.twin.core import SNAPSHOT_PHASES, TwinConfig, TwinCore, drive, drive_batches
 from hqm_twin.twin.errors import HqmError, UsageError
 from hqm_twin.twin.messages import (
     SECTION_RE,
@@ -580,6 +580,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="a state snapshot per section every S simulated seconds (0: none)",
     )
     parser.add_argument(
+        "--snapshot-phase",
+        choices=SNAPSHOT_PHASES,
+        default=TwinConfig.snapshot_phase,
+        help="section (default): each section at its own phase of the period, spread over it; "
+        "boundary: every section on the period's boundary at once (the older twins')",
+    )
+    parser.add_argument(
         "--max-sections",
         type=int,
         default=TwinConfig.max_sections,
@@ -634,6 +641,7 @@ def config_from_args(args: argparse.Namespace) -> TwinConfig:
             max_sections=getattr(args, "max_sections", TwinConfig.max_sections),
             idle_rounds=getattr(args, "idle_rounds", TwinConfig.idle_rounds),
             snapshot_s=snap,
+            snapshot_phase=getattr(args, "snapshot_phase", TwinConfig.snapshot_phase),
         )
     except ValueError as e:
         raise UsageError(str(e)) from None

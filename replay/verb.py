@@ -735,6 +735,7 @@ def _config_for(args: argparse.Namespace, rec_path: str) -> TwinConfig:
         max_sections=base.max_sections,
         idle_rounds=base.idle_rounds,
         snapshot_s=base.snapshot_s,
+        snapshot_phase=base.snapshot_phase,
     )
 
 

@@ -5,12 +5,14 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
+import zlib
 from dataclasses import replace
 
 import numpy as np
 import pytest
 from core_data import hqm_series
-from hqm_twin.twin.core import TwinConfig, TwinCore, section_rng
+from hqm_twin.twin.core import PHASE_STEPS, TwinConfig, TwinCore, section_rng
 from hqm_twin.twin.messages import Obs, Params, Policy, Pred, Status, decode, json_schema
 from hqm_twin.twin.trainer import Trainer, TrainerConfig
 from hypothesis import given, settings
@@ -72,8 +74,12 @@ def decoded(out, kind: str):
 
 
 def test_outputs_of_a_clean_stream(clean_out) -> None:
-    states = decoded(clean_out, "state")  # one per snapshot_s = 60 s, not at t = 0
-    assert [s.t for s in states] == list(range(60, N, 60))
+    # one per snapshot_s = 60 s, not at t = 0, at the section's own phase of the period
+    states = decoded(clean_out, "state")
+    off = 60.0 * (zlib.crc32(b"s1") % PHASE_STEPS) / PHASE_STEPS
+    assert 0 < off < 60  # (a phase of 0 would look like the boundary's)
+    assert [s.t for s in states] == [t for t in range(1, N) if 0 <= (t - off) % 60 < 1]
+    assert [s.t for s in states] == [math.ceil(off) + 60 * k for k in range(len(states))]
     assert len(clean_out) == 3 * N + len(states)
     preds, params, pols = (
         decoded(clean_out, "pred"),
@@ -456,3 +462,50 @@ def test_any_mangled_stream_is_handled(ops: list[str]) -> None:
     s0 = preds[0].obs_seq if preds else 0
     assert [p.seq for p in preds] == list(range(s0, s0 + len(preds)))
     assert all(b.obs_seq > a.obs_seq for a, b in itertools.pairwise(preds))
+
+
+# ----------------------------------------------------------------------------- snapshot phase
+
+
+def _states_at(cfg: TwinConfig, n_sections: int, steps: int) -> dict[str, list[int]]:
+    """section -> the t of its snapshots."""
+    core = TwinCore(cfg)
+    at: dict[str, list[int]] = {}
+    for t in range(steps):
+        for i in range(n_sections):
+            sec = f"p{i:04d}"
+            for k, _ in core.handle(key(sec), obs(t, section=sec).encode()):
+                if k.endswith("/state"):
+                    at.setdefault(sec, []).append(t)
+    return at
+
+
+def test_snapshot_phase_spreads_the_states_over_the_period() -> None:
+    """``section`` (the default): 80 sections' states spread over the 10-s period, each
+    section once per period at its own phase; ``boundary`` (every stored config without the
+    key): all 80 at t = 10, 20, as before."""
+    spread = _states_at(TwinConfig(snapshot_s=10.0), 80, 25)
+    per_t: dict[int, int] = {}
+    for sec, ts in spread.items():
+        off = 10.0 * (zlib.crc32(sec.encode()) % PHASE_STEPS) / PHASE_STEPS
+        assert ts == [t for t in range(1, 25) if 0 <= (t - off) % 10 < 1], sec
+        for t in ts:
+            per_t[t] = per_t.get(t, 0) + 1
+    assert len(spread) == 80
+    assert max(per_t.values()) <= 20  # 80 over 10 steps: ~8 per step, never all at once
+    assert len(per_t) >= 20
+    old = _states_at(TwinConfig(snapshot_s=10.0, snapshot_phase="boundary"), 80, 25)
+    assert old == {f"p{i:04d}": [10, 20] for i in range(80)}
+
+
+def test_snapshot_phase_absent_from_a_stored_config_is_the_boundary() -> None:
+    d = TwinConfig(snapshot_phase="boundary").to_dict()
+    assert "snapshot_phase" not in d  # an old config's dict (and digest) unchanged
+    old = TwinConfig.from_dict(d)
+    assert old.snapshot_phase == "boundary"
+    assert old.digest() == TwinConfig(snapshot_phase="boundary").digest()
+    new = TwinConfig()
+    assert new.to_dict()["snapshot_phase"] == "section"
+    assert TwinConfig.from_dict(new.to_dict()) == new and new.digest() != old.digest()
+    with pytest.raises(ValueError, match="snapshot_phase"):
+        TwinConfig(snapshot_phase="random")

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import json
+import zlib
 from dataclasses import replace
 
 import numpy as np
 import pytest
 from hqm_twin.publishers.synthetic import make_corridor
-from hqm_twin.twin.core import TwinConfig, TwinCore
+from hqm_twin.twin.core import PHASE_STEPS, TwinConfig, TwinCore
 from hqm_twin.twin.messages import State, decode, key_of
 from hqm_twin.twin.snapshot import SnapshotError
 from hqm_twin.twin.trainer import TrainerConfig
@@ -56,8 +57,9 @@ def test_resume_from_every_snapshot_is_byte_identical(name: str) -> None:
         s = decode(p)
         assert isinstance(s, State)
         by_section.setdefault(s.section, []).append(s)
-    for sec, ss in by_section.items():  # one per snapshot_s of simulated time
-        periods = [int(s.t * s.dt_s // step) for s in ss]
+    for sec, ss in by_section.items():  # one per snapshot_s of simulated time (its phase)
+        off = step * (zlib.crc32(sec.encode()) % PHASE_STEPS) / PHASE_STEPS
+        periods = [int((s.t * s.dt_s - off) // step) for s in ss]
         assert periods == sorted(set(periods)) and len(ss) >= 2, sec
     n_snap = min(len(v) for v in by_section.values())
     for i in range(n_snap):

@@ -52,7 +52,7 @@ from __future__ import annotations
 import logging
 import math
 import zlib
-from collections import Counter, OrderedDict, deque
+from collections import Counter, OrderedDict
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
@@ -74,12 +74,14 @@ from hqm_twin.twin.messages import (
     key_of,
     parse_key,
 )
-from hqm_twin.twin.policy import THETA_WINDOW_S, decide, delta_star
+from hqm_twin.twin.policy import ThetaWindow, decide_with, delta_star
 from hqm_twin.twin.snapshot import SnapshotError, config_digest, restore_trainer, trainer_fields
 from hqm_twin.twin.trainer import Trainer, TrainerConfig
 
 log = logging.getLogger("hqm.twin")
 DECISIONS = ("guarded", "closed_form")
+SNAPSHOT_PHASES = ("section", "boundary")
+PHASE_STEPS = 4096  # a section's snapshot phase: crc32(name) mod this, in 1/this of a period
 
 
 @dataclass(frozen=True)
@@ -93,6 +95,11 @@ class TwinConfig:
     idle_rounds: int = 3600  # retire a section silent this many rounds (0: never)
     # a ``state`` message per section every snapshot_s of simulated time (0: none)
     snapshot_s: float = 60.0
+    # "section": each section takes its state at its own phase of the period (from a hash of
+    # its name), so N sections spread their snapshots over the period instead of N at once on
+    # its boundary; "boundary": all on the stream period's boundary t = k·snapshot_s (every
+    # config stored without the key, so its recording replays byte for byte)
+    snapshot_phase: str = "section"
     # "guarded": apply Δ* only when sure (twin/policy.decide), publish both (schema 3);
     # "closed_form": the first build's, Δ* as computed. A config without the key (every
     # recording before schema 3) is "closed_form", so it replays byte for byte.
@@ -111,13 +118,17 @@ class TwinConfig:
             x = getattr(self, name)
             if isinstance(x, bool) or not isinstance(x, int) or not lo <= x <= hi:
                 errs.append(f"{name}: expected an integer in [{lo}, {hi}], got {x!r}")
+        if self.snapshot_phase not in SNAPSHOT_PHASES:
+            errs.append(
+                f"snapshot_phase: expected one of {SNAPSHOT_PHASES}, got {self.snapshot_phase!r}"
+            )
         if self.decision not in DECISIONS:
             errs.append(f"decision: expected one of {DECISIONS}, got {self.decision!r}")
         if errs:
             raise ValueError("invalid twin config: " + "; ".join(errs))
 
     def to_dict(self) -> dict[str, Any]:
-        return {
+        d: dict[str, Any] = {
             "trainer": self.trainer.to_dict(),
             "seed": self.seed,
             "close_loop": self.close_loop,
@@ -128,6 +139,11 @@ class TwinConfig:
             "snapshot_s": self.snapshot_s,
             "decision": self.decision,
         }
+        if self.snapshot_phase != "boundary":
+            # left out at "boundary" (its absence's meaning), so that every config stored
+            # before the key keeps its digest and its recordings' snapshots restore
+            d["snapshot_phase"] = self.snapshot_phase
+        return d
 
     @staticmethod
     def from_dict(d: dict[str, Any]) -> TwinConfig:
@@ -135,7 +151,8 @@ class TwinConfig:
         config without ``forecast_method`` was written before it existed: that twin published
         the ``hold_mean`` forecast, and replaying its recording must reproduce it; one without
         ``decision`` applied the closed-form Δ* (``closed_form``). A config stored before
-        snapshots existed has no ``snapshot_s`` (off)."""
+        snapshots existed has no ``snapshot_s`` (off), one stored before snapshot phases no
+        ``snapshot_phase`` (all on the period boundary)."""
         d = dict(d)
         d.setdefault("decision", "closed_form")  # absent = the behaviour before it existed
         trd = dict(d.pop("trainer", {}))
@@ -143,6 +160,7 @@ class TwinConfig:
         trd.setdefault("T_free_band", 0.0)  # absent: T searched in T_min_s..T_max_s only
         tr = TrainerConfig.from_dict(trd)
         d.setdefault("snapshot_s", 0.0)
+        d.setdefault("snapshot_phase", "boundary")
         return TwinConfig(trainer=tr, **d)
 
     def digest(self) -> str:
@@ -165,8 +183,8 @@ class Section:
     snap_k: int = -1  # the snapshot period of the last state (or of the first obs)
     snap_seq: int = 0  # seq of the section's next state message (its own stream)
     last_clock: int = 0  # the core's stream clock (obs accepted) at this section's last obs
-    # (t, F, γ) of the last THETA_WINDOW_S, for the decision (guarded)
-    theta_hist: deque[tuple[int, float, float]] = field(default_factory=deque)
+    # (t, F, γ) of the last THETA_WINDOW_S and its extremes, for the decision (guarded)
+    theta_hist: ThetaWindow = field(default_factory=ThetaWindow)
 
 
 @dataclass(frozen=True)
@@ -481,12 +499,8 @@ class TwinCore:
         extra: dict[str, Any] = {}
         applied = hp.delta_star_s
         if self.cfg.decision == "guarded":
-            h = st.theta_hist
-            h.append((obs.t, th.F_veh_per_h, th.gamma))
-            while len(h) > 1 and (obs.t - h[1][0]) * obs.dt_s >= THETA_WINDOW_S:
-                h.popleft()  # the oldest kept is the last one at least a window old
-            span_s = (obs.t - h[0][0]) * obs.dt_s
-            dec = decide(hp, [(f, g) for _, f, g in h], span_s, obs.l, obs.v_free_kmh)
+            span_s, change = st.theta_hist.push(obs.t, th.F_veh_per_h, th.gamma, obs.dt_s)
+            dec = decide_with(hp, change, span_s, obs.l, obs.v_free_kmh)
             applied = dec.applied_s
             extra = {
                 "applied_s": dec.applied_s,
@@ -517,7 +531,7 @@ class TwinCore:
             ctl = Control(**common, headway_s=min(applied, MAX_HEADWAY_S), source="twin")
             out.append((key_of(obs.section, "control", p), ctl.encode()))
         if self.cfg.snapshot_s > 0:
-            k = self._period(obs.t, obs.dt_s)
+            k = self._period(obs.t, obs.dt_s, obs.section)
             if st.snap_k < 0:
                 st.snap_k = k  # the first obs: no snapshot of a state that holds one step
             elif k > st.snap_k:
@@ -527,8 +541,16 @@ class TwinCore:
         return out
 
     # ------------------------------------------------------------------ snapshots
-    def _period(self, t: int, dt_s: float) -> int:
-        return math.floor(t * dt_s / self.cfg.snapshot_s)
+    def _period(self, t: int, dt_s: float, section: str) -> int:
+        """The snapshot period that holds t (a state goes out at the first obs of each new
+        one). ``boundary``: periods start at t = k·snapshot_s; ``section``: at k·snapshot_s
+        + the section's phase (a fraction of the period from crc32 of its name, the same in
+        every process and replay), numbered from 1 so that t = 0 is in period >= 0."""
+        p = self.cfg.snapshot_s
+        if self.cfg.snapshot_phase == "boundary":
+            return math.floor(t * dt_s / p)
+        off = p * (zlib.crc32(section.encode()) % PHASE_STEPS) / PHASE_STEPS
+        return math.floor((t * dt_s - off) / p) + 1
 
     def write_states_as(self, v: int) -> None:
         """Write ``state`` messages at schema version ``v`` (a recording's own: before 4, the
@@ -613,7 +635,7 @@ class TwinCore:
         st.last_clock = self.clock
         self.tombstones.pop(s.section, None)
         st.snap_seq = s.seq + 1
-        st.snap_k = self._period(s.t, s.dt_s) if self.cfg.snapshot_s > 0 else -1
+        st.snap_k = self._period(s.t, s.dt_s, s.section) if self.cfg.snapshot_s > 0 else -1
         self.sections[s.section] = st
         self.last_t = max(self.last_t, s.t)
         self._event("restored")
