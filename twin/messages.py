@@ -499,6 +499,18 @@ def _names(cls: type) -> tuple[str, ...]:
     return tuple(f.name for f in fields(cls))
 
 
+@functools.cache
+def _layout(cls: type, v: int, bare: bool) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """The fields ``to_dict`` writes (in field order, after v and type) and those it leaves
+    out (which must then be empty), for a message class at version ``v``; ``bare``: a policy
+    without the decision, an obs without the roadside unit."""
+    unknown = set(_unknown_in(v, cls.KIND))  # type: ignore[attr-defined]
+    if bare:
+        unknown |= set(POLICY_V3) if issubclass(cls, Policy) else set(OBS_UP_ETA)
+    names = [n for n in _names(cls) if n != "v"]
+    return tuple(n for n in names if n not in unknown), tuple(n for n in names if n in unknown)
+
+
 @dataclass(frozen=True)
 class Message:
     """Fields shared by every message."""
@@ -515,20 +527,18 @@ class Message:
 
     def to_dict(self) -> dict[str, Any]:
         d: dict[str, Any] = {"v": self.v, "type": self.KIND}
-        unknown = _unknown_in(self.v, self.KIND)
-        if isinstance(self, Policy) and self.applied_s is None:
-            # a policy without the decision (the closed form only) leaves its fields out
-            unknown = unknown | set(POLICY_V3)
-        if isinstance(self, Obs) and self.up_eta_bin_s is None:
-            unknown = unknown | set(OBS_UP_ETA)  # no roadside unit: the fields are left out
-        for name in _names(type(self)):
-            if name == "v":
-                continue
+        cls = type(self)
+        # a policy without the decision (the closed form only) leaves its fields out, and an
+        # obs without a roadside unit the unit's
+        bare = (isinstance(self, Policy) and self.applied_s is None) or (
+            isinstance(self, Obs) and self.up_eta_bin_s is None
+        )
+        emit, left_out = _layout(cls, self.v, bare)
+        for name in left_out:
+            if getattr(self, name):
+                raise ValueError(f"{self.KIND}.{name}: not in schema version {self.v}")
+        for name in emit:
             val = getattr(self, name)
-            if name in unknown:
-                if val:
-                    raise ValueError(f"{self.KIND}.{name}: not in schema version {self.v}")
-                continue
             d[name] = list(val) if isinstance(val, tuple) else val
         return d
 
