@@ -113,6 +113,7 @@ def sections(
     label: str,
     twins: int = 1,
     snapshot_s: float | None = None,
+    snapshot_phase: str | None = None,
 ) -> dict:
     """Twin subprocess(es) on core 1 (then 0, 1 ...); recorder and this publisher on core 0.
 
@@ -126,6 +127,8 @@ def sections(
     recorder = _proc(["record", "--out", str(rec_path), "--listen", ep], 0)
     time.sleep(1.0)
     snap = [] if snapshot_s is None else ["--snapshot-s", repr(snapshot_s)]
+    if snapshot_phase is not None:
+        snap += ["--snapshot-phase", snapshot_phase]
     ncpu = os.cpu_count() or 1
     procs = []
     for k in range(twins):
@@ -219,6 +222,12 @@ def main() -> int:
     p.add_argument("--steps", type=int, default=7200)
     p.add_argument("--twins", type=int, default=1, help="sections: twin processes (key split)")
     p.add_argument("--snapshot-s", type=float, default=None, help="the twins' --snapshot-s")
+    p.add_argument(
+        "--snapshot-phase",
+        default=None,
+        choices=["section", "boundary"],
+        help="the twins' --snapshot-phase (default: theirs, section)",
+    )
     p.add_argument("--json", default=None, help="sections: write the figures to this file")
     p.add_argument("--rate", type=float, default=100.0, help="latency: obs per second")
     p.add_argument(
@@ -232,7 +241,15 @@ def main() -> int:
         latency(a.n or 2000, a.rate)
     elif a.what == "sections":
         n = a.n or 1000
-        r = sections(n, a.duration, 1.0, "rt", twins=a.twins, snapshot_s=a.snapshot_s)
+        r = sections(
+            n,
+            a.duration,
+            1.0,
+            "rt",
+            twins=a.twins,
+            snapshot_s=a.snapshot_s,
+            snapshot_phase=a.snapshot_phase,
+        )
         rss = r["rss_mb"]
         if a.json:
             Path(a.json).write_text(json.dumps(r, default=str))
