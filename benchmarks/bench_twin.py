@@ -94,6 +94,12 @@ def latency(n: int, rate_hz: float) -> None:
     )
 
 
+def cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process so far (/proc/PID/stat)."""
+    f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def _proc(args: list[str], core: int) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "hqm_twin.cli", *args]
     if shutil.which("taskset"):
@@ -162,6 +168,7 @@ def sections(
 
             th = threading.Thread(target=sample_rss, daemon=True)
             th.start()
+            cpu0 = [cpu_s(p.pid) for p in procs]
             t0_ns = time.time_ns()
             summary = publish_corridor(s, corridor, run_id=f"load-{label}", realtime=rate)
             # wait until the recorder file stops growing (the twin has caught up)
@@ -172,6 +179,7 @@ def sections(
                 still = still + 1 if size == last else 0
                 last = size
             stop.set()
+            cpu1 = [cpu_s(p.pid) for p in procs]
         recorder.send_signal(signal.SIGINT)
         recorder.wait(60)
         got = np.zeros(duration, dtype=np.int64)
@@ -191,6 +199,13 @@ def sections(
             "rss_mb": [round(r, 1) for r in rss],
             "rss_mb_per_twin": [[round(r, 1) for r in x] for x in rss_all],
             "twins": twins,
+            # each twin's CPU over the run (its bus work included) per obs it served: the
+            # capacity figure a loaded machine distorts least (10^6 / µs = sections per core)
+            "twin_cpu_s": [round(b - a, 2) for a, b in zip(cpu0, cpu1, strict=True)],
+            "twin_cpu_us_per_obs": [
+                round((b - a) / (n * duration / twins) * 1e6, 1)
+                for a, b in zip(cpu0, cpu1, strict=True)
+            ],
         }
         if rate:
             step_ns = t0_ns + (np.arange(duration) / rate * 1e9).astype(np.int64)
@@ -260,6 +275,12 @@ def main() -> int:
             f"lag step->last pred p50 {r['lag_p50_s']:.3f} s, p99 {r['lag_p99_s']:.3f} s, "
             f"max {r['lag_max_s']:.3f} s; twin RSS first {rss[0] if rss else '?'} MB, "
             f"last {rss[-1] if rss else '?'} MB"
+        )
+        print(
+            "twin CPU per obs served (bus included):",
+            ", ".join(f"{x:.0f} us" for x in r["twin_cpu_us_per_obs"]),
+            "-> sections per core:",
+            ", ".join(f"{1e6 / x:.0f}" for x in r["twin_cpu_us_per_obs"] if x > 0),
         )
         print(
             f"steps answered within 1 s: {100 * r['within_1s']:.1f} %; p99 lag per minute:",

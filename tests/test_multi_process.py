@@ -10,12 +10,14 @@ import signal
 import subprocess
 import sys
 import time
+import zlib
 from pathlib import Path
 
 import pytest
 import zenoh
 from hqm_twin.bus import session as bus
 from hqm_twin.replay.reader import open_recording
+from hqm_twin.twin.core import PHASE_STEPS
 from hqm_twin.twin.messages import decode
 from zenoh_util import Collector
 
@@ -89,9 +91,11 @@ def test_four_process_recording_verifies_with_no_flags(tmp_path: Path) -> None:
     assert json.loads(r.metadata["hqm.twin"]["config"])["trainer"]["rule"] == "paper"
     assert r.metadata["hqm.twin"]["seed"] == "3"
     assert r.topic_counts["hqm/stationary/obs"] == STEPS
-    # the twin's snapshot at t = 60 s (snapshot_s 60, in the announced config) verifies too
+    # the twin's snapshots (snapshot_s 60 at the section's phase, in the announced config)
+    # verify too: one at the phase's first time after t = 0, one per 60 s after it
+    off = 60.0 * (zlib.crc32(b"stationary") % PHASE_STEPS) / PHASE_STEPS
     states = r.topic_counts.get("hqm/stationary/state", 0)
-    assert states == 1
+    assert states == sum(1 for t in range(1, STEPS) if 0 <= (t - off) % 60 < 1) >= 1
     p = subprocess.run(
         [*HQM, "replay", str(out), "--verify"], capture_output=True, text=True, timeout=300
     )

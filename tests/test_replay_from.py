@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+import zlib
 from pathlib import Path
 
 import pytest
@@ -14,7 +15,7 @@ from hqm_twin.publishers.synthetic import make_corridor
 from hqm_twin.recorder.writer import McapRecorder
 from hqm_twin.replay.reader import open_recording
 from hqm_twin.replay.verb import publish, verify, verify_from, what_if_from
-from hqm_twin.twin.core import TwinConfig, TwinCore
+from hqm_twin.twin.core import PHASE_STEPS, TwinConfig, TwinCore
 from hqm_twin.twin.messages import key_of
 from hqm_twin.twin.snapshot import SnapshotError
 from hqm_twin.twin.trainer import TrainerConfig
@@ -57,7 +58,24 @@ def make_recording(
 
 @pytest.fixture(scope="module")
 def rec_path(tmp_path_factory) -> Path:
-    return make_recording(tmp_path_factory.mktemp("from") / "run.mcap", TwinConfig())
+    # every section's snapshot on the period's boundary (t = 60, 120 ...: a twin before
+    # snapshot phases); the default phase is tested below
+    cfg = TwinConfig(snapshot_phase="boundary")
+    return make_recording(tmp_path_factory.mktemp("from") / "run.mcap", cfg)
+
+
+def test_from_T_with_each_section_at_its_own_phase(tmp_path: Path) -> None:
+    """The default phase: each section starts from its own latest snapshot at or before T."""
+    path = make_recording(tmp_path / "phase.mcap", TwinConfig(), steps=400)
+    r = verify_from(path, 300)
+    assert r.identical, r.difference and r.difference.describe()
+    p = r.plan
+    want = {}
+    for sec in ("syn-0000", "syn-0001"):
+        off = 60.0 * (zlib.crc32(sec.encode()) % PHASE_STEPS) / PHASE_STEPS
+        want[sec] = max(t for t in range(1, 301) if 0 <= (t - off) % 60 < 1)
+    assert p is not None and p.snap_t == want
+    assert len(set(want.values())) == 2  # two phases, not one boundary
 
 
 def test_from_T_starts_at_the_snapshot_and_verifies(rec_path: Path) -> None:
@@ -138,7 +156,8 @@ def test_cli_from(rec_path: Path) -> None:
 
 
 def test_what_if_from_T(rec_path: Path, tmp_path: Path) -> None:
-    same, plan = what_if_from(rec_path, tmp_path / "same.mcap", TwinConfig(), 700)
+    cfg = TwinConfig(snapshot_phase="boundary")  # the recording's
+    same, plan = what_if_from(rec_path, tmp_path / "same.mcap", cfg, 700)
     assert plan.snap_t == {"syn-0000": 660, "syn-0001": 660}
     orig = [
         (m.topic, m.data)

@@ -9,6 +9,7 @@ import os
 import signal
 import subprocess
 import sys
+import zlib
 from pathlib import Path
 
 import pytest
@@ -18,7 +19,7 @@ from hqm_twin.bus.twin_service import TwinService
 from hqm_twin.publishers.synthetic import make_corridor
 from hqm_twin.recorder.writer import McapRecorder
 from hqm_twin.replay.reader import open_recording
-from hqm_twin.twin.core import TwinConfig, TwinCore
+from hqm_twin.twin.core import PHASE_STEPS, TwinConfig, TwinCore
 from hqm_twin.twin.messages import key_of
 from zenoh_util import Collector, PacedCorridor, loopback_pair, wait_until
 
@@ -161,6 +162,17 @@ def test_resume_refuses_another_config(tmp_path: Path) -> None:
     assert "another twin config" in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
+def _last_state_t(section: str, steps: int, period: float = 60.0) -> int:
+    """The t of a section's last snapshot in t < steps (at its own phase of the period)."""
+    off = period * (zlib.crc32(section.encode()) % PHASE_STEPS) / PHASE_STEPS
+    return max(t for t in range(1, steps) if 0 <= (t - off) % period < 1)
+
+
+def _all_last(samples, cor, steps: int) -> bool:
+    seen = {(str(k).split("/")[1], json.loads(p)["t"]) for k, p in samples}
+    return all((s.name, _last_state_t(s.name, steps)) in seen for s in cor)
+
+
 def test_a_live_twin_answers_its_latest_snapshots() -> None:
     listen, connect = loopback_pair()
     cor = make_corridor(2, 130, 2)
@@ -172,7 +184,8 @@ def test_a_live_twin_answers_its_latest_snapshots() -> None:
         for t in range(130):
             for s, p in zip(cor, pubs, strict=True):
                 p.put(s.obs(t, "q").encode())
-        assert states.wait(lambda x: len(x) >= 4, 30)  # t = 60 and 120, two sections
+        # two sections, each at least at its phase and 60 s later
+        assert states.wait(lambda x: len(x) >= 4 and _all_last(x, cor, 130), 30)
         got = {
             str(r.ok.key_expr): r.ok.payload.to_bytes()
             for r in b.get("hqm/*/state", timeout=10)
@@ -182,5 +195,6 @@ def test_a_live_twin_answers_its_latest_snapshots() -> None:
         svc.stop()
         states.close()
     last = {k: p for k, p in states.samples}
-    assert got == last and {json.loads(p)["t"] for p in got.values()} == {120}
+    want = {key_of(s.name, "state"): _last_state_t(s.name, 130) for s in cor}
+    assert got == last and {k: json.loads(p)["t"] for k, p in got.items()} == want
     assert [str(r.key_expr) for r in one] == ["hqm/syn-0001/state"]
