@@ -21,7 +21,9 @@ from hqm_twin.twin.messages import key_of
 from zenoh_util import Collector, wait_until
 
 STEPS = 131
-SNAP_T = 120  # the default 60-s snapshots: t = 60 and t = 120
+SNAP_T = 120  # the 60-s snapshots on the period's boundary: t = 60 and t = 120
+# (the race is the same at any phase; the boundary puts the snapshot at a known step)
+CFG = TwinConfig(snapshot_phase="boundary")
 LAG = 2  # obs 121 and 122 reach the recorder before the twin's state of t = 120 (obs 123 after)
 DIED_AFTER = 121  # the dead twin had published the outputs of t = 121, not those of 122
 OUTS = ("pred", "params", "policy", "state")
@@ -30,7 +32,7 @@ OUTS = ("pred", "params", "policy", "state")
 def test_obs_ahead_of_the_snapshot_survive_in_the_resume_cache(tmp_path: Path) -> None:
     cor = make_corridor(1, STEPS, 5)[0]
     obs = [(key_of(cor.name, "obs"), cor.obs(t, "lag-run").encode()) for t in range(STEPS)]
-    ref = TwinCore(TwinConfig())  # the twin that never stopped
+    ref = TwinCore(CFG)  # the twin that never stopped
     outs = [ref.handle(k, p) for k, p in obs]
     assert any(k.endswith("/state") for k, _ in outs[SNAP_T])
     want: dict[tuple[str, int], bytes] = {}
@@ -63,7 +65,7 @@ def test_obs_ahead_of_the_snapshot_survive_in_the_resume_cache(tmp_path: Path) -
         assert wait_until(lambda: rec.received >= len(order), 30), rec.received
 
         cu = BusCatchup(settle_s=0.3)
-        svc = TwinService(s_bus, TwinConfig(), status_interval_s=0.2).start(cu)
+        svc = TwinService(s_bus, CFG, status_interval_s=0.2).start(cu)
         try:
             assert wait_until(lambda: cu.report.reads >= 2, 30)  # restored, cache re-read
             for k, p in live:
@@ -95,7 +97,7 @@ def _t(payload: bytes) -> int:
 
 def test_the_cache_keeps_what_follows_a_late_snapshot_and_drops_what_precedes_it() -> None:
     cor = make_corridor(1, 125, 5)[0]
-    core = TwinCore(TwinConfig())
+    core = TwinCore(CFG)
     cache = ResumeCache()
     state = b""
     held: list[tuple[str, bytes]] = []  # the lagging twin's outputs from t = 120 on
