@@ -6,6 +6,7 @@ import itertools
 import json
 import subprocess
 import sys
+import zlib
 from dataclasses import replace
 from pathlib import Path
 
@@ -15,6 +16,7 @@ from hqm_twin.bus import session as bus
 from hqm_twin.replay.reader import open_recording
 from hqm_twin.replay.verb import verify
 from hqm_twin.run import RunOptions, run
+from hqm_twin.twin.core import PHASE_STEPS
 from hqm_twin.twin.messages import decode
 from hqm_twin.twin.trainer import TrainerConfig
 
@@ -106,7 +108,10 @@ def test_live_recording_replays_identically(short_run) -> None:
     out, _ = short_run
     r = verify(out / "run.mcap")
     assert r.identical, r.difference and r.difference.describe()
-    states = (DURATION - 1) // 60  # hqm run snapshots every 60 s (t = 60, 120, ...)
+    # hqm run snapshots every 60 s, at the section's own phase of the period
+    off = 60.0 * (zlib.crc32(b"stationary") % PHASE_STEPS) / PHASE_STEPS
+    states = sum(1 for t in range(1, DURATION) if 0 <= (t - off) % 60 < 1)
+    assert states >= 1
     assert r.compared == 3 * DURATION + states
     assert sum(n for k, n in r.recorded.items() if k.endswith("/state")) == states
 
