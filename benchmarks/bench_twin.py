@@ -181,7 +181,7 @@ def sections(
             stop.set()
             cpu1 = [cpu_s(p.pid) for p in procs]
         recorder.send_signal(signal.SIGINT)
-        recorder.wait(60)
+        recorder.wait(600)  # at 5,000+ sections its backlog of states takes > 60 s
         got = np.zeros(duration, dtype=np.int64)
         last_ns = np.zeros(duration, dtype=np.int64)
         for m in open_recording(rec_path).messages():
