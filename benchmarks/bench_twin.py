@@ -206,6 +206,12 @@ def sections(
                 round((b - a) / (n * duration / twins) * 1e6, 1)
                 for a, b in zip(cpu0, cpu1, strict=True)
             ],
+            # all twins' CPU per pred recorded: the figure to read when obs were lost (the one
+            # above divides by the obs offered)
+            "twin_cpu_us_per_answered": round(
+                sum(b - a for a, b in zip(cpu0, cpu1, strict=True)) / max(1, int(got.sum())) * 1e6,
+                1,
+            ),
         }
         if rate:
             step_ns = t0_ns + (np.arange(duration) / rate * 1e9).astype(np.int64)
@@ -281,6 +287,7 @@ def main() -> int:
             ", ".join(f"{x:.0f} us" for x in r["twin_cpu_us_per_obs"]),
             "-> sections per core:",
             ", ".join(f"{1e6 / x:.0f}" for x in r["twin_cpu_us_per_obs"] if x > 0),
+            f"(per pred recorded: {r['twin_cpu_us_per_answered']:.0f} us)",
         )
         print(
             f"steps answered within 1 s: {100 * r['within_1s']:.1f} %; p99 lag per minute:",
