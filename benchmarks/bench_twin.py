@@ -94,6 +94,12 @@ def latency(n: int, rate_hz: float) -> None:
     )
 
 
+def cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process so far (/proc/PID/stat)."""
+    f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def _proc(args: list[str], core: int) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "hqm_twin.cli", *args]
     if shutil.which("taskset"):
@@ -113,6 +119,7 @@ def sections(
     label: str,
     twins: int = 1,
     snapshot_s: float | None = None,
+    snapshot_phase: str | None = None,
 ) -> dict:
     """Twin subprocess(es) on core 1 (then 0, 1 ...); recorder and this publisher on core 0.
 
@@ -126,6 +133,8 @@ def sections(
     recorder = _proc(["record", "--out", str(rec_path), "--listen", ep], 0)
     time.sleep(1.0)
     snap = [] if snapshot_s is None else ["--snapshot-s", repr(snapshot_s)]
+    if snapshot_phase is not None:
+        snap += ["--snapshot-phase", snapshot_phase]
     ncpu = os.cpu_count() or 1
     procs = []
     for k in range(twins):
@@ -159,6 +168,7 @@ def sections(
 
             th = threading.Thread(target=sample_rss, daemon=True)
             th.start()
+            cpu0 = [cpu_s(p.pid) for p in procs]
             t0_ns = time.time_ns()
             summary = publish_corridor(s, corridor, run_id=f"load-{label}", realtime=rate)
             # wait until the recorder file stops growing (the twin has caught up)
@@ -169,8 +179,9 @@ def sections(
                 still = still + 1 if size == last else 0
                 last = size
             stop.set()
+            cpu1 = [cpu_s(p.pid) for p in procs]
         recorder.send_signal(signal.SIGINT)
-        recorder.wait(60)
+        recorder.wait(600)  # at 5,000+ sections its backlog of states takes > 60 s
         got = np.zeros(duration, dtype=np.int64)
         last_ns = np.zeros(duration, dtype=np.int64)
         for m in open_recording(rec_path).messages():
@@ -188,6 +199,19 @@ def sections(
             "rss_mb": [round(r, 1) for r in rss],
             "rss_mb_per_twin": [[round(r, 1) for r in x] for x in rss_all],
             "twins": twins,
+            # each twin's CPU over the run (its bus work included) per obs it served: the
+            # capacity figure a loaded machine distorts least (10^6 / µs = sections per core)
+            "twin_cpu_s": [round(b - a, 2) for a, b in zip(cpu0, cpu1, strict=True)],
+            "twin_cpu_us_per_obs": [
+                round((b - a) / (n * duration / twins) * 1e6, 1)
+                for a, b in zip(cpu0, cpu1, strict=True)
+            ],
+            # all twins' CPU per pred recorded: the figure to read when obs were lost (the one
+            # above divides by the obs offered)
+            "twin_cpu_us_per_answered": round(
+                sum(b - a for a, b in zip(cpu0, cpu1, strict=True)) / max(1, int(got.sum())) * 1e6,
+                1,
+            ),
         }
         if rate:
             step_ns = t0_ns + (np.arange(duration) / rate * 1e9).astype(np.int64)
@@ -219,6 +243,12 @@ def main() -> int:
     p.add_argument("--steps", type=int, default=7200)
     p.add_argument("--twins", type=int, default=1, help="sections: twin processes (key split)")
     p.add_argument("--snapshot-s", type=float, default=None, help="the twins' --snapshot-s")
+    p.add_argument(
+        "--snapshot-phase",
+        default=None,
+        choices=["section", "boundary"],
+        help="the twins' --snapshot-phase (default: theirs, section)",
+    )
     p.add_argument("--json", default=None, help="sections: write the figures to this file")
     p.add_argument("--rate", type=float, default=100.0, help="latency: obs per second")
     p.add_argument(
@@ -232,7 +262,15 @@ def main() -> int:
         latency(a.n or 2000, a.rate)
     elif a.what == "sections":
         n = a.n or 1000
-        r = sections(n, a.duration, 1.0, "rt", twins=a.twins, snapshot_s=a.snapshot_s)
+        r = sections(
+            n,
+            a.duration,
+            1.0,
+            "rt",
+            twins=a.twins,
+            snapshot_s=a.snapshot_s,
+            snapshot_phase=a.snapshot_phase,
+        )
         rss = r["rss_mb"]
         if a.json:
             Path(a.json).write_text(json.dumps(r, default=str))
@@ -243,6 +281,13 @@ def main() -> int:
             f"lag step->last pred p50 {r['lag_p50_s']:.3f} s, p99 {r['lag_p99_s']:.3f} s, "
             f"max {r['lag_max_s']:.3f} s; twin RSS first {rss[0] if rss else '?'} MB, "
             f"last {rss[-1] if rss else '?'} MB"
+        )
+        print(
+            "twin CPU per obs served (bus included):",
+            ", ".join(f"{x:.0f} us" for x in r["twin_cpu_us_per_obs"]),
+            "-> sections per core:",
+            ", ".join(f"{1e6 / x:.0f}" for x in r["twin_cpu_us_per_obs"] if x > 0),
+            f"(per pred recorded: {r['twin_cpu_us_per_answered']:.0f} us)",
         )
         print(
             f"steps answered within 1 s: {100 * r['within_1s']:.1f} %; p99 lag per minute:",
