@@ -42,7 +42,7 @@ from hqm_twin.recorder.writer import versions
 from hqm_twin.replay.reader import open_recording
 from hqm_twin.replay.summary import dumps, summarize
 from hqm_twin.twin.config_file import load_trainer_config
-from hqm_twin.twin.core import TwinConfig
+from hqm_twin.twin.core import DECISIONS, TwinConfig
 from hqm_twin.twin.errors import HqmError
 from hqm_twin.twin.messages import key_of
 from hqm_twin.twin.outputs import check_output, replacing_dir
@@ -62,7 +62,7 @@ class RunOptions:
     trainer: TrainerConfig = field(default_factory=TrainerConfig)
     twin_seed: int = 1
     close_loop: bool = False
-    decision: str = "guarded"  # TwinConfig.decision: "guarded" or "closed_form"
+    decision: str = "guarded"  # TwinConfig.decision: "guarded", "closed_form" or "model"
     headway_s: float | None = None
     rrd: bool = True
     viewer: str | None = None  # None, "spawn", "serve-web" or "connect"
@@ -588,10 +588,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--decision",
-        choices=("guarded", "closed_form"),
+        choices=DECISIONS,
         default="guarded",
         help="guarded (default): apply Δ* only when the twin is sure, else 0, and say why in "
-        "policy; closed_form: Δ* as computed (the first build's)",
+        "policy; closed_form: Δ* as computed (the first build's); model: the learned HQM "
+        "tests headways 0..12 s on the recent window and the least predicted delay is "
+        "applied when its gain is clear",
     )
     parser.add_argument(
         "--realtime",

@@ -10,6 +10,7 @@ from hqm_twin.twin.messages import (
     _NEW_IN,
     _NEW_TYPES,
     KINDS,
+    POLICY_V5,
     READ_VERSIONS,
     SCHEMA_VERSION,
     TYPES,
@@ -159,7 +160,7 @@ def test_round_trip(kind: str) -> None:
 def test_encoding_is_compact_and_ordered() -> None:
     p = EXAMPLES["control"].encode()
     assert p == (
-        b'{"v":4,"type":"control","run_id":"r1","section":"s-1_A","seq":7,"t":12,'
+        b'{"v":5,"type":"control","run_id":"r1","section":"s-1_A","seq":7,"t":12,'
         b'"dt_s":1.0,"headway_s":4.4,"source":"twin"}'
     )
 
@@ -192,6 +193,10 @@ def test_encoded_validates_against_own_schema(kind: str) -> None:
     top = EXAMPLES[kind]
     if kind == "status":
         top = replace(top, v=max(READ_VERSIONS), shard={"members": ["a"], "owned": 1})
+        v.validate(json.loads(top.encode()))
+    if kind == "policy":  # the model-based decision's v5 fields, which the guarded leaves out
+        top = replace(top, method="model", model_best_s=3.0, model_gain_s=0.0)
+        top = replace(top, model_margin_s=0.5)
         v.validate(json.loads(top.encode()))
     assert set(schema["properties"]) == set(top.to_dict())
 
@@ -444,7 +449,34 @@ def test_policy_before_v3_still_decodes_and_the_decision_needs_v3() -> None:
             decode(json.dumps(d))
         assert e.value.field == "applied_s" and "unknown field" in str(e.value)
     new = EXAMPLES["policy"]
-    assert new.encode().startswith(b'{"v":4,') and decode(new.encode()) == new
+    assert new.encode().startswith(b'{"v":5,') and decode(new.encode()) == new
+    assert b'"method"' not in new.encode()  # the guarded decision: no v5 field written
+
+
+def test_policy_v5_model_decision_round_trips_and_is_unknown_before_5() -> None:
+    m = replace(
+        EXAMPLES["policy"],
+        decision="model_gain",
+        method="model",
+        model_best_s=5.0,
+        model_gain_s=0.25,
+        model_margin_s=0.1,
+    )
+    b = m.encode()
+    assert b.startswith(b'{"v":5,') and b'"method":"model","model_best_s":5.0' in b
+    assert decode(b) == m
+    d = json.loads(b)
+    d["v"] = 4  # a version-4 policy carrying the model decision's fields
+    with pytest.raises(MessageError) as e:
+        decode(json.dumps(d))
+    assert e.value.field in POLICY_V5 and "unknown field" in str(e.value)
+    with pytest.raises(ValueError, match="not in schema version 4"):
+        replace(m, v=4).encode()
+    d = json.loads(b)
+    d["method"] = "guess"
+    with pytest.raises(MessageError) as e:
+        decode(json.dumps(d))
+    assert e.value.field == "method"
 
 
 def test_schema_accepts_every_version_this_build_reads() -> None:

@@ -46,7 +46,7 @@ def _payload(**over) -> dict:
 def test_up_eta_round_trips_and_is_left_out_when_absent() -> None:
     o = _obs(up_eta_bin_s=5.0, up_eta_a=(1, 0, 2), up_eta_b=(0, 10, 0))
     back = decode(o.encode(), expected="obs")
-    assert back == o and back.v == 4
+    assert back == o and back.v == 5
     assert b'"up_eta_a":[1,0,2]' in o.encode()
     plain = _obs()
     assert b"up_eta" not in plain.encode()  # no roadside unit: the payload has no such keys

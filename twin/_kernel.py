@@ -477,3 +477,70 @@ def search(
             break
     theta[0], theta[1], theta[2], theta[3] = T, rho, F, g
     return moves, evals
+
+
+@njit(cache=True, nogil=True)
+def headway_delays(
+    th: ThetaK,
+    model: Model,
+    hist: Hist,
+    s0: int,
+    t: int,
+    state: State,
+    deltas: np.ndarray,
+    drain: int,
+    out: np.ndarray,
+) -> None:
+    """Predicted delay of the window s0..t under each candidate platoon headway (the
+    model-based headway decision, twin/policy.py).
+
+    For candidate ``deltas[j]`` (in steps) the platoon arrivals of s0..t are re-timed as the
+    controller would space them: the k-th platoon enters at ``t'_k = max(t_k, t'_{k-1} + Δ)``
+    (rounded up to a whole step; the non-CAV arrivals stay). From ``state`` (after s0-1) the
+    HQM runs s0..t and then on with no new arrivals (the held platoons still enter) until the
+    section is empty or ``drain`` steps have passed. ``out[j, 0]``: the vehicle-steps spent
+    on the section or held before it, each vehicle counted from its own arrival (so holding
+    is delay); ``out[j, 1]``: 1.0 if the section emptied within the run, else 0.0.
+    """
+    A, BP, _ = hist
+    T = th[0]
+    l = model[0]
+    n = t - s0 + 1 + drain
+    cs = np.empty(n)  # shifted cumulative platoon arrivals, s0 .. s0+n-1
+    base = _cum(BP, s0 - 1)
+    A_end = _cum(A, t)
+    BP_end = _cum(BP, t)
+    for j in range(deltas.shape[0]):
+        d = deltas[j]
+        cs[:] = 0.0
+        last = -1e18
+        last_in = s0 - 1
+        for tau in range(s0, t + 1):
+            k = int(_cum(BP, tau) - _cum(BP, tau - 1) + 0.5)
+            for _ in range(k):
+                tpi = math.ceil(max(float(tau), last + d) - 1e-9)
+                last = float(tpi)
+                if tpi - s0 >= n:
+                    tpi = s0 + n - 1
+                cs[tpi - s0] += 1.0
+                last_in = max(last_in, tpi)
+        acc = base
+        for u in range(n):
+            acc += cs[u]
+            cs[u] = acc
+        D, DP, c = state
+        total = 0.0
+        emptied = 0.0
+        for tau in range(s0, s0 + n):
+            i = tau - T
+            bp_arr = _cum(BP, i) if i < s0 else cs[i - s0]
+            a_ent = _cum(A, min(tau, t))
+            (D, DP, c), _m, _nn = step(
+                (D, DP, c), (_cum(A, min(i, t)), bp_arr), (a_ent, cs[tau - s0]), th, model
+            )
+            total += (a_ent - D) + l * (_cum(BP, min(tau, t)) - DP)
+            if tau >= t and i >= last_in and D >= A_end - 1e-9 and DP >= BP_end - 1e-9:
+                emptied = 1.0
+                break
+        out[j, 0] = total
+        out[j, 1] = emptied

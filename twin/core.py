@@ -74,12 +74,20 @@ from hqm_twin.twin.messages import (
     key_of,
     parse_key,
 )
-from hqm_twin.twin.policy import THETA_WINDOW_S, decide, delta_star
+from hqm_twin.twin.policy import (
+    MODEL_DRAIN_S,
+    MODEL_GRID_S,
+    THETA_WINDOW_S,
+    decide,
+    decide_model,
+    delta_star,
+    model_choice,
+)
 from hqm_twin.twin.snapshot import SnapshotError, config_digest, restore_trainer, trainer_fields
 from hqm_twin.twin.trainer import Trainer, TrainerConfig
 
 log = logging.getLogger("hqm.twin")
-DECISIONS = ("guarded", "closed_form")
+DECISIONS = ("guarded", "closed_form", "model")
 
 
 @dataclass(frozen=True)
@@ -96,6 +104,7 @@ class TwinConfig:
     # "guarded": apply Δ* only when sure (twin/policy.decide), publish both (schema 3);
     # "closed_form": the first build's, Δ* as computed. A config without the key (every
     # recording before schema 3) is "closed_form", so it replays byte for byte.
+    # "model": the learned HQM tests candidate headways (twin/policy.decide_model; schema 5).
     decision: str = "guarded"
 
     def __post_init__(self) -> None:
@@ -217,7 +226,9 @@ class TwinCore:
         # those recordings hold them, so that they replay byte for byte
         # ... and one with the closed-form decision writes them without the decision (schema 2)
         # (schema 4 adds only obs fields, which a twin reads and never writes: its outputs stay 3)
-        if self.cfg.decision == "guarded":
+        if self.cfg.decision == "model":
+            self.out_version = 5  # the model-based decision's fields are new in 5
+        elif self.cfg.decision == "guarded":
             self.out_version = 3
         elif self.cfg.trainer.forecast_method == "hold_mean":
             self.out_version = 1
@@ -480,13 +491,33 @@ class TwinCore:
         hp = delta_star(obs.l, th.gamma, th.F_veh_per_h, r.b_veh_per_h)
         extra: dict[str, Any] = {}
         applied = hp.delta_star_s
-        if self.cfg.decision == "guarded":
+        if self.cfg.decision in ("guarded", "model"):
             h = st.theta_hist
             h.append((obs.t, th.F_veh_per_h, th.gamma))
             while len(h) > 1 and (obs.t - h[1][0]) * obs.dt_s >= THETA_WINDOW_S:
                 h.popleft()  # the oldest kept is the last one at least a window old
             span_s = (obs.t - h[0][0]) * obs.dt_s
-            dec = decide(hp, [(f, g) for _, f, g in h], span_s, obs.l, obs.v_free_kmh)
+            hist = [(f, g) for _, f, g in h]
+            if self.cfg.decision == "model":
+                pr = st.trainer.headway_delays(MODEL_GRID_S, MODEL_DRAIN_S)
+                mc = model_choice(
+                    pr.deltas_s,
+                    pr.delay_veh_s,
+                    pr.emptied,
+                    pr.vehicles,
+                    pr.window_s,
+                    pr.rms_error_veh,
+                )
+                dec = decide_model(hp, hist, span_s, mc, obs.l, obs.v_free_kmh)
+                extra_model = {
+                    "method": "model",
+                    "model_best_s": dec.model_best_s,
+                    "model_gain_s": dec.model_gain_s,
+                    "model_margin_s": dec.model_margin_s,
+                }
+            else:
+                dec = decide(hp, hist, span_s, obs.l, obs.v_free_kmh)
+                extra_model = {}
             applied = dec.applied_s
             extra = {
                 "applied_s": dec.applied_s,
@@ -494,6 +525,7 @@ class TwinCore:
                 "decision_reason": dec.reason,
                 "theta_change": dec.theta_change,
                 "string_pass_s": dec.string_pass_s,
+                **extra_model,
             }
         policy = Policy(
             **common,

@@ -24,21 +24,24 @@ from typing import Any, ClassVar
 
 from hqm_twin.twin.errors import HqmError
 
-SCHEMA_VERSION = 4  # what this build writes (2: pred.forecast_lo / forecast_hi, state;
+SCHEMA_VERSION = 5  # what this build writes (2: pred.forecast_lo / forecast_hi, state;
 # 3: the twin's headway decision in policy: applied_s, decision, decision_reason, ...;
 # 4: obs.up_eta_*: the approach's vehicles by time to the section entrance; status.shard: a
-# sharded twin's owners, handoffs, takeovers and lag; states with compact forecast rings)
-READ_VERSIONS = (1, 2, 3, 4)  # what it reads: recordings made before still decode
+# sharded twin's owners, handoffs, takeovers and lag; states with compact forecast rings;
+# 5: the model-based headway decision in policy: method, model_best_s, model_gain_s, ...)
+READ_VERSIONS = (1, 2, 3, 4, 5)  # what it reads: recordings made before still decode
 OBS_UP_ETA = ("up_eta_bin_s", "up_eta_a", "up_eta_b")  # v4, optional: all or none
 STATE_COMPACT_VERSION = 4  # a state of version 4: the forecast's score rings compact (no new
 # field: the filled part of each ring and no sorted copy, twin/forecast.py); a twin writes its
 # states at 4, replay of an older recording writes them as the recording holds them
 POLICY_V3 = ("applied_s", "decision", "decision_reason", "theta_change", "string_pass_s")
+POLICY_V5 = ("method", "model_best_s", "model_gain_s", "model_margin_s")  # all or none
 # the fields a version does not know (a v1 payload carrying them is rejected as unknown)
 _NEW_IN: dict[int, dict[str, set[str]]] = {
     2: {"pred": {"forecast_lo", "forecast_hi"}},
     3: {"policy": set(POLICY_V3), "state": {"decision_hist"}},
     4: {"obs": set(OBS_UP_ETA), "status": {"shard"}},
+    5: {"policy": set(POLICY_V5)},
 }
 # the message types a version does not know: the snapshot (``state``) is new in version 2, so
 # a v1 ``state`` payload is refused (no v1 build wrote one); the other types are in every version
@@ -212,12 +215,26 @@ _SPECS: dict[str, tuple[_F, ...]] = {
         _F(
             "decision",
             "str",
-            enum=("sure", "warm_up", "theta_moving", "F_le_b", "below_string_passing_time"),
-            doc="v3: sure = applied_s is delta_star_s; else why the twin keeps 0",
+            enum=(
+                "sure",
+                "warm_up",
+                "theta_moving",
+                "F_le_b",
+                "below_string_passing_time",
+                "model_gain",
+                "model_no_gain",
+            ),
+            doc="v3: sure = applied_s is delta_star_s; else why the twin keeps 0 "
+            "(v5, method model: model_gain = applied_s is model_best_s, model_no_gain = 0)",
         ),
         _F("decision_reason", "str", doc="v3: the decision in words (empty when sure)"),
         _F("theta_change", "num?", minimum=0, doc="v3: max relative change of F, gamma"),
         _F("string_pass_s", "num", minimum=0, doc="v3: a platoon's own passing time [s]"),
+        # v5: the model-based decision (absent before, and from the guarded decision)
+        _F("method", "str", enum=("model",), doc="v5: how applied_s was chosen"),
+        _F("model_best_s", "num", minimum=0, doc="v5: candidate of least predicted delay [s]"),
+        _F("model_gain_s", "num", doc="v5: its predicted saving vs 0 [s per vehicle]"),
+        _F("model_margin_s", "num", minimum=0, doc="v5: the saving it must exceed [s/veh]"),
     ),
     "control": (
         _F("headway_s", "num", 0, None, MAX_HEADWAY_S, doc="headway the controller must apply [s]"),
@@ -519,6 +536,8 @@ class Message:
         if isinstance(self, Policy) and self.applied_s is None:
             # a policy without the decision (the closed form only) leaves its fields out
             unknown = unknown | set(POLICY_V3)
+        if isinstance(self, Policy) and not self.method:
+            unknown = unknown | set(POLICY_V5)  # not the model-based decision: left out
         if isinstance(self, Obs) and self.up_eta_bin_s is None:
             unknown = unknown | set(OBS_UP_ETA)  # no roadside unit: the fields are left out
         for name in _names(type(self)):
@@ -618,6 +637,11 @@ class Policy(Message):
     decision_reason: str = ""
     theta_change: float | None = None
     string_pass_s: float | None = None
+    # v5 (None / "" in an older message)
+    method: str = ""
+    model_best_s: float | None = None
+    model_gain_s: float | None = None
+    model_margin_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -694,7 +718,8 @@ _ALL_SPECS = {kind: _COMMON + spec for kind, spec in _SPECS.items()}
 _OPTIONAL = {
     "obs": {"headway_s", *OBS_UP_ETA},
     "pred": {"forecast_h_s", "forecast_total", "verified_total", "forecast_lo", "forecast_hi"},
-    "policy": set(POLICY_V3),  # all or none (v3): a policy without the decision has none
+    "policy": {*POLICY_V3, *POLICY_V5},  # all or none per version: the guarded decision
+    # writes the v3 fields only, the model-based one the v5 fields too
     "control": {"source"},
     "status": {"rejected", "events", "shard"},
     "state": {"forecast", "decision_hist"},

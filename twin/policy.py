@@ -60,7 +60,17 @@ UNSURE_WARMUP = "warm_up"
 UNSURE_MOVING = "theta_moving"
 UNSURE_NO_SPARE = "F_le_b"
 BELOW_STRING = "below_string_passing_time"
-REASONS = (SURE, UNSURE_WARMUP, UNSURE_MOVING, UNSURE_NO_SPARE, BELOW_STRING)
+MODEL_GAIN = "model_gain"
+MODEL_NO_GAIN = "model_no_gain"
+REASONS = (
+    SURE,
+    UNSURE_WARMUP,
+    UNSURE_MOVING,
+    UNSURE_NO_SPARE,
+    BELOW_STRING,
+    MODEL_GAIN,
+    MODEL_NO_GAIN,
+)
 
 
 @dataclass(frozen=True)
@@ -73,10 +83,14 @@ class Decision:
     reason: str  # one readable sentence ("" when sure)
     theta_change: float | None  # max relative change of F, γ over the window (None: warm-up)
     string_pass_s: float
+    # the model-based decision (decide_model) only: None for the guarded one
+    model_best_s: float | None = None  # the candidate with the least predicted delay
+    model_gain_s: float | None = None  # its predicted saving against Δ = 0 [s per vehicle]
+    model_margin_s: float | None = None  # the saving it must exceed to be applied
 
     @property
     def sure(self) -> bool:
-        return self.code == SURE
+        return self.code in (SURE, MODEL_GAIN, MODEL_NO_GAIN)
 
 
 def string_passing_s(l: int, v_free_kmh: float) -> float:
@@ -144,3 +158,92 @@ def decide(
             passing,
         )
     return Decision(ds, ds, SURE, "", change, passing)
+
+
+# ------------------------------------------------------------------------------ by the model
+# "Let the twin decide by its own model" (decision = "model"): at each step the learned HQM
+# is run over the trainer's window once per candidate headway on a fixed grid, with the
+# window's platoon arrivals re-timed as the controller would space them (Trainer.
+# headway_delays), and the predicted delays are compared, holding counted as delay. The
+# candidate with the least predicted delay is applied only when its saving against Δ = 0 is
+# clear, i.e. larger than what the model's own error could make of it: a count error of the
+# model's RMS nowcast error on the window (rms_error_veh), held over the whole window, spread
+# over the window's vehicles:  margin = rms_error_veh · window_s / vehicles  [s per vehicle].
+# Otherwise, and whenever the twin is unsure (the same rules as the guarded decision: warm-up,
+# θ moving, F <= b), Δ = 0. One grid and one margin rule for every scenario.
+MODEL_GRID_S = tuple(float(x) for x in range(0, 13))  # 0, 1, ..., 12 s
+MODEL_DRAIN_S = 1800.0  # the predicted run goes on this long at most after the window
+
+
+@dataclass(frozen=True)
+class ModelChoice:
+    """The model's verdict on the candidates (see :func:`model_choice`)."""
+
+    best_s: float
+    gain_s: float  # predicted saving of best_s against Δ = 0 [s per vehicle]
+    margin_s: float
+    complete: bool  # the predicted runs of Δ = 0 and of best_s both emptied the section
+
+
+def model_choice(
+    deltas_s: tuple[float, ...],
+    delay_veh_s: tuple[float, ...],
+    emptied: tuple[bool, ...],
+    vehicles: float,
+    window_s: float,
+    rms_error_veh: float,
+) -> ModelChoice:
+    """The candidate with the least predicted delay (the smallest Δ among equals), its
+    predicted saving against Δ = 0 and the margin it must clear. ``deltas_s[0]`` must be 0."""
+    if not deltas_s or deltas_s[0] != 0.0 or len(delay_veh_s) != len(deltas_s):
+        raise ValueError("model_choice needs the candidates from Δ = 0 with one delay each")
+    j = min(range(len(deltas_s)), key=lambda i: (delay_veh_s[i], i))
+    n = max(vehicles, 1.0)
+    gain = (delay_veh_s[0] - delay_veh_s[j]) / n
+    margin = rms_error_veh * window_s / n
+    return ModelChoice(deltas_s[j], gain, margin, bool(emptied[0] and emptied[j]))
+
+
+def decide_model(
+    hp: HeadwayPolicy,
+    history: list[tuple[float, float]],
+    history_s: float,
+    choice: ModelChoice,
+    l: int,
+    v_free_kmh: float,
+) -> Decision:
+    """Apply the model's best candidate when the twin is sure and its gain is clear."""
+    passing = string_passing_s(l, v_free_kmh)
+    change = theta_change(history) if history else None
+    ds = hp.delta_star_s
+    model = {
+        "model_best_s": choice.best_s,
+        "model_gain_s": choice.gain_s,
+        "model_margin_s": choice.margin_s,
+    }
+    if not hp.finite:
+        return Decision(0.0, None, UNSURE_NO_SPARE, hp.reason, change, passing, **model)
+    if history_s < THETA_WINDOW_S or change is None:
+        why = f"theta seen for {history_s:.0f} s < {THETA_WINDOW_S:.0f} s: keeping 0"
+        return Decision(0.0, ds, UNSURE_WARMUP, why, change, passing, **model)
+    if change > THETA_MAX_REL_CHANGE:
+        why = (
+            f"F or gamma moved {change:.1%} in {THETA_WINDOW_S:.0f} s "
+            f"(> {THETA_MAX_REL_CHANGE:.0%}): keeping 0"
+        )
+        return Decision(0.0, ds, UNSURE_MOVING, why, change, passing, **model)
+    if choice.best_s > 0 and choice.complete and choice.gain_s > choice.margin_s:
+        why = (
+            f"the model predicts {choice.gain_s:.2f} s/veh less delay at {choice.best_s:g} s "
+            f"than at 0 (margin {choice.margin_s:.2f} s/veh)"
+        )
+        return Decision(choice.best_s, ds, MODEL_GAIN, why, change, passing, **model)
+    if choice.best_s > 0:
+        what = "its predicted run did not empty" if not choice.complete else "below the margin"
+        why = (
+            f"best {choice.best_s:g} s saves {choice.gain_s:.3f} s/veh, {what} "
+            f"({choice.margin_s:.2f} s/veh): keeping 0"
+        )
+    else:
+        why = "the model predicts no saving from any headway > 0: keeping 0"
+    return Decision(0.0, ds, MODEL_NO_GAIN, why, change, passing, **model)

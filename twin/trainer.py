@@ -259,6 +259,18 @@ class StepResult:
     b_veh_per_h: float
 
 
+@dataclass(frozen=True)
+class HeadwayPrediction:
+    """What the learned HQM predicts for candidate platoon headways over the recent window."""
+
+    deltas_s: tuple[float, ...]
+    delay_veh_s: tuple[float, ...]  # vehicle-seconds on the section or held before it
+    emptied: tuple[bool, ...]  # the section emptied within the drain (the sum is complete)
+    vehicles: float  # vehicles that arrived in the window
+    window_s: float
+    rms_error_veh: float  # the model's RMS error of m̂ + n̂ over the window [veh]
+
+
 @dataclass
 class _Ring:
     """Fixed-size history (grows only in exact mode, which keeps everything)."""
@@ -529,6 +541,44 @@ class Trainer:
             )
             res.append(float(m + nn))
         return tuple(res)
+
+    def headway_delays(self, deltas_s: np.ndarray, drain_s: float) -> HeadwayPrediction:
+        """The learned HQM's predicted delay over the trainer's window under each candidate
+        platoon headway (``_kernel.headway_delays``: the window's platoon arrivals re-timed by
+        Δ, then a drain of at most ``drain_s``), with θ*(t) from the state before the window."""
+        t = self.t
+        s0 = max(0, t - self.W + 1)
+        th = (self.T, self.rho, self.F * self.dt_s / 3600.0, self.l / self.gamma)
+        steps = np.asarray(deltas_s, dtype=np.float64) / self.dt_s
+        out = np.empty((len(steps), 2))
+        drain = max(1, round(drain_s / self.dt_s)) + self.T
+        _kernel.headway_delays(
+            th, self._model_traj, self._hist(), s0, t, self._state_before(s0), steps, drain, out
+        )
+        c = self.ring.cols
+        A, BP = c["A"], c["BP"]
+        prev = self._i(s0 - 1) if s0 > 0 else -1
+        vehicles = float(A[self._i(t)] - (A[prev] if prev >= 0 else 0.0)) + self.l * float(
+            BP[self._i(t)] - (BP[prev] if prev >= 0 else 0.0)
+        )
+        # the model's own error on the window: RMS of (m̂ + n̂ − m − n) from the cost
+        # (J1: a mean already; J2: the discounted sum over the window's weights)
+        cost = float(self._best[0]) if t >= 0 else 0.0
+        n = t - s0 + 1
+        if self.cfg.objective == "J2":
+            a = self.cfg.alpha
+            weight = (1.0 - a**n) / (1.0 - a) if a < 1.0 else float(n)
+        else:
+            weight = 1.0
+        rms = math.sqrt(max(0.0, cost) / weight) if weight > 0 else 0.0
+        return HeadwayPrediction(
+            deltas_s=tuple(float(x) for x in deltas_s),
+            delay_veh_s=tuple(float(x) * self.dt_s for x in out[:, 0]),
+            emptied=tuple(bool(x > 0.5) for x in out[:, 1]),
+            vehicles=vehicles,
+            window_s=n * self.dt_s,
+            rms_error_veh=rms,
+        )
 
     def exact_cost(self, theta: Theta) -> float:
         """J(t; θ) over the whole history (reference), only valid while nothing wrapped."""
