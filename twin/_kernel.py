@@ -500,7 +500,9 @@ def headway_delays(
     HQM runs s0..t and then on with no new arrivals (the held platoons still enter) until the
     section is empty or ``drain`` steps have passed. ``out[j, 0]``: the vehicle-steps spent
     on the section or held before it, each vehicle counted from its own arrival (so holding
-    is delay); ``out[j, 1]``: 1.0 if the section emptied within the run, else 0.0.
+    is delay); ``out[j, 1]``: 1.0 if the section emptied within the run, else 0.0. A
+    candidate that re-times no platoon (every gap already at least Δ) is the run of Δ = 0
+    (``deltas[0]``, when it is 0) and is not simulated again.
     """
     A, BP, _ = hist
     T = th[0]
@@ -515,6 +517,7 @@ def headway_delays(
         cs[:] = 0.0
         last = -1e18
         last_in = s0 - 1
+        moved = False
         for tau in range(s0, t + 1):
             k = int(_cum(BP, tau) - _cum(BP, tau - 1) + 0.5)
             for _ in range(k):
@@ -522,8 +525,13 @@ def headway_delays(
                 last = float(tpi)
                 if tpi - s0 >= n:
                     tpi = s0 + n - 1
+                moved = moved or tpi != tau
                 cs[tpi - s0] += 1.0
                 last_in = max(last_in, tpi)
+        if j > 0 and deltas[0] == 0.0 and not moved:
+            out[j, 0] = out[0, 0]  # nothing re-timed: the run of Δ = 0
+            out[j, 1] = out[0, 1]
+            continue
         acc = base
         for u in range(n):
             acc += cs[u]
