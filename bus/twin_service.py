@@ -23,6 +23,27 @@ Credit: the service acknowledges every sample it has handled on ``hqm-flow/<id>`
 (:class:`~hqm_twin.bus.flow.AckPublisher`), so producers at full speed keep a bounded window
 against it and the inbox does not overflow (bus/flow.py has the protocol). Outputs go out as
 plain session puts: no zenoh publisher is kept per section.
+Overload that degrades (``load`` in status, schema 5): each batch taken from the inbox gets a
+shed level from the lag of its oldest sample (how long it waited in the inbox, wall clock):
+
+=====  ===============  =================================================================
+level  lag of the batch  what the trainer sheds on each obs of the batch (twin/trainer.py)
+=====  ===============  =================================================================
+0      < 0.2 s          nothing: the full search (up to max_iter moves of K candidates)
+1      0.2 s .. 0.5 s   one move at most (K + 1 cost evaluations instead of up to 20 K + 1)
+2      0.5 s .. 1 s     θ held on the sections that moved least (θ unchanged at their last
+                        step; each still searches, at level 1, every 4th step), level 1 on
+                        the others
+3      >= 1 s           θ held on every section (only θ*(t−1) evaluated, for the nowcast)
+=====  ===============  =================================================================
+
+At every level every obs is answered: nowcast, forecasts and policy are computed and pred,
+params and policy published. The level applied to an obs is its params' ``shed`` (absent at 0,
+so a twin that never sheds publishes exactly what it did before), and replay feeds it back
+(``replay/verb.py``): the wall clock picks the level, the stream records it, replay verifies
+byte for byte. ``status.load`` reports the lag (now and the largest), the backlog, the level now
+and the obs trained per level; so does the summary at exit. Nothing is dropped by shedding.
+Only the batched loop sheds (``--resume`` catch-up and ``--shard`` run at level 0).
 If the processing loop itself dies (it should not: :meth:`TwinCore.handle` turns any exception
 into a counted ``internal`` rejection), one last status carries ``events.loop_failed = 1``, the
 ticker stops (no frozen counters) and ``hqm twin`` exits 1.
@@ -34,6 +55,7 @@ import argparse
 import importlib.metadata
 import json
 import logging
+import math
 import os
 import signal
 import sys
@@ -52,6 +74,7 @@ from hqm_twin.twin.core import TwinConfig, TwinCore, drive, drive_batches
 from hqm_twin.twin.errors import HqmError, UsageError
 from hqm_twin.twin.messages import (
     SECTION_RE,
+    SHED_VERSION,
     Announce,
     MessageError,
     Obs,
@@ -63,6 +86,34 @@ from hqm_twin.twin.messages import (
 log = logging.getLogger("hqm.twin")
 ANNOUNCE_EVERY = 10  # status intervals between two announcements (also at start and on query)
 BATCH = 256  # samples drained from the inbox and handled per lock (and per acknowledgement)
+# the shed level of a batch: the first level whose lag bound the batch's oldest sample is below
+SHED_LAG_S = (0.2, 0.5, 1.0)  # level 0 below 0.2 s, 1 below 0.5 s, 2 below 1 s, 3 beyond
+
+
+def check_shed_lag(bounds: tuple[float, ...]) -> tuple[float, float, float]:
+    """Three lag bounds [s], positive and not decreasing (inf: that level never starts)."""
+    b = tuple(float(x) for x in bounds)
+    if len(b) != 3 or not all(x > 0 for x in b) or list(b) != sorted(b):
+        raise ValueError(f"shed lag bounds: expected three rising numbers > 0, got {bounds!r}")
+    return b  # type: ignore[return-value]
+
+
+def parse_shed_lag(text: str) -> tuple[float, float, float]:
+    """``--shed-lag A,B,C`` (``off``: never shed)."""
+    if text.strip() == "off":
+        return (math.inf, math.inf, math.inf)
+    try:
+        return check_shed_lag(tuple(float(x) for x in text.split(",")))
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def shed_level(lag_s: float, bounds: tuple[float, ...] = SHED_LAG_S) -> int:
+    """The shed level for a batch whose oldest sample waited ``lag_s`` in the inbox."""
+    for level, bound in enumerate(bounds):
+        if lag_s < bound:
+            return level
+    return len(bounds)
 
 
 def hqm_version() -> str:
@@ -86,7 +137,7 @@ class _Locked:
 
     def handle(self, key: str, payload: bytes) -> list[tuple[str, bytes]]:
         with self.svc._lock:
-            return self.svc.core.handle(key, payload)
+            return self.svc.core.handle(key, payload, self.svc.level)
 
 
 class TwinService:
@@ -102,6 +153,7 @@ class TwinService:
         status_interval_s: float = 1.0,
         queue_size: int = 1 << 14,  # inbox bound: beyond it samples are dropped and counted
         shard: bool = False,  # share the sections with the other --shard twins (bus/shards.py)
+        shed_lag_s: tuple[float, float, float] = SHED_LAG_S,  # the levels' lag bounds
     ) -> None:
         self.session = session
         self.core = TwinCore(config)
@@ -135,6 +187,15 @@ class TwinService:
         self._ack: AckPublisher | None = None
         self.dropped = 0  # samples refused because the inbox was full (overflow)
         self._inbox: deque[tuple[str, bytes]] = deque()
+        self._arrived: deque[float] = deque()  # monotonic arrival time of each inbox item
+        # overload (status.load): the shed level of the batch in hand, the lag of its oldest
+        # sample, the largest lag and backlog seen, batches per level
+        self.shed_lag_s = check_shed_lag(shed_lag_s)
+        self.level = 0
+        self.lag_s = 0.0
+        self.lag_max_s = 0.0
+        self.backlog_max = 0
+        self.batches: list[int] = [0, 0, 0, 0]
         self._cv = threading.Condition()
         self._closing = False
         self._status_once = threading.Lock()
@@ -198,6 +259,7 @@ class TwinService:
                     )
                 return
             self._inbox.append(item)
+            self._arrived.append(time.monotonic())
             self._cv.notify()
 
     def _batches(self) -> Iterator[list[tuple[str, bytes]]]:
@@ -208,8 +270,19 @@ class TwinService:
                     self._cv.wait(0.5)
                 if not self._inbox:
                     return  # closing and drained
-                box = self._inbox
-                batch = [box.popleft() for _ in range(min(BATCH, len(box)))]
+                box, arr = self._inbox, self._arrived
+                k = min(BATCH, len(box))
+                batch = [box.popleft() for _ in range(k)]
+                lag = time.monotonic() - arr[0]
+                for _ in range(k):
+                    arr.popleft()
+                backlog = len(box)
+            # the level for this batch (drive_batches handles it before asking for the next)
+            self.level = shed_level(lag, self.shed_lag_s)
+            self.batches[self.level] += 1
+            self.lag_s = lag
+            self.lag_max_s = max(self.lag_max_s, lag)
+            self.backlog_max = max(self.backlog_max, backlog + k)
             yield batch
 
     def _source(self) -> Iterator[tuple[str, bytes]]:
@@ -220,19 +293,39 @@ class TwinService:
                 if not self._inbox:
                     return  # closing and drained
                 item = self._inbox.popleft()
+                self._arrived.popleft()
             yield item
 
     def status_message(self) -> Any:
         with self._lock:
             st = self.core.status(self.name, self._status_seq)
             self._status_seq += 1
-            if self.router is not None:  # a sharded twin's status is schema 4
-                st = replace(st, v=4, shard=self.router.status(backlog=len(self._inbox)))
+            if self.router is not None:  # a sharded twin's status is schema 4 (5: load)
+                st = replace(st, shard=self.router.status(backlog=len(self._inbox)))
+            st = replace(st, v=SHED_VERSION, load=self.load())
         if self.dropped:
             st.rejected["overflow"] = self.dropped
         if self.error is not None:
             st.events["loop_failed"] = 1
         return st
+
+    def load(self) -> dict[str, Any]:
+        """What ``status.load`` says: lag [s] of the oldest sample waiting now and the
+        largest lag of a batch so far, the backlog now and its largest, the shed level of the
+        batch in hand, obs trained per level applied and batches per level picked."""
+        with self._cv:
+            backlog = len(self._inbox)
+            lag = time.monotonic() - self._arrived[0] if self._arrived else 0.0
+        shed = self.core.shed_counts
+        return {
+            "lag_s": round(lag, 4),
+            "lag_max_s": round(max(self.lag_max_s, lag), 4),
+            "backlog": backlog,
+            "backlog_max": max(self.backlog_max, backlog),
+            "level": self.level,
+            "shed": {str(k): shed.get(k, 0) for k in range(4)},
+            "batches": {str(k): n for k, n in enumerate(self.batches)},
+        }
 
     def publish_status(self) -> None:
         with self._status_once:
@@ -295,6 +388,7 @@ class TwinService:
             n = len(self._inbox)
             self._pending.extend(self._inbox)
             self._inbox.clear()
+            self._arrived.clear()
         return n
 
     def first_pending_seq(self) -> dict[str, tuple[str, int]]:
@@ -432,6 +526,7 @@ class TwinService:
             "dropped": self.dropped,
             "failed": None if self.error is None else f"{type(self.error).__name__}: {self.error}",
             "shard": None if self.router is None else self.router.status(backlog=len(self._inbox)),
+            "load": self.load(),
         }
 
     # ------------------------------------------------------------------ shards (--shard)
@@ -485,6 +580,7 @@ class TwinService:
                 self._members.add(name)
             # never dropped (it is not a sample of the stream): membership must not be lost
             self._inbox.append((self.MEMBERS_ITEM, json.dumps(sorted(self._members)).encode()))
+            self._arrived.append(time.monotonic())
             self._cv.notify()
 
     def _shard_source(self) -> Iterator[tuple[str, bytes]]:
@@ -499,6 +595,7 @@ class TwinService:
                     item = ("", b"")
                 else:
                     item = self._inbox.popleft()
+                    self._arrived.popleft()
             yield item
 
     def _run_sharded(self) -> None:
@@ -603,6 +700,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="samples queued for processing; beyond, dropped and counted (default 16384)",
     )
     parser.add_argument(
+        "--shed-lag",
+        type=parse_shed_lag,
+        default=SHED_LAG_S,
+        metavar="A,B,C",
+        help="overload: shed level 1, 2, 3 when a batch's oldest sample waited A, B, C s "
+        f"(default {','.join(map(str, SHED_LAG_S))}; 'off': never shed); see README, Overload",
+    )
+    parser.add_argument(
         "--shard",
         action="store_true",
         help="share the sections with the other --shard twins on the bus (rendezvous hashing "
@@ -668,6 +773,7 @@ def main(
             status_interval_s=args.status_interval,
             queue_size=args.inbox,
             shard=shard,
+            shed_lag_s=getattr(args, "shed_lag", SHED_LAG_S),
         ).start(catch_up)
         print(
             f"hqm twin: serving {args.key} on zenoh ({bus.describe(opts)}); Ctrl-C to stop",
@@ -721,6 +827,11 @@ def main(
                 )
             )
         )
+    ld = s["load"]
+    print(
+        f"hqm twin: lag max {ld['lag_max_s']:.3f} s, backlog max {ld['backlog_max']}; "
+        "obs per shed level: " + ", ".join(f"{k} {n}" for k, n in ld["shed"].items())
+    )
     if s["failed"]:
         print(f"hqm twin: the processing loop failed: {s['failed']}", file=sys.stderr)
         return 1

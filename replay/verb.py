@@ -17,6 +17,11 @@
   congestion control, so nothing is lost). ``--loop`` starts again at the end; ``--prefix``
   and ``--remap`` rewrite the keys, so a recording replays beside a live twin unmixed.
 
+A recording made by a twin that shed work under overload (``params.shed`` > 0, schema 5, see
+bus/twin_service.py) verifies with the same levels: ``--verify`` reads each obs' level from its
+recorded params and hands it to the core with the obs, so the replayed outputs are the live
+ones byte for byte. A what-if (``--out``) runs every obs at level 0 (the full search).
+
 A recording without a footer (a killed recorder, a cut copy) is read as far as it goes: replay
 says how many messages and which time range it recovered, and goes on.
 """
@@ -182,9 +187,14 @@ def verify(path: str | Path, config: TwinConfig | None = None) -> VerifyResult:
     recorded: dict[str, list[bytes]] = {}
     join_at: dict[str, int] = {}  # section -> obs seq of the live twin's first answer
     first_obs: dict[str, int] = {}
+    levels: dict[tuple[str, str, int], int] = {}  # the shed level of each obs (absent: 0)
     for m in rec.messages():
         if m.kind in TWIN_KINDS:
             recorded.setdefault(m.topic, []).append(m.data)
+            if m.kind == "params":
+                got = _shed_of(m.data)
+                if got is not None:
+                    levels[got[0]] = got[1]
         if m.section is None or m.kind not in ("pred", "obs"):
             continue
         target = join_at if m.kind == "pred" else first_obs
@@ -210,7 +220,7 @@ def verify(path: str | Path, config: TwinConfig | None = None) -> VerifyResult:
 
     core = TwinCore(cfg)
     _states_as_recorded(core, [ps[0] for k, ps in recorded.items() if k.endswith("/state")])
-    drive(core, obs_source(rec, join_at if coverage else None), sink)
+    drive(ShedFeed(core, levels), obs_source(rec, join_at if coverage else None), sink)
     diff, compared = _compare(recorded, replayed, _is_cut(rec))
     return VerifyResult(
         identical=diff is None,
@@ -224,6 +234,35 @@ def verify(path: str | Path, config: TwinConfig | None = None) -> VerifyResult:
         skipped=rec.describe_skipped(),
         coverage=coverage,
     )
+
+
+def _shed_of(params: bytes) -> tuple[tuple[str, str, int], int] | None:
+    """(run_id, section, obs_seq) -> the shed level of a recorded params, None at level 0."""
+    if b'"shed":' not in params:
+        return None
+    try:
+        d = json.loads(params)
+        return (d["run_id"], d["section"], int(d["obs_seq"])), int(d["shed"])
+    except (ValueError, KeyError, TypeError):
+        return None
+
+
+class ShedFeed:
+    """The core as replay drives it, with the recorded shed level of each obs (absent: 0)."""
+
+    def __init__(self, core: TwinCore, levels: dict[tuple[str, str, int], int]) -> None:
+        self.core = core
+        self.levels = levels
+
+    def handle(self, key: str, payload: bytes) -> list[tuple[str, bytes]]:
+        level = 0
+        if self.levels:
+            try:
+                d = json.loads(payload)
+                level = self.levels.get((d["run_id"], d["section"], d["seq"]), 0)
+            except (ValueError, KeyError, TypeError):
+                level = 0  # the core rejects what it cannot read, and counts it
+        return self.core.handle(key, payload, level)
 
 
 def _is_cut(rec: Recording) -> bool:
@@ -277,6 +316,13 @@ def verify_from(path: str | Path, T: int, config: TwinConfig | None = None) -> F
         core.restore(payload)
     recorded: dict[str, list[bytes]] = {}
     replayed: dict[str, list[bytes]] = {}
+    levels: dict[tuple[str, str, int], int] = {}
+    params_topics = [c.topic for c in rec.channels.values() if c.kind == "params"]
+    for m in rec.messages(params_topics):  # the recorded shed levels (params only)
+        if m.kind == "params":
+            got = _shed_of(m.data)
+            if got is not None:
+                levels[got[0]] = got[1]
 
     def sink(k: str, pl: bytes) -> None:
         if seek.is_after(p, k.split("/")[1] if k.count("/") == 2 else None, pl):
@@ -292,7 +338,7 @@ def verify_from(path: str | Path, T: int, config: TwinConfig | None = None) -> F
                 if st is None or (seek._t(m.data) or 0) > st:
                     yield m.topic, m.data
 
-    drive(core, source(), sink)
+    drive(ShedFeed(core, levels), source(), sink)
     diff, compared = _compare(recorded, replayed, _is_cut(rec))
     return FromResult(
         identical=diff is None,

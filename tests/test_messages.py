@@ -12,6 +12,7 @@ from hqm_twin.twin.messages import (
     KINDS,
     READ_VERSIONS,
     SCHEMA_VERSION,
+    SHED_VERSION,
     TYPES,
     Announce,
     Control,
@@ -192,6 +193,9 @@ def test_encoded_validates_against_own_schema(kind: str) -> None:
     top = EXAMPLES[kind]
     if kind == "status":
         top = replace(top, v=max(READ_VERSIONS), shard={"members": ["a"], "owned": 1})
+        v.validate(json.loads(top.encode()))
+    if kind == "params":  # a v5 params of an obs the twin shed work on
+        top = replace(top, v=SHED_VERSION, shed=2)
         v.validate(json.loads(top.encode()))
     assert set(schema["properties"]) == set(top.to_dict())
 
@@ -479,3 +483,24 @@ def test_schema_accepts_every_version_this_build_reads() -> None:
                 for k in by_kind.get(kind, set()):
                     one.pop(k, None)
         assert Draft202012Validator(json_schema(kind)).is_valid({**one, "v": first}), kind
+
+
+def test_params_shed_is_v5_and_absent_at_level_0() -> None:
+    """A level-0 params encodes exactly as before schema 5 (no shed field); a shed one is v5
+    and round-trips; an older version carrying shed is refused naming the field."""
+    p = EXAMPLES["params"]
+    assert b"shed" not in p.encode() and p.shed == 0
+    shed = replace(p, v=SHED_VERSION, shed=3)
+    b = shed.encode()
+    assert b.startswith(b'{"v":5,') and b'"shed":3' in b and decode(b) == shed
+    with pytest.raises(ValueError):
+        replace(p, shed=1).encode()  # shed > 0 at a version before 5
+    d = json.loads(b)
+    d["v"] = 4
+    with pytest.raises(MessageError) as e:
+        decode(json.dumps(d))
+    assert e.value.field == "shed" and "unknown field" in str(e.value)
+    d["v"], d["shed"] = 5, 4
+    with pytest.raises(MessageError) as e:
+        decode(json.dumps(d))
+    assert e.value.field == "shed"

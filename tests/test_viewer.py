@@ -744,3 +744,41 @@ def test_serve_web_listens_on_loopback_only_and_tees_to_rrd(tmp_path):
 
 def test_rerun_cli_is_available():
     assert shutil.which(rerun_executable()) or Path(rerun_executable()).is_file()
+
+
+def test_shedding_shows_as_series_per_section_and_twin(tmp_path):
+    """A twin that shed work (params.shed, status.load: schema 5): the level applied per obs
+    under the section, the twin's lag, backlog and level under its status key, in one plot."""
+    from hqm_twin.publishers.synthetic import make_corridor
+    from hqm_twin.twin.core import TwinConfig, TwinCore
+
+    core = TwinCore(TwinConfig(snapshot_s=0.0))
+    cor = make_corridor(1, 12, seed=2)
+    stream = open_stream("save", recording_id="shed", path=tmp_path / "shed.rrd")
+    sink = RerunSink(stream.rec, flush_interval_s=None)
+    levels = [0, 0, 3, 3, 1, 0, 3, 2, 2, 0, 0, 3]
+    applied = []
+    for t, lv in enumerate(levels):
+        obs = cor[0].obs(t, "r")
+        assert sink.log_payload(f"hqm/{obs.section}/obs", obs.encode(), t)
+        for k, p in core.handle(f"hqm/{obs.section}/obs", obs.encode(), lv):
+            assert sink.log_payload(k, p, t)
+            if k.endswith("/params"):
+                applied.append(float(json.loads(p).get("shed", 0)))
+    status = M.Status(
+        run_id="_twin", section="_twin", seq=0, t=11, dt_s=1.0, role="twin", sections=1,
+        received=12, accepted=12, v=5,
+        load={"lag_s": 0.7, "backlog": 40, "level": 2, "shed": {"0": 5, "3": 4}},
+    )  # fmt: skip
+    assert sink.log_payload("hqm/_twin/status", status.encode(), 99)
+    sink.close()
+    stream.close()
+    sec = cor[0].name
+    got = read_rrd(tmp_path / "shed.rrd")["rows"]
+    assert [r[3][0] for r in got[f"/{sec}/load/shed"]] == applied  # every obs, 0s too
+    assert applied[2] == 3.0 and applied[4] == 1.0
+    assert got["/_twin/load/lag_s"] == [(11, 11_000_000_000, 99, (0.7,))]
+    assert got["/_twin/load/backlog"][0][3] == (40.0,)
+    q = blueprint_queries(tmp_path / "shed.rrd")
+    name = f"{sec}: overload (shed level applied; twin lag [s], backlog, level)"
+    assert q[name] == [f"+ /{sec}/load/**", "+ /_twin/load/**"]

@@ -61,6 +61,7 @@ import numpy as np
 from hqm_twin.twin import forecast
 from hqm_twin.twin.messages import (
     MAX_HEADWAY_S,
+    SHED_VERSION,
     STATE_COMPACT_VERSION,
     Control,
     MessageError,
@@ -229,6 +230,7 @@ class TwinCore:
         self.tombstones: OrderedDict[str, Tombstone] = OrderedDict()  # at most max_sections
         self.retired: list[str] = []  # sections retired since the caller last cleared it
         self.clock = 0  # well-formed obs seen (the idle clock)
+        self.shed_counts: Counter[int] = Counter()  # obs trained per shed level applied
         self._next_sweep = 0
 
     # ------------------------------------------------------------------ bookkeeping
@@ -280,8 +282,13 @@ class TwinCore:
         )
 
     # ------------------------------------------------------------------ the step
-    def handle(self, key: str, payload: bytes) -> list[tuple[str, bytes]]:
+    def handle(self, key: str, payload: bytes, shed: int = 0) -> list[tuple[str, bytes]]:
         """One sample in; the messages to publish out (key, payload) — possibly none.
+
+        ``shed``: the overload level for this sample (``trainer.SHED_LEVELS``; the live twin
+        picks it from its backlog, replay reads it from the recorded params). The level the
+        trainer applied is the params' ``shed`` (schema 5; absent at 0) and is counted in
+        :attr:`shed`; level 0 is the full search, its outputs exactly those without shedding.
 
         Never raises for any input: an exception while processing one sample (a bug, or an
         input the decoder's ranges did not foresee) rejects that sample as ``internal``, is
@@ -290,7 +297,7 @@ class TwinCore:
         """
         self.received += 1
         try:
-            return self._handle(key, payload)
+            return self._handle(key, payload, shed)
         except Exception as e:  # one bad sample must never stop the loop
             self.rejected["internal"] += 1
             log.exception("rejected internal (key %s): %s: %s", key, type(e).__name__, e)
@@ -301,18 +308,21 @@ class TwinCore:
                 self._event("section_reset")
             return []
 
-    def handle_batch(self, samples: Iterable[tuple[str, bytes]]) -> list[tuple[str, bytes]]:
+    def handle_batch(
+        self, samples: Iterable[tuple[str, bytes]], shed: int = 0
+    ) -> list[tuple[str, bytes]]:
         """Samples in, in order; the outputs of all of them, in order: exactly the
         concatenation of :meth:`handle` per sample (the same state changes, the same bytes),
         in one call, so that a live twin drains its inbox a batch at a time (one lock, one
-        call, one acknowledgement per batch instead of per sample)."""
+        call, one acknowledgement per batch instead of per sample). ``shed``: the level for
+        every sample of the batch (see :meth:`handle`)."""
         out: list[tuple[str, bytes]] = []
         handle = self.handle
         for key, payload in samples:
-            out += handle(key, payload)
+            out += handle(key, payload, shed)
         return out
 
-    def _handle(self, key: str, payload: bytes) -> list[tuple[str, bytes]]:
+    def _handle(self, key: str, payload: bytes, shed: int = 0) -> list[tuple[str, bytes]]:
         parsed = parse_key(key, self.cfg.prefix)
         if parsed is None or parsed[1] != "obs":
             return self._reject("bad_key", key, None, "expected <prefix>/<section>/obs")
@@ -385,14 +395,14 @@ class TwinCore:
         if obs.seq > st.last_seq + 1:
             self._event("seq_gap", obs.seq - st.last_seq - 1)
         gap = obs.t - st.last_t - 1
-        if gap > 0:
-            self._fill_gap(st, gap, _free_T(obs))
+        if gap > 0:  # filled at level 3 under any shedding (the obs' own level may be 1 or 2)
+            self._fill_gap(st, gap, _free_T(obs), 3 if shed else 0)
         st.last_seq, st.last_t, st.last_total = obs.seq, obs.t, obs.m + obs.n
         st.accepted += 1
         self.accepted += 1
         st.last_clock = self.clock
         self.last_t = max(self.last_t, obs.t)
-        return self._train(st, obs)
+        return self._train(st, obs, shed)
 
     def _sweep_idle(self) -> None:
         """Retire the sections that missed ``idle_rounds`` rounds. The clock is the stream's
@@ -416,7 +426,7 @@ class TwinCore:
             self.retired.append(st.name)
             self._event("retired")
 
-    def _fill_gap(self, st: Section, gap: int, nominal_T_s: float | None) -> None:
+    def _fill_gap(self, st: Section, gap: int, nominal_T_s: float | None, shed: int = 0) -> None:
         tr = st.trainer
         if gap * st.dt_s > self.cfg.max_gap_s:
             self._event("reanchor")
@@ -427,13 +437,15 @@ class TwinCore:
         self._event("t_gap", gap)
         a_bar = tr.recent_inflow()
         for _ in range(gap):
-            tr.update(a_bar, 0, float(st.last_total), 0.0, nominal_T_s)
+            tr.update(a_bar, 0, float(st.last_total), 0.0, nominal_T_s, shed=shed)
 
-    def _train(self, st: Section, obs: Obs) -> list[tuple[str, bytes]]:
+    def _train(self, st: Section, obs: Obs, shed: int = 0) -> list[tuple[str, bytes]]:
         up = None
         if obs.up_eta_bin_s is not None:
             up = forecast.Upstream(obs.up_eta_bin_s, obs.up_eta_a, obs.up_eta_b)
-        r = st.trainer.update(float(obs.a), obs.b, float(obs.m), float(obs.n), _free_T(obs), up)
+        tr = st.trainer
+        r = tr.update(float(obs.a), obs.b, float(obs.m), float(obs.n), _free_T(obs), up, shed)
+        self.shed_counts[r.shed] += 1
         th = r.theta
         total = obs.m + obs.n
         err = abs(r.m_hat + r.n_hat - total) / total if total > 0 else None
@@ -463,7 +475,7 @@ class TwinCore:
             forecast_hi=tuple(max(0.0, x) for x in r.forecast_hi),
         )
         params = Params(
-            **common,
+            **(common if not r.shed else {**common, "v": SHED_VERSION}),
             obs_seq=obs.seq,
             T_s=th.T_s,
             T_steps=r.T_steps,
@@ -476,6 +488,7 @@ class TwinCore:
             objective=self.cfg.trainer.objective,
             mode=self.cfg.trainer.mode,
             rule=self.cfg.trainer.rule,
+            shed=r.shed,
         )
         hp = delta_star(obs.l, th.gamma, th.F_veh_per_h, r.b_veh_per_h)
         extra: dict[str, Any] = {}

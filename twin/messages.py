@@ -28,7 +28,12 @@ SCHEMA_VERSION = 4  # what this build writes (2: pred.forecast_lo / forecast_hi,
 # 3: the twin's headway decision in policy: applied_s, decision, decision_reason, ...;
 # 4: obs.up_eta_*: the approach's vehicles by time to the section entrance; status.shard: a
 # sharded twin's owners, handoffs, takeovers and lag; states with compact forecast rings)
-READ_VERSIONS = (1, 2, 3, 4)  # what it reads: recordings made before still decode
+# 5 is written only by the messages that carry its fields (SCHEMA_VERSION stays the default):
+# params.shed, the overload level applied to that obs (bus/twin_service.py; absent = 0, the
+# full search, so a level-0 params encodes exactly as before), and status.load: the live twin's
+# lag, backlog, current level and obs per level
+READ_VERSIONS = (1, 2, 3, 4, 5)
+SHED_VERSION = 5  # params with shed > 0, and status with load, are written at this version
 OBS_UP_ETA = ("up_eta_bin_s", "up_eta_a", "up_eta_b")  # v4, optional: all or none
 STATE_COMPACT_VERSION = 4  # a state of version 4: the forecast's score rings compact (no new
 # field: the filled part of each ring and no sorted copy, twin/forecast.py); a twin writes its
@@ -39,6 +44,7 @@ _NEW_IN: dict[int, dict[str, set[str]]] = {
     2: {"pred": {"forecast_lo", "forecast_hi"}},
     3: {"policy": set(POLICY_V3), "state": {"decision_hist"}},
     4: {"obs": set(OBS_UP_ETA), "status": {"shard"}},
+    5: {"params": {"shed"}, "status": {"load"}},
 }
 # the message types a version does not know: the snapshot (``state``) is new in version 2, so
 # a v1 ``state`` payload is refused (no v1 build wrote one); the other types are in every version
@@ -197,6 +203,14 @@ _SPECS: dict[str, tuple[_F, ...]] = {
         _F("objective", "str", enum=("J1", "J2"), doc="stationary J1 or discounted J2"),
         _F("mode", "str", enum=("fast", "exact"), doc="windowed or full-history cost"),
         _F("rule", "str", enum=("paper", "work_conserving"), doc="discharge rule"),
+        _F(
+            "shed",
+            "int",
+            minimum=0,
+            maximum=3,
+            doc="v5, the overload level applied to this obs (0 or absent: full search; 1: one "
+            "move at most; 2: theta held on a quiet section; 3: theta held)",
+        ),
     ),
     "policy": (
         _F("obs_seq", "int", minimum=0),
@@ -235,6 +249,13 @@ _SPECS: dict[str, tuple[_F, ...]] = {
             "tree",
             doc="v4, a sharded twin (hqm twin --shard): members it sees, sections it owns, "
             "handoffs, takeovers, late and suppressed outputs, lag",
+            max_len=1 << 16,
+        ),
+        _F(
+            "load",
+            "tree",
+            doc="v5, the live twin's load: lag_s (the oldest sample waiting), backlog "
+            "(samples waiting), level (the shed level now), shed (obs per level applied)",
             max_len=1 << 16,
         ),
     ),
@@ -521,6 +542,8 @@ class Message:
             unknown = unknown | set(POLICY_V3)
         if isinstance(self, Obs) and self.up_eta_bin_s is None:
             unknown = unknown | set(OBS_UP_ETA)  # no roadside unit: the fields are left out
+        if isinstance(self, Params) and not self.shed:
+            unknown = unknown | {"shed"}  # the full search: as before version 5
         for name in _names(type(self)):
             if name == "v":
                 continue
@@ -599,6 +622,7 @@ class Params(Message):
     objective: str
     mode: str
     rule: str
+    shed: int = 0  # v5 (0: left out of the payload)
 
 
 @dataclass(frozen=True)
@@ -637,6 +661,7 @@ class Status(Message):
     rejected: dict[str, int] = field(default_factory=dict)
     events: dict[str, int] = field(default_factory=dict)
     shard: dict[str, Any] = field(default_factory=dict)
+    load: dict[str, Any] = field(default_factory=dict)  # v5
 
 
 @dataclass(frozen=True)
@@ -696,7 +721,8 @@ _OPTIONAL = {
     "pred": {"forecast_h_s", "forecast_total", "verified_total", "forecast_lo", "forecast_hi"},
     "policy": set(POLICY_V3),  # all or none (v3): a policy without the decision has none
     "control": {"source"},
-    "status": {"rejected", "events", "shard"},
+    "status": {"rejected", "events", "shard", "load"},
+    "params": {"shed"},
     "state": {"forecast", "decision_hist"},
 }
 

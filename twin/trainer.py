@@ -37,6 +37,17 @@ from hqm_twin.twin import _kernel, forecast
 from hqm_twin.twin.hqm import NOMINAL, RULES, Theta, rule_code
 from hqm_twin.twin.messages import DT_MIN_S
 
+# Overload shedding (the live twin picks a level per batch, bus/twin_service.py; the level
+# applied to each step is recorded in its params, so replay applies the same):
+#   0  the full search (up to max_iter moves of K candidates each)
+#   1  one move at most (max_iter = 1): K + 1 evaluations instead of up to 20 K + 1
+#   2  θ held (only θ*(t-1) evaluated: the nowcast) on the sections whose θ moved least,
+#      i.e. θ did not change at their last step, except every SHED_SEARCH_EVERY-th step of a
+#      section (so none is held for ever); the other sections at level 1
+#   3  θ held on every section
+# Nowcast, forecasts, verified forecasts, b and the policy are computed at every level.
+SHED_LEVELS = (0, 1, 2, 3)
+SHED_SEARCH_EVERY = 4  # at level 2 a section searches (at level 1) at least every 4th step
 MAX_RING = 1 << 20  # steps of history a fast-mode section may keep (12 columns of float64)
 _NO_TRAJ = np.empty(0)  # run_one stores no trajectory
 
@@ -257,6 +268,7 @@ class StepResult:
     forecast_hi: tuple[float, ...]
     verified_total: tuple[float | None, ...]
     b_veh_per_h: float
+    shed: int = 0  # the shed level applied to this step (SHED_LEVELS; 0: the full search)
 
 
 @dataclass
@@ -332,6 +344,10 @@ class Trainer:
         self._conf = np.array(
             [c.candidates, c.max_iter, c.eps_rel, c.p_perturb, self.dt_s / 3600.0, self.l], float
         )
+        # the same knobs at shed levels 1 (one move at most) and 2/3 (θ held: no move)
+        self._conf_shed = (self._conf, self._conf.copy(), self._conf.copy())
+        self._conf_shed[1][1] = min(1, c.max_iter)
+        self._conf_shed[2][1] = 0
         self._theta_buf = np.empty(4)
         self._best = np.empty(6)
 
@@ -400,10 +416,16 @@ class Trainer:
         n: float,
         nominal_T_s: float | None = None,
         up: forecast.Upstream | None = None,
+        shed: int = 0,
     ) -> StepResult:
         """Take obs (a(t), b(t), m(t), n(t)); return θ*(t), the nowcast and the forecasts.
         ``nominal_T_s`` = L/v_free(t) of the obs, read only with ``T_free_band`` > 0; ``up`` =
-        what the roadside unit on the approach sees at t (if any; only ``hqm_ewa_up`` reads it)."""
+        what the roadside unit on the approach sees at t (if any; only ``hqm_ewa_up`` reads it).
+        ``shed``: the overload level asked for (see ``SHED_LEVELS``); the level applied is
+        ``StepResult.shed`` (at 2, level 1 on a section that is not quiet). Applying a
+        returned level again to the same state gives the same level (replay relies on it)."""
+        if shed not in SHED_LEVELS:
+            raise ValueError(f"shed={shed!r} is not one of {SHED_LEVELS}")
         cfg = self.cfg
         if b % self.l:
             raise ValueError(f"b={b} is not whole platoons of l={self.l}")
@@ -423,11 +445,14 @@ class Trainer:
         c["TOT"][i] = m + n
         s0 = 0 if cfg.mode == "exact" else max(0, t - self.W + 1)
 
+        if shed == 2 and not self._quiet(t):
+            shed = 1
         th = self._theta_buf
         th[0], th[1], th[2], th[3] = self.T, self.rho, self.F, self.gamma
         best = self._best
+        conf = self._conf_shed[min(shed, 2)]
         moves, evals = _kernel.search(
-            self.rng, th, self._conf, self._steps, self._lo, self._hi, self._model,
+            self.rng, th, conf, self._steps, self._lo, self._hi, self._model,
             self._hist(), s0, t, self._state_before(s0), self._out, best,
         )  # fmt: skip
         self.T, self.rho, self.F, self.gamma = int(th[0]), float(th[1]), float(th[2]), float(th[3])
@@ -445,6 +470,21 @@ class Trainer:
             **self._forecasts(a, b // self.l, m + n, up),
             verified_total=self._verified(),
             b_veh_per_h=self._b_rate(),
+            shed=shed,
+        )
+
+    def _quiet(self, t: int) -> bool:
+        """Shed level 2 holds θ at step t: θ did not change at the step before (the ring's θ
+        at t−1 is the one at t−2; a snapshot keeps both) and t is not a search step."""
+        if t < 2 or t % SHED_SEARCH_EVERY == 0:
+            return False
+        c = self.ring.cols
+        i, j = self._i(t - 1), self._i(t - 2)
+        return bool(
+            c["T"][i] == c["T"][j]
+            and c["RHO"][i] == c["RHO"][j]
+            and c["F"][i] == c["F"][j]
+            and c["P"][i] == c["P"][j]
         )
 
     # ------------------------------------------------------------------ forecasts

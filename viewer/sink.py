@@ -39,6 +39,11 @@ per file when several recordings are shown together):
                                     (schema 3, guarded decision; logged only when present)
 ``headway/applied``                 obs.headway_s [s]
 ``headway/commanded``               control.headway_s [s]
+``load/shed``                       params.shed: the overload level the twin applied to each
+                                    obs (schema 5; logged from a section's first shed obs on,
+                                    0 for the full search)
+``load/lag_s``, ``load/backlog``,   status.load of a live twin (schema 5): the lag [s] of the
+``load/level``                      oldest sample waiting, the backlog [samples], the level
 ``rejected/<role>/total``           sum of status.rejected (0 when nothing was rejected)
 ``rejected/<role>/<reason>``        status.rejected counts, as published
 ==================================  =====================================================
@@ -101,6 +106,10 @@ _STYLE: dict[str, tuple[str, tuple[int, int, int], float]] = {
     "headway/decided": ("twin's decided headway", (150, 60, 200), 1.5),
     "headway/applied": ("applied headway", _OBSERVED, 1.5),
     "headway/commanded": ("commanded headway", (60, 140, 60), 1.0),
+    "load/shed": ("shed level applied (0 full search .. 3 θ held)", (200, 40, 40), 1.5),
+    "load/lag_s": ("twin lag [s]", (20, 20, 160), 1.5),
+    "load/backlog": ("twin backlog [samples]", (120, 120, 120), 1.0),
+    "load/level": ("twin shed level now", (200, 130, 0), 1.0),
 }
 for _c in THETA:
     _STYLE[f"theta/{_c}/learned"] = (f"{THETA_LABEL[_c]} learned", _PREDICTED, 2.0)
@@ -161,6 +170,7 @@ class _SectionState:
     # the rolling window: (sim time [s], error) of the non-null errors in the last window
     window: deque[tuple[float, float]] = field(default_factory=deque)
     window_sum: float = 0.0
+    shed_seen: bool = False  # a params with shed > 0 came: load/shed is logged from then on
 
 
 def section_root(prefix: str, section: str) -> str:
@@ -476,6 +486,11 @@ class RerunSink:
                 send(f"theta/{c}/learned", col(c))
                 send(f"theta/{c}/paper_nominal", np.full(len(msgs), PAPER_NOMINAL[c]))
                 send(f"theta/{c}/paper_learned", np.full(len(msgs), PAPER_LEARNED[c]))
+            shed = col("shed")
+            st = self._sections[sec]
+            st.shed_seen = st.shed_seen or bool(shed.any())
+            if st.shed_seen:  # a twin that never shed logs no such series (as before v5)
+                send("load/shed", shed)
         elif kind == "policy":
             d: list[float | None] = [m.delta_star_s for m in msgs]  # type: ignore[attr-defined]
             send("headway/delta_star", d if None in d else _f64(d))
@@ -505,6 +520,23 @@ class RerunSink:
                 ]
                 self.rec.send_columns(path, indexes=sub, columns=rr.Scalars.columns(scalars=tot))
                 self.rows += len(idx)
+            # v5: the live twin's load (lag, backlog, level), a row per status that has it
+            loaded = [i for i, m in enumerate(msgs) if getattr(m, "load", None)]
+            if loaded:
+                ix = np.asarray(loaded)
+                sub = [
+                    rr.TimeColumn(TIMELINE_SIM, duration=sim_ns[ix]),
+                    rr.TimeColumn(TIMELINE_STEP, sequence=steps[ix]),
+                    rr.TimeColumn(TIMELINE_LOG, timestamp=log_ts[ix]),
+                ]
+                for name in ("lag_s", "backlog", "level"):
+                    path = f"{root}/load/{name}"
+                    if path not in self._styled:
+                        self._style(path, f"load/{name}")
+                    vals = _f64([msgs[i].load.get(name) for i in loaded])  # type: ignore[attr-defined]
+                    col_ = rr.Scalars.columns(scalars=vals)
+                    self.rec.send_columns(path, indexes=sub, columns=col_)
+                    self.rows += len(loaded)
             groups: dict[tuple[str, str], list[int]] = {}
             for i, m in enumerate(msgs):
                 for reason in m.rejected:  # type: ignore[attr-defined]
@@ -595,10 +627,14 @@ def section_blueprint(
         [f"+ {p}/**" for p in _paths([*roots, *status_roots], "rejected")]
         + [f"+ /{section_root(p, VIEWER_ENTITY)}/**" for p in prefixes],
     )
+    load = _plot(
+        f"{section}: overload (shed level applied; twin lag [s], backlog, level)",
+        [f"+ {p}/**" for p in _paths([*roots, *status_roots], "load")],
+    )
     return rrb.Vertical(
         total,
         rrb.Horizontal(*forecasts),
-        rrb.Horizontal(error, m, n, column_shares=[2, 1, 1]),
+        rrb.Horizontal(error, m, n, load, column_shares=[2, 1, 1, 1]),
         rrb.Horizontal(*theta, headway, rejected, column_shares=[1, 1, 1, 1, 1.5, 1]),
         row_shares=[3, 2, 2, 2],
         name=section,
