@@ -113,11 +113,16 @@ def sections(
     label: str,
     twins: int = 1,
     snapshot_s: float | None = None,
+    twin_args: tuple[str, ...] = (),
+    verify: bool = False,
 ) -> dict:
     """Twin subprocess(es) on core 1 (then 0, 1 ...); recorder and this publisher on core 0.
 
     With ``twins`` > 1 the sections are named ``g<k>-<i>`` (k = i mod twins) and twin k
-    serves ``hqm/g<k>-$*/obs``: a key-expression split, one process per share."""
+    serves ``hqm/g<k>-$*/obs``: a key-expression split, one process per share.
+    ``twin_args``: more ``hqm twin`` flags; ``verify``: ``hqm replay --verify`` the recording
+    (its exit status and last line in ``verify``). The figures also hold the obs and preds in
+    the recording and each twin's last ``status.load`` (lag, backlog, obs per shed level)."""
     from hqm_twin.replay.reader import open_recording
 
     ep = f"tcp/127.0.0.1:{bus.free_port()}"
@@ -130,8 +135,11 @@ def sections(
     procs = []
     for k in range(twins):
         key = ["--key", f"hqm/g{k}-$*/obs"] if twins > 1 else []
-        args = ["twin", "--connect", ep, "--status-interval", "5", "--name", f"_twin{k}"]
-        procs.append(_proc([*args, *key, *snap], (1 + k) % ncpu))
+        # verify: status every second, so that the announcement (config, seed) the recording
+        # needs comes every 10 s (bus/twin_service.ANNOUNCE_EVERY) and is recorded
+        every = "1" if verify else "5"
+        args = ["twin", "--connect", ep, "--status-interval", every, "--name", f"_twin{k}"]
+        procs.append(_proc([*args, *key, *snap, *twin_args], (1 + k) % ncpu))
     rss: list[float] = []
     rss_all: list[list[float]] = [[] for _ in procs]
     try:
@@ -171,9 +179,21 @@ def sections(
             stop.set()
         recorder.send_signal(signal.SIGINT)
         recorder.wait(60)
+        for p in procs:  # their last status (with the obs per shed level) goes out at stop
+            p.send_signal(signal.SIGINT)
+        for p in procs:
+            p.wait(60)
         got = np.zeros(duration, dtype=np.int64)
         last_ns = np.zeros(duration, dtype=np.int64)
+        n_obs = 0
+        loads: dict[str, dict] = {}
         for m in open_recording(rec_path).messages():
+            if m.kind == "obs":
+                n_obs += 1
+            elif m.kind == "status":
+                load = json.loads(m.data).get("load")
+                if load:
+                    loads[m.section or "?"] = load
             if m.kind == "pred":
                 b = m.data
                 i = b.index(b'"t":') + 4
@@ -188,7 +208,18 @@ def sections(
             "rss_mb": [round(r, 1) for r in rss],
             "rss_mb_per_twin": [[round(r, 1) for r in x] for x in rss_all],
             "twins": twins,
+            "obs": n_obs,
+            "preds": int(got.sum()),
+            "load": loads,
         }
+        if verify:
+            v = subprocess.run(
+                [sys.executable, "-m", "hqm_twin.cli", "replay", str(rec_path), "--verify"],
+                capture_output=True,
+                text=True,
+            )
+            lines = (v.stdout or v.stderr).strip().splitlines()
+            out["verify"] = {"rc": v.returncode, "line": lines[-1] if lines else ""}
         if rate:
             step_ns = t0_ns + (np.arange(duration) / rate * 1e9).astype(np.int64)
             ok = got == n
@@ -202,6 +233,9 @@ def sections(
             ]
         else:
             out["wall_s"] = (int(last_ns.max()) - t0_ns) / 1e9
+            # when each step's last pred came [s from the first put]: the steady rate past
+            # the start-up (the kernels compile on the first obs) is read from it
+            out["step_done_s"] = [round((int(x) - t0_ns) / 1e9, 4) for x in last_ns]
         return out
     finally:
         for p in (*procs, recorder):

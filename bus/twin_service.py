@@ -43,7 +43,10 @@ so a twin that never sheds publishes exactly what it did before), and replay fee
 (``replay/verb.py``): the wall clock picks the level, the stream records it, replay verifies
 byte for byte. ``status.load`` reports the lag (now and the largest), the backlog, the level now
 and the obs trained per level; so does the summary at exit. Nothing is dropped by shedding.
-Only the batched loop sheds (``--resume`` catch-up and ``--shard`` run at level 0).
+Only the batched loop sheds (``--resume`` catch-up and ``--shard`` run at level 0). ``hqm twin``
+sheds at these bounds by default (``--shed-lag A,B,C``, ``off``); a :class:`TwinService` built in
+code (``hqm run``'s own twin) only when given ``shed_lag_s``, so that its outputs never depend
+on the machine's load.
 If the processing loop itself dies (it should not: :meth:`TwinCore.handle` turns any exception
 into a counted ``internal`` rejection), one last status carries ``events.loop_failed = 1``, the
 ticker stops (no frozen counters) and ``hqm twin`` exits 1.
@@ -88,6 +91,9 @@ ANNOUNCE_EVERY = 10  # status intervals between two announcements (also at start
 BATCH = 256  # samples drained from the inbox and handled per lock (and per acknowledgement)
 # the shed level of a batch: the first level whose lag bound the batch's oldest sample is below
 SHED_LAG_S = (0.2, 0.5, 1.0)  # level 0 below 0.2 s, 1 below 0.5 s, 2 below 1 s, 3 beyond
+# ``hqm twin`` sheds at SHED_LAG_S by default; a TwinService built in code (``hqm run``'s twin,
+# the tests) does not unless asked: its outputs then never depend on the machine's load
+SHED_OFF = (math.inf, math.inf, math.inf)
 
 
 def check_shed_lag(bounds: tuple[float, ...]) -> tuple[float, float, float]:
@@ -101,7 +107,7 @@ def check_shed_lag(bounds: tuple[float, ...]) -> tuple[float, float, float]:
 def parse_shed_lag(text: str) -> tuple[float, float, float]:
     """``--shed-lag A,B,C`` (``off``: never shed)."""
     if text.strip() == "off":
-        return (math.inf, math.inf, math.inf)
+        return SHED_OFF
     try:
         return check_shed_lag(tuple(float(x) for x in text.split(",")))
     except ValueError as e:
@@ -153,7 +159,7 @@ class TwinService:
         status_interval_s: float = 1.0,
         queue_size: int = 1 << 14,  # inbox bound: beyond it samples are dropped and counted
         shard: bool = False,  # share the sections with the other --shard twins (bus/shards.py)
-        shed_lag_s: tuple[float, float, float] = SHED_LAG_S,  # the levels' lag bounds
+        shed_lag_s: tuple[float, float, float] = SHED_OFF,  # the levels' lag bounds
     ) -> None:
         self.session = session
         self.core = TwinCore(config)

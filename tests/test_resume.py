@@ -62,7 +62,12 @@ def test_kill_9_and_resume_is_byte_identical(tmp_path: Path, bus_port: int, sour
     try:
         status = Collector(session, "hqm/_twin/status")
         preds = Collector(session, "hqm/*/pred")
-        twin_args = ("twin", "--connect", f"tcp/127.0.0.1:{port}", "--status-interval", "0.2")
+        # --shed-lag off: the outputs are compared with a core that never sheds (a loaded
+        # machine would otherwise shed, and the recording would hold other, recorded, levels)
+        twin_args = (
+            "twin", "--connect", f"tcp/127.0.0.1:{port}", "--status-interval", "0.2",
+            "--shed-lag", "off",
+        )  # fmt: skip
 
         def start_twin(*extra: str) -> subprocess.Popen:
             n = len(status.samples)

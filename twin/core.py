@@ -6,6 +6,15 @@ its own seeded generators, so its output stream is a pure function of the input 
 config and the seed: the live twin hands it zenoh samples, replay hands it MCAP records, and
 "it replays identically" means "it ran identically".
 
+Overload (``handle(key, payload, shed)``): the level asks the trainer to shed its search —
+0 the full search, 1 one move at most, 2 θ held on a section whose θ did not change at its last
+step (except every 4th step), 3 θ held (twin/trainer.py ``SHED_LEVELS``). Every obs is still
+answered in full. The level applied is the params' ``shed`` (schema 5, absent at 0) and counted
+in :attr:`TwinCore.shed_counts`; applying it again to the same state gives the same level, so
+replay feeds the recorded levels back and verifies byte for byte. The live twin picks the level
+from its inbox lag (bus/twin_service.py); the core reads no clock for it. Steps a ``t_gap``
+fills run at level 3 whenever the obs is shed at all (at 0 otherwise).
+
 Stream rules (each counted per reason in :attr:`TwinCore.rejected` / :attr:`TwinCore.events`,
 logged once per reason with key and seq, and reported in ``status``). A rejected sample never
 changes any state.
