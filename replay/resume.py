@@ -22,6 +22,7 @@ from typing import Any
 
 from hqm_twin.recorder.resume_cache import RESUME_KEY
 from hqm_twin.replay.reader import Recording, open_recording
+from hqm_twin.replay.shed import Levels, obs_level, shed_of
 from hqm_twin.twin.core import TwinConfig, TwinCore
 from hqm_twin.twin.errors import HqmError
 from hqm_twin.twin.messages import MessageError, Obs, decode
@@ -134,6 +135,7 @@ class Catchup:
             self.report.restored[section] = st.last_t
         recorded: dict[str, dict[tuple[str, int], bytes]] = {}
         obs: list[tuple[str, bytes, Obs]] = []
+        levels: Levels = {}  # the dead twin's shed levels: the same outputs again
         for topic, kind, data in msgs:
             if kind == "obs":
                 try:
@@ -152,9 +154,13 @@ class Catchup:
                 except (ValueError, KeyError, TypeError):
                     continue
                 recorded.setdefault(topic, {})[ident] = data
+                if kind == "params":
+                    got = shed_of(data)
+                    if got is not None:
+                        levels[got[0]] = got[1]
         for key, data, _o in obs:
             with svc.lock:
-                self._outs.extend(core.handle(key, data))
+                self._outs.extend(core.handle(key, data, obs_level(levels, data)))
             self.report.replayed_obs += 1
         for topic, got in recorded.items():  # the file only grows; the bus cache moves on
             self._recorded.setdefault(topic, {}).update(got)

@@ -46,6 +46,7 @@ from hqm_twin.recorder.writer import McapRecorder, versions
 from hqm_twin.replay import seek
 from hqm_twin.replay.info import inspect, render
 from hqm_twin.replay.reader import Recording, open_recording
+from hqm_twin.replay.shed import ShedFeed, shed_of
 from hqm_twin.replay.summary import dumps, summarize
 from hqm_twin.twin.config_file import load_trainer_config
 from hqm_twin.twin.core import TwinConfig, TwinCore, drive
@@ -192,7 +193,7 @@ def verify(path: str | Path, config: TwinConfig | None = None) -> VerifyResult:
         if m.kind in TWIN_KINDS:
             recorded.setdefault(m.topic, []).append(m.data)
             if m.kind == "params":
-                got = _shed_of(m.data)
+                got = shed_of(m.data)
                 if got is not None:
                     levels[got[0]] = got[1]
         if m.section is None or m.kind not in ("pred", "obs"):
@@ -234,35 +235,6 @@ def verify(path: str | Path, config: TwinConfig | None = None) -> VerifyResult:
         skipped=rec.describe_skipped(),
         coverage=coverage,
     )
-
-
-def _shed_of(params: bytes) -> tuple[tuple[str, str, int], int] | None:
-    """(run_id, section, obs_seq) -> the shed level of a recorded params, None at level 0."""
-    if b'"shed":' not in params:
-        return None
-    try:
-        d = json.loads(params)
-        return (d["run_id"], d["section"], int(d["obs_seq"])), int(d["shed"])
-    except (ValueError, KeyError, TypeError):
-        return None
-
-
-class ShedFeed:
-    """The core as replay drives it, with the recorded shed level of each obs (absent: 0)."""
-
-    def __init__(self, core: TwinCore, levels: dict[tuple[str, str, int], int]) -> None:
-        self.core = core
-        self.levels = levels
-
-    def handle(self, key: str, payload: bytes) -> list[tuple[str, bytes]]:
-        level = 0
-        if self.levels:
-            try:
-                d = json.loads(payload)
-                level = self.levels.get((d["run_id"], d["section"], d["seq"]), 0)
-            except (ValueError, KeyError, TypeError):
-                level = 0  # the core rejects what it cannot read, and counts it
-        return self.core.handle(key, payload, level)
 
 
 def _is_cut(rec: Recording) -> bool:
@@ -316,11 +288,13 @@ def verify_from(path: str | Path, T: int, config: TwinConfig | None = None) -> F
         core.restore(payload)
     recorded: dict[str, list[bytes]] = {}
     replayed: dict[str, list[bytes]] = {}
+    # the stream from the snapshots on, read once: its params hold the shed level of each obs
+    # (an obs comes before its params, so the levels are known before the obs are handled)
+    msgs = list(seek.stream_from(rec, p))
     levels: dict[tuple[str, str, int], int] = {}
-    params_topics = [c.topic for c in rec.channels.values() if c.kind == "params"]
-    for m in rec.messages(params_topics):  # the recorded shed levels (params only)
+    for m in msgs:
         if m.kind == "params":
-            got = _shed_of(m.data)
+            got = shed_of(m.data)
             if got is not None:
                 levels[got[0]] = got[1]
 
@@ -329,7 +303,7 @@ def verify_from(path: str | Path, T: int, config: TwinConfig | None = None) -> F
             replayed.setdefault(k, []).append(pl)
 
     def source() -> Iterator[tuple[str, bytes]]:
-        for m in seek.stream_from(rec, p):
+        for m in msgs:
             if m.kind in TWIN_KINDS:
                 if seek.is_after(p, m.section, m.data):
                     recorded.setdefault(m.topic, []).append(m.data)

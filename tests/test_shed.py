@@ -16,10 +16,11 @@ from hqm_twin.bus.twin_service import TwinService, parse_shed_lag, shed_level
 from hqm_twin.publishers.synthetic import make_corridor, publish_corridor
 from hqm_twin.recorder.service import Recorder
 from hqm_twin.replay.reader import open_recording
+from hqm_twin.replay.resume import Catchup
 from hqm_twin.replay.verb import obs_source, verify, verify_from
 from hqm_twin.twin.core import TwinConfig, TwinCore, drive
 from hqm_twin.twin.messages import Params, Status, decode, key_of
-from zenoh_util import Collector, loopback_pair, wait_matching
+from zenoh_util import Collector, loopback_pair, wait_matching, wait_until
 
 
 def _samples(sections: int, steps: int, seed: int = 5) -> list[tuple[str, bytes]]:
@@ -178,3 +179,13 @@ def test_live_twin_sheds_under_a_burst_and_the_recording_verifies(tmp_path: Path
     fr = verify_from(mcap, 40)
     assert fr.identical, fr.difference and fr.difference.describe()
     assert fr.compared > 0
+    # --resume from it: catch-up re-handles the obs after the last snapshots with the levels
+    # the dead twin recorded, so every recomputed output is the recorded one
+    catch = Catchup(mcap, settle_s=0.1, timeout_s=5.0)
+    with zenoh.open(bus.make_config(loopback_pair()[0])) as s_again:
+        again = TwinService(s_again, cfg).start(catch)
+        assert wait_until(lambda: catch.report.published + catch.report.already_recorded, 30)
+        again.stop()
+    rep = catch.report
+    assert rep.replayed_obs > 0 and rep.already_recorded >= 3 * rep.replayed_obs
+    assert rep.mismatched == 0 and rep.published == 0, rep.describe()
