@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 
 from hqm_twin.twin.core import TwinCore
+from hqm_twin.twin.trainer import SHED_LEVELS
 
 Levels = dict[tuple[str, str, int], int]  # (run_id, section, obs seq) -> shed level
 
@@ -21,9 +22,12 @@ def shed_of(params: bytes) -> tuple[tuple[str, str, int], int] | None:
         return None
     try:
         d = json.loads(params)
-        return (d["run_id"], d["section"], int(d["obs_seq"])), int(d["shed"])
+        level = d["shed"]
+        key = (d["run_id"], d["section"], int(d["obs_seq"]))
     except (ValueError, KeyError, TypeError):
         return None
+    # a level no twin writes (a damaged file): none fed back, so the replay differs and says so
+    return (key, level) if level in SHED_LEVELS and type(level) is int else None
 
 
 class ShedFeed:

@@ -17,6 +17,7 @@ from hqm_twin.publishers.synthetic import make_corridor, publish_corridor
 from hqm_twin.recorder.service import Recorder
 from hqm_twin.replay.reader import open_recording
 from hqm_twin.replay.resume import Catchup
+from hqm_twin.replay.shed import shed_of
 from hqm_twin.replay.verb import obs_source, verify, verify_from
 from hqm_twin.twin.core import TwinConfig, TwinCore, drive
 from hqm_twin.twin.messages import Params, Status, decode, key_of
@@ -111,6 +112,19 @@ def test_recorded_levels_replay_byte_for_byte_also_from_a_snapshot() -> None:
         (k, p) for k, p in live if k.split("/")[1] == sec and json.loads(p).get("t", -1) > snap_t
     ]
     assert again == after
+
+
+def test_a_level_out_of_range_is_the_callers_error_and_a_bad_record_feeds_none() -> None:
+    core = TwinCore(TwinConfig())
+    k, p = _samples(1, 1)[0]
+    with pytest.raises(ValueError, match="shed=4"):
+        core.handle(k, p, 4)
+    assert core.received == 0 and not core.sections  # nothing looked at
+    good = b'{"v":5,"type":"params","run_id":"r","section":"s","obs_seq":3,"shed":2}'
+    assert shed_of(good) == (("r", "s", 3), 2)
+    for bad in (b'"shed":7', b'"shed":true', b'"shed":1.0'):
+        assert shed_of(good.replace(b'"shed":2', bad)) is None
+    assert shed_of(good.replace(b',"shed":2', b"")) is None  # level 0: nothing recorded
 
 
 def test_shed_level_from_lag_and_flag() -> None:

@@ -86,7 +86,7 @@ from hqm_twin.twin.messages import (
 )
 from hqm_twin.twin.policy import THETA_WINDOW_S, decide, delta_star
 from hqm_twin.twin.snapshot import SnapshotError, config_digest, restore_trainer, trainer_fields
-from hqm_twin.twin.trainer import Trainer, TrainerConfig
+from hqm_twin.twin.trainer import SHED_LEVELS, Trainer, TrainerConfig
 
 log = logging.getLogger("hqm.twin")
 DECISIONS = ("guarded", "closed_form")
@@ -297,13 +297,17 @@ class TwinCore:
         ``shed``: the overload level for this sample (``trainer.SHED_LEVELS``; the live twin
         picks it from its backlog, replay reads it from the recorded params). The level the
         trainer applied is the params' ``shed`` (schema 5; absent at 0) and is counted in
-        :attr:`shed`; level 0 is the full search, its outputs exactly those without shedding.
+        :attr:`shed_counts`; level 0 is the full search, its outputs exactly those without
+        shedding. A level outside ``SHED_LEVELS`` is the caller's error (ValueError), raised
+        before the sample is looked at.
 
         Never raises for any input: an exception while processing one sample (a bug, or an
         input the decoder's ranges did not foresee) rejects that sample as ``internal``, is
         logged with its traceback, and drops the section's state (``section_reset`` event:
         a half-done update must not leak into later outputs; its next obs starts it afresh).
         """
+        if shed not in SHED_LEVELS:
+            raise ValueError(f"shed={shed!r} is not one of {SHED_LEVELS}")
         self.received += 1
         try:
             return self._handle(key, payload, shed)
