@@ -34,6 +34,7 @@ from bench_twin import sections
 from hqm_twin.publishers.synthetic import make_corridor
 from hqm_twin.twin.core import TwinConfig, TwinCore
 from hqm_twin.twin.messages import key_of
+from hqm_twin.twin.trainer import SHED_LEVELS
 
 
 def cpu_per_level(n: int = 40, warm: int = 500, steps: int = 200) -> dict[int, float]:
@@ -41,7 +42,7 @@ def cpu_per_level(n: int = 40, warm: int = 500, steps: int = 200) -> dict[int, f
     cor = make_corridor(n, warm + steps, seed=11)
     s = [(key_of(c.name, "obs"), c.obs(t, "r").encode()) for t in range(warm + steps) for c in cor]
     out = {}
-    for level in (0, 1, 2, 3):
+    for level in SHED_LEVELS:
         core = TwinCore(TwinConfig(snapshot_s=60.0))
         core.handle_batch(s[: n * warm])
         t0 = time.process_time()

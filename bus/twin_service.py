@@ -34,17 +34,21 @@ level  lag of the batch  what the trainer sheds on each obs of the batch (twin/t
 2      0.5 s .. 1 s     θ held on the sections that moved least (θ unchanged at their last
                         step; each still searches, at level 1, every 4th step), level 1 on
                         the others
-3      >= 1 s           θ held on every section (only θ*(t−1) evaluated, for the nowcast)
+3      1 s .. 1.5 s     θ held on every section (only θ*(t−1) evaluated, for the nowcast)
+4      >= 1.5 s         θ held, the forecast is persistence (y(t) at every horizon with the
+                        last interval's widths; the forecast's EWA, inflow, conformal and
+                        ACI state not updated by that step, its forecast never scored), the
+                        guarded decision's θ-moving test from its window's two ends only
 =====  ===============  =================================================================
 
-At every level every obs is answered: nowcast, forecasts and policy are computed and pred,
+At every level every obs is answered: nowcast, forecast and policy are computed and pred,
 params and policy published. The level applied to an obs is its params' ``shed`` (absent at 0,
 so a twin that never sheds publishes exactly what it did before), and replay feeds it back
 (``replay/verb.py``): the wall clock picks the level, the stream records it, replay verifies
 byte for byte. ``status.load`` reports the lag (now and the largest), the backlog, the level now
 and the obs trained per level; so does the summary at exit. Nothing is dropped by shedding.
 Only the batched loop sheds (``--resume`` catch-up and ``--shard`` run at level 0). ``hqm twin``
-sheds at these bounds by default (``--shed-lag A,B,C``, ``off``); a :class:`TwinService` built in
+sheds at these bounds by default (``--shed-lag A,B,C,D``, ``off``); a :class:`TwinService` built in
 code (``hqm run``'s own twin) only when given ``shed_lag_s``, so that its outputs never depend
 on the machine's load.
 If the processing loop itself dies (it should not: :meth:`TwinCore.handle` turns any exception
@@ -85,27 +89,29 @@ from hqm_twin.twin.messages import (
     key_of,
     parse_key,
 )
+from hqm_twin.twin.trainer import SHED_LEVELS
 
 log = logging.getLogger("hqm.twin")
 ANNOUNCE_EVERY = 10  # status intervals between two announcements (also at start and on query)
 BATCH = 256  # samples drained from the inbox and handled per lock (and per acknowledgement)
 # the shed level of a batch: the first level whose lag bound the batch's oldest sample is below
-SHED_LAG_S = (0.2, 0.5, 1.0)  # level 0 below 0.2 s, 1 below 0.5 s, 2 below 1 s, 3 beyond
+SHED_LAG_S = (0.2, 0.5, 1.0, 1.5)  # level 0 below 0.2 s, 1 below 0.5, 2 below 1, 3 below 1.5, 4
 # ``hqm twin`` sheds at SHED_LAG_S by default; a TwinService built in code (``hqm run``'s twin,
 # the tests) does not unless asked: its outputs then never depend on the machine's load
-SHED_OFF = (math.inf, math.inf, math.inf)
+SHED_OFF = (math.inf,) * 4
 
 
-def check_shed_lag(bounds: tuple[float, ...]) -> tuple[float, float, float]:
-    """Three lag bounds [s], positive and not decreasing (inf: that level never starts)."""
+def check_shed_lag(bounds: tuple[float, ...]) -> tuple[float, ...]:
+    """Four lag bounds [s] (levels 1-4), positive and not decreasing (inf: that level never
+    starts)."""
     b = tuple(float(x) for x in bounds)
-    if len(b) != 3 or not all(x > 0 for x in b) or list(b) != sorted(b):
-        raise ValueError(f"shed lag bounds: expected three rising numbers > 0, got {bounds!r}")
+    if len(b) != 4 or not all(x > 0 for x in b) or list(b) != sorted(b):
+        raise ValueError(f"shed lag bounds: expected four rising numbers > 0, got {bounds!r}")
     return b  # type: ignore[return-value]
 
 
-def parse_shed_lag(text: str) -> tuple[float, float, float]:
-    """``--shed-lag A,B,C`` (``off``: never shed)."""
+def parse_shed_lag(text: str) -> tuple[float, ...]:
+    """``--shed-lag A,B,C,D`` (``off``: never shed)."""
     if text.strip() == "off":
         return SHED_OFF
     try:
@@ -159,7 +165,7 @@ class TwinService:
         status_interval_s: float = 1.0,
         queue_size: int = 1 << 14,  # inbox bound: beyond it samples are dropped and counted
         shard: bool = False,  # share the sections with the other --shard twins (bus/shards.py)
-        shed_lag_s: tuple[float, float, float] = SHED_OFF,  # the levels' lag bounds
+        shed_lag_s: tuple[float, ...] = SHED_OFF,  # the levels' lag bounds
     ) -> None:
         self.session = session
         self.core = TwinCore(config)
@@ -201,7 +207,7 @@ class TwinService:
         self.lag_s = 0.0
         self.lag_max_s = 0.0
         self.backlog_max = 0
-        self.batches: list[int] = [0, 0, 0, 0]
+        self.batches: list[int] = [0] * len(SHED_LEVELS)
         self._cv = threading.Condition()
         self._closing = False
         self._status_once = threading.Lock()
@@ -329,7 +335,7 @@ class TwinService:
             "backlog": backlog,
             "backlog_max": max(self.backlog_max, backlog),
             "level": self.level,
-            "shed": {str(k): shed.get(k, 0) for k in range(4)},
+            "shed": {str(k): shed.get(k, 0) for k in SHED_LEVELS},
             "batches": {str(k): n for k, n in enumerate(self.batches)},
         }
 
@@ -709,8 +715,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--shed-lag",
         type=parse_shed_lag,
         default=SHED_LAG_S,
-        metavar="A,B,C",
-        help="overload: shed level 1, 2, 3 when a batch's oldest sample waited A, B, C s "
+        metavar="A,B,C,D",
+        help="overload: shed level 1, 2, 3, 4 when a batch's oldest sample waited A, B, C, D s "
         f"(default {','.join(map(str, SHED_LAG_S))}; 'off': never shed); see README, Overload",
     )
     parser.add_argument(

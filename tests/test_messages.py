@@ -500,7 +500,7 @@ def test_params_shed_is_v5_and_absent_at_level_0() -> None:
     with pytest.raises(MessageError) as e:
         decode(json.dumps(d))
     assert e.value.field == "shed" and "unknown field" in str(e.value)
-    d["v"], d["shed"] = 5, 4
+    d["v"], d["shed"] = 5, 5
     with pytest.raises(MessageError) as e:
         decode(json.dumps(d))
     assert e.value.field == "shed"

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +22,7 @@ from hqm_twin.replay.shed import shed_of
 from hqm_twin.replay.verb import obs_source, verify, verify_from
 from hqm_twin.twin.core import TwinConfig, TwinCore, drive
 from hqm_twin.twin.messages import Params, Status, decode, key_of
+from hqm_twin.twin.trainer import TrainerConfig
 from zenoh_util import Collector, loopback_pair, wait_matching, wait_until
 
 
@@ -58,7 +60,7 @@ def test_level_0_is_the_stream_of_today() -> None:
 
 def test_levels_shed_what_they_say_and_answer_every_obs() -> None:
     s = _samples(4, 60)
-    for level in (1, 2, 3):
+    for level in (1, 2, 3, 4):
         core = TwinCore(TwinConfig(snapshot_s=0.0))
         out = _run(core, s, [level] * len(s))
         params = [decode(p) for k, p in out if k.endswith("/params")]
@@ -69,8 +71,8 @@ def test_levels_shed_what_they_say_and_answer_every_obs() -> None:
         if level == 1:
             assert all(m.shed == 1 and m.iterations <= 1 for m in params)
             assert any(m.evaluations == 1 + core.cfg.trainer.candidates for m in params)
-        if level == 3:  # θ held: only θ*(t−1) evaluated, θ never moves from θ₀
-            assert all(m.shed == 3 and m.evaluations == 1 and m.iterations == 0 for m in params)
+        if level in (3, 4):  # θ held: only θ*(t−1) evaluated, θ never moves from θ₀
+            assert all(m.shed == level and m.evaluations == 1 and m.iterations == 0 for m in params)
             assert len({(m.section, m.rho, m.F_veh_per_h, m.gamma) for m in params}) == 4
         if level == 2:  # quiet sections held, each searches at least every 4th of its steps
             assert {m.shed for m in params} == {1, 2}
@@ -84,16 +86,56 @@ def test_levels_shed_what_they_say_and_answer_every_obs() -> None:
                     assert run < 4
 
 
+def test_level_4_forecasts_persistence_with_the_last_widths_and_learns_nothing() -> None:
+    """Level 4: ŷ(t+H) = y(t) with the widths of the last interval issued (its fallback band
+    y (1 ± fallback_rel) if that was one); the forecast's state (scores, expert losses, ACI,
+    level, inflow) stays as the last full step left it, and the full step after it runs on."""
+    s = _samples(2, 480)
+    n_warm = 2 * 400  # past warm-up at H = 60 s (finite band), not at 600 s (fallback)
+    cfg = TwinConfig(snapshot_s=0.0, trainer=TrainerConfig(horizons_s=(60, 600)))
+    core = TwinCore(cfg)
+    out = core.handle_batch(s[:n_warm])
+    sec = json.loads(s[0][1])["section"]
+    last = [decode(p) for k, p in out if k == key_of(sec, "pred")][-1]
+    fs = core.sections[sec].trainer.fc_state
+    before = json.dumps(fs.to_dict())
+    assert [math.isfinite(hs.HI[fs.t % hs.H]) for hs in fs.hs] == [True, False]
+    w_lo = [f - lo for f, lo in zip(last.forecast_total, last.forecast_lo, strict=True)]
+    w_hi = [hi - f for f, hi in zip(last.forecast_total, last.forecast_hi, strict=True)]
+    assert w_lo[0] > 0 and w_hi[0] > 0  # a real interval to carry on
+    out4 = _run(core, s[n_warm : n_warm + 2 * 30], [4] * 60)
+    preds = [decode(p) for k, p in out4 if k == key_of(sec, "pred")]
+    assert len(preds) == 30
+    for p in preds:
+        y = p.m + p.n
+        assert p.forecast_total == (y, y)  # persistence
+        assert p.forecast_hi[0] == pytest.approx(y + w_hi[0])
+        assert p.forecast_lo[0] == pytest.approx(max(0.0, y - w_lo[0]))
+        assert (p.forecast_lo[1], p.forecast_hi[1]) == pytest.approx((0.5 * y, 1.5 * y))
+    d0, d1 = json.loads(before), fs.to_dict()
+    for key in ("lev", "lev_w", "ew_a", "ew_b", "ew_w"):
+        assert d1[key] == d0[key]  # nothing learnt
+    assert d1["t"] == d0["t"] + 30  # the forecast's clock still ticks with the trainer's
+    for h0, h1 in zip(d0["hs"], d1["hs"], strict=True):
+        assert [h1[x] for x in ("nz", "L", "a_lo", "a_hi")] == [
+            h0[x] for x in ("nz", "L", "a_lo", "a_hi")
+        ]
+    # back at level 0: the full forecast again (not persistence), its band finite at 60 s
+    back = [decode(p) for k, p in core.handle_batch(s[n_warm + 60 :]) if k == key_of(sec, "pred")]
+    assert len(back) == 50 and all(math.isfinite(p.forecast_hi[0]) for p in back)
+    assert any(p.forecast_total != (p.m + p.n,) * 2 for p in back)
+
+
 def test_recorded_levels_replay_byte_for_byte_also_from_a_snapshot() -> None:
     """Pressure drawn at random per obs; the levels applied (read back from params) replayed
     on a fresh core give the same bytes — and a core restored from a mid-run snapshot too."""
     s = _samples(3, 120)
     rng = np.random.default_rng(3)
-    pressure = [int(x) for x in rng.integers(0, 4, len(s))]
+    pressure = [int(x) for x in rng.integers(0, 5, len(s))]
     cfg = TwinConfig(snapshot_s=30.0)
     live = _run(TwinCore(cfg), s, pressure)
     applied = _applied(live)
-    assert set(applied.values()) == {0, 1, 2, 3}
+    assert set(applied.values()) == {0, 1, 2, 3, 4}
     seqs = [json.loads(p)["seq"] for _, p in s]
     secs = [json.loads(p)["section"] for _, p in s]
     levels = [applied[(sec, q)] for sec, q in zip(secs, seqs, strict=True)]
@@ -117,8 +159,8 @@ def test_recorded_levels_replay_byte_for_byte_also_from_a_snapshot() -> None:
 def test_a_level_out_of_range_is_the_callers_error_and_a_bad_record_feeds_none() -> None:
     core = TwinCore(TwinConfig())
     k, p = _samples(1, 1)[0]
-    with pytest.raises(ValueError, match="shed=4"):
-        core.handle(k, p, 4)
+    with pytest.raises(ValueError, match="shed=5"):
+        core.handle(k, p, 5)
     assert core.received == 0 and not core.sections  # nothing looked at
     good = b'{"v":5,"type":"params","run_id":"r","section":"s","obs_seq":3,"shed":2}'
     assert shed_of(good) == (("r", "s", 3), 2)
@@ -128,12 +170,12 @@ def test_a_level_out_of_range_is_the_callers_error_and_a_bad_record_feeds_none()
 
 
 def test_shed_level_from_lag_and_flag() -> None:
-    assert [shed_level(x) for x in (0.0, 0.19, 0.2, 0.49, 0.5, 0.99, 1.0, 30.0)] == [
-        0, 0, 1, 1, 2, 2, 3, 3,
+    assert [shed_level(x) for x in (0.0, 0.19, 0.2, 0.49, 0.5, 0.99, 1.0, 1.49, 1.5, 30.0)] == [
+        0, 0, 1, 1, 2, 2, 3, 3, 4, 4,
     ]  # fmt: skip
-    assert parse_shed_lag("off") == (float("inf"),) * 3
-    assert parse_shed_lag("0.1,0.2,0.4") == (0.1, 0.2, 0.4)
-    for bad in ("0.3,0.2,0.4", "0.1,0.2", "0,1,2", "a,b,c"):
+    assert parse_shed_lag("off") == (float("inf"),) * 4
+    assert parse_shed_lag("0.1,0.2,0.4,0.8") == (0.1, 0.2, 0.4, 0.8)
+    for bad in ("0.3,0.2,0.4,0.8", "0.1,0.2,0.4", "0,1,2,3", "a,b,c,d"):
         with pytest.raises(argparse.ArgumentTypeError):
             parse_shed_lag(bad)
 
@@ -157,7 +199,7 @@ def test_live_twin_sheds_under_a_burst_and_the_recording_verifies(tmp_path: Path
         probe.close()
         cfg = TwinConfig(snapshot_s=20.0)
         svc = TwinService(
-            s_twin, cfg, status_interval_s=0.2, shed_lag_s=(0.005, 0.02, 0.05)
+            s_twin, cfg, status_interval_s=0.2, shed_lag_s=(0.005, 0.02, 0.05, 0.1)
         ).start()
         assert status.wait(lambda x: len(x) > 0, timeout=30)
         cor = make_corridor(sections, steps, 9)
@@ -174,7 +216,9 @@ def test_live_twin_sheds_under_a_burst_and_the_recording_verifies(tmp_path: Path
     assert summary["accepted"] == n and summary["dropped"] == 0
     shed = summary["load"]["shed"]
     assert sum(shed.values()) == n
-    assert shed["1"] + shed["2"] + shed["3"] > 0, shed  # it shed (how deep: the wall clock's)
+    assert shed["1"] + shed["2"] + shed["3"] + shed["4"] > 0, (
+        shed
+    )  # it shed (how deep: the wall clock's)
     assert summary["load"]["lag_max_s"] >= 0.05
     assert isinstance(last, Status) and last.v == 5 and last.load["shed"] == shed
     r = open_recording(mcap)

@@ -8,12 +8,14 @@ config and the seed: the live twin hands it zenoh samples, replay hands it MCAP 
 
 Overload (``handle(key, payload, shed)``): the level asks the trainer to shed its search —
 0 the full search, 1 one move at most, 2 θ held on a section whose θ did not change at its last
-step (except every 4th step), 3 θ held (twin/trainer.py ``SHED_LEVELS``). Every obs is still
-answered in full. The level applied is the params' ``shed`` (schema 5, absent at 0) and counted
-in :attr:`TwinCore.shed_counts`; applying it again to the same state gives the same level, so
+step (except every 4th step), 3 θ held, 4 θ held with a persistence forecast (nothing learnt
+by the forecast) and the guarded decision's θ-moving test from its window's two ends only
+(twin/trainer.py ``SHED_LEVELS``). Every obs is still answered: pred, params, policy. The
+level applied is the params' ``shed`` (schema 5, absent at 0) and counted in
+:attr:`TwinCore.shed_counts`; applying it again to the same state gives the same level, so
 replay feeds the recorded levels back and verifies byte for byte. The live twin picks the level
 from its inbox lag (bus/twin_service.py); the core reads no clock for it. Steps a ``t_gap``
-fills run at level 3 whenever the obs is shed at all (at 0 otherwise).
+fills run at level 3 whenever the obs is shed at 1-3, at 4 at 4 (at 0 otherwise).
 
 Stream rules (each counted per reason in :attr:`TwinCore.rejected` / :attr:`TwinCore.events`,
 logged once per reason with key and seq, and reported in ``status``). A rejected sample never
@@ -408,8 +410,8 @@ class TwinCore:
         if obs.seq > st.last_seq + 1:
             self._event("seq_gap", obs.seq - st.last_seq - 1)
         gap = obs.t - st.last_t - 1
-        if gap > 0:  # filled at level 3 under any shedding (the obs' own level may be 1 or 2)
-            self._fill_gap(st, gap, _free_T(obs), 3 if shed else 0)
+        if gap > 0:  # filled at level 3 under shedding 1-3 (the obs' own may be 1 or 2), 4 at 4
+            self._fill_gap(st, gap, _free_T(obs), 4 if shed == 4 else 3 if shed else 0)
         st.last_seq, st.last_t, st.last_total = obs.seq, obs.t, obs.m + obs.n
         st.accepted += 1
         self.accepted += 1
@@ -512,7 +514,11 @@ class TwinCore:
             while len(h) > 1 and (obs.t - h[1][0]) * obs.dt_s >= THETA_WINDOW_S:
                 h.popleft()  # the oldest kept is the last one at least a window old
             span_s = (obs.t - h[0][0]) * obs.dt_s
-            dec = decide(hp, [(f, g) for _, f, g in h], span_s, obs.l, obs.v_free_kmh)
+            if r.shed < 4:
+                pairs = [(f, g) for _, f, g in h]
+            else:  # shed level 4: the θ-moving test from the window's two ends only
+                pairs = [(h[0][1], h[0][2]), (h[-1][1], h[-1][2])]
+            dec = decide(hp, pairs, span_s, obs.l, obs.v_free_kmh)
             applied = dec.applied_s
             extra = {
                 "applied_s": dec.applied_s,

@@ -415,6 +415,34 @@ def step(
     return tuple(fc), tuple(lo_out), tuple(hi_out)
 
 
+def persist(st: ForecastState, cfg: ForecastConfig, y: float) -> tuple[tuple[float, ...], ...]:
+    """Shed level 4's forecast at t = st.t + 1: persistence ŷ(t+H) = y(t), with the interval
+    widths of each horizon's last issued band (its fallback band y (1 ± ``fallback_rel``) if
+    that one was a fallback). Nothing is learnt: no loss, score, ACI or level update, and what
+    it issues is marked never to be scored (VALID false), so the state the full step learns
+    from holds only full steps. Returns (forecast_total, forecast_lo, forecast_hi)."""
+    st.t += 1
+    t = st.t
+    y = max(0.0, float(y))
+    fc, lo_out, hi_out = [], [], []
+    for hs in st.hs:
+        j, i = t % hs.H, (t - 1) % hs.H  # i: the last one issued (full or persistence)
+        if math.isfinite(hs.HI[i]):
+            lo = max(0.0, y - (float(hs.PRED[i]) - float(hs.LO[i])))
+            hi = y + (float(hs.HI[i]) - float(hs.PRED[i]))
+            hs.HI[j] = hi
+        else:
+            lo, hi = y * (1 - cfg.fallback_rel), y * (1 + cfg.fallback_rel)
+            hs.HI[j] = np.inf
+        lo, hi = max(0.0, min(lo, y)), max(hi, y)
+        hs.PRED[j], hs.LO[j] = y, lo
+        hs.VALID[j, 0] = hs.VALID[j, 1] = False
+        fc.append(y)
+        lo_out.append(lo)
+        hi_out.append(hi)
+    return tuple(fc), tuple(lo_out), tuple(hi_out)
+
+
 @functools.cache
 def _params(cfg: ForecastConfig, H: int) -> np.ndarray:
     n_min = max(cfg.min_scores, round(cfg.min_scores_per_H * H))

@@ -207,9 +207,10 @@ _SPECS: dict[str, tuple[_F, ...]] = {
             "shed",
             "int",
             minimum=0,
-            maximum=3,
+            maximum=4,
             doc="v5, the overload level applied to this obs (0 or absent: full search; 1: one "
-            "move at most; 2: theta held on a quiet section; 3: theta held)",
+            "move at most; 2: theta held on a quiet section; 3: theta held; 4: theta held, "
+            "persistence forecast, decision from the window's ends)",
         ),
     ),
     "policy": (

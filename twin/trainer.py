@@ -45,8 +45,12 @@ from hqm_twin.twin.messages import DT_MIN_S
 #      i.e. θ did not change at their last step, except every SHED_SEARCH_EVERY-th step of a
 #      section (so none is held for ever); the other sections at level 1
 #   3  θ held on every section
-# Nowcast, forecasts, verified forecasts, b and the policy are computed at every level.
-SHED_LEVELS = (0, 1, 2, 3)
+#   4  θ held, and the forecast is persistence (y(t) at every horizon, the last interval's
+#      widths: forecast.persist), the forecast state not updated (no EWA, inflow, conformal
+#      or ACI learning from that step); the policy decision in twin/core.py is cheaper too
+# Nowcast, verified forecasts, b and the policy are computed at every level; the forecast
+# at levels 0-3.
+SHED_LEVELS = (0, 1, 2, 3, 4)
 SHED_SEARCH_EVERY = 4  # at level 2 a section searches (at level 1) at least every 4th step
 MAX_RING = 1 << 20  # steps of history a fast-mode section may keep (12 columns of float64)
 _NO_TRAJ = np.empty(0)  # run_one stores no trajectory
@@ -467,7 +471,7 @@ class Trainer:
             n_hat=nh,
             iterations=moves,
             evaluations=evals,
-            **self._forecasts(a, b // self.l, m + n, up),
+            **(self._forecasts(a, b // self.l, m + n, up) if shed < 4 else self._persist(m + n)),
             verified_total=self._verified(),
             b_veh_per_h=self._b_rate(),
             shed=shed,
@@ -530,6 +534,19 @@ class Trainer:
         else:
             path = self._run_forward(*rates)
         fc, lo, hi = forecast.step(fs, fcfg, y, forecast.path_means(fcfg, path))
+        return {"forecast_total": fc, "forecast_lo": lo, "forecast_hi": hi}
+
+    def _persist(self, y: float) -> dict[str, tuple[float, ...]]:
+        """Shed level 4's forecast: persistence (forecast.persist), nothing learnt."""
+        if not self.H:
+            return {"forecast_total": (), "forecast_lo": (), "forecast_hi": ()}
+        if self.cfg.forecast_method == "hold_mean":
+            return {
+                "forecast_total": (float(y),) * len(self.H),
+                "forecast_lo": (),
+                "forecast_hi": (),
+            }
+        fc, lo, hi = forecast.persist(self.fc_state, self.fc_cfg, y)
         return {"forecast_total": fc, "forecast_lo": lo, "forecast_hi": hi}
 
     def _run_forward(

@@ -106,7 +106,7 @@ _STYLE: dict[str, tuple[str, tuple[int, int, int], float]] = {
     "headway/decided": ("twin's decided headway", (150, 60, 200), 1.5),
     "headway/applied": ("applied headway", _OBSERVED, 1.5),
     "headway/commanded": ("commanded headway", (60, 140, 60), 1.0),
-    "load/shed": ("shed level applied (0 full search .. 3 θ held)", (200, 40, 40), 1.5),
+    "load/shed": ("shed level applied (0 full search .. 4 persistence)", (200, 40, 40), 1.5),
     "load/lag_s": ("twin lag [s]", (20, 20, 160), 1.5),
     "load/backlog": ("twin backlog [samples]", (120, 120, 120), 1.0),
     "load/level": ("twin shed level now", (200, 130, 0), 1.0),
