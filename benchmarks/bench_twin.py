@@ -169,12 +169,13 @@ def sections(
             th.start()
             t0_ns = time.time_ns()
             summary = publish_corridor(s, corridor, run_id=f"load-{label}", realtime=rate)
-            # wait until the recorder file stops growing (the twin has caught up)
+            # wait until the recorder file stops growing (the twin has caught up); an idle
+            # twin's status (every second with verify) still adds a few KB: not growth
             last, still = -1, 0
             while still < 4:
                 time.sleep(0.5)
                 size = rec_path.stat().st_size if rec_path.exists() else 0
-                still = still + 1 if size == last else 0
+                still = still + 1 if 0 <= size - last < 16384 else 0
                 last = size
             stop.set()
         recorder.send_signal(signal.SIGINT)

@@ -70,7 +70,7 @@ def test_paced_publisher_gets_every_obs_answered() -> None:
     assert (accepted, dropped) == (SECTIONS * STEPS, 0), twin_out
     assert twin_rc == 0, twin_out
     # the summary says how many obs each shed level trained (all of them, over the levels)
-    m = re.search(r"obs per shed level: 0 (\d+), 1 (\d+), 2 (\d+), 3 (\d+)", twin_out)
+    m = re.search(r"obs per shed level: 0 (\d+), 1 (\d+), 2 (\d+), 3 (\d+), 4 (\d+)", twin_out)
     assert m and sum(map(int, m.groups())) == SECTIONS * STEPS, twin_out
 
 
