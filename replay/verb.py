@@ -17,6 +17,11 @@
   congestion control, so nothing is lost). ``--loop`` starts again at the end; ``--prefix``
   and ``--remap`` rewrite the keys, so a recording replays beside a live twin unmixed.
 
+A recording made by a twin that shed work under overload (``params.shed`` > 0, schema 5, see
+bus/twin_service.py) verifies with the same levels: ``--verify`` reads each obs' level from its
+recorded params and hands it to the core with the obs, so the replayed outputs are the live
+ones byte for byte. A what-if (``--out``) runs every obs at level 0 (the full search).
+
 A recording without a footer (a killed recorder, a cut copy) is read as far as it goes: replay
 says how many messages and which time range it recovered, and goes on.
 """
@@ -41,6 +46,7 @@ from hqm_twin.recorder.writer import McapRecorder, versions
 from hqm_twin.replay import seek
 from hqm_twin.replay.info import inspect, render
 from hqm_twin.replay.reader import Recording, open_recording
+from hqm_twin.replay.shed import ShedFeed, shed_of
 from hqm_twin.replay.summary import dumps, summarize
 from hqm_twin.twin.config_file import load_trainer_config
 from hqm_twin.twin.core import TwinConfig, TwinCore, drive
@@ -182,9 +188,14 @@ def verify(path: str | Path, config: TwinConfig | None = None) -> VerifyResult:
     recorded: dict[str, list[bytes]] = {}
     join_at: dict[str, int] = {}  # section -> obs seq of the live twin's first answer
     first_obs: dict[str, int] = {}
+    levels: dict[tuple[str, str, int], int] = {}  # the shed level of each obs (absent: 0)
     for m in rec.messages():
         if m.kind in TWIN_KINDS:
             recorded.setdefault(m.topic, []).append(m.data)
+            if m.kind == "params":
+                got = shed_of(m.data)
+                if got is not None:
+                    levels[got[0]] = got[1]
         if m.section is None or m.kind not in ("pred", "obs"):
             continue
         target = join_at if m.kind == "pred" else first_obs
@@ -210,7 +221,7 @@ def verify(path: str | Path, config: TwinConfig | None = None) -> VerifyResult:
 
     core = TwinCore(cfg)
     _states_as_recorded(core, [ps[0] for k, ps in recorded.items() if k.endswith("/state")])
-    drive(core, obs_source(rec, join_at if coverage else None), sink)
+    drive(ShedFeed(core, levels), obs_source(rec, join_at if coverage else None), sink)
     diff, compared = _compare(recorded, replayed, _is_cut(rec))
     return VerifyResult(
         identical=diff is None,
@@ -277,13 +288,22 @@ def verify_from(path: str | Path, T: int, config: TwinConfig | None = None) -> F
         core.restore(payload)
     recorded: dict[str, list[bytes]] = {}
     replayed: dict[str, list[bytes]] = {}
+    # the stream from the snapshots on, read once: its params hold the shed level of each obs
+    # (an obs comes before its params, so the levels are known before the obs are handled)
+    msgs = list(seek.stream_from(rec, p))
+    levels: dict[tuple[str, str, int], int] = {}
+    for m in msgs:
+        if m.kind == "params":
+            got = shed_of(m.data)
+            if got is not None:
+                levels[got[0]] = got[1]
 
     def sink(k: str, pl: bytes) -> None:
         if seek.is_after(p, k.split("/")[1] if k.count("/") == 2 else None, pl):
             replayed.setdefault(k, []).append(pl)
 
     def source() -> Iterator[tuple[str, bytes]]:
-        for m in seek.stream_from(rec, p):
+        for m in msgs:
             if m.kind in TWIN_KINDS:
                 if seek.is_after(p, m.section, m.data):
                     recorded.setdefault(m.topic, []).append(m.data)
@@ -292,7 +312,7 @@ def verify_from(path: str | Path, T: int, config: TwinConfig | None = None) -> F
                 if st is None or (seek._t(m.data) or 0) > st:
                     yield m.topic, m.data
 
-    drive(core, source(), sink)
+    drive(ShedFeed(core, levels), source(), sink)
     diff, compared = _compare(recorded, replayed, _is_cut(rec))
     return FromResult(
         identical=diff is None,

@@ -6,6 +6,17 @@ its own seeded generators, so its output stream is a pure function of the input 
 config and the seed: the live twin hands it zenoh samples, replay hands it MCAP records, and
 "it replays identically" means "it ran identically".
 
+Overload (``handle(key, payload, shed)``): the level asks the trainer to shed its search —
+0 the full search, 1 one move at most, 2 θ held on a section whose θ did not change at its last
+step (except every 4th step), 3 θ held, 4 θ held with a persistence forecast (nothing learnt
+by the forecast) and the guarded decision's θ-moving test from its window's two ends only
+(twin/trainer.py ``SHED_LEVELS``). Every obs is still answered: pred, params, policy. The
+level applied is the params' ``shed`` (schema 5, absent at 0) and counted in
+:attr:`TwinCore.shed_counts`; applying it again to the same state gives the same level, so
+replay feeds the recorded levels back and verifies byte for byte. The live twin picks the level
+from its inbox lag (bus/twin_service.py); the core reads no clock for it. Steps a ``t_gap``
+fills run at level 3 whenever the obs is shed at 1-3, at 4 at 4 (at 0 otherwise).
+
 Stream rules (each counted per reason in :attr:`TwinCore.rejected` / :attr:`TwinCore.events`,
 logged once per reason with key and seq, and reported in ``status``). A rejected sample never
 changes any state.
@@ -61,6 +72,7 @@ import numpy as np
 from hqm_twin.twin import forecast
 from hqm_twin.twin.messages import (
     MAX_HEADWAY_S,
+    SHED_VERSION,
     STATE_COMPACT_VERSION,
     Control,
     MessageError,
@@ -84,7 +96,7 @@ from hqm_twin.twin.policy import (
     model_choice,
 )
 from hqm_twin.twin.snapshot import SnapshotError, config_digest, restore_trainer, trainer_fields
-from hqm_twin.twin.trainer import Trainer, TrainerConfig
+from hqm_twin.twin.trainer import SHED_LEVELS, Trainer, TrainerConfig
 
 log = logging.getLogger("hqm.twin")
 DECISIONS = ("guarded", "closed_form", "model")
@@ -269,6 +281,7 @@ class TwinCore:
         self.tombstones: OrderedDict[str, Tombstone] = OrderedDict()  # at most max_sections
         self.retired: list[str] = []  # sections retired since the caller last cleared it
         self.clock = 0  # well-formed obs seen (the idle clock)
+        self.shed_counts: Counter[int] = Counter()  # obs trained per shed level applied
         self._next_sweep = 0
 
     # ------------------------------------------------------------------ bookkeeping
@@ -320,17 +333,26 @@ class TwinCore:
         )
 
     # ------------------------------------------------------------------ the step
-    def handle(self, key: str, payload: bytes) -> list[tuple[str, bytes]]:
+    def handle(self, key: str, payload: bytes, shed: int = 0) -> list[tuple[str, bytes]]:
         """One sample in; the messages to publish out (key, payload) — possibly none.
+
+        ``shed``: the overload level for this sample (``trainer.SHED_LEVELS``; the live twin
+        picks it from its backlog, replay reads it from the recorded params). The level the
+        trainer applied is the params' ``shed`` (schema 5; absent at 0) and is counted in
+        :attr:`shed_counts`; level 0 is the full search, its outputs exactly those without
+        shedding. A level outside ``SHED_LEVELS`` is the caller's error (ValueError), raised
+        before the sample is looked at.
 
         Never raises for any input: an exception while processing one sample (a bug, or an
         input the decoder's ranges did not foresee) rejects that sample as ``internal``, is
         logged with its traceback, and drops the section's state (``section_reset`` event:
         a half-done update must not leak into later outputs; its next obs starts it afresh).
         """
+        if shed not in SHED_LEVELS:
+            raise ValueError(f"shed={shed!r} is not one of {SHED_LEVELS}")
         self.received += 1
         try:
-            return self._handle(key, payload)
+            return self._handle(key, payload, shed)
         except Exception as e:  # one bad sample must never stop the loop
             self.rejected["internal"] += 1
             log.exception("rejected internal (key %s): %s: %s", key, type(e).__name__, e)
@@ -341,18 +363,21 @@ class TwinCore:
                 self._event("section_reset")
             return []
 
-    def handle_batch(self, samples: Iterable[tuple[str, bytes]]) -> list[tuple[str, bytes]]:
+    def handle_batch(
+        self, samples: Iterable[tuple[str, bytes]], shed: int = 0
+    ) -> list[tuple[str, bytes]]:
         """Samples in, in order; the outputs of all of them, in order: exactly the
         concatenation of :meth:`handle` per sample (the same state changes, the same bytes),
         in one call, so that a live twin drains its inbox a batch at a time (one lock, one
-        call, one acknowledgement per batch instead of per sample)."""
+        call, one acknowledgement per batch instead of per sample). ``shed``: the level for
+        every sample of the batch (see :meth:`handle`)."""
         out: list[tuple[str, bytes]] = []
         handle = self.handle
         for key, payload in samples:
-            out += handle(key, payload)
+            out += handle(key, payload, shed)
         return out
 
-    def _handle(self, key: str, payload: bytes) -> list[tuple[str, bytes]]:
+    def _handle(self, key: str, payload: bytes, shed: int = 0) -> list[tuple[str, bytes]]:
         parsed = parse_key(key, self.cfg.prefix)
         if parsed is None or parsed[1] != "obs":
             return self._reject("bad_key", key, None, "expected <prefix>/<section>/obs")
@@ -425,14 +450,14 @@ class TwinCore:
         if obs.seq > st.last_seq + 1:
             self._event("seq_gap", obs.seq - st.last_seq - 1)
         gap = obs.t - st.last_t - 1
-        if gap > 0:
-            self._fill_gap(st, gap, _free_T(obs))
+        if gap > 0:  # filled at level 3 under shedding 1-3 (the obs' own may be 1 or 2), 4 at 4
+            self._fill_gap(st, gap, _free_T(obs), 4 if shed == 4 else 3 if shed else 0)
         st.last_seq, st.last_t, st.last_total = obs.seq, obs.t, obs.m + obs.n
         st.accepted += 1
         self.accepted += 1
         st.last_clock = self.clock
         self.last_t = max(self.last_t, obs.t)
-        return self._train(st, obs)
+        return self._train(st, obs, shed)
 
     def _sweep_idle(self) -> None:
         """Retire the sections that missed ``idle_rounds`` rounds. The clock is the stream's
@@ -456,7 +481,7 @@ class TwinCore:
             self.retired.append(st.name)
             self._event("retired")
 
-    def _fill_gap(self, st: Section, gap: int, nominal_T_s: float | None) -> None:
+    def _fill_gap(self, st: Section, gap: int, nominal_T_s: float | None, shed: int = 0) -> None:
         tr = st.trainer
         if gap * st.dt_s > self.cfg.max_gap_s:
             self._event("reanchor")
@@ -467,13 +492,15 @@ class TwinCore:
         self._event("t_gap", gap)
         a_bar = tr.recent_inflow()
         for _ in range(gap):
-            tr.update(a_bar, 0, float(st.last_total), 0.0, nominal_T_s)
+            tr.update(a_bar, 0, float(st.last_total), 0.0, nominal_T_s, shed=shed)
 
-    def _train(self, st: Section, obs: Obs) -> list[tuple[str, bytes]]:
+    def _train(self, st: Section, obs: Obs, shed: int = 0) -> list[tuple[str, bytes]]:
         up = None
         if obs.up_eta_bin_s is not None:
             up = forecast.Upstream(obs.up_eta_bin_s, obs.up_eta_a, obs.up_eta_b)
-        r = st.trainer.update(float(obs.a), obs.b, float(obs.m), float(obs.n), _free_T(obs), up)
+        tr = st.trainer
+        r = tr.update(float(obs.a), obs.b, float(obs.m), float(obs.n), _free_T(obs), up, shed)
+        self.shed_counts[r.shed] += 1
         th = r.theta
         total = obs.m + obs.n
         err = abs(r.m_hat + r.n_hat - total) / total if total > 0 else None
@@ -503,7 +530,7 @@ class TwinCore:
             forecast_hi=tuple(max(0.0, x) for x in r.forecast_hi),
         )
         params = Params(
-            **common,
+            **(common if not r.shed else {**common, "v": SHED_VERSION}),
             obs_seq=obs.seq,
             T_s=th.T_s,
             T_steps=r.T_steps,
@@ -516,6 +543,7 @@ class TwinCore:
             objective=self.cfg.trainer.objective,
             mode=self.cfg.trainer.mode,
             rule=self.cfg.trainer.rule,
+            shed=r.shed,
         )
         hp = delta_star(obs.l, th.gamma, th.F_veh_per_h, r.b_veh_per_h)
         extra: dict[str, Any] = {}

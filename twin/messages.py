@@ -28,8 +28,12 @@ SCHEMA_VERSION = 5  # what this build writes (2: pred.forecast_lo / forecast_hi,
 # 3: the twin's headway decision in policy: applied_s, decision, decision_reason, ...;
 # 4: obs.up_eta_*: the approach's vehicles by time to the section entrance; status.shard: a
 # sharded twin's owners, handoffs, takeovers and lag; states with compact forecast rings;
-# 5: the model-based headway decision in policy: method, model_best_s, model_gain_s, ...)
+# 5: the model-based headway decision in policy: method, model_best_s, model_gain_s, ...;
+# params.shed, the overload level applied to that obs (bus/twin_service.py; absent = 0, the
+# full search, so a level-0 params encodes exactly as before), and status.load: the live twin's
+# lag, backlog, current level and obs per level)
 READ_VERSIONS = (1, 2, 3, 4, 5)  # what it reads: recordings made before still decode
+SHED_VERSION = 5  # params with shed > 0, and status with load, are written at this version
 OBS_UP_ETA = ("up_eta_bin_s", "up_eta_a", "up_eta_b")  # v4, optional: all or none
 STATE_COMPACT_VERSION = 4  # a state of version 4: the forecast's score rings compact (no new
 # field: the filled part of each ring and no sorted copy, twin/forecast.py); a twin writes its
@@ -41,7 +45,7 @@ _NEW_IN: dict[int, dict[str, set[str]]] = {
     2: {"pred": {"forecast_lo", "forecast_hi"}},
     3: {"policy": set(POLICY_V3), "state": {"decision_hist"}},
     4: {"obs": set(OBS_UP_ETA), "status": {"shard"}},
-    5: {"policy": set(POLICY_V5)},
+    5: {"policy": set(POLICY_V5), "params": {"shed"}, "status": {"load"}},
 }
 # the message types a version does not know: the snapshot (``state``) is new in version 2, so
 # a v1 ``state`` payload is refused (no v1 build wrote one); the other types are in every version
@@ -200,6 +204,15 @@ _SPECS: dict[str, tuple[_F, ...]] = {
         _F("objective", "str", enum=("J1", "J2"), doc="stationary J1 or discounted J2"),
         _F("mode", "str", enum=("fast", "exact"), doc="windowed or full-history cost"),
         _F("rule", "str", enum=("paper", "work_conserving"), doc="discharge rule"),
+        _F(
+            "shed",
+            "int",
+            minimum=0,
+            maximum=4,
+            doc="v5, the overload level applied to this obs (0 or absent: full search; 1: one "
+            "move at most; 2: theta held on a quiet section; 3: theta held; 4: theta held, "
+            "persistence forecast, decision from the window's ends)",
+        ),
     ),
     "policy": (
         _F("obs_seq", "int", minimum=0),
@@ -252,6 +265,13 @@ _SPECS: dict[str, tuple[_F, ...]] = {
             "tree",
             doc="v4, a sharded twin (hqm twin --shard): members it sees, sections it owns, "
             "handoffs, takeovers, late and suppressed outputs, lag",
+            max_len=1 << 16,
+        ),
+        _F(
+            "load",
+            "tree",
+            doc="v5, the live twin's load: lag_s (the oldest sample waiting), backlog "
+            "(samples waiting), level (the shed level now), shed (obs per level applied)",
             max_len=1 << 16,
         ),
     ),
@@ -523,12 +543,12 @@ def _layout(
     """The fields ``to_dict`` writes (in field order, after v and type) and those it leaves
     out (which must then be empty), for a message class at version ``v``; ``bare``: a policy
     without the decision, an obs without the roadside unit; ``no_model``: a policy without
-    the model-based decision."""
+    the model-based decision, a params without a shed level."""
     unknown = set(_unknown_in(v, cls.KIND))  # type: ignore[attr-defined]
     if bare:
         unknown |= set(POLICY_V3) if issubclass(cls, Policy) else set(OBS_UP_ETA)
-    if no_model:
-        unknown |= set(POLICY_V5)
+    if no_model:  # a policy without the model decision, a params of the full search
+        unknown |= set(POLICY_V5) if issubclass(cls, Policy) else {"shed"}
     names = [n for n in _names(cls) if n != "v"]
     return tuple(n for n in names if n not in unknown), tuple(n for n in names if n in unknown)
 
@@ -551,13 +571,13 @@ class Message:
         d: dict[str, Any] = {"v": self.v, "type": self.KIND}
         cls = type(self)
         # a policy without the decision (the closed form only) leaves its fields out, one
-        # without the model-based decision those (v5), and an obs without a roadside unit the
-        # unit's
+        # without the model-based decision those (v5), an obs without a roadside unit the
+        # unit's, and a params of the full search (shed 0) its shed level (v5)
         is_policy = isinstance(self, Policy)
         bare = (is_policy and self.applied_s is None) or (
             isinstance(self, Obs) and self.up_eta_bin_s is None
         )
-        no_model = is_policy and not self.method
+        no_model = (is_policy and not self.method) or (isinstance(self, Params) and not self.shed)
         emit, left_out = _layout(cls, self.v, bare, no_model)
         for name in left_out:
             if getattr(self, name):
@@ -634,6 +654,7 @@ class Params(Message):
     objective: str
     mode: str
     rule: str
+    shed: int = 0  # v5 (0: left out of the payload)
 
 
 @dataclass(frozen=True)
@@ -677,6 +698,7 @@ class Status(Message):
     rejected: dict[str, int] = field(default_factory=dict)
     events: dict[str, int] = field(default_factory=dict)
     shard: dict[str, Any] = field(default_factory=dict)
+    load: dict[str, Any] = field(default_factory=dict)  # v5
 
 
 @dataclass(frozen=True)
@@ -737,7 +759,8 @@ _OPTIONAL = {
     "policy": {*POLICY_V3, *POLICY_V5},  # all or none per version: the guarded decision
     # writes the v3 fields only, the model-based one the v5 fields too
     "control": {"source"},
-    "status": {"rejected", "events", "shard"},
+    "status": {"rejected", "events", "shard", "load"},
+    "params": {"shed"},
     "state": {"forecast", "decision_hist"},
 }
 
