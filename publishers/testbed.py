@@ -31,10 +31,17 @@ So two conservation laws hold at every step, exactly:
 Headway regulation (Δ > 0): when a platoon departs, its target time at the bottleneck
 (the lane drop, end of ``sec``) is ``max(own nominal arrival, leader's expected arrival + Δ)``
 where the nominal arrival is now + distance / free-flow speed and the leader is the
-platoon that departed before it (its actual passing time once it passed). Every publish
-step the guideline speed distance/(target − now) (at most the free-flow speed, at least
-1 m/s) is applied as the maximum speed of all members until they pass the lane drop;
-targets are refreshed each step with the current Δ, so a live change (``set_headway``,
+platoon that departed before it (its actual passing time once it passed). A platoon is
+*held* while its target is later than its free arrival (now + distance / free-flow speed)
+by more than ``HOLD_TOL_S``; then, every publish step, the guideline speed
+distance/(target − now) (at most the free-flow speed, at least 1 m/s) is applied as the
+maximum speed of its members, and once nothing binds any more (or it passes the lane drop)
+the cap is lifted. A platoon that nothing holds is never touched: any Δ below the gap at
+which platoons can arrive (a hard string's own passing time) gives the run of Δ = 0 exactly.
+(A cap at the free-flow speed is not neutral in SUMO: the network's lane speed is rounded
+to 0.01 m/s, so a capped front drives at 27.7778 instead of 27.78 m/s, and the vehicle gets a
+singular vType; such "regulation switched on" changed the low-demand delays by 0.19 s.)
+Targets are refreshed each step with the current Δ, so a live change (``set_headway``,
 from ``control`` messages) acts on the platoons still upstream. A platoon's passing time
 is the first instant one of its members is past the lane drop, so measured head-to-head
 gaps between consecutive platoons are ≥ Δ up to the 0.5-s sub-step and the car following.
@@ -73,6 +80,9 @@ QUEUE_SPEED_SHARE = 0.6  # a step "has a queue" when sec's mean speed is below 6
 # a hard platoon's pair is "at the gap" when |gap - (minGap + tau v)| <= max(1 m, 0.3 s * v)
 GAP_TOL_M = 1.0
 GAP_TOL_S = 0.3
+# a platoon is held (its front capped) only while its target arrival at the lane drop is later
+# than its free arrival (now + distance / v_free) by more than this; one SUMO step
+HOLD_TOL_S = 0.1
 # The roadside unit on the approach (obs.up_eta_*): every vehicle upstream of ``sec`` at the end
 # of a step, binned by its distance to the section entrance / its own speed then (at least
 # UP_MIN_SPEED_MS), in bins of UP_BIN_S; as many bins as a vehicle inserted now at the
@@ -504,8 +514,14 @@ class Testbed:
             leader_eta = target
             if only is not None and p is not only:
                 continue
-            left = target - now
-            v = v_free if left <= 1e-6 else min(v_free, max(1.0, d / left))
+            if target - eta_free <= HOLD_TOL_S:
+                # nothing binds: no cap (a cap at v_free is not neutral in SUMO, see above)
+                for vid in p.members:
+                    if vid in self._regulated:
+                        self._regulated.discard(vid)
+                        lib.vehicle.setMaxSpeed(vid, demand_mod.MAX_SPEED_MS)
+                continue
+            v = min(v_free, max(1.0, d / (target - now)))
             # hard platoons: only the front member is capped, CACC spaces the others
             for vid in members[:1] if self.scenario.platoons.hard else members:
                 lib.vehicle.setMaxSpeed(vid, v)

@@ -5,6 +5,7 @@ Each shipped scenario runs for 10 simulated minutes (about 1-2 s of wall time ea
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -120,6 +121,34 @@ def test_headway_regulation_keeps_platoons_apart_at_the_bottleneck() -> None:
     assert (regulated > 0).all()  # platoons pass in order
     for s in (s0, s1):
         assert s["collisions"] == 0 and s["teleports"] == 0
+
+
+def _trips_obs_gaps(tmp_path: Path, headway_s: float) -> tuple[list, list, np.ndarray]:
+    """A 5-min stationary run: SUMO's tripinfo lines, the obs (headway field cleared) and
+    the platoon gaps at the lane drop."""
+    sc = load_scenario("stationary").with_overrides(duration_s=300.0, headway_s=headway_s)
+    folder = tmp_path / f"d{headway_s:g}"
+    with Testbed(sc, files_dir=folder, tripinfo=True) as tb:
+        obs = [dataclasses.replace(o, headway_s=0.0).encode() for o in tb]
+        gaps = np.diff(tb.platoon_passing_times())
+    trips = [el.attrib for _e, el in ET.iterparse(folder / "tripinfo.xml") if el.tag == "tripinfo"]
+    return trips, obs, gaps
+
+
+def test_a_headway_that_binds_nowhere_leaves_the_run_of_no_headway(tmp_path: Path) -> None:
+    """Δ = 2 s is below the gap at which two hard strings can arrive (one string's passing
+    time, ~7.7 s): nothing is held, so SUMO's tripinfo and every obs are Δ = 0's exactly (a
+    controller that capped every front at v_free changed them). Δ = 25 s does bind."""
+    free_trips, free_obs, free_gaps = _trips_obs_gaps(tmp_path, 0.0)
+    assert len(free_trips) > 100 and len(free_gaps) >= 5
+    assert free_gaps.min() > 2.0 and (free_gaps < 25.0 - GAP_TOLERANCE_S).any()
+    trips, obs, gaps = _trips_obs_gaps(tmp_path, 2.0)
+    assert trips == free_trips
+    assert obs == free_obs
+    assert np.array_equal(gaps, free_gaps)
+    trips, obs, gaps = _trips_obs_gaps(tmp_path, 25.0)
+    assert trips != free_trips and obs != free_obs
+    assert len(gaps) >= 5 and gaps.min() >= 25.0 - GAP_TOLERANCE_S, gaps
 
 
 def _platoon_gaps(tb: Testbed) -> dict[int, tuple[float, float]]:
