@@ -36,11 +36,14 @@ platoon that departed before it (its actual passing time once it passed). A plat
 by more than ``HOLD_TOL_S``; then, every publish step, the guideline speed
 distance/(target − now) (at most the free-flow speed, at least 1 m/s) is applied as the
 maximum speed of its members, and once nothing binds any more (or it passes the lane drop)
-the cap is lifted. A platoon that nothing holds is never touched: any Δ below the gap at
-which platoons can arrive (a hard string's own passing time) gives the run of Δ = 0 exactly.
-(A cap at the free-flow speed is not neutral in SUMO: the network's lane speed is rounded
-to 0.01 m/s, so a capped front drives at 27.7778 instead of 27.78 m/s, and the vehicle gets a
-singular vType; such "regulation switched on" changed the low-demand delays by 0.19 s.)
+the cap is lifted. A platoon that nothing holds is never touched, so a Δ that never binds
+gives the run of Δ = 0 exactly. (A cap at the free-flow speed is not neutral in SUMO: the
+network's lane speed is rounded to 0.01 m/s, so a capped front drives 27.7778 instead of
+27.78 m/s and gets a singular vType; capping every front so, whenever Δ > 0, changed the
+low-demand delays by about −0.19 s at any Δ.) A Δ below a hard string's own passing time
+(~7.7 s) can still bind for a moment when the platoon ahead is slowed on the section, since
+its free arrival is an optimistic estimate: at Δ = 4 s on a 1-h low-demand run, 41 capped
+steps, trip delays changed by 0.0001 s.
 Targets are refreshed each step with the current Δ, so a live change (``set_headway``,
 from ``control`` messages) acts on the platoons still upstream. A platoon's passing time
 is the first instant one of its members is past the lane drop, so measured head-to-head
