@@ -63,7 +63,7 @@ class RunOptions:
     trainer: TrainerConfig = field(default_factory=TrainerConfig)
     twin_seed: int = 1
     close_loop: bool = False
-    decision: str = "guarded"  # TwinConfig.decision: "guarded", "closed_form" or "model"
+    decision: str = "model"  # TwinConfig.decision: "guarded", "closed_form" or "model"
     headway_s: float | None = None
     rrd: bool = True
     viewer: str | None = None  # None, "spawn", "serve-web" or "connect"
@@ -658,11 +658,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--decision",
         choices=DECISIONS,
-        default="guarded",
-        help="guarded (default): apply Δ* only when the twin is sure, else 0, and say why in "
-        "policy; closed_form: Δ* as computed (the first build's); model: the learned HQM "
-        "tests headways 0..12 s on the recent window and the least predicted delay is "
-        "applied when its gain is clear",
+        default="model",
+        help="model (default): the learned HQM tests headways 0..12 s on the recent window "
+        "and the least predicted delay is applied when its gain is clear and the twin is "
+        "sure, else 0; guarded: the closed form Δ* applied only when the twin is sure; "
+        "closed_form: Δ* as computed (the first build's). policy says which and why",
     )
     parser.add_argument(
         "--realtime",

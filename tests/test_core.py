@@ -145,8 +145,8 @@ def test_close_loop_publishes_control() -> None:
 
 
 def test_guarded_close_loop_keeps_zero_while_unsure_and_says_why() -> None:
-    # the default decision: 20 s of θ is a warm-up, so Δ = 0 applied, Δ* published beside it
-    out = feed(TwinCore(TwinConfig(close_loop=True)), clean_stream(20))
+    # the guarded decision: 20 s of θ is a warm-up, so Δ = 0 applied, Δ* published beside it
+    out = feed(TwinCore(TwinConfig(close_loop=True, decision="guarded")), clean_stream(20))
     ctl = [decode(p) for k, p in out if k == "hqm/s1/control"]
     pol = decoded(out, "policy")
     assert len(ctl) == len(pol) == 20
@@ -157,9 +157,20 @@ def test_guarded_close_loop_keeps_zero_while_unsure_and_says_why() -> None:
     assert [decode(p.encode()) for p in pol] == pol  # v3 round trip
 
 
+def test_default_decision_is_the_model_and_keeps_zero_while_unsure() -> None:
+    # the default: the model decision, v5 policy; 20 s of θ is a warm-up, so Δ = 0 applied
+    out = feed(TwinCore(TwinConfig(close_loop=True)), clean_stream(20))
+    ctl = [decode(p) for k, p in out if k == "hqm/s1/control"]
+    pol = decoded(out, "policy")
+    assert TwinConfig().decision == "model" and len(ctl) == len(pol) == 20
+    assert [c.headway_s for c in ctl] == [p.applied_s for p in pol] == [0.0] * 20
+    assert all(p.method == "model" and p.decision_reason for p in pol)
+    assert all(p.encode().startswith(b'{"v":5,') for p in pol)
+
+
 def test_twin_config_without_decision_is_the_first_builds() -> None:
     d = TwinConfig().to_dict()
-    assert d["decision"] == "guarded"
+    assert d["decision"] == "model"
     del d["decision"]
     assert TwinConfig.from_dict(d).decision == "closed_form"
     with pytest.raises(ValueError, match="decision"):

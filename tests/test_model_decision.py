@@ -185,7 +185,7 @@ def test_core_publishes_the_model_decision_at_schema_5() -> None:
     assert {p.decision for p in pol[:300]} <= {"warm_up", "F_le_b"}
     assert all(p.applied_s == 0.0 for p in pol if p.decision != MODEL_GAIN)
     # the guarded decision of the same stream writes no v5 field (schema 3 as before)
-    g = TwinCore(TwinConfig(close_loop=True))
+    g = TwinCore(TwinConfig(close_loop=True, decision="guarded"))
     gpol = [decode(p) for k, p in (x for k, q in stream for x in g.handle(k, q)) if "policy" in k]
     assert all(p.method == "" and p.encode().startswith(b'{"v":3,') for p in gpol)
 

@@ -51,11 +51,13 @@ def _applied(outputs: list[tuple[str, bytes]]) -> dict[tuple[str, int], int]:
 def test_level_0_is_the_stream_of_today() -> None:
     """shed=0 (the default) gives the same bytes as a call without it, and no v5 field."""
     s = _samples(3, 80)
-    a = TwinCore(TwinConfig(snapshot_s=30.0)).handle_batch(s)
-    b = _run(TwinCore(TwinConfig(snapshot_s=30.0)), s, [0] * len(s))
-    assert a == b
-    assert not any(b'"shed"' in p for _, p in a)
-    assert all(json.loads(p)["v"] in (3, 4) for _, p in a)  # outputs 3, states 4
+    for decision, versions in (("guarded", (3, 4)), ("model", (5, 4))):  # outputs, states
+        cfg = TwinConfig(snapshot_s=30.0, decision=decision)
+        a = TwinCore(cfg).handle_batch(s)
+        b = _run(TwinCore(cfg), s, [0] * len(s))
+        assert a == b
+        assert not any(b'"shed"' in p for _, p in a)
+        assert all(json.loads(p)["v"] in versions for _, p in a)
 
 
 def test_levels_shed_what_they_say_and_answer_every_obs() -> None:

@@ -178,13 +178,14 @@ def test_a_state_of_schema_3_still_restores_into_a_schema_4_twin() -> None:
     build; from there on the outputs, schema-4 states included, are those of a twin that
     never stopped."""
     stream = _stream(1, 300)
-    ref = _run(TwinCore(), stream)
-    old = TwinCore()
+    cfg = TwinConfig(decision="guarded")  # a schema-3 twin's (the model decision is new in 5)
+    ref = _run(TwinCore(cfg), stream)
+    old = TwinCore(cfg)
     old.write_states_as(3)
     p3 = [p for k, p in _run(old, stream) if k.endswith("/state")][1]
     s3 = decode(p3)
     assert s3.v == 3 and all("ZS" in h for h in s3.forecast["hs"])
-    core = TwinCore()
+    core = TwinCore(cfg)
     core.restore(p3)
     tail = [(k, q) for k, q in stream if decode(q).t > s3.t]
     got = _run(core, tail)

@@ -120,11 +120,16 @@ class TwinConfig:
     # its boundary; "boundary": all on the stream period's boundary t = k·snapshot_s (every
     # config stored without the key, so its recording replays byte for byte)
     snapshot_phase: str = "section"
+    # "model" (the default): the learned HQM tests candidate headways and the closed form is
+    # published beside (twin/policy.decide_model; schema 5). In closed loop on the hard-platoon
+    # testbed the guarded closed form moved single seeds by -5.3 % / +2.4 % (noise of a
+    # perturbed run) where SUMO's sweeps show no headway better than 0; the model predicts
+    # none and applies 0.
     # "guarded": apply Δ* only when sure (twin/policy.decide), publish both (schema 3);
     # "closed_form": the first build's, Δ* as computed. A config without the key (every
     # recording before schema 3) is "closed_form", so it replays byte for byte.
     # "model": the learned HQM tests candidate headways (twin/policy.decide_model; schema 5).
-    decision: str = "guarded"
+    decision: str = "model"
     # the digest of the dict this config was read from (``from_dict``: a recording's own
     # config), so that a recording made before a key existed keeps the digest its live twin
     # computed: a key added later, filled with its "absent" value, changes to_dict() but not
