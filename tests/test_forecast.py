@@ -55,7 +55,7 @@ def test_forecast_is_a_function_of_the_stream_up_to_t() -> None:
     base = _preds(obs)
     assert len(base) == len(obs)
     p = decode(base[-1], expected="pred")
-    assert isinstance(p, Pred) and p.v == 3  # schema 3 (the guarded decision) holds the intervals
+    assert isinstance(p, Pred) and p.v == 5  # the model decision (default) writes 5: intervals in
     assert len(p.forecast_lo) == len(p.forecast_hi) == len(p.forecast_total) == 2
     for lo, f, hi in zip(p.forecast_lo, p.forecast_total, p.forecast_hi, strict=True):
         assert 0 <= lo <= f <= hi

@@ -360,7 +360,7 @@ def test_platoons_section_from_runs_already_made(tiny, tmp_path: Path) -> None:
     assert cl["seeds"] == [1]
     free, _ = trip_delay(runs / "cl" / "free-s1")
     assert cl["rows"][0]["free_s"] == free and f"| 1 | {free:.2f} |" in md
-    assert cl["rows"][0]["loop"]["decision"] == "guarded"
+    assert cl["rows"][0]["loop"]["decision"] == "model"  # the default
     assert cl["rows"][0]["loop"]["applied_share"] == 0.0  # 120 s: still warming up
     th = res["theta"]["nonstationary"]["band"][1]
     assert 0 <= th["error_whole_run"] < 1 and len(th["series"]["t"]) == 15  # every 10th of 150
