@@ -164,7 +164,9 @@ def test_default_decision_is_the_model_and_keeps_zero_while_unsure() -> None:
     pol = decoded(out, "policy")
     assert TwinConfig().decision == "model" and len(ctl) == len(pol) == 20
     assert [c.headway_s for c in ctl] == [p.applied_s for p in pol] == [0.0] * 20
-    assert all(p.method == "model" and p.decision_reason for p in pol)
+    # unsure: the model is not consulted (no model fields), the reason says why
+    assert all(p.method == "" and p.decision in ("warm_up", "F_le_b") for p in pol)
+    assert all(p.decision_reason for p in pol)
     assert all(p.encode().startswith(b'{"v":5,') for p in pol)
 
 

@@ -177,11 +177,17 @@ def test_core_publishes_the_model_decision_at_schema_5() -> None:
     pol = [decode(p) for k, p in out if k.endswith("/policy")]
     ctl = [decode(p) for k, p in out if k.endswith("/control")]
     assert len(pol) == len(ctl) == 400
-    assert all(isinstance(p, Policy) and p.method == "model" for p in pol)
-    assert all(p.encode().startswith(b'{"v":5,') for p in pol)
+    assert all(isinstance(p, Policy) and p.encode().startswith(b'{"v":5,') for p in pol)
     assert [decode(p.encode()) for p in pol] == pol  # v5 round trip
     assert [c.headway_s for c in ctl] == [p.applied_s for p in pol]
-    assert all(p.model_best_s in MODEL_GRID_S and p.model_margin_s >= 0 for p in pol)
+    # the model is consulted (and its fields written) exactly when the twin is sure
+    consulted = [p for p in pol if p.method == "model"]
+    assert all(p.model_best_s in MODEL_GRID_S and p.model_margin_s >= 0 for p in consulted)
+    assert all(p.decision in (MODEL_GAIN, MODEL_NO_GAIN) for p in consulted)
+    rest = [p for p in pol if p.method == ""]
+    assert len(consulted) + len(rest) == 400 and rest
+    assert all(p.decision in (UNSURE_WARMUP, UNSURE_MOVING, UNSURE_NO_SPARE) for p in rest)
+    assert all(p.model_best_s is None and b'"method"' not in p.encode() for p in rest)
     assert {p.decision for p in pol[:300]} <= {"warm_up", "F_le_b"}
     assert all(p.applied_s == 0.0 for p in pol if p.decision != MODEL_GAIN)
     # the guarded decision of the same stream writes no v5 field (schema 3 as before)
@@ -211,7 +217,9 @@ def test_closed_loop_recording_with_the_model_decision_replays_byte_for_byte(
     rec = open_recording(tmp_path / "run.mcap")
     pol = [decode(m.data) for m in rec.messages() if m.kind == "policy"]
     ctl = [decode(m.data) for m in rec.messages() if m.kind == "control"]
-    assert len(pol) == 420 and all(p.method == "model" for p in pol)
+    assert len(pol) == 420 and all(p.v == 5 for p in pol)
+    # the model's fields exactly where it was consulted (the twin sure), none elsewhere
+    assert all((p.method == "model") == (p.decision in (MODEL_GAIN, MODEL_NO_GAIN)) for p in pol)
     assert len(ctl) == 420 and {p.decision for p in pol} - {"warm_up", "F_le_b"}  # past warm-up
     r = verify(tmp_path / "run.mcap")
     assert r.identical and r.complete, r.difference and r.difference.describe()

@@ -94,6 +94,7 @@ from hqm_twin.twin.policy import (
     decide_with,
     delta_star,
     model_choice,
+    unsure,
 )
 from hqm_twin.twin.snapshot import SnapshotError, config_digest, restore_trainer, trainer_fields
 from hqm_twin.twin.trainer import SHED_LEVELS, Trainer, TrainerConfig
@@ -555,7 +556,9 @@ class TwinCore:
         applied = hp.delta_star_s
         if self.cfg.decision in ("guarded", "model"):
             span_s, change = st.theta_hist.push(obs.t, th.F_veh_per_h, th.gamma, obs.dt_s)
-            if self.cfg.decision == "model":
+            if self.cfg.decision == "model" and not unsure(hp, change, span_s):
+                # the model is consulted only when the twin is sure (θ moves in most steps:
+                # there the guarded rules keep 0 and say why, with no model fields)
                 pr = st.trainer.headway_delays(MODEL_GRID_S, MODEL_DRAIN_S)
                 mc = model_choice(
                     pr.deltas_s,

@@ -194,6 +194,18 @@ def decide(
     return decide_with(hp, theta_change(history) if history else None, history_s, l, v_free_kmh)
 
 
+def unsure(hp: HeadwayPolicy, change: float | None, history_s: float) -> bool:
+    """The twin is unsure (F ≤ b, θ seen for less than :data:`THETA_WINDOW_S`, or θ moved
+    more than :data:`THETA_MAX_REL_CHANGE` in it): every decision keeps Δ = 0 then, and the
+    model decision does not consult its model (:func:`decide_with` says why)."""
+    return (
+        not hp.finite
+        or history_s < THETA_WINDOW_S
+        or change is None
+        or change > THETA_MAX_REL_CHANGE
+    )
+
+
 def decide_with(
     hp: HeadwayPolicy,
     change: float | None,
