@@ -70,7 +70,9 @@ def test_obs_ahead_of_the_snapshot_survive_in_the_resume_cache(tmp_path: Path) -
             assert wait_until(lambda: cu.report.reads >= 2, 30)  # restored, cache re-read
             for k, p in live:
                 s_bus.put(k, p, congestion_control=block)
-            assert seen.wait(lambda s: any(_t(p) == STEPS - 1 for k, p in s if _pred(k)), 30)
+            # the last step's pred, params and policy all seen (they go out one after the
+            # other: waiting for the pred alone raced the other two)
+            assert seen.wait(lambda s: _last_outputs(s) >= 3, 30)
         finally:
             summary = svc.stop()
             seen.close()
@@ -87,8 +89,9 @@ def test_obs_ahead_of_the_snapshot_survive_in_the_resume_cache(tmp_path: Path) -
     assert summary["events"].get("seq_gap", 0) == 0, summary
 
 
-def _pred(key: str) -> bool:
-    return key.endswith("/pred")
+def _last_outputs(samples: list[tuple[str, bytes]]) -> int:
+    kinds = {k.rsplit("/", 1)[-1] for k, p in samples if _t(p) == STEPS - 1}
+    return len(kinds & {"pred", "params", "policy"})
 
 
 def _t(payload: bytes) -> int:
