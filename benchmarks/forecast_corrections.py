@@ -46,6 +46,9 @@ from hqm_twin.twin import forecast
 from hqm_twin.twin.core import TwinCore, drive
 from hqm_twin.twin.messages import Obs, Pred, decode
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from forecast_bounds import _ewma as ewma  # the same EWMA as the bounds
+
 HS = (60, 300)
 
 
@@ -95,17 +98,6 @@ def pairs(y: np.ndarray, H: int) -> np.ndarray:
 def err(f: np.ndarray, y: np.ndarray, H: int) -> float:
     s = pairs(y, H)
     return float(np.mean(np.abs(f[s] - y[s + H]) / y[s + H]))
-
-
-def ewma(x: np.ndarray, tau: float) -> np.ndarray:
-    g = math.exp(-1.0 / tau)
-    out = np.empty(len(x))
-    s = w = 0.0
-    for k, v in enumerate(x):
-        s = g * s + (1 - g) * v
-        w = g * w + (1 - g)
-        out[k] = s / w
-    return out
 
 
 def recent_mean(y: np.ndarray, W: int) -> np.ndarray:
