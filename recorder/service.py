@@ -557,6 +557,9 @@ class Recorder:
                 "not recorded (overflow)"
             )
             summary["error"] = self.error
+        if self.sample_errors and not self.error:  # lost too: the verb exits 1
+            self.error = f"{self.sample_errors} samples could not be written (not recorded)"
+            summary["error"] = self.error
         self._summary = summary
         return summary
 

@@ -3,6 +3,10 @@
 SIGINT and SIGTERM (and ``--for S`` wall seconds) end the recording properly: the last chunk, the
 indexes, the summary and the footer are written, then a summary table is printed. A
 ``kill -9`` loses at most the last ~``--flush-interval`` seconds (see recorder/writer.py).
+
+Its job is to record everything, so it exits 1 when it lost anything: samples dropped at its
+full inbox (``--inbox``, ``overflow``), samples on keys beyond the channel limit (``refused``),
+samples it could not write (a write error, ``unwritten``); the summary says how many.
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ from hqm_twin.bus.session import (
     options_from_args,
 )
 from hqm_twin.recorder.mcap_format import count_messages
-from hqm_twin.recorder.service import Recorder
+from hqm_twin.recorder.service import INBOX_CAPACITY, Recorder
 from hqm_twin.twin.errors import UsageError
 from hqm_twin.twin.outputs import partial_name
 
@@ -49,6 +53,7 @@ class RecordOptions:
     summary_json: Path | None
     quiet: bool
     sim_publish_time: bool = False
+    inbox: int = INBOX_CAPACITY
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -84,6 +89,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="each message's MCAP publish_time: zenoh's timestamp (bus, default) or its "
         "simulated time t*dt_s from the start (sim: MCAP tools then show the simulated timeline)",
     )
+    parser.add_argument(
+        "--inbox",
+        type=int,
+        default=INBOX_CAPACITY,
+        metavar="N",
+        help="samples queued for writing; beyond, dropped, counted and the exit status is 1 "
+        f"(default {INBOX_CAPACITY})",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress line")
     add_zenoh_args(parser)
 
@@ -101,6 +114,8 @@ def options(args: argparse.Namespace) -> RecordOptions:
     if not args.flush_interval > 0:
         raise UsageError(f"--flush-interval must be positive, got {args.flush_interval}")
     key_expr(args.key, "--key")
+    if not 1 <= args.inbox <= 1 << 24:
+        raise UsageError(f"--inbox: expected 1..{1 << 24}, got {args.inbox}")
     meta: dict[str, str] = {}
     for item in args.meta:
         key, sep, value = item.partition("=")
@@ -125,6 +140,7 @@ def options(args: argparse.Namespace) -> RecordOptions:
         summary_json=Path(args.summary_json) if args.summary_json else None,
         quiet=args.quiet,
         sim_publish_time=args.publish_time == "sim",
+        inbox=args.inbox,
     )
 
 
@@ -168,6 +184,7 @@ def record(opts: RecordOptions) -> int:
                 attachments=opts.attachments,
                 flush_interval_s=opts.flush_interval_s,
                 sim_publish_time=opts.sim_publish_time,
+                inbox=opts.inbox,
             )
             rec.start()
             err.print(
