@@ -17,8 +17,11 @@ never part of replay's comparison.
 Never stalling zenoh: samples arrive through a callback that only appends to a bounded inbox
 (``queue_size`` samples); the processing thread drains it. When the inbox is full the sample
 is dropped and counted (``overflow`` in status' ``rejected`` and in the summary; the verb then
-exits 1): zenoh's receive thread never waits on the twin, so zenoh never closes the link
-("Unable to push non droppable network message ... Closing transport") behind our back.
+exits 1: its job is to answer every obs): zenoh's receive thread never waits on the twin, so
+zenoh never closes the link ("Unable to push non droppable network message ... Closing
+transport") behind our back. Which obs it dropped goes into the stream: the next status lists
+them as ranges per section (``status.drops``, schema 6, bus/drops.py), and replay skips exactly
+those, so a recording made while the inbox overflowed still verifies byte for byte.
 Credit: the service acknowledges every sample it has handled on ``hqm-flow/<id>``
 (:class:`~hqm_twin.bus.flow.AckPublisher`), so producers at full speed keep a bounded window
 against it and the inbox does not overflow (bus/flow.py has the protocol). Outputs go out as
@@ -74,12 +77,14 @@ from dataclasses import replace
 from typing import Any
 
 from hqm_twin.bus import session as bus
+from hqm_twin.bus.drops import DropLog
 from hqm_twin.bus.flow import AckPublisher
 from hqm_twin.bus.shards import TRACKED, ShardRouter, member_key, shard_prefix
 from hqm_twin.twin.config_file import load_trainer_config
 from hqm_twin.twin.core import SNAPSHOT_PHASES, TwinConfig, TwinCore, drive, drive_batches
 from hqm_twin.twin.errors import HqmError, UsageError
 from hqm_twin.twin.messages import (
+    DROPS_VERSION,
     SECTION_RE,
     SHED_VERSION,
     Announce,
@@ -198,6 +203,7 @@ class TwinService:
         self._block = _block()
         self._ack: AckPublisher | None = None
         self.dropped = 0  # samples refused because the inbox was full (overflow)
+        self._drops = DropLog()  # which obs, as ranges, until a status reports them (drops)
         self._inbox: deque[tuple[str, bytes]] = deque()
         self._arrived: deque[float] = deque()  # monotonic arrival time of each inbox item
         # overload (status.load): the shed level of the batch in hand, the lag of its oldest
@@ -264,6 +270,7 @@ class TwinService:
         with self._cv:
             if len(self._inbox) >= self.queue_size:
                 self.dropped += 1
+                self._drops.add(*item)  # status.drops: replay skips the same obs
                 if self.dropped == 1:
                     log.warning(
                         "inbox full (%d samples): dropping and counting (overflow)",
@@ -315,8 +322,13 @@ class TwinService:
             if self.router is not None:  # a sharded twin's status is schema 4 (5: load)
                 st = replace(st, shard=self.router.status(backlog=len(self._inbox)))
             st = replace(st, v=SHED_VERSION, load=self.load())
-        if self.dropped:
-            st.rejected["overflow"] = self.dropped
+            with self._cv:  # the drops since the last status (schema 6; absent: none)
+                drops = self._drops.take()
+                dropped = self.dropped  # = drops' obs + unlisted + what is still pending
+            if drops:
+                st = replace(st, v=DROPS_VERSION, drops=drops)
+        if dropped:
+            st.rejected["overflow"] = dropped
         if self.error is not None:
             st.events["loop_failed"] = 1
         return st
@@ -346,6 +358,9 @@ class TwinService:
             st = self.status_message()
             self._failure_said = "loop_failed" in st.events
             self._status_pub.put(st.encode())
+            while self._drops.pending and not self._failure_said:
+                # more dropped ranges than one status carries: the next status at once
+                self._status_pub.put(self.status_message().encode())
 
     def announcement(self) -> Announce:
         """The twin's config, seed and version, as ``hqm/<name>/announce`` carries them."""

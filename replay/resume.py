@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from hqm_twin.bus.drops import DropSet
 from hqm_twin.recorder.resume_cache import RESUME_KEY
 from hqm_twin.replay.reader import Recording, open_recording
 from hqm_twin.replay.shed import Levels, obs_level, shed_of
@@ -136,8 +137,14 @@ class Catchup:
         recorded: dict[str, dict[tuple[str, int], bytes]] = {}
         obs: list[tuple[str, bytes, Obs]] = []
         levels: Levels = {}  # the dead twin's shed levels: the same outputs again
+        drops = DropSet()  # the obs the dead twin dropped at its full inbox: skipped again
+        for _topic, kind, data in msgs:
+            if kind == "status":
+                drops.add_status(data)
         for topic, kind, data in msgs:
             if kind == "obs":
+                if drops and drops.dropped(topic, data):
+                    continue
                 try:
                     o = decode(data, expected="obs")
                 except MessageError:

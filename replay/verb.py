@@ -22,6 +22,12 @@ bus/twin_service.py) verifies with the same levels: ``--verify`` reads each obs'
 recorded params and hands it to the core with the obs, so the replayed outputs are the live
 ones byte for byte. A what-if (``--out``) runs every obs at level 0 (the full search).
 
+A recording made while the live twin's inbox overflowed holds obs the twin never handled (it
+dropped them, counted as ``overflow``): its statuses list which (``status.drops``, schema 6,
+bus/drops.py), and ``--verify`` (also ``--from T``) skips exactly those obs and says how many
+(``skipped N obs the live twin dropped``), and whether the statuses account for every drop the
+twin counted. A what-if (``--out``) feeds every recorded obs (what the road did).
+
 A recording without a footer (a killed recorder, a cut copy) is read as far as it goes: replay
 says how many messages and which time range it recovered, and goes on.
 """
@@ -40,6 +46,7 @@ from pathlib import Path
 from typing import Any
 
 from hqm_twin.bus import session as bus
+from hqm_twin.bus.drops import DropSet
 from hqm_twin.bus.flow import CreditGate
 from hqm_twin.bus.twin_service import twin_seed
 from hqm_twin.recorder.writer import McapRecorder, versions
@@ -96,13 +103,15 @@ def _announced(rec: Recording) -> dict[str, str] | None:
 
 
 def obs_source(
-    rec: Recording, join_at: dict[str, int] | None = None
+    rec: Recording, join_at: dict[str, int] | None = None, drops: DropSet | None = None
 ) -> Iterator[tuple[str, bytes]]:
     """The recorded obs; with ``join_at``, a section's obs only from the seq at which the live
     twin joined it (a twin started after its publisher), and none of a section it never
-    answered."""
+    answered; with ``drops``, none the live twin dropped at its full inbox."""
     for m in rec.messages():
         if m.kind == "obs":
+            if drops and drops.dropped(m.topic, m.data):
+                continue
             if join_at is not None and m.section is not None:
                 at = join_at.get(m.section)
                 if at is None:
@@ -166,6 +175,8 @@ class VerifyResult:
     wall_s: float
     skipped: list[str] = field(default_factory=list)  # unreadable chunks skipped
     coverage: list[str] = field(default_factory=list)  # sections verified only in part
+    dropped: int = 0  # recorded obs skipped: the live twin dropped them (status.drops)
+    drops: list[str] = field(default_factory=list)  # what the replay says about them
 
 
 def _states_as_recorded(core: TwinCore, states: list[bytes]) -> None:
@@ -189,7 +200,10 @@ def verify(path: str | Path, config: TwinConfig | None = None) -> VerifyResult:
     join_at: dict[str, int] = {}  # section -> obs seq of the live twin's first answer
     first_obs: dict[str, int] = {}
     levels: dict[tuple[str, str, int], int] = {}  # the shed level of each obs (absent: 0)
+    drops = DropSet()  # the obs the live twin dropped at its full inbox (status.drops)
     for m in rec.messages():
+        if m.kind == "status":
+            drops.add_status(m.data)
         if m.kind in TWIN_KINDS:
             recorded.setdefault(m.topic, []).append(m.data)
             if m.kind == "params":
@@ -208,8 +222,12 @@ def verify(path: str | Path, config: TwinConfig | None = None) -> VerifyResult:
     coverage = []
     for sec in sorted(first_obs):
         if sec not in join_at:
+            if drops.covers(sec, first_obs[sec], first_obs[sec]):
+                continue  # it dropped them at its full inbox: replay skips them (and checks)
             coverage.append(f"section {sec}: never answered by the live twin; not verified")
-        elif join_at[sec] > first_obs[sec]:
+        elif join_at[sec] > first_obs[sec] and not drops.covers(
+            sec, first_obs[sec], join_at[sec] - 1
+        ):  # (not a late join when the twin dropped the section's first obs at its inbox)
             coverage.append(
                 f"section {sec}: the live twin joined at obs seq {join_at[sec]} (the recording "
                 f"starts at {first_obs[sec]}); verified from there"
@@ -221,7 +239,8 @@ def verify(path: str | Path, config: TwinConfig | None = None) -> VerifyResult:
 
     core = TwinCore(cfg)
     _states_as_recorded(core, [ps[0] for k, ps in recorded.items() if k.endswith("/state")])
-    drive(ShedFeed(core, levels), obs_source(rec, join_at if coverage else None), sink)
+    source = obs_source(rec, join_at if coverage else None, drops)
+    drive(ShedFeed(core, levels), source, sink)
     diff, compared = _compare(recorded, replayed, _is_cut(rec))
     return VerifyResult(
         identical=diff is None,
@@ -234,6 +253,8 @@ def verify(path: str | Path, config: TwinConfig | None = None) -> VerifyResult:
         wall_s=time.perf_counter() - t0,
         skipped=rec.describe_skipped(),
         coverage=coverage,
+        dropped=drops.skipped,
+        drops=drops.describe(),
     )
 
 
@@ -292,7 +313,10 @@ def verify_from(path: str | Path, T: int, config: TwinConfig | None = None) -> F
     # (an obs comes before its params, so the levels are known before the obs are handled)
     msgs = list(seek.stream_from(rec, p))
     levels: dict[tuple[str, str, int], int] = {}
+    drops = DropSet()  # the obs the live twin dropped (status.drops), skipped like verify's
     for m in msgs:
+        if m.kind == "status":
+            drops.add_status(m.data)
         if m.kind == "params":
             got = shed_of(m.data)
             if got is not None:
@@ -310,7 +334,8 @@ def verify_from(path: str | Path, T: int, config: TwinConfig | None = None) -> F
             elif m.kind == "obs":
                 st = p.snap_t.get(m.section or "")
                 if st is None or (seek._t(m.data) or 0) > st:
-                    yield m.topic, m.data
+                    if not drops.dropped(m.topic, m.data):
+                        yield m.topic, m.data
 
     drive(ShedFeed(core, levels), source(), sink)
     diff, compared = _compare(recorded, replayed, _is_cut(rec))
@@ -325,6 +350,8 @@ def verify_from(path: str | Path, T: int, config: TwinConfig | None = None) -> F
         wall_s=time.perf_counter() - t0,
         skipped=rec.describe_skipped(),
         plan=p,
+        dropped=drops.skipped,
+        drops=drops.describe(),
     )
 
 
@@ -778,14 +805,15 @@ def main(args: argparse.Namespace) -> int:
             r = verify(args.file, cfg)
         if not r.complete:
             print(f"{args.file}: {r.recovery}; verifying what was recovered", file=sys.stderr)
-        for line in r.skipped + r.coverage:
+        for line in r.skipped + r.coverage + r.drops[1:]:
             print(f"{args.file}: {line}", file=sys.stderr)
+        dropped = f"; {r.drops[0]}" if r.drops else ""
         if r.identical:
             what = "identical" if not r.skipped else "identical where readable"
-            print(f"{what}: {r.compared} messages ({r.wall_s:.2f} s)")
+            print(f"{what}: {r.compared} messages ({r.wall_s:.2f} s){dropped}")
             return 0 if not r.skipped else 1
         assert r.difference is not None
-        print(f"differs: {r.difference.describe()} (after {r.compared} identical)")
+        print(f"differs: {r.difference.describe()} (after {r.compared} identical){dropped}")
         return 1
     if args.out and args.from_t is not None:
         cfg = _config_for(args, args.file)

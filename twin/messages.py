@@ -32,8 +32,11 @@ SCHEMA_VERSION = 5  # what this build writes (2: pred.forecast_lo / forecast_hi,
 # params.shed, the overload level applied to that obs (bus/twin_service.py; absent = 0, the
 # full search, so a level-0 params encodes exactly as before), and status.load: the live twin's
 # lag, backlog, current level and obs per level)
-READ_VERSIONS = (1, 2, 3, 4, 5)  # what it reads: recordings made before still decode
+READ_VERSIONS = (1, 2, 3, 4, 5, 6)  # what it reads: recordings made before still decode
 SHED_VERSION = 5  # params with shed > 0, and status with load, are written at this version
+# 6: status.drops, the obs the live twin dropped at its full inbox (bus/drops.py): a status
+# that reports some is written at this version, one with none stays at SHED_VERSION
+DROPS_VERSION = 6
 OBS_UP_ETA = ("up_eta_bin_s", "up_eta_a", "up_eta_b")  # v4, optional: all or none
 STATE_COMPACT_VERSION = 4  # a state of version 4: the forecast's score rings compact (no new
 # field: the filled part of each ring and no sorted copy, twin/forecast.py); a twin writes its
@@ -46,6 +49,7 @@ _NEW_IN: dict[int, dict[str, set[str]]] = {
     3: {"policy": set(POLICY_V3), "state": {"decision_hist"}},
     4: {"obs": set(OBS_UP_ETA), "status": {"shard"}},
     5: {"policy": set(POLICY_V5), "params": {"shed"}, "status": {"load"}},
+    6: {"status": {"drops"}},
 }
 # the message types a version does not know: the snapshot (``state``) is new in version 2, so
 # a v1 ``state`` payload is refused (no v1 build wrote one); the other types are in every version
@@ -272,6 +276,15 @@ _SPECS: dict[str, tuple[_F, ...]] = {
             "tree",
             doc="v5, the live twin's load: lag_s (the oldest sample waiting), backlog "
             "(samples waiting), level (the shed level now), shed (obs per level applied)",
+            max_len=1 << 16,
+        ),
+        _F(
+            "drops",
+            "tree",
+            doc="v6, the obs the live twin dropped at its full inbox since its last status: "
+            "ranges {section: [[run_id, first seq, last seq], ...]}, obs (obs listed in the "
+            "ranges of every status so far), unlisted (drops it could not list); absent when "
+            "none (bus/drops.py)",
             max_len=1 << 16,
         ),
     ),
@@ -699,6 +712,7 @@ class Status(Message):
     events: dict[str, int] = field(default_factory=dict)
     shard: dict[str, Any] = field(default_factory=dict)
     load: dict[str, Any] = field(default_factory=dict)  # v5
+    drops: dict[str, Any] = field(default_factory=dict)  # v6
 
 
 @dataclass(frozen=True)
@@ -759,7 +773,7 @@ _OPTIONAL = {
     "policy": {*POLICY_V3, *POLICY_V5},  # all or none per version: the guarded decision
     # writes the v3 fields only, the model-based one the v5 fields too
     "control": {"source"},
-    "status": {"rejected", "events", "shard", "load"},
+    "status": {"rejected", "events", "shard", "load", "drops"},
     "params": {"shed"},
     "state": {"forecast", "decision_hist"},
 }
