@@ -782,3 +782,38 @@ def test_shedding_shows_as_series_per_section_and_twin(tmp_path):
     q = blueprint_queries(tmp_path / "shed.rrd")
     name = f"{sec}: overload (shed level applied; twin lag [s], backlog, level)"
     assert q[name] == [f"+ /{sec}/load/**", "+ /_twin/load/**"]
+
+
+def test_what_the_twin_shed_and_dropped_shows_beside_its_lag(tmp_path):
+    """status.load's obs trained per shed level and status.rejected's overflow (the obs the
+    twin dropped at its full inbox, schema 6 lists which) are series under the twin's status
+    key, in the overload plot: read back from the .rrd, one row per status, as published."""
+    stream = open_stream("save", recording_id="drops", path=tmp_path / "drops.rrd")
+    sink = RerunSink(stream.rec, flush_interval_s=None)
+    rows = [  # (t, obs per level, overflow, drops)
+        (5, {"0": 40, "1": 0, "2": 0, "3": 0, "4": 0}, 0, {}),
+        (9, {"0": 52, "1": 8, "2": 0, "3": 3, "4": 0}, 6,
+         {"ranges": {"s1": [["r", 60, 65]]}, "obs": 6, "unlisted": 0}),
+        (14, {"0": 52, "1": 8, "2": 1, "3": 9, "4": 30}, 11,
+         {"ranges": {"s1": [["r", 90, 94]]}, "obs": 11, "unlisted": 0}),
+    ]  # fmt: skip
+    for i, (t, shed, over, drops) in enumerate(rows):
+        status = M.Status(
+            run_id="_twin", section="_twin", seq=i, t=t, dt_s=1.0, role="twin", sections=1,
+            received=100, accepted=100, rejected={"overflow": over} if over else {},
+            v=6 if drops else 5, drops=drops,
+            load={"lag_s": 0.1 * i, "backlog": 3 * i, "level": i, "shed": shed},
+        )  # fmt: skip
+        assert sink.log_payload("hqm/_twin/status", status.encode(), 100 + i)
+    sink.close()
+    stream.close()
+    got = read_rrd(tmp_path / "drops.rrd")["rows"]
+    for k in range(5):
+        assert [r[3][0] for r in got[f"/_twin/load/trained/{k}"]] == [
+            float(shed[str(k)]) for _t, shed, _o, _d in rows
+        ], k
+    assert [r[3][0] for r in got["/_twin/load/dropped"]] == [0.0, 6.0, 11.0]
+    assert [r[0] for r in got["/_twin/load/dropped"]] == [5, 9, 14]  # on the step timeline
+    assert [r[3][0] for r in got["/_twin/load/level"]] == [0.0, 1.0, 2.0]
+    # the rejected view has the overflow too (as every rejection reason)
+    assert [r[3][0] for r in got["/_twin/rejected/twin/overflow"]] == [6.0, 11.0]

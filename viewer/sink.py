@@ -44,6 +44,9 @@ per file when several recordings are shown together):
                                     0 for the full search)
 ``load/lag_s``, ``load/backlog``,   status.load of a live twin (schema 5): the lag [s] of the
 ``load/level``                      oldest sample waiting, the backlog [samples], the level
+``load/trained/<k>``                status.load.shed: obs trained at shed level k so far
+``load/dropped``                    status.rejected.overflow: samples the twin dropped at its
+                                    full inbox so far (0 while none; listed in status.drops)
 ``rejected/<role>/total``           sum of status.rejected (0 when nothing was rejected)
 ``rejected/<role>/<reason>``        status.rejected counts, as published
 ==================================  =====================================================
@@ -110,7 +113,11 @@ _STYLE: dict[str, tuple[str, tuple[int, int, int], float]] = {
     "load/lag_s": ("twin lag [s]", (20, 20, 160), 1.5),
     "load/backlog": ("twin backlog [samples]", (120, 120, 120), 1.0),
     "load/level": ("twin shed level now", (200, 130, 0), 1.0),
+    "load/dropped": ("obs dropped at the twin's full inbox", (0, 0, 0), 2.0),
 }
+_TRAINED_COLORS = ((60, 140, 60), (20, 20, 160), (150, 60, 200), (200, 130, 0), (200, 40, 40))
+for _k, _col in enumerate(_TRAINED_COLORS):
+    _STYLE[f"load/trained/{_k}"] = (f"obs trained at shed level {_k}", _col, 1.0)
 for _c in THETA:
     _STYLE[f"theta/{_c}/learned"] = (f"{THETA_LABEL[_c]} learned", _PREDICTED, 2.0)
     _STYLE[f"theta/{_c}/paper_nominal"] = (f"paper nominal {PAPER_NOMINAL[_c]:g}", (120,) * 3, 1.0)
@@ -529,12 +536,22 @@ class RerunSink:
                     rr.TimeColumn(TIMELINE_STEP, sequence=steps[ix]),
                     rr.TimeColumn(TIMELINE_LOG, timestamp=log_ts[ix]),
                 ]
-                for name in ("lag_s", "backlog", "level"):
+                series: dict[str, list[Any]] = {
+                    name: [msgs[i].load.get(name) for i in loaded]  # type: ignore[attr-defined]
+                    for name in ("lag_s", "backlog", "level")
+                }
+                # what it shed and what it lost: obs trained per level, obs dropped (overflow)
+                for k in range(len(_TRAINED_COLORS)):
+                    series[f"trained/{k}"] = [
+                        msgs[i].load.get("shed", {}).get(str(k))  # type: ignore[attr-defined]
+                        for i in loaded
+                    ]
+                series["dropped"] = [msgs[i].rejected.get("overflow", 0) for i in loaded]  # type: ignore[attr-defined]
+                for name, raw in series.items():
                     path = f"{root}/load/{name}"
                     if path not in self._styled:
                         self._style(path, f"load/{name}")
-                    vals = _f64([msgs[i].load.get(name) for i in loaded])  # type: ignore[attr-defined]
-                    col_ = rr.Scalars.columns(scalars=vals)
+                    col_ = rr.Scalars.columns(scalars=_f64(raw))
                     self.rec.send_columns(path, indexes=sub, columns=col_)
                     self.rows += len(loaded)
             groups: dict[tuple[str, str], list[int]] = {}
