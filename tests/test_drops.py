@@ -22,6 +22,7 @@ from hqm_twin.bus.twin_service import TwinService
 from hqm_twin.publishers.synthetic import make_corridor, publish_corridor
 from hqm_twin.recorder.service import Recorder
 from hqm_twin.replay.reader import open_recording
+from hqm_twin.replay.resume import Catchup
 from hqm_twin.replay.verb import obs_source, verify, verify_from
 from hqm_twin.twin.core import TwinConfig, TwinCore, drive
 from hqm_twin.twin.messages import MessageError, Obs, Status, decode, key_of
@@ -203,6 +204,15 @@ def test_overflowing_twin_recording_verifies_and_skips_what_it_dropped(tmp_path:
     assert out.returncode == 0, out.stdout + out.stderr
     assert out.stdout.startswith(f"identical: {res.compared} messages"), out.stdout
     assert f"skipped {dropped} obs the live twin dropped" in out.stdout
+    # --resume from it: catch-up skips the same obs, so every recomputed output is recorded
+    catch = Catchup(mcap, settle_s=0.1, timeout_s=5.0)
+    with zenoh.open(bus.make_config(loopback_pair()[0])) as s_again:
+        again = TwinService(s_again, cfg).start(catch)
+        assert wait_until(lambda: catch.report.published + catch.report.already_recorded, 30)
+        again.stop()
+    rep = catch.report
+    assert rep.replayed_obs > 0 and rep.already_recorded >= 3 * rep.replayed_obs
+    assert rep.mismatched == 0 and rep.published == 0, rep.describe()
 
 
 def test_hqm_record_exits_1_when_its_inbox_overflowed(tmp_path: Path) -> None:
