@@ -65,6 +65,7 @@ class RunOptions:
     close_loop: bool = False
     decision: str = "model"  # TwinConfig.decision: "guarded", "closed_form" or "model"
     headway_s: float | None = None
+    upstream_m: float | None = None  # road.upstream_m override (--upstream)
     rrd: bool = True
     viewer: str | None = None  # None, "spawn", "serve-web" or "connect"
     realtime: float | None = None
@@ -290,7 +291,10 @@ def run(opts: RunOptions, stop_event: threading.Event | None = None) -> dict[str
 
     t_start = time.monotonic()
     scen = load_scenario(opts.scenario).with_overrides(
-        duration_s=opts.duration_s, seed=opts.seed, headway_s=opts.headway_s
+        duration_s=opts.duration_s,
+        seed=opts.seed,
+        headway_s=opts.headway_s,
+        upstream_m=opts.upstream_m,
     )
     out = check_output(opts.out, force=opts.force)
     # everything is written to a hidden folder beside ``out`` and moved in only when the run
@@ -360,6 +364,7 @@ def _run(
             "--duration", repr(float(scen.duration_s)),
             "--seed", str(scen.seed),
             "--headway", repr(float(scen.headway_s)),
+            "--upstream", repr(float(scen.road.upstream_m)),
             "--run-id", run_id,
             "--wait-subscribers", "60",
             "--ready-key", ready_key,
@@ -712,6 +717,7 @@ def main(args: argparse.Namespace) -> int:
         close_loop=args.close_loop,
         decision=args.decision,
         headway_s=args.headway,
+        upstream_m=args.upstream,
         rrd=not args.no_rrd,
         viewer=args.viewer,
         realtime=args.realtime,

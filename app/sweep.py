@@ -555,6 +555,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         seed_default=1,
         seed_help="first seed; replication r uses seed + r (default 1)",
         headway=False,
+        upstream=False,
     )
     parser.add_argument(
         "--deltas",

@@ -194,6 +194,7 @@ class Scenario:
             duration_s=getattr(args, "duration", None),
             seed=getattr(args, "seed", None),
             headway_s=getattr(args, "headway", None),
+            upstream_m=getattr(args, "upstream", None),
         )
 
     def with_overrides(
@@ -202,8 +203,10 @@ class Scenario:
         duration_s: float | None = None,
         seed: int | None = None,
         headway_s: float | None = None,
+        upstream_m: float | None = None,
     ) -> Scenario:
-        """A copy with some top-level values replaced (validated like the file's)."""
+        """A copy with some top-level values (and ``road.upstream_m``) replaced, validated
+        like the file's. The overrides are recorded by name (``road.upstream_m`` dotted)."""
         changes: dict[str, Any] = {}
         if duration_s is not None:
             changes["duration_s"] = _top("duration_s", duration_s, self.dt_s)
@@ -211,10 +214,14 @@ class Scenario:
             changes["seed"] = _top("seed", seed, self.dt_s)
         if headway_s is not None:
             changes["headway_s"] = _top("headway_s", headway_s, self.dt_s)
-        if not changes:
-            return self
         ov = dict(self.overrides)
         ov.update(changes)
+        if upstream_m is not None:
+            up = _upstream(upstream_m)
+            ov["road.upstream_m"] = up
+            changes["road"] = replace(self.road, upstream_m=up)
+        if not changes:
+            return self
         return replace(self, overrides=tuple(sorted(ov.items())), **changes)
 
 
@@ -224,10 +231,12 @@ def add_scenario_args(
     seed_default: int | None = None,
     seed_help: str = "demand and SUMO seed (default: the scenario's)",
     headway: bool = True,
+    upstream: bool = True,
 ) -> None:
     """The scenario flags, declared once for every verb that runs the testbed:
-    ``--scenario NAME|FILE``, ``--duration S`` (simulated seconds), ``--seed N`` and
-    (with ``headway``) ``--headway S``. They override the file's values, with its limits."""
+    ``--scenario NAME|FILE``, ``--duration S`` (simulated seconds), ``--seed N``, (with
+    ``headway``) ``--headway S`` and (with ``upstream``) ``--upstream M``. They override the
+    file's values, with its limits."""
     parser.add_argument(
         "--scenario",
         default="stationary",
@@ -249,6 +258,16 @@ def add_scenario_args(
             default=None,
             metavar="S",
             help="platoon headway Δ [s], 0 = off (default: the scenario's)",
+        )
+    if upstream:
+        parser.add_argument(
+            "--upstream",
+            type=float,
+            default=None,
+            metavar="M",
+            help=f"road.upstream_m: the road before the section, departure edges included "
+            f"[m] ({UPSTREAM_MIN_M:g}..{UPSTREAM_MAX_M:g}); the roadside unit (obs.up_eta_*) "
+            f"sees all of it but the CAV departure edge (default: the scenario's)",
         )
 
 
@@ -275,6 +294,15 @@ def _top(name: str, x: Any, dt_s: float) -> Any:
 
 
 check_top = _top  # the flags of the synthetic corridor share these limits
+
+# road.upstream_m: two departure edges and at least 200 m of approach; at most 50 km
+UPSTREAM_MIN_M = 3 * CAV_SRC_M
+UPSTREAM_MAX_M = 50_000.0
+
+
+def _upstream(x: Any) -> float:
+    """road.upstream_m, from the file or ``--upstream``, with the same limits."""
+    return _num("road.upstream_m", x, ge=UPSTREAM_MIN_M, le=UPSTREAM_MAX_M)
 
 
 def check_realtime(x: float | None, flag: str = "--realtime") -> float | None:
@@ -380,7 +408,7 @@ def from_dict(d: dict[str, Any], *, source_text: str = "", source: str = "") -> 
         bottleneck_m=_num(
             "road.bottleneck_m", r.get("bottleneck_m", r0.bottleneck_m), ge=40, le=50_000
         ),
-        upstream_m=_num("road.upstream_m", r.get("upstream_m", r0.upstream_m), ge=600),
+        upstream_m=_upstream(r.get("upstream_m", r0.upstream_m)),
         downstream_m=_num("road.downstream_m", r.get("downstream_m", r0.downstream_m), ge=100),
     )
     if road.lanes_down > road.lanes_up:
