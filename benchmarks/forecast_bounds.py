@@ -1,10 +1,12 @@
 """The published forecast of m+n against its baselines and against what is predictable at all.
 
-    python benchmarks/forecast_bounds.py RUN_DIR_OR_MCAP ...
+    python benchmarks/forecast_bounds.py RUN_DIR_OR_MCAP ... [--warmup S]
 
 Per recording and horizon H (60, 300 s), on the summary's pairs (issue t after the 400-s
-warm-up, m+n at t+H > 0), as fractions (mean of |f − y(t+H)| / y(t+H)) and as a ratio to
-persistence (gain = 1 − ratio; the issue's target is ratio ≤ 0.80):
+warm-up, or ``--warmup S``: e.g. the same 400 s plus the extra free-flow travel time of a
+longer approach, whose section stays empty that much longer; m+n at t+H > 0), as
+fractions (mean of |f − y(t+H)| / y(t+H)) and as a ratio to persistence (gain = 1 − ratio;
+the issue's target is ratio ≤ 0.80):
 
 * ``forecast``, ``persistence``, ``recent mean``, ``hindcast``, coverage and width — from
   :func:`replay.summary.summarize` over the recording (what summary.json says; the hindcast
@@ -28,7 +30,7 @@ Nothing here is published or used by the twin; it only reads obs and pred.
 
 from __future__ import annotations
 
-import sys
+import argparse
 from pathlib import Path
 
 import numpy as np
@@ -55,10 +57,10 @@ def _cmean(x: np.ndarray, W: int) -> np.ndarray:
     return (c[hi] - c[lo]) / (hi - lo)
 
 
-def load(path: Path) -> tuple[dict, dict[str, np.ndarray]]:
+def load(path: Path, warmup_s: float = WARMUP_S) -> tuple[dict, dict[str, np.ndarray]]:
     rec = open_recording(path)
     msgs = [(m.kind, m.data) for m in rec.messages()]
-    summary = summarize(msgs)
+    summary = summarize(msgs, warmup_s=warmup_s)
     O: dict[int, tuple] = {}
     P: dict[int, tuple] = {}
     for kind, data in msgs:
@@ -122,7 +124,7 @@ def bounds(d: dict[str, np.ndarray], H: int, k: int, warm: int) -> dict[str, flo
     }
 
 
-def main(paths: list[str]) -> None:
+def main(paths: list[str], warmup_s: float = WARMUP_S) -> None:
     head = (
         "| run | H | forecast | persistence | gain | recent mean | hindcast | coverage | width "
         "| floor (entry) | floor (sojourn) | fit (past) | fit (+ future arrivals) |"
@@ -132,12 +134,12 @@ def main(paths: list[str]) -> None:
     for p in paths:
         path = Path(p)
         mcap = path / "run.mcap" if path.is_dir() else path
-        s, d = load(mcap)
+        s, d = load(mcap, warmup_s)
         e = s["error"]
         name = mcap.parent.name if path.is_dir() else mcap.stem
         for k, h in enumerate((60, 300)):
             pe = e[f"persistence_{h}s"]
-            b = bounds(d, h, k, round(WARMUP_S))
+            b = bounds(d, h, k, round(warmup_s))
             assert abs(b["persistence_pairs"] - pe) < 1e-9, "not the summary's pairs"
 
             def r(x: float, pe: float = pe) -> str:
@@ -157,4 +159,8 @@ def main(paths: list[str]) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:] or ["runs/stationary-s1"])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("paths", nargs="*", default=["runs/stationary-s1"])
+    ap.add_argument("--warmup", type=float, default=WARMUP_S, metavar="S")
+    a = ap.parse_args()
+    main(a.paths, a.warmup)
