@@ -23,7 +23,10 @@ Example (all keys; every key but ``section`` has the default shown)::
     lanes_down = 2                # lanes at and after the bottleneck
     length_m = 1028.0             # section length L: entrance to end of the bottleneck
     bottleneck_m = 100.0          # the lanes_down stretch at the end of the section
-    upstream_m = 1500.0           # road before the section (incl. the departure edges)
+    upstream_m = 1500.0           # road before the section (incl. the departure edges);
+                                  # 600..50000, or --upstream M. The roadside unit
+                                  # (obs.up_eta_*) reaches upstream_m - 200 m (all but
+                                  # the CAV departure edge), at most 64 bins of 5 s
     downstream_m = 500.0          # road after the section
 
     [demand]
