@@ -1,6 +1,6 @@
 """The published forecast of m+n against its baselines and against what is predictable at all.
 
-    python benchmarks/forecast_bounds.py RUN_DIR_OR_MCAP ... [--warmup S]
+    python benchmarks/forecast_bounds.py RUN_DIR_OR_MCAP ... [--warmup S] [--abs]
 
 Per recording and horizon H (60, 300 s), on the summary's pairs (issue t after the 400-s
 warm-up, or ``--warmup S``: e.g. the same 400 s plus the extra free-flow travel time of a
@@ -24,6 +24,11 @@ the issue's target is ratio ≤ 0.80):
   hindsight, so an upper bound on what a fixed linear blend of those reaches;
 * ``fit (+ future arrivals)``: the same plus the true arrivals over (t, t+H] (all, and CAVs):
   how much of the change is the arrivals still to come.
+
+With ``--abs``, a second table on the same pairs, in vehicles: the mean |f − y(t+H)| of the
+forecast and of persistence and their ratio (not dominated by the few near-empty steps the
+fractions weigh most), the median width of the 90 % interval, the sd of the arrivals per
+minute (how bunched the traffic comes) and the share of pairs with y(t+H) < 10.
 
 Nothing here is published or used by the twin; it only reads obs and pred.
 """
@@ -63,6 +68,7 @@ def load(path: Path, warmup_s: float = WARMUP_S) -> tuple[dict, dict[str, np.nda
     summary = summarize(msgs, warmup_s=warmup_s)
     O: dict[int, tuple] = {}
     P: dict[int, tuple] = {}
+    Wd: dict[int, tuple] = {}  # the 90 % interval's width per horizon
     for kind, data in msgs:
         if kind == "obs":
             o = decode(data, expected="obs")
@@ -72,12 +78,31 @@ def load(path: Path, warmup_s: float = WARMUP_S) -> tuple[dict, dict[str, np.nda
             p = decode(data, expected="pred")
             assert isinstance(p, Pred)
             P[p.t] = tuple(p.forecast_total)
+            Wd[p.t] = tuple(h - lo for lo, h in zip(p.forecast_lo, p.forecast_hi, strict=True))
     ts = sorted(O)
     if ts != list(range(ts[0], ts[0] + len(ts))) or set(P) != set(O):
         raise SystemExit(f"{path}: obs/pred with gaps: the bounds need every step")
     o = np.array([O[t] for t in ts], float)
     d = dict(a=o[:, 0], b=o[:, 1], y=o[:, 2], trav=o[:, 3], pub=np.array([P[t] for t in ts]))
+    d["width"] = np.array([Wd[t] for t in ts]).reshape(len(ts), -1)  # none in a v1 pred
     return summary, d
+
+
+def absolute(d: dict[str, np.ndarray], H: int, k: int, warm: int) -> str:
+    """The ``--abs`` row of one recording and horizon (see the module docstring)."""
+    y, pub = d["y"], d["pub"]
+    t = np.arange(warm, len(y) - H)
+    t = t[y[t + H] > 0]
+    tg = y[t + H]
+    ef, ep = np.abs(pub[t, k] - tg), np.abs(y[t] - tg)
+    arr = (d["a"] + d["b"])[warm:]
+    per_min = np.add.reduceat(arr, np.arange(0, len(arr), 60))[: len(arr) // 60]
+    w = d["width"]
+    wmed = f"{np.median(w[t, k]):.0f} veh" if w.shape[1] > k else "—"
+    return (
+        f"{ef.mean():.1f} veh | {ep.mean():.1f} veh | {ef.sum() / ep.sum():.2f} | {wmed} "
+        f"| {per_min.std():.1f} | {100 * np.mean(tg < 10):.1f} % |"
+    )
 
 
 def bounds(d: dict[str, np.ndarray], H: int, k: int, warm: int) -> dict[str, float]:
@@ -124,13 +149,14 @@ def bounds(d: dict[str, np.ndarray], H: int, k: int, warm: int) -> dict[str, flo
     }
 
 
-def main(paths: list[str], warmup_s: float = WARMUP_S) -> None:
+def main(paths: list[str], warmup_s: float = WARMUP_S, abs_table: bool = False) -> None:
     head = (
         "| run | H | forecast | persistence | gain | recent mean | hindcast | coverage | width "
         "| floor (entry) | floor (sojourn) | fit (past) | fit (+ future arrivals) |"
     )
     print(head)
     print("|" + "---|" * (head.count("|") - 1))
+    rows: list[str] = []
     for p in paths:
         path = Path(p)
         mcap = path / "run.mcap" if path.is_dir() else path
@@ -156,11 +182,21 @@ def main(paths: list[str], warmup_s: float = WARMUP_S) -> None:
                 f"| {r(b['fit_future'])} |",
                 flush=True,
             )
+            rows.append(f"| {name} | {h} s | " + absolute(d, h, k, round(warmup_s)))
+    if abs_table:
+        print()
+        print(
+            "| run | H | forecast [veh] | persistence [veh] | ratio | median width "
+            "| arrivals per minute, sd | y(t+H) < 10 |"
+        )
+        print("|---|---|---|---|---|---|---|---|")
+        print("\n".join(rows))
 
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("paths", nargs="*", default=["runs/stationary-s1"])
     ap.add_argument("--warmup", type=float, default=WARMUP_S, metavar="S")
+    ap.add_argument("--abs", action="store_true", help="also the table in vehicles")
     a = ap.parse_args()
-    main(a.paths, a.warmup)
+    main(a.paths, a.warmup, a.abs)
