@@ -379,6 +379,8 @@ def main(args: argparse.Namespace) -> int:
     if not 0 <= args.flow_window <= 1_000_000:
         raise UsageError(f"--flow-window: expected 0..1000000, got {args.flow_window}")
     if args.synthetic is not None:
+        if getattr(args, "upstream", None) is not None:
+            raise UsageError("--upstream: the synthetic corridor has no road (SUMO testbed only)")
         return int(synthetic_main(args) or 0)
     from rich.console import Console
 

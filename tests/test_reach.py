@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import libsumo
@@ -90,3 +92,13 @@ def test_hqm_run_passes_the_upstream_to_its_publisher(tmp_path: Path) -> None:
     assert cfg["overrides"]["road.upstream_m"] == 3000.0
     obs = [decode(m.data) for m in rec.messages() if m.kind == "obs"]
     assert len(obs) == 20 and all(len(o.up_eta_a) == _bins(3000) for o in obs)
+
+
+def test_upstream_is_refused_where_there_is_no_road() -> None:
+    r = subprocess.run(
+        [sys.executable, "-m", "hqm_twin.cli", "publish", "--synthetic", "1", "--upstream", "3000"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 2 and "--upstream" in r.stderr and "synthetic" in r.stderr
