@@ -552,3 +552,95 @@ def headway_delays(
                 break
         out[j, 0] = total
         out[j, 1] = emptied
+
+
+@njit(cache=True, nogil=True)
+def pairwise_sum(a: np.ndarray, i0: int, n: int) -> float:
+    """The sum of a[i0 : i0+n] in exactly numpy's order (its pairwise summation of a
+    contiguous float64 reduction: eight accumulators in blocks of at most 128, halves split
+    on multiples of 8 above), so ``pairwise_sum(a, i0, n) / n`` is ``a[i0:i0+n].mean()`` bit
+    for bit."""
+    if n < 8:
+        res = 0.0
+        for i in range(n):
+            res += a[i0 + i]
+        return res
+    if n <= 128:
+        r0, r1, r2, r3 = a[i0], a[i0 + 1], a[i0 + 2], a[i0 + 3]
+        r4, r5, r6, r7 = a[i0 + 4], a[i0 + 5], a[i0 + 6], a[i0 + 7]
+        i = 8
+        end = n - n % 8
+        while i < end:
+            k = i0 + i
+            r0 += a[k]
+            r1 += a[k + 1]
+            r2 += a[k + 2]
+            r3 += a[k + 3]
+            r4 += a[k + 4]
+            r5 += a[k + 5]
+            r6 += a[k + 6]
+            r7 += a[k + 7]
+            i += 8
+        res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+        while i < n:
+            res += a[i0 + i]
+            i += 1
+        return res
+    n2 = n // 2
+    n2 -= n2 % 8
+    return pairwise_sum(a, i0, n2) + pairwise_sum(a, i0 + n2, n - n2)
+
+
+@njit(cache=True, nogil=True)
+def forecast_means(
+    th: ThetaK,
+    model: Model,
+    hist: Hist,
+    t: int,
+    inflow: tuple[float, float],
+    known_a: np.ndarray,
+    known_bp: np.ndarray,
+    use_known: bool,
+    state: State,
+    out: np.ndarray,
+    first: np.ndarray,
+    count: np.ndarray,
+    means: np.ndarray,
+) -> None:
+    """:func:`forecast` (or, with ``use_known``, :func:`forecast_known`) into ``out``, then the
+    path means of twin/forecast.py's ``path_means`` in one call: ``means[h]`` = the mean of
+    out[first[h] : first[h] + count[h]], summed in numpy's order (:func:`pairwise_sum`)."""
+    if use_known:
+        forecast_known(th, model, hist, t, inflow, known_a, known_bp, state, out)
+    else:
+        forecast(th, model, hist, t, inflow, state, out)
+    for h in range(first.shape[0]):
+        means[h] = (0.0 + pairwise_sum(out, first[h], count[h])) / count[h]
+
+
+@njit(cache=True, nogil=True)
+def verified(
+    cols: tuple[np.ndarray, ...],
+    model: Model,
+    hist: Hist,
+    t: int,
+    Hs: np.ndarray,
+    dt_s: float,
+    out: np.ndarray,
+) -> None:
+    """For each horizon Hs[h]: m̂+n̂ at t as issued at t−H (the state and θ kept in the ring
+    at t−H: ``cols`` = (T, RHO, F, P, D, DP, C)) with the inflows that then arrived, into
+    out[h]; NaN while t < H (the trainer's ``_verified``, the same operations)."""
+    cT, cR, cF, cP, cD, cDP, cC = cols
+    R = cT.shape[0]
+    empty = np.empty(0)
+    l = model[0]
+    for h in range(Hs.shape[0]):
+        H = Hs[h]
+        if t - H < 0:
+            out[h] = np.nan
+            continue
+        j = (t - H) % R
+        th = (int(cT[j]), cR[j], cF[j] * dt_s / 3600.0, l / cP[j])
+        r = run_one(th, model, hist, t - H + 1, t, (cD[j], cDP[j], cC[j]), empty, empty)
+        out[h] = r[4] + r[5]

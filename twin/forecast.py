@@ -384,6 +384,69 @@ def _horizon_step(
     return pred, lo, hi, nz
 
 
+@njit(cache=True, nogil=True)
+def _step_all(
+    t: int,
+    y: float,
+    Ms: np.ndarray,
+    level: float,
+    W: np.ndarray,
+    pars: np.ndarray,
+    Ls: tuple[np.ndarray, ...],
+    EXs: tuple[np.ndarray, ...],
+    PREDs: tuple[np.ndarray, ...],
+    LOs: tuple[np.ndarray, ...],
+    HIs: tuple[np.ndarray, ...],
+    VALIDs: tuple[np.ndarray, ...],
+    Zs: tuple[np.ndarray, ...],
+    ZSs: tuple[np.ndarray, ...],
+    scs: np.ndarray,
+    res: np.ndarray,
+) -> None:
+    """:func:`_horizon_step` for every horizon h in one call: its arrays are the h-th of each
+    tuple, ``pars[h]`` its ``par``, ``scs[h]`` its ``sc``; res[h] = (forecast, lo, hi)."""
+    for h in range(Ms.shape[0]):
+        pred, lo, hi, _ = _horizon_step(
+            t, y, Ms[h], level, W, pars[h], Ls[h], EXs[h], PREDs[h], LOs[h], HIs[h],
+            VALIDs[h], Zs[h], ZSs[h], scs[h],
+        )  # fmt: skip
+        res[h, 0], res[h, 1], res[h, 2] = pred, lo, hi
+
+
+class _Packed:
+    """What :func:`step` hands :func:`_step_all` for one state, built once per state: the
+    horizons' arrays as tuples (the arrays themselves, never copies: a HorizonState's arrays
+    are updated in place and never rebound), their parameters and scratch."""
+
+    def __init__(self, st: ForecastState, cfg: ForecastConfig) -> None:
+        hs = st.hs
+        self.hs = tuple(hs)
+        self.cfg = cfg
+        self.W = grid(cfg.grid_step)
+        self.g_l = math.exp(-cfg.dt_s / cfg.tau_level_s)
+        self.arrays = tuple(
+            tuple(getattr(h, name) for h in hs)
+            for name in ("L", "EX", "PRED", "LO", "HI", "VALID", "Z", "ZS")
+        )
+        self.pars = np.array([_params(cfg, h.H) for h in hs])
+        self.Ms = np.empty(len(hs))
+        self.scs = np.empty((len(hs), 4))
+        self.res = np.empty((len(hs), 3))
+
+
+def _packed(st: ForecastState, cfg: ForecastConfig) -> _Packed:
+    pk: _Packed | None = st.__dict__.get("_pk")
+    hs = st.hs
+    if (
+        pk is None
+        or (pk.cfg is not cfg and pk.cfg != cfg)
+        or len(pk.hs) != len(hs)
+        or any(a is not b for a, b in zip(pk.hs, hs, strict=True))
+    ):
+        pk = st.__dict__["_pk"] = _Packed(st, cfg)
+    return pk
+
+
 def step(
     st: ForecastState, cfg: ForecastConfig, y: float, hqm: tuple[float, ...]
 ) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
@@ -391,28 +454,30 @@ def step(
 
     Returns (forecast_total, forecast_lo, forecast_hi), aligned with ``cfg.horizons_s``.
     First resolves everything issued at t − H (losses, scores, ACI), then issues at t.
+    Every horizon's step (:func:`_horizon_step`) in one compiled call (:func:`_step_all`).
     """
+    hs = st.hs
+    if len(hqm) != len(hs):
+        raise ValueError(f"{len(hqm)} HQM means for {len(hs)} horizons")
     st.t += 1
     t = st.t
-    g_l = math.exp(-cfg.dt_s / cfg.tau_level_s)
+    pk = _packed(st, cfg)
+    g_l = pk.g_l
     st.lev = g_l * st.lev + (1 - g_l) * y
     st.lev_w = g_l * st.lev_w + (1 - g_l)
     level = st.lev / st.lev_w
-    W = grid(cfg.grid_step)
-    fc, lo_out, hi_out = [], [], []
-    sc = np.empty(4)
-    for hs, M in zip(st.hs, hqm, strict=True):
-        par = _params(cfg, hs.H)
-        sc[0], sc[1], sc[2], sc[3] = hs.wsum, hs.a_lo, hs.a_hi, hs.nz
-        pred, lo, hi, nz = _horizon_step(
-            t, float(y), float(M), level, W, par, hs.L, hs.EX, hs.PRED, hs.LO, hs.HI,
-            hs.VALID, hs.Z, hs.ZS, sc,
-        )  # fmt: skip
-        hs.wsum, hs.a_lo, hs.a_hi, hs.nz = float(sc[0]), float(sc[1]), float(sc[2]), int(nz)
-        fc.append(float(pred))
-        lo_out.append(float(lo))
-        hi_out.append(float(hi))
-    return tuple(fc), tuple(lo_out), tuple(hi_out)
+    if not hs:
+        return (), (), ()
+    sc, Ms = pk.scs, pk.Ms
+    for i, h in enumerate(hs):
+        sc[i, 0], sc[i, 1], sc[i, 2], sc[i, 3] = h.wsum, h.a_lo, h.a_hi, h.nz
+        Ms[i] = hqm[i]
+    _step_all(t, float(y), Ms, level, pk.W, pk.pars, *pk.arrays, sc, pk.res)
+    for i, h in enumerate(hs):
+        h.wsum, h.a_lo, h.a_hi = float(sc[i, 0]), float(sc[i, 1]), float(sc[i, 2])
+        h.nz = int(sc[i, 3])
+    r = pk.res
+    return tuple(r[:, 0].tolist()), tuple(r[:, 1].tolist()), tuple(r[:, 2].tolist())
 
 
 def persist(st: ForecastState, cfg: ForecastConfig, y: float) -> tuple[tuple[float, ...], ...]:

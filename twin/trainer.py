@@ -339,6 +339,18 @@ class Trainer:
         self.fc_state = forecast.new_state(self.fc_cfg)
         n_path = self.fc_cfg.path_steps() if config.forecast_method in EWA_METHODS else self.H_max
         self._fc_out = np.empty(max(1, n_path))
+        # the path means (forecast.path_means) in the run-forward's call: each horizon's slice
+        # path[H-w-1 : H+w] as (first, count), Python's slice rules; any empty: path_means
+        sl = [
+            slice(H - w - 1, H + w).indices(len(self._fc_out))
+            for H, w in zip(self.fc_cfg.steps(), self.fc_cfg.halfwidths(), strict=True)
+        ]
+        self._fc_first = np.array([a for a, _, _ in sl], dtype=np.int64)
+        self._fc_count = np.array([max(0, b - a) for a, b, _ in sl], dtype=np.int64)
+        self._fc_fused = bool(sl) and all(b > a for a, b, _ in sl)
+        self._fc_means = np.empty(len(sl))
+        self._Hs = np.array(self.H, dtype=np.int64)
+        self._ver = np.empty(len(self.H))
         self.t = -1  # internal step index of the last update
         T_s, rho, F, g = config.theta0
         self.T = int(np.clip(round(T_s / dt_s), self.T_min, self.T_max))
@@ -540,12 +552,24 @@ class Trainer:
         fs, fcfg = self.fc_state, self.fc_cfg
         forecast.observe_inflow(fs, fcfg, a, platoons)
         rates = forecast.inflow_rates(fs)
+        known = None
         if self.cfg.forecast_method == "hqm_ewa_up" and up is not None:
             known = forecast.known_arrivals(up, self.l, self.dt_s, len(self._fc_out))
-            path = self._run_forward(*rates, known=known)
+        if self._fc_fused:  # the run-forward and its path means in one compiled call
+            c, t = self.ring.cols, self.t
+            i = self._i(t)
+            th = (self.T, self.rho, self.F * self.dt_s / 3600.0, self.l / self.gamma)
+            state = (float(c["D"][i]), float(c["DP"][i]), float(c["C"][i]))
+            ka, kb = known if known is not None else (_NO_TRAJ, _NO_TRAJ)
+            _kernel.forecast_means(
+                th, self._model_traj, self._hist(), t, (float(rates[0]), float(rates[1])),
+                ka, kb, known is not None, state, self._fc_out, self._fc_first,
+                self._fc_count, self._fc_means,
+            )  # fmt: skip
+            means = tuple(self._fc_means.tolist())
         else:
-            path = self._run_forward(*rates)
-        fc, lo, hi = forecast.step(fs, fcfg, y, forecast.path_means(fcfg, path))
+            means = forecast.path_means(fcfg, self._run_forward(*rates, known=known))
+        fc, lo, hi = forecast.step(fs, fcfg, y, means)
         return {"forecast_total": fc, "forecast_lo": lo, "forecast_hi": hi}
 
     def _persist(self, y: float) -> dict[str, tuple[float, ...]]:
@@ -582,22 +606,14 @@ class Trainer:
 
     def _verified(self) -> tuple[float | None, ...]:
         """For each horizon H: m̂+n̂ at t as issued at t−H (state and θ of t−H) with the
-        inflows that then arrived. None while t < H."""
+        inflows that then arrived. None while t < H. Every horizon in one compiled call
+        (``_kernel.verified``: ``run_one`` from the ring's state and θ at t−H)."""
+        if not self.H:
+            return ()
         c, t = self.ring.cols, self.t
-        res: list[float | None] = []
-        for H in self.H:
-            if t - H < 0:
-                res.append(None)
-                continue
-            j = self._i(t - H)
-            T, rho, F, g = int(c["T"][j]), c["RHO"][j], c["F"][j], c["P"][j]
-            th = (T, float(rho), float(F) * self.dt_s / 3600.0, self.l / float(g))
-            state = (float(c["D"][j]), float(c["DP"][j]), float(c["C"][j]))
-            _, _, _, _, m, nn = _kernel.run_one(
-                th, self._model_traj, self._hist(), t - H + 1, t, state, _NO_TRAJ, _NO_TRAJ
-            )
-            res.append(float(m + nn))
-        return tuple(res)
+        cols = (c["T"], c["RHO"], c["F"], c["P"], c["D"], c["DP"], c["C"])
+        _kernel.verified(cols, self._model_traj, self._hist(), t, self._Hs, self.dt_s, self._ver)
+        return tuple(None if t < H else v for H, v in zip(self.H, self._ver.tolist(), strict=True))
 
     def headway_delays(self, deltas_s: np.ndarray, drain_s: float) -> HeadwayPrediction:
         """The learned HQM's predicted delay over the trainer's window under each candidate
