@@ -91,11 +91,21 @@ Model = tuple[float, int, int, float]  # (l, rule, objective, alpha)
 Hist = tuple[np.ndarray, np.ndarray, np.ndarray]  # (A, BP, TOT)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
+def _at(X: np.ndarray, k: int) -> float:
+    """X[k % len(X)] for k >= 0, with a mask instead of a division when len(X) is a power
+    of two (the trainer's rings): the same element."""
+    R = X.shape[0]
+    if R & (R - 1) == 0:
+        return X[k & (R - 1)]
+    return X[k % R]
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _cum(X: np.ndarray, k: int) -> float:
     if k < 0:
         return 0.0
-    return X[k % X.shape[0]]
+    return _at(X, k)
 
 
 @njit(cache=True, nogil=True)
@@ -186,13 +196,24 @@ def run_one(
             mh[tau - s0] = m
             nh[tau - s0] = nn
         if objective >= 0:
-            e = m + nn - TOT[tau % TOT.shape[0]]
+            e = m + nn - _at(TOT, tau)
             if objective == 0:
                 cost += e * e / nsteps
             else:
                 cost += alpha ** (t - tau) * e * e
     D, DP, c = state
     return cost, D, DP, c, m, nn
+
+
+@njit(cache=True, nogil=True)
+def powers(alpha: float, n: int) -> np.ndarray:
+    """alpha ** d for d = 0 … n−1, each computed as :func:`batch_cost` computes its J₂ weight
+    ``alpha ** (t − tau)`` (a float to an int64 power, numba's exponentiation by squaring):
+    the same bits, read from a table instead of recomputed at every step of every call."""
+    out = np.empty(n)
+    for d in range(n):
+        out[d] = alpha**d
+    return out
 
 
 @njit(cache=True, nogil=True)
@@ -206,13 +227,30 @@ def batch_cost(
     out: np.ndarray,
 ) -> None:
     """Cost and end state of K candidates. ``out`` has shape (K, 6): cost, D, DP, c, m̂, n̂.
+    (:func:`batch_cost_w` without a table of J₂ weights.)"""
+    batch_cost_w(ths, model, hist, s0, t, state, out, np.empty(0))
+
+
+@njit(cache=True, nogil=True)
+def batch_cost_w(
+    ths: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+    model: Model,
+    hist: Hist,
+    s0: int,
+    t: int,
+    state: State,
+    out: np.ndarray,
+    wpow: np.ndarray,
+) -> None:
+    """Cost and end state of K candidates. ``out`` has shape (K, 6): cost, D, DP, c, m̂, n̂.
 
     Each candidate goes through exactly :func:`run_one`'s operations (the same :func:`step`,
     the same sums in the same order), so every row is bit for bit run_one's; the loop is
     turned inside out (steps outside, candidates inside) so that what the candidates share at
     a step is read once (the inflow entered, the observed total, the J₂ weight α^(t−τ)) and
     the K independent recurrences overlap in the CPU. A ring whose length is a power of two
-    (the trainer's) is indexed with a mask instead of a division."""
+    (the trainer's) is indexed with a mask instead of a division. ``wpow``: α^d for d < its
+    length (:func:`powers`), used when it covers the window (t − s0 < its length)."""
     A, BP, TOT = hist
     Ts, rhos, Fs, ps = ths
     K = Ts.shape[0]
@@ -224,11 +262,20 @@ def batch_cost(
         D[j], DP[j], C[j] = state
     R = A.shape[0]
     mask = R - 1
-    pow2 = (R & mask) == 0
+    pow2 = (R & mask) == 0 and TOT.shape[0] == R and BP.shape[0] == R
+    table = t - s0 < wpow.shape[0]
     for tau in range(s0, t + 1):
-        entered = (_cum(A, tau), _cum(BP, tau))
-        y = TOT[tau % TOT.shape[0]]
-        w = alpha ** (t - tau) if objective == OBJ_J2 else 0.0
+        if pow2 and tau >= 0:
+            it = tau & mask
+            entered = (A[it], BP[it])
+            y = TOT[it]
+        else:
+            entered = (_cum(A, tau), _cum(BP, tau))
+            y = TOT[tau % TOT.shape[0]]
+        if objective == OBJ_J2:
+            w = wpow[t - tau] if table else alpha ** (t - tau)
+        else:
+            w = 0.0
         for j in range(K):
             T = Ts[j]
             k = tau - T
@@ -269,18 +316,17 @@ def batch_trajectories(
         run_one(th, model, hist, 0, n - 1, (0.0, 0.0, 0.0), mh[j], nh[j])
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _cum_ext(X: np.ndarray, k: int, t: int, rate: float, whole: bool) -> float:
     """Cumulative value at k: recorded up to t, then growing at ``rate`` per step."""
     if k < 0:
         return 0.0
-    R = X.shape[0]
     if k <= t:
-        return X[k % R]
+        return _at(X, k)
     v = (k - t) * rate
     if whole:
         v = math.floor(v + 1e-9)
-    return X[t % R] + v
+    return _at(X, t) + v
 
 
 @njit(cache=True, nogil=True)
@@ -309,15 +355,14 @@ def forecast(
         out[tau - t - 1] = m + nn
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _cum_known(X: np.ndarray, k: int, t: int, known: np.ndarray, rate: float, whole: bool) -> float:
     """Cumulative value at k: recorded up to t, then ``known[j]`` = what is known to arrive over
     t+1 … t+j+1 (j < len(known)), then growing at ``rate`` per step beyond."""
     if k < 0:
         return 0.0
-    R = X.shape[0]
     if k <= t:
-        return X[k % R]
+        return _at(X, k)
     E = known.shape[0]
     d = k - t
     if d <= E:
@@ -326,7 +371,7 @@ def _cum_known(X: np.ndarray, k: int, t: int, known: np.ndarray, rate: float, wh
         v = (known[E - 1] if E > 0 else 0.0) + (d - E) * rate
     if whole:
         v = math.floor(v + 1e-9)
-    return X[t % R] + v
+    return _at(X, t) + v
 
 
 @njit(cache=True, nogil=True)
@@ -424,16 +469,17 @@ def search(
     state: State,
     out: np.ndarray,
     best: np.ndarray,
+    wpow: np.ndarray,
 ) -> tuple[int, int]:
     """One step of the online search (trainer.py's Algorithm 1) in one compiled call.
 
     ``theta`` = (T steps, rho, F veh/h, gamma), updated in place to θ*(t); ``conf`` =
     (candidates K, max_iter, eps_rel, p_perturb, F scale dt_s/3600, l); ``out`` (K, 6) is
     scratch, ``best`` (6,) gets the cost and end state of θ*(t) (as :func:`batch_cost`'s
-    rows). The draws are ``rng.random((K, 9))`` per iteration from the section's own
-    generator, in the order the per-iteration Python loop made them, and every number goes
-    through the same operations: the outputs are the same bit for bit. Returns (moves,
-    evaluations)."""
+    rows); ``wpow`` the J₂ weights (:func:`batch_cost_w`). The draws are
+    ``rng.random((K, 9))`` per iteration from the section's own generator, in the order the
+    per-iteration Python loop made them, and every number goes through the same operations:
+    the outputs are the same bit for bit. Returns (moves, evaluations)."""
     K, max_iter = int(conf[0]), int(conf[1])
     eps_rel, p_perturb, fscale, l = conf[2], conf[3], conf[4], conf[5]
     T, rho, F, g = int(theta[0]), theta[1], theta[2], theta[3]
@@ -443,7 +489,7 @@ def search(
         np.full(1, F * fscale),
         np.full(1, l / g),
     )
-    batch_cost(one, model, hist, s0, t, state, out)
+    batch_cost_w(one, model, hist, s0, t, state, out, wpow)
     for i in range(6):
         best[i] = out[0, i]
     evals, moves = 1, 0
@@ -460,7 +506,7 @@ def search(
         for j in range(K):
             Fk[j] = Fs[j] * fscale
             pk[j] = l / gs[j]
-        batch_cost((Ts, rhos, Fk, pk), model, hist, s0, t, state, out)
+        batch_cost_w((Ts, rhos, Fk, pk), model, hist, s0, t, state, out, wpow)
         evals += K
         j = 0  # np.argmin: the first minimum, or the first NaN
         for k in range(1, K):
@@ -509,9 +555,18 @@ def headway_delays(
     l = model[0]
     n = t - s0 + 1 + drain
     cs = np.empty(n)  # shifted cumulative platoon arrivals, s0 .. s0+n-1
-    base = _cum(BP, s0 - 1)
-    A_end = _cum(A, t)
-    BP_end = _cum(BP, t)
+    # the ring read once, unwrapped: LA[x - lo] = _cum(A, x), LB likewise, for lo <= x <= t
+    lo = min(s0 - T, s0 - 1)
+    LA, LB = np.empty(t - lo + 1), np.empty(t - lo + 1)
+    for x in range(lo, t + 1):
+        LA[x - lo] = _cum(A, x)
+        LB[x - lo] = _cum(BP, x)
+    npl = np.empty(t - s0 + 1, dtype=np.int64)  # platoons arriving at each step of s0..t
+    for tau in range(s0, t + 1):
+        npl[tau - s0] = int(LB[tau - lo] - LB[tau - 1 - lo] + 0.5)
+    base = LB[s0 - 1 - lo]
+    A_end = LA[t - lo]
+    BP_end = LB[t - lo]
     for j in range(deltas.shape[0]):
         d = deltas[j]
         cs[:] = 0.0
@@ -519,8 +574,7 @@ def headway_delays(
         last_in = s0 - 1
         moved = False
         for tau in range(s0, t + 1):
-            k = int(_cum(BP, tau) - _cum(BP, tau - 1) + 0.5)
-            for _ in range(k):
+            for _ in range(npl[tau - s0]):
                 tpi = math.ceil(max(float(tau), last + d) - 1e-9)
                 last = float(tpi)
                 if tpi - s0 >= n:
@@ -541,12 +595,12 @@ def headway_delays(
         emptied = 0.0
         for tau in range(s0, s0 + n):
             i = tau - T
-            bp_arr = _cum(BP, i) if i < s0 else cs[i - s0]
-            a_ent = _cum(A, min(tau, t))
+            bp_arr = LB[i - lo] if i < s0 else cs[i - s0]
+            a_ent = LA[min(tau, t) - lo]
             (D, DP, c), _m, _nn = step(
-                (D, DP, c), (_cum(A, min(i, t)), bp_arr), (a_ent, cs[tau - s0]), th, model
+                (D, DP, c), (LA[min(i, t) - lo], bp_arr), (a_ent, cs[tau - s0]), th, model
             )
-            total += (a_ent - D) + l * (_cum(BP, min(tau, t)) - DP)
+            total += (a_ent - D) + l * (LB[min(tau, t) - lo] - DP)
             if tau >= t and i >= last_in and D >= A_end - 1e-9 and DP >= BP_end - 1e-9:
                 emptied = 1.0
                 break

@@ -28,6 +28,7 @@ same order), and its J₂ differs from the exact J₂ by exactly the truncated t
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
@@ -376,6 +377,9 @@ class Trainer:
         self._conf_shed = (self._conf, self._conf.copy(), self._conf.copy())
         self._conf_shed[1][1] = min(1, c.max_iter)
         self._conf_shed[2][1] = 0
+        # the J2 weights alpha ** d over the fast window, as a table (_kernel.powers)
+        fast_j2 = config.objective == "J2" and config.mode == "fast"
+        self._wpow = _powers(config.alpha, self.W) if fast_j2 else _NO_TRAJ
         self._theta_buf = np.empty(4)
         self._best = np.empty(6)
 
@@ -481,7 +485,7 @@ class Trainer:
         conf = self._conf_shed[min(shed, 2)]
         moves, evals = _kernel.search(
             self.rng, th, conf, self._steps, self._lo, self._hi, self._model,
-            self._hist(), s0, t, self._state_before(s0), self._out, best,
+            self._hist(), s0, t, self._state_before(s0), self._out, best, self._wpow,
         )  # fmt: skip
         self.T, self.rho, self.F, self.gamma = int(th[0]), float(th[1]), float(th[2]), float(th[3])
         cost, D, DP, cc, mh, nh = (float(x) for x in best)
@@ -659,6 +663,12 @@ class Trainer:
             raise ValueError("history has wrapped; exact cost needs mode='exact'")
         Ts = [theta.T_steps(self.dt_s)]
         return float(self._evaluate(Ts, [theta.rho], [theta.F_veh_per_h], [theta.gamma], 0)[0, 0])
+
+
+@functools.cache
+def _powers(alpha: float, n: int) -> np.ndarray:
+    """One table of J2 weights per (alpha, window), shared by the sections (never written)."""
+    return _kernel.powers(alpha, n)
 
 
 def with_theta0(cfg: TrainerConfig, theta: Theta) -> TrainerConfig:
