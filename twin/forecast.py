@@ -258,7 +258,28 @@ def known_arrivals(up: Upstream, l: int, dt_s: float, n_max: int) -> tuple[np.nd
     non-CAVs and P[j] the platoons (CAVs / l, fractional) expected over t+1 … t+j+1, for
     j < E = min(n_max, ⌊len·bin_s / dt_s⌋) — the stretch the bins cover. Each bin's count is
     spread evenly over its time (linear cumulative between the bin edges). A function of
-    what is seen at t only."""
+    what is seen at t only. Computed by :func:`_known` (numpy's cumsum and interp, the same
+    operations: :func:`known_arrivals_np` is the numpy form)."""
+    k = len(up.a)
+    E = min(int(n_max), math.floor(k * up.bin_s / dt_s + 1e-9))
+    if E <= 0:
+        return np.zeros(0), np.zeros(0)
+    A, P = np.empty(E), np.empty(E)
+    a = np.array(up.a, dtype=np.float64)
+    b = np.array(up.b, dtype=np.float64)
+    if (
+        a.shape != (k,)
+        or b.shape != (k,)
+        or not _known(a, b, float(up.bin_s), float(l), float(dt_s), A, P)
+    ):
+        return known_arrivals_np(up, l, dt_s, n_max)
+    return A, P
+
+
+def known_arrivals_np(
+    up: Upstream, l: int, dt_s: float, n_max: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`known_arrivals` in numpy (the reference its kernel is tested against)."""
     k = len(up.a)
     E = min(int(n_max), math.floor(k * up.bin_s / dt_s + 1e-9))
     if E <= 0:
@@ -268,6 +289,67 @@ def known_arrivals(up: Upstream, l: int, dt_s: float, n_max: int) -> tuple[np.nd
     cb = np.concatenate(([0.0], np.cumsum(np.asarray(up.b, dtype=np.float64)))) / float(l)
     ts = np.arange(1, E + 1, dtype=np.float64) * dt_s
     return np.interp(ts, edges, ca), np.interp(ts, edges, cb)
+
+
+@njit(cache=True, nogil=True)
+def _interp_at(x: float, xp: np.ndarray, fp: np.ndarray, j: int) -> float:
+    """np.interp's value at x given j, the last index with xp[j] <= x (-1 below xp[0],
+    len(xp) above xp[-1]): its branches and its formula, in its order."""
+    n = xp.shape[0]
+    if j == -1:
+        return fp[0]
+    if j == n:
+        return fp[n - 1]
+    if j == n - 1:
+        return fp[j]
+    if xp[j] == x:
+        return fp[j]
+    slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
+    r = slope * (x - xp[j]) + fp[j]
+    if r != r:
+        r = slope * (x - xp[j + 1]) + fp[j + 1]
+        if r != r and fp[j] == fp[j + 1]:
+            r = fp[j]
+    return r
+
+
+@njit(cache=True, nogil=True)
+def _known(
+    a: np.ndarray, b: np.ndarray, bin_s: float, l: float, dt_s: float, A: np.ndarray, P: np.ndarray
+) -> bool:
+    """:func:`known_arrivals_np` into A, P (length E): the bin edges i·bin_s, the cumulative
+    counts (a running sum, as np.cumsum; the platoons' divided by l), linear interpolation at
+    j·dt_s, j = 1 … E. False (A, P not filled) if the edges are not strictly increasing."""
+    k = a.shape[0]
+    xp = np.empty(k + 1)
+    ca, cb = np.empty(k + 1), np.empty(k + 1)
+    for i in range(k + 1):
+        xp[i] = float(i) * bin_s
+    ca[0], cb[0] = 0.0, 0.0
+    sa, sb = 0.0, 0.0
+    for i in range(k):
+        sa = a[i] if i == 0 else sa + a[i]
+        sb = b[i] if i == 0 else sb + b[i]
+        ca[i + 1], cb[i + 1] = sa, sb
+    for i in range(k + 1):
+        cb[i] = cb[i] / l
+    for i in range(k):
+        if not xp[i] < xp[i + 1]:
+            return False
+    j = -1
+    for e in range(A.shape[0]):
+        x = float(e + 1) * dt_s
+        if x > xp[k]:
+            jj = k + 1
+        elif x < xp[0]:
+            jj = -1
+        else:  # the last edge at or below x (x grows with e)
+            while j + 1 <= k and xp[j + 1] <= x:
+                j += 1
+            jj = j
+        A[e] = _interp_at(x, xp, ca, jj)
+        P[e] = _interp_at(x, xp, cb, jj)
+    return True
 
 
 def path_means(cfg: ForecastConfig, path: np.ndarray) -> tuple[float, ...]:
