@@ -5,8 +5,9 @@
 * ``_kernel.powers`` (the J₂ weights as a table) in ``batch_cost_w`` against ``batch_cost``;
 * ``forecast.known_arrivals`` (compiled) against ``known_arrivals_np`` (cumsum and interp);
 * the trainer's fused run-forward + path means, all-horizon forecast step and verified
-  forecasts against the per-horizon Python forms they replaced, over a run with a roadside
-  unit on two steps of three, long enough for the history ring to wrap;
+  forecasts (computed in the search's call, with θ*(t−1)'s cost) against the per-horizon
+  Python forms they replaced, over a run with a roadside unit on two steps of three, long
+  enough for the history ring to wrap;
 * ``_kernel.headway_delays`` (the ring read once, unwrapped) against its former loop.
 """
 
@@ -186,14 +187,14 @@ def test_trainer_fused_forecast_verified_and_headways_are_the_old_forms() -> Non
         for t in range(n):
             ua = tuple(int(x) for x in a[t + 1 : t + 10])
             up = fc.Upstream(5.0, ua, (0,) * len(ua)) if t % 3 else None
-            tr.update(float(a[t]), int(b[t]), float(m[t]), float(nn[t]), None, up)
+            res = tr.update(float(a[t]), int(b[t]), float(m[t]), float(nn[t]), None, up)
             y, hqm, r = seen[-1]
             # the path means: the trainer's run-forward through path_means
             known = fc.known_arrivals_np(up, tr.l, tr.dt_s, len(tr._fc_out)) if up else None
             path = tr._run_forward(*fc.inflow_rates(tr.fc_state), known=known)
             assert hqm == fc.path_means(tr.fc_cfg, path)
             assert old_forecast_step(ref, ref_cfg, y, hqm) == r
-            assert tr._verified() == old_verified(tr)
+            assert res.verified_total == tr._verified() == old_verified(tr)
             if t % 300 == 150:
                 s0 = max(0, tr.t - tr.W + 1)
                 th = (tr.T, tr.rho, tr.F * tr.dt_s / 3600.0, tr.l / tr.gamma)

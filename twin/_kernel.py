@@ -455,6 +455,84 @@ def perturb(
 
 
 @njit(cache=True, nogil=True)
+def cost_and_verified(
+    th: ThetaK,
+    model: Model,
+    hist: Hist,
+    s0: int,
+    t: int,
+    state: State,
+    wpow: np.ndarray,
+    best: np.ndarray,
+    vcols: tuple[np.ndarray, ...],
+    Hs: np.ndarray,
+    dt_s: float,
+    ver: np.ndarray,
+) -> None:
+    """:func:`batch_cost_w` of the one candidate ``th`` into ``best`` (its row), and in the
+    same loop :func:`verified` into ``ver``: the verified runs (each :func:`run_one` from the
+    ring's state and θ at t−H, ``vcols`` = (T, RHO, F, P, D, DP, C)) end at t as the cost's
+    run does, and are independent of it, so their serial recurrences overlap in the CPU.
+    Each recurrence goes through exactly the operations of the function it stands for: the
+    same bits."""
+    A, BP, TOT = hist
+    objective, alpha = model[2], model[3]
+    l = model[0]
+    nsteps = t - s0 + 1
+    table = t - s0 < wpow.shape[0]
+    cT, cR, cF, cP, cD, cDP, cC = vcols
+    V = Hs.shape[0]
+    vT = np.zeros(V, dtype=np.int64)
+    vr, vF, vp = np.zeros(V), np.zeros(V), np.zeros(V)
+    vD, vDP, vC, vM, vN = np.zeros(V), np.zeros(V), np.zeros(V), np.zeros(V), np.zeros(V)
+    start = np.zeros(V, dtype=np.int64)
+    lo = s0
+    for h in range(V):
+        H = Hs[h]
+        if t - H < 0:
+            start[h] = t + 1  # no run: ver[h] = NaN
+            continue
+        j = (t - H) % cT.shape[0]
+        vT[h], vr[h], vF[h], vp[h] = int(cT[j]), cR[j], cF[j] * dt_s / 3600.0, l / cP[j]
+        vD[h], vDP[h], vC[h] = cD[j], cDP[j], cC[j]
+        start[h] = t - H + 1
+        lo = min(lo, t - H + 1)
+    T, rho, F, p = th
+    D, DP, C = state
+    M, N, cost = 0.0, 0.0, 0.0
+    for tau in range(lo, t + 1):
+        entered = (_cum(A, tau), _cum(BP, tau))
+        if tau >= s0:
+            y = _at(TOT, tau)
+            if objective == OBJ_J2:
+                w = wpow[t - tau] if table else alpha ** (t - tau)
+            else:
+                w = 0.0
+            k = tau - T
+            arrived = (0.0, 0.0) if k < 0 else (_at(A, k), _at(BP, k))
+            (D, DP, C), M, N = step((D, DP, C), arrived, entered, (T, rho, F, p), model)
+            if objective >= 0:
+                e = M + N - y
+                if objective == OBJ_J1:
+                    cost += e * e / nsteps
+                else:
+                    cost += w * e * e
+        for h in range(V):
+            if tau >= start[h]:
+                k = tau - vT[h]
+                (vD[h], vDP[h], vC[h]), vM[h], vN[h] = step(
+                    (vD[h], vDP[h], vC[h]),
+                    (_cum(A, k), _cum(BP, k)),
+                    entered,
+                    (vT[h], vr[h], vF[h], vp[h]),
+                    model,
+                )
+    best[0], best[1], best[2], best[3], best[4], best[5] = cost, D, DP, C, M, N
+    for h in range(V):
+        ver[h] = vM[h] + vN[h] if start[h] <= t else np.nan
+
+
+@njit(cache=True, nogil=True)
 def search(
     rng: np.random.Generator,
     theta: np.ndarray,
@@ -470,28 +548,26 @@ def search(
     out: np.ndarray,
     best: np.ndarray,
     wpow: np.ndarray,
+    vcols: tuple[np.ndarray, ...],
+    Hs: np.ndarray,
+    dt_s: float,
+    ver: np.ndarray,
 ) -> tuple[int, int]:
     """One step of the online search (trainer.py's Algorithm 1) in one compiled call.
 
     ``theta`` = (T steps, rho, F veh/h, gamma), updated in place to θ*(t); ``conf`` =
     (candidates K, max_iter, eps_rel, p_perturb, F scale dt_s/3600, l); ``out`` (K, 6) is
     scratch, ``best`` (6,) gets the cost and end state of θ*(t) (as :func:`batch_cost`'s
-    rows); ``wpow`` the J₂ weights (:func:`batch_cost_w`). The draws are
+    rows); ``wpow`` the J₂ weights (:func:`batch_cost_w`); the verified forecasts of the
+    horizons ``Hs`` go to ``ver`` (:func:`cost_and_verified`, with θ*(t−1)'s cost). The draws are
     ``rng.random((K, 9))`` per iteration from the section's own generator, in the order the
     per-iteration Python loop made them, and every number goes through the same operations:
     the outputs are the same bit for bit. Returns (moves, evaluations)."""
     K, max_iter = int(conf[0]), int(conf[1])
     eps_rel, p_perturb, fscale, l = conf[2], conf[3], conf[4], conf[5]
     T, rho, F, g = int(theta[0]), theta[1], theta[2], theta[3]
-    one = (
-        np.full(1, T, dtype=np.int64),
-        np.full(1, rho),
-        np.full(1, F * fscale),
-        np.full(1, l / g),
-    )
-    batch_cost_w(one, model, hist, s0, t, state, out, wpow)
-    for i in range(6):
-        best[i] = out[0, i]
+    one = (T, rho, F * fscale, l / g)
+    cost_and_verified(one, model, hist, s0, t, state, wpow, best, vcols, Hs, dt_s, ver)
     evals, moves = 1, 0
     Ts = np.empty(K, dtype=np.int64)
     rhos, Fs, gs = np.empty(K), np.empty(K), np.empty(K)

@@ -486,6 +486,8 @@ class Trainer:
         moves, evals = _kernel.search(
             self.rng, th, conf, self._steps, self._lo, self._hi, self._model,
             self._hist(), s0, t, self._state_before(s0), self._out, best, self._wpow,
+            (c["T"], c["RHO"], c["F"], c["P"], c["D"], c["DP"], c["C"]), self._Hs, self.dt_s,
+            self._ver,
         )  # fmt: skip
         self.T, self.rho, self.F, self.gamma = int(th[0]), float(th[1]), float(th[2]), float(th[3])
         cost, D, DP, cc, mh, nh = (float(x) for x in best)
@@ -500,7 +502,9 @@ class Trainer:
             iterations=moves,
             evaluations=evals,
             **(self._forecasts(a, b // self.l, m + n, up) if shed < 4 else self._persist(m + n)),
-            verified_total=self._verified(),
+            verified_total=tuple(
+                None if t < H else v for H, v in zip(self.H, self._ver.tolist(), strict=True)
+            ),  # computed by the search's call (_kernel.cost_and_verified)
             b_veh_per_h=self._b_rate(),
             shed=shed,
         )
