@@ -629,8 +629,7 @@ def headway_delays(
     A, BP, _ = hist
     T = th[0]
     l = model[0]
-    n = t - s0 + 1 + drain
-    cs = np.empty(n)  # shifted cumulative platoon arrivals, s0 .. s0+n-1
+    n = t - s0 + 1 + drain  # steps s0 .. s0+n-1
     # the ring read once, unwrapped: LA[x - lo] = _cum(A, x), LB likewise, for lo <= x <= t
     lo = min(s0 - T, s0 - 1)
     LA, LB = np.empty(t - lo + 1), np.empty(t - lo + 1)
@@ -643,9 +642,13 @@ def headway_delays(
     base = LB[s0 - 1 - lo]
     A_end = LA[t - lo]
     BP_end = LB[t - lo]
-    for j in range(deltas.shape[0]):
+    J = deltas.shape[0]
+    CS = np.zeros((J, n))  # per candidate: its shifted cumulative platoon arrivals
+    last_ins = np.empty(J, dtype=np.int64)
+    sim = np.zeros(J, dtype=np.bool_)  # simulated (else: the run of Δ = 0)
+    for j in range(J):
         d = deltas[j]
-        cs[:] = 0.0
+        cs = CS[j]
         last = -1e18
         last_in = s0 - 1
         moved = False
@@ -658,30 +661,51 @@ def headway_delays(
                 moved = moved or tpi != tau
                 cs[tpi - s0] += 1.0
                 last_in = max(last_in, tpi)
+        last_ins[j] = last_in
         if j > 0 and deltas[0] == 0.0 and not moved:
-            out[j, 0] = out[0, 0]  # nothing re-timed: the run of Δ = 0
-            out[j, 1] = out[0, 1]
-            continue
+            continue  # nothing re-timed: the run of Δ = 0
+        sim[j] = True
         acc = base
         for u in range(n):
             acc += cs[u]
             cs[u] = acc
-        D, DP, c = state
-        total = 0.0
-        emptied = 0.0
-        for tau in range(s0, s0 + n):
-            i = tau - T
-            bp_arr = LB[i - lo] if i < s0 else cs[i - s0]
-            a_ent = LA[min(tau, t) - lo]
-            (D, DP, c), _m, _nn = step(
-                (D, DP, c), (LA[min(i, t) - lo], bp_arr), (a_ent, cs[tau - s0]), th, model
+    # the simulated candidates' runs side by side (independent recurrences, one loop), each
+    # through exactly its own operations, each stopping where it empties
+    D, DP, C = np.empty(J), np.empty(J), np.empty(J)
+    total, emptied = np.zeros(J), np.zeros(J)
+    active = sim.copy()
+    left = 0
+    for j in range(J):
+        D[j], DP[j], C[j] = state
+        left += 1 if active[j] else 0
+    for tau in range(s0, s0 + n):
+        if left == 0:
+            break
+        i = tau - T
+        a_ent = LA[min(tau, t) - lo]
+        a_arr = LA[min(i, t) - lo]
+        b_in = LB[min(tau, t) - lo]
+        for j in range(J):
+            if not active[j]:
+                continue
+            bp_arr = LB[i - lo] if i < s0 else CS[j, i - s0]
+            (dj, dpj, cj), _m, _nn = step(
+                (D[j], DP[j], C[j]), (a_arr, bp_arr), (a_ent, CS[j, tau - s0]), th, model
             )
-            total += (a_ent - D) + l * (LB[min(tau, t) - lo] - DP)
-            if tau >= t and i >= last_in and D >= A_end - 1e-9 and DP >= BP_end - 1e-9:
-                emptied = 1.0
-                break
-        out[j, 0] = total
-        out[j, 1] = emptied
+            D[j], DP[j], C[j] = dj, dpj, cj
+            total[j] += (a_ent - dj) + l * (b_in - dpj)
+            if tau >= t and i >= last_ins[j] and dj >= A_end - 1e-9 and dpj >= BP_end - 1e-9:
+                emptied[j] = 1.0
+                active[j] = False
+                left -= 1
+    for j in range(J):
+        if sim[j]:
+            out[j, 0] = total[j]
+            out[j, 1] = emptied[j]
+    for j in range(J):
+        if not sim[j]:
+            out[j, 0] = out[0, 0]
+            out[j, 1] = out[0, 1]
 
 
 @njit(cache=True, nogil=True)
