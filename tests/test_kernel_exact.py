@@ -13,7 +13,9 @@
 
 from __future__ import annotations
 
+import copy
 import math
+import pickle
 
 import numpy as np
 from core_data import hqm_series
@@ -211,3 +213,21 @@ def test_trainer_fused_forecast_verified_and_headways_are_the_old_forms() -> Non
         want[k] for k in ("t", "lev", "lev_w", "hs")
     ]
     assert all(h.nz > 0 for h in ref.hs)
+
+
+def test_packed_forecast_state_copies_and_restores_step_alike() -> None:
+    """forecast.step packs a state's arrays once (views rebound): a deep copy, a pickle and a
+    snapshot dict of a packed state each step on exactly as the state itself."""
+    cfg = fc.ForecastConfig()
+    st = fc.new_state(cfg)
+    rng = np.random.default_rng(7)
+    ys = rng.integers(0, 40, 900).astype(float)
+    for y in ys[:600]:
+        fc.step(st, cfg, y, (y + 1.0, y - 2.0))
+    others = [copy.deepcopy(st), pickle.loads(pickle.dumps(st))]
+    others.append(fc.ForecastState.from_dict(st.to_dict(compact=True)))
+    for y in ys[600:]:
+        r = fc.step(st, cfg, y, (y + 0.5, y * 0.9))
+        for o in others:
+            assert fc.step(o, cfg, y, (y + 0.5, y * 0.9)) == r
+    assert all(o.to_dict() == st.to_dict() for o in others)

@@ -474,57 +474,99 @@ def _step_all(
     level: float,
     W: np.ndarray,
     pars: np.ndarray,
-    Ls: tuple[np.ndarray, ...],
-    EXs: tuple[np.ndarray, ...],
-    PREDs: tuple[np.ndarray, ...],
-    LOs: tuple[np.ndarray, ...],
-    HIs: tuple[np.ndarray, ...],
-    VALIDs: tuple[np.ndarray, ...],
-    Zs: tuple[np.ndarray, ...],
-    ZSs: tuple[np.ndarray, ...],
+    off: np.ndarray,
+    L2: np.ndarray,
+    EXf: np.ndarray,
+    PREDf: np.ndarray,
+    LOf: np.ndarray,
+    HIf: np.ndarray,
+    VALIDf: np.ndarray,
+    Z2: np.ndarray,
+    ZS2: np.ndarray,
     scs: np.ndarray,
     res: np.ndarray,
 ) -> None:
-    """:func:`_horizon_step` for every horizon h in one call: its arrays are the h-th of each
-    tuple, ``pars[h]`` its ``par``, ``scs[h]`` its ``sc``; res[h] = (forecast, lo, hi)."""
+    """:func:`_horizon_step` for every horizon h in one call, on the packed arrays of
+    :class:`_Packed` (horizon h: row h of L2, Z2, ZS2; rows off[h]:off[h+1] of the others),
+    ``pars[h]`` its ``par``, ``scs[h]`` its ``sc``; res[h] = (forecast, lo, hi)."""
     for h in range(Ms.shape[0]):
+        a, b = off[h], off[h + 1]
         pred, lo, hi, _ = _horizon_step(
-            t, y, Ms[h], level, W, pars[h], Ls[h], EXs[h], PREDs[h], LOs[h], HIs[h],
-            VALIDs[h], Zs[h], ZSs[h], scs[h],
+            t, y, Ms[h], level, W, pars[h], L2[h], EXf[a:b], PREDf[a:b], LOf[a:b], HIf[a:b],
+            VALIDf[a:b], Z2[h], ZS2[h], scs[h],
         )  # fmt: skip
         res[h, 0], res[h, 1], res[h, 2] = pred, lo, hi
 
 
+def _no_pack() -> None:
+    return None
+
+
 class _Packed:
-    """What :func:`step` hands :func:`_step_all` for one state, built once per state: the
-    horizons' arrays as tuples (the arrays themselves, never copies: a HorizonState's arrays
-    are updated in place and never rebound), their parameters and scratch."""
+    """What :func:`step` hands :func:`_step_all` for one state, built once per state: every
+    horizon's arrays packed into one array per field (rows of L, Z, ZS; the rings EX, PRED,
+    LO, HI, VALID one after the other), and the HorizonStates' fields rebound to views of
+    them (the same values: their dicts and every read of them unchanged), so the compiled
+    call takes a dozen arrays, not tuples of them. Not copied with the state (a deep copy's
+    arrays are its own: it packs again)."""
 
     def __init__(self, st: ForecastState, cfg: ForecastConfig) -> None:
         hs = st.hs
-        self.hs = tuple(hs)
         self.cfg = cfg
         self.W = grid(cfg.grid_step)
         self.g_l = math.exp(-cfg.dt_s / cfg.tau_level_s)
-        self.arrays = tuple(
-            tuple(getattr(h, name) for h in hs)
-            for name in ("L", "EX", "PRED", "LO", "HI", "VALID", "Z", "ZS")
-        )
+        K = self.W.shape[0]
+        Hs = [h.PRED.shape[0] for h in hs]
+        win = hs[0].Z.shape[0] if hs else 0
+        f8, ok = np.dtype(np.float64), bool(hs)
+        for h, H in zip(hs, Hs, strict=True):
+            ok = ok and all(x.dtype == f8 for x in (h.L, h.EX, h.PRED, h.LO, h.HI, h.Z, h.ZS))
+            ok = ok and h.VALID.dtype == np.bool_ and h.L.shape == (K,)
+            ok = ok and h.EX.shape == (H, K) and h.LO.shape == h.HI.shape == (H,)
+            ok = ok and h.VALID.shape == (H, 2) and h.Z.shape == h.ZS.shape == (win,)
+        self.ok = ok
+        self.hs = tuple(hs)
         self.pars = np.array([_params(cfg, h.H) for h in hs])
         self.Ms = np.empty(len(hs))
         self.scs = np.empty((len(hs), 4))
         self.res = np.empty((len(hs), 3))
+        if not ok:  # a state of other shapes (from a dict): per horizon (step_each)
+            return
+        nh, n = len(hs), sum(Hs)
+        self.off = np.concatenate(([0], np.cumsum(Hs))).astype(np.int64)
+        self.bufs = (
+            np.empty((nh, K)), np.empty((n, K)), np.empty(n), np.empty(n), np.empty(n),
+            np.empty((n, 2), dtype=np.bool_), np.empty((nh, win)), np.empty((nh, win)),
+        )  # fmt: skip
+        L2, EXf, PREDf, LOf, HIf, VALIDf, Z2, ZS2 = self.bufs
+        for i, h in enumerate(hs):
+            a, b = int(self.off[i]), int(self.off[i + 1])
+            L2[i], EXf[a:b], PREDf[a:b], LOf[a:b], HIf[a:b] = h.L, h.EX, h.PRED, h.LO, h.HI
+            VALIDf[a:b], Z2[i], ZS2[i] = h.VALID, h.Z, h.ZS
+            h.L, h.EX, h.PRED, h.LO, h.HI = L2[i], EXf[a:b], PREDf[a:b], LOf[a:b], HIf[a:b]
+            h.VALID, h.Z, h.ZS = VALIDf[a:b], Z2[i], ZS2[i]
+        self.views = tuple((h.L, h.EX, h.Z) for h in hs)
+
+    def valid(self, st: ForecastState, cfg: ForecastConfig) -> bool:
+        hs = st.hs
+        if (self.cfg is not cfg and self.cfg != cfg) or len(self.hs) != len(hs):
+            return False
+        for i, h in enumerate(hs):
+            if h is not self.hs[i]:
+                return False
+            if self.ok:
+                v = self.views[i]
+                if h.L is not v[0] or h.EX is not v[1] or h.Z is not v[2]:
+                    return False
+        return True
+
+    def __reduce__(self) -> tuple[Any, tuple[()]]:
+        return _no_pack, ()
 
 
 def _packed(st: ForecastState, cfg: ForecastConfig) -> _Packed:
     pk: _Packed | None = st.__dict__.get("_pk")
-    hs = st.hs
-    if (
-        pk is None
-        or (pk.cfg is not cfg and pk.cfg != cfg)
-        or len(pk.hs) != len(hs)
-        or any(a is not b for a, b in zip(pk.hs, hs, strict=True))
-    ):
+    if pk is None or not pk.valid(st, cfg):
         pk = st.__dict__["_pk"] = _Packed(st, cfg)
     return pk
 
@@ -554,7 +596,15 @@ def step(
     for i, h in enumerate(hs):
         sc[i, 0], sc[i, 1], sc[i, 2], sc[i, 3] = h.wsum, h.a_lo, h.a_hi, h.nz
         Ms[i] = hqm[i]
-    _step_all(t, float(y), Ms, level, pk.W, pk.pars, *pk.arrays, sc, pk.res)
+    if pk.ok:
+        _step_all(t, float(y), Ms, level, pk.W, pk.pars, pk.off, *pk.bufs, sc, pk.res)
+    else:
+        for i, h in enumerate(hs):
+            p, lo, hi, _ = _horizon_step(
+                t, float(y), Ms[i], level, pk.W, pk.pars[i], h.L, h.EX, h.PRED, h.LO, h.HI,
+                h.VALID, h.Z, h.ZS, sc[i],
+            )  # fmt: skip
+            pk.res[i, 0], pk.res[i, 1], pk.res[i, 2] = p, lo, hi
     for i, h in enumerate(hs):
         h.wsum, h.a_lo, h.a_hi = float(sc[i, 0]), float(sc[i, 1]), float(sc[i, 2])
         h.nz = int(sc[i, 3])
