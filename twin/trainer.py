@@ -381,6 +381,8 @@ class Trainer:
         fast_j2 = config.objective == "J2" and config.mode == "fast"
         self._wpow = _powers(config.alpha, self.W) if fast_j2 else _NO_TRAJ
         self._theta_buf = np.empty(4)
+        self._hw_key: tuple[float, ...] | None = None  # headway_delays' Δs (a tuple) and buffers
+        self._hw: tuple[np.ndarray, np.ndarray, tuple[float, ...]] = (_NO_TRAJ, _NO_TRAJ, ())
         self._best = np.empty(6)
 
     # ------------------------------------------------------------------ helpers
@@ -630,8 +632,14 @@ class Trainer:
         t = self.t
         s0 = max(0, t - self.W + 1)
         th = (self.T, self.rho, self.F * self.dt_s / 3600.0, self.l / self.gamma)
-        steps = np.asarray(deltas_s, dtype=np.float64) / self.dt_s
-        out = np.empty((len(steps), 2))
+        if deltas_s is not self._hw_key:  # the steps, the out buffer: once per tuple of Δs
+            self._hw = (
+                np.asarray(deltas_s, dtype=np.float64) / self.dt_s,
+                np.empty((len(deltas_s), 2)),
+                tuple(float(x) for x in deltas_s),
+            )
+            self._hw_key = deltas_s if isinstance(deltas_s, tuple) else None
+        steps, out, deltas = self._hw
         drain = max(1, round(drain_s / self.dt_s)) + self.T
         _kernel.headway_delays(
             th, self._model_traj, self._hist(), s0, t, self._state_before(s0), steps, drain, out
@@ -653,9 +661,9 @@ class Trainer:
             weight = 1.0
         rms = math.sqrt(max(0.0, cost) / weight) if weight > 0 else 0.0
         return HeadwayPrediction(
-            deltas_s=tuple(float(x) for x in deltas_s),
-            delay_veh_s=tuple(float(x) * self.dt_s for x in out[:, 0]),
-            emptied=tuple(bool(x > 0.5) for x in out[:, 1]),
+            deltas_s=deltas,
+            delay_veh_s=tuple([x * self.dt_s for x in out[:, 0].tolist()]),
+            emptied=tuple([x > 0.5 for x in out[:, 1].tolist()]),
             vehicles=vehicles,
             window_s=n * self.dt_s,
             rms_error_veh=rms,
