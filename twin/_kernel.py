@@ -91,11 +91,21 @@ Model = tuple[float, int, int, float]  # (l, rule, objective, alpha)
 Hist = tuple[np.ndarray, np.ndarray, np.ndarray]  # (A, BP, TOT)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
+def _at(X: np.ndarray, k: int) -> float:
+    """X[k % len(X)] for k >= 0, with a mask instead of a division when len(X) is a power
+    of two (the trainer's rings): the same element."""
+    R = X.shape[0]
+    if R & (R - 1) == 0:
+        return X[k & (R - 1)]
+    return X[k % R]
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _cum(X: np.ndarray, k: int) -> float:
     if k < 0:
         return 0.0
-    return X[k % X.shape[0]]
+    return _at(X, k)
 
 
 @njit(cache=True, nogil=True)
@@ -186,13 +196,24 @@ def run_one(
             mh[tau - s0] = m
             nh[tau - s0] = nn
         if objective >= 0:
-            e = m + nn - TOT[tau % TOT.shape[0]]
+            e = m + nn - _at(TOT, tau)
             if objective == 0:
                 cost += e * e / nsteps
             else:
                 cost += alpha ** (t - tau) * e * e
     D, DP, c = state
     return cost, D, DP, c, m, nn
+
+
+@njit(cache=True, nogil=True)
+def powers(alpha: float, n: int) -> np.ndarray:
+    """alpha ** d for d = 0 … n−1, each computed as :func:`batch_cost` computes its J₂ weight
+    ``alpha ** (t − tau)`` (a float to an int64 power, numba's exponentiation by squaring):
+    the same bits, read from a table instead of recomputed at every step of every call."""
+    out = np.empty(n)
+    for d in range(n):
+        out[d] = alpha**d
+    return out
 
 
 @njit(cache=True, nogil=True)
@@ -206,13 +227,30 @@ def batch_cost(
     out: np.ndarray,
 ) -> None:
     """Cost and end state of K candidates. ``out`` has shape (K, 6): cost, D, DP, c, m̂, n̂.
+    (:func:`batch_cost_w` without a table of J₂ weights.)"""
+    batch_cost_w(ths, model, hist, s0, t, state, out, np.empty(0))
+
+
+@njit(cache=True, nogil=True)
+def batch_cost_w(
+    ths: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+    model: Model,
+    hist: Hist,
+    s0: int,
+    t: int,
+    state: State,
+    out: np.ndarray,
+    wpow: np.ndarray,
+) -> None:
+    """Cost and end state of K candidates. ``out`` has shape (K, 6): cost, D, DP, c, m̂, n̂.
 
     Each candidate goes through exactly :func:`run_one`'s operations (the same :func:`step`,
     the same sums in the same order), so every row is bit for bit run_one's; the loop is
     turned inside out (steps outside, candidates inside) so that what the candidates share at
     a step is read once (the inflow entered, the observed total, the J₂ weight α^(t−τ)) and
     the K independent recurrences overlap in the CPU. A ring whose length is a power of two
-    (the trainer's) is indexed with a mask instead of a division."""
+    (the trainer's) is indexed with a mask instead of a division. ``wpow``: α^d for d < its
+    length (:func:`powers`), used when it covers the window (t − s0 < its length)."""
     A, BP, TOT = hist
     Ts, rhos, Fs, ps = ths
     K = Ts.shape[0]
@@ -224,11 +262,20 @@ def batch_cost(
         D[j], DP[j], C[j] = state
     R = A.shape[0]
     mask = R - 1
-    pow2 = (R & mask) == 0
+    pow2 = (R & mask) == 0 and TOT.shape[0] == R and BP.shape[0] == R
+    table = t - s0 < wpow.shape[0]
     for tau in range(s0, t + 1):
-        entered = (_cum(A, tau), _cum(BP, tau))
-        y = TOT[tau % TOT.shape[0]]
-        w = alpha ** (t - tau) if objective == OBJ_J2 else 0.0
+        if pow2 and tau >= 0:
+            it = tau & mask
+            entered = (A[it], BP[it])
+            y = TOT[it]
+        else:
+            entered = (_cum(A, tau), _cum(BP, tau))
+            y = TOT[tau % TOT.shape[0]]
+        if objective == OBJ_J2:
+            w = wpow[t - tau] if table else alpha ** (t - tau)
+        else:
+            w = 0.0
         for j in range(K):
             T = Ts[j]
             k = tau - T
@@ -269,18 +316,17 @@ def batch_trajectories(
         run_one(th, model, hist, 0, n - 1, (0.0, 0.0, 0.0), mh[j], nh[j])
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _cum_ext(X: np.ndarray, k: int, t: int, rate: float, whole: bool) -> float:
     """Cumulative value at k: recorded up to t, then growing at ``rate`` per step."""
     if k < 0:
         return 0.0
-    R = X.shape[0]
     if k <= t:
-        return X[k % R]
+        return _at(X, k)
     v = (k - t) * rate
     if whole:
         v = math.floor(v + 1e-9)
-    return X[t % R] + v
+    return _at(X, t) + v
 
 
 @njit(cache=True, nogil=True)
@@ -309,15 +355,14 @@ def forecast(
         out[tau - t - 1] = m + nn
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _cum_known(X: np.ndarray, k: int, t: int, known: np.ndarray, rate: float, whole: bool) -> float:
     """Cumulative value at k: recorded up to t, then ``known[j]`` = what is known to arrive over
     t+1 … t+j+1 (j < len(known)), then growing at ``rate`` per step beyond."""
     if k < 0:
         return 0.0
-    R = X.shape[0]
     if k <= t:
-        return X[k % R]
+        return _at(X, k)
     E = known.shape[0]
     d = k - t
     if d <= E:
@@ -326,7 +371,7 @@ def _cum_known(X: np.ndarray, k: int, t: int, known: np.ndarray, rate: float, wh
         v = (known[E - 1] if E > 0 else 0.0) + (d - E) * rate
     if whole:
         v = math.floor(v + 1e-9)
-    return X[t % R] + v
+    return _at(X, t) + v
 
 
 @njit(cache=True, nogil=True)
@@ -410,6 +455,84 @@ def perturb(
 
 
 @njit(cache=True, nogil=True)
+def cost_and_verified(
+    th: ThetaK,
+    model: Model,
+    hist: Hist,
+    s0: int,
+    t: int,
+    state: State,
+    wpow: np.ndarray,
+    best: np.ndarray,
+    vcols: tuple[np.ndarray, ...],
+    Hs: np.ndarray,
+    dt_s: float,
+    ver: np.ndarray,
+) -> None:
+    """:func:`batch_cost_w` of the one candidate ``th`` into ``best`` (its row), and in the
+    same loop :func:`verified` into ``ver``: the verified runs (each :func:`run_one` from the
+    ring's state and θ at t−H, ``vcols`` = (T, RHO, F, P, D, DP, C)) end at t as the cost's
+    run does, and are independent of it, so their serial recurrences overlap in the CPU.
+    Each recurrence goes through exactly the operations of the function it stands for: the
+    same bits."""
+    A, BP, TOT = hist
+    objective, alpha = model[2], model[3]
+    l = model[0]
+    nsteps = t - s0 + 1
+    table = t - s0 < wpow.shape[0]
+    cT, cR, cF, cP, cD, cDP, cC = vcols
+    V = Hs.shape[0]
+    vT = np.zeros(V, dtype=np.int64)
+    vr, vF, vp = np.zeros(V), np.zeros(V), np.zeros(V)
+    vD, vDP, vC, vM, vN = np.zeros(V), np.zeros(V), np.zeros(V), np.zeros(V), np.zeros(V)
+    start = np.zeros(V, dtype=np.int64)
+    lo = s0
+    for h in range(V):
+        H = Hs[h]
+        if t - H < 0:
+            start[h] = t + 1  # no run: ver[h] = NaN
+            continue
+        j = (t - H) % cT.shape[0]
+        vT[h], vr[h], vF[h], vp[h] = int(cT[j]), cR[j], cF[j] * dt_s / 3600.0, l / cP[j]
+        vD[h], vDP[h], vC[h] = cD[j], cDP[j], cC[j]
+        start[h] = t - H + 1
+        lo = min(lo, t - H + 1)
+    T, rho, F, p = th
+    D, DP, C = state
+    M, N, cost = 0.0, 0.0, 0.0
+    for tau in range(lo, t + 1):
+        entered = (_cum(A, tau), _cum(BP, tau))
+        if tau >= s0:
+            y = _at(TOT, tau)
+            if objective == OBJ_J2:
+                w = wpow[t - tau] if table else alpha ** (t - tau)
+            else:
+                w = 0.0
+            k = tau - T
+            arrived = (0.0, 0.0) if k < 0 else (_at(A, k), _at(BP, k))
+            (D, DP, C), M, N = step((D, DP, C), arrived, entered, (T, rho, F, p), model)
+            if objective >= 0:
+                e = M + N - y
+                if objective == OBJ_J1:
+                    cost += e * e / nsteps
+                else:
+                    cost += w * e * e
+        for h in range(V):
+            if tau >= start[h]:
+                k = tau - vT[h]
+                (vD[h], vDP[h], vC[h]), vM[h], vN[h] = step(
+                    (vD[h], vDP[h], vC[h]),
+                    (_cum(A, k), _cum(BP, k)),
+                    entered,
+                    (vT[h], vr[h], vF[h], vp[h]),
+                    model,
+                )
+    best[0], best[1], best[2], best[3], best[4], best[5] = cost, D, DP, C, M, N
+    for h in range(V):
+        ver[h] = vM[h] + vN[h] if start[h] <= t else np.nan
+
+
+@njit(cache=True, nogil=True)
 def search(
     rng: np.random.Generator,
     theta: np.ndarray,
@@ -424,28 +547,27 @@ def search(
     state: State,
     out: np.ndarray,
     best: np.ndarray,
+    wpow: np.ndarray,
+    vcols: tuple[np.ndarray, ...],
+    Hs: np.ndarray,
+    dt_s: float,
+    ver: np.ndarray,
 ) -> tuple[int, int]:
     """One step of the online search (trainer.py's Algorithm 1) in one compiled call.
 
     ``theta`` = (T steps, rho, F veh/h, gamma), updated in place to θ*(t); ``conf`` =
     (candidates K, max_iter, eps_rel, p_perturb, F scale dt_s/3600, l); ``out`` (K, 6) is
     scratch, ``best`` (6,) gets the cost and end state of θ*(t) (as :func:`batch_cost`'s
-    rows). The draws are ``rng.random((K, 9))`` per iteration from the section's own
-    generator, in the order the per-iteration Python loop made them, and every number goes
-    through the same operations: the outputs are the same bit for bit. Returns (moves,
-    evaluations)."""
+    rows); ``wpow`` the J₂ weights (:func:`batch_cost_w`); the verified forecasts of the
+    horizons ``Hs`` go to ``ver`` (:func:`cost_and_verified`, with θ*(t−1)'s cost). The draws are
+    ``rng.random((K, 9))`` per iteration from the section's own generator, in the order the
+    per-iteration Python loop made them, and every number goes through the same operations:
+    the outputs are the same bit for bit. Returns (moves, evaluations)."""
     K, max_iter = int(conf[0]), int(conf[1])
     eps_rel, p_perturb, fscale, l = conf[2], conf[3], conf[4], conf[5]
     T, rho, F, g = int(theta[0]), theta[1], theta[2], theta[3]
-    one = (
-        np.full(1, T, dtype=np.int64),
-        np.full(1, rho),
-        np.full(1, F * fscale),
-        np.full(1, l / g),
-    )
-    batch_cost(one, model, hist, s0, t, state, out)
-    for i in range(6):
-        best[i] = out[0, i]
+    one = (T, rho, F * fscale, l / g)
+    cost_and_verified(one, model, hist, s0, t, state, wpow, best, vcols, Hs, dt_s, ver)
     evals, moves = 1, 0
     Ts = np.empty(K, dtype=np.int64)
     rhos, Fs, gs = np.empty(K), np.empty(K), np.empty(K)
@@ -460,7 +582,7 @@ def search(
         for j in range(K):
             Fk[j] = Fs[j] * fscale
             pk[j] = l / gs[j]
-        batch_cost((Ts, rhos, Fk, pk), model, hist, s0, t, state, out)
+        batch_cost_w((Ts, rhos, Fk, pk), model, hist, s0, t, state, out, wpow)
         evals += K
         j = 0  # np.argmin: the first minimum, or the first NaN
         for k in range(1, K):
@@ -507,20 +629,31 @@ def headway_delays(
     A, BP, _ = hist
     T = th[0]
     l = model[0]
-    n = t - s0 + 1 + drain
-    cs = np.empty(n)  # shifted cumulative platoon arrivals, s0 .. s0+n-1
-    base = _cum(BP, s0 - 1)
-    A_end = _cum(A, t)
-    BP_end = _cum(BP, t)
-    for j in range(deltas.shape[0]):
+    n = t - s0 + 1 + drain  # steps s0 .. s0+n-1
+    # the ring read once, unwrapped: LA[x - lo] = _cum(A, x), LB likewise, for lo <= x <= t
+    lo = min(s0 - T, s0 - 1)
+    LA, LB = np.empty(t - lo + 1), np.empty(t - lo + 1)
+    for x in range(lo, t + 1):
+        LA[x - lo] = _cum(A, x)
+        LB[x - lo] = _cum(BP, x)
+    npl = np.empty(t - s0 + 1, dtype=np.int64)  # platoons arriving at each step of s0..t
+    for tau in range(s0, t + 1):
+        npl[tau - s0] = int(LB[tau - lo] - LB[tau - 1 - lo] + 0.5)
+    base = LB[s0 - 1 - lo]
+    A_end = LA[t - lo]
+    BP_end = LB[t - lo]
+    J = deltas.shape[0]
+    CS = np.zeros((J, n))  # per candidate: its shifted cumulative platoon arrivals
+    last_ins = np.empty(J, dtype=np.int64)
+    sim = np.zeros(J, dtype=np.bool_)  # simulated (else: the run of Δ = 0)
+    for j in range(J):
         d = deltas[j]
-        cs[:] = 0.0
+        cs = CS[j]
         last = -1e18
         last_in = s0 - 1
         moved = False
         for tau in range(s0, t + 1):
-            k = int(_cum(BP, tau) - _cum(BP, tau - 1) + 0.5)
-            for _ in range(k):
+            for _ in range(npl[tau - s0]):
                 tpi = math.ceil(max(float(tau), last + d) - 1e-9)
                 last = float(tpi)
                 if tpi - s0 >= n:
@@ -528,27 +661,140 @@ def headway_delays(
                 moved = moved or tpi != tau
                 cs[tpi - s0] += 1.0
                 last_in = max(last_in, tpi)
+        last_ins[j] = last_in
         if j > 0 and deltas[0] == 0.0 and not moved:
-            out[j, 0] = out[0, 0]  # nothing re-timed: the run of Δ = 0
-            out[j, 1] = out[0, 1]
-            continue
+            continue  # nothing re-timed: the run of Δ = 0
+        sim[j] = True
         acc = base
         for u in range(n):
             acc += cs[u]
             cs[u] = acc
-        D, DP, c = state
-        total = 0.0
-        emptied = 0.0
-        for tau in range(s0, s0 + n):
-            i = tau - T
-            bp_arr = _cum(BP, i) if i < s0 else cs[i - s0]
-            a_ent = _cum(A, min(tau, t))
-            (D, DP, c), _m, _nn = step(
-                (D, DP, c), (_cum(A, min(i, t)), bp_arr), (a_ent, cs[tau - s0]), th, model
+    # the simulated candidates' runs side by side (independent recurrences, one loop), each
+    # through exactly its own operations, each stopping where it empties
+    D, DP, C = np.empty(J), np.empty(J), np.empty(J)
+    total, emptied = np.zeros(J), np.zeros(J)
+    active = sim.copy()
+    left = 0
+    for j in range(J):
+        D[j], DP[j], C[j] = state
+        left += 1 if active[j] else 0
+    for tau in range(s0, s0 + n):
+        if left == 0:
+            break
+        i = tau - T
+        a_ent = LA[min(tau, t) - lo]
+        a_arr = LA[min(i, t) - lo]
+        b_in = LB[min(tau, t) - lo]
+        for j in range(J):
+            if not active[j]:
+                continue
+            bp_arr = LB[i - lo] if i < s0 else CS[j, i - s0]
+            (dj, dpj, cj), _m, _nn = step(
+                (D[j], DP[j], C[j]), (a_arr, bp_arr), (a_ent, CS[j, tau - s0]), th, model
             )
-            total += (a_ent - D) + l * (_cum(BP, min(tau, t)) - DP)
-            if tau >= t and i >= last_in and D >= A_end - 1e-9 and DP >= BP_end - 1e-9:
-                emptied = 1.0
-                break
-        out[j, 0] = total
-        out[j, 1] = emptied
+            D[j], DP[j], C[j] = dj, dpj, cj
+            total[j] += (a_ent - dj) + l * (b_in - dpj)
+            if tau >= t and i >= last_ins[j] and dj >= A_end - 1e-9 and dpj >= BP_end - 1e-9:
+                emptied[j] = 1.0
+                active[j] = False
+                left -= 1
+    for j in range(J):
+        if sim[j]:
+            out[j, 0] = total[j]
+            out[j, 1] = emptied[j]
+    for j in range(J):
+        if not sim[j]:
+            out[j, 0] = out[0, 0]
+            out[j, 1] = out[0, 1]
+
+
+@njit(cache=True, nogil=True)
+def pairwise_sum(a: np.ndarray, i0: int, n: int) -> float:
+    """The sum of a[i0 : i0+n] in exactly numpy's order (its pairwise summation of a
+    contiguous float64 reduction: eight accumulators in blocks of at most 128, halves split
+    on multiples of 8 above), so ``pairwise_sum(a, i0, n) / n`` is ``a[i0:i0+n].mean()`` bit
+    for bit."""
+    if n < 8:
+        res = 0.0
+        for i in range(n):
+            res += a[i0 + i]
+        return res
+    if n <= 128:
+        r0, r1, r2, r3 = a[i0], a[i0 + 1], a[i0 + 2], a[i0 + 3]
+        r4, r5, r6, r7 = a[i0 + 4], a[i0 + 5], a[i0 + 6], a[i0 + 7]
+        i = 8
+        end = n - n % 8
+        while i < end:
+            k = i0 + i
+            r0 += a[k]
+            r1 += a[k + 1]
+            r2 += a[k + 2]
+            r3 += a[k + 3]
+            r4 += a[k + 4]
+            r5 += a[k + 5]
+            r6 += a[k + 6]
+            r7 += a[k + 7]
+            i += 8
+        res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+        while i < n:
+            res += a[i0 + i]
+            i += 1
+        return res
+    n2 = n // 2
+    n2 -= n2 % 8
+    return pairwise_sum(a, i0, n2) + pairwise_sum(a, i0 + n2, n - n2)
+
+
+@njit(cache=True, nogil=True)
+def forecast_means(
+    th: ThetaK,
+    model: Model,
+    hist: Hist,
+    t: int,
+    inflow: tuple[float, float],
+    known_a: np.ndarray,
+    known_bp: np.ndarray,
+    use_known: bool,
+    state: State,
+    out: np.ndarray,
+    first: np.ndarray,
+    count: np.ndarray,
+    means: np.ndarray,
+) -> None:
+    """:func:`forecast` (or, with ``use_known``, :func:`forecast_known`) into ``out``, then the
+    path means of twin/forecast.py's ``path_means`` in one call: ``means[h]`` = the mean of
+    out[first[h] : first[h] + count[h]], summed in numpy's order (:func:`pairwise_sum`)."""
+    if use_known:
+        forecast_known(th, model, hist, t, inflow, known_a, known_bp, state, out)
+    else:
+        forecast(th, model, hist, t, inflow, state, out)
+    for h in range(first.shape[0]):
+        means[h] = (0.0 + pairwise_sum(out, first[h], count[h])) / count[h]
+
+
+@njit(cache=True, nogil=True)
+def verified(
+    cols: tuple[np.ndarray, ...],
+    model: Model,
+    hist: Hist,
+    t: int,
+    Hs: np.ndarray,
+    dt_s: float,
+    out: np.ndarray,
+) -> None:
+    """For each horizon Hs[h]: m̂+n̂ at t as issued at t−H (the state and θ kept in the ring
+    at t−H: ``cols`` = (T, RHO, F, P, D, DP, C)) with the inflows that then arrived, into
+    out[h]; NaN while t < H (the trainer's ``_verified``, the same operations)."""
+    cT, cR, cF, cP, cD, cDP, cC = cols
+    R = cT.shape[0]
+    empty = np.empty(0)
+    l = model[0]
+    for h in range(Hs.shape[0]):
+        H = Hs[h]
+        if t - H < 0:
+            out[h] = np.nan
+            continue
+        j = (t - H) % R
+        th = (int(cT[j]), cR[j], cF[j] * dt_s / 3600.0, l / cP[j])
+        r = run_one(th, model, hist, t - H + 1, t, (cD[j], cDP[j], cC[j]), empty, empty)
+        out[h] = r[4] + r[5]

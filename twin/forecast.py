@@ -258,7 +258,28 @@ def known_arrivals(up: Upstream, l: int, dt_s: float, n_max: int) -> tuple[np.nd
     non-CAVs and P[j] the platoons (CAVs / l, fractional) expected over t+1 … t+j+1, for
     j < E = min(n_max, ⌊len·bin_s / dt_s⌋) — the stretch the bins cover. Each bin's count is
     spread evenly over its time (linear cumulative between the bin edges). A function of
-    what is seen at t only."""
+    what is seen at t only. Computed by :func:`_known` (numpy's cumsum and interp, the same
+    operations: :func:`known_arrivals_np` is the numpy form)."""
+    k = len(up.a)
+    E = min(int(n_max), math.floor(k * up.bin_s / dt_s + 1e-9))
+    if E <= 0:
+        return np.zeros(0), np.zeros(0)
+    A, P = np.empty(E), np.empty(E)
+    a = np.array(up.a, dtype=np.float64)
+    b = np.array(up.b, dtype=np.float64)
+    if (
+        a.shape != (k,)
+        or b.shape != (k,)
+        or not _known(a, b, float(up.bin_s), float(l), float(dt_s), A, P)
+    ):
+        return known_arrivals_np(up, l, dt_s, n_max)
+    return A, P
+
+
+def known_arrivals_np(
+    up: Upstream, l: int, dt_s: float, n_max: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`known_arrivals` in numpy (the reference its kernel is tested against)."""
     k = len(up.a)
     E = min(int(n_max), math.floor(k * up.bin_s / dt_s + 1e-9))
     if E <= 0:
@@ -268,6 +289,67 @@ def known_arrivals(up: Upstream, l: int, dt_s: float, n_max: int) -> tuple[np.nd
     cb = np.concatenate(([0.0], np.cumsum(np.asarray(up.b, dtype=np.float64)))) / float(l)
     ts = np.arange(1, E + 1, dtype=np.float64) * dt_s
     return np.interp(ts, edges, ca), np.interp(ts, edges, cb)
+
+
+@njit(cache=True, nogil=True)
+def _interp_at(x: float, xp: np.ndarray, fp: np.ndarray, j: int) -> float:
+    """np.interp's value at x given j, the last index with xp[j] <= x (-1 below xp[0],
+    len(xp) above xp[-1]): its branches and its formula, in its order."""
+    n = xp.shape[0]
+    if j == -1:
+        return fp[0]
+    if j == n:
+        return fp[n - 1]
+    if j == n - 1:
+        return fp[j]
+    if xp[j] == x:
+        return fp[j]
+    slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
+    r = slope * (x - xp[j]) + fp[j]
+    if r != r:
+        r = slope * (x - xp[j + 1]) + fp[j + 1]
+        if r != r and fp[j] == fp[j + 1]:
+            r = fp[j]
+    return r
+
+
+@njit(cache=True, nogil=True)
+def _known(
+    a: np.ndarray, b: np.ndarray, bin_s: float, l: float, dt_s: float, A: np.ndarray, P: np.ndarray
+) -> bool:
+    """:func:`known_arrivals_np` into A, P (length E): the bin edges i·bin_s, the cumulative
+    counts (a running sum, as np.cumsum; the platoons' divided by l), linear interpolation at
+    j·dt_s, j = 1 … E. False (A, P not filled) if the edges are not strictly increasing."""
+    k = a.shape[0]
+    xp = np.empty(k + 1)
+    ca, cb = np.empty(k + 1), np.empty(k + 1)
+    for i in range(k + 1):
+        xp[i] = float(i) * bin_s
+    ca[0], cb[0] = 0.0, 0.0
+    sa, sb = 0.0, 0.0
+    for i in range(k):
+        sa = a[i] if i == 0 else sa + a[i]
+        sb = b[i] if i == 0 else sb + b[i]
+        ca[i + 1], cb[i + 1] = sa, sb
+    for i in range(k + 1):
+        cb[i] = cb[i] / l
+    for i in range(k):
+        if not xp[i] < xp[i + 1]:
+            return False
+    j = -1
+    for e in range(A.shape[0]):
+        x = float(e + 1) * dt_s
+        if x > xp[k]:
+            jj = k + 1
+        elif x < xp[0]:
+            jj = -1
+        else:  # the last edge at or below x (x grows with e)
+            while j + 1 <= k and xp[j + 1] <= x:
+                j += 1
+            jj = j
+        A[e] = _interp_at(x, xp, ca, jj)
+        P[e] = _interp_at(x, xp, cb, jj)
+    return True
 
 
 def path_means(cfg: ForecastConfig, path: np.ndarray) -> tuple[float, ...]:
@@ -384,6 +466,111 @@ def _horizon_step(
     return pred, lo, hi, nz
 
 
+@njit(cache=True, nogil=True)
+def _step_all(
+    t: int,
+    y: float,
+    Ms: np.ndarray,
+    level: float,
+    W: np.ndarray,
+    pars: np.ndarray,
+    off: np.ndarray,
+    L2: np.ndarray,
+    EXf: np.ndarray,
+    PREDf: np.ndarray,
+    LOf: np.ndarray,
+    HIf: np.ndarray,
+    VALIDf: np.ndarray,
+    Z2: np.ndarray,
+    ZS2: np.ndarray,
+    scs: np.ndarray,
+    res: np.ndarray,
+) -> None:
+    """:func:`_horizon_step` for every horizon h in one call, on the packed arrays of
+    :class:`_Packed` (horizon h: row h of L2, Z2, ZS2; rows off[h]:off[h+1] of the others),
+    ``pars[h]`` its ``par``, ``scs[h]`` its ``sc``; res[h] = (forecast, lo, hi)."""
+    for h in range(Ms.shape[0]):
+        a, b = off[h], off[h + 1]
+        pred, lo, hi, _ = _horizon_step(
+            t, y, Ms[h], level, W, pars[h], L2[h], EXf[a:b], PREDf[a:b], LOf[a:b], HIf[a:b],
+            VALIDf[a:b], Z2[h], ZS2[h], scs[h],
+        )  # fmt: skip
+        res[h, 0], res[h, 1], res[h, 2] = pred, lo, hi
+
+
+def _no_pack() -> None:
+    return None
+
+
+class _Packed:
+    """What :func:`step` hands :func:`_step_all` for one state, built once per state: every
+    horizon's arrays packed into one array per field (rows of L, Z, ZS; the rings EX, PRED,
+    LO, HI, VALID one after the other), and the HorizonStates' fields rebound to views of
+    them (the same values: their dicts and every read of them unchanged), so the compiled
+    call takes a dozen arrays, not tuples of them. Not copied with the state (a deep copy's
+    arrays are its own: it packs again)."""
+
+    def __init__(self, st: ForecastState, cfg: ForecastConfig) -> None:
+        hs = st.hs
+        self.cfg = cfg
+        self.W = grid(cfg.grid_step)
+        self.g_l = math.exp(-cfg.dt_s / cfg.tau_level_s)
+        K = self.W.shape[0]
+        Hs = [h.PRED.shape[0] for h in hs]
+        win = hs[0].Z.shape[0] if hs else 0
+        f8, ok = np.dtype(np.float64), bool(hs)
+        for h, H in zip(hs, Hs, strict=True):
+            ok = ok and all(x.dtype == f8 for x in (h.L, h.EX, h.PRED, h.LO, h.HI, h.Z, h.ZS))
+            ok = ok and h.VALID.dtype == np.bool_ and h.L.shape == (K,)
+            ok = ok and h.EX.shape == (H, K) and h.LO.shape == h.HI.shape == (H,)
+            ok = ok and h.VALID.shape == (H, 2) and h.Z.shape == h.ZS.shape == (win,)
+        self.ok = ok
+        self.hs = tuple(hs)
+        self.pars = np.array([_params(cfg, h.H) for h in hs])
+        self.Ms = np.empty(len(hs))
+        self.scs = np.empty((len(hs), 4))
+        self.res = np.empty((len(hs), 3))
+        if not ok:  # a state of other shapes (from a dict): per horizon (step_each)
+            return
+        nh, n = len(hs), sum(Hs)
+        self.off = np.concatenate(([0], np.cumsum(Hs))).astype(np.int64)
+        self.bufs = (
+            np.empty((nh, K)), np.empty((n, K)), np.empty(n), np.empty(n), np.empty(n),
+            np.empty((n, 2), dtype=np.bool_), np.empty((nh, win)), np.empty((nh, win)),
+        )  # fmt: skip
+        L2, EXf, PREDf, LOf, HIf, VALIDf, Z2, ZS2 = self.bufs
+        for i, h in enumerate(hs):
+            a, b = int(self.off[i]), int(self.off[i + 1])
+            L2[i], EXf[a:b], PREDf[a:b], LOf[a:b], HIf[a:b] = h.L, h.EX, h.PRED, h.LO, h.HI
+            VALIDf[a:b], Z2[i], ZS2[i] = h.VALID, h.Z, h.ZS
+            h.L, h.EX, h.PRED, h.LO, h.HI = L2[i], EXf[a:b], PREDf[a:b], LOf[a:b], HIf[a:b]
+            h.VALID, h.Z, h.ZS = VALIDf[a:b], Z2[i], ZS2[i]
+        self.views = tuple((h.L, h.EX, h.Z) for h in hs)
+
+    def valid(self, st: ForecastState, cfg: ForecastConfig) -> bool:
+        hs = st.hs
+        if (self.cfg is not cfg and self.cfg != cfg) or len(self.hs) != len(hs):
+            return False
+        for i, h in enumerate(hs):
+            if h is not self.hs[i]:
+                return False
+            if self.ok:
+                v = self.views[i]
+                if h.L is not v[0] or h.EX is not v[1] or h.Z is not v[2]:
+                    return False
+        return True
+
+    def __reduce__(self) -> tuple[Any, tuple[()]]:
+        return _no_pack, ()
+
+
+def _packed(st: ForecastState, cfg: ForecastConfig) -> _Packed:
+    pk: _Packed | None = st.__dict__.get("_pk")
+    if pk is None or not pk.valid(st, cfg):
+        pk = st.__dict__["_pk"] = _Packed(st, cfg)
+    return pk
+
+
 def step(
     st: ForecastState, cfg: ForecastConfig, y: float, hqm: tuple[float, ...]
 ) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
@@ -391,28 +578,38 @@ def step(
 
     Returns (forecast_total, forecast_lo, forecast_hi), aligned with ``cfg.horizons_s``.
     First resolves everything issued at t − H (losses, scores, ACI), then issues at t.
+    Every horizon's step (:func:`_horizon_step`) in one compiled call (:func:`_step_all`).
     """
+    hs = st.hs
+    if len(hqm) != len(hs):
+        raise ValueError(f"{len(hqm)} HQM means for {len(hs)} horizons")
     st.t += 1
     t = st.t
-    g_l = math.exp(-cfg.dt_s / cfg.tau_level_s)
+    pk = _packed(st, cfg)
+    g_l = pk.g_l
     st.lev = g_l * st.lev + (1 - g_l) * y
     st.lev_w = g_l * st.lev_w + (1 - g_l)
     level = st.lev / st.lev_w
-    W = grid(cfg.grid_step)
-    fc, lo_out, hi_out = [], [], []
-    sc = np.empty(4)
-    for hs, M in zip(st.hs, hqm, strict=True):
-        par = _params(cfg, hs.H)
-        sc[0], sc[1], sc[2], sc[3] = hs.wsum, hs.a_lo, hs.a_hi, hs.nz
-        pred, lo, hi, nz = _horizon_step(
-            t, float(y), float(M), level, W, par, hs.L, hs.EX, hs.PRED, hs.LO, hs.HI,
-            hs.VALID, hs.Z, hs.ZS, sc,
-        )  # fmt: skip
-        hs.wsum, hs.a_lo, hs.a_hi, hs.nz = float(sc[0]), float(sc[1]), float(sc[2]), int(nz)
-        fc.append(float(pred))
-        lo_out.append(float(lo))
-        hi_out.append(float(hi))
-    return tuple(fc), tuple(lo_out), tuple(hi_out)
+    if not hs:
+        return (), (), ()
+    sc, Ms = pk.scs, pk.Ms
+    for i, h in enumerate(hs):
+        sc[i, 0], sc[i, 1], sc[i, 2], sc[i, 3] = h.wsum, h.a_lo, h.a_hi, h.nz
+        Ms[i] = hqm[i]
+    if pk.ok:
+        _step_all(t, float(y), Ms, level, pk.W, pk.pars, pk.off, *pk.bufs, sc, pk.res)
+    else:
+        for i, h in enumerate(hs):
+            p, lo, hi, _ = _horizon_step(
+                t, float(y), Ms[i], level, pk.W, pk.pars[i], h.L, h.EX, h.PRED, h.LO, h.HI,
+                h.VALID, h.Z, h.ZS, sc[i],
+            )  # fmt: skip
+            pk.res[i, 0], pk.res[i, 1], pk.res[i, 2] = p, lo, hi
+    for i, h in enumerate(hs):
+        h.wsum, h.a_lo, h.a_hi = float(sc[i, 0]), float(sc[i, 1]), float(sc[i, 2])
+        h.nz = int(sc[i, 3])
+    r = pk.res
+    return tuple(r[:, 0].tolist()), tuple(r[:, 1].tolist()), tuple(r[:, 2].tolist())
 
 
 def persist(st: ForecastState, cfg: ForecastConfig, y: float) -> tuple[tuple[float, ...], ...]:

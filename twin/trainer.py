@@ -28,6 +28,7 @@ same order), and its J₂ differs from the exact J₂ by exactly the truncated t
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
@@ -339,6 +340,18 @@ class Trainer:
         self.fc_state = forecast.new_state(self.fc_cfg)
         n_path = self.fc_cfg.path_steps() if config.forecast_method in EWA_METHODS else self.H_max
         self._fc_out = np.empty(max(1, n_path))
+        # the path means (forecast.path_means) in the run-forward's call: each horizon's slice
+        # path[H-w-1 : H+w] as (first, count), Python's slice rules; any empty: path_means
+        sl = [
+            slice(H - w - 1, H + w).indices(len(self._fc_out))
+            for H, w in zip(self.fc_cfg.steps(), self.fc_cfg.halfwidths(), strict=True)
+        ]
+        self._fc_first = np.array([a for a, _, _ in sl], dtype=np.int64)
+        self._fc_count = np.array([max(0, b - a) for a, b, _ in sl], dtype=np.int64)
+        self._fc_fused = bool(sl) and all(b > a for a, b, _ in sl)
+        self._fc_means = np.empty(len(sl))
+        self._Hs = np.array(self.H, dtype=np.int64)
+        self._ver = np.empty(len(self.H))
         self.t = -1  # internal step index of the last update
         T_s, rho, F, g = config.theta0
         self.T = int(np.clip(round(T_s / dt_s), self.T_min, self.T_max))
@@ -364,7 +377,12 @@ class Trainer:
         self._conf_shed = (self._conf, self._conf.copy(), self._conf.copy())
         self._conf_shed[1][1] = min(1, c.max_iter)
         self._conf_shed[2][1] = 0
+        # the J2 weights alpha ** d over the fast window, as a table (_kernel.powers)
+        fast_j2 = config.objective == "J2" and config.mode == "fast"
+        self._wpow = _powers(config.alpha, self.W) if fast_j2 else _NO_TRAJ
         self._theta_buf = np.empty(4)
+        self._hw_key: tuple[float, ...] | None = None  # headway_delays' Δs (a tuple) and buffers
+        self._hw: tuple[np.ndarray, np.ndarray, tuple[float, ...]] = (_NO_TRAJ, _NO_TRAJ, ())
         self._best = np.empty(6)
 
     # ------------------------------------------------------------------ helpers
@@ -469,7 +487,9 @@ class Trainer:
         conf = self._conf_shed[min(shed, 2)]
         moves, evals = _kernel.search(
             self.rng, th, conf, self._steps, self._lo, self._hi, self._model,
-            self._hist(), s0, t, self._state_before(s0), self._out, best,
+            self._hist(), s0, t, self._state_before(s0), self._out, best, self._wpow,
+            (c["T"], c["RHO"], c["F"], c["P"], c["D"], c["DP"], c["C"]), self._Hs, self.dt_s,
+            self._ver,
         )  # fmt: skip
         self.T, self.rho, self.F, self.gamma = int(th[0]), float(th[1]), float(th[2]), float(th[3])
         cost, D, DP, cc, mh, nh = (float(x) for x in best)
@@ -484,7 +504,9 @@ class Trainer:
             iterations=moves,
             evaluations=evals,
             **(self._forecasts(a, b // self.l, m + n, up) if shed < 4 else self._persist(m + n)),
-            verified_total=self._verified(),
+            verified_total=tuple(
+                None if t < H else v for H, v in zip(self.H, self._ver.tolist(), strict=True)
+            ),  # computed by the search's call (_kernel.cost_and_verified)
             b_veh_per_h=self._b_rate(),
             shed=shed,
         )
@@ -540,12 +562,24 @@ class Trainer:
         fs, fcfg = self.fc_state, self.fc_cfg
         forecast.observe_inflow(fs, fcfg, a, platoons)
         rates = forecast.inflow_rates(fs)
+        known = None
         if self.cfg.forecast_method == "hqm_ewa_up" and up is not None:
             known = forecast.known_arrivals(up, self.l, self.dt_s, len(self._fc_out))
-            path = self._run_forward(*rates, known=known)
+        if self._fc_fused:  # the run-forward and its path means in one compiled call
+            c, t = self.ring.cols, self.t
+            i = self._i(t)
+            th = (self.T, self.rho, self.F * self.dt_s / 3600.0, self.l / self.gamma)
+            state = (float(c["D"][i]), float(c["DP"][i]), float(c["C"][i]))
+            ka, kb = known if known is not None else (_NO_TRAJ, _NO_TRAJ)
+            _kernel.forecast_means(
+                th, self._model_traj, self._hist(), t, (float(rates[0]), float(rates[1])),
+                ka, kb, known is not None, state, self._fc_out, self._fc_first,
+                self._fc_count, self._fc_means,
+            )  # fmt: skip
+            means = tuple(self._fc_means.tolist())
         else:
-            path = self._run_forward(*rates)
-        fc, lo, hi = forecast.step(fs, fcfg, y, forecast.path_means(fcfg, path))
+            means = forecast.path_means(fcfg, self._run_forward(*rates, known=known))
+        fc, lo, hi = forecast.step(fs, fcfg, y, means)
         return {"forecast_total": fc, "forecast_lo": lo, "forecast_hi": hi}
 
     def _persist(self, y: float) -> dict[str, tuple[float, ...]]:
@@ -582,22 +616,14 @@ class Trainer:
 
     def _verified(self) -> tuple[float | None, ...]:
         """For each horizon H: m̂+n̂ at t as issued at t−H (state and θ of t−H) with the
-        inflows that then arrived. None while t < H."""
+        inflows that then arrived. None while t < H. Every horizon in one compiled call
+        (``_kernel.verified``: ``run_one`` from the ring's state and θ at t−H)."""
+        if not self.H:
+            return ()
         c, t = self.ring.cols, self.t
-        res: list[float | None] = []
-        for H in self.H:
-            if t - H < 0:
-                res.append(None)
-                continue
-            j = self._i(t - H)
-            T, rho, F, g = int(c["T"][j]), c["RHO"][j], c["F"][j], c["P"][j]
-            th = (T, float(rho), float(F) * self.dt_s / 3600.0, self.l / float(g))
-            state = (float(c["D"][j]), float(c["DP"][j]), float(c["C"][j]))
-            _, _, _, _, m, nn = _kernel.run_one(
-                th, self._model_traj, self._hist(), t - H + 1, t, state, _NO_TRAJ, _NO_TRAJ
-            )
-            res.append(float(m + nn))
-        return tuple(res)
+        cols = (c["T"], c["RHO"], c["F"], c["P"], c["D"], c["DP"], c["C"])
+        _kernel.verified(cols, self._model_traj, self._hist(), t, self._Hs, self.dt_s, self._ver)
+        return tuple(None if t < H else v for H, v in zip(self.H, self._ver.tolist(), strict=True))
 
     def headway_delays(self, deltas_s: np.ndarray, drain_s: float) -> HeadwayPrediction:
         """The learned HQM's predicted delay over the trainer's window under each candidate
@@ -606,8 +632,14 @@ class Trainer:
         t = self.t
         s0 = max(0, t - self.W + 1)
         th = (self.T, self.rho, self.F * self.dt_s / 3600.0, self.l / self.gamma)
-        steps = np.asarray(deltas_s, dtype=np.float64) / self.dt_s
-        out = np.empty((len(steps), 2))
+        if deltas_s is not self._hw_key:  # the steps, the out buffer: once per tuple of Δs
+            self._hw = (
+                np.asarray(deltas_s, dtype=np.float64) / self.dt_s,
+                np.empty((len(deltas_s), 2)),
+                tuple(float(x) for x in deltas_s),
+            )
+            self._hw_key = deltas_s if isinstance(deltas_s, tuple) else None
+        steps, out, deltas = self._hw
         drain = max(1, round(drain_s / self.dt_s)) + self.T
         _kernel.headway_delays(
             th, self._model_traj, self._hist(), s0, t, self._state_before(s0), steps, drain, out
@@ -629,9 +661,9 @@ class Trainer:
             weight = 1.0
         rms = math.sqrt(max(0.0, cost) / weight) if weight > 0 else 0.0
         return HeadwayPrediction(
-            deltas_s=tuple(float(x) for x in deltas_s),
-            delay_veh_s=tuple(float(x) * self.dt_s for x in out[:, 0]),
-            emptied=tuple(bool(x > 0.5) for x in out[:, 1]),
+            deltas_s=deltas,
+            delay_veh_s=tuple([x * self.dt_s for x in out[:, 0].tolist()]),
+            emptied=tuple([x > 0.5 for x in out[:, 1].tolist()]),
             vehicles=vehicles,
             window_s=n * self.dt_s,
             rms_error_veh=rms,
@@ -643,6 +675,12 @@ class Trainer:
             raise ValueError("history has wrapped; exact cost needs mode='exact'")
         Ts = [theta.T_steps(self.dt_s)]
         return float(self._evaluate(Ts, [theta.rho], [theta.F_veh_per_h], [theta.gamma], 0)[0, 0])
+
+
+@functools.cache
+def _powers(alpha: float, n: int) -> np.ndarray:
+    """One table of J2 weights per (alpha, window), shared by the sections (never written)."""
+    return _kernel.powers(alpha, n)
 
 
 def with_theta0(cfg: TrainerConfig, theta: Theta) -> TrainerConfig:
