@@ -162,6 +162,36 @@ def _parse_vid(vid: str) -> tuple[str, int, int]:
     return "human", -1, -1
 
 
+def _sub_step_calls(libsumo: Any) -> tuple[Any, ...]:
+    """The calls ``step()`` makes every SUMO sub-step, bound once: (step, time, colliding
+    vehicles, starting teleports, departed ids, an edge's vehicle ids). The SWIG functions
+    themselves where libsumo has them (what its Python wrappers call; ``simulationStep``'s
+    wrapper adds only the step listeners, which the testbed never adds), else the wrappers."""
+    raw = getattr(libsumo, "_libsumo", None)
+    names = (
+        ("simulation_step", libsumo.simulation.step),
+        ("simulation_getTime", libsumo.simulation.getTime),
+        ("simulation_getCollidingVehiclesNumber", libsumo.simulation.getCollidingVehiclesNumber),
+        ("simulation_getStartingTeleportNumber", libsumo.simulation.getStartingTeleportNumber),
+        ("simulation_getDepartedIDList", libsumo.simulation.getDepartedIDList),
+        ("edge_getLastStepVehicleIDs", libsumo.edge.getLastStepVehicleIDs),
+    )
+    return tuple(getattr(raw, n, wrapper) for n, wrapper in names)
+
+
+def _vehicle_calls(libsumo: Any) -> tuple[Any, Any]:
+    """(driving distance, speed) of a vehicle, bound once (the SWIG functions if there)."""
+    raw = getattr(libsumo, "_libsumo", None)
+    dist = getattr(raw, "vehicle_getDrivingDistance", None)
+    speed = getattr(raw, "vehicle_getSpeed", None)
+    if dist is None or speed is None:
+        return (
+            lambda vid, edge, pos, lane=0: libsumo.vehicle.getDrivingDistance(vid, edge, pos, lane),
+            libsumo.vehicle.getSpeed,
+        )
+    return dist, speed
+
+
 class Testbed:
     """One libsumo run of a scenario. Use as a context manager; ``step()`` per publish step."""
 
@@ -275,6 +305,8 @@ class Testbed:
         # sub-step. Lane-drop passings are read every sub-step either way.
         self._count_every_substep = sc.dt_s > 1.0
         self._substeps = sc.substeps
+        self._sub_calls = _sub_step_calls(libsumo)
+        self._up_calls = _vehicle_calls(libsumo)
 
     def close(self) -> None:
         if self._started and not self._closed:
@@ -331,23 +363,32 @@ class Testbed:
         if self.headway_s > 0 or self._regulated:
             self._regulate(lib.simulation.getTime())
         a = b = 0
-        sim = lib.simulation
         last = self._substeps - 1
-        # the per-sub-step calls, bound once (a sub-step is SUMO's 0.1 s: every call counts)
-        sim_step, get_time = lib.simulationStep, sim.getTime
-        colliding, teleporting = sim.getCollidingVehiclesNumber, sim.getStartingTeleportNumber
-        departed, watch = sim.getDepartedIDList, self._watch_bottleneck
+        # the per-sub-step calls, bound once in start() (a sub-step is SUMO's 0.1 s: every
+        # call counts); vehicles past the lane drop (its internal edges and bn) are read every
+        # sub-step: the first reading that finds one is its passing time
+        sim_step, get_time, colliding, teleporting, departed, edge_ids = self._sub_calls
+        bneck_edges, passed, on_pass = self._bneck_edges, self._passed, self._on_pass
         every = self._count_every_substep
         collisions = teleports = 0
         for i in range(self._substeps):
-            sim_step()
+            sim_step(0.0)
             now = get_time()
             collisions += colliding()
             teleports += teleporting()
             for vid in departed():
                 if vid[0] == "p":
                     self._on_depart(vid, now)
-            in_bneck = watch(now)
+            in_bneck: list[str] = []
+            for e in bneck_edges:
+                ids = edge_ids(e)
+                if ids:
+                    in_bneck.extend(ids)
+                    for vid in ids:
+                        if vid not in passed:
+                            passed[vid] = now
+                            if vid[0] == "p":
+                                on_pass(vid, now)
             if every or i == last:
                 da, db = self._count(now, in_bneck)
                 a += da
@@ -390,15 +431,14 @@ class Testbed:
         Two libsumo calls per upstream vehicle (its driving distance to ``sec``, its speed),
         bound once; the arithmetic is exactly ``floor(d / max(v, UP_MIN_SPEED_MS) / UP_BIN_S)``
         (``max(v, m)`` is ``m if v < m else v``, NaN included)."""
-        lib = self._lib
         k = min(MAX_UP_BINS, math.floor(self._up_reach_m / max(v_free_ms, 1e-9) / UP_BIN_S))
         ca, cb = [0] * k, [0] * k
-        dist, speed = lib.vehicle.getDrivingDistance, lib.vehicle.getSpeed
-        ids, isfinite, floor = lib.edge.getLastStepVehicleIDs, math.isfinite, math.floor
+        dist, speed = self._up_calls
+        ids, isfinite, floor = self._sub_calls[5], math.isfinite, math.floor
         v_min, bin_s = UP_MIN_SPEED_MS, UP_BIN_S
         for e in self._up_edges:
             for vid in ids(e):
-                d = dist(vid, "sec", 0.0)
+                d = dist(vid, "sec", 0.0, 0)
                 if not (d >= 0.0 and isfinite(d)):  # not on its way into sec (cannot be)
                     continue
                 v = speed(vid)
@@ -407,24 +447,12 @@ class Testbed:
                     (cb if vid[0] == "p" else ca)[j] += 1
         return {"up_eta_bin_s": UP_BIN_S, "up_eta_a": tuple(ca), "up_eta_b": tuple(cb)}
 
-    def _watch_bottleneck(self, now: float) -> list[str]:
-        """Vehicles past the lane drop and still on the section; notes first passings."""
-        edge_ids = self._lib.edge.getLastStepVehicleIDs
-        passed = self._passed
-        out: list[str] = []
-        for e in self._bneck_edges:
-            ids = edge_ids(e)
-            out.extend(ids)
-            for vid in ids:
-                if vid not in passed:
-                    passed[vid] = now
-                    if vid[0] == "p":
-                        self._on_pass(vid, now)
-        return out
-
     def _count(self, now: float, in_bneck: list[str]) -> tuple[int, int]:
-        """Update the section membership; return (humans in, b batch)."""
-        current: set[str] = set(self._lib.edge.getLastStepVehicleIDs("sec"))
+        """Update the section membership; return (humans in, b batch).
+
+        ``in_bneck``: the vehicles past the lane drop and still on the section (its internal
+        edges and ``bn``), which ``step()`` reads every sub-step, noting first passings."""
+        current: set[str] = set(self._sub_calls[5]("sec"))
         current.update(in_bneck)
         on = self._on
         a = b = 0
