@@ -57,9 +57,12 @@ def prepare(
     *,
     fcd: bool = False,
     tripinfo: bool = False,
+    config: bool = True,
 ) -> list[str]:
     """The SUMO command of a run whose files live in ``folder`` (routes already written to
-    ``folder / ROUTES``); writes the net copy and ``sumo.sumocfg`` there."""
+    ``folder / ROUTES``); writes the net copy and (``config``) ``sumo.sumocfg`` there.
+    ``config=False``: the caller writes ``sumo.sumocfg`` itself with :func:`write_config`
+    of the command returned (the testbed does, while libsumo starts)."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(net, folder / NET)
@@ -71,12 +74,17 @@ def prepare(
         cmd = _set(cmd, "--fcd-output", str(folder / FCD))
     if tripinfo:
         cmd = _set(cmd, "--tripinfo-output", str(folder / TRIPINFO))
-    write_config(cmd, scenario, folder / CONFIG)
+    if config:
+        write_config(cmd, scenario, folder / CONFIG)
     return cmd
 
 
 def write_config(cmd: Sequence[str], scenario: Scenario, path: Path) -> None:
-    """SUMO saves the configuration of ``cmd`` (plus ``--end``) to ``path``, relative paths."""
+    """SUMO saves the configuration of ``cmd`` (plus ``--end``) to ``path``, relative paths.
+
+    ``sumo --save-configuration`` exits once the file is written: it opens neither the net,
+    the routes nor the ``--error-log`` file, so it may run while libsumo runs the same
+    command (the testbed starts it in a thread beside ``libsumo.start``)."""
     save = [
         *cmd,
         "--end",

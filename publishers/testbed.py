@@ -67,6 +67,7 @@ import itertools
 import math
 import shutil
 import tempfile
+import threading
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -162,6 +163,28 @@ def _parse_vid(vid: str) -> tuple[str, int, int]:
     return "human", -1, -1
 
 
+class _InThread:
+    """``fn(*args)`` in a thread started now; ``join()`` waits and raises what it raised."""
+
+    def __init__(self, fn: Any, *args: Any) -> None:
+        self._error: BaseException | None = None
+
+        def run() -> None:
+            try:
+                fn(*args)
+            except BaseException as e:  # handed to join()
+                self._error = e
+
+        self._thread = threading.Thread(target=run, name="hqm-sumocfg", daemon=True)
+        self._thread.start()
+
+    def join(self) -> None:
+        self._thread.join()
+        e, self._error = self._error, None
+        if e is not None:
+            raise e
+
+
 def _sub_step_calls(libsumo: Any) -> tuple[Any, ...]:
     """The calls ``step()`` makes every SUMO sub-step, bound once: (step, time, colliding
     vehicles, starting teleports, departed ids, an edge's vehicle ids). The SWIG functions
@@ -217,6 +240,7 @@ class Testbed:
         self.files_dir = None if files_dir is None else Path(files_dir)
         self._outputs = {"fcd": fcd, "tripinfo": tripinfo}
         self._workdir: Path | None = None
+        self._config: _InThread | None = None  # sumo.sumocfg being written (files_dir)
         self._started = False
         self._closed = False
         self.t = 0
@@ -271,12 +295,23 @@ class Testbed:
         self.sumo_cmd = sumo_command(sc, net.net, routes, self._additional) + self._extra_args
         if self.files_dir is not None:
             self.sumo_cmd = sumo_files.prepare(
-                self.sumo_cmd, sc, net.net, self.files_dir, **self._outputs
+                self.sumo_cmd, sc, net.net, self.files_dir, config=False, **self._outputs
+            )
+            # sumo.sumocfg: a SUMO process saves it while libsumo starts (~0.1 s of the
+            # start-up, mostly that process's own start); close() waits for it and raises
+            # if it failed
+            self._config = _InThread(
+                sumo_files.write_config,
+                self.sumo_cmd,
+                sc,
+                self.files_dir / sumo_files.CONFIG,
             )
         try:
             libsumo.start(self.sumo_cmd)
         except Exception:
             shutil.rmtree(self._workdir, ignore_errors=True)
+            if self._config is not None:
+                self._config.join()
             raise
         _ACTIVE.append(self)
         self._started = True
@@ -318,6 +353,8 @@ class Testbed:
                     _ACTIVE.remove(self)
                 if self._workdir is not None:
                     shutil.rmtree(self._workdir, ignore_errors=True)
+            if self._config is not None:
+                self._config.join()  # raises what write_config raised
 
     # ------------------------------------------------------------------ control
     def set_headway(self, delta_s: float) -> None:

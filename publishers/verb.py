@@ -26,6 +26,7 @@ import argparse
 import json
 import logging
 import os
+import sys
 import threading
 import time
 from collections import Counter
@@ -380,25 +381,30 @@ def main(args: argparse.Namespace) -> int:
         raise UsageError(f"--flow-window: expected 0..1000000, got {args.flow_window}")
     if args.synthetic is not None:
         return int(synthetic_main(args) or 0)
-    from rich.console import Console
+    # hqm run's publisher (no summary, stderr a file): plain text, rich not imported (~40 ms
+    # of its start-up, on the main job's critical path)
+    console: Any = None
+    if not (args.no_summary and not sys.stderr.isatty()):
+        from rich.console import Console
 
-    console = Console(stderr=True)
+        console = Console(stderr=True)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     scenario = load_scenario(args.scenario).with_args(args)
     if (args.fcd or args.tripinfo) and not args.sumo_dir:
         raise UsageError("--fcd and --tripinfo write into --sumo-dir DIR: give it")
     opts = options_from_args(args)
-    console.print(
-        f"publishing [bold]{scenario.section}[/bold] ({scenario.steps} steps, seed "
-        f"{scenario.seed}, Δ={scenario.headway_s} s) on {describe(opts)}"
-    )
+    what = f"({scenario.steps} steps, seed {scenario.seed}, Δ={scenario.headway_s} s)"
+    if console is not None:
+        console.print(f"publishing [bold]{scenario.section}[/bold] {what} on {describe(opts)}")
+    else:
+        print(f"publishing {scenario.section} {what} on {describe(opts)}", file=sys.stderr)
     with open_session(opts) as session:
         s = publish(
             session,
             scenario,
             realtime=args.realtime,
             control=not args.no_control,
-            progress=not args.no_progress and console.is_terminal,
+            progress=not args.no_progress and console is not None and console.is_terminal,
             run_id=args.run_id or unique_run_id(scenario.section, scenario.seed),
             wait_subscribers_s=args.wait_subscribers,
             ready_key=args.ready_key,

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import sumolib
+from hqm_twin.publishers import sumo_files
 from hqm_twin.publishers.network import build_network
 from hqm_twin.publishers.scenario import Scenario, load_scenario
 from hqm_twin.publishers.testbed import Testbed, mean_delay
@@ -201,6 +202,34 @@ def test_set_headway_and_one_simulation_at_a_time() -> None:
     assert first.run_id == "custom"
     with pytest.raises(RuntimeError, match="not running"):
         tb.step()
+
+
+def test_the_sumocfg_is_written_beside_the_run_and_its_failure_is_raised(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """sumo.sumocfg is saved in a thread while libsumo starts: there once the run is closed;
+    a failure to save it (injected here: write_config raises) is raised by close(), after
+    libsumo was closed (the next run can start)."""
+    import libsumo
+
+    sc = load_scenario("stationary").with_overrides(duration_s=3)
+    with Testbed(sc, files_dir=tmp_path / "ok") as tb:
+        list(tb)
+    cfg = (tmp_path / "ok" / "sumo.sumocfg").read_text()
+    assert "<sumoConfiguration" in cfg and "hqm-twin: scenario stationary" in cfg
+
+    def fail(*_args: object) -> None:  # fault injection: SUMO could not save the file
+        raise RuntimeError("sumo --save-configuration failed: injected")
+
+    monkeypatch.setattr(sumo_files, "write_config", fail)
+    with (
+        pytest.raises(RuntimeError, match="injected"),
+        Testbed(sc, files_dir=tmp_path / "bad") as tb,
+    ):
+        list(tb)
+    assert not libsumo.simulation.isLoaded()
+    with Testbed(sc) as tb:
+        assert len(list(tb)) == 3
 
 
 @pytest.mark.parametrize("dt_s", [1.0, 2.0])
