@@ -7,7 +7,8 @@
 full and the per-obs cost is far below its steady value; this one measures past the window.
 Reported (CPU time of this process, so a busy machine inflates it less than wall time): µs
 per obs without snapshots and with ``snapshot_s`` = 60 (the default of ``hqm twin``), the
-cost of one snapshot (build and encode, and its size), the parts of the step (the search,
+cost of one snapshot (build and encode, and its size), µs per obs at each ``--shed`` level
+(no snapshots, from the same warm state; as a ratio to level 0), the parts of the step (the search,
 forecasts, the decision, encoding), and the sections one core could keep at 1 Hz from each
 (10⁶ / µs per obs; the bus and the recorder come on top).
 """
@@ -28,14 +29,19 @@ def payloads(corridor, t0: int, t1: int) -> list[tuple[str, bytes]]:
     ]
 
 
-def per_obs(corridor, warm: int, steps: int, snapshot_s: float) -> tuple[float, TwinCore]:
+def per_obs(
+    corridor, warm: int, steps: int, snapshot_s: float, shed: int = 0
+) -> tuple[float, TwinCore]:
+    """CPU µs per obs through ``TwinCore.handle`` at shed level ``shed``, past ``warm`` steps
+    at level 0."""
     core = TwinCore(TwinConfig(snapshot_s=snapshot_s))
     for k, p in payloads(corridor, 0, warm):
         core.handle(k, p)
     msgs = payloads(corridor, warm, steps)
+    handle = core.handle
     c0 = time.process_time()
     for k, p in msgs:
-        core.handle(k, p)
+        handle(k, p, shed)
     return (time.process_time() - c0) / len(msgs) * 1e6, core
 
 
@@ -44,10 +50,17 @@ def main() -> int:
     ap.add_argument("--sections", type=int, default=20)
     ap.add_argument("--steps", type=int, default=1200)
     ap.add_argument("--warm", type=int, default=500, help="steps before timing (window: 459)")
+    ap.add_argument(
+        "--shed",
+        default="4",
+        help="shed levels also timed, comma-separated (no snapshots; '' for none)",
+    )
     a = ap.parse_args()
     corridor = make_corridor(a.sections, a.steps, seed=11)
     bare, core = per_obs(corridor, a.warm, a.steps, 0.0)
     snap, _ = per_obs(corridor, a.warm, a.steps, 60.0)
+    levels = [int(x) for x in a.shed.split(",") if x.strip()]
+    shed = {lv: per_obs(corridor, a.warm, a.steps, 0.0, lv)[0] for lv in levels}
     st = next(iter(core.sections.values()))
     c0 = time.process_time()
     for _ in range(10):
@@ -74,6 +87,11 @@ def main() -> int:
     print(f"{a.sections} sections, steps {a.warm}..{a.steps} (steady state, CPU time):")
     print(f"  per obs, no snapshots        : {bare:7.1f} us  -> {1e6 / bare:6.0f} sections/core")
     print(f"  per obs, snapshot_s = 60     : {snap:7.1f} us  -> {1e6 / snap:6.0f} sections/core")
+    for lv, us in shed.items():
+        print(
+            f"  per obs, shed level {lv}       : {us:7.1f} us  -> {1e6 / us:6.0f} sections/core, "
+            f"{us / bare:.2f} x level 0"
+        )
     print(
         f"  one snapshot                 : build {build:.2f} ms + encode {enc:.2f} ms, {len(b)} B"
     )

@@ -83,12 +83,14 @@ from hqm_twin.twin.messages import (
     State,
     Status,
     decode,
+    encode_values,
     key_of,
     parse_key,
 )
 from hqm_twin.twin.policy import (
     MODEL_DRAIN_S,
     MODEL_GRID_S,
+    ModelChoice,
     ThetaWindow,
     decide_model_with,
     decide_with,
@@ -223,6 +225,9 @@ class Section:
     last_clock: int = 0  # the core's stream clock (obs accepted) at this section's last obs
     # (t, F, γ) of the last THETA_WINDOW_S and its extremes, for the decision (guarded)
     theta_hist: ThetaWindow = field(default_factory=ThetaWindow)
+    # the model decision's last verdict since the section's last snapshot (None: none yet),
+    # what shed level 4 applies instead of running the model again (TwinCore._train)
+    model_held: ModelChoice | None = None
 
 
 @dataclass(frozen=True)
@@ -235,6 +240,11 @@ class Tombstone:
     last_t: int
     out_seq: int
     theta: tuple[float, float, float, float]
+
+
+# the policy's fields after l without a decision (closed_form), and the model's without one
+_NO_DECISION = (None, "", "", None, None, "", None, None, None)
+_NO_MODEL = ("", None, None, None)
 
 
 def _free_T(obs: Obs) -> float | None:
@@ -289,6 +299,8 @@ class TwinCore:
         self.clock = 0  # well-formed obs seen (the idle clock)
         self.shed_counts: Counter[int] = Counter()  # obs trained per shed level applied
         self._next_sweep = 0
+        self._horizons = tuple(self.cfg.trainer.horizons_s)  # pred.forecast_h_s
+        self._keys: dict[str, tuple[str, str, str]] = {}  # section -> its output keys
 
     # ------------------------------------------------------------------ bookkeeping
     def _log_once(self, reason: str, key: str, seq: Any, detail: str) -> None:
@@ -505,117 +517,151 @@ class TwinCore:
         if obs.up_eta_bin_s is not None:
             up = forecast.Upstream(obs.up_eta_bin_s, obs.up_eta_a, obs.up_eta_b)
         tr = st.trainer
-        r = tr.update(float(obs.a), obs.b, float(obs.m), float(obs.n), _free_T(obs), up, shed)
+        m, n, t, dt_s, section = obs.m, obs.n, obs.t, obs.dt_s, obs.section
+        r = tr.update(float(obs.a), obs.b, float(m), float(n), _free_T(obs), up, shed)
         self.shed_counts[r.shed] += 1
         th = r.theta
-        total = obs.m + obs.n
+        F, gamma = th.F_veh_per_h, th.gamma
+        total = m + n
         err = abs(r.m_hat + r.n_hat - total) / total if total > 0 else None
         seq = st.out_seq
         st.out_seq += 1
-        common = {
-            "v": self.out_version,
-            "run_id": obs.run_id,
-            "section": obs.section,
-            "seq": seq,
-            "t": obs.t,
-            "dt_s": obs.dt_s,
-        }
-        pred = Pred(
-            **common,
-            obs_seq=obs.seq,
-            m_hat=max(0.0, r.m_hat),
-            n_hat=max(0.0, r.n_hat),
-            m=obs.m,
-            n=obs.n,
-            error=err,
-            cost=max(0.0, r.cost),
-            forecast_h_s=tuple(self.cfg.trainer.horizons_s),
-            forecast_total=tuple(max(0.0, x) for x in r.forecast_total),
-            verified_total=tuple(None if x is None else max(0.0, x) for x in r.verified_total),
-            forecast_lo=tuple(max(0.0, x) for x in r.forecast_lo),
-            forecast_hi=tuple(max(0.0, x) for x in r.forecast_hi),
+        v, run_id, obs_seq = self.out_version, obs.run_id, obs.seq
+        cost = max(0.0, r.cost)
+        tcfg = self.cfg.trainer
+        # the three outputs written straight from their values (messages.encode_values: the
+        # bytes of Pred(...).encode() etc., without the dataclasses), in their fields' order
+        pred = encode_values(
+            Pred,
+            v,
+            (
+                run_id,
+                section,
+                seq,
+                t,
+                dt_s,
+                obs_seq,
+                max(0.0, r.m_hat),
+                max(0.0, r.n_hat),
+                m,
+                n,
+                err,
+                cost,
+                self._horizons,
+                tuple([max(0.0, x) for x in r.forecast_total]),
+                tuple([None if x is None else max(0.0, x) for x in r.verified_total]),
+                tuple([max(0.0, x) for x in r.forecast_lo]),
+                tuple([max(0.0, x) for x in r.forecast_hi]),
+            ),
         )
-        params = Params(
-            **(common if not r.shed else {**common, "v": SHED_VERSION}),
-            obs_seq=obs.seq,
-            T_s=th.T_s,
-            T_steps=r.T_steps,
-            rho=th.rho,
-            F_veh_per_h=th.F_veh_per_h,
-            gamma=th.gamma,
-            cost=max(0.0, r.cost),
-            iterations=r.iterations,
-            evaluations=r.evaluations,
-            objective=self.cfg.trainer.objective,
-            mode=self.cfg.trainer.mode,
-            rule=self.cfg.trainer.rule,
-            shed=r.shed,
+        params = encode_values(
+            Params,
+            SHED_VERSION if r.shed else v,
+            (
+                run_id,
+                section,
+                seq,
+                t,
+                dt_s,
+                obs_seq,
+                th.T_s,
+                r.T_steps,
+                th.rho,
+                F,
+                gamma,
+                cost,
+                r.iterations,
+                r.evaluations,
+                tcfg.objective,
+                tcfg.mode,
+                tcfg.rule,
+                r.shed,
+            ),
         )
-        hp = delta_star(obs.l, th.gamma, th.F_veh_per_h, r.b_veh_per_h)
-        extra: dict[str, Any] = {}
+        hp = delta_star(obs.l, gamma, F, r.b_veh_per_h)
         applied = hp.delta_star_s
-        if self.cfg.decision in ("guarded", "model"):
-            span_s, change = st.theta_hist.push(obs.t, th.F_veh_per_h, th.gamma, obs.dt_s)
-            if self.cfg.decision == "model" and not unsure(hp, change, span_s):
+        decision = self.cfg.decision
+        if decision in ("guarded", "model"):
+            span_s, change = st.theta_hist.push(t, F, gamma, dt_s)
+            if decision == "model" and not unsure(hp, change, span_s):
                 # the model is consulted only when the twin is sure (θ moves in most steps:
-                # there the guarded rules keep 0 and say why, with no model fields)
-                pr = st.trainer.headway_delays(MODEL_GRID_S, MODEL_DRAIN_S)
-                mc = model_choice(
-                    pr.deltas_s,
-                    pr.delay_veh_s,
-                    pr.emptied,
-                    pr.vehicles,
-                    pr.window_s,
-                    pr.rms_error_veh,
-                )
+                # there the guarded rules keep 0 and say why, with no model fields); at
+                # level 4 its last verdict is held (the section's last consult since its
+                # last snapshot, which a replay from that snapshot also has), else it is run
+                mc = st.model_held if shed == 4 else None
+                if mc is None:
+                    pr = tr.headway_delays(MODEL_GRID_S, MODEL_DRAIN_S)
+                    mc = st.model_held = model_choice(
+                        pr.deltas_s,
+                        pr.delay_veh_s,
+                        pr.emptied,
+                        pr.vehicles,
+                        pr.window_s,
+                        pr.rms_error_veh,
+                    )
                 dec = decide_model_with(hp, change, span_s, mc, obs.l, obs.v_free_kmh)
-                extra_model = {
-                    "method": "model",
-                    "model_best_s": dec.model_best_s,
-                    "model_gain_s": dec.model_gain_s,
-                    "model_margin_s": dec.model_margin_s,
-                }
+                model: tuple[Any, ...] = (
+                    "model",
+                    dec.model_best_s,
+                    dec.model_gain_s,
+                    dec.model_margin_s,
+                )
             else:
                 dec = decide_with(hp, change, span_s, obs.l, obs.v_free_kmh)
-                extra_model = {}
+                model = _NO_MODEL
             applied = dec.applied_s
-            extra = {
-                "applied_s": dec.applied_s,
-                "decision": dec.code,
-                "decision_reason": dec.reason,
-                "theta_change": dec.theta_change,
-                "string_pass_s": dec.string_pass_s,
-                **extra_model,
-            }
-        policy = Policy(
-            **common,
-            obs_seq=obs.seq,
-            delta_star_s=hp.delta_star_s,
-            finite=hp.finite,
-            reason=hp.reason,
-            b_veh_per_h=r.b_veh_per_h,
-            F_veh_per_h=th.F_veh_per_h,
-            gamma=th.gamma,
-            l=obs.l,
-            **extra,
+            extra: tuple[Any, ...] = (
+                dec.applied_s,
+                dec.code,
+                dec.reason,
+                dec.theta_change,
+                dec.string_pass_s,
+                *model,
+            )
+        else:
+            extra = _NO_DECISION
+        policy = encode_values(
+            Policy,
+            v,
+            (
+                run_id,
+                section,
+                seq,
+                t,
+                dt_s,
+                obs_seq,
+                hp.delta_star_s,
+                hp.finite,
+                hp.reason,
+                r.b_veh_per_h,
+                F,
+                gamma,
+                obs.l,
+                *extra,
+            ),
         )
-        p = self.cfg.prefix
-        out = [
-            (key_of(obs.section, "pred", p), pred.encode()),
-            (key_of(obs.section, "params", p), params.encode()),
-            (key_of(obs.section, "policy", p), policy.encode()),
-        ]
+        keys = self._keys.get(section)
+        if keys is None:
+            p = self.cfg.prefix
+            keys = self._keys[section] = tuple(
+                key_of(section, k, p) for k in ("pred", "params", "policy")
+            )
+            if len(self._keys) > 2 * self.cfg.max_sections:  # (a section's keys, made once)
+                self._keys.clear()
+        out = [(keys[0], pred), (keys[1], params), (keys[2], policy)]
         if self.cfg.close_loop and applied is not None:
-            ctl = Control(**common, headway_s=min(applied, MAX_HEADWAY_S), source="twin")
-            out.append((key_of(obs.section, "control", p), ctl.encode()))
+            common = {"v": v, "run_id": run_id, "section": section, "seq": seq, "t": t}
+            ctl = Control(**common, dt_s=dt_s, headway_s=min(applied, MAX_HEADWAY_S), source="twin")
+            out.append((key_of(section, "control", self.cfg.prefix), ctl.encode()))
         if self.cfg.snapshot_s > 0:
-            k = self._period(obs.t, obs.dt_s, obs.section)
+            k = self._period(t, dt_s, section)
             if st.snap_k < 0:
                 st.snap_k = k  # the first obs: no snapshot of a state that holds one step
             elif k > st.snap_k:
                 st.snap_k = k
-                out.append((key_of(obs.section, "state", p), self.snapshot(st).encode()))
+                out.append((key_of(section, "state", self.cfg.prefix), self.snapshot(st).encode()))
                 st.snap_seq += 1
+                st.model_held = None  # a section restored from this state holds none
         return out
 
     # ------------------------------------------------------------------ snapshots

@@ -553,6 +553,119 @@ def _layout(
     return tuple(n for n in names if n not in unknown), tuple(n for n in names if n in unknown)
 
 
+# The encoder of every message without to_dict's dict: for each (class, version, layout) a
+# writer compiled once (as dataclasses compiles __init__) that puts the keys' text and each
+# value's text together the way ``_ENCODER`` writes them: a str through json's own escaper
+# (ensure_ascii), a float through ``float.__repr__`` (finite: NaN/inf go to json, which
+# raises), an int through ``int.__repr__``, a tuple or list of those as a JSON list, and any
+# value of another type (None, bool, a dict, a numpy scalar, a subclass) through ``_ENCODER``
+# itself. The bytes are those of ``_ENCODER.encode(msg.to_dict())``, byte for byte
+# (tests/test_encode_fast.py); the twin's outputs skip the dataclass too (core._train).
+_ESC = json.encoder.encode_basestring_ascii  # the C escaper when built, as _ENCODER uses
+_WRITER_NS = {
+    "E": _ESC,
+    "J": _ENCODER.encode,
+    "IR": int.__repr__,
+    "FR": float.__repr__,
+    "NI": -math.inf,
+    "PI": math.inf,
+}
+
+
+def _floats(x: Any) -> str:
+    """A tuple of floats as ``_ENCODER`` writes it (anything else: through ``_ENCODER``)."""
+    if type(x) is tuple:
+        try:
+            s = ",".join(map(float.__repr__, x))
+        except TypeError:  # an entry that is not a float (None, an int ...)
+            return _ENCODER.encode(x)
+        if "n" not in s:  # the repr of a finite float has no n (nan, inf: json raises)
+            return "[" + s + "]"
+    return _ENCODER.encode(x)
+
+
+def _value_text(kind: str, x: str) -> str:
+    """The expression (in a compiled writer) of the JSON text of value ``x`` of field kind
+    ``kind``: a fast path for the exact types the kind expects, ``_ENCODER`` for the rest."""
+    if kind == "int":
+        return f"(IR({x}) if type({x}) is int else J({x}))"
+    if kind in ("num", "num?"):
+        return f"(FR({x}) if type({x}) is float and NI < {x} < PI else J({x}))"
+    if kind in ("str", "section"):
+        return f"(E({x}) if type({x}) is str else J({x}))"
+    if kind in ("nums", "nums?"):
+        return f"FL({x})"
+    if kind == "ints":
+        el = "(IR(e) if type(e) is int else J(e))"
+        return f"('[' + ','.join([{el} for e in {x}]) + ']' if type({x}) is tuple else J({x}))"
+    return f"J({x})"
+
+
+@functools.cache
+def _value_names(cls: type) -> tuple[str, ...]:
+    """The fields :func:`encode_values` takes, in order: the class's fields without ``v``."""
+    return tuple(n for n in _names(cls) if n != "v")
+
+
+@functools.cache
+def _flag_index(cls: type) -> tuple[int, int, int]:
+    """Positions in :func:`_value_names` of the fields that pick the layout (-1: none):
+    policy ``applied_s`` (bare when None) and ``method`` (no model when empty), obs
+    ``up_eta_bin_s`` (bare when None), params ``shed`` (no shed level when 0)."""
+    names = _value_names(cls)
+    if issubclass(cls, Policy):
+        return 0, names.index("applied_s"), names.index("method")
+    if issubclass(cls, Obs):
+        return 1, names.index("up_eta_bin_s"), -1
+    if issubclass(cls, Params):
+        return 2, -1, names.index("shed")
+    return -1, -1, -1
+
+
+@functools.cache
+def _enc_plan(cls: type, v: int, bare: bool, no_model: bool) -> tuple[Any, tuple[Any, ...]]:
+    """A writer of the payload from the values (a str), per :func:`_layout`, and (name,
+    position) of the fields left out (which must be empty)."""
+    emit, left_out = _layout(cls, v, bare, no_model)
+    pos = {n: i for i, n in enumerate(_value_names(cls))}
+    kind = cls.KIND  # type: ignore[attr-defined]
+    spec = {f.name: f.kind for f in _ALL_SPECS[kind]}
+    head = "{" + '"v":' + _ENCODER.encode(v) + ',"type":' + _ESC(kind)
+    parts = [repr(head)]
+    for n in emit:
+        parts.append(repr("," + _ESC(n) + ":"))
+        parts.append(_value_text(spec.get(n, ""), f"x{pos[n]}"))
+    parts.append("'}'")
+    names = "".join(f"x{i}, " for i in range(len(pos)))
+    src = f"def _write(x):\n    ({names}) = x\n    return ''.join(({', '.join(parts)},))\n"
+    ns = dict(_WRITER_NS, FL=_floats)
+    exec(src, ns)  # a writer built from our own field names and kinds only
+    return ns["_write"], tuple((n, pos[n]) for n in left_out)
+
+
+def encode_values(cls: type[Message], v: int, values: tuple[Any, ...]) -> bytes:
+    """The payload of ``cls(*values, v=v).encode()`` without building the message: ``values``
+    are the class's fields without ``v``, in field order (:func:`_value_names`). The same
+    bytes (the same key order, version rules, float text, escaping, ``null``) and the same
+    ValueError for a field the version does not have."""
+    if type(v) is not int:  # (a plan is cached per v, and True == 1): the reference path
+        return _ENCODER.encode(cls(*values, v=v).to_dict()).encode()
+    which, i_bare, i_model = _flag_index(cls)
+    if which == 0:
+        bare, no_model = values[i_bare] is None, not values[i_model]
+    elif which == 1:
+        bare, no_model = values[i_bare] is None, False
+    elif which == 2:
+        bare, no_model = False, not values[i_model]
+    else:
+        bare = no_model = False
+    write, left_out = _enc_plan(cls, v, bare, no_model)
+    for name, i in left_out:
+        if values[i]:
+            raise ValueError(f"{cls.KIND}.{name}: not in schema version {v}")
+    return write(values).encode()
+
+
 @dataclass(frozen=True)
 class Message:
     """Fields shared by every message."""
@@ -588,8 +701,11 @@ class Message:
         return d
 
     def encode(self) -> bytes:
-        """Compact, deterministic JSON (field order fixed, no NaN)."""
-        return _ENCODER.encode(self.to_dict()).encode()
+        """Compact, deterministic JSON (field order fixed, no NaN): exactly
+        ``json.dumps(self.to_dict())`` with the separators "," and ":" (see
+        :func:`encode_values`, which writes it without the dict)."""
+        d = self.__dict__
+        return encode_values(type(self), self.v, tuple(d[n] for n in _value_names(type(self))))
 
     def key(self, prefix: str = "hqm") -> str:
         """The key this message is published on: :func:`key_of` its section and kind."""

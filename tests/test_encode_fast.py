@@ -1,0 +1,177 @@
+"""The compiled writers (messages.encode_values, Message.encode) against the reference encoding
+``json`` of ``to_dict()``: the same bytes for every value, or the same error.
+
+Values are drawn wide: None where a field allows it (and where it does not), floats from 5e-324
+to 1.8e308 and their negatives, NaN and infinities (json refuses them: so must the writer),
+ints up to 2**64, bools where numbers go, unicode and control characters in the strings
+(section names included: encoding does not validate), numpy scalars, empty and long tuples,
+every schema version (a field a version does not have must be empty, else ValueError), and
+the layouts (a policy with and without the decision and the model's fields, a params with
+and without a shed level, an obs with and without the roadside unit).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hqm_twin.publishers.synthetic import make_corridor
+from hqm_twin.twin.core import TwinConfig, TwinCore
+from hqm_twin.twin.messages import (
+    _ENCODER,
+    READ_VERSIONS,
+    Control,
+    Obs,
+    Params,
+    Policy,
+    Pred,
+    Status,
+    _value_names,
+    decode,
+    encode_values,
+    key_of,
+)
+
+floats = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.floats(min_value=-1e-300, max_value=1e-300),
+    st.sampled_from([0.0, -0.0, 1.0, 0.1, 1e16, 1e-7, 5e-324, 1.7976931348623157e308, 123.0]),
+    st.floats(allow_nan=False, allow_infinity=False).map(np.float64),
+)
+ints = st.one_of(st.integers(0, 10), st.integers(-(2**64), 2**64))
+nums = st.one_of(floats, ints, st.booleans())
+texts = st.one_of(
+    st.text(max_size=12),
+    st.sampled_from(["", "r1", "syn-0000", "é€😀", '"\\\n\t\x00', "\u2028\ud7ff"]),
+)
+# mostly the kind's own type, now and then None, a bool or another type
+num_f = st.one_of(floats, floats, ints, st.none())
+int_f = st.one_of(ints, ints, ints, st.booleans(), st.none(), floats)
+str_f = st.one_of(texts, texts, texts, st.none(), st.integers())
+tup_f = st.one_of(
+    st.tuples(),
+    st.lists(st.one_of(floats, floats, st.none(), ints), max_size=6).map(tuple),
+    st.lists(st.floats(allow_nan=False, allow_infinity=False), max_size=6).map(tuple),
+    st.lists(ints, max_size=4),
+)
+
+
+def _field(name: str, cls: type):
+    ann = cls.__dataclass_fields__[name].type
+    if "tuple" in ann:
+        return tup_f
+    if "dict" in ann:
+        return st.dictionaries(texts, st.one_of(ints, floats, texts, st.none()), max_size=3)
+    if ann.startswith("float"):
+        return num_f
+    if ann.startswith("int"):
+        return int_f
+    if ann.startswith("bool"):
+        return st.one_of(st.booleans(), st.none(), ints)
+    return str_f
+
+
+def _values(cls: type):
+    return st.tuples(*(_field(n, cls) for n in _value_names(cls)))
+
+
+def _reference(cls: type, v: int, values: tuple) -> bytes | type:
+    try:
+        return _ENCODER.encode(cls(*values, v=v).to_dict()).encode()
+    except (ValueError, TypeError) as e:
+        return type(e)
+
+
+def _fast(cls: type, v: int, values: tuple) -> bytes | type:
+    try:
+        out = encode_values(cls, v, values)
+    except (ValueError, TypeError) as e:
+        return type(e)
+    assert cls(*values, v=v).encode() == out  # Message.encode is the same writer
+    return out
+
+
+CLASSES = (Pred, Params, Policy, Obs, Control, Status)
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.sampled_from(CLASSES).flatmap(lambda c: st.tuples(st.just(c), _values(c))))
+def test_writer_gives_json_bytes_or_its_error(case):
+    cls, values = case
+    for v in READ_VERSIONS:
+        assert _fast(cls, v, values) == _reference(cls, v, values), (cls.KIND, v, values)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    _values(Policy),
+    st.sampled_from([None, 0.0, 1.5]),
+    st.sampled_from(["", "model"]),
+    st.sampled_from([0, 1, 4]),
+)
+def test_layouts_policy_and_params(values, applied, method, shed):
+    """A policy with and without the decision and the model's fields; a params with and
+    without a shed level: each layout at each version, against json."""
+    names = _value_names(Policy)
+    vals = list(values)
+    vals[names.index("applied_s")] = applied
+    vals[names.index("method")] = method
+    pvals = (*values[:6], 1.0, 2, 0.5, 2000.0, 1.2, 3.0, 4, 9, "J2", "fast", "paper", shed)
+    for v in READ_VERSIONS:
+        assert _fast(Policy, v, tuple(vals)) == _reference(Policy, v, tuple(vals))
+        assert _fast(Params, v, pvals) == _reference(Params, v, pvals)
+
+
+def test_twin_outputs_are_the_dataclass_bytes():
+    """Every output of a twin run (past the J2 window, where the decision is sure and the
+    model is consulted, and with snapshots, at each shed level) decodes to a message whose
+    reference encoding is the bytes published."""
+    cor = make_corridor(3, 620, seed=3)
+    msgs = [(key_of(c.name, "obs"), c.obs(t, "r1").encode()) for t in range(620) for c in cor]
+    seen: set[tuple[str, str]] = set()
+    for shed in (0, 4):
+        core = TwinCore(TwinConfig(snapshot_s=60.0))
+        for i, (k, p) in enumerate(msgs):
+            for key, out in core.handle(k, p, shed if i > 1500 else 0):
+                m = decode(out)
+                assert _ENCODER.encode(m.to_dict()).encode() == out, key
+                if m.KIND == "policy":
+                    seen.add((m.decision, m.method))
+    assert ("model_no_gain", "model") in seen or ("model_gain", "model") in seen, seen
+    assert any(d == "theta_moving" for d, _ in seen), seen
+
+
+def test_nan_refused_like_json():
+    vals = list(_sample_pred())
+    vals[_value_names(Pred).index("m_hat")] = math.nan
+    try:
+        encode_values(Pred, 5, tuple(vals))
+    except ValueError:
+        pass
+    else:  # pragma: no cover
+        raise AssertionError("a NaN was written")
+
+
+def _sample_pred() -> tuple:
+    return (
+        "r1",
+        "s",
+        0,
+        1,
+        1.0,
+        0,
+        1.0,
+        0.0,
+        1,
+        0,
+        None,
+        0.5,
+        (60,),
+        (1.0,),
+        (None,),
+        (0.5,),
+        (1.5,),
+    )
