@@ -15,9 +15,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from hypothesis import given, settings
-from hypothesis import strategies as st
-
 from hqm_twin.publishers.synthetic import make_corridor
 from hqm_twin.twin.core import TwinConfig, TwinCore
 from hqm_twin.twin.messages import (
@@ -34,6 +31,8 @@ from hqm_twin.twin.messages import (
     encode_values,
     key_of,
 )
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 floats = st.one_of(
     st.floats(allow_nan=True, allow_infinity=True),
