@@ -19,7 +19,7 @@ import functools
 import json
 import math
 import re
-from dataclasses import dataclass, field, fields
+from dataclasses import MISSING, dataclass, field, fields
 from typing import Any, ClassVar
 
 from hqm_twin.twin.errors import HqmError
@@ -589,8 +589,11 @@ def _value_text(kind: str, x: str) -> str:
     ``kind``: a fast path for the exact types the kind expects, ``_ENCODER`` for the rest."""
     if kind == "int":
         return f"(IR({x}) if type({x}) is int else J({x}))"
-    if kind in ("num", "num?"):
+    if kind == "num":
         return f"(FR({x}) if type({x}) is float and NI < {x} < PI else J({x}))"
+    if kind == "num?":
+        fast = f"FR({x}) if type({x}) is float and NI < {x} < PI"
+        return f"({fast} else 'null' if {x} is None else J({x}))"
     if kind in ("str", "section"):
         return f"(E({x}) if type({x}) is str else J({x}))"
     if kind in ("nums", "nums?"):
@@ -917,28 +920,20 @@ def from_dict(d: Any, expected: str | None = None) -> Message:
         raise MessageError("type", "missing field")
     if not isinstance(kind, str) or kind not in TYPES:  # a list/object is unhashable
         raise MessageError("type", f"unknown message type {kind!r}")
-    since = min((ver for ver, kinds in _NEW_TYPES.items() if kind in kinds), default=1)
+    since = _since(kind)
     if v < since:
         raise MessageError("v", f"unknown version {v} of {kind} (it is new in version {since})")
     if expected is not None and kind != expected:
         raise MessageError("type", f"expected message type {expected!r}, got {kind!r}", kind)
     known, checks = _plan(kind, v)
     optional = _OPTIONAL.get(kind, set())
-    for k in d:
-        if k not in known:
-            raise MessageError(k, "unknown field", kind)
-    kwargs: dict[str, Any] = {}
-    for f, ok in checks:
-        name = f.name
-        if name not in d:
-            if name in optional:
-                continue
-            raise MessageError(name, "missing field", kind)
-        x = d[name]
-        if ok is not None and ok(x):
-            kwargs[name] = tuple(x) if type(x) is list else x
-        else:
-            kwargs[name] = _validate_field(kind, f, x)
+    if not known.issuperset(d):
+        for k in d:  # the first unknown one, in the payload's order
+            if k not in known:
+                raise MessageError(k, "unknown field", kind)
+    kwargs = _taker(kind, v)(d)  # every field present and common: the compiled checks
+    if kwargs is None:  # else one by one, each raising its exact error
+        kwargs = _take_fields(kind, d, checks, optional)
     if kind == "obs":
         if kwargs["b"] % kwargs["l"] != 0:
             raise MessageError(
@@ -967,7 +962,117 @@ def from_dict(d: Any, expected: str | None = None) -> Message:
                 if name in ("forecast_lo", "forecast_hi") and not kwargs[name]:
                     continue  # a forecast without intervals
                 raise MessageError(name, f"expected {nh} entries, one per horizon", kind)
-    return TYPES[kind](**kwargs, v=v)
+    return _build(TYPES[kind], kwargs, v)
+
+
+def _take_fields(
+    kind: str, d: dict[str, Any], checks: tuple[tuple[_F, Any], ...], optional: set[str]
+) -> dict[str, Any]:
+    """The fields' values of a decoded object (lists as tuples), in spec order, each checked:
+    a missing one that is not optional, or the first invalid one, raises its MessageError."""
+    kwargs: dict[str, Any] = {}
+    for f, ok in checks:
+        name = f.name
+        if name not in d:
+            if name in optional:
+                continue
+            raise MessageError(name, "missing field", kind)
+        x = d[name]
+        if ok is not None and ok(x):
+            kwargs[name] = tuple(x) if type(x) is list else x
+        else:
+            kwargs[name] = _validate_field(kind, f, x)
+    return kwargs
+
+
+@functools.cache
+def _taker(kind: str, v: int) -> Any:
+    """:func:`_take_fields` compiled for ``kind`` at version ``v`` for the common case: the
+    same fast checks (:func:`_fast_check`) inlined for the scalar fields, the others' called;
+    it returns the same dict when every field present passes them (and no required one is
+    missing), else None, and the caller takes the fields one by one (the exact error)."""
+    _, checks = _plan(kind, v)
+    optional = _OPTIONAL.get(kind, set())
+    ns: dict[str, Any] = {"MISS": object(), "SEC": SECTION_RE.match, "NI": -math.inf}
+    ns["PI"] = math.inf
+    lines = ["def _take(d):", "    kw = {}"]
+    for i, (f, ok) in enumerate(checks):
+        k = f.kind
+        lo = -math.inf if f.minimum is None else f.minimum
+        xlo = -math.inf if f.exclusive_minimum is None else f.exclusive_minimum
+        ns[f"lo{i}"], ns[f"xlo{i}"] = lo, xlo
+        if k == "int":
+            ns[f"hi{i}"] = MAX_SAFE_INT if f.maximum is None else f.maximum
+            test = f"type(x) is int and lo{i} <= x <= hi{i} and x > xlo{i}"
+        elif k in ("num", "num?"):
+            ns[f"hi{i}"] = math.inf if f.maximum is None else f.maximum
+            test = (
+                f"(type(x) is float or type(x) is int) and lo{i} <= x <= hi{i} and x > xlo{i}"
+                " and NI < x < PI"
+            )
+            if k == "num?":
+                test = f"x is None or ({test})"
+        elif k in ("str", "section"):
+            ns[f"enum{i}"] = f.enum
+            test = f"type(x) is str and len(x) <= {f.max_len}"
+            if f.enum is not None:
+                test += f" and x in enum{i}"
+            if k == "section":
+                test += " and SEC(x) is not None"
+        elif k == "bool":
+            test = "type(x) is bool"
+        elif ok is not None:  # lists: the fast check itself
+            ns[f"ok{i}"] = ok
+            test = f"ok{i}(x)"
+        else:  # cols, tree, counts: only the full check
+            test = "False"
+        value = "tuple(x)" if k in ("nums", "nums?", "ints") else "x"
+        missing = "pass" if f.name in optional else "return None"
+        lines += [
+            f"    x = d.get({f.name!r}, MISS)",
+            "    if x is MISS:",
+            f"        {missing}",
+            f"    elif {test}:",
+            f"        kw[{f.name!r}] = {value}",
+            "    else:",
+            "        return None",
+        ]
+    lines.append("    return kw")
+    exec("\n".join(lines) + "\n", ns)  # checks built from our own field specs only
+    return ns["_take"]
+
+
+@functools.cache
+def _since(kind: str) -> int:
+    """The first schema version that has message type ``kind``."""
+    return min((ver for ver, kinds in _NEW_TYPES.items() if kind in kinds), default=1)
+
+
+@functools.cache
+def _defaults(cls: type) -> tuple[dict[str, Any], tuple[tuple[str, Any], ...]]:
+    """A message class's field defaults: the values, and (name, factory) of the others."""
+    fs = fields(cls)
+    values = {f.name: f.default for f in fs if f.default is not MISSING}
+    factories = tuple((f.name, f.default_factory) for f in fs if f.default_factory is not MISSING)
+    return values, factories
+
+
+def _build(cls: type[Message], kwargs: dict[str, Any], v: int) -> Message:
+    """``cls(**kwargs, v=v)`` for validated ``kwargs`` (every field without a default given),
+    without the frozen dataclass's ``__init__``, which sets each field through
+    ``object.__setattr__`` (several µs per obs on the twin's hot path): the instance's
+    ``__dict__`` is filled with what that ``__init__`` would set (the messages have no
+    ``__post_init__``), so it compares, hashes and encodes as one built by ``__init__``."""
+    o = object.__new__(cls)
+    values, factories = _defaults(cls)
+    d = o.__dict__
+    d.update(values)
+    for name, make in factories:
+        if name not in kwargs:
+            d[name] = make()
+    d.update(kwargs)
+    d["v"] = v
+    return o
 
 
 # NaN/Infinity literals become floats here so that the field checks reject them naming the
