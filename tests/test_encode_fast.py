@@ -16,6 +16,7 @@ import math
 
 import numpy as np
 from hqm_twin.publishers.synthetic import make_corridor
+from hqm_twin.twin import messages
 from hqm_twin.twin.core import TwinConfig, TwinCore
 from hqm_twin.twin.messages import (
     _ENCODER,
@@ -174,3 +175,64 @@ def _sample_pred() -> tuple:
         (0.5,),
         (1.5,),
     )
+
+
+# ------------------------------------------------------------------------- the decoder
+_OBS = {
+    "v": 5,
+    "type": "obs",
+    "run_id": "r1",
+    "section": "syn-0000",
+    "seq": 5,
+    "t": 5,
+    "dt_s": 1.0,
+    "a": 2,
+    "b": 10,
+    "m": 3,
+    "n": 10,
+    "l": 10,
+    "v_free_kmh": 100.0,
+    "L_m": 750.0,
+    "headway_s": 0.0,
+}
+odd = st.one_of(
+    st.none(),
+    st.booleans(),
+    floats,
+    ints,
+    texts,
+    st.lists(st.integers(-2, 5), max_size=3),
+    st.dictionaries(st.text(max_size=2), st.integers(), max_size=1),
+)
+
+
+def _outcome(d, slow: bool):
+    saved = messages._taker
+    if slow:  # fault injection (labelled): the compiled checks bypassed, one by one instead
+        messages._taker = lambda kind, v: lambda d: None
+    try:
+        return messages.from_dict(d, "obs")
+    except messages.MessageError as e:
+        return (e.field, e.reason)
+    finally:
+        messages._taker = saved
+
+
+@settings(max_examples=400, deadline=None)
+@given(
+    st.dictionaries(st.sampled_from([*_OBS, "up_eta_bin_s", "up_eta_a", "x"]), odd, max_size=4),
+    st.sets(st.sampled_from(list(_OBS)), max_size=2),
+    st.sampled_from(READ_VERSIONS),
+)
+def test_compiled_checks_decide_as_the_field_checks(changes, dropped, v):
+    """An obs with fields changed to odd values, dropped, or unknown ones added, at each
+    version: the compiled checks give the same message, or the same error, as the field by
+    field checks."""
+    d = {**_OBS, "v": v, **changes}
+    for k in dropped:
+        d.pop(k, None)
+    fast, slow = _outcome(d, False), _outcome(d, True)
+    assert fast == slow
+    if isinstance(fast, Obs):
+        assert fast.__dict__ == slow.__dict__
+        assert fast.encode() == slow.encode()
