@@ -9,13 +9,17 @@ config and the seed: the live twin hands it zenoh samples, replay hands it MCAP 
 Overload (``handle(key, payload, shed)``): the level asks the trainer to shed its search —
 0 the full search, 1 one move at most, 2 θ held on a section whose θ did not change at its last
 step (except every 4th step), 3 θ held, 4 θ held with a persistence forecast (nothing learnt
-by the forecast) and the guarded decision's θ-moving test from its window's two ends only
-(twin/trainer.py ``SHED_LEVELS``). Every obs is still answered: pred, params, policy. The
-level applied is the params' ``shed`` (schema 5, absent at 0) and counted in
-:attr:`TwinCore.shed_counts`; applying it again to the same state gives the same level, so
-replay feeds the recorded levels back and verifies byte for byte. The live twin picks the level
-from its inbox lag (bus/twin_service.py); the core reads no clock for it. Steps a ``t_gap``
-fills run at level 3 whenever the obs is shed at 1-3, at 4 at 4 (at 0 otherwise).
+by the forecast) and the model decision's verdict held: where the twin is sure, the verdict
+of the section's last model run since its last snapshot is applied again (the rules and the
+closed form still read this step's θ and b), the model runs only when there is none
+(twin/trainer.py ``SHED_LEVELS``; a section restored from a snapshot holds none, as the live
+section did after writing it, so ``replay --from`` verifies too). Every obs is still
+answered: pred, params, policy. The level applied is the params' ``shed`` (schema 5, absent
+at 0) and counted in :attr:`TwinCore.shed_counts`; applying it again to the same state gives
+the same level, so replay feeds the recorded levels back and verifies byte for byte. The live
+twin picks the level from its inbox lag (bus/twin_service.py); the core reads no clock for
+it. Steps a ``t_gap`` fills run at level 3 whenever the obs is shed at 1-3, at 4 at 4 (at 0
+otherwise).
 
 Stream rules (each counted per reason in :attr:`TwinCore.rejected` / :attr:`TwinCore.events`,
 logged once per reason with key and seq, and reported in ``status``). A rejected sample never
@@ -245,6 +249,11 @@ class Tombstone:
 # the policy's fields after l without a decision (closed_form), and the model's without one
 _NO_DECISION = (None, "", "", None, None, "", None, None, None)
 _NO_MODEL = ("", None, None, None)
+
+
+def _pos(x: float) -> float:
+    """``max(0.0, x)``, as the outputs clip: x when above 0, else 0.0 (also for -0.0, NaN)."""
+    return x if x > 0.0 else 0.0
 
 
 def _free_T(obs: Obs) -> float | None:
@@ -527,7 +536,7 @@ class TwinCore:
         seq = st.out_seq
         st.out_seq += 1
         v, run_id, obs_seq = self.out_version, obs.run_id, obs.seq
-        cost = max(0.0, r.cost)
+        cost = _pos(r.cost)
         tcfg = self.cfg.trainer
         # the three outputs written straight from their values (messages.encode_values: the
         # bytes of Pred(...).encode() etc., without the dataclasses), in their fields' order
@@ -541,17 +550,17 @@ class TwinCore:
                 t,
                 dt_s,
                 obs_seq,
-                max(0.0, r.m_hat),
-                max(0.0, r.n_hat),
+                _pos(r.m_hat),
+                _pos(r.n_hat),
                 m,
                 n,
                 err,
                 cost,
                 self._horizons,
-                tuple([max(0.0, x) for x in r.forecast_total]),
-                tuple([None if x is None else max(0.0, x) for x in r.verified_total]),
-                tuple([max(0.0, x) for x in r.forecast_lo]),
-                tuple([max(0.0, x) for x in r.forecast_hi]),
+                tuple([x if x > 0.0 else 0.0 for x in r.forecast_total]),
+                tuple([None if x is None else x if x > 0.0 else 0.0 for x in r.verified_total]),
+                tuple([x if x > 0.0 else 0.0 for x in r.forecast_lo]),
+                tuple([x if x > 0.0 else 0.0 for x in r.forecast_hi]),
             ),
         )
         params = encode_values(
