@@ -1,9 +1,10 @@
 """Shed level 4 holds the model decision's verdict (twin/core.py): where the twin is sure, the
-verdict of the section's last model run since its last snapshot is applied again, and the
-model runs only when there is none. Past the 300-s window (so that the twin is sure and the
-model decision is consulted), with snapshots: the model runs at most once per section and
-snapshot period at level 4, the held verdict is published as the model's, and a core
-restored from a mid-run snapshot goes on byte for byte (what ``replay --from`` relies on)."""
+verdict of the section's last model run since its last snapshot is applied again, and the model
+runs only when there is none; a due snapshot waits for the next obs below level 4. Past the
+300-s window (so that the twin is sure and the model decision is consulted), with snapshots:
+the model runs at most once per section and snapshot period at level 4, the held verdict is
+published as the model's, and a core restored from a mid-run snapshot goes on byte for byte
+(what ``replay --from`` relies on)."""
 
 from __future__ import annotations
 
@@ -61,6 +62,12 @@ def test_level_4_holds_the_model_verdict_and_replays_from_a_snapshot(monkeypatch
     # at most one model run per section and snapshot period at level 4 (none held before)
     periods = (STEPS - WARM) / SNAP_S + 2
     assert at4 <= 2 * periods, (at4, len(sure4))
+    # at level 4 a due snapshot waits for the section's next obs below 4 (one every 97 steps
+    # here, well within the 4 periods it may wait): every state past the warm-up is written
+    # at a level-0 obs, and still at most one per period
+    late = [t_of(p) for k, p in live if k.endswith("/state") and t_of(p) > WARM + SNAP_S]
+    assert late and all(levels[2 * t] == 0 for t in late), late
+    assert len(late) <= 2 * periods
     # the same stream and levels again: byte for byte
     assert _replay(TwinCore(cfg), s, levels) == live
     # from a snapshot taken past the warm-up: the rest of that section's stream, byte for byte

@@ -6,20 +6,20 @@ its own seeded generators, so its output stream is a pure function of the input 
 config and the seed: the live twin hands it zenoh samples, replay hands it MCAP records, and
 "it replays identically" means "it ran identically".
 
-Overload (``handle(key, payload, shed)``): the level asks the trainer to shed its search —
-0 the full search, 1 one move at most, 2 θ held on a section whose θ did not change at its last
-step (except every 4th step), 3 θ held, 4 θ held with a persistence forecast (nothing learnt
-by the forecast) and the model decision's verdict held: where the twin is sure, the verdict
-of the section's last model run since its last snapshot is applied again (the rules and the
-closed form still read this step's θ and b), the model runs only when there is none
-(twin/trainer.py ``SHED_LEVELS``; a section restored from a snapshot holds none, as the live
-section did after writing it, so ``replay --from`` verifies too). Every obs is still
-answered: pred, params, policy. The level applied is the params' ``shed`` (schema 5, absent
-at 0) and counted in :attr:`TwinCore.shed_counts`; applying it again to the same state gives
-the same level, so replay feeds the recorded levels back and verifies byte for byte. The live
-twin picks the level from its inbox lag (bus/twin_service.py); the core reads no clock for
-it. Steps a ``t_gap`` fills run at level 3 whenever the obs is shed at 1-3, at 4 at 4 (at 0
-otherwise).
+Overload (``handle(key, payload, shed)``): the level asks the trainer to shed its search — 0
+the full search, 1 one move at most, 2 θ held on a section whose θ did not change at its last
+step (except every 4th step), 3 θ held, 4 θ held with a persistence forecast (nothing learnt by
+the forecast) and the model decision's verdict held: where the twin is sure, the verdict of the
+section's last model run since its last snapshot is applied again (the rules and the closed
+form still read this step's θ and b), the model runs only when there is none (twin/trainer.py
+``SHED_LEVELS``; a section restored from a snapshot holds none, as the live section did after
+writing it, so ``replay --from`` verifies too). Every obs is still answered: pred, params,
+policy; at level 4 a section's due snapshot waits for its next obs below 4 (at most
+``SNAPSHOT_DEFER`` periods). The level applied is the params' ``shed`` (schema 5, absent at 0)
+and counted in :attr:`TwinCore.shed_counts`; applying it again to the same state gives the same
+level, so replay feeds the recorded levels back and verifies byte for byte. The live twin picks
+the level from its inbox lag (bus/twin_service.py); the core reads no clock for it. Steps a
+``t_gap`` fills run at level 3 whenever the obs is shed at 1-3, at 4 at 4 (at 0 otherwise).
 
 Stream rules (each counted per reason in :attr:`TwinCore.rejected` / :attr:`TwinCore.events`,
 logged once per reason with key and seq, and reported in ``status``). A rejected sample never
@@ -109,6 +109,9 @@ log = logging.getLogger("hqm.twin")
 DECISIONS = ("guarded", "closed_form", "model")
 SNAPSHOT_PHASES = ("section", "boundary")
 PHASE_STEPS = 4096  # a section's snapshot phase: crc32(name) mod this, in 1/this of a period
+# periods a due snapshot may wait at shed level 4 (a snapshot costs ~6 ms, ~100 µs per obs at
+# snapshot_s = 60 and 1 Hz: more than a level-4 step); the next one past them goes out at 4
+SNAPSHOT_DEFER = 4
 
 
 @dataclass(frozen=True)
@@ -666,7 +669,10 @@ class TwinCore:
             k = self._period(t, dt_s, section)
             if st.snap_k < 0:
                 st.snap_k = k  # the first obs: no snapshot of a state that holds one step
-            elif k > st.snap_k:
+            elif k > st.snap_k and (r.shed < 4 or k - st.snap_k > SNAPSHOT_DEFER):
+                # at shed level 4 a due snapshot waits for the section's next obs below 4
+                # (at most SNAPSHOT_DEFER periods: then it is written at 4 too); the level is
+                # in the stream, so replay writes it at the same obs
                 st.snap_k = k
                 out.append((key_of(section, "state", self.cfg.prefix), self.snapshot(st).encode()))
                 st.snap_seq += 1
