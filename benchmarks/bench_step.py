@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/bench_step.py                       # 20 sections, t 500..1200
     .venv/bin/python benchmarks/bench_step.py --sections 50 --steps 1500
+    .venv/bin/python benchmarks/bench_step.py --shed 1,2,3,4 --chunk 1000  # a busy machine
 
 ``bench_twin.py sections`` runs 120 s by default, when the J2 window (459 steps) is not yet
 full and the per-obs cost is far below its steady value; this one measures past the window.
@@ -16,11 +17,14 @@ forecasts, the decision, encoding), and the sections one core could keep at 1 Hz
 from __future__ import annotations
 
 import argparse
+import math
 import time
 
 from hqm_twin.publishers.synthetic import make_corridor
 from hqm_twin.twin.core import TwinConfig, TwinCore
 from hqm_twin.twin.messages import key_of
+
+CHUNK = 0  # --chunk
 
 
 def payloads(corridor, t0: int, t1: int) -> list[tuple[str, bytes]]:
@@ -39,6 +43,14 @@ def per_obs(
         core.handle(k, p)
     msgs = payloads(corridor, warm, steps)
     handle = core.handle
+    if CHUNK:  # the least µs per obs of chunks of CHUNK obs (a shared machine's quiet moments)
+        best = math.inf
+        for i in range(0, len(msgs), CHUNK):
+            c0 = time.process_time()
+            for k, p in msgs[i : i + CHUNK]:
+                handle(k, p, shed)
+            best = min(best, (time.process_time() - c0) / len(msgs[i : i + CHUNK]))
+        return best * 1e6, core
     c0 = time.process_time()
     for k, p in msgs:
         handle(k, p, shed)
@@ -55,7 +67,15 @@ def main() -> int:
         default="4",
         help="shed levels also timed, comma-separated (no snapshots; '' for none)",
     )
+    ap.add_argument(
+        "--chunk",
+        type=int,
+        default=0,
+        help="report the least µs per obs over chunks of this many obs (0: the whole run)",
+    )
     a = ap.parse_args()
+    global CHUNK
+    CHUNK = a.chunk
     corridor = make_corridor(a.sections, a.steps, seed=11)
     bare, core = per_obs(corridor, a.warm, a.steps, 0.0)
     snap, _ = per_obs(corridor, a.warm, a.steps, 60.0)
