@@ -2,12 +2,14 @@
 
     .venv/bin/python benchmarks/bench_step.py                       # 20 sections, t 500..1200
     .venv/bin/python benchmarks/bench_step.py --sections 50 --steps 1500
+    .venv/bin/python benchmarks/bench_step.py --shed 1,2,3,4 --chunk 1000  # a busy machine
 
 ``bench_twin.py sections`` runs 120 s by default, when the J2 window (459 steps) is not yet
 full and the per-obs cost is far below its steady value; this one measures past the window.
 Reported (CPU time of this process, so a busy machine inflates it less than wall time): µs
 per obs without snapshots and with ``snapshot_s`` = 60 (the default of ``hqm twin``), the
-cost of one snapshot (build and encode, and its size), the parts of the step (the search,
+cost of one snapshot (build and encode, and its size), µs per obs at each ``--shed`` level
+(no snapshots, from the same warm state; as a ratio to level 0), the parts of the step (the search,
 forecasts, the decision, encoding), and the sections one core could keep at 1 Hz from each
 (10⁶ / µs per obs; the bus and the recorder come on top).
 """
@@ -15,11 +17,14 @@ forecasts, the decision, encoding), and the sections one core could keep at 1 Hz
 from __future__ import annotations
 
 import argparse
+import math
 import time
 
 from hqm_twin.publishers.synthetic import make_corridor
 from hqm_twin.twin.core import TwinConfig, TwinCore
 from hqm_twin.twin.messages import key_of
+
+CHUNK = 0  # --chunk
 
 
 def payloads(corridor, t0: int, t1: int) -> list[tuple[str, bytes]]:
@@ -28,14 +33,27 @@ def payloads(corridor, t0: int, t1: int) -> list[tuple[str, bytes]]:
     ]
 
 
-def per_obs(corridor, warm: int, steps: int, snapshot_s: float) -> tuple[float, TwinCore]:
+def per_obs(
+    corridor, warm: int, steps: int, snapshot_s: float, shed: int = 0
+) -> tuple[float, TwinCore]:
+    """CPU µs per obs through ``TwinCore.handle`` at shed level ``shed``, past ``warm`` steps
+    at level 0."""
     core = TwinCore(TwinConfig(snapshot_s=snapshot_s))
     for k, p in payloads(corridor, 0, warm):
         core.handle(k, p)
     msgs = payloads(corridor, warm, steps)
+    handle = core.handle
+    if CHUNK:  # the least µs per obs of chunks of CHUNK obs (a shared machine's quiet moments)
+        best = math.inf
+        for i in range(0, len(msgs), CHUNK):
+            c0 = time.process_time()
+            for k, p in msgs[i : i + CHUNK]:
+                handle(k, p, shed)
+            best = min(best, (time.process_time() - c0) / len(msgs[i : i + CHUNK]))
+        return best * 1e6, core
     c0 = time.process_time()
     for k, p in msgs:
-        core.handle(k, p)
+        handle(k, p, shed)
     return (time.process_time() - c0) / len(msgs) * 1e6, core
 
 
@@ -44,10 +62,25 @@ def main() -> int:
     ap.add_argument("--sections", type=int, default=20)
     ap.add_argument("--steps", type=int, default=1200)
     ap.add_argument("--warm", type=int, default=500, help="steps before timing (window: 459)")
+    ap.add_argument(
+        "--shed",
+        default="4",
+        help="shed levels also timed, comma-separated (no snapshots; '' for none)",
+    )
+    ap.add_argument(
+        "--chunk",
+        type=int,
+        default=0,
+        help="report the least µs per obs over chunks of this many obs (0: the whole run)",
+    )
     a = ap.parse_args()
+    global CHUNK
+    CHUNK = a.chunk
     corridor = make_corridor(a.sections, a.steps, seed=11)
     bare, core = per_obs(corridor, a.warm, a.steps, 0.0)
     snap, _ = per_obs(corridor, a.warm, a.steps, 60.0)
+    levels = [int(x) for x in a.shed.split(",") if x.strip()]
+    shed = {lv: per_obs(corridor, a.warm, a.steps, 0.0, lv)[0] for lv in levels}
     st = next(iter(core.sections.values()))
     c0 = time.process_time()
     for _ in range(10):
@@ -74,6 +107,11 @@ def main() -> int:
     print(f"{a.sections} sections, steps {a.warm}..{a.steps} (steady state, CPU time):")
     print(f"  per obs, no snapshots        : {bare:7.1f} us  -> {1e6 / bare:6.0f} sections/core")
     print(f"  per obs, snapshot_s = 60     : {snap:7.1f} us  -> {1e6 / snap:6.0f} sections/core")
+    for lv, us in shed.items():
+        print(
+            f"  per obs, shed level {lv}       : {us:7.1f} us  -> {1e6 / us:6.0f} sections/core, "
+            f"{us / bare:.2f} x level 0"
+        )
     print(
         f"  one snapshot                 : build {build:.2f} ms + encode {enc:.2f} ms, {len(b)} B"
     )

@@ -19,7 +19,7 @@ import functools
 import json
 import math
 import re
-from dataclasses import dataclass, field, fields
+from dataclasses import MISSING, dataclass, field, fields
 from typing import Any, ClassVar
 
 from hqm_twin.twin.errors import HqmError
@@ -566,6 +566,122 @@ def _layout(
     return tuple(n for n in names if n not in unknown), tuple(n for n in names if n in unknown)
 
 
+# The encoder of every message without to_dict's dict: for each (class, version, layout) a
+# writer compiled once (as dataclasses compiles __init__) that puts the keys' text and each
+# value's text together the way ``_ENCODER`` writes them: a str through json's own escaper
+# (ensure_ascii), a float through ``float.__repr__`` (finite: NaN/inf go to json, which
+# raises), an int through ``int.__repr__``, a tuple or list of those as a JSON list, and any
+# value of another type (None, bool, a dict, a numpy scalar, a subclass) through ``_ENCODER``
+# itself. The bytes are those of ``_ENCODER.encode(msg.to_dict())``, byte for byte
+# (tests/test_encode_fast.py); the twin's outputs skip the dataclass too (core._train).
+_ESC = json.encoder.encode_basestring_ascii  # the C escaper when built, as _ENCODER uses
+_WRITER_NS = {
+    "E": _ESC,
+    "J": _ENCODER.encode,
+    "IR": int.__repr__,
+    "FR": float.__repr__,
+    "NI": -math.inf,
+    "PI": math.inf,
+}
+
+
+def _floats(x: Any) -> str:
+    """A tuple of floats as ``_ENCODER`` writes it (anything else: through ``_ENCODER``)."""
+    if type(x) is tuple:
+        try:
+            s = ",".join(map(float.__repr__, x))
+        except TypeError:  # an entry that is not a float (None, an int ...)
+            return _ENCODER.encode(x)
+        if "n" not in s:  # the repr of a finite float has no n (nan, inf: json raises)
+            return "[" + s + "]"
+    return _ENCODER.encode(x)
+
+
+def _value_text(kind: str, x: str) -> str:
+    """The expression (in a compiled writer) of the JSON text of value ``x`` of field kind
+    ``kind``: a fast path for the exact types the kind expects, ``_ENCODER`` for the rest."""
+    if kind == "int":
+        return f"(IR({x}) if type({x}) is int else J({x}))"
+    if kind == "num":
+        return f"(FR({x}) if type({x}) is float and NI < {x} < PI else J({x}))"
+    if kind == "num?":
+        fast = f"FR({x}) if type({x}) is float and NI < {x} < PI"
+        return f"({fast} else 'null' if {x} is None else J({x}))"
+    if kind in ("str", "section"):
+        return f"(E({x}) if type({x}) is str else J({x}))"
+    if kind in ("nums", "nums?"):
+        return f"FL({x})"
+    if kind == "ints":
+        el = "(IR(e) if type(e) is int else J(e))"
+        return f"('[' + ','.join([{el} for e in {x}]) + ']' if type({x}) is tuple else J({x}))"
+    return f"J({x})"
+
+
+@functools.cache
+def _value_names(cls: type) -> tuple[str, ...]:
+    """The fields :func:`encode_values` takes, in order: the class's fields without ``v``."""
+    return tuple(n for n in _names(cls) if n != "v")
+
+
+@functools.cache
+def _flag_index(cls: type) -> tuple[int, int, int]:
+    """Positions in :func:`_value_names` of the fields that pick the layout (-1: none):
+    policy ``applied_s`` (bare when None) and ``method`` (no model when empty), obs
+    ``up_eta_bin_s`` (bare when None), params ``shed`` (no shed level when 0)."""
+    names = _value_names(cls)
+    if issubclass(cls, Policy):
+        return 0, names.index("applied_s"), names.index("method")
+    if issubclass(cls, Obs):
+        return 1, names.index("up_eta_bin_s"), -1
+    if issubclass(cls, Params):
+        return 2, -1, names.index("shed")
+    return -1, -1, -1
+
+
+@functools.cache
+def _enc_plan(cls: type, v: int, bare: bool, no_model: bool) -> tuple[Any, tuple[Any, ...]]:
+    """A writer of the payload from the values (a str), per :func:`_layout`, and (name,
+    position) of the fields left out (which must be empty)."""
+    emit, left_out = _layout(cls, v, bare, no_model)
+    pos = {n: i for i, n in enumerate(_value_names(cls))}
+    kind = cls.KIND  # type: ignore[attr-defined]
+    spec = {f.name: f.kind for f in _ALL_SPECS[kind]}
+    head = "{" + '"v":' + _ENCODER.encode(v) + ',"type":' + _ESC(kind)
+    parts = [repr(head)]
+    for n in emit:
+        parts.append(repr("," + _ESC(n) + ":"))
+        parts.append(_value_text(spec.get(n, ""), f"x{pos[n]}"))
+    parts.append("'}'")
+    names = "".join(f"x{i}, " for i in range(len(pos)))
+    src = f"def _write(x):\n    ({names}) = x\n    return ''.join(({', '.join(parts)},))\n"
+    ns = dict(_WRITER_NS, FL=_floats)
+    exec(src, ns)  # a writer built from our own field names and kinds only
+    return ns["_write"], tuple((n, pos[n]) for n in left_out)
+
+
+def encode_values(cls: type[Message], v: int, values: tuple[Any, ...]) -> bytes:
+    """The payload of ``cls(*values, v=v).encode()`` without building the message: ``values``
+    are the class's fields without ``v``, in field order (:func:`_value_names`). The same
+    bytes (the same key order, version rules, float text, escaping, ``null``) and the same
+    ValueError for a field the version does not have."""
+    if type(v) is not int:  # (a plan is cached per v, and True == 1): the reference path
+        return _ENCODER.encode(cls(*values, v=v).to_dict()).encode()
+    which, i_bare, i_model = _flag_index(cls)
+    if which == 0:
+        bare, no_model = values[i_bare] is None, not values[i_model]
+    elif which == 1:
+        bare, no_model = values[i_bare] is None, False
+    elif which == 2:
+        bare, no_model = False, not values[i_model]
+    else:
+        bare = no_model = False
+    write, left_out = _enc_plan(cls, v, bare, no_model)
+    for name, i in left_out:
+        if values[i]:
+            raise ValueError(f"{cls.KIND}.{name}: not in schema version {v}")
+    return write(values).encode()
+
+
 @dataclass(frozen=True)
 class Message:
     """Fields shared by every message."""
@@ -601,8 +717,11 @@ class Message:
         return d
 
     def encode(self) -> bytes:
-        """Compact, deterministic JSON (field order fixed, no NaN)."""
-        return _ENCODER.encode(self.to_dict()).encode()
+        """Compact, deterministic JSON (field order fixed, no NaN): exactly
+        ``json.dumps(self.to_dict())`` with the separators "," and ":" (see
+        :func:`encode_values`, which writes it without the dict)."""
+        d = self.__dict__
+        return encode_values(type(self), self.v, tuple(d[n] for n in _value_names(type(self))))
 
     def key(self, prefix: str = "hqm") -> str:
         """The key this message is published on: :func:`key_of` its section and kind."""
@@ -815,28 +934,20 @@ def from_dict(d: Any, expected: str | None = None) -> Message:
         raise MessageError("type", "missing field")
     if not isinstance(kind, str) or kind not in TYPES:  # a list/object is unhashable
         raise MessageError("type", f"unknown message type {kind!r}")
-    since = min((ver for ver, kinds in _NEW_TYPES.items() if kind in kinds), default=1)
+    since = _since(kind)
     if v < since:
         raise MessageError("v", f"unknown version {v} of {kind} (it is new in version {since})")
     if expected is not None and kind != expected:
         raise MessageError("type", f"expected message type {expected!r}, got {kind!r}", kind)
     known, checks = _plan(kind, v)
     optional = _OPTIONAL.get(kind, set())
-    for k in d:
-        if k not in known:
-            raise MessageError(k, "unknown field", kind)
-    kwargs: dict[str, Any] = {}
-    for f, ok in checks:
-        name = f.name
-        if name not in d:
-            if name in optional:
-                continue
-            raise MessageError(name, "missing field", kind)
-        x = d[name]
-        if ok is not None and ok(x):
-            kwargs[name] = tuple(x) if type(x) is list else x
-        else:
-            kwargs[name] = _validate_field(kind, f, x)
+    if not known.issuperset(d):
+        for k in d:  # the first unknown one, in the payload's order
+            if k not in known:
+                raise MessageError(k, "unknown field", kind)
+    kwargs = _taker(kind, v)(d)  # every field present and common: the compiled checks
+    if kwargs is None:  # else one by one, each raising its exact error
+        kwargs = _take_fields(kind, d, checks, optional)
     if kind == "obs":
         if kwargs["b"] % kwargs["l"] != 0:
             raise MessageError(
@@ -865,7 +976,117 @@ def from_dict(d: Any, expected: str | None = None) -> Message:
                 if name in ("forecast_lo", "forecast_hi") and not kwargs[name]:
                     continue  # a forecast without intervals
                 raise MessageError(name, f"expected {nh} entries, one per horizon", kind)
-    return TYPES[kind](**kwargs, v=v)
+    return _build(TYPES[kind], kwargs, v)
+
+
+def _take_fields(
+    kind: str, d: dict[str, Any], checks: tuple[tuple[_F, Any], ...], optional: set[str]
+) -> dict[str, Any]:
+    """The fields' values of a decoded object (lists as tuples), in spec order, each checked:
+    a missing one that is not optional, or the first invalid one, raises its MessageError."""
+    kwargs: dict[str, Any] = {}
+    for f, ok in checks:
+        name = f.name
+        if name not in d:
+            if name in optional:
+                continue
+            raise MessageError(name, "missing field", kind)
+        x = d[name]
+        if ok is not None and ok(x):
+            kwargs[name] = tuple(x) if type(x) is list else x
+        else:
+            kwargs[name] = _validate_field(kind, f, x)
+    return kwargs
+
+
+@functools.cache
+def _taker(kind: str, v: int) -> Any:
+    """:func:`_take_fields` compiled for ``kind`` at version ``v`` for the common case: the
+    same fast checks (:func:`_fast_check`) inlined for the scalar fields, the others' called;
+    it returns the same dict when every field present passes them (and no required one is
+    missing), else None, and the caller takes the fields one by one (the exact error)."""
+    _, checks = _plan(kind, v)
+    optional = _OPTIONAL.get(kind, set())
+    ns: dict[str, Any] = {"MISS": object(), "SEC": SECTION_RE.match, "NI": -math.inf}
+    ns["PI"] = math.inf
+    lines = ["def _take(d):", "    kw = {}"]
+    for i, (f, ok) in enumerate(checks):
+        k = f.kind
+        lo = -math.inf if f.minimum is None else f.minimum
+        xlo = -math.inf if f.exclusive_minimum is None else f.exclusive_minimum
+        ns[f"lo{i}"], ns[f"xlo{i}"] = lo, xlo
+        if k == "int":
+            ns[f"hi{i}"] = MAX_SAFE_INT if f.maximum is None else f.maximum
+            test = f"type(x) is int and lo{i} <= x <= hi{i} and x > xlo{i}"
+        elif k in ("num", "num?"):
+            ns[f"hi{i}"] = math.inf if f.maximum is None else f.maximum
+            test = (
+                f"(type(x) is float or type(x) is int) and lo{i} <= x <= hi{i} and x > xlo{i}"
+                " and NI < x < PI"
+            )
+            if k == "num?":
+                test = f"x is None or ({test})"
+        elif k in ("str", "section"):
+            ns[f"enum{i}"] = f.enum
+            test = f"type(x) is str and len(x) <= {f.max_len}"
+            if f.enum is not None:
+                test += f" and x in enum{i}"
+            if k == "section":
+                test += " and SEC(x) is not None"
+        elif k == "bool":
+            test = "type(x) is bool"
+        elif ok is not None:  # lists: the fast check itself
+            ns[f"ok{i}"] = ok
+            test = f"ok{i}(x)"
+        else:  # cols, tree, counts: only the full check
+            test = "False"
+        value = "tuple(x)" if k in ("nums", "nums?", "ints") else "x"
+        missing = "pass" if f.name in optional else "return None"
+        lines += [
+            f"    x = d.get({f.name!r}, MISS)",
+            "    if x is MISS:",
+            f"        {missing}",
+            f"    elif {test}:",
+            f"        kw[{f.name!r}] = {value}",
+            "    else:",
+            "        return None",
+        ]
+    lines.append("    return kw")
+    exec("\n".join(lines) + "\n", ns)  # checks built from our own field specs only
+    return ns["_take"]
+
+
+@functools.cache
+def _since(kind: str) -> int:
+    """The first schema version that has message type ``kind``."""
+    return min((ver for ver, kinds in _NEW_TYPES.items() if kind in kinds), default=1)
+
+
+@functools.cache
+def _defaults(cls: type) -> tuple[dict[str, Any], tuple[tuple[str, Any], ...]]:
+    """A message class's field defaults: the values, and (name, factory) of the others."""
+    fs = fields(cls)
+    values = {f.name: f.default for f in fs if f.default is not MISSING}
+    factories = tuple((f.name, f.default_factory) for f in fs if f.default_factory is not MISSING)
+    return values, factories
+
+
+def _build(cls: type[Message], kwargs: dict[str, Any], v: int) -> Message:
+    """``cls(**kwargs, v=v)`` for validated ``kwargs`` (every field without a default given),
+    without the frozen dataclass's ``__init__``, which sets each field through
+    ``object.__setattr__`` (several µs per obs on the twin's hot path): the instance's
+    ``__dict__`` is filled with what that ``__init__`` would set (the messages have no
+    ``__post_init__``), so it compares, hashes and encodes as one built by ``__init__``."""
+    o = object.__new__(cls)
+    values, factories = _defaults(cls)
+    d = o.__dict__
+    d.update(values)
+    for name, make in factories:
+        if name not in kwargs:
+            d[name] = make()
+    d.update(kwargs)
+    d["v"] = v
+    return o
 
 
 # NaN/Infinity literals become floats here so that the field checks reject them naming the
