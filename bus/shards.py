@@ -16,9 +16,14 @@ section and output kind, the last output t any twin published.
 - **Takeover** (the owner's token disappears): each survivor that now owns one of its sections
   restores the standby snapshot and re-handles the buffered obs after it. The outputs that the
   dead owner already published (t at or below the last one seen, same run) are computed but not
-  sent (``suppressed``); the rest go out late (``late``), not lost. A section with no snapshot
-  whose buffer holds its obs from seq 0 is simply re-run from the start; one without either is
-  started cold (``cold``: its outputs then differ from an uninterrupted run, and it is counted).
+  sent (``suppressed``); the rest go out late (``late``), not lost. The takeover waits
+  ``TAKEOVER_GRACE_S`` (0.5 s, wall clock) after the token went, buffering the section's obs:
+  zenoh can deliver the token's deletion ahead of the dead owner's last outputs, and one not yet
+  seen would go out twice (seen once in CI: a policy published by the dead owner and again by
+  its survivor). The grace moves outputs between ``suppressed`` and ``late``, never their bytes.
+  A section with no snapshot whose buffer holds its obs from seq 0 is simply re-run from the
+  start; one without either is started cold (``cold``: its outputs then differ from an
+  uninterrupted run, and it is counted).
 - **Handoff** (a twin joins and tops some sections): their old owner, in stream order, publishes
   each one's current snapshot on ``<prefix>-shard/handoff/<section>`` and stops serving it, then
   says so on ``<prefix>-shard/done/<name>`` (the members it saw and the sections it handed).
@@ -62,6 +67,11 @@ OUT_KINDS = ("pred", "params", "policy", "control", "state")
 # stand for the pred (a survivor that inferred it published that pred a second time)
 TRACKED = OUT_KINDS
 HANDOFF_WAIT_S = 5.0  # a handoff the old owner never sends: start from the standby after this
+# a takeover waits this long (wall clock) after the owner's token went: zenoh may deliver the
+# token's deletion ahead of the dead owner's last outputs (declarations overtake queued data),
+# and an output not yet seen would be published a second time. Only what is suppressed and what
+# goes out late depends on it, never an output's bytes.
+TAKEOVER_GRACE_S = 0.5
 
 
 def shard_prefix(prefix: str) -> str:
@@ -164,6 +174,7 @@ class ShardRouter:
         *,
         standby_obs: int = 4096,
         handoff_wait_s: float = HANDOFF_WAIT_S,
+        takeover_grace_s: float = TAKEOVER_GRACE_S,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.core = core
@@ -173,10 +184,12 @@ class ShardRouter:
         self.announce = announce
         self.standby_obs = standby_obs
         self.handoff_wait_s = handoff_wait_s
+        self.takeover_grace_s = takeover_grace_s
         self.clock = clock
         self.members: frozenset[str] = frozenset({me})
         self.standby: dict[str, Standby] = {}
         self.pending: dict[str, tuple[str, float]] = {}  # section -> (old owner, since)
+        self.grace: dict[str, float] = {}  # section -> since: a takeover waiting its grace
         self.last_out: dict[tuple[str, str], tuple[str, int]] = {}  # (section, kind) -> run, t
         self.counts: Counter[str] = Counter()
         self.done_from: dict[str, set[str]] = {}  # member -> sections it said it handed
@@ -213,13 +226,33 @@ class ShardRouter:
             prev = owner(old, section)
             if prev is not None and prev in new:  # it lives: it hands the section over
                 self.pending[section] = (prev, self.clock())
-            else:  # it died: take over from the standby
+            else:  # it died: take over from the standby (after the grace)
                 self.pending.pop(section, None)
-                self._activate(section, "takeover")
+                self._take_over(section)
         for section, (prev, _) in list(self.pending.items()):
             if not self.owns(section):  # it moved on again: keep the standby
                 del self.pending[section]
             elif prev not in new:  # the old owner died before handing over
+                del self.pending[section]
+                self._take_over(section)
+        for section in list(self.grace):
+            if not self.owns(section):  # it moved on again before the grace ran out
+                del self.grace[section]
+        self._expire_grace()
+
+    def _take_over(self, section: str) -> None:
+        """Take a dead owner's section over once its last outputs had time to arrive: until
+        ``takeover_grace_s`` has passed its obs are buffered in the standby (as for a handoff)."""
+        if self.takeover_grace_s <= 0:
+            self._activate(section, "takeover")
+        else:
+            self.grace.setdefault(section, self.clock())
+
+    def _expire_grace(self) -> None:
+        now = self.clock()
+        for section, since in list(self.grace.items()):
+            if now - since >= self.takeover_grace_s:
+                del self.grace[section]
                 self._activate(section, "takeover")
 
     def _hand_off(self, section: str) -> None:
@@ -234,7 +267,10 @@ class ShardRouter:
 
     def leave(self) -> None:
         """This twin stops: hand every section it serves over (to whoever owns it without
-        this twin; the snapshot goes to everyone, as standby)."""
+        this twin; the snapshot goes to everyone, as standby). A takeover still in its grace
+        is made first, so that what it buffered is answered before the section is handed on."""
+        for section in list(self.grace):
+            self._activate(section, "takeover")
         for section in list(self.core.sections):
             self._hand_off(section)
 
@@ -243,6 +279,7 @@ class ShardRouter:
         publish only what no twin published yet."""
         sb = self.standby.pop(section, None)
         self.pending.pop(section, None)
+        self.grace.pop(section, None)
         if sb is None:
             return
         if sb.state is not None:
@@ -290,9 +327,12 @@ class ShardRouter:
             self.sink(k, p)
 
     def tick(self) -> None:
-        """Called when idle and between samples: handoffs that never came."""
+        """Called when idle and between samples: handoffs that never came, takeovers whose
+        grace ran out."""
         if self.pending:
             self._expire_pending()
+        if self.grace:
+            self._expire_grace()
 
     def handle(self, key: str, payload: bytes) -> bool:
         """One sample (obs, a twin output, a handoff or a done). True for an obs (flow
@@ -316,6 +356,8 @@ class ShardRouter:
     def _obs(self, section: str, key: str, payload: bytes) -> None:
         if self.pending:
             self._expire_pending()
+        if self.grace:
+            self._expire_grace()
         mine = self.owns(section)
         if mine and section in self.core.sections:
             self._serve(key, payload)
@@ -329,7 +371,7 @@ class ShardRouter:
         if o.section != section:
             self.core.handle(key, payload)  # key_mismatch, counted
             return
-        if mine and section not in self.pending:
+        if mine and section not in self.pending and section not in self.grace:
             sb = self.standby.get(section)
             if sb is None and o.seq > 0:
                 # a run under way that this twin never saw: its owner before this twin
@@ -403,7 +445,7 @@ class ShardRouter:
             "me": self.me,
             "owned": len(owned),
             "owned_sections": owned[:200],
-            "pending": len(self.pending),
+            "pending": len(self.pending) + len(self.grace),  # handoffs awaited, takeovers in grace
             "standby": len(self.standby),
             "backlog": backlog,
             **{k: int(v) for k, v in sorted(self.counts.items())},

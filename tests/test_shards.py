@@ -165,7 +165,11 @@ def test_an_owner_killed_between_its_pred_and_its_policy_is_not_answered_twice()
     routers: dict[str, ShardRouter] = {}
     for me in ("a", "b"):
         routers[me] = ShardRouter(
-            TwinCore(cfg), me, lambda k, p, me=me: got[me].append((k, p)), lambda k, p: None
+            TwinCore(cfg),
+            me,
+            lambda k, p, me=me: got[me].append((k, p)),
+            lambda k, p: None,
+            takeover_grace_s=0.0,  # the bus played by hand, in order: nothing in flight
         )
         routers[me].set_members(["a", "b"])
     a_secs = [s.name for s in cor if owner(["a", "b"], s.name) == "a"]
@@ -201,3 +205,62 @@ def test_an_owner_killed_between_its_pred_and_its_policy_is_not_answered_twice()
     assert not twice, twice  # the pred of K a published is not published again
     late = {k.rsplit("/", 1)[1] for k, p in after if json.loads(p)["t"] == K}
     assert {"params", "policy"} <= late and "pred" not in late, late
+
+
+def _kill_in_flight(grace_s: float) -> tuple[list[tuple[str, bytes]], set[tuple[str, bytes]], int]:
+    """a publishes everything of step K, but b sees a's token go before a's params and
+    policy of K arrive (zenoh may deliver the deletion ahead of queued data). The clock is
+    b's own, stepped by hand. Returns what b published after a died, what a published, and
+    b's takeover count."""
+    K = 17
+    cor = make_corridor(6, 30, 5)
+    cfg = TwinConfig(snapshot_s=10.0)
+    now = [0.0]
+    got: dict[str, list[tuple[str, bytes]]] = {"a": [], "b": []}
+    routers = {
+        me: ShardRouter(
+            TwinCore(cfg),
+            me,
+            lambda k, p, me=me: got[me].append((k, p)),
+            lambda k, p: None,
+            takeover_grace_s=grace_s,
+            clock=lambda: now[0],
+        )
+        for me in ("a", "b")
+    }
+    for r in routers.values():
+        r.set_members(["a", "b"])
+    in_flight: list[tuple[str, bytes]] = []
+    for t in range(K + 1):
+        for s in cor:
+            key, payload = key_of(s.name, "obs"), s.obs(t, "kill-run").encode()
+            n = {me: len(got[me]) for me in got}
+            for r in routers.values():
+                r.handle(key, payload)
+            for me, other in (("a", "b"), ("b", "a")):
+                for k, p in got[me][n[me] :]:
+                    if me == "a" and t == K and not k.endswith("/pred"):
+                        in_flight.append((k, p))  # published, not yet at b
+                    else:
+                        routers[other].handle(k, p)
+    assert in_flight
+    mark = len(got["b"])
+    routers["b"].set_members(["b"])  # the deletion of a's token overtakes a's last outputs
+    for k, p in in_flight:
+        routers["b"].handle(k, p)
+    now[0] += 1.0
+    routers["b"].tick()
+    return got["b"][mark:], set(got["a"]), routers["b"].counts["takeover"]
+
+
+def test_a_takeover_waits_for_the_dead_owners_outputs_still_in_flight() -> None:
+    """With the grace (the default, 0.5 s) b takes a's sections over after a's last outputs
+    arrived: nothing is published twice, nothing lost. Without it, what was in flight is
+    published a second time (the duplicate CI once saw at a kill -9)."""
+    after, dead, takeovers = _kill_in_flight(0.5)
+    assert takeovers == 2
+    assert not [k for k, p in after if (k, p) in dead]
+    after0, dead0, takeovers0 = _kill_in_flight(0.0)
+    assert takeovers0 == 2
+    twice = [k for k, p in after0 if (k, p) in dead0]
+    assert twice and all(k.endswith(("/params", "/policy")) for k in twice), twice
