@@ -12,7 +12,9 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
 
 import zenoh
@@ -153,6 +155,52 @@ def test_three_twins_hand_over_and_take_over_byte_for_byte(tmp_path: Path) -> No
     assert all("hqm twin: shard" in outs[n] for n in twins), outs  # the survivors' summaries
 
 
+def _two_routers(
+    cfg: TwinConfig, grace_s: float, clock: Callable[[], float] = time.monotonic
+) -> tuple[dict[str, ShardRouter], dict[str, list[tuple[str, bytes]]]]:
+    """Two ShardRouters "a" and "b" in one process, each publishing into its own list."""
+    got: dict[str, list[tuple[str, bytes]]] = {"a": [], "b": []}
+    routers = {
+        me: ShardRouter(
+            TwinCore(cfg),
+            me,
+            lambda k, p, me=me: got[me].append((k, p)),
+            lambda k, p: None,
+            takeover_grace_s=grace_s,
+            clock=clock,
+        )
+        for me in ("a", "b")
+    }
+    for r in routers.values():
+        r.set_members(["a", "b"])
+    return routers, got
+
+
+def _play(
+    routers: dict[str, ShardRouter],
+    got: dict[str, list[tuple[str, bytes]]],
+    cor: list,
+    K: int,
+) -> list[tuple[str, bytes]]:
+    """Steps 0..K of the corridor into both routers, each one's outputs handed to the other
+    (the bus played by hand), except a's outputs of step K after its pred: those are held
+    back and returned (FAULT INJECTION: a dies there, or its last outputs are in flight)."""
+    held: list[tuple[str, bytes]] = []
+    for t in range(K + 1):
+        for s in cor:
+            key, payload = key_of(s.name, "obs"), s.obs(t, "kill-run").encode()
+            n = {me: len(got[me]) for me in got}
+            for r in routers.values():
+                r.handle(key, payload)
+            for me, other in (("a", "b"), ("b", "a")):
+                for k, p in got[me][n[me] :]:
+                    if me == "a" and t == K and not k.endswith("/pred"):
+                        held.append((k, p))
+                    else:
+                        routers[other].handle(k, p)
+    return held
+
+
 def test_an_owner_killed_between_its_pred_and_its_policy_is_not_answered_twice() -> None:
     """The takeover publishes what the dead owner did not, per kind: an owner killed after
     its pred of step K and before its policy of K has its params/policy of K published by the
@@ -161,31 +209,11 @@ def test_an_owner_killed_between_its_pred_and_its_policy_is_not_answered_twice()
     K = 17
     cor = make_corridor(6, 30, 5)
     cfg = TwinConfig(snapshot_s=10.0)
-    got: dict[str, list[tuple[str, bytes]]] = {"a": [], "b": []}
-    routers: dict[str, ShardRouter] = {}
-    for me in ("a", "b"):
-        routers[me] = ShardRouter(
-            TwinCore(cfg),
-            me,
-            lambda k, p, me=me: got[me].append((k, p)),
-            lambda k, p: None,
-            takeover_grace_s=0.0,  # the bus played by hand, in order: nothing in flight
-        )
-        routers[me].set_members(["a", "b"])
+    # the bus played by hand, in order: nothing in flight, so no grace
+    routers, got = _two_routers(cfg, 0.0)
     a_secs = [s.name for s in cor if owner(["a", "b"], s.name) == "a"]
     assert a_secs, "no section for a"
-    for t in range(K + 1):
-        for s in cor:
-            key, payload = key_of(s.name, "obs"), s.obs(t, "kill-run").encode()
-            n = {me: len(got[me]) for me in got}
-            for r in routers.values():
-                r.handle(key, payload)
-            for me, other in (("a", "b"), ("b", "a")):
-                out = got[me][n[me] :]
-                if me == "a" and t == K:  # killed right after its pred of step K
-                    out = [(k, p) for k, p in out if k.endswith("/pred")]
-                for k, p in out:
-                    routers[other].handle(k, p)
+    _play(routers, got, cor, K)  # a killed right after its pred of step K: the rest never sent
     dead = {
         (k, p) for k, p in got["a"] if not (json.loads(p)["t"] == K and not k.endswith("/pred"))
     }
@@ -214,35 +242,9 @@ def _kill_in_flight(grace_s: float) -> tuple[list[tuple[str, bytes]], set[tuple[
     b's takeover count."""
     K = 17
     cor = make_corridor(6, 30, 5)
-    cfg = TwinConfig(snapshot_s=10.0)
     now = [0.0]
-    got: dict[str, list[tuple[str, bytes]]] = {"a": [], "b": []}
-    routers = {
-        me: ShardRouter(
-            TwinCore(cfg),
-            me,
-            lambda k, p, me=me: got[me].append((k, p)),
-            lambda k, p: None,
-            takeover_grace_s=grace_s,
-            clock=lambda: now[0],
-        )
-        for me in ("a", "b")
-    }
-    for r in routers.values():
-        r.set_members(["a", "b"])
-    in_flight: list[tuple[str, bytes]] = []
-    for t in range(K + 1):
-        for s in cor:
-            key, payload = key_of(s.name, "obs"), s.obs(t, "kill-run").encode()
-            n = {me: len(got[me]) for me in got}
-            for r in routers.values():
-                r.handle(key, payload)
-            for me, other in (("a", "b"), ("b", "a")):
-                for k, p in got[me][n[me] :]:
-                    if me == "a" and t == K and not k.endswith("/pred"):
-                        in_flight.append((k, p))  # published, not yet at b
-                    else:
-                        routers[other].handle(k, p)
+    routers, got = _two_routers(TwinConfig(snapshot_s=10.0), grace_s, lambda: now[0])
+    in_flight = _play(routers, got, cor, K)  # published by a, not yet at b
     assert in_flight
     mark = len(got["b"])
     routers["b"].set_members(["b"])  # the deletion of a's token overtakes a's last outputs
