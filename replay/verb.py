@@ -606,6 +606,7 @@ def publish(
             key = remap_key(m.topic, rules)
             pub = pubs.get(key)
             if pub is None:
+                waited_from = time.perf_counter()
                 pub = session.declare_publisher(
                     key,
                     reliability=zenoh.Reliability.RELIABLE,
@@ -615,6 +616,9 @@ def publish(
                 matched = bus.wait_matching(pub, wait_subscribers_s)
                 if gate is not None and matched and len(pubs) == 1:
                     gate.wait_consumers(min(1.0, wait_subscribers_s))
+                # the wait for subscribers is not simulated time: the schedule starts after it
+                # (else the first samples go out in a burst, as many as the wait was long)
+                pass_start += time.perf_counter() - waited_from
             if rate is not None:
                 lag = (sim_rel - start_offset_s) / rate - (time.perf_counter() - pass_start)
                 if lag > 0:

@@ -47,6 +47,26 @@ def test_rate_is_simulated_seconds_per_second_and_prefix_keeps_apart() -> None:
         assert not live.got  # nothing on hqm/**: a live twin beside it sees nothing
 
 
+def test_the_wait_for_a_late_subscriber_does_not_burst_the_first_samples() -> None:
+    # the subscriber comes 1 s after the replay starts: the schedule starts when it matches, so
+    # the first simulated second (60 samples at rate 60) is not put out in one burst
+    listen, connect = loopback_pair()
+    with zenoh.open(bus.make_config(listen)) as s_sub, zenoh.open(bus.make_config(connect)) as s:
+        holder: list[Stamped] = []
+        timer = threading.Timer(1.0, lambda: holder.append(Stamped(s_sub, "hqm/*/obs")))
+        timer.start()
+        r = publish(s, GOLDEN, rate=60.0, topics=["hqm/*/obs"])
+        timer.join()
+        assert r["sent"] == 180
+        assert holder[0].wait(180)
+        obs = [t for _, t in holder[0].got]
+        assert len(obs) == 180
+        span = obs[-1] - obs[0]
+        assert 179 / 60 * 0.9 < span < 179 / 60 + 1.5, span
+        first_second = obs[59] - obs[0]
+        assert first_second > 59 / 60 * 0.8, first_second
+
+
 def test_loop_starts_again_until_stopped() -> None:
     listen, connect = loopback_pair()
     with zenoh.open(bus.make_config(listen)) as s_sub, zenoh.open(bus.make_config(connect)) as s:
