@@ -73,10 +73,13 @@ def write_synthetic(
     chunk_size: int = 1 << 20,
     speed_drop: bool = True,
     decision: bool = False,
+    model: bool = False,
 ) -> SynthRecording:
     """Write ``steps`` steps of obs, pred, params, policy per section (+ status, control and,
     with ``malformed``, a few bad payloads). ``finish=False`` leaves the file without footer,
-    like a recorder that was killed. ``keep`` returns the messages written."""
+    like a recorder that was killed. ``keep`` returns the messages written. ``decision``: the
+    policies carry the guarded decision (v3); ``model``: the model-based one (v5) and the obs the
+    roadside unit's view of the approach (v4 up_eta, 15 bins of 5 s; none on every 50th step)."""
     rng = np.random.default_rng(seed)
     out = SynthRecording(str(path))
     with open(path, "wb") as f:
@@ -138,6 +141,15 @@ def write_synthetic(
                     L_m=L_m,
                     headway_s=headway,
                     **common,
+                    **(
+                        {
+                            "up_eta_bin_s": 5.0,
+                            "up_eta_a": tuple(int(x) for x in rng.poisson(2.0, 15)),
+                            "up_eta_b": tuple(l_ * int(x) for x in rng.random(15) < 0.1),
+                        }
+                        if model and t % 50
+                        else {}
+                    ),
                 )
                 put(obs.key(), "obs", obs.encode(), ns + 100)
                 m_hat = max(0.0, m + float(rng.normal(0, 2.0)))
@@ -205,7 +217,17 @@ def write_synthetic(
                             "theta_change": 0.01,
                             "string_pass_s": 1.0,
                         }
-                        if decision
+                        if decision or model
+                        else {}
+                    ),
+                    **(
+                        {
+                            "method": "model",
+                            "model_best_s": float(rng.integers(0, 13)),
+                            "model_gain_s": float(rng.normal(0, 0.5)),
+                            "model_margin_s": 0.2,
+                        }
+                        if model
                         else {}
                     ),
                 )

@@ -160,6 +160,7 @@ def expected_series(rec: SynthRecording, prefix: str = "") -> dict[str, list[tup
     err_state: dict[str, list[tuple[float, float]]] = defaultdict(list)
     rejected: dict[str, int] = defaultdict(int)
     root0 = f"{prefix}/" if prefix else ""
+    obs_with_eta = any(t.endswith("/obs") and b"up_eta" in d for t, _, d in rec.messages)
     for topic, log_ns, data in rec.messages:
         section, kind = M.parse_key(topic)  # type: ignore[misc]
         try:
@@ -182,6 +183,14 @@ def expected_series(rec: SynthRecording, prefix: str = "") -> dict[str, list[tup
             put("n/observed", msg.n)
             put("theta/T_s/nominal", msg.L_m / (msg.v_free_kmh / 3.6))
             put("headway/applied", msg.headway_s)
+            if obs_with_eta:  # v4: the approach (a gap on an obs without it)
+                if msg.up_eta_bin_s is None:
+                    put("approach/within_60s", None)
+                    put("approach/all", None)
+                else:
+                    soon = int(60 // msg.up_eta_bin_s)
+                    put("approach/within_60s", sum(msg.up_eta_a[:soon] + msg.up_eta_b[:soon]))
+                    put("approach/all", sum(msg.up_eta_a) + sum(msg.up_eta_b))
         elif isinstance(msg, M.Pred):
             put("total/predicted", msg.m_hat + msg.n_hat)
             put("m/predicted", msg.m_hat)
@@ -210,6 +219,8 @@ def expected_series(rec: SynthRecording, prefix: str = "") -> dict[str, list[tup
             put("headway/delta_star", msg.delta_star_s)
             if msg.applied_s is not None:  # v3: the twin's decision beside Δ*
                 put("headway/decided", msg.applied_s)
+            if msg.model_best_s is not None:  # v5: the model's least-delay candidate
+                put("headway/model_best", msg.model_best_s)
         elif isinstance(msg, M.Control):
             put("headway/commanded", msg.headway_s)
         elif isinstance(msg, M.Status):
@@ -308,6 +319,27 @@ def test_v3_policy_logs_the_decided_headway_beside_delta_star(tmp_path):
     assert len(decided) == len(got["rows"]["/s1/headway/delta_star"]) == 120
     assert all(r[3] for r in decided)  # applied_s is never null: 0 when the twin keeps none
     assert "wrong_type" not in stats["rejected"]
+
+
+def test_v5_policy_and_the_approach_are_drawn(tmp_path):
+    rec = write_synthetic(tmp_path / "run.mcap", steps=120, seed=4, dt_s=2.0, model=True)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("CI", "1")
+        stats = mcap_to_rrd(rec.path, tmp_path / "run.rrd")
+    got = read_rrd(tmp_path / "run.rrd")
+    assert_rows_equal(got["rows"], expected_series(rec))
+    best = got["rows"]["/s1/headway/model_best"]
+    assert len(best) == 120 and all(r[3] for r in best)
+    soon, seen = got["rows"]["/s1/approach/within_60s"], got["rows"]["/s1/approach/all"]
+    assert len(soon) == len(seen) == 120
+    # an obs without the roadside unit's view (every 50th step) is a gap, not a zero
+    assert [r[0] for r in soon if r[3] == ()] == [0, 50, 100]
+    assert all(a[3][0] <= b[3][0] for a, b in zip(soon, seen, strict=True) if a[3])
+    assert any(a[3][0] < b[3][0] for a, b in zip(soon, seen, strict=True) if a[3])
+    assert "wrong_type" not in stats["rejected"]
+    q = blueprint_queries(tmp_path / "run.rrd")
+    view = "s1: approach, vehicles the roadside unit sees arriving [veh]"
+    assert q[view] == ["+ /s1/approach/**"]
 
 
 def test_default_blueprint_lays_out_every_section(converted):

@@ -37,8 +37,15 @@ per file when several recordings are shown together):
 ``headway/delta_star``              policy.delta_star_s [s] (null: no finite headway -> a gap)
 ``headway/decided``                 policy.applied_s [s]: the headway the twin decided
                                     (schema 3, guarded decision; logged only when present)
+``headway/model_best``              policy.model_best_s [s]: the candidate headway of least
+                                    predicted delay in the twin's model (schema 5, method
+                                    model; logged only when present)
 ``headway/applied``                 obs.headway_s [s]
 ``headway/commanded``               control.headway_s [s]
+``approach/within_60s``             obs.up_eta_a + up_eta_b over the bins that arrive within
+                                    60 s: vehicles the roadside unit sees reaching the section
+                                    in the next minute (schema 4; logged only when present)
+``approach/all``                    the same over every bin: all it sees on the approach [veh]
 ``load/shed``                       params.shed: the overload level the twin applied to each
                                     obs (schema 5; logged from a section's first shed obs on,
                                     0 for the full search)
@@ -86,6 +93,7 @@ THETA_LABEL = {
 }
 VIEWER_ENTITY = "_viewer"
 ROLLING_WINDOW_S = 300.0  # the running error: mean of the non-null errors of the last 300 s
+APPROACH_SOON_S = 60.0  # approach/within_60s: the roadside unit's bins arriving within this
 _STATUS_KINDS = frozenset({"status", "control", "announce"})
 
 TIMELINE_SIM = "sim_time"
@@ -107,8 +115,11 @@ _STYLE: dict[str, tuple[str, tuple[int, int, int], float]] = {
     "error/rolling": (f"running error ({ROLLING_WINDOW_S:g} s mean)", (200, 130, 0), 1.5),
     "headway/delta_star": ("Δ* model headway", _PREDICTED, 2.0),
     "headway/decided": ("twin's decided headway", (150, 60, 200), 1.5),
+    "headway/model_best": ("model's least-delay headway", (20, 130, 60), 1.0),
     "headway/applied": ("applied headway", _OBSERVED, 1.5),
     "headway/commanded": ("commanded headway", (60, 140, 60), 1.0),
+    "approach/within_60s": ("arriving within 60 s", _OBSERVED, 1.5),
+    "approach/all": ("on the approach (all it sees)", (120, 120, 120), 1.0),
     "load/shed": ("shed level applied (0 full search .. 4 persistence)", (200, 40, 40), 1.5),
     "load/lag_s": ("twin lag [s]", (20, 20, 160), 1.5),
     "load/backlog": ("twin backlog [samples]", (120, 120, 120), 1.0),
@@ -463,6 +474,21 @@ class RerunSink:
             send("n/observed", n_)
             send("theta/T_s/nominal", col("nominal_T_s"))
             send("headway/applied", col("headway_s"))
+            # v4: the roadside unit's view of the approach (absent on older or synthetic obs)
+            if any(getattr(m, "up_eta_bin_s", None) is not None for m in msgs):
+                soon: list[float | None] = []
+                seen: list[float | None] = []
+                for m in msgs:
+                    ua, ub = getattr(m, "up_eta_a", ()), getattr(m, "up_eta_b", ())
+                    if getattr(m, "up_eta_bin_s", None) is None:
+                        soon.append(None)
+                        seen.append(None)
+                        continue
+                    k60 = int(APPROACH_SOON_S // m.up_eta_bin_s)  # type: ignore[attr-defined]
+                    soon.append(float(sum(ua[:k60]) + sum(ub[:k60])))
+                    seen.append(float(sum(ua) + sum(ub)))
+                send("approach/within_60s", soon if None in soon else _f64(soon))
+                send("approach/all", seen if None in seen else _f64(seen))
         elif kind == "pred":
             mh, nh = col("m_hat"), col("n_hat")
             send("total/predicted", mh + nh)
@@ -505,6 +531,10 @@ class RerunSink:
             a: list[float | None] = [getattr(m, "applied_s", None) for m in msgs]
             if any(x is not None for x in a):
                 send("headway/decided", a if None in a else _f64(a))
+            # v5 (method model): the model's candidate of least predicted delay
+            mb: list[float | None] = [getattr(m, "model_best_s", None) for m in msgs]
+            if any(x is not None for x in mb):
+                send("headway/model_best", mb if None in mb else _f64(mb))
         elif kind == "control":
             send("headway/commanded", col("headway_s"))
         elif kind == "status":
@@ -644,6 +674,10 @@ def section_blueprint(
         [f"+ {p}/**" for p in _paths([*roots, *status_roots], "rejected")]
         + [f"+ /{section_root(p, VIEWER_ENTITY)}/**" for p in prefixes],
     )
+    approach = _plot(
+        f"{section}: approach, vehicles the roadside unit sees arriving [veh]",
+        [f"+ {p}/**" for p in _paths(roots, "approach")],
+    )
     load = _plot(
         f"{section}: overload (shed level applied; twin lag [s], backlog, level)",
         [f"+ {p}/**" for p in _paths([*roots, *status_roots], "load")],
@@ -651,7 +685,7 @@ def section_blueprint(
     return rrb.Vertical(
         total,
         rrb.Horizontal(*forecasts),
-        rrb.Horizontal(error, m, n, load, column_shares=[2, 1, 1, 1]),
+        rrb.Horizontal(error, m, n, approach, load, column_shares=[2, 1, 1, 1, 1]),
         rrb.Horizontal(*theta, headway, rejected, column_shares=[1, 1, 1, 1, 1.5, 1]),
         row_shares=[3, 2, 2, 2],
         name=section,
