@@ -23,7 +23,13 @@ the issue's target is ratio ≤ 0.80):
   the 900-s EWMA arrival rate × H — fitted on the scored pairs themselves (weights 1/y(t+H)):
   hindsight, so an upper bound on what a fixed linear blend of those reaches;
 * ``fit (+ future arrivals)``: the same plus the true arrivals over (t, t+H] (all, and CAVs):
-  how much of the change is the arrivals still to come.
+  how much of the change is the arrivals still to come;
+* ``level (known)``: c · Ȳ(t+H), Ȳ the centred 1800-s mean of m+n *at the target step* (the
+  drifting level, known) and c the best single scale on these pairs (the mean relative error is
+  least below the mean: a weighted median): hindsight twice over. Where the roadside unit's reach
+  and the queue's memory end well before t+H, y(t+H) is all but independent of what is known at
+  t beyond its level, and a forecast made at t can do little better than this (for independent
+  y(t), y(t+H) about the same level, |y − Ȳ| against |y(t) − y(t+H)| is about 1/√2).
 
 With ``--abs``, a second table on the same pairs, in vehicles: the mean |f − y(t+H)| of the
 forecast and of persistence and their ratio (not dominated by the few near-empty steps the
@@ -146,13 +152,22 @@ def bounds(d: dict[str, np.ndarray], H: int, k: int, warm: int) -> dict[str, flo
         "fit_past": fit(Xp),
         "fit_future": fit(np.column_stack([Xp, AH, BH])),
         "persistence_pairs": float(np.mean(np.abs(dy) / tgt)),
+        "level_known": level_known(y, t, H),
     }
+
+
+def level_known(y: np.ndarray, t: np.ndarray, H: int) -> float:
+    """``level (known)``: min over c of mean |c · Ȳ(t+H) − y(t+H)| / y(t+H) (see above)."""
+    tgt = y[t + H]
+    lvl = _cmean(y, 1800)[t + H]
+    return min(float(np.mean(np.abs(c * lvl - tgt) / tgt)) for c in np.arange(0.5, 1.2001, 0.01))
 
 
 def main(paths: list[str], warmup_s: float = WARMUP_S, abs_table: bool = False) -> None:
     head = (
         "| run | H | forecast | persistence | gain | recent mean | hindcast | coverage | width "
-        "| floor (entry) | floor (sojourn) | fit (past) | fit (+ future arrivals) |"
+        "| floor (entry) | floor (sojourn) | fit (past) | fit (+ future arrivals) "
+        "| level (known) |"
     )
     print(head)
     print("|" + "---|" * (head.count("|") - 1))
@@ -179,7 +194,7 @@ def main(paths: list[str], warmup_s: float = WARMUP_S, abs_table: bool = False) 
                 + (f"{100 * cov:.1f} % | {wid:.0f} veh" if cov is not None else "— | —")
                 + f" | {r(b['floor_entry'])} [{b['w_entry_s']:.0f} s] "
                 f"| {r(b['floor_sojourn'])} [{b['tau_s']:.0f} s] | {r(b['fit_past'])} "
-                f"| {r(b['fit_future'])} |",
+                f"| {r(b['fit_future'])} | {r(b['level_known'])} |",
                 flush=True,
             )
             rows.append(f"| {name} | {h} s | " + absolute(d, h, k, round(warmup_s)))
