@@ -24,6 +24,7 @@ same functions run as plain Python, much slower and with identical results.
 
 from __future__ import annotations
 
+import ctypes
 import functools
 import importlib.util
 import math
@@ -66,6 +67,7 @@ def _realize() -> None:
         if HAVE_NUMBA:
             import numba  # not one of our modules: a deferred third-party import
 
+            globals()["next_double"] = _next_double_intrinsic()
             for z in _LAZY:
                 z.f.__globals__[z.f.__name__] = numba.njit(**z.options)(z.f)
         else:  # pragma: no cover
@@ -79,6 +81,56 @@ def njit(*args: Any, **options: Any) -> Any:
     if args and callable(args[0]):
         return _Lazy(args[0], {})
     return lambda f: _Lazy(f, options)
+
+
+# --------------------------------------------------------------------------- the generator
+# A numpy Generator passed to a compiled function costs ~20 µs per call (numba types it in
+# Python and unboxes its bit generator through three ctypes casts, every call): more than the
+# whole of a held-θ search. The search takes instead what that unboxing yields, two integers
+# made once per generator (:func:`rng_handle`), and draws through the same function pointer
+# with the same state pointer, so the draws are the generator's own, in its order, and its
+# state moves exactly as ``rng.random`` would move it.
+_NEXT_DOUBLE = ctypes.CFUNCTYPE(ctypes.c_double, ctypes.c_void_p)
+
+
+def rng_handle(rng: np.random.Generator) -> tuple[int, int]:
+    """(address of the bit generator's ``next_double``, address of its state): what
+    :func:`next_double` reads. Valid while ``rng`` lives (the caller keeps it)."""
+    ct = rng.bit_generator.ctypes
+    fn = ctypes.cast(ct.next_double, ctypes.c_void_p).value
+    assert fn is not None
+    return int(fn), int(ct.state_address)
+
+
+def next_double(fn: int, state: int) -> float:
+    """One uniform in [0, 1) from the bit generator behind :func:`rng_handle` (as
+    ``Generator.random()``). Plain Python here; compiled code calls the pointer directly
+    (:func:`_next_double_intrinsic`, bound in this name when numba is realized)."""
+    return float(_NEXT_DOUBLE(fn)(state))
+
+
+def _next_double_intrinsic() -> Any:
+    """``next_double`` as a numba intrinsic: the call numba's own ``Generator.random`` makes
+    (numba/np/random/generator_core.py: the ``next_double`` pointer called with the state
+    address), from the two integers."""
+    from numba import types
+    from numba.core import cgutils
+    from numba.extending import intrinsic
+
+    ir = cgutils.ir  # numba's own IR builder (llvmlite.ir), as numba's intrinsics use it
+
+    @intrinsic
+    def next_double(typingctx, fn, state):  # type: ignore[no-untyped-def]
+        sig = types.float64(types.uintp, types.uintp)
+
+        def codegen(context, builder, sig, args):  # type: ignore[no-untyped-def]
+            f, st = args
+            fnty = ir.FunctionType(ir.DoubleType(), (context.get_value_type(types.uintp),))
+            return builder.call(builder.inttoptr(f, fnty.as_pointer()), (st,))
+
+        return sig, codegen
+
+    return next_double
 
 
 OBJ_NONE = -1
@@ -534,7 +586,7 @@ def cost_and_verified(
 
 @njit(cache=True, nogil=True)
 def search(
-    rng: np.random.Generator,
+    rng: tuple[int, int],
     theta: np.ndarray,
     conf: np.ndarray,
     steps: np.ndarray,
@@ -559,10 +611,11 @@ def search(
     (candidates K, max_iter, eps_rel, p_perturb, F scale dt_s/3600, l); ``out`` (K, 6) is
     scratch, ``best`` (6,) gets the cost and end state of θ*(t) (as :func:`batch_cost`'s
     rows); ``wpow`` the J₂ weights (:func:`batch_cost_w`); the verified forecasts of the
-    horizons ``Hs`` go to ``ver`` (:func:`cost_and_verified`, with θ*(t−1)'s cost). The draws are
-    ``rng.random((K, 9))`` per iteration from the section's own generator, in the order the
-    per-iteration Python loop made them, and every number goes through the same operations:
-    the outputs are the same bit for bit. Returns (moves, evaluations)."""
+    horizons ``Hs`` go to ``ver`` (:func:`cost_and_verified`, with θ*(t−1)'s cost). The draws
+    are ``rng.random((K, 9))`` per iteration from the section's own generator (``rng``: its
+    :func:`rng_handle`; the K × 9 uniforms in C order, as ``Generator.random`` fills them), in
+    the order the per-iteration Python loop made them, and every number goes through the same
+    operations: the outputs are the same bit for bit. Returns (moves, evaluations)."""
     K, max_iter = int(conf[0]), int(conf[1])
     eps_rel, p_perturb, fscale, l = conf[2], conf[3], conf[4], conf[5]
     T, rho, F, g = int(theta[0]), theta[1], theta[2], theta[3]
@@ -573,10 +626,14 @@ def search(
     rhos, Fs, gs = np.empty(K), np.empty(K), np.empty(K)
     Fk, pk = np.empty(K), np.empty(K)
     cur = np.empty(4)
+    u = np.empty((K, 9))
+    fn, st = rng
     for _ in range(max_iter):
         if best[0] <= 0.0:
             break
-        u = rng.random((K, 9))
+        for j in range(K):
+            for c in range(9):
+                u[j, c] = next_double(fn, st)
         cur[0], cur[1], cur[2], cur[3] = T, rho, F, g
         perturb(u, cur, steps, lo, hi, p_perturb, Ts, rhos, Fs, gs)
         for j in range(K):

@@ -320,6 +320,10 @@ class Trainer:
     ) -> None:
         self.cfg = config
         self.rng = rng
+        # the generator as the compiled search draws from it (_kernel.rng_handle), made again
+        # if ``rng`` is ever replaced
+        self._rng_of: np.random.Generator | None = None
+        self._rng_h = (0, 0)
         self.l = int(l)
         self.dt_s = float(dt_s)
         self.W = config.window_steps(dt_s)
@@ -384,6 +388,12 @@ class Trainer:
         self._hw_key: tuple[float, ...] | None = None  # headway_delays' Δs (a tuple) and buffers
         self._hw: tuple[np.ndarray, np.ndarray, tuple[float, ...]] = (_NO_TRAJ, _NO_TRAJ, ())
         self._best = np.empty(6)
+
+    def __getstate__(self) -> dict[str, Any]:
+        """A copy or a pickle makes its own handle on its own generator (not the original's)."""
+        d = self.__dict__.copy()
+        d["_rng_of"] = None
+        return d
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -485,8 +495,10 @@ class Trainer:
         th[0], th[1], th[2], th[3] = self.T, self.rho, self.F, self.gamma
         best = self._best
         conf = self._conf_shed[min(shed, 2)]
+        if self.rng is not self._rng_of:
+            self._rng_h, self._rng_of = _kernel.rng_handle(self.rng), self.rng
         moves, evals = _kernel.search(
-            self.rng, th, conf, self._steps, self._lo, self._hi, self._model,
+            self._rng_h, th, conf, self._steps, self._lo, self._hi, self._model,
             self._hist(), s0, t, self._state_before(s0), self._out, best, self._wpow,
             (c["T"], c["RHO"], c["F"], c["P"], c["D"], c["DP"], c["C"]), self._Hs, self.dt_s,
             self._ver,
