@@ -659,6 +659,59 @@ def search(
 
 
 @njit(cache=True, nogil=True)
+def step_search(
+    rng: tuple[int, int],
+    theta: np.ndarray,
+    conf: np.ndarray,
+    steps: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    model: Model,
+    ring: np.ndarray,
+    a: float,
+    platoons: int,
+    total: float,
+    s0: int,
+    t: int,
+    out: np.ndarray,
+    best: np.ndarray,
+    wpow: np.ndarray,
+    Hs: np.ndarray,
+    dt_s: float,
+    ver: np.ndarray,
+) -> tuple[int, int]:
+    """Trainer.update's step t in one call: the obs into the history ring, :func:`search`,
+    then θ*(t) and its end state into the ring. ``ring``: the trainer's rows (trainer.RING_COLS:
+    A, BP, TOT, T, RHO, F, P, D, DP, C, a, B), each a ring of the same length; the obs: ``a``
+    non-CAVs, ``platoons`` (b / l), ``total`` (m + n). Each value written is the one the
+    per-column Python writes made (the same sums, the same float64s)."""
+    R = ring.shape[1]
+    i, ip = t % R, (t - 1) % R
+    A, BP, TOT = ring[0], ring[1], ring[2]
+    prevA = A[ip] if t > 0 else 0.0
+    prevBP = BP[ip] if t > 0 else 0.0
+    ring[10, i] = a
+    ring[11, i] = platoons
+    A[i] = prevA + a
+    BP[i] = prevBP + platoons
+    TOT[i] = total
+    if s0 <= 0:
+        state = (0.0, 0.0, 0.0)
+    else:
+        j = (s0 - 1) % R
+        state = (ring[7, j], ring[8, j], ring[9, j])
+    vcols = (ring[3], ring[4], ring[5], ring[6], ring[7], ring[8], ring[9])
+    moves, evals = search(
+        rng, theta, conf, steps, lo, hi, model, (A, BP, TOT), s0, t, state, out, best, wpow,
+        vcols, Hs, dt_s, ver,
+    )  # fmt: skip
+    ring[7, i], ring[8, i], ring[9, i] = best[1], best[2], best[3]
+    ring[3, i] = float(int(theta[0]))
+    ring[4, i], ring[5, i], ring[6, i] = theta[1], theta[2], theta[3]
+    return moves, evals
+
+
+@njit(cache=True, nogil=True)
 def headway_delays(
     th: ThetaK,
     model: Model,

@@ -288,22 +288,31 @@ class HeadwayPrediction:
     rms_error_veh: float  # the model's RMS error of m̂ + n̂ over the window [veh]
 
 
+# the ring's columns, in the order of its rows (_kernel.step_search reads them by these rows)
+RING_COLS = ("A", "BP", "TOT", "T", "RHO", "F", "P", "D", "DP", "C", "a", "B")
+
+
 @dataclass
 class _Ring:
-    """Fixed-size history (grows only in exact mode, which keeps everything)."""
+    """Fixed-size history (grows only in exact mode, which keeps everything): one array of
+    ``RING_COLS`` rows, ``cols`` each row by name (a view: a write to either is a write to
+    both), so that the compiled step takes the whole ring as one argument."""
 
     size: int
     cols: dict[str, np.ndarray] = field(default_factory=dict)
+    rows: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
 
     def __post_init__(self) -> None:
-        for name in ("A", "BP", "TOT", "B", "D", "DP", "C", "T", "RHO", "F", "P", "a"):
-            self.cols[name] = np.zeros(self.size)
+        self._make(np.zeros((len(RING_COLS), self.size)))
+
+    def _make(self, rows: np.ndarray) -> None:
+        self.rows = rows
+        self.cols = {name: rows[k] for k, name in enumerate(RING_COLS)}
 
     def grow(self, n: int) -> None:
-        for k, v in self.cols.items():
-            nv = np.zeros(n)
-            nv[: self.size] = v
-            self.cols[k] = nv
+        rows = np.zeros((len(RING_COLS), n))
+        rows[:, : self.size] = self.rows
+        self._make(rows)
         self.size = n
 
 
@@ -478,49 +487,40 @@ class Trainer:
         t = self.t
         if cfg.mode == "exact" and t >= self.ring.size:
             self.ring.grow(self.ring.size * 2)
-        c = self.ring.cols
-        i, ip = self._i(t), self._i(t - 1)
-        prevA = c["A"][ip] if t > 0 else 0.0
-        prevBP = c["BP"][ip] if t > 0 else 0.0
-        c["a"][i] = a
-        c["B"][i] = b // self.l
-        c["A"][i] = prevA + a
-        c["BP"][i] = prevBP + b // self.l
-        c["TOT"][i] = m + n
         s0 = 0 if cfg.mode == "exact" else max(0, t - self.W + 1)
-
         if shed == 2 and not self._quiet(t):
             shed = 1
         th = self._theta_buf
         th[0], th[1], th[2], th[3] = self.T, self.rho, self.F, self.gamma
-        best = self._best
-        conf = self._conf_shed[min(shed, 2)]
         if self.rng is not self._rng_of:
             self._rng_h, self._rng_of = _kernel.rng_handle(self.rng), self.rng
-        moves, evals = _kernel.search(
-            self._rng_h, th, conf, self._steps, self._lo, self._hi, self._model,
-            self._hist(), s0, t, self._state_before(s0), self._out, best, self._wpow,
-            (c["T"], c["RHO"], c["F"], c["P"], c["D"], c["DP"], c["C"]), self._Hs, self.dt_s,
-            self._ver,
+        # the obs into the ring, the search, θ*(t) and its state into the ring: one call
+        moves, evals = _kernel.step_search(
+            self._rng_h, th, self._conf_shed[min(shed, 2)], self._steps, self._lo, self._hi,
+            self._model, self.ring.rows, float(a), b // self.l, float(m + n), s0, t, self._out,
+            self._best,
+            self._wpow, self._Hs, self.dt_s, self._ver,
         )  # fmt: skip
-        self.T, self.rho, self.F, self.gamma = int(th[0]), float(th[1]), float(th[2]), float(th[3])
-        cost, D, DP, cc, mh, nh = (float(x) for x in best)
-        c["D"][i], c["DP"][i], c["C"][i] = D, DP, cc
-        c["T"][i], c["RHO"][i], c["F"][i], c["P"][i] = self.T, self.rho, self.F, self.gamma
+        Tf, rho, F, gamma = th.tolist()
+        T = int(Tf)
+        self.T, self.rho, self.F, self.gamma = T, rho, F, gamma
+        cost, _, _, _, mh, nh = self._best.tolist()
+        fc = self._forecasts(a, b // self.l, m + n, up) if shed < 4 else self._persist(m + n)
         return StepResult(
-            theta=self.theta,
-            T_steps=self.T,
-            cost=cost,
-            m_hat=mh,
-            n_hat=nh,
-            iterations=moves,
-            evaluations=evals,
-            **(self._forecasts(a, b // self.l, m + n, up) if shed < 4 else self._persist(m + n)),
-            verified_total=tuple(
-                None if t < H else v for H, v in zip(self.H, self._ver.tolist(), strict=True)
-            ),  # computed by the search's call (_kernel.cost_and_verified)
-            b_veh_per_h=self._b_rate(),
-            shed=shed,
+            Theta(T * self.dt_s, rho, F, gamma),
+            T,
+            cost,
+            mh,
+            nh,
+            moves,
+            evals,
+            fc["forecast_total"],
+            fc["forecast_lo"],
+            fc["forecast_hi"],
+            # computed by the search's call (_kernel.cost_and_verified)
+            tuple([None if t < H else v for H, v in zip(self.H, self._ver.tolist(), strict=True)]),
+            self._b_rate(),
+            shed,
         )
 
     def _quiet(self, t: int) -> bool:
