@@ -498,6 +498,43 @@ def _step_all(
         res[h, 0], res[h, 1], res[h, 2] = pred, lo, hi
 
 
+@njit(cache=True, nogil=True)
+def _persist_all(
+    t: int,
+    y: float,
+    fallback_rel: float,
+    Hn: np.ndarray,
+    off: np.ndarray,
+    PREDf: np.ndarray,
+    LOf: np.ndarray,
+    HIf: np.ndarray,
+    VALIDf: np.ndarray,
+    res: np.ndarray,
+) -> None:
+    """:func:`persist`'s loop over the horizons in one call, on the packed rings of
+    :class:`_Packed` (horizon h: ``Hn[h]`` steps, rows off[h]:off[h+1]); res[h] = (y, lo, hi).
+    Python's ``max``/``min`` written out as they choose (the first argument unless the second
+    is strictly beyond it), so every value is persist's, bit for bit."""
+    for h in range(Hn.shape[0]):
+        H, a = Hn[h], off[h]
+        j, i = a + t % H, a + (t - 1) % H
+        if math.isfinite(HIf[i]):
+            x = y - (PREDf[i] - LOf[i])
+            lo = x if x > 0.0 else 0.0
+            hi = y + (HIf[i] - PREDf[i])
+            HIf[j] = hi
+        else:
+            lo, hi = y * (1 - fallback_rel), y * (1 + fallback_rel)
+            HIf[j] = np.inf
+        m = y if y < lo else lo
+        lo = m if m > 0.0 else 0.0
+        hi = y if y > hi else hi
+        PREDf[j], LOf[j] = y, lo
+        VALIDf[j, 0] = False
+        VALIDf[j, 1] = False
+        res[h, 0], res[h, 1], res[h, 2] = y, lo, hi
+
+
 def _no_pack() -> None:
     return None
 
@@ -527,6 +564,9 @@ class _Packed:
         self.ok = ok
         self.hs = tuple(hs)
         self.pars = np.array([_params(cfg, h.H) for h in hs])
+        self.Hn = np.array([h.H for h in hs], dtype=np.int64)  # (persist's ring steps)
+        # persist in one call (_persist_all) when each ring is as long as its horizon
+        self.persist_ok = all(h.H == H > 0 for h, H in zip(hs, Hs, strict=True))
         self.Ms = np.empty(len(hs))
         self.scs = np.empty((len(hs), 4))
         self.res = np.empty((len(hs), 3))
@@ -621,6 +661,12 @@ def persist(st: ForecastState, cfg: ForecastConfig, y: float) -> tuple[tuple[flo
     st.t += 1
     t = st.t
     y = max(0.0, float(y))
+    pk = _packed(st, cfg) if st.hs else None
+    if pk is not None and pk.ok and pk.persist_ok:
+        PREDf, LOf, HIf, VALIDf = pk.bufs[2:6]
+        _persist_all(t, y, cfg.fallback_rel, pk.Hn, pk.off, PREDf, LOf, HIf, VALIDf, pk.res)
+        r = pk.res
+        return (y,) * len(st.hs), tuple(r[:, 1].tolist()), tuple(r[:, 2].tolist())
     fc, lo_out, hi_out = [], [], []
     for hs in st.hs:
         j, i = t % hs.H, (t - 1) % hs.H  # i: the last one issued (full or persistence)

@@ -609,6 +609,8 @@ def _value_text(kind: str, x: str) -> str:
         return f"({fast} else 'null' if {x} is None else J({x}))"
     if kind in ("str", "section"):
         return f"(E({x}) if type({x}) is str else J({x}))"
+    if kind == "bool":  # (True and False are json's true and false; anything else: json's)
+        return f"('true' if {x} is True else 'false' if {x} is False else J({x}))"
     if kind in ("nums", "nums?"):
         return f"FL({x})"
     if kind == "ints":
