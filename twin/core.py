@@ -313,6 +313,7 @@ class TwinCore:
         self._next_sweep = 0
         self._horizons = tuple(self.cfg.trainer.horizons_s)  # pred.forecast_h_s
         self._keys: dict[str, tuple[str, str, str]] = {}  # section -> its output keys
+        self._phase: dict[str, float] = {}  # section -> its snapshot phase [s] (_period)
 
     # ------------------------------------------------------------------ bookkeeping
     def _log_once(self, reason: str, key: str, seq: Any, detail: str) -> None:
@@ -688,7 +689,13 @@ class TwinCore:
         p = self.cfg.snapshot_s
         if self.cfg.snapshot_phase == "boundary":
             return math.floor(t * dt_s / p)
-        off = p * (zlib.crc32(section.encode()) % PHASE_STEPS) / PHASE_STEPS
+        off = self._phase.get(section)
+        if off is None:  # (a section's phase, computed once)
+            off = self._phase[section] = (
+                p * (zlib.crc32(section.encode()) % PHASE_STEPS) / PHASE_STEPS
+            )
+            if len(self._phase) > 2 * self.cfg.max_sections:
+                self._phase.clear()
         return math.floor((t * dt_s - off) / p) + 1
 
     def write_states_as(self, v: int) -> None:

@@ -1103,8 +1103,13 @@ def decode(payload: bytes | bytearray | memoryview | str, expected: str | None =
             text = payload
         else:
             b = bytes(payload)
-            text = b.decode(json.detect_encoding(b), "surrogatepass")  # as json.loads does
-        d = _DECODER.decode(text)
+            # json.detect_encoding's answer for a payload that opens with "{" then a byte
+            # that is not 0 (every object we write), without asking it
+            enc = "utf-8" if b[:1] == b"{" and b[1:2] != b"\0" else json.detect_encoding(b)
+            text = b.decode(enc, "surrogatepass")  # as json.loads does
+        d, end = _DECODER.raw_decode(text) if text[:1] == "{" else (None, -1)
+        if end != len(text):  # leading or trailing space, extra data, not an object: json's way
+            d = _DECODER.decode(text)
     except (ValueError, UnicodeDecodeError, RecursionError) as e:  # deep nesting: RecursionError
         raise MessageError("<payload>", f"not JSON: {e}") from None
     return from_dict(d, expected)

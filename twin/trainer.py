@@ -397,6 +397,8 @@ class Trainer:
         self._hw_key: tuple[float, ...] | None = None  # headway_delays' Δs (a tuple) and buffers
         self._hw: tuple[np.ndarray, np.ndarray, tuple[float, ...]] = (_NO_TRAJ, _NO_TRAJ, ())
         self._best = np.empty(6)
+        self._band_of = math.nan  # the nominal_T_s whose band (lo, hi) T's bounds hold now
+        self._band = (self.T_min, self.T_max)
 
     def __getstate__(self) -> dict[str, Any]:
         """A copy or a pickle makes its own handle on its own generator (not the original's)."""
@@ -455,10 +457,14 @@ class Trainer:
             return
         if nominal_T_s <= 0.0:
             return
-        nom = nominal_T_s / self.dt_s
-        lo = min(max(self.T_min, math.ceil(band * nom)), self.T_max)
-        hi = max(min(self.T_max, math.floor(nom / band)), lo)
-        self._lo[0], self._hi[0] = lo, hi
+        if nominal_T_s == self._band_of:  # the section's L/v_free is mostly the same
+            lo, hi = self._band
+        else:
+            nom = nominal_T_s / self.dt_s
+            lo = min(max(self.T_min, math.ceil(band * nom)), self.T_max)
+            hi = max(min(self.T_max, math.floor(nom / band)), lo)
+            self._lo[0], self._hi[0] = lo, hi
+            self._band_of, self._band = nominal_T_s, (lo, hi)
         self.T = int(min(max(self.T, lo), hi))
 
     def update(
