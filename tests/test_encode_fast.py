@@ -29,7 +29,9 @@ from hqm_twin.twin.messages import (
     Status,
     _value_names,
     decode,
+    encode_head,
     encode_values,
+    encode_values_head,
     key_of,
 )
 from hypothesis import given, settings
@@ -123,6 +125,35 @@ def test_layouts_policy_and_params(values, applied, method, shed):
     for v in READ_VERSIONS:
         assert _fast(Policy, v, tuple(vals)) == _reference(Policy, v, tuple(vals))
         assert _fast(Params, v, pvals) == _reference(Params, v, pvals)
+
+
+def _fast_head(cls: type, v: int, values: tuple) -> bytes | type:
+    try:
+        return encode_values_head(cls, v, encode_head(values[:6]), values)
+    except (ValueError, TypeError) as e:
+        return type(e)
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    st.sampled_from((Pred, Params, Policy)).flatmap(lambda c: st.tuples(st.just(c), _values(c))),
+    st.sampled_from([None, 0.0, 1.5]),
+    st.sampled_from(["", "model"]),
+    st.sampled_from([0, 1, 4]),
+)
+def test_head_written_once_gives_the_same_bytes(case, applied, method, shed):
+    """The outputs' six opening fields written once (encode_head) and put into each output
+    (encode_values_head): encode_values' bytes or its error, at every version and layout."""
+    cls, values = case
+    vals = list(values)
+    names = _value_names(cls)
+    if cls is Policy:
+        vals[names.index("applied_s")] = applied
+        vals[names.index("method")] = method
+    if cls is Params:
+        vals[names.index("shed")] = shed
+    for v in READ_VERSIONS:
+        assert _fast_head(cls, v, tuple(vals)) == _fast(cls, v, tuple(vals)), (cls.KIND, v)
 
 
 def test_twin_outputs_are_the_dataclass_bytes():

@@ -679,12 +679,15 @@ def step_search(
     Hs: np.ndarray,
     dt_s: float,
     ver: np.ndarray,
-) -> tuple[int, int]:
+    n_b: int,
+) -> tuple[int, int, float]:
     """Trainer.update's step t in one call: the obs into the history ring, :func:`search`,
     then θ*(t) and its end state into the ring. ``ring``: the trainer's rows (trainer.RING_COLS:
     A, BP, TOT, T, RHO, F, P, D, DP, C, a, B), each a ring of the same length; the obs: ``a``
     non-CAVs, ``platoons`` (b / l), ``total`` (m + n). Each value written is the one the
-    per-column Python writes made (the same sums, the same float64s)."""
+    per-column Python writes made (the same sums, the same float64s). Returns (moves,
+    evaluations, the platoon rate of the last ``n_b`` steps [CAV/h]: Trainer._b_rate's
+    operations on the same numbers)."""
     R = ring.shape[1]
     i, ip = t % R, (t - 1) % R
     A, BP, TOT = ring[0], ring[1], ring[2]
@@ -708,7 +711,9 @@ def step_search(
     ring[7, i], ring[8, i], ring[9, i] = best[1], best[2], best[3]
     ring[3, i] = float(int(theta[0]))
     ring[4, i], ring[5, i], ring[6, i] = theta[1], theta[2], theta[3]
-    return moves, evals
+    n = min(t + 1, n_b)
+    got = BP[i] - (BP[(t - n) % R] if t - n >= 0 else 0.0)
+    return moves, evals, got * model[0] / (n * dt_s) * 3600.0
 
 
 @njit(cache=True, nogil=True)

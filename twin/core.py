@@ -87,7 +87,8 @@ from hqm_twin.twin.messages import (
     State,
     Status,
     decode,
-    encode_values,
+    encode_head,
+    encode_values_head,
     key_of,
     parse_key,
 )
@@ -543,10 +544,13 @@ class TwinCore:
         cost = _pos(r.cost)
         tcfg = self.cfg.trainer
         # the three outputs written straight from their values (messages.encode_values: the
-        # bytes of Pred(...).encode() etc., without the dataclasses), in their fields' order
-        pred = encode_values(
+        # bytes of Pred(...).encode() etc., without the dataclasses), in their fields' order;
+        # the six fields they open with written once (messages.encode_head)
+        head = encode_head((run_id, section, seq, t, dt_s, obs_seq))
+        pred = encode_values_head(
             Pred,
             v,
+            head,
             (
                 run_id,
                 section,
@@ -567,9 +571,10 @@ class TwinCore:
                 tuple([x if x > 0.0 else 0.0 for x in r.forecast_hi]),
             ),
         )
-        params = encode_values(
+        params = encode_values_head(
             Params,
             SHED_VERSION if r.shed else v,
+            head,
             (
                 run_id,
                 section,
@@ -633,9 +638,10 @@ class TwinCore:
             )
         else:
             extra = _NO_DECISION
-        policy = encode_values(
+        policy = encode_values_head(
             Policy,
             v,
+            head,
             (
                 run_id,
                 section,

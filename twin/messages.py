@@ -684,6 +684,87 @@ def encode_values(cls: type[Message], v: int, values: tuple[Any, ...]) -> bytes:
     return write(values).encode()
 
 
+# The twin's three outputs (pred, params, policy) open with the same six fields, written the
+# same way: their text is made once per obs (encode_head) and put into each of the three
+# (encode_values_head), instead of three times.
+OUTPUT_HEAD = ("run_id", "section", "seq", "t", "dt_s", "obs_seq")
+
+
+@functools.cache
+def _head_kinds() -> tuple[str, ...]:
+    spec = {f.name: f.kind for f in _ALL_SPECS["pred"]}
+    return tuple(spec[n] for n in OUTPUT_HEAD)
+
+
+@functools.cache
+def _head_writer() -> Any:
+    parts = []
+    for i, (n, kind) in enumerate(zip(OUTPUT_HEAD, _head_kinds(), strict=True)):
+        parts.append(repr("," + _ESC(n) + ":"))
+        parts.append(_value_text(kind, f"x{i}"))
+    names = "".join(f"x{i}, " for i in range(len(OUTPUT_HEAD)))
+    src = f"def _head(x):\n    ({names}) = x\n    return ''.join(({', '.join(parts)},))\n"
+    ns = dict(_WRITER_NS, FL=_floats)
+    exec(src, ns)  # a writer built from our own field names and kinds only
+    return ns["_head"]
+
+
+def encode_head(values: tuple[Any, ...]) -> str:
+    """The text of the outputs' first fields (``OUTPUT_HEAD``: run_id, section, seq, t, dt_s,
+    obs_seq) as every output's writer puts it, for :func:`encode_values_head`. Raises as
+    :func:`encode_values` would for a value of these fields json refuses."""
+    return _head_writer()(values)  # type: ignore[no-any-return]
+
+
+@functools.cache
+def _enc_plan_head(cls: type, v: int, bare: bool, no_model: bool) -> Any:
+    """:func:`_enc_plan`'s writer taking the head's text (the first six fields written) and
+    the values, or None for a layout that does not open with ``OUTPUT_HEAD`` of the same kinds."""
+    emit, _ = _layout(cls, v, bare, no_model)
+    pos = {n: i for i, n in enumerate(_value_names(cls))}
+    kind = cls.KIND  # type: ignore[attr-defined]
+    spec = {f.name: f.kind for f in _ALL_SPECS[kind]}
+    k = len(OUTPUT_HEAD)
+    if emit[:k] != OUTPUT_HEAD or tuple(spec[n] for n in emit[:k]) != _head_kinds():
+        return None
+    if any(pos[n] != i for i, n in enumerate(OUTPUT_HEAD)):
+        return None
+    head = "{" + '"v":' + _ENCODER.encode(v) + ',"type":' + _ESC(kind)
+    parts = [repr(head), "h"]
+    for n in emit[k:]:
+        parts.append(repr("," + _ESC(n) + ":"))
+        parts.append(_value_text(spec.get(n, ""), f"x{pos[n]}"))
+    parts.append("'}'")
+    names = "".join(f"x{i}, " for i in range(len(pos)))
+    src = f"def _write(h, x):\n    ({names}) = x\n    return ''.join(({', '.join(parts)},))\n"
+    ns = dict(_WRITER_NS, FL=_floats)
+    exec(src, ns)  # a writer built from our own field names and kinds only
+    return ns["_write"]
+
+
+def encode_values_head(cls: type[Message], v: int, head: str, values: tuple[Any, ...]) -> bytes:
+    """:func:`encode_values` (the same bytes, the same ValueError for a field the version does
+    not have) with the head's text made already: ``head`` = ``encode_head(values[:6])``."""
+    if type(v) is not int:
+        return encode_values(cls, v, values)
+    which, i_bare, i_model = _flag_index(cls)
+    if which == 0:
+        bare, no_model = values[i_bare] is None, not values[i_model]
+    elif which == 2:
+        bare, no_model = False, not values[i_model]
+    elif which == -1:
+        bare = no_model = False
+    else:  # an obs (no output of the twin's)
+        return encode_values(cls, v, values)
+    write = _enc_plan_head(cls, v, bare, no_model)
+    if write is None:
+        return encode_values(cls, v, values)
+    for name, i in _enc_plan(cls, v, bare, no_model)[1]:
+        if values[i]:
+            raise ValueError(f"{cls.KIND}.{name}: not in schema version {v}")
+    return write(head, values).encode()  # type: ignore[no-any-return]
+
+
 @dataclass(frozen=True)
 class Message:
     """Fields shared by every message."""

@@ -501,11 +501,10 @@ class Trainer:
         if self.rng is not self._rng_of:
             self._rng_h, self._rng_of = _kernel.rng_handle(self.rng), self.rng
         # the obs into the ring, the search, θ*(t) and its state into the ring: one call
-        moves, evals = _kernel.step_search(
+        moves, evals, b_rate = _kernel.step_search(
             self._rng_h, th, self._conf_shed[min(shed, 2)], self._steps, self._lo, self._hi,
             self._model, self.ring.rows, float(a), b // self.l, float(m + n), s0, t, self._out,
-            self._best,
-            self._wpow, self._Hs, self.dt_s, self._ver,
+            self._best, self._wpow, self._Hs, self.dt_s, self._ver, self.n_b,
         )  # fmt: skip
         Tf, rho, F, gamma = th.tolist()
         T = int(Tf)
@@ -524,8 +523,12 @@ class Trainer:
             fc["forecast_lo"],
             fc["forecast_hi"],
             # computed by the search's call (_kernel.cost_and_verified)
-            tuple([None if t < H else v for H, v in zip(self.H, self._ver.tolist(), strict=True)]),
-            self._b_rate(),
+            tuple(self._ver.tolist())
+            if t >= self.H_max
+            else tuple(
+                [None if t < H else v for H, v in zip(self.H, self._ver.tolist(), strict=True)]
+            ),
+            b_rate,  # (_b_rate's, in the same call)
             shed,
         )
 
