@@ -309,6 +309,15 @@ class _Ring:
         self.rows = rows
         self.cols = {name: rows[k] for k, name in enumerate(RING_COLS)}
 
+    def __getstate__(self) -> dict[str, Any]:
+        return {"size": self.size, "rows": self.rows}
+
+    def __setstate__(self, d: dict[str, Any]) -> None:
+        """A copy or a pickle: its columns views of its own rows again (a copied view would
+        be an array of its own, which the compiled step never writes)."""
+        self.size = d["size"]
+        self._make(d["rows"])
+
     def grow(self, n: int) -> None:
         rows = np.zeros((len(RING_COLS), n))
         rows[:, : self.size] = self.rows
