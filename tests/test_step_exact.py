@@ -104,7 +104,7 @@ def test_outputs_do_not_depend_on_a_stale_generator_handle() -> None:
         live, fresh = TwinCore(TwinConfig(snapshot_s=60.0)), TwinCore(TwinConfig(snapshot_s=60.0))
         for i, (k, p) in enumerate(msgs):
             t = json.loads(p)["t"]
-            shed = 0 if t < 100 else (i * 7 + t) % 5
+            shed = 0 if t < 100 else (i * 2654435761 >> 7) % 5  # a level per obs, all five
             for st in fresh.sections.values():
                 st.trainer._rng_of = None  # a handle made again before each step
             assert live.handle(k, p, shed) == fresh.handle(k, p, shed), (name, i)
