@@ -24,6 +24,7 @@ same functions run as plain Python, much slower and with identical results.
 
 from __future__ import annotations
 
+import ctypes
 import functools
 import importlib.util
 import math
@@ -66,6 +67,7 @@ def _realize() -> None:
         if HAVE_NUMBA:
             import numba  # not one of our modules: a deferred third-party import
 
+            globals()["next_double"] = _next_double_intrinsic()
             for z in _LAZY:
                 z.f.__globals__[z.f.__name__] = numba.njit(**z.options)(z.f)
         else:  # pragma: no cover
@@ -79,6 +81,56 @@ def njit(*args: Any, **options: Any) -> Any:
     if args and callable(args[0]):
         return _Lazy(args[0], {})
     return lambda f: _Lazy(f, options)
+
+
+# --------------------------------------------------------------------------- the generator
+# A numpy Generator passed to a compiled function costs ~20 µs per call (numba types it in
+# Python and unboxes its bit generator through three ctypes casts, every call): more than the
+# whole of a held-θ search. The search takes instead what that unboxing yields, two integers
+# made once per generator (:func:`rng_handle`), and draws through the same function pointer
+# with the same state pointer, so the draws are the generator's own, in its order, and its
+# state moves exactly as ``rng.random`` would move it.
+_NEXT_DOUBLE = ctypes.CFUNCTYPE(ctypes.c_double, ctypes.c_void_p)
+
+
+def rng_handle(rng: np.random.Generator) -> tuple[int, int]:
+    """(address of the bit generator's ``next_double``, address of its state): what
+    :func:`next_double` reads. Valid while ``rng`` lives (the caller keeps it)."""
+    ct = rng.bit_generator.ctypes
+    fn = ctypes.cast(ct.next_double, ctypes.c_void_p).value
+    assert fn is not None
+    return int(fn), int(ct.state_address)
+
+
+def next_double(fn: int, state: int) -> float:
+    """One uniform in [0, 1) from the bit generator behind :func:`rng_handle` (as
+    ``Generator.random()``). Plain Python here; compiled code calls the pointer directly
+    (:func:`_next_double_intrinsic`, bound in this name when numba is realized)."""
+    return float(_NEXT_DOUBLE(fn)(state))
+
+
+def _next_double_intrinsic() -> Any:
+    """``next_double`` as a numba intrinsic: the call numba's own ``Generator.random`` makes
+    (numba/np/random/generator_core.py: the ``next_double`` pointer called with the state
+    address), from the two integers."""
+    from numba import types
+    from numba.core import cgutils
+    from numba.extending import intrinsic
+
+    ir = cgutils.ir  # numba's own IR builder (llvmlite.ir), as numba's intrinsics use it
+
+    @intrinsic
+    def next_double(typingctx, fn, state):  # type: ignore[no-untyped-def]
+        sig = types.float64(types.uintp, types.uintp)
+
+        def codegen(context, builder, sig, args):  # type: ignore[no-untyped-def]
+            f, st = args
+            fnty = ir.FunctionType(ir.DoubleType(), (context.get_value_type(types.uintp),))
+            return builder.call(builder.inttoptr(f, fnty.as_pointer()), (st,))
+
+        return sig, codegen
+
+    return next_double
 
 
 OBJ_NONE = -1
@@ -534,7 +586,7 @@ def cost_and_verified(
 
 @njit(cache=True, nogil=True)
 def search(
-    rng: np.random.Generator,
+    rng: tuple[int, int],
     theta: np.ndarray,
     conf: np.ndarray,
     steps: np.ndarray,
@@ -559,10 +611,11 @@ def search(
     (candidates K, max_iter, eps_rel, p_perturb, F scale dt_s/3600, l); ``out`` (K, 6) is
     scratch, ``best`` (6,) gets the cost and end state of θ*(t) (as :func:`batch_cost`'s
     rows); ``wpow`` the J₂ weights (:func:`batch_cost_w`); the verified forecasts of the
-    horizons ``Hs`` go to ``ver`` (:func:`cost_and_verified`, with θ*(t−1)'s cost). The draws are
-    ``rng.random((K, 9))`` per iteration from the section's own generator, in the order the
-    per-iteration Python loop made them, and every number goes through the same operations:
-    the outputs are the same bit for bit. Returns (moves, evaluations)."""
+    horizons ``Hs`` go to ``ver`` (:func:`cost_and_verified`, with θ*(t−1)'s cost). The draws
+    are ``rng.random((K, 9))`` per iteration from the section's own generator (``rng``: its
+    :func:`rng_handle`; the K × 9 uniforms in C order, as ``Generator.random`` fills them), in
+    the order the per-iteration Python loop made them, and every number goes through the same
+    operations: the outputs are the same bit for bit. Returns (moves, evaluations)."""
     K, max_iter = int(conf[0]), int(conf[1])
     eps_rel, p_perturb, fscale, l = conf[2], conf[3], conf[4], conf[5]
     T, rho, F, g = int(theta[0]), theta[1], theta[2], theta[3]
@@ -573,10 +626,14 @@ def search(
     rhos, Fs, gs = np.empty(K), np.empty(K), np.empty(K)
     Fk, pk = np.empty(K), np.empty(K)
     cur = np.empty(4)
+    u = np.empty((K, 9))
+    fn, st = rng
     for _ in range(max_iter):
         if best[0] <= 0.0:
             break
-        u = rng.random((K, 9))
+        for j in range(K):
+            for c in range(9):
+                u[j, c] = next_double(fn, st)
         cur[0], cur[1], cur[2], cur[3] = T, rho, F, g
         perturb(u, cur, steps, lo, hi, p_perturb, Ts, rhos, Fs, gs)
         for j in range(K):
@@ -599,6 +656,64 @@ def search(
             break
     theta[0], theta[1], theta[2], theta[3] = T, rho, F, g
     return moves, evals
+
+
+@njit(cache=True, nogil=True)
+def step_search(
+    rng: tuple[int, int],
+    theta: np.ndarray,
+    conf: np.ndarray,
+    steps: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    model: Model,
+    ring: np.ndarray,
+    a: float,
+    platoons: int,
+    total: float,
+    s0: int,
+    t: int,
+    out: np.ndarray,
+    best: np.ndarray,
+    wpow: np.ndarray,
+    Hs: np.ndarray,
+    dt_s: float,
+    ver: np.ndarray,
+    n_b: int,
+) -> tuple[int, int, float]:
+    """Trainer.update's step t in one call: the obs into the history ring, :func:`search`,
+    then θ*(t) and its end state into the ring. ``ring``: the trainer's rows (trainer.RING_COLS:
+    A, BP, TOT, T, RHO, F, P, D, DP, C, a, B), each a ring of the same length; the obs: ``a``
+    non-CAVs, ``platoons`` (b / l), ``total`` (m + n). Each value written is the one the
+    per-column Python writes made (the same sums, the same float64s). Returns (moves,
+    evaluations, the platoon rate of the last ``n_b`` steps [CAV/h]: Trainer._b_rate's
+    operations on the same numbers)."""
+    R = ring.shape[1]
+    i, ip = t % R, (t - 1) % R
+    A, BP, TOT = ring[0], ring[1], ring[2]
+    prevA = A[ip] if t > 0 else 0.0
+    prevBP = BP[ip] if t > 0 else 0.0
+    ring[10, i] = a
+    ring[11, i] = platoons
+    A[i] = prevA + a
+    BP[i] = prevBP + platoons
+    TOT[i] = total
+    if s0 <= 0:
+        state = (0.0, 0.0, 0.0)
+    else:
+        j = (s0 - 1) % R
+        state = (ring[7, j], ring[8, j], ring[9, j])
+    vcols = (ring[3], ring[4], ring[5], ring[6], ring[7], ring[8], ring[9])
+    moves, evals = search(
+        rng, theta, conf, steps, lo, hi, model, (A, BP, TOT), s0, t, state, out, best, wpow,
+        vcols, Hs, dt_s, ver,
+    )  # fmt: skip
+    ring[7, i], ring[8, i], ring[9, i] = best[1], best[2], best[3]
+    ring[3, i] = float(int(theta[0]))
+    ring[4, i], ring[5, i], ring[6, i] = theta[1], theta[2], theta[3]
+    n = min(t + 1, n_b)
+    got = BP[i] - (BP[(t - n) % R] if t - n >= 0 else 0.0)
+    return moves, evals, got * model[0] / (n * dt_s) * 3600.0
 
 
 @njit(cache=True, nogil=True)

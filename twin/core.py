@@ -87,7 +87,8 @@ from hqm_twin.twin.messages import (
     State,
     Status,
     decode,
-    encode_values,
+    encode_head,
+    encode_values_head,
     key_of,
     parse_key,
 )
@@ -313,6 +314,7 @@ class TwinCore:
         self._next_sweep = 0
         self._horizons = tuple(self.cfg.trainer.horizons_s)  # pred.forecast_h_s
         self._keys: dict[str, tuple[str, str, str]] = {}  # section -> its output keys
+        self._phase: dict[str, float] = {}  # section -> its snapshot phase [s] (_period)
 
     # ------------------------------------------------------------------ bookkeeping
     def _log_once(self, reason: str, key: str, seq: Any, detail: str) -> None:
@@ -542,10 +544,13 @@ class TwinCore:
         cost = _pos(r.cost)
         tcfg = self.cfg.trainer
         # the three outputs written straight from their values (messages.encode_values: the
-        # bytes of Pred(...).encode() etc., without the dataclasses), in their fields' order
-        pred = encode_values(
+        # bytes of Pred(...).encode() etc., without the dataclasses), in their fields' order;
+        # the six fields they open with written once (messages.encode_head)
+        head = encode_head((run_id, section, seq, t, dt_s, obs_seq))
+        pred = encode_values_head(
             Pred,
             v,
+            head,
             (
                 run_id,
                 section,
@@ -566,9 +571,10 @@ class TwinCore:
                 tuple([x if x > 0.0 else 0.0 for x in r.forecast_hi]),
             ),
         )
-        params = encode_values(
+        params = encode_values_head(
             Params,
             SHED_VERSION if r.shed else v,
+            head,
             (
                 run_id,
                 section,
@@ -632,9 +638,10 @@ class TwinCore:
             )
         else:
             extra = _NO_DECISION
-        policy = encode_values(
+        policy = encode_values_head(
             Policy,
             v,
+            head,
             (
                 run_id,
                 section,
@@ -688,7 +695,13 @@ class TwinCore:
         p = self.cfg.snapshot_s
         if self.cfg.snapshot_phase == "boundary":
             return math.floor(t * dt_s / p)
-        off = p * (zlib.crc32(section.encode()) % PHASE_STEPS) / PHASE_STEPS
+        off = self._phase.get(section)
+        if off is None:  # (a section's phase, computed once)
+            off = self._phase[section] = (
+                p * (zlib.crc32(section.encode()) % PHASE_STEPS) / PHASE_STEPS
+            )
+            if len(self._phase) > 2 * self.cfg.max_sections:
+                self._phase.clear()
         return math.floor((t * dt_s - off) / p) + 1
 
     def write_states_as(self, v: int) -> None:

@@ -288,22 +288,40 @@ class HeadwayPrediction:
     rms_error_veh: float  # the model's RMS error of m̂ + n̂ over the window [veh]
 
 
+# the ring's columns, in the order of its rows (_kernel.step_search reads them by these rows)
+RING_COLS = ("A", "BP", "TOT", "T", "RHO", "F", "P", "D", "DP", "C", "a", "B")
+
+
 @dataclass
 class _Ring:
-    """Fixed-size history (grows only in exact mode, which keeps everything)."""
+    """Fixed-size history (grows only in exact mode, which keeps everything): one array of
+    ``RING_COLS`` rows, ``cols`` each row by name (a view: a write to either is a write to
+    both), so that the compiled step takes the whole ring as one argument."""
 
     size: int
     cols: dict[str, np.ndarray] = field(default_factory=dict)
+    rows: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
 
     def __post_init__(self) -> None:
-        for name in ("A", "BP", "TOT", "B", "D", "DP", "C", "T", "RHO", "F", "P", "a"):
-            self.cols[name] = np.zeros(self.size)
+        self._make(np.zeros((len(RING_COLS), self.size)))
+
+    def _make(self, rows: np.ndarray) -> None:
+        self.rows = rows
+        self.cols = {name: rows[k] for k, name in enumerate(RING_COLS)}
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"size": self.size, "rows": self.rows}
+
+    def __setstate__(self, d: dict[str, Any]) -> None:
+        """A copy or a pickle: its columns views of its own rows again (a copied view would
+        be an array of its own, which the compiled step never writes)."""
+        self.size = d["size"]
+        self._make(d["rows"])
 
     def grow(self, n: int) -> None:
-        for k, v in self.cols.items():
-            nv = np.zeros(n)
-            nv[: self.size] = v
-            self.cols[k] = nv
+        rows = np.zeros((len(RING_COLS), n))
+        rows[:, : self.size] = self.rows
+        self._make(rows)
         self.size = n
 
 
@@ -320,6 +338,10 @@ class Trainer:
     ) -> None:
         self.cfg = config
         self.rng = rng
+        # the generator as the compiled search draws from it (_kernel.rng_handle), made again
+        # if ``rng`` is ever replaced
+        self._rng_of: np.random.Generator | None = None
+        self._rng_h = (0, 0)
         self.l = int(l)
         self.dt_s = float(dt_s)
         self.W = config.window_steps(dt_s)
@@ -384,6 +406,14 @@ class Trainer:
         self._hw_key: tuple[float, ...] | None = None  # headway_delays' Δs (a tuple) and buffers
         self._hw: tuple[np.ndarray, np.ndarray, tuple[float, ...]] = (_NO_TRAJ, _NO_TRAJ, ())
         self._best = np.empty(6)
+        self._band_of = math.nan  # the nominal_T_s whose band (lo, hi) T's bounds hold now
+        self._band = (self.T_min, self.T_max)
+
+    def __getstate__(self) -> dict[str, Any]:
+        """A copy or a pickle makes its own handle on its own generator (not the original's)."""
+        d = self.__dict__.copy()
+        d["_rng_of"] = None
+        return d
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -436,10 +466,14 @@ class Trainer:
             return
         if nominal_T_s <= 0.0:
             return
-        nom = nominal_T_s / self.dt_s
-        lo = min(max(self.T_min, math.ceil(band * nom)), self.T_max)
-        hi = max(min(self.T_max, math.floor(nom / band)), lo)
-        self._lo[0], self._hi[0] = lo, hi
+        if nominal_T_s == self._band_of:  # the section's L/v_free is mostly the same
+            lo, hi = self._band
+        else:
+            nom = nominal_T_s / self.dt_s
+            lo = min(max(self.T_min, math.ceil(band * nom)), self.T_max)
+            hi = max(min(self.T_max, math.floor(nom / band)), lo)
+            self._lo[0], self._hi[0] = lo, hi
+            self._band_of, self._band = nominal_T_s, (lo, hi)
         self.T = int(min(max(self.T, lo), hi))
 
     def update(
@@ -468,47 +502,43 @@ class Trainer:
         t = self.t
         if cfg.mode == "exact" and t >= self.ring.size:
             self.ring.grow(self.ring.size * 2)
-        c = self.ring.cols
-        i, ip = self._i(t), self._i(t - 1)
-        prevA = c["A"][ip] if t > 0 else 0.0
-        prevBP = c["BP"][ip] if t > 0 else 0.0
-        c["a"][i] = a
-        c["B"][i] = b // self.l
-        c["A"][i] = prevA + a
-        c["BP"][i] = prevBP + b // self.l
-        c["TOT"][i] = m + n
         s0 = 0 if cfg.mode == "exact" else max(0, t - self.W + 1)
-
         if shed == 2 and not self._quiet(t):
             shed = 1
         th = self._theta_buf
         th[0], th[1], th[2], th[3] = self.T, self.rho, self.F, self.gamma
-        best = self._best
-        conf = self._conf_shed[min(shed, 2)]
-        moves, evals = _kernel.search(
-            self.rng, th, conf, self._steps, self._lo, self._hi, self._model,
-            self._hist(), s0, t, self._state_before(s0), self._out, best, self._wpow,
-            (c["T"], c["RHO"], c["F"], c["P"], c["D"], c["DP"], c["C"]), self._Hs, self.dt_s,
-            self._ver,
+        if self.rng is not self._rng_of:
+            self._rng_h, self._rng_of = _kernel.rng_handle(self.rng), self.rng
+        # the obs into the ring, the search, θ*(t) and its state into the ring: one call
+        moves, evals, b_rate = _kernel.step_search(
+            self._rng_h, th, self._conf_shed[min(shed, 2)], self._steps, self._lo, self._hi,
+            self._model, self.ring.rows, float(a), b // self.l, float(m + n), s0, t, self._out,
+            self._best, self._wpow, self._Hs, self.dt_s, self._ver, self.n_b,
         )  # fmt: skip
-        self.T, self.rho, self.F, self.gamma = int(th[0]), float(th[1]), float(th[2]), float(th[3])
-        cost, D, DP, cc, mh, nh = (float(x) for x in best)
-        c["D"][i], c["DP"][i], c["C"][i] = D, DP, cc
-        c["T"][i], c["RHO"][i], c["F"][i], c["P"][i] = self.T, self.rho, self.F, self.gamma
+        Tf, rho, F, gamma = th.tolist()
+        T = int(Tf)
+        self.T, self.rho, self.F, self.gamma = T, rho, F, gamma
+        cost, _, _, _, mh, nh = self._best.tolist()
+        fc = self._forecasts(a, b // self.l, m + n, up) if shed < 4 else self._persist(m + n)
         return StepResult(
-            theta=self.theta,
-            T_steps=self.T,
-            cost=cost,
-            m_hat=mh,
-            n_hat=nh,
-            iterations=moves,
-            evaluations=evals,
-            **(self._forecasts(a, b // self.l, m + n, up) if shed < 4 else self._persist(m + n)),
-            verified_total=tuple(
-                None if t < H else v for H, v in zip(self.H, self._ver.tolist(), strict=True)
-            ),  # computed by the search's call (_kernel.cost_and_verified)
-            b_veh_per_h=self._b_rate(),
-            shed=shed,
+            Theta(T * self.dt_s, rho, F, gamma),
+            T,
+            cost,
+            mh,
+            nh,
+            moves,
+            evals,
+            fc["forecast_total"],
+            fc["forecast_lo"],
+            fc["forecast_hi"],
+            # computed by the search's call (_kernel.cost_and_verified)
+            tuple(self._ver.tolist())
+            if t >= self.H_max
+            else tuple(
+                [None if t < H else v for H, v in zip(self.H, self._ver.tolist(), strict=True)]
+            ),
+            b_rate,  # (_b_rate's, in the same call)
+            shed,
         )
 
     def _quiet(self, t: int) -> bool:
