@@ -8,6 +8,11 @@ One core runs the synthetic corridor with ``snapshot_s`` and one without (same o
 output streams are written to MCAP (zstd chunks) as the recorder writes them. Reported: the
 state payload size per section (raw JSON and in the zstd file), the core's time and the MCAP
 writer's time and file size, each with/without.
+
+``versions``: the same section states written the way a schema-5 build wrote them (state v4:
+JSON numbers) and as this build writes them (v7: base64 of float64), interleaved on one core:
+build (``core.snapshot``), encode, decode, restore (ms, the least of ``--repeat`` rounds),
+payload bytes and zstd-compressed bytes, each v7 / v4 as a ratio.
 """
 
 from __future__ import annotations
@@ -19,10 +24,11 @@ import tempfile
 import time
 from pathlib import Path
 
+import zstandard
 from hqm_twin.publishers.synthetic import make_corridor
 from hqm_twin.recorder.writer import McapRecorder
 from hqm_twin.twin.core import TwinConfig, TwinCore
-from hqm_twin.twin.messages import key_of
+from hqm_twin.twin.messages import decode, key_of
 
 
 def run_core(cfg: TwinConfig, stream: list[tuple[str, bytes]]) -> tuple[list, float]:
@@ -43,6 +49,50 @@ def write(path: Path, msgs: list) -> float:
             ns = 1_000_000_000 + i * 1_000_000
             w.write(k, p, ns, ns)
     return time.perf_counter() - t0
+
+
+def compare_versions(core: TwinCore, repeat: int) -> dict:
+    """Per snapshot of every section of ``core``: build, encode, decode and restore times
+    (least of ``repeat`` interleaved rounds) and sizes, at state v4 and v7, and v7 / v4."""
+    zc = zstandard.ZstdCompressor(level=3)
+    best: dict[int, dict[str, float]] = {}
+    size: dict[int, dict[str, float]] = {}
+    secs = list(core.sections.values())
+    for _ in range(repeat):
+        for v in (4, 7):
+            core.write_states_as(v)
+            b = best.setdefault(v, dict.fromkeys(("build", "encode", "decode", "restore"), 1e9))
+            t0 = time.perf_counter()
+            msgs = [core.snapshot(st) for st in secs]
+            t1 = time.perf_counter()
+            pays = [m.encode() for m in msgs]
+            t2 = time.perf_counter()
+            back = [decode(p, "state") for p in pays]
+            t3 = time.perf_counter()
+            fresh = TwinCore(core.cfg)
+            for m in back:
+                fresh.restore(m)
+            t4 = time.perf_counter()
+            assert all(m.v == v for m in back)
+            n = len(secs)
+            for key, dt in zip(b, (t1 - t0, t2 - t1, t3 - t2, t4 - t3), strict=True):
+                b[key] = min(b[key], dt / n * 1e3)
+            size[v] = {
+                "bytes": sum(map(len, pays)) / n,
+                "zstd_bytes": sum(len(zc.compress(p)) for p in pays) / n,
+            }
+    core.write_states_as(7)
+    out: dict = {}
+    for v in (4, 7):
+        out[f"v{v}"] = {f"{k}_ms": round(x, 3) for k, x in best[v].items()}
+        out[f"v{v}"]["build_plus_encode_ms"] = round(best[v]["build"] + best[v]["encode"], 3)
+        out[f"v{v}"].update({k: round(x) for k, x in size[v].items()})
+    ratio = {f"{k}": round(best[7][k] / best[4][k], 3) for k in best[4]}
+    be = [best[v]["build"] + best[v]["encode"] for v in (4, 7)]
+    ratio["build_plus_encode"] = round(be[1] / be[0], 3)
+    ratio.update({k: round(size[7][k] / size[4][k], 3) for k in size[4]})
+    out["v7_over_v4"] = ratio
+    return out
 
 
 def main() -> int:
@@ -73,6 +123,7 @@ def main() -> int:
             core.snapshot(st).encode()
             n_enc += 1
     enc_ms = (time.perf_counter() - t0) / n_enc * 1e3
+    versions = compare_versions(core, max(a.repeat, 3))
     step_ms = t_off / len(stream) * 1e3
     states = [p for k, p, _ in on if k.endswith("/state")]
     assert [m for m in on if not m[0].endswith("/state")] == off, "snapshots changed outputs"
@@ -107,6 +158,7 @@ def main() -> int:
         "core_plus_write_ratio": round((t_on + w_on) / (t_off + w_off), 4),
         "mcap_bytes": {"without": f_off, "with": f_on},
         "mcap_size_ratio": round(f_on / f_off, 4),
+        "versions": versions,
     }
     print(json.dumps(res, indent=1))
     return 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import base64
 import json
 import zlib
 from dataclasses import replace
@@ -10,9 +11,12 @@ import numpy as np
 import pytest
 from hqm_twin.publishers.synthetic import make_corridor
 from hqm_twin.twin.core import PHASE_STEPS, TwinConfig, TwinCore
+from hqm_twin.twin.forecast import ForecastState
 from hqm_twin.twin.messages import State, decode, key_of
 from hqm_twin.twin.snapshot import SnapshotError, config_digest
 from hqm_twin.twin.trainer import TrainerConfig
+
+forecast_state_from = ForecastState.from_dict
 
 STEPS = 700
 
@@ -74,19 +78,33 @@ def test_resume_from_every_snapshot_is_byte_identical(name: str) -> None:
         assert got == want, f"{name}: resumed from snapshot #{i}"
 
 
-def test_state_floats_round_trip_exactly() -> None:
+@pytest.mark.parametrize("v", [4, 7])
+def test_state_floats_round_trip_exactly(v: int) -> None:
     core = TwinCore()
+    core.write_states_as(v)
     out = _run(core, _stream(1, 200))
     p = next(p for k, p in out if k.endswith("/state"))
     s = decode(p)
-    assert s.encode() == p
+    assert s.v == v and s.encode() == p
     tr = TwinCore()
+    tr.write_states_as(v)
     tr.restore(p)
     st = tr.sections[s.section]
+    c4 = TwinCore()  # the same state written at 4 (JSON numbers)
+    c4.write_states_as(4)
+    p4 = next(p for k, p in _run(c4, _stream(1, 200)) if k.endswith("/state"))
+    s4 = decode(p4)
+    assert s4.v == 4 and s4.t == s.t
     for name, vals in s.ring.items():
         back = json.loads(p)["ring"][name]
-        assert np.array_equal(np.array(back), np.array(vals))
-        assert all(float(repr(x)) == x for x in vals)
+        if v == 4:  # JSON numbers, Python's repr
+            assert np.array_equal(np.array(back), np.array(vals))
+            assert all(float(repr(x)) == x for x in vals)
+        else:  # base64 of little-endian float64: the same doubles, bit for bit
+            assert isinstance(back, str) and back == vals
+            got = np.frombuffer(base64.b64decode(back), dtype="<f8")
+            want = np.array(s4.ring[name], dtype=np.float64)
+            assert 0 < len(got) and got.tobytes() == want.tobytes()
     # restoring and snapshotting again is the identity (but for the seq: the next snapshot's)
     assert st.snap_seq == s.seq + 1
     assert replace(tr.snapshot(st), seq=s.seq).encode() == p
@@ -128,13 +146,18 @@ def test_snapshot_carries_the_forecast_state() -> None:
     st = core.sections[s.section]
     fd = s.forecast
     assert [h["H"] for h in fd["hs"]] == list(st.trainer.H)
-    # schema 4: the filled part of each score ring, its length, no sorted copy
-    assert s.v == 4 and all(0 < len(h["Z"]) == min(h["nz"], 7200) for h in fd["hs"])
+    # schema 7: the filled part of each score ring (base64 of float64), its length, no
+    # sorted copy
+    assert s.v == 7 and all(
+        0 < len(base64.b64decode(h["Z"])) == 8 * min(h["nz"], 7200) for h in fd["hs"]
+    )
     assert all(h["window"] == 7200 and "ZS" not in h for h in fd["hs"])
     back = TwinCore()
     back.restore(p)
     fc = back.sections[s.section].trainer.fc_state
-    assert fc.to_dict(compact=True) == fd
+    assert fc.to_dict(compact=True, b64=True) == fd
+    # schema 4 (a twin replaying a recording of them): JSON numbers, the same state
+    assert forecast_state_from(fc.to_dict(compact=True)).to_dict(True, True) == fd
     # the sorted copy it rebuilt is the live one, bit for bit (and so is the whole ring):
     # a snapshot of the live section now, restored, against the live section
     now = TwinCore()
@@ -160,9 +183,9 @@ def test_hold_mean_snapshots_resume_too() -> None:
     ref = _run(TwinCore(cfg), stream)
     p = [p for k, p in ref if k.endswith("/state")][1]
     s = decode(p)
-    # schema 4 (compact states); replaying a recording of older states writes them at the
+    # schema 7 (base64 arrays); replaying a recording of older states writes them at the
     # version of the twin's other outputs (3 with the guarded decision), at least 2
-    assert isinstance(s, State) and s.forecast == {} and s.v == 4
+    assert isinstance(s, State) and s.forecast == {} and s.v == 7
     old = TwinCore(cfg)
     old.write_states_as(3)
     p_old = [p for k, p in _run(old, stream) if k.endswith("/state")][1]

@@ -70,6 +70,7 @@ import zlib
 from collections import Counter, OrderedDict
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
+from itertools import chain
 from typing import Any, Protocol
 
 import numpy as np
@@ -77,6 +78,7 @@ from hqm_twin.twin import forecast
 from hqm_twin.twin.messages import (
     MAX_HEADWAY_S,
     SHED_VERSION,
+    STATE_B64_VERSION,
     STATE_COMPACT_VERSION,
     Control,
     MessageError,
@@ -88,6 +90,7 @@ from hqm_twin.twin.messages import (
     Status,
     decode,
     encode_values,
+    f8_text,
     key_of,
     parse_key,
 )
@@ -102,7 +105,13 @@ from hqm_twin.twin.policy import (
     model_choice,
     unsure,
 )
-from hqm_twin.twin.snapshot import SnapshotError, config_digest, restore_trainer, trainer_fields
+from hqm_twin.twin.snapshot import (
+    SnapshotError,
+    columns,
+    config_digest,
+    restore_trainer,
+    trainer_fields,
+)
 from hqm_twin.twin.trainer import SHED_LEVELS, Trainer, TrainerConfig
 
 log = logging.getLogger("hqm.twin")
@@ -303,9 +312,10 @@ class TwinCore:
             self.out_version = 1
         else:
             self.out_version = 2
-        # the schema version of ``state``: 4 (compact: the score rings' filled part, no sorted
-        # copy); replay of a recording whose states are older writes them as it holds them
-        self.state_version = STATE_COMPACT_VERSION
+        # the schema version of ``state``: 7 (its arrays as base64 of float64); replay of a
+        # recording whose states are older writes them as it holds them (4: compact, the
+        # score rings' filled part and no sorted copy; before 4 the full encoding)
+        self.state_version = STATE_B64_VERSION
         self.tombstones: OrderedDict[str, Tombstone] = OrderedDict()  # at most max_sections
         self.retired: list[str] = []  # sections retired since the caller last cleared it
         self.clock = 0  # well-formed obs seen (the idle clock)
@@ -692,15 +702,22 @@ class TwinCore:
         return math.floor((t * dt_s - off) / p) + 1
 
     def write_states_as(self, v: int) -> None:
-        """Write ``state`` messages at schema version ``v`` (a recording's own: before 4, the
-        full encoding at the outputs' version, so that replay compares them byte for byte)."""
-        self.state_version = STATE_COMPACT_VERSION if v >= STATE_COMPACT_VERSION else 0
+        """Write ``state`` messages at schema version ``v`` (a recording's own: 7 base64, 4-6
+        compact at 4, before 4 the full encoding at the outputs' version, so that replay
+        compares them byte for byte)."""
+        if v >= STATE_B64_VERSION:
+            self.state_version = STATE_B64_VERSION
+        elif v >= STATE_COMPACT_VERSION:
+            self.state_version = STATE_COMPACT_VERSION
+        else:
+            self.state_version = 0
 
     def snapshot(self, st: Section) -> State:
         """The section's complete state after its last accepted obs (a ``state`` message).
         Its seq numbers the section's snapshots (0, 1, 2 ...: a stream of its own, so that
         the recorder sees no gaps); ``out_seq`` is the seq of the section's next outputs."""
         compact = self.state_version >= STATE_COMPACT_VERSION
+        b64 = self.state_version >= STATE_B64_VERSION
         return State(
             # 4 (compact), or before it the version the other outputs are written with, and
             # at least the one that has ``state`` (2): a recording replays with its own
@@ -717,15 +734,23 @@ class TwinCore:
             last_total=st.last_total,
             accepted=st.accepted,
             config_sha256=self._digest,
-            **trainer_fields(st.trainer, compact=compact),
-            decision_hist=self._decision_hist(st),
+            **trainer_fields(st.trainer, compact=compact, b64=b64),
+            decision_hist=self._decision_hist(st, b64),
         )
 
-    def _decision_hist(self, st: Section) -> dict[str, list[float]]:
-        """The guarded decision's θ window (what its next decisions read), for a snapshot."""
+    def _decision_hist(self, st: Section, b64: bool = False) -> dict[str, Any]:
+        """The guarded decision's θ window (what its next decisions read), for a snapshot
+        (``b64``: each column as base64 of float64, schema 7)."""
         if self.out_version < 3:
             return {}  # no decision state in a schema before 3 (closed_form reads none)
         h = st.theta_hist
+        if b64:
+            a = np.fromiter(chain.from_iterable(h), np.float64, 3 * len(h)).reshape(-1, 3)
+            return {
+                "t": f8_text(a[:, 0]),
+                "F_veh_per_h": f8_text(a[:, 1]),
+                "gamma": f8_text(a[:, 2]),
+            }
         return {
             "t": [float(t) for t, _, _ in h],
             "F_veh_per_h": [f for _, f, _ in h],
@@ -760,13 +785,13 @@ class TwinCore:
             raise SnapshotError(f"{where}: {e}") from None
         st = Section(s.section, s.run_id, s.l, s.dt_s, tr, s.obs_seq, s.t)
         st.last_total, st.out_seq, st.accepted = s.last_total, s.out_seq, s.accepted
-        dh = s.decision_hist
+        dh = columns(s.decision_hist) if s.v >= STATE_B64_VERSION else s.decision_hist
         if dh:
             st.theta_hist.extend(
                 zip(
                     (int(t) for t in dh.get("t", [])),
-                    dh.get("F_veh_per_h", []),
-                    dh.get("gamma", []),
+                    (float(f) for f in dh.get("F_veh_per_h", [])),
+                    (float(g) for g in dh.get("gamma", [])),
                     strict=True,
                 )
             )

@@ -56,6 +56,7 @@ from typing import Any
 
 import numpy as np
 from hqm_twin.twin._kernel import njit
+from hqm_twin.twin.messages import f8_array, f8_text, u1_array, u1_text
 
 
 @dataclass(frozen=True)
@@ -144,16 +145,41 @@ class ForecastState:
     lev_w: float
     hs: list[HorizonState]
 
-    def to_dict(self, compact: bool = False) -> dict[str, Any]:
+    def to_dict(self, compact: bool = False, b64: bool = False) -> dict[str, Any]:
         """Plain Python (lists, floats, ints, bools, None for inf): strict JSON, and
         :meth:`from_dict` gives back the same arrays bit for bit.
 
         ``compact`` (a state of schema 4): each score ring ``Z`` holds only its filled part
         (the first min(nz, window) entries; ``window`` gives its length) and the sorted copy
         ``ZS`` is left out: :meth:`from_dict` sorts the ring again (the same multiset of
-        doubles in ascending order: the copy bit for bit)."""
+        doubles in ascending order: the copy bit for bit).
+
+        ``b64`` (a state of schema 7, compact too): each array as base64 text of its entries
+        in row-major order, little-endian float64 (``VALID``: one byte 0/1 per flag; +inf
+        stays +inf), the layout ``messages._check_forecast64`` checks."""
         d: dict[str, Any] = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "hs"}
         hs = []
+        if b64:
+            for h in self.hs:
+                hs.append(
+                    {
+                        "H": h.H,
+                        "L": f8_text(h.L),
+                        "wsum": h.wsum,
+                        "EX": f8_text(h.EX),
+                        "PRED": f8_text(h.PRED),
+                        "LO": f8_text(h.LO),
+                        "HI": f8_text(h.HI),
+                        "VALID": u1_text(h.VALID),
+                        "a_lo": h.a_lo,
+                        "a_hi": h.a_hi,
+                        "Z": f8_text(h.Z[: min(h.nz, h.Z.shape[0])]),
+                        "window": int(h.Z.shape[0]),
+                        "nz": h.nz,
+                    }
+                )
+            d["hs"] = hs
+            return d
         for h in self.hs:
             if not compact:  # every field in order, as schemas before 4 wrote it
                 hs.append({f.name: _plain(getattr(h, f.name)) for f in fields(h)})
@@ -175,6 +201,9 @@ class ForecastState:
         dict that is not one."""
         hs = []
         for hd in d["hs"]:
+            if isinstance(hd.get("L"), str):  # schema 7: base64
+                hs.append(_horizon_b64(hd))
+                continue
             kw: dict[str, Any] = {}
             for f in fields(HorizonState):
                 if f.name in ("Z", "ZS"):
@@ -201,6 +230,36 @@ class ForecastState:
             hs.append(HorizonState(**kw))
         rest = {f.name: d[f.name] for f in fields(ForecastState) if f.name != "hs"}
         return ForecastState(hs=hs, **rest)
+
+
+def _horizon_b64(hd: dict[str, Any]) -> HorizonState:
+    """One horizon of a schema-7 forecast state (base64 arrays), each array a fresh writable
+    copy. Raises ValueError (a MessageError) for one that does not hold together."""
+    H, nz, window = int(hd["H"]), int(hd["nz"]), int(hd["window"])
+    L = f8_array(hd["L"], "L", None, max_n=1 << 12).copy()
+    K = L.shape[0]
+    n = min(nz, window)
+    if not 0 < window <= 1 << 22:
+        raise ValueError(f"score ring of {window} entries")
+    filled = f8_array(hd["Z"], "Z", None, n=n)
+    Z, ZS = np.zeros(window), np.zeros(window)
+    Z[:n] = filled
+    ZS[:n] = np.sort(filled, kind="stable")
+    return HorizonState(
+        H=H,
+        L=L,
+        wsum=float(hd["wsum"]),
+        EX=f8_array(hd["EX"], "EX", None, n=H * K).reshape(H, K).copy(),
+        PRED=f8_array(hd["PRED"], "PRED", None, n=H).copy(),
+        LO=f8_array(hd["LO"], "LO", None, n=H).copy(),
+        HI=f8_array(hd["HI"], "HI", None, n=H, allow_inf=True).copy(),
+        VALID=u1_array(hd["VALID"], "VALID", None, n=2 * H).reshape(H, 2).copy(),
+        a_lo=float(hd["a_lo"]),
+        a_hi=float(hd["a_hi"]),
+        Z=Z,
+        ZS=ZS,
+        nz=nz,
+    )
 
 
 def new_state(cfg: ForecastConfig) -> ForecastState:

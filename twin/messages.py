@@ -15,6 +15,8 @@ b not whole platoons, unknown version, unknown type ...).
 
 from __future__ import annotations
 
+import base64
+import binascii
 import functools
 import json
 import math
@@ -32,7 +34,7 @@ SCHEMA_VERSION = 5  # what this build writes (2: pred.forecast_lo / forecast_hi,
 # params.shed, the overload level applied to that obs (bus/twin_service.py; absent = 0, the
 # full search, so a level-0 params encodes exactly as before), and status.load: the live twin's
 # lag, backlog, current level and obs per level)
-READ_VERSIONS = (1, 2, 3, 4, 5, 6)  # what it reads: recordings made before still decode
+READ_VERSIONS = (1, 2, 3, 4, 5, 6, 7)  # what it reads: recordings made before still decode
 SHED_VERSION = 5  # params with shed > 0, and status with load, are written at this version
 # 6: status.drops, the obs the live twin dropped at its full inbox (bus/drops.py): a status
 # that reports some is written at this version, one with none stays at SHED_VERSION
@@ -41,6 +43,12 @@ OBS_UP_ETA = ("up_eta_bin_s", "up_eta_a", "up_eta_b")  # v4, optional: all or no
 STATE_COMPACT_VERSION = 4  # a state of version 4: the forecast's score rings compact (no new
 # field: the filled part of each ring and no sorted copy, twin/forecast.py); a twin writes its
 # states at 4, replay of an older recording writes them as the recording holds them
+# 7: a state whose numeric arrays are base64 text (no new field): every ``ring`` and
+# ``decision_hist`` column and every array of ``forecast`` is the base64 (RFC 4648, padded) of
+# its values as little-endian IEEE-754 float64 (``VALID``: one byte 0/1 per entry), layout in
+# :func:`_check_forecast64` and the JSON Schema; a twin writes its states at 7, replay of an
+# older recording writes them as the recording holds them (2-3 full, 4 compact)
+STATE_B64_VERSION = 7
 POLICY_V3 = ("applied_s", "decision", "decision_reason", "theta_change", "string_pass_s")
 POLICY_V5 = ("method", "model_best_s", "model_gain_s", "model_margin_s")  # all or none
 # the fields a version does not know (a v1 payload carrying them is rejected as unknown)
@@ -50,6 +58,7 @@ _NEW_IN: dict[int, dict[str, set[str]]] = {
     4: {"obs": set(OBS_UP_ETA), "status": {"shard"}},
     5: {"policy": set(POLICY_V5), "params": {"shed"}, "status": {"load"}},
     6: {"status": {"drops"}},
+    7: {},  # a new encoding of the state's arrays, no new field
 }
 # the message types a version does not know: the snapshot (``state``) is new in version 2, so
 # a v1 ``state`` payload is refused (no v1 build wrote one); the other types are in every version
@@ -72,6 +81,9 @@ MAX_COLUMNS = 16  # history columns in a snapshot
 MAX_TREE = 1 << 22  # numbers in a snapshot's forecast state (score rings of 7200 per horizon)
 MAX_UP_BINS = 64  # obs.up_eta_a / up_eta_b: bins of time to the section entrance
 MAX_DEPTH = 6  # nesting of a snapshot's forecast state (hs[i].EX[s][k]: 5)
+MAX_HORIZONS = 64  # forecast horizons in a snapshot (v7)
+MAX_EXPERTS = 4096  # forecast experts per horizon in a snapshot (v7; 21 at grid_step 0.2)
+MAX_WINDOW = 1 << 22  # a forecast score ring's length (v7; as ForecastState.from_dict)
 SECTION_RE = re.compile(r"^[A-Za-z0-9_\-]{1,64}$")
 KINDS = ("obs", "pred", "params", "policy", "control", "status", "announce", "state")
 
@@ -428,6 +440,22 @@ def _validate_field(kind: str, f: _F, x: Any) -> Any:
         budget = [f.max_len]  # numbers, strings and containers
         _check_tree(kind, name, x, 0, budget)
         return x
+    if k == "cols64":
+        if not isinstance(x, dict):
+            raise MessageError(name, f"expected an object, got {type(x).__name__}", kind)
+        if len(x) > MAX_COLUMNS:
+            raise MessageError(name, f"{len(x)} columns, above the maximum {MAX_COLUMNS}", kind)
+        for key, e in x.items():
+            if len(key) > 16:
+                raise MessageError(name, f"{len(key)} characters of text, above 16", kind)
+            f8_array(e, f"{name}.{key}", kind, max_n=f.max_len)
+        return dict(x)
+    if k == "fc64":
+        if not isinstance(x, dict):
+            raise MessageError(name, f"expected an object, got {type(x).__name__}", kind)
+        if x:
+            _check_forecast64(kind, name, x)
+        return x
     if k == "counts":
         if not isinstance(x, dict):
             raise MessageError(name, f"expected an object, got {type(x).__name__}", kind)
@@ -539,6 +567,159 @@ def _check_tree(kind: str, name: str, x: Any, depth: int, budget: list[int]) -> 
     raise MessageError(name, f"expected JSON, got {type(x).__name__}", kind)  # pragma: no cover
 
 
+# ------------------------------------------------------------- v7: arrays as base64 text
+# A state of version 7 carries each numeric array as one JSON string: the base64 (RFC 4648,
+# standard alphabet, padded, no line breaks) of its entries in order as little-endian IEEE-754
+# float64 ("<f8", 8 bytes each), or for a flag array (VALID) one byte 0 or 1 per entry ("|u1").
+# The same doubles bit for bit (no text round trip), a third of the characters of their repr.
+
+
+class B64(str):
+    """Base64 text (the alphabet A-Z a-z 0-9 + / =, which JSON writes as it is): what
+    :func:`f8_text` and :func:`u1_text` give, so that the encoder writes it without the
+    escaper's pass over it (any other string goes through the escaper)."""
+
+    __slots__ = ()
+
+
+def f8_text(a: Any) -> B64:
+    """The base64 text of an array of doubles as a v7 state carries it."""
+    import numpy as np
+
+    buf = np.ascontiguousarray(a, dtype="<f8")
+    return B64(binascii.b2a_base64(buf, newline=False).decode("ascii"))
+
+
+def u1_text(a: Any) -> B64:
+    """The base64 text of a flag array (bools as bytes 0/1) as a v7 state carries it."""
+    import numpy as np
+
+    buf = np.ascontiguousarray(a, dtype="|u1")
+    return B64(binascii.b2a_base64(buf, newline=False).decode("ascii"))
+
+
+def _b64_bytes(x: Any, name: str, kind: str | None, max_bytes: int) -> bytes:
+    if not isinstance(x, str):
+        raise MessageError(name, f"expected a base64 string, got {type(x).__name__}", kind)
+    limit = 4 * -(-max_bytes // 3)
+    if len(x) > limit:  # refused before it is decoded
+        why = f"{len(x)} characters of base64, above the maximum {limit}"
+        raise MessageError(name, why, kind)
+    try:
+        return base64.b64decode(x, validate=True)
+    except (binascii.Error, ValueError) as e:
+        raise MessageError(name, f"invalid base64 ({e})", kind) from None
+
+
+def f8_array(
+    x: Any,
+    name: str,
+    kind: str | None = "state",
+    *,
+    max_n: int = MAX_HISTORY,
+    n: int | None = None,
+    allow_inf: bool = False,
+) -> Any:
+    """The doubles (a read-only numpy array) of a v7 base64 array, checked: valid base64, a
+    whole number of 8-byte entries, at most ``max_n`` (exactly ``n`` if given), no NaN and no
+    infinity (``allow_inf``: +inf allowed, a fallback band's edge). Raises MessageError."""
+    import numpy as np
+
+    raw = _b64_bytes(x, name, kind, 8 * (max_n if n is None else n))
+    if len(raw) % 8:
+        raise MessageError(name, f"{len(raw)} bytes, not whole float64 entries (8 bytes)", kind)
+    a = np.frombuffer(raw, dtype="<f8")
+    if n is not None and a.shape[0] != n:
+        raise MessageError(name, f"{a.shape[0]} entries, expected {n}", kind)
+    if a.shape[0] > max_n:
+        raise MessageError(name, f"{a.shape[0]} entries, above the maximum {max_n}", kind)
+    if not np.isfinite(a).all():
+        if np.isnan(a).any():
+            raise MessageError(name, "NaN is not allowed", kind)
+        if not allow_inf or (a == -np.inf).any():
+            raise MessageError(name, "infinite values are not allowed", kind)
+    return a
+
+
+def u1_array(x: Any, name: str, kind: str | None = "state", *, n: int) -> Any:
+    """The flags (a read-only numpy bool array) of a v7 base64 flag array of ``n`` bytes,
+    each 0 or 1. Raises MessageError."""
+    import numpy as np
+
+    raw = _b64_bytes(x, name, kind, n)
+    if len(raw) != n:
+        raise MessageError(name, f"{len(raw)} entries, expected {n}", kind)
+    a = np.frombuffer(raw, dtype="|u1")
+    if (a > 1).any():
+        raise MessageError(name, "expected flags 0 or 1", kind)
+    return a.view(bool)
+
+
+FORECAST64 = ("t", "ew_a", "ew_b", "ew_w", "lev", "lev_w", "hs")  # a v7 forecast's keys
+HORIZON64 = ("H", "L", "wsum", "EX", "PRED", "LO", "HI", "VALID", "a_lo", "a_hi", "Z")
+HORIZON64 += ("window", "nz")  # and each horizon's, in the order a twin writes them
+
+
+def _keys(kind: str, name: str, d: Any, keys: tuple[str, ...]) -> None:
+    if not isinstance(d, dict):
+        raise MessageError(name, f"expected an object, got {type(d).__name__}", kind)
+    for k in d:
+        if k not in keys:
+            raise MessageError(f"{name}.{k}", "unknown field", kind)
+    for k in keys:
+        if k not in d:
+            raise MessageError(f"{name}.{k}", "missing field", kind)
+
+
+def _check_forecast64(kind: str, name: str, x: dict[str, Any]) -> None:
+    """A v7 forecast state (ForecastState.to_dict(b64=True)): ``t`` (int >= -1), the EWMAs
+    ``ew_a``, ``ew_b``, ``ew_w``, ``lev``, ``lev_w`` (numbers), ``hs``: per horizon (at most
+    64) ``H`` (steps), ``L`` (K doubles: the experts' discounted losses, 1 <= K <= 4096),
+    ``wsum``, ``EX`` (H·K doubles, row s % H after row: the experts issued at s), ``PRED``,
+    ``LO``, ``HI`` (H doubles each; HI may be +inf: a fallback band), ``VALID`` (2·H flags,
+    row-major: issued / score kept), ``a_lo``, ``a_hi`` (numbers), ``Z`` (the filled part of
+    the score ring, min(nz, window) doubles in arrival order), ``window`` (its length) and
+    ``nz`` (scores seen). Every number finite; every array's length exactly as said."""
+    _keys(kind, name, x, FORECAST64)
+    num = _F("", "num")
+    _validate_field(kind, _F(f"{name}.t", "int", minimum=-1), x["t"])
+    for k in FORECAST64[1:6]:
+        _validate_field(kind, _renamed(num, f"{name}.{k}"), x[k])
+    hs = x["hs"]
+    if not isinstance(hs, list):
+        raise MessageError(f"{name}.hs", f"expected a list, got {type(hs).__name__}", kind)
+    if len(hs) > MAX_HORIZONS:
+        raise MessageError(
+            f"{name}.hs", f"{len(hs)} entries, above the maximum {MAX_HORIZONS}", kind
+        )
+    budget = MAX_TREE
+    for i, h in enumerate(hs):
+        at = f"{name}.hs[{i}]"
+        _keys(kind, at, h, HORIZON64)
+        H = _validate_field(kind, _F(f"{at}.H", "int", 1, None, MAX_HISTORY), h["H"])
+        window = _validate_field(kind, _F(f"{at}.window", "int", 1, None, MAX_WINDOW), h["window"])
+        nz = _validate_field(kind, _F(f"{at}.nz", "int", minimum=0), h["nz"])
+        for k in ("wsum", "a_lo", "a_hi"):
+            _validate_field(kind, _renamed(num, f"{at}.{k}"), h[k])
+        K = f8_array(h["L"], f"{at}.L", kind, max_n=MAX_EXPERTS).shape[0]
+        if K == 0:
+            raise MessageError(f"{at}.L", "0 entries, expected at least 1 expert", kind)
+        budget -= K + H * K + 5 * H + min(nz, window)
+        if budget < 0:
+            raise MessageError(at, f"entries above the maximum {MAX_TREE} of a snapshot", kind)
+        f8_array(h["EX"], f"{at}.EX", kind, n=H * K)
+        for k in ("PRED", "LO"):
+            f8_array(h[k], f"{at}.{k}", kind, n=H)
+        f8_array(h["HI"], f"{at}.HI", kind, n=H, allow_inf=True)
+        u1_array(h["VALID"], f"{at}.VALID", kind, n=2 * H)
+        f8_array(h["Z"], f"{at}.Z", kind, n=min(nz, window))
+
+
+def _renamed(f: _F, name: str) -> _F:
+    """``f`` under another name (a nested field's path)."""
+    return _F(name, f.kind, f.minimum, f.exclusive_minimum, f.maximum, f.enum)
+
+
 # --------------------------------------------------------------------------- dataclasses
 
 _ENCODER = json.JSONEncoder(separators=(",", ":"), allow_nan=False)
@@ -585,6 +766,25 @@ _WRITER_NS = {
 }
 
 
+def _text64(x: Any) -> str:
+    """A v7 state's ``ring``, ``decision_hist`` or ``forecast`` as ``_ENCODER`` writes it,
+    without the escaper's pass over its base64 text (:class:`B64`): dicts with str keys,
+    lists, B64 text, finite floats and ints written here, anything else through
+    ``_ENCODER`` (the same bytes either way)."""
+    t = type(x)
+    if t is B64:
+        return '"' + x + '"'
+    if t is dict and all(type(k) is str for k in x):
+        return "{" + ",".join([_ESC(k) + ":" + _text64(v) for k, v in x.items()]) + "}"
+    if t is list:
+        return "[" + ",".join([_text64(v) for v in x]) + "]"
+    if t is float and -math.inf < x < math.inf:
+        return float.__repr__(x)
+    if t is int:
+        return int.__repr__(x)
+    return _ENCODER.encode(x)
+
+
 def _floats(x: Any) -> str:
     """A tuple of floats as ``_ENCODER`` writes it (anything else: through ``_ENCODER``)."""
     if type(x) is tuple:
@@ -611,6 +811,8 @@ def _value_text(kind: str, x: str) -> str:
         return f"(E({x}) if type({x}) is str else J({x}))"
     if kind in ("nums", "nums?"):
         return f"FL({x})"
+    if kind in ("cols64", "fc64"):
+        return f"T64({x})"
     if kind == "ints":
         el = "(IR(e) if type(e) is int else J(e))"
         return f"('[' + ','.join([{el} for e in {x}]) + ']' if type({x}) is tuple else J({x}))"
@@ -645,7 +847,7 @@ def _enc_plan(cls: type, v: int, bare: bool, no_model: bool) -> tuple[Any, tuple
     emit, left_out = _layout(cls, v, bare, no_model)
     pos = {n: i for i, n in enumerate(_value_names(cls))}
     kind = cls.KIND  # type: ignore[attr-defined]
-    spec = {f.name: f.kind for f in _ALL_SPECS[kind]}
+    spec = {f.name: f.kind for f in _specs_at(kind, v)}
     head = "{" + '"v":' + _ENCODER.encode(v) + ',"type":' + _ESC(kind)
     parts = [repr(head)]
     for n in emit:
@@ -654,7 +856,7 @@ def _enc_plan(cls: type, v: int, bare: bool, no_model: bool) -> tuple[Any, tuple
     parts.append("'}'")
     names = "".join(f"x{i}, " for i in range(len(pos)))
     src = f"def _write(x):\n    ({names}) = x\n    return ''.join(({', '.join(parts)},))\n"
-    ns = dict(_WRITER_NS, FL=_floats)
+    ns = dict(_WRITER_NS, FL=_floats, T64=_text64)
     exec(src, ns)  # a writer built from our own field names and kinds only
     return ns["_write"], tuple((n, pos[n]) for n in left_out)
 
@@ -851,8 +1053,11 @@ class Announce(Message):
 @dataclass(frozen=True)
 class State(Message):
     """A section's complete twin state after step ``t`` (a snapshot): enough to resume it
-    byte for byte (see :mod:`hqm_twin.twin.snapshot`). Floats are JSON numbers written with
-    Python's shortest round-tripping repr, so decode(encode(x)) gives back the same doubles."""
+    byte for byte (see :mod:`hqm_twin.twin.snapshot`). Before version 7 floats are JSON
+    numbers written with Python's shortest round-tripping repr, so decode(encode(x)) gives
+    back the same doubles; at version 7 (:data:`STATE_B64_VERSION`) every array (``ring`` and
+    ``decision_hist`` columns, the forecast's arrays) is base64 text of little-endian float64
+    (:func:`f8_text`), kept as that text in the decoded message (checked: :func:`f8_array`)."""
 
     KIND: ClassVar[str] = "state"
     obs_seq: int
@@ -868,10 +1073,10 @@ class State(Message):
     F_veh_per_h: float
     gamma: float
     ring_size: int
-    ring: dict[str, list[float]]
+    ring: dict[str, Any]  # column -> list of floats (v2-6) or base64 text (v7)
     rng: str
     forecast: dict[str, Any] = field(default_factory=dict)
-    decision_hist: dict[str, list[float]] = field(default_factory=dict)
+    decision_hist: dict[str, Any] = field(default_factory=dict)
 
 
 TYPES: dict[str, type[Message]] = {
@@ -908,11 +1113,28 @@ def _unknown_in(v: int, kind: str) -> frozenset[str]:
     return frozenset(out)
 
 
+# v7: a state's arrays as base64 text (STATE_B64_VERSION): the same fields, other kinds
+_B64_KINDS = {"ring": "cols64", "decision_hist": "cols64", "forecast": "fc64"}
+
+
+@functools.cache
+def _specs_at(kind: str, v: int) -> tuple[_F, ...]:
+    """The field specs of ``kind`` at version ``v`` (a v7 state's arrays are base64)."""
+    specs = _ALL_SPECS[kind]
+    if kind != "state" or v < STATE_B64_VERSION:
+        return specs
+    out = []
+    for f in specs:
+        k = _B64_KINDS.get(f.name)
+        out.append(f if k is None else _F(f.name, k, doc=f.doc, max_len=f.max_len))
+    return tuple(out)
+
+
 @functools.cache
 def _plan(kind: str, v: int) -> tuple[frozenset[str], tuple[tuple[_F, Any], ...]]:
     """The fields version ``v`` of ``kind`` knows, and (field, fast check) for those after
     ``v`` and ``type``, in spec order."""
-    specs = _ALL_SPECS[kind]
+    specs = _specs_at(kind, v)
     known = frozenset({f.name for f in specs} - _unknown_in(v, kind))
     return known, tuple((f, _fast_check(f)) for f in specs[2:] if f.name in known)
 
@@ -1209,7 +1431,84 @@ def json_schema(kind: str) -> dict[str, Any]:
         out["dependentRequired"] = {n: [m for m in OBS_UP_ETA if m != n] for n in OBS_UP_ETA}
     if kind == "obs":
         out["description"] = "One step of a section. b is a multiple of l (whole platoons)."
+    if kind == "state":
+        _state_schema(out, props)
     return out
+
+
+def _b64_schema(what: str) -> dict[str, Any]:
+    return {
+        "type": "string",
+        "contentEncoding": "base64",
+        "pattern": "^[A-Za-z0-9+/]*={0,2}$",
+        "description": what,
+    }
+
+
+def _state_schema(out: dict[str, Any], props: dict[str, Any]) -> None:
+    """A state's arrays: JSON lists of numbers before version 7, base64 text at 7."""
+    f8 = "base64 of the entries as little-endian IEEE-754 float64 (8 bytes each)"
+    cols_old: dict[str, Any] = {}
+    for name in ("ring", "decision_hist"):
+        s = props[name]
+        cols_old[name] = {"additionalProperties": s.pop("additionalProperties")}
+        s["description"] += f" (v7: each column the {f8}, oldest first)"
+    props["forecast"]["description"] += " (v7: its arrays as base64, see the v7 branch)"
+    num = {"type": "number"}
+    horizon = {
+        "type": "object",
+        "additionalProperties": False,
+        "required": list(HORIZON64),
+        "properties": {
+            "H": {"type": "integer", "minimum": 1, "maximum": MAX_HISTORY},
+            "L": _b64_schema(f"K experts' discounted losses: {f8}, K >= 1"),
+            "wsum": num,
+            "EX": _b64_schema(f"the experts issued at s, row s % H of K each (H*K): {f8}"),
+            "PRED": _b64_schema(f"point issued at s, entry s % H (H): {f8}"),
+            "LO": _b64_schema(f"interval low edge issued at s (H): {f8}"),
+            "HI": _b64_schema(f"interval high edge issued at s (H, +inf: a fallback band): {f8}"),
+            "VALID": _b64_schema(
+                "issued at s / its score kept, row s % H of 2 (2*H): one byte 0 or 1 each"
+            ),
+            "a_lo": num,
+            "a_hi": num,
+            "Z": _b64_schema(
+                f"the score ring's filled part, min(nz, window) in arrival order: {f8}"
+            ),
+            "window": {"type": "integer", "minimum": 1, "maximum": MAX_WINDOW},
+            "nz": {"type": "integer", "minimum": 0, "maximum": MAX_SAFE_INT},
+        },
+    }
+    fc64 = {
+        "anyOf": [
+            {"type": "object", "maxProperties": 0},
+            {
+                "type": "object",
+                "additionalProperties": False,
+                "required": list(FORECAST64),
+                "properties": {
+                    "t": {"type": "integer", "minimum": -1, "maximum": MAX_SAFE_INT},
+                    **{k: num for k in FORECAST64[1:6]},
+                    "hs": {"type": "array", "maxItems": MAX_HORIZONS, "items": horizon},
+                },
+            },
+        ]
+    }
+    older = [v for v in READ_VERSIONS if v < STATE_B64_VERSION]
+    newer = [v for v in READ_VERSIONS if v >= STATE_B64_VERSION]
+    b64col = {"additionalProperties": _b64_schema(f8)}
+    out.setdefault("allOf", []).extend(
+        [
+            {
+                "if": {"properties": {"v": {"enum": older}}},
+                "then": {"properties": cols_old},
+            },
+            {
+                "if": {"properties": {"v": {"enum": newer}}},
+                "then": {"properties": {"ring": b64col, "decision_hist": b64col, "forecast": fc64}},
+            },
+        ]
+    )
 
 
 def schema_name(kind: str) -> str:

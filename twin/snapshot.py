@@ -21,7 +21,11 @@ Columns no step ever reads back (``a``, ``B``) are not stored. Exact mode re-sim
 history, so there the whole history is stored. A restored ring holds zeros outside the window;
 no step reads them (the resume tests run across every window edge, byte for byte).
 
-All floats cross JSON as Python's repr, which round-trips every double exactly.
+Up to schema 6 all floats cross JSON as Python's repr, which round-trips every double
+exactly. Schema 7 (``b64``, what a twin writes) carries each history column, each
+``decision_hist`` column and each array of the forecast state as base64 text of its
+little-endian float64 bytes (``messages.f8_text``): the same doubles, no text conversion
+either way (about a tenth of the encode time, 0.6 of the size of a full state).
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ from typing import Any
 import numpy as np
 from hqm_twin.twin import forecast
 from hqm_twin.twin.errors import HqmError
+from hqm_twin.twin.messages import f8_array, f8_text
 from hqm_twin.twin.trainer import EWA_METHODS, Trainer, TrainerConfig
 
 STORED = ("A", "BP", "TOT", "D", "DP", "C", "T", "RHO", "F", "P")
@@ -84,18 +89,41 @@ def _rng_from(text: str) -> np.random.Generator:
     return np.random.Generator(bg)
 
 
-def trainer_fields(tr: Trainer, *, compact: bool = True) -> dict[str, Any]:
+def column(x: Any) -> np.ndarray:
+    """A history column as a state holds it (a list of floats, or base64 text at schema 7)
+    as an array of doubles (read-only for base64 text). Raises MessageError (a ValueError)."""
+    if isinstance(x, str):
+        return f8_array(x, "column", None)
+    return np.asarray(x, dtype=np.float64)
+
+
+def columns(d: dict[str, Any]) -> dict[str, np.ndarray]:
+    """Every column of a state's ``ring`` or ``decision_hist`` (:func:`column`)."""
+    return {k: column(v) for k, v in d.items()}
+
+
+def _window(col: np.ndarray, size: int, t: int, n: int) -> np.ndarray:
+    """The last ``n`` steps of a ring column of ``size`` ending at step ``t``, oldest first."""
+    lo = (t - n + 1) % size
+    if lo + n <= size:
+        return col[lo : lo + n]
+    return np.concatenate((col[lo:], col[: lo + n - size]))
+
+
+def trainer_fields(tr: Trainer, *, compact: bool = True, b64: bool = False) -> dict[str, Any]:
     """The trainer's part of a ``state`` message (field name -> value); ``compact``: the
-    forecast state as schema 4 writes it (:meth:`ForecastState.to_dict`)."""
+    forecast state as schema 4 writes it (:meth:`ForecastState.to_dict`); ``b64``: every
+    array as base64 text, as schema 7 writes it."""
     t = tr.t
-    ring: dict[str, list[float]] = {}
+    ring: dict[str, Any] = {}
+    ewa = tr.cfg.forecast_method in EWA_METHODS
     if t >= 0:
         win = windows(tr)
         for name in STORED:
             col = tr.ring.cols[name]
             n = t + 1 if tr.cfg.mode == "exact" else min(t + 1, win[name], tr.ring.size)
-            idx = np.arange(t - n + 1, t + 1) % tr.ring.size
-            ring[name] = col[idx].tolist()
+            w = _window(col, tr.ring.size, t, n)
+            ring[name] = f8_text(w) if b64 else w.tolist()
     return {
         "theta0": tuple(float(x) for x in tr.cfg.theta0),
         "trainer_t": t,
@@ -106,7 +134,7 @@ def trainer_fields(tr: Trainer, *, compact: bool = True) -> dict[str, Any]:
         "ring_size": tr.ring.size,
         "ring": ring,
         "rng": _rng_text(tr.rng),
-        "forecast": tr.fc_state.to_dict(compact) if tr.cfg.forecast_method in EWA_METHODS else {},
+        "forecast": tr.fc_state.to_dict(compact or b64, b64) if ewa else {},
     }
 
 
@@ -116,7 +144,7 @@ def _forecast_from(tr: Trainer, d: dict[str, Any]) -> forecast.ForecastState:
     fresh = tr.fc_state
     try:
         st = forecast.ForecastState.from_dict(d)
-    except (KeyError, TypeError, ValueError) as e:
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
         raise SnapshotError(f"snapshot forecast state is not one: {e!r}") from None
     if len(st.hs) != len(fresh.hs):
         raise SnapshotError(
@@ -154,6 +182,7 @@ def restore_trainer(
             )
         tr.ring.grow(s.ring_size)
     t = s.trainer_t
+    ring = columns(s.ring)
     tr.t = t
     tr.T, tr.rho, tr.F, tr.gamma = int(s.T_steps), float(s.rho), float(s.F_veh_per_h), s.gamma
     tr.gamma = float(tr.gamma)
@@ -166,7 +195,7 @@ def restore_trainer(
             win = windows(tr)
             for name in STORED:
                 need = t + 1 if tcfg.mode == "exact" else min(t + 1, win[name])
-                have = len(s.ring.get(name, ()))
+                have = len(ring.get(name, ()))
                 if have < need:
                     raise SnapshotError(
                         f"the snapshot holds {have} steps of {name}; this config reads {need} "
@@ -187,14 +216,14 @@ def restore_trainer(
                 "or before snapshots carried it): this config's forecast cannot resume from it"
             )
     if t >= 0:
-        missing = [k for k in STORED if k not in s.ring]
+        missing = [k for k in STORED if k not in ring]
         if missing:
             raise SnapshotError(f"snapshot ring lacks columns {missing}")
         for name in STORED:
-            vals = s.ring[name]
+            vals = ring[name]
             n = len(vals)
             if n > t + 1 or n > tr.ring.size:
                 raise SnapshotError(f"snapshot ring column {name}: {n} steps for t={t}")
             idx = np.arange(t - n + 1, t + 1) % tr.ring.size
-            tr.ring.cols[name][idx] = np.asarray(vals, dtype=np.float64)
+            tr.ring.cols[name][idx] = vals
     return tr

@@ -1,0 +1,210 @@
+"""Schema 7 states: every array as base64 of little-endian float64. Bit for bit both ways,
+every field checked on decode (a malformed array is a MessageError naming it), older states
+still decode and restore, and replay writes states as the recording holds them."""
+
+from __future__ import annotations
+
+import base64
+import json
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hqm_twin.publishers.synthetic import make_corridor
+from hqm_twin.recorder.writer import McapRecorder
+from hqm_twin.replay.verb import verify
+from hqm_twin.twin.core import TwinConfig, TwinCore
+from hqm_twin.twin.forecast import ForecastState
+from hqm_twin.twin.messages import (
+    _ENCODER,
+    READ_VERSIONS,
+    STATE_B64_VERSION,
+    MessageError,
+    State,
+    decode,
+    f8_array,
+    f8_text,
+    json_schema,
+    key_of,
+)
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from jsonschema import Draft202012Validator
+
+
+def _stream(n: int, steps: int):
+    cor = make_corridor(n, steps, 5)
+    return [(key_of(s.name, "obs"), s.obs(t, "r1").encode()) for t in range(steps) for s in cor]
+
+
+def _states(v: int, steps: int = 400, cfg: TwinConfig | None = None) -> list[bytes]:
+    core = TwinCore(cfg or TwinConfig())
+    core.write_states_as(v)
+    out = []
+    for k, p in _stream(1, steps):
+        out += [q for ko, q in core.handle(k, p) if ko.endswith("/state")]
+    return out
+
+
+@pytest.fixture(scope="module")
+def v7() -> bytes:
+    return _states(7)[-1]
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.floats(allow_nan=False, allow_infinity=False), max_size=300))
+def test_f8_text_round_trips_every_double_bit_for_bit(xs: list[float]) -> None:
+    a = np.array(xs, dtype=np.float64)
+    text = f8_text(a)
+    assert text == base64.b64encode(struct.pack(f"<{len(xs)}d", *xs)).decode()
+    back = f8_array(json.loads(json.dumps(text)), "x")
+    assert back.tobytes() == a.tobytes()  # -0.0, subnormals, the extremes: the same bits
+
+
+def test_a_v7_state_is_the_v4_state_in_other_text(v7: bytes) -> None:
+    """The same snapshot at 4 and at 7: the same doubles everywhere; v7 is what a twin
+    writes, re-encodes to its own bytes and is smaller."""
+    p4 = _states(4)[-1]
+    s4, s7 = decode(p4), decode(v7)
+    assert isinstance(s4, State) and isinstance(s7, State)
+    assert (s4.v, s7.v, STATE_B64_VERSION, s7.t) == (4, 7, 7, s4.t)
+    assert s7.encode() == v7 and _ENCODER.encode(s7.to_dict()).encode() == v7
+    assert TwinCore().state_version == STATE_B64_VERSION
+    for name, col in s4.ring.items():
+        assert f8_array(s7.ring[name], name).tobytes() == np.array(col).tobytes()
+    for name, col in s4.decision_hist.items():
+        assert f8_array(s7.decision_hist[name], name).tobytes() == np.array(col).tobytes()
+    f4, f7 = ForecastState.from_dict(s4.forecast), ForecastState.from_dict(s7.forecast)
+    for a, b in zip(f4.hs, f7.hs, strict=True):
+        for name in ("L", "EX", "PRED", "LO", "HI", "VALID", "Z", "ZS"):
+            x, y = getattr(a, name), getattr(b, name)
+            assert x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes()
+        assert (a.H, a.wsum, a.a_lo, a.a_hi, a.nz) == (b.H, b.wsum, b.a_lo, b.a_hi, b.nz)
+        assert b.EX.flags.writeable and b.Z.flags.writeable and b.VALID.flags.writeable
+    assert np.isinf(f7.hs[1].HI).any() or np.isfinite(f7.hs[1].HI).all()
+    assert f7.to_dict(True, True) == s7.forecast and f7.to_dict(True) == s4.forecast
+    assert len(v7) < 0.75 * len(p4)
+
+
+def test_the_json_schema_takes_both_encodings(v7: bytes) -> None:
+    val = Draft202012Validator(json_schema("state"))
+    assert STATE_B64_VERSION in READ_VERSIONS
+    p4 = _states(4)[-1]
+    val.validate(json.loads(v7))
+    val.validate(json.loads(p4))
+    d = json.loads(v7)
+    d["ring"]["A"] = [1.0, 2.0]  # a list at 7
+    assert not val.is_valid(d)
+    d = json.loads(p4)
+    d["ring"]["A"] = f8_text([1.0, 2.0])  # base64 below 7
+    assert not val.is_valid(d)
+    d = json.loads(v7)
+    d["forecast"]["hs"][0]["ZS"] = d["forecast"]["hs"][0]["Z"]  # no sorted copy at 7
+    assert not val.is_valid(d)
+
+
+def _bad(v7: bytes, edit) -> MessageError:
+    d = json.loads(v7)
+    edit(d)
+    with pytest.raises(MessageError) as e:
+        decode(json.dumps(d).encode())
+    return e.value
+
+
+def _h(d: dict, i: int = 0) -> dict:
+    return d["forecast"]["hs"][i]
+
+
+NAN = base64.b64encode(struct.pack("<3d", 1.0, float("nan"), 2.0)).decode()
+INF = base64.b64encode(struct.pack("<2d", 1.0, float("inf"))).decode()
+NEG_INF = base64.b64encode(struct.pack("<1d", float("-inf"))).decode()
+
+
+@pytest.mark.parametrize(
+    ("edit", "field", "reason"),
+    [
+        (lambda d: d["ring"].update(A="AAAA*AAAAAA="), "ring.A", "invalid base64"),
+        (lambda d: d["ring"].update(A="AAAAAAAAAAA"), "ring.A", "invalid base64"),
+        (lambda d: d["ring"].update(A="AAAAAAAA"), "ring.A", "not whole float64"),
+        (lambda d: d["ring"].update(A=NAN), "ring.A", "NaN"),
+        (lambda d: d["ring"].update(C=INF), "ring.C", "infinite"),
+        (lambda d: d["ring"].update(A=[1.0, 2.0]), "ring.A", "expected a base64 string"),
+        (lambda d: d["ring"].update(A="QUFB" * (1 << 22)), "ring.A", "characters of base64"),
+        (lambda d: d["decision_hist"].update(t=12), "decision_hist.t", "base64 string"),
+        (lambda d: _h(d).update(Z=_h(d)["Z"][:-12]), "forecast.hs[0].Z", "entries, expected"),
+        (lambda d: _h(d, 1).update(EX=_h(d)["EX"]), "forecast.hs[1].EX", "entries, expected"),
+        (lambda d: _h(d).update(HI=NEG_INF * 2), "forecast.hs[0].HI", "invalid base64"),
+        (lambda d: _h(d).update(LO=INF), "forecast.hs[0].LO", "expected 60"),
+        (lambda d: _h(d).update(VALID=f8_text(np.ones(15))), "forecast.hs[0].VALID", "flags"),
+        (lambda d: _h(d).update(L=""), "forecast.hs[0].L", "at least 1 expert"),
+        (lambda d: _h(d).update(nz=-1), "forecast.hs[0].nz", "negative"),
+        (lambda d: _h(d).update(ZS=_h(d)["Z"]), "forecast.hs[0].ZS", "unknown field"),
+        (lambda d: _h(d).pop("window"), "forecast.hs[0].window", "missing"),
+        (lambda d: d["forecast"].update(hs=_h(d)), "forecast.hs", "expected a list"),
+        (lambda d: d["forecast"].update(lev=None), "forecast.lev", "expected a number"),
+    ],
+)
+def test_a_malformed_v7_array_is_refused_naming_it(v7: bytes, edit, field, reason) -> None:
+    e = _bad(v7, edit)
+    assert e.kind == "state" and e.field == field and reason in e.reason, e
+
+
+def test_infinity_only_where_a_fallback_band_puts_it(v7: bytes) -> None:
+    def set_hi(d: dict, val: float) -> None:
+        hi = np.frombuffer(base64.b64decode(_h(d)["HI"]), "<f8").copy()
+        hi[3] = val
+        _h(d)["HI"] = f8_text(hi)
+
+    d = json.loads(v7)
+    set_hi(d, np.inf)
+    assert decode(json.dumps(d).encode()).forecast["hs"][0]["HI"] == _h(d)["HI"]
+    e = _bad(v7, lambda d: set_hi(d, -np.inf))
+    assert (e.field, e.reason) == ("forecast.hs[0].HI", "infinite values are not allowed")
+    e = _bad(v7, lambda d: set_hi(d, np.nan))
+    assert (e.field, e.reason) == ("forecast.hs[0].HI", "NaN is not allowed")
+
+
+@pytest.mark.parametrize("v", [2, 3, 4, 5, 6])
+def test_older_states_decode_and_restore_into_a_v7_twin(v: int) -> None:
+    """A state of each older version (2-3 full, 4-6 compact, JSON numbers) restores into
+    this build and the twin goes on byte for byte, writing v7 states from there on."""
+    # outputs at 3 (2 with the closed form): a full state is written at that version
+    cfg = TwinConfig(decision="closed_form" if v == 2 else "guarded")
+    stream = _stream(1, 300)
+    ref = TwinCore(cfg)
+    want_all = [(k, q) for kp in stream for k, q in ref.handle(*kp)]
+    old = TwinCore(cfg)
+    old.write_states_as(v)
+    p = [q for kp in stream for k, q in old.handle(*kp) if k.endswith("/state")][1]
+    d = json.loads(p)
+    d["v"] = v  # 5 and 6 hold states exactly as 4 does (no state field is new in them)
+    p = json.dumps(d, separators=(",", ":")).encode()
+    s = decode(p)
+    assert isinstance(s, State) and s.v == v and isinstance(s.ring["A"], tuple | list)
+    core = TwinCore(cfg)
+    core.restore(p)
+    got = [(k, q) for k, q0 in stream if decode(q0).t > s.t for k, q in core.handle(k, q0)]
+    want = [(k, q) for k, q in want_all if decode(q).t > s.t]
+    assert got == want and [decode(q).v for k, q in got if k.endswith("/state")] == [7] * 3
+
+
+def _record(path: Path, v: int, steps: int = 200) -> Path:
+    cfg = TwinConfig(snapshot_s=30.0)
+    core = TwinCore(cfg)
+    core.write_states_as(v)
+    meta = {"hqm.twin": {"config": json.dumps(cfg.to_dict(), sort_keys=True), "seed": "0"}}
+    with McapRecorder(path, metadata=meta) as w:
+        for i, (k, p) in enumerate(_stream(2, steps)):
+            ns = (i + 1) * 1_000_000
+            w.write(k, p, ns, ns)
+            for j, (ko, po) in enumerate(core.handle(k, p)):
+                w.write(ko, po, ns + j + 1, ns + j + 1)
+    return path
+
+
+@pytest.mark.parametrize("v", [4, 7])
+def test_replay_writes_states_as_the_recording_holds_them(tmp_path: Path, v: int) -> None:
+    r = verify(_record(tmp_path / f"v{v}.mcap", v))
+    assert r.identical, r.difference and r.difference.describe()
+    assert r.replayed.get("state", 0) >= 10 or sum(r.replayed.values()) > 1000
