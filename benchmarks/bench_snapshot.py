@@ -12,7 +12,9 @@ writer's time and file size, each with/without.
 ``versions``: the same section states written the way a schema-5 build wrote them (state v4:
 JSON numbers) and as this build writes them (v7: base64 of float64), interleaved on one core:
 build (``core.snapshot``), encode, decode, restore (ms, the least of ``--repeat`` rounds),
-payload bytes and zstd-compressed bytes, each v7 / v4 as a ratio.
+payload bytes and zstd-compressed bytes, each v7 / v4 as a ratio; ``rss``: kB of RSS per
+section of ``--held`` sections in the last state (restored clones) and of the latest snapshot
+of each that a live twin holds for ``state`` queries, at v4 and at v7.
 """
 
 from __future__ import annotations
@@ -95,12 +97,49 @@ def compare_versions(core: TwinCore, repeat: int) -> dict:
     return out
 
 
+def rss_kb() -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return float(line.split()[1])
+    return float("nan")
+
+
+def held_rss(core: TwinCore, n: int) -> dict:
+    """RSS per section of ``n`` sections in the state of ``core``'s first one (restored
+    clones under other names), and of the latest snapshot a live twin holds for each (as
+    bytes, bus/twin_service.py) at state v4 and v7: kB per section, measured as the growth of
+    this process's RSS."""
+    from dataclasses import replace
+
+    st = next(iter(core.sections.values()))
+    core.write_states_as(7)
+    snap = core.snapshot(st)
+    fresh = TwinCore(core.cfg)
+    r0 = rss_kb()
+    for i in range(n):
+        fresh.restore(replace(snap, section=f"clone-{i:05d}"))
+    r1 = rss_kb()
+    out = {"sections": n, "state_kb_per_section": round((r1 - r0) / n, 1)}
+    for v in (4, 7):
+        fresh.write_states_as(v)
+        before = rss_kb()
+        held = {name: fresh.snapshot(sec).encode() for name, sec in fresh.sections.items()}
+        out[f"held_v{v}_kb_per_section"] = round((rss_kb() - before) / n, 1)
+        out[f"held_v{v}_payload_kb"] = round(sum(map(len, held.values())) / n / 1024, 1)
+        del held
+    core.write_states_as(7)
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--steps", type=int, default=7200)
     ap.add_argument("--sections", type=int, default=2)
     ap.add_argument("--snapshot-s", type=float, default=60.0)
     ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument(
+        "--held", type=int, default=200, help="sections cloned for the RSS figures (0: none)"
+    )
     a = ap.parse_args()
     cor = make_corridor(a.sections, a.steps, 7)
     stream = [
@@ -124,6 +163,8 @@ def main() -> int:
             n_enc += 1
     enc_ms = (time.perf_counter() - t0) / n_enc * 1e3
     versions = compare_versions(core, max(a.repeat, 3))
+    if a.held:
+        versions["rss"] = held_rss(core, a.held)
     step_ms = t_off / len(stream) * 1e3
     states = [p for k, p, _ in on if k.endswith("/state")]
     assert [m for m in on if not m[0].endswith("/state")] == off, "snapshots changed outputs"

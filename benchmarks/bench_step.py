@@ -7,8 +7,9 @@
 ``bench_twin.py sections`` runs 120 s by default, when the J2 window (459 steps) is not yet
 full and the per-obs cost is far below its steady value; this one measures past the window.
 Reported (CPU time of this process, so a busy machine inflates it less than wall time): µs
-per obs without snapshots and with ``snapshot_s`` = 60 (the default of ``hqm twin``), the
-cost of one snapshot (build and encode, and its size), µs per obs at each ``--shed`` level
+per obs without snapshots and with ``snapshot_s`` = 60 (the default of ``hqm twin``), with
+states written as before (schema 4, JSON numbers) and as now (schema 7, base64), the cost of
+one snapshot at each (build and encode, and its size), µs per obs at each ``--shed`` level
 (no snapshots, from the same warm state; as a ratio to level 0), the parts of the step (the search,
 forecasts, the decision, encoding), and the sections one core could keep at 1 Hz from each
 (10⁶ / µs per obs; the bus and the recorder come on top).
@@ -34,11 +35,12 @@ def payloads(corridor, t0: int, t1: int) -> list[tuple[str, bytes]]:
 
 
 def per_obs(
-    corridor, warm: int, steps: int, snapshot_s: float, shed: int = 0
+    corridor, warm: int, steps: int, snapshot_s: float, shed: int = 0, state_v: int = 7
 ) -> tuple[float, TwinCore]:
     """CPU µs per obs through ``TwinCore.handle`` at shed level ``shed``, past ``warm`` steps
-    at level 0."""
+    at level 0, states written at schema ``state_v``."""
     core = TwinCore(TwinConfig(snapshot_s=snapshot_s))
+    core.write_states_as(state_v)
     for k, p in payloads(corridor, 0, warm):
         core.handle(k, p)
     msgs = payloads(corridor, warm, steps)
@@ -78,18 +80,25 @@ def main() -> int:
     CHUNK = a.chunk
     corridor = make_corridor(a.sections, a.steps, seed=11)
     bare, core = per_obs(corridor, a.warm, a.steps, 0.0)
+    snap4, _ = per_obs(corridor, a.warm, a.steps, 60.0, state_v=4)  # before: JSON numbers
     snap, _ = per_obs(corridor, a.warm, a.steps, 60.0)
     levels = [int(x) for x in a.shed.split(",") if x.strip()]
     shed = {lv: per_obs(corridor, a.warm, a.steps, 0.0, lv)[0] for lv in levels}
     st = next(iter(core.sections.values()))
-    c0 = time.process_time()
-    for _ in range(10):
-        m = core.snapshot(st)
-    c1 = time.process_time()
-    for _ in range(10):
-        b = m.encode()
-    c2 = time.process_time()
-    build, enc = (c1 - c0) / 10 * 1e3, (c2 - c1) / 10 * 1e3
+    one: dict[int, tuple[float, float, int]] = {}
+    for v in (4, 7, 4, 7):  # interleaved, the least of two
+        core.write_states_as(v)
+        c0 = time.process_time()
+        for _ in range(10):
+            m = core.snapshot(st)
+        c1 = time.process_time()
+        for _ in range(10):
+            b = m.encode()
+        c2 = time.process_time()
+        build, enc = (c1 - c0) / 10 * 1e3, (c2 - c1) / 10 * 1e3
+        if v in one:
+            build, enc = min(build, one[v][0]), min(enc, one[v][1])
+        one[v] = (build, enc, len(b))
     # the parts, on one section's trainer (its own copy of the state is not needed: timing)
     tr = st.trainer
     obs = corridor[0]
@@ -106,15 +115,26 @@ def main() -> int:
     fc = (time.process_time() - c0) / n * 1e6
     print(f"{a.sections} sections, steps {a.warm}..{a.steps} (steady state, CPU time):")
     print(f"  per obs, no snapshots        : {bare:7.1f} us  -> {1e6 / bare:6.0f} sections/core")
-    print(f"  per obs, snapshot_s = 60     : {snap:7.1f} us  -> {1e6 / snap:6.0f} sections/core")
+    print(
+        f"  per obs, snapshot_s = 60, v4 : {snap4:7.1f} us  -> {1e6 / snap4:6.0f} sections/core"
+        "  (states as the schema-5 build wrote them)"
+    )
+    print(
+        f"  per obs, snapshot_s = 60, v7 : {snap:7.1f} us  -> {1e6 / snap:6.0f} sections/core"
+        f"  (snapshots' share of an obs {(snap - bare) / max(snap4 - bare, 1e-9):.2f} x v4's)"
+    )
     for lv, us in shed.items():
         print(
             f"  per obs, shed level {lv}       : {us:7.1f} us  -> {1e6 / us:6.0f} sections/core, "
             f"{us / bare:.2f} x level 0"
         )
-    print(
-        f"  one snapshot                 : build {build:.2f} ms + encode {enc:.2f} ms, {len(b)} B"
-    )
+    for v, (build, enc, size) in sorted(one.items()):
+        print(
+            f"  one snapshot, state v{v}      : build {build:.2f} ms + encode {enc:.2f} ms,"
+            f" {size} B"
+        )
+    (b4, e4, z4), (b7, e7, z7) = one[4], one[7]
+    print(f"  one snapshot, v7 / v4        : time {(b7 + e7) / (b4 + e4):.3f}, size {z7 / z4:.3f}")
     print(f"  Trainer.update (search + fc) : {upd:7.1f} us   of which forecasts {fc:.1f} us")
     return 0
 

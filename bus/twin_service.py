@@ -197,7 +197,12 @@ class TwinService:
         self._catch_up: Callable[[TwinService], dict[str, tuple[str, int]]] | None = None
         self._pending: deque[tuple[str, bytes]] = deque()
         self.skipped = 0  # live obs dropped because catch-up had handled them already
-        # the latest snapshot of each section served, answered on <prefix>/*/state queries
+        # the latest snapshot of each section served, answered on <prefix>/*/state queries:
+        # the published bytes themselves (the put's own object, no copy), one per section,
+        # dropped when the section retires. At schema 7 (base64 arrays) that is 296 kB for a
+        # section 2 h in (score rings full), 477 kB at 4; zstd would take it to 0.61 but costs
+        # more than building and encoding the snapshot (level 1: ~1.2x), and a negative level
+        # saves 17 % (benchmarks/bench_snapshot.py, versions.rss)
         self._latest_state: dict[str, bytes] = {}
         self._state_queryable: Any = None
         self._block = _block()
