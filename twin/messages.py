@@ -630,7 +630,7 @@ def f8_array(
         raise MessageError(name, f"{len(raw)} bytes, not whole float64 entries (8 bytes)", kind)
     a = np.frombuffer(raw, dtype="<f8")
     if n is not None and a.shape[0] != n:
-        raise MessageError(name, f"{a.shape[0]} entries, expected {n}", kind)
+        raise MessageError(name, f"{a.shape[0]} entries where its shape says {n}", kind)
     if a.shape[0] > max_n:
         raise MessageError(name, f"{a.shape[0]} entries, above the maximum {max_n}", kind)
     if not np.isfinite(a).all():
@@ -648,10 +648,10 @@ def u1_array(x: Any, name: str, kind: str | None = "state", *, n: int) -> Any:
 
     raw = _b64_bytes(x, name, kind, n)
     if len(raw) != n:
-        raise MessageError(name, f"{len(raw)} entries, expected {n}", kind)
+        raise MessageError(name, f"{len(raw)} entries where its shape says {n}", kind)
     a = np.frombuffer(raw, dtype="|u1")
     if (a > 1).any():
-        raise MessageError(name, "expected flags 0 or 1", kind)
+        raise MessageError(name, "a flag that is neither 0 nor 1", kind)
     return a.view(bool)
 
 
@@ -703,7 +703,7 @@ def _check_forecast64(kind: str, name: str, x: dict[str, Any]) -> None:
             _validate_field(kind, _renamed(num, f"{at}.{k}"), h[k])
         K = f8_array(h["L"], f"{at}.L", kind, max_n=MAX_EXPERTS).shape[0]
         if K == 0:
-            raise MessageError(f"{at}.L", "0 entries, expected at least 1 expert", kind)
+            raise MessageError(f"{at}.L", "0 entries: no expert", kind)
         budget -= K + H * K + 5 * H + min(nz, window)
         if budget < 0:
             raise MessageError(at, f"entries above the maximum {MAX_TREE} of a snapshot", kind)
