@@ -51,7 +51,7 @@ def _applied(outputs: list[tuple[str, bytes]]) -> dict[tuple[str, int], int]:
 def test_level_0_is_the_stream_of_today() -> None:
     """shed=0 (the default) gives the same bytes as a call without it, and no v5 field."""
     s = _samples(3, 80)
-    for decision, versions in (("guarded", (3, 4)), ("model", (5, 4))):  # outputs, states
+    for decision, versions in (("guarded", (3, 7)), ("model", (5, 7))):  # outputs, states
         cfg = TwinConfig(snapshot_s=30.0, decision=decision)
         a = TwinCore(cfg).handle_batch(s)
         b = _run(TwinCore(cfg), s, [0] * len(s))
