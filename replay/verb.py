@@ -180,8 +180,9 @@ class VerifyResult:
 
 
 def _states_as_recorded(core: TwinCore, states: list[bytes]) -> None:
-    """A recording made before schema 4 holds its states in the full encoding: the replaying
-    core writes them the same way, so that they compare byte for byte."""
+    """The replaying core writes its states as the recording holds them (the version of its
+    first state: before 4 the full encoding, 4 compact, 7 base64 arrays), so that they compare
+    byte for byte."""
     for payload in states:
         try:
             v = json.loads(payload)["v"]

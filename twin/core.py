@@ -719,9 +719,9 @@ class TwinCore:
         compact = self.state_version >= STATE_COMPACT_VERSION
         b64 = self.state_version >= STATE_B64_VERSION
         return State(
-            # 4 (compact), or before it the version the other outputs are written with, and
-            # at least the one that has ``state`` (2): a recording replays with its own
-            # snapshots byte for byte
+            # 7 (base64 arrays) or 4 (compact), or before 4 the version the other outputs are
+            # written with, and at least the one that has ``state`` (2): a recording replays
+            # with its own snapshots byte for byte
             v=self.state_version if compact else max(2, self.out_version),
             run_id=st.run_id,
             section=st.name,
