@@ -212,3 +212,65 @@ def test_replay_writes_states_as_the_recording_holds_them(tmp_path: Path, v: int
     r = verify(_record(tmp_path / f"v{v}.mcap", v))
     assert r.identical, r.difference and r.difference.describe()
     assert r.replayed.get("state", 0) >= 10 or sum(r.replayed.values()) > 1000
+
+
+finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
+
+
+@st.composite
+def forecast_states(draw) -> ForecastState:
+    from hqm_twin.twin.forecast import HorizonState
+
+    K = draw(st.integers(1, 6))
+    hs = []
+    for _ in range(draw(st.integers(1, 3))):
+        H, window = draw(st.integers(1, 5)), draw(st.integers(1, 9))
+        nz = draw(st.integers(0, 20))
+        n = min(nz, window)
+
+        def arr(m: int, elems=finite) -> np.ndarray:
+            return np.array(draw(st.lists(elems, min_size=m, max_size=m)), dtype=np.float64)
+
+        z = np.zeros(window)
+        z[:n] = arr(n)
+        zs = np.zeros(window)
+        zs[:n] = np.sort(z[:n], kind="stable")
+        hs.append(
+            HorizonState(
+                H=H,
+                L=arr(K),
+                wsum=draw(finite),
+                EX=arr(H * K).reshape(H, K),
+                PRED=arr(H),
+                LO=arr(H),
+                HI=arr(H, st.one_of(finite, st.just(np.inf))),
+                VALID=np.array(
+                    draw(st.lists(st.booleans(), min_size=2 * H, max_size=2 * H))
+                ).reshape(H, 2),
+                a_lo=draw(finite),
+                a_hi=draw(finite),
+                Z=z,
+                ZS=zs,
+                nz=nz,
+            )
+        )
+    t = draw(st.integers(-1, 10**9))
+    return ForecastState(t, *(draw(finite) for _ in range(5)), hs=hs)
+
+
+@settings(max_examples=100, deadline=None)
+@given(forecast_states())
+def test_a_forecast_state_round_trips_through_a_v7_state_bit_for_bit(fc: ForecastState) -> None:
+    """Any forecast state (any shape, -0.0, subnormals, +inf band edges): to_dict(b64), JSON,
+    the v7 field checks, from_dict: the same arrays, bit for bit, the sorted copy rebuilt."""
+    from hqm_twin.twin.messages import _check_forecast64
+
+    d = json.loads(_ENCODER.encode(fc.to_dict(True, True)))
+    _check_forecast64("state", "forecast", d)
+    back = ForecastState.from_dict(d)
+    assert (back.t, back.ew_a, back.lev_w) == (fc.t, fc.ew_a, fc.lev_w)
+    for a, b in zip(fc.hs, back.hs, strict=True):
+        for name in ("L", "EX", "PRED", "LO", "HI", "VALID", "Z", "ZS"):
+            x, y = getattr(a, name), getattr(b, name)
+            assert x.shape == y.shape and x.dtype == y.dtype and x.tobytes() == y.tobytes(), name
+        assert (a.H, a.nz, a.wsum, a.a_lo, a.a_hi) == (b.H, b.nz, b.wsum, b.a_lo, b.a_hi)
