@@ -16,6 +16,7 @@ CORE = [
     "hqm_twin.twin.messages",
     "hqm_twin.twin.hqm",
     "hqm_twin.twin._kernel",
+    "hqm_twin.twin.b64",
     "hqm_twin.twin.forecast",
     "hqm_twin.twin.trainer",
     "hqm_twin.twin.policy",

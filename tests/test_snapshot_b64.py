@@ -274,3 +274,24 @@ def test_a_forecast_state_round_trips_through_a_v7_state_bit_for_bit(fc: Forecas
             x, y = getattr(a, name), getattr(b, name)
             assert x.shape == y.shape and x.dtype == y.dtype and x.tobytes() == y.tobytes(), name
         assert (a.H, a.nz, a.wsum, a.a_lo, a.a_hi) == (b.H, b.nz, b.wsum, b.a_lo, b.a_hi)
+
+
+def test_the_compiled_base64_is_binascii_byte_for_byte() -> None:
+    """twin/b64.py (what a twin writes with) against messages.f8_text / u1_text (binascii),
+    around the small-array switch and every tail length (n bytes mod 3)."""
+    from hqm_twin.twin import b64
+    from hqm_twin.twin.messages import u1_text
+
+    rng = np.random.default_rng(7)
+    for n in [0, 1, 2, 3, 4, 5, 255, 256, 257, 1000, 6940, 7200, 20_001]:
+        x = rng.standard_normal(n) * 10.0 ** rng.integers(-300, 300, n)
+        x[: n // 7] = rng.choice([0.0, -0.0, 5e-324, -np.inf, np.inf, 1.7976931348623157e308])
+        assert b64.f8_text(x) == f8_text(x) and type(b64.f8_text(x)) is type(f8_text(x))
+        flags = rng.integers(0, 2, 3 * n + 1).astype(bool)
+        assert b64.u1_text(flags) == u1_text(flags)
+    for m in range(b64.SMALL - 9, b64.SMALL + 9):  # every tail at the switch
+        raw = rng.integers(0, 256, m, dtype=np.uint8)
+        assert b64._text(raw) == base64.b64encode(raw.tobytes()).decode()
+    ex = rng.standard_normal((300, 21))  # a 2-D ring, row-major
+    assert b64.f8_text(ex) == f8_text(ex) == f8_text(ex.reshape(-1))
+    assert b64.f8_text(ex[::2]) == f8_text(np.ascontiguousarray(ex[::2]))  # a strided view

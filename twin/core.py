@@ -75,6 +75,7 @@ from typing import Any, Protocol
 
 import numpy as np
 from hqm_twin.twin import forecast
+from hqm_twin.twin.b64 import f8_text
 from hqm_twin.twin.messages import (
     MAX_HEADWAY_S,
     SHED_VERSION,
@@ -90,7 +91,6 @@ from hqm_twin.twin.messages import (
     Status,
     decode,
     encode_values,
-    f8_text,
     key_of,
     parse_key,
 )

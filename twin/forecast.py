@@ -56,7 +56,8 @@ from typing import Any
 
 import numpy as np
 from hqm_twin.twin._kernel import njit
-from hqm_twin.twin.messages import f8_array, f8_text, u1_array, u1_text
+from hqm_twin.twin.b64 import f8_text, u1_text
+from hqm_twin.twin.messages import f8_array, u1_array
 
 
 @dataclass(frozen=True)

@@ -36,8 +36,9 @@ from typing import Any
 
 import numpy as np
 from hqm_twin.twin import forecast
+from hqm_twin.twin.b64 import f8_text
 from hqm_twin.twin.errors import HqmError
-from hqm_twin.twin.messages import f8_array, f8_text
+from hqm_twin.twin.messages import f8_array
 from hqm_twin.twin.trainer import EWA_METHODS, Trainer, TrainerConfig
 
 STORED = ("A", "BP", "TOT", "D", "DP", "C", "T", "RHO", "F", "P")
