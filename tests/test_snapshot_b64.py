@@ -295,3 +295,31 @@ def test_the_compiled_base64_is_binascii_byte_for_byte() -> None:
     ex = rng.standard_normal((300, 21))  # a 2-D ring, row-major
     assert b64.f8_text(ex) == f8_text(ex) == f8_text(ex.reshape(-1))
     assert b64.f8_text(ex[::2]) == f8_text(np.ascontiguousarray(ex[::2]))  # a strided view
+
+
+def test_the_history_window_is_read_across_the_ring_wrap() -> None:
+    from hqm_twin.twin.snapshot import _window
+
+    rng = np.random.default_rng(1)
+    for size in (5, 8, 64):
+        col = rng.standard_normal(size)
+        for t in range(3 * size):
+            for n in range(1, min(t + 1, size) + 1):
+                idx = np.arange(t - n + 1, t + 1) % size
+                assert _window(col, size, t, n).tobytes() == col[idx].tobytes(), (size, t, n)
+
+
+def test_resume_from_a_v7_state_past_the_ring_wrap_is_byte_identical() -> None:
+    """The history ring (2048 steps) has wrapped: the window a v7 state holds is cut across
+    the ring's end, and the twin restored from it goes on byte for byte."""
+    cfg = TwinConfig(snapshot_s=300.0)
+    stream = _stream(1, 2400)
+    ref = TwinCore(cfg)
+    out = [(k, q) for kp in stream for k, q in ref.handle(*kp)]
+    size = next(iter(ref.sections.values())).trainer.ring.size
+    s = [decode(q) for k, q in out if k.endswith("/state")][-1]
+    assert s.v == 7 and s.t > size and (s.t + 1) % size < 900  # its window wraps
+    core = TwinCore(cfg)
+    core.restore(s.encode())
+    got = [(k, q) for k, q0 in stream if decode(q0).t > s.t for k, q in core.handle(k, q0)]
+    assert got and got == [(k, q) for k, q in out if decode(q).t > s.t]
