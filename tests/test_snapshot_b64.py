@@ -172,15 +172,18 @@ def test_infinity_only_where_a_fallback_band_puts_it(v7: bytes) -> None:
 @pytest.mark.parametrize("v", [2, 3, 4, 5, 6])
 def test_older_states_decode_and_restore_into_a_v7_twin(v: int) -> None:
     """A state of each older version (2-3 full, 4-6 compact, JSON numbers) restores into
-    this build and the twin goes on byte for byte, writing v7 states from there on."""
+    this build and the twin goes on byte for byte — writing its states as the one it was
+    restored from was written (a resumed twin's catch-up compares them, and its recording
+    keeps one form), every other output as a twin that never stopped."""
     # outputs at 3 (2 with the closed form): a full state is written at that version
     cfg = TwinConfig(decision="closed_form" if v == 2 else "guarded")
     stream = _stream(1, 300)
     ref = TwinCore(cfg)
-    want_all = [(k, q) for kp in stream for k, q in ref.handle(*kp)]
+    ref_all = [(k, q) for kp in stream for k, q in ref.handle(*kp)]
     old = TwinCore(cfg)
     old.write_states_as(v)
-    p = [q for kp in stream for k, q in old.handle(*kp) if k.endswith("/state")][1]
+    want_all = [(k, q) for kp in stream for k, q in old.handle(*kp)]
+    p = [q for k, q in want_all if k.endswith("/state")][1]
     d = json.loads(p)
     d["v"] = v  # 5 and 6 hold states exactly as 4 does (no state field is new in them)
     p = json.dumps(d, separators=(",", ":")).encode()
@@ -190,7 +193,16 @@ def test_older_states_decode_and_restore_into_a_v7_twin(v: int) -> None:
     core.restore(p)
     got = [(k, q) for k, q0 in stream if decode(q0).t > s.t for k, q in core.handle(k, q0)]
     want = [(k, q) for k, q in want_all if decode(q).t > s.t]
-    assert got == want and [decode(q).v for k, q in got if k.endswith("/state")] == [7] * 3
+    assert got == want
+    states = [decode(q).v for k, q in got if k.endswith("/state")]
+    assert states == [4 if v >= 4 else v] * 3  # (5 and 6 hold their states as 4 does)
+    outputs = [(k, q) for k, q in got if not k.endswith("/state")]
+    assert outputs == [(k, q) for k, q in ref_all if not k.endswith("/state") and decode(q).t > s.t]
+    # a state restored into a twin told how to write them (replay) does not change that
+    told = TwinCore(cfg)
+    told.write_states_as(7)
+    told.restore(p)
+    assert told.state_version == 7
 
 
 def _record(path: Path, v: int, steps: int = 200) -> Path:

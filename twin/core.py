@@ -315,8 +315,11 @@ class TwinCore:
             self.out_version = 2
         # the schema version of ``state``: 7 (its arrays as base64 of float64); replay of a
         # recording whose states are older writes them as it holds them (4: compact, the
-        # score rings' filled part and no sorted copy; before 4 the full encoding)
+        # score rings' filled part and no sorted copy; before 4 the full encoding); a core
+        # resumed from a snapshot goes on writing its states as that snapshot was written
+        # (``restore``), so a resumed twin's catch-up compares and its recording stays one form
         self.state_version = STATE_B64_VERSION
+        self._state_version_set = False
         self.tombstones: OrderedDict[str, Tombstone] = OrderedDict()  # at most max_sections
         self.retired: list[str] = []  # sections retired since the caller last cleared it
         self.clock = 0  # well-formed obs seen (the idle clock)
@@ -717,7 +720,8 @@ class TwinCore:
     def write_states_as(self, v: int) -> None:
         """Write ``state`` messages at schema version ``v`` (a recording's own: 7 base64, 4-6
         compact at 4, before 4 the full encoding at the outputs' version, so that replay
-        compares them byte for byte)."""
+        compares them byte for byte). Said once, it holds: a later ``restore`` keeps it."""
+        self._state_version_set = True
         if v >= STATE_B64_VERSION:
             self.state_version = STATE_B64_VERSION
         elif v >= STATE_COMPACT_VERSION:
@@ -796,6 +800,8 @@ class TwinCore:
             tr = restore_trainer(self.cfg.trainer, s, l=s.l, dt_s=s.dt_s, check_windows=any_config)
         except ValueError as e:
             raise SnapshotError(f"{where}: {e}") from None
+        if not self._state_version_set:  # the first snapshot restored says how to write them
+            self.write_states_as(s.v)
         st = Section(s.section, s.run_id, s.l, s.dt_s, tr, s.obs_seq, s.t)
         st.last_total, st.out_seq, st.accepted = s.last_total, s.out_seq, s.accepted
         dh = columns(s.decision_hist) if s.v >= STATE_B64_VERSION else s.decision_hist
