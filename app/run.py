@@ -17,8 +17,10 @@ writes into a hidden folder beside ``--out`` and moves its files in only when it
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import logging
+import queue
 import re
 import shutil
 import signal
@@ -41,7 +43,7 @@ from hqm_twin.recorder import mcap_format
 from hqm_twin.recorder.service import Recorder
 from hqm_twin.recorder.writer import versions
 from hqm_twin.replay.reader import open_recording
-from hqm_twin.replay.summary import dumps, summarize
+from hqm_twin.replay.summary import Summarizer, dumps, summarize
 from hqm_twin.twin.config_file import load_trainer_config
 from hqm_twin.twin.core import DECISIONS, TwinConfig, TwinCore
 from hqm_twin.twin.errors import HqmError
@@ -88,6 +90,12 @@ RUN_FILES = ("run.mcap", "run.rrd", "summary.json", *sumo_files.FILES)
 ATTACHED = (sumo_files.CONFIG, sumo_files.NET, sumo_files.ROUTES, sumo_files.LOG)
 
 
+# run.rrd gets a chunk per series every this many messages (~8.5 simulated min of one
+# section): the conversion is spread over the run, where this process has time to spare,
+# instead of all of it (up to 30 s of wall's worth, FILE_FLUSH_S) at the end; ~5 % larger
+RRD_FLUSH_ROWS = 2048
+
+
 class LiveRerun:
     """The viewer role inside ``hqm run``: hqm/** from zenoh into
     :class:`hqm_twin.viewer.view.LiveView` (``run.rrd``, and a spawned viewer with
@@ -100,6 +108,7 @@ class LiveRerun:
         self.view = LiveView(
             mode or "save",
             save=rrd,
+            file_flush_rows=RRD_FLUSH_ROWS,
             recording_id=recording_name,
             recording_name=recording_name,
         )
@@ -117,6 +126,7 @@ class LiveRerun:
     def stop_receiving(self) -> dict[str, Any]:
         """Stop the subscription and send what is buffered; the viewer stays up."""
         self._stopping.set()
+        self.feed.wake()
         self.thread.join(timeout=30)
         counts = self.feed.close()
         for sink in self.view.sinks:
@@ -136,6 +146,79 @@ class LiveRerun:
     @property
     def where(self) -> str:
         return self.view.where
+
+
+MAIN_KINDS = ("obs", "pred", "params", "policy")
+
+
+class LiveSummary:
+    """summary.json's figures, computed while the run goes on: the section's obs, pred,
+    params and policy from the session (the same samples the recorder gets) into a
+    :class:`~hqm_twin.replay.summary.Summarizer` in a thread of its own (decoding them all
+    at the end took ~0.2 s of the run's tail), with a SHA-256 of each kind's payloads in
+    order. It is used only if the recording read back holds, kind by kind, the very same
+    payloads in the same order (:meth:`matches`), which is all a one-section summary
+    depends on; else summary.json is computed from the read-back as before."""
+
+    def __init__(self, session: Any, section: str) -> None:
+        self.acc = Summarizer()
+        self.seen = dict.fromkeys(MAIN_KINDS, 0)
+        self._hash = {k: hashlib.sha256() for k in MAIN_KINDS}
+        self._q: queue.SimpleQueue[tuple[str, bytes] | None] = queue.SimpleQueue()
+        self._cv = threading.Condition()
+        self._subs = [
+            session.declare_subscriber(key_of(section, k), self._on_sample(k)) for k in MAIN_KINDS
+        ]
+        self._thread = threading.Thread(target=self._loop, name="hqm-summary", daemon=True)
+        self._thread.start()
+
+    def _on_sample(self, kind: str) -> Any:
+        put = self._q.put
+        return lambda sample: put((kind, sample.payload.to_bytes()))
+
+    def _loop(self) -> None:
+        while (item := self._q.get()) is not None:
+            kind, payload = item
+            _digest_add(self._hash[kind], payload)
+            self.acc.add(kind, payload)
+            with self._cv:
+                self.seen[kind] += 1
+                self._cv.notify_all()
+
+    def wait_for(self, counts: dict[str, int], timeout: float) -> bool:
+        """Until it has taken ``counts`` of each kind (bounded); False if not."""
+        with self._cv:
+            return self._cv.wait_for(
+                lambda: all(self.seen[k] >= n for k, n in counts.items()), timeout=timeout
+            )
+
+    def close(self) -> None:
+        """Undeclare (before the session closes) and finish what was received. Idempotent."""
+        for sub in self._subs:
+            sub.undeclare()
+        self._subs = []
+        if self._thread.is_alive():
+            self._q.put(None)
+            self._thread.join()
+
+    def matches(self, messages: list[tuple[str, bytes]]) -> bool:
+        """The recording's ``messages`` hold, kind by kind, what this summed up, in order."""
+        h = {k: hashlib.sha256() for k in MAIN_KINDS}
+        n = dict.fromkeys(MAIN_KINDS, 0)
+        for kind, data in messages:
+            if kind in h:
+                _digest_add(h[kind], data)
+                n[kind] += 1
+        return (
+            n == self.seen
+            and len(self.acc.secs) <= 1  # several sections: the order across kinds counts
+            and all(h[k].digest() == self._hash[k].digest() for k in MAIN_KINDS)
+        )
+
+
+def _digest_add(h: Any, payload: bytes) -> None:
+    h.update(len(payload).to_bytes(8, "little"))
+    h.update(payload)
 
 
 class RunError(HqmError):
@@ -354,6 +437,7 @@ def _run(
     ready_key = f"hqm-ready/{uuid.uuid4().hex}"
     err = open(tmp / "publisher.err", "wb")  # shown when it fails
     bar: RunProgress | None = None
+    live: LiveSummary | None = None
     try:
         scen_file = tmp / f"{scen.name}.toml"
         scen_file.write_text(scen.source_text)
@@ -395,6 +479,7 @@ def _run(
             viewer = LiveRerun(s_rec, rrd_path if opts.rrd else None, opts.viewer, f"{run_id}-live")
             if opts.viewer and opts.progress:
                 print(f"hqm run: viewer {viewer.where}", flush=True)
+        live = LiveSummary(s_rec, section)
         ready = s_rec.declare_subscriber(ready_key, lambda _s: None)  # last: the barrier
         marks["roles_up"] = time.monotonic()
         warm = _warm_up(twin_cfg, section)  # while the publisher starts SUMO
@@ -404,11 +489,11 @@ def _run(
         # until the publisher's summary is there (written just before it closes its
         # session and exits: the rest of its exit overlaps what follows) or it exited
         while pub_proc.poll() is None and not pub_json.exists():
-            if stop_event is not None and stop_event.wait(0.05):
+            if stop_event is not None and stop_event.wait(0.01):
                 pub_proc.send_signal(signal.SIGINT)
                 pub_proc.wait()
             elif stop_event is None:
-                time.sleep(0.05)
+                time.sleep(0.01)
             if bar is not None:
                 bar.update(recorder.counts().get(obs_key, 0))
         marks["publisher_done"] = time.monotonic()
@@ -422,10 +507,14 @@ def _run(
         keys = {key_of(section, k): n_obs for k in ("obs", "pred", "params", "policy")}
         complete = recorder.wait_for(keys, timeout=60.0)
         marks["recorded"] = time.monotonic()
+        live.wait_for({k: n_obs for k in MAIN_KINDS}, timeout=10.0)
+        live.close()
         for name in ATTACHED:  # written by the publisher: in the recording too
             if (work / name).is_file():
                 recorder.writer.add_attachment(f"sumo/{name}", (work / name).read_bytes())
+        marks["attached"] = time.monotonic()
         twin_summary = twin.stop()
+        marks["twin_stopped"] = time.monotonic()
         viewer_stats = None
         if viewer is not None:
             viewer_stats = viewer.stop_receiving()
@@ -434,6 +523,7 @@ def _run(
             else:
                 viewer.close()
             viewer = None
+            marks["viewer_stopped"] = time.monotonic()
         rec_summary = recorder.stop()
         marks["stopped"] = time.monotonic()
     finally:
@@ -451,13 +541,25 @@ def _run(
         err.close()
         if viewer is not None:
             viewer.close()
+        if live is not None:
+            live.close()
         s_rec.close()
         shutil.rmtree(tmp, ignore_errors=True)
+    marks["closed"] = time.monotonic()
 
     rec = open_recording(mcap_path)
     msgs = [(m.kind or "", m.data) for m in rec.messages()]
     marks["read_back"] = time.monotonic()
-    summary = summarize(msgs, scenario=scen.name, duration_s=scen.duration_s, seed=scen.seed)
+    if live is not None and live.matches(msgs):  # the same bytes: the same figures
+        counts: dict[str, int] = {}
+        for kind, _ in msgs:
+            counts[kind] = counts.get(kind, 0) + 1
+        summary = live.acc.result(
+            scenario=scen.name, duration_s=scen.duration_s, seed=scen.seed, counts=counts
+        )
+        marks["summary_verified"] = time.monotonic()  # live, checked against the file
+    else:
+        summary = summarize(msgs, scenario=scen.name, duration_s=scen.duration_s, seed=scen.seed)
     marks["summarized"] = time.monotonic()
     summary["wall_s"] = time.monotonic() - t_start
     # each phase's end, s since the run started; publisher.* from its own summary (the same

@@ -188,28 +188,26 @@ def _section_figures(acc: _Acc, warmup_s: float) -> dict[str, Any]:
     }
 
 
-def summarize(
-    messages: Iterable[tuple[str, bytes]],
-    *,
-    scenario: str | None = None,
-    duration_s: float | None = None,
-    seed: int | None = None,
-    warmup_s: float = WARMUP_S,
-) -> dict[str, Any]:
-    """Build the summary from (kind, payload) pairs in recording order."""
-    secs: dict[str, _Acc] = {}
-    counts: dict[str, int] = {}
-    undecodable = 0
-    for kind, payload in messages:
-        counts[kind] = counts.get(kind, 0) + 1
+class Summarizer:
+    """:func:`summarize` one message at a time: :meth:`add` each (kind, payload) in recording
+    order, then :meth:`result`. ``hqm run`` feeds one live while the run goes on and uses it
+    only once the recording read back holds the very same payloads (see ``app/run.py``)."""
+
+    def __init__(self) -> None:
+        self.secs: dict[str, _Acc] = {}
+        self.counts: dict[str, int] = {}
+        self.undecodable = 0
+
+    def add(self, kind: str, payload: bytes) -> None:
+        self.counts[kind] = self.counts.get(kind, 0) + 1
         if kind not in ("obs", "pred", "params", "policy"):
-            continue
+            return
         try:
             msg = decode(payload, expected=kind)
         except MessageError:
-            undecodable += 1
-            continue
-        acc = secs.setdefault(msg.section, _Acc())
+            self.undecodable += 1
+            return
+        acc = self.secs.setdefault(msg.section, _Acc())
         acc.counts[kind] = acc.counts.get(kind, 0) + 1
         if isinstance(msg, Obs):
             acc.obs += 1
@@ -224,6 +222,53 @@ def summarize(
             if msg.delta_star_s is not None:
                 acc.delta.append(msg.delta_star_s)
 
+    def result(
+        self,
+        *,
+        scenario: str | None = None,
+        duration_s: float | None = None,
+        seed: int | None = None,
+        warmup_s: float = WARMUP_S,
+        counts: dict[str, int] | None = None,
+    ) -> dict[str, Any]:
+        """The summary; ``counts``: the messages per kind, in the order of their first
+        appearance, to report instead of those added (``hqm run``: the read-back's)."""
+        return _result(
+            self.secs,
+            self.counts if counts is None else counts,
+            self.undecodable,
+            scenario=scenario,
+            duration_s=duration_s,
+            seed=seed,
+            warmup_s=warmup_s,
+        )
+
+
+def summarize(
+    messages: Iterable[tuple[str, bytes]],
+    *,
+    scenario: str | None = None,
+    duration_s: float | None = None,
+    seed: int | None = None,
+    warmup_s: float = WARMUP_S,
+) -> dict[str, Any]:
+    """Build the summary from (kind, payload) pairs in recording order."""
+    acc = Summarizer()
+    for kind, payload in messages:
+        acc.add(kind, payload)
+    return acc.result(scenario=scenario, duration_s=duration_s, seed=seed, warmup_s=warmup_s)
+
+
+def _result(
+    secs: dict[str, _Acc],
+    counts: dict[str, int],
+    undecodable: int,
+    *,
+    scenario: str | None,
+    duration_s: float | None,
+    seed: int | None,
+    warmup_s: float,
+) -> dict[str, Any]:
     per: dict[str, Any] = {}
     whole: list[float] = []
     after: list[float] = []

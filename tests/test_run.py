@@ -14,6 +14,7 @@ import jsonschema
 import pytest
 from hqm_twin.bus import session as bus
 from hqm_twin.replay.reader import open_recording
+from hqm_twin.replay.summary import dumps, summarize
 from hqm_twin.replay.verb import verify
 from hqm_twin.run import RunOptions, run
 from hqm_twin.twin.core import PHASE_STEPS
@@ -95,8 +96,13 @@ def test_summary_has_every_field_with_sane_values(short_run) -> None:
         "publisher.drained",
         "publisher_done",
         "recorded",
+        "attached",
+        "twin_stopped",
+        "viewer_stopped",
         "stopped",
+        "closed",
         "read_back",
+        "summary_verified",  # the live summary held: the read-back has the same payloads
         "summarized",
     ]
     assert set(order) | {"roles_up"} == set(tl), tl
@@ -104,6 +110,17 @@ def test_summary_has_every_field_with_sane_values(short_run) -> None:
     assert tl["roles_up"] <= tl["publisher.barrier"], tl
     assert "timeline" not in on_disk["publisher"]  # moved into timeline_s
     assert on_disk["publisher"]["collisions"] == 0 and on_disk["publisher"]["teleports"] == 0
+
+
+def test_live_summary_is_the_read_back_summary(short_run) -> None:
+    # summary.json's figures were summed up live (LiveSummary) and used because the
+    # recording holds the same payloads: they are those of summarize() on the read-back
+    out, _ = short_run
+    on_disk = json.loads((out / "summary.json").read_text())
+    msgs = [(m.kind or "", m.data) for m in open_recording(out / "run.mcap").messages()]
+    again = json.loads(dumps(summarize(msgs, scenario="stationary", duration_s=DURATION, seed=2)))
+    assert "summary_verified" in on_disk["timeline_s"]
+    assert {k: on_disk[k] for k in again} == again
 
 
 def test_recording_holds_every_step_once_and_validates(short_run) -> None:
@@ -236,3 +253,29 @@ def test_guarded_close_loop_keeps_zero_while_unsure(tmp_path: Path) -> None:
     assert all(p.applied_s == 0.0 and p.decision != "sure" for p in policy)
     assert {p.decision for p in policy} <= {"warm_up", "F_le_b"}  # 200 s < the 300-s window
     assert all(o.headway_s == 0.0 for o in obs)
+
+
+def test_live_summary_is_used_only_for_the_same_payloads_in_order() -> None:
+    from hqm_twin.run import LiveSummary
+    from hqm_twin.twin.messages import Obs, key_of
+
+    ep = f"tcp/127.0.0.1:{bus.free_port()}"
+    obs = [
+        Obs(run_id="r", section="s1", seq=t, t=t, dt_s=1.0, a=1, b=0, m=t, n=0, l=5,
+            v_free_kmh=100.0, L_m=1000.0).encode()
+        for t in range(3)
+    ]  # fmt: skip
+    with bus.open_session(bus.BusOptions(listen=(ep,))) as s:
+        live = LiveSummary(s, "s1")
+        pub = s.declare_publisher(key_of("s1", "obs"))
+        for p in obs:
+            pub.put(p)
+        assert live.wait_for({"obs": 3}, timeout=10.0)
+        live.close()
+        pub.undeclare()
+    same = [("status", b"{}")] + [("obs", p) for p in obs]  # other kinds do not count
+    assert live.matches(same)
+    assert not live.matches([("obs", p) for p in reversed(obs)])  # another order
+    assert not live.matches([("obs", p) for p in obs[:2]])  # one missing
+    changed = obs[2].replace(b'"m":2', b'"m":3')
+    assert not live.matches([("obs", obs[0]), ("obs", obs[1]), ("obs", changed)])

@@ -438,7 +438,9 @@ class LiveView:
     write ~225 MB for two hours instead of ~5 MB). So with both, there are two streams
     (same recording id) and two :class:`RerunSink` s fed the same payloads; a live rate of
     messages makes decoding twice negligible. ``mode`` is an :func:`open_stream` mode;
-    ``save`` a .rrd path (alone with ``mode="save"``, else beside the viewer).
+    ``save`` a .rrd path (alone with ``mode="save"``, else beside the viewer). The file's
+    sink also sends once ``file_flush_rows`` messages are pending (``hqm run``: every 2,048,
+    so that the run's end does not wait for one big conversion of the last 30 s).
     """
 
     def __init__(
@@ -449,6 +451,7 @@ class LiveView:
         recording_id: str | None = None,
         display_flush_s: float = DISPLAY_FLUSH_S,
         file_flush_s: float = FILE_FLUSH_S,
+        file_flush_rows: int = 65536,
         **stream_kwargs: Any,
     ) -> None:
         rid = recording_id or str(uuid.uuid4())
@@ -464,7 +467,9 @@ class LiveView:
                 kw = {k: v for k, v in stream_kwargs.items() if k in _FILE_KWARGS}
                 f = open_stream("save", recording_id=rid, path=save, **kw)
                 self.streams.append(f)
-                self.sinks.append(RerunSink(f.rec, flush_interval_s=file_flush_s))
+                self.sinks.append(
+                    RerunSink(f.rec, flush_rows=file_flush_rows, flush_interval_s=file_flush_s)
+                )
         except BaseException:
             self.close()
             raise
@@ -531,7 +536,7 @@ class LiveFeed:
         queue_size: int = 100_000,
     ) -> None:
         self.sink = sink
-        self.queue: queue.Queue[tuple[str, bytes, int]] = queue.Queue(maxsize=queue_size)
+        self.queue: queue.Queue[tuple[str, bytes, int] | None] = queue.Queue(maxsize=queue_size)
         self.overflow = 0
         self.received = 0
         self._closed = False
@@ -548,12 +553,23 @@ class LiveFeed:
         """Log samples as they arrive until ``done()`` or ``max_messages`` were logged."""
         while not done() and (max_messages is None or self.received < max_messages):
             try:
-                key, payload, t_ns = self.queue.get(timeout=0.05)
+                item = self.queue.get(timeout=0.05)
             except queue.Empty:
                 self.sink.tick()
                 continue
+            if item is None:  # wake(): look at done() now
+                continue
+            key, payload, t_ns = item
             self.received += 1
             self.sink.log_payload(key, payload, t_ns)
+
+    def wake(self) -> None:
+        """Make :meth:`run` look at its ``done()`` at once instead of at its next 50-ms
+        timeout (call it after making ``done()`` true)."""
+        try:
+            self.queue.put_nowait(None)
+        except queue.Full:  # it is busy: it looks at done() after each sample anyway
+            pass
 
     def close(self, max_messages: int | None = None) -> dict[str, Any]:
         """Stop receiving; log what already arrived (up to ``max_messages``) and count the
@@ -563,9 +579,12 @@ class LiveFeed:
             self.sub.undeclare()
             while max_messages is None or self.received < max_messages:
                 try:
-                    key, payload, t_ns = self.queue.get_nowait()
+                    item = self.queue.get_nowait()
                 except queue.Empty:
                     break
+                if item is None:  # a wake()
+                    continue
+                key, payload, t_ns = item
                 self.received += 1
                 self.sink.log_payload(key, payload, t_ns)
             self.sink.count_rejected("overflow", self.overflow)
