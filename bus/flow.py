@@ -43,7 +43,6 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -250,19 +249,3 @@ class CreditGate:
 
     def close(self) -> None:
         self._sub.undeclare()
-
-
-def flow_verdict(flow: dict[str, Any]) -> int:
-    """Print the flow-control figures; 1 when a consumer dropped, went away or lagged."""
-    if not flow.get("paced"):
-        return 0
-    print(
-        f"hqm publish: paced by {flow['consumers']} consumers (window {flow['window']}, "
-        f"waited {flow['waits']} times); still outstanding {flow['outstanding']}, "
-        f"consumers lost {flow['consumers_lost']}, dropped by consumers "
-        f"{flow['consumer_dropped']}"
-    )
-    bad = flow["outstanding"] > 0 or flow["consumers_lost"] or flow["consumer_dropped"]
-    if bad:
-        print("hqm publish: not everything was delivered (see above)", file=sys.stderr)
-    return 1 if bad else 0

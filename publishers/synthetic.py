@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -19,7 +20,7 @@ from typing import Any
 
 import numpy as np
 from hqm_twin.bus import session as bus
-from hqm_twin.bus.flow import DEFAULT_WINDOW, CreditGate, flow_verdict
+from hqm_twin.bus.flow import DEFAULT_WINDOW, CreditGate
 from hqm_twin.publishers.scenario import check_realtime, check_top
 from hqm_twin.twin.errors import UsageError
 from hqm_twin.twin.hqm import Theta, simulate
@@ -188,3 +189,19 @@ def main(args: argparse.Namespace) -> int:
         f"steps in {s['wall_s']:.1f} s (max lag behind the pace {s['max_lag_s']:.3f} s)"
     )
     return flow_verdict(s["flow"])
+
+
+def flow_verdict(flow: dict[str, Any]) -> int:
+    """Print the flow-control figures; 1 when a consumer dropped, went away or lagged."""
+    if not flow.get("paced"):
+        return 0
+    print(
+        f"hqm publish: paced by {flow['consumers']} consumers (window {flow['window']}, "
+        f"waited {flow['waits']} times); still outstanding {flow['outstanding']}, "
+        f"consumers lost {flow['consumers_lost']}, dropped by consumers "
+        f"{flow['consumer_dropped']}"
+    )
+    bad = flow["outstanding"] > 0 or flow["consumers_lost"] or flow["consumer_dropped"]
+    if bad:
+        print("hqm publish: not everything was delivered (see above)", file=sys.stderr)
+    return 1 if bad else 0

@@ -33,7 +33,7 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
-from hqm_twin.bus.flow import DEFAULT_WINDOW, CreditGate, flow_verdict
+from hqm_twin.bus.flow import DEFAULT_WINDOW, CreditGate
 from hqm_twin.bus.session import (
     add_zenoh_args,
     describe,
@@ -49,6 +49,8 @@ from hqm_twin.publishers.scenario import (
     check_realtime,
     load_scenario,
 )
+from hqm_twin.publishers.synthetic import flow_verdict
+from hqm_twin.publishers.synthetic import main as synthetic_main
 from hqm_twin.publishers.testbed import Testbed
 from hqm_twin.twin.errors import UsageError
 from hqm_twin.twin.messages import Control, MessageError, decode, key_of
@@ -380,10 +382,6 @@ def main(args: argparse.Namespace) -> int:
     if args.synthetic is not None:
         if getattr(args, "upstream", None) is not None:
             raise UsageError("--upstream: the synthetic corridor has no road (SUMO testbed only)")
-        # imported here: the SUMO publisher (hqm run's, on the critical path) needs neither
-        # it nor the HQM kernels it brings
-        from hqm_twin.publishers.synthetic import main as synthetic_main
-
         return int(synthetic_main(args) or 0)
     # hqm run's publisher (no summary, stderr a file): plain text, rich not imported (~40 ms
     # of its start-up, on the main job's critical path)
