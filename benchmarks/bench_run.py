@@ -12,6 +12,9 @@ The bare side builds the same net and routes and only calls ``simulationStep`` (
 bench_publisher.py); the run side is the whole main job (publisher + twin + recorder + .rrd
 viewer, every message through zenoh, summary.json from the read-back recording).
 
+It also prints the run's phases from its summary's ``timeline_s`` (start-up until the
+publisher's first put, stepping, the tail from the last put until summary.json is written).
+
 Besides wall time it prints CPU seconds, which a shared machine disturbs far less: the bare
 side's, and the run's publisher subprocess (SUMO, counting, encoding, puts: the critical
 path) and this process (twin, recorder, viewer, read-back) apart, from ``getrusage``.
@@ -56,6 +59,7 @@ def main() -> int:
     pub_cpu: list[float] = []
     main_cpu: list[float] = []
     runs: dict[int, list[float]] = {DEFAULT_WINDOW: [], 0: []}
+    phases: dict[str, list[float]] = {"start": [], "stepping": [], "tail": []}
     windows = (DEFAULT_WINDOW, 0) if a.unpaced else (DEFAULT_WINDOW,)
     for i in range(a.repeat):
         b0 = bare(sc)
@@ -77,6 +81,10 @@ def main() -> int:
                 )
             runs[w].append(s["wall_s"])
             if w == DEFAULT_WINDOW:
+                tl = s["timeline_s"]  # s since run() started
+                phases["start"].append(tl["publisher.consumers"])
+                phases["stepping"].append(tl["publisher.last_put"] - tl["publisher.consumers"])
+                phases["tail"].append(s["wall_s"] - tl["publisher.last_put"])
                 main_cpu.append(_cpu(resource.RUSAGE_SELF) - c0)
                 pub_cpu.append(_cpu(resource.RUSAGE_CHILDREN) - k0)
             assert all(s["checks"].values()), s["checks"]
@@ -95,6 +103,12 @@ def main() -> int:
     print(
         f"cpu s: bare {bc:.2f}; run: publisher {pc:.2f} (ratio {pc / bc:.3f}), "
         f"this process (twin, recorder, viewer, read-back) {mc:.2f}"
+    )
+    st, sp, ta = (statistics.median(phases[k]) for k in ("start", "stepping", "tail"))
+    print(
+        f"run phases (medians): start-up {st:.2f} s (spawn, imports, session, SUMO start, "
+        f"until the first put), stepping {sp:.2f} s, tail {ta:.2f} s (last put to "
+        f"summary.json); bare {b:.2f} s is start-up + stepping on its side"
     )
     if a.unpaced:
         u = statistics.median(runs[0])
