@@ -507,7 +507,9 @@ def _run(
         keys = {key_of(section, k): n_obs for k in ("obs", "pred", "params", "policy")}
         complete = recorder.wait_for(keys, timeout=60.0)
         marks["recorded"] = time.monotonic()
-        live.wait_for({k: n_obs for k in MAIN_KINDS}, timeout=10.0)
+        # it takes the same samples as the recorder: done about when the recorder is (a
+        # run that is not complete falls back to the read-back below anyway)
+        live.wait_for({k: n_obs for k in MAIN_KINDS}, timeout=10.0 if complete else 0.5)
         live.close()
         for name in ATTACHED:  # written by the publisher: in the recording too
             if (work / name).is_file():
