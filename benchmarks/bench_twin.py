@@ -100,8 +100,8 @@ def cpu_s(pid: int) -> float:
     return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _proc(args: list[str], core: int) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "hqm_twin.cli", *args]
+def _proc(args: list[str], core: int, python: str | None = None) -> subprocess.Popen:
+    cmd = [python or sys.executable, "-m", "hqm_twin.cli", *args]
     if shutil.which("taskset"):
         cmd = ["taskset", "-c", str(core), *cmd]
     return subprocess.Popen(
@@ -122,6 +122,9 @@ def sections(
     snapshot_phase: str | None = None,
     twin_args: tuple[str, ...] = (),
     verify: bool = False,
+    twin_python: str | None = None,
+    warm_s: int = 0,
+    keep: Path | None = None,
 ) -> dict:
     """Twin subprocess(es) on core 1 (then 0, 1 ...); recorder and this publisher on core 0.
 
@@ -129,7 +132,11 @@ def sections(
     serves ``hqm/g<k>-$*/obs``: a key-expression split, one process per share.
     ``twin_args``: more ``hqm twin`` flags; ``verify``: ``hqm replay --verify`` the recording
     (its exit status and last line in ``verify``). The figures also hold the obs and preds in
-    the recording and each twin's last ``status.load`` (lag, backlog, obs per shed level)."""
+    the recording and each twin's last ``status.load`` (lag, backlog, obs per shed level).
+    ``twin_python``: the interpreter the twins run with (another checkout's venv: an A/B of
+    its code against this one's, with the same publisher and recorder); ``warm_s``: also the
+    twins' CPU from step ``warm_s`` on (past start-up: imports, the kernels' cache) per pred
+    of those steps (``twin_cpu_us_per_pred_warm``); ``keep``: copy the recording there."""
     from hqm_twin.replay.reader import open_recording
 
     ep = f"tcp/127.0.0.1:{bus.free_port()}"
@@ -148,7 +155,7 @@ def sections(
         # needs comes every 10 s (bus/twin_service.ANNOUNCE_EVERY) and is recorded
         every = "1" if verify else "5"
         args = ["twin", "--connect", ep, "--status-interval", every, "--name", f"_twin{k}"]
-        procs.append(_proc([*args, *key, *snap, *twin_args], (1 + k) % ncpu))
+        procs.append(_proc([*args, *key, *snap, *twin_args], (1 + k) % ncpu, twin_python))
     rss: list[float] = []
     rss_all: list[list[float]] = [[] for _ in procs]
     try:
@@ -178,6 +185,14 @@ def sections(
             th.start()
             cpu0 = [cpu_s(p.pid) for p in procs]
             t0_ns = time.time_ns()
+            cpu_warm: list[float] = []
+            if warm_s and rate:  # the twins' CPU as step warm_s goes out (1/rate s per step)
+
+                def at_warm() -> None:
+                    time.sleep(max(0.0, warm_s / rate - (time.time_ns() - t0_ns) / 1e9))
+                    cpu_warm.extend(cpu_s(p.pid) for p in procs)
+
+                threading.Thread(target=at_warm, daemon=True).start()
             summary = publish_corridor(s, corridor, run_id=f"load-{label}", realtime=rate)
             # wait until the recorder file stops growing (the twin has caught up); an idle
             # twin's status (every second with verify) still adds a few KB: not growth
@@ -195,6 +210,8 @@ def sections(
             p.send_signal(signal.SIGINT)
         for p in procs:
             p.wait(60)
+        if keep is not None:
+            shutil.copyfile(rec_path, keep)
         got = np.zeros(duration, dtype=np.int64)
         last_ns = np.zeros(duration, dtype=np.int64)
         n_obs = 0
@@ -235,6 +252,16 @@ def sections(
             ),
             "obs": n_obs,
             "preds": int(got.sum()),
+            "twin_cpu_us_per_pred_warm": (
+                round(
+                    sum(b - a for a, b in zip(cpu_warm, cpu1, strict=True))
+                    / max(1, int(got[warm_s:].sum()))
+                    * 1e6,
+                    1,
+                )
+                if cpu_warm
+                else None
+            ),
             "load": loads,
         }
         if verify:
@@ -285,6 +312,12 @@ def main() -> int:
         help="the twins' --snapshot-phase (default: theirs, section)",
     )
     p.add_argument("--json", default=None, help="sections: write the figures to this file")
+    p.add_argument(
+        "--twin-python",
+        default=None,
+        metavar="PYTHON",
+        help="sections: run the twins with this interpreter (another checkout's .venv/bin/python)",
+    )
     p.add_argument("--rate", type=float, default=100.0, help="latency: obs per second")
     p.add_argument(
         "--realtime",
@@ -305,6 +338,8 @@ def main() -> int:
             twins=a.twins,
             snapshot_s=a.snapshot_s,
             snapshot_phase=a.snapshot_phase,
+            twin_python=a.twin_python,
+            warm_s=min(10, a.duration // 2),
         )
         rss = r["rss_mb"]
         if a.json:
@@ -322,7 +357,8 @@ def main() -> int:
             ", ".join(f"{x:.0f} us" for x in r["twin_cpu_us_per_obs"]),
             "-> sections per core:",
             ", ".join(f"{1e6 / x:.0f}" for x in r["twin_cpu_us_per_obs"] if x > 0),
-            f"(per pred recorded: {r['twin_cpu_us_per_answered']:.0f} us)",
+            f"(per pred recorded: {r['twin_cpu_us_per_answered']:.0f} us; "
+            f"past the first {min(10, a.duration // 2)} s: {r['twin_cpu_us_per_pred_warm']} us)",
         )
         print(
             f"steps answered within 1 s: {100 * r['within_1s']:.1f} %; p99 lag per minute:",

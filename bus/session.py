@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import socket
 import time
 from dataclasses import dataclass, field
@@ -273,3 +274,41 @@ def linger(seconds: float = LINGER_S) -> None:
     import time
 
     time.sleep(seconds)
+
+
+_BATCHED_TX: set[int] = set()  # thread ids already set to SCHED_BATCH
+
+
+def batch_tx_threads() -> int:
+    """Put this process's zenoh transmission threads (``tx-N``) under SCHED_BATCH (Linux;
+    elsewhere a no-op): woken by a put, such a thread no longer preempts the thread that put
+    (it runs when that one blocks, or at the scheduler's next tick, a few ms at most), so the
+    puts of a run go out together in one batch instead of one write and two context switches
+    each. On a twin pinned to one core a put then costs ~9 µs of CPU in all instead of ~45
+    (benchmarks/bench_bus.py). Policy only: the same CPU share, the same bytes. Threads zenoh
+    starts later are caught by the next call (the twin calls it at start and every status
+    interval). Returns how many threads it set now."""
+    setsched = getattr(os, "sched_setscheduler", None)
+    batch = getattr(os, "SCHED_BATCH", None)
+    if setsched is None or batch is None:
+        return 0
+    n = 0
+    try:
+        tasks = list(os.scandir("/proc/self/task"))
+    except OSError:
+        return 0
+    for t in tasks:
+        tid = int(t.name)
+        if tid in _BATCHED_TX:
+            continue
+        try:
+            with open(f"/proc/self/task/{tid}/comm") as f:
+                name = f.read().strip()
+            if not name.startswith("tx-"):
+                continue
+            setsched(tid, batch, os.sched_param(0))
+        except OSError:  # gone, or not allowed: it stays as it was
+            continue
+        _BATCHED_TX.add(tid)
+        n += 1
+    return n

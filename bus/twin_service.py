@@ -99,6 +99,17 @@ from hqm_twin.twin.trainer import SHED_LEVELS
 log = logging.getLogger("hqm.twin")
 ANNOUNCE_EVERY = 10  # status intervals between two announcements (also at start and on query)
 BATCH = 256  # samples drained from the inbox and handled per lock (and per acknowledgement)
+# The batched loop puts its outputs this many at a time (and at the end of each batch): a put
+# right after a step costs the worker ~18 µs of CPU (zenoh's transmission thread is woken for
+# each), one of a run of puts ~3 µs (benchmarks/bench_bus.py). 24 outputs are 8 obs: at most a
+# few ms before a batch's first outputs leave; the same bytes in the same order.
+FLUSH_OUTPUTS = 24
+# The obs subscriber's channel (zenoh's receive thread -> our reader, bus: _take) and the most
+# samples the reader takes from it per lock. The reader only moves samples into the inbox (or
+# drops and counts them), so the channel stays near empty; zenoh's own callback path holds a
+# channel of 256 the same way.
+TAKE_CHANNEL = 4096
+TAKE_MAX = 1024
 # the shed level of a batch: the first level whose lag bound the batch's oldest sample is below
 SHED_LAG_S = (0.2, 0.5, 1.0, 1.5)  # level 0 below 0.2 s, 1 below 0.5, 2 below 1, 3 below 1.5, 4
 # ``hqm twin`` sheds at SHED_LAG_S by default; a TwinService built in code (``hqm run``'s twin,
@@ -180,7 +191,9 @@ class TwinService:
         self.status_interval_s = status_interval_s
         self.queue_size = queue_size
         self._pubs: dict[str, Any] = {}
+        self._held: list[tuple[str, bytes]] = []  # the batched loop's outputs not yet put
         self._sub: Any = None
+        self._reader: threading.Thread | None = None
         self._thread: threading.Thread | None = None
         self._status_seq = 0
         self._status_pub: Any = None
@@ -254,6 +267,31 @@ class TwinService:
                 self._latest_state.pop(key_of(name, "state", self.core.cfg.prefix), None)
             self.core.retired.clear()
 
+    def _held_sink(self, key: str, payload: bytes) -> None:
+        """The batched loop's sink: outputs are held and put ``FLUSH_OUTPUTS`` at a time (and
+        at the end of each inbox batch, before its acknowledgement), in the order they came."""
+        out = self._held
+        out.append((key, payload))
+        if len(out) >= FLUSH_OUTPUTS:
+            self._flush()
+
+    def _flush(self) -> None:
+        """Put the held outputs, in order (see ``FLUSH_OUTPUTS``)."""
+        out = self._held
+        if not out:
+            return
+        put, block, latest = self.session.put, self._block, self._latest_state
+        for key, payload in out:
+            if key.endswith("/state"):  # before the put: whoever saw it can query it
+                latest[key] = payload
+            put(key, payload, congestion_control=block)
+        self.published += len(out)
+        out.clear()
+        if self.core.retired:
+            for name in self.core.retired:
+                latest.pop(key_of(name, "state", self.core.cfg.prefix), None)
+            self.core.retired.clear()
+
     def _answer_state(self, query: Any) -> None:
         """A ``get`` on ``hqm/<section>/state`` (wildcards allowed): the latest snapshot of
         every matching section this twin serves."""
@@ -280,6 +318,46 @@ class TwinService:
             self._inbox.append(item)
             self._arrived.append(time.monotonic())
             self._cv.notify()
+
+    def _take(self, handler: Any) -> None:
+        """The obs subscriber's reader (its own thread): zenoh's channel drained a burst at a
+        time into the inbox, one lock and one wake-up of the loop per burst; what the inbox
+        has no room for is dropped and counted, as :meth:`_on_sample` does. Until the channel
+        closes (the subscriber undeclared)."""
+        import zenoh
+
+        recv, try_recv = handler.recv, handler.try_recv
+        box, arrived, cv, drops = self._inbox, self._arrived, self._cv, self._drops
+        while True:
+            try:
+                first = recv()
+            except zenoh.ZError:
+                return  # undeclared: the channel is closed
+            items = [(str(first.key_expr), first.payload.to_bytes())]
+            while len(items) < TAKE_MAX:
+                s = try_recv()
+                if s is None:
+                    break
+                items.append((str(s.key_expr), s.payload.to_bytes()))
+            now = time.monotonic()
+            with cv:
+                room = self.queue_size - len(box)
+                if room >= len(items):
+                    box.extend(items)
+                    arrived.extend([now] * len(items))
+                else:
+                    room = max(room, 0)
+                    box.extend(items[:room])
+                    arrived.extend([now] * room)
+                    for item in items[room:]:
+                        self.dropped += 1
+                        drops.add(*item)  # status.drops: replay skips the same obs
+                        if self.dropped == 1:
+                            log.warning(
+                                "inbox full (%d samples): dropping and counting (overflow)",
+                                self.queue_size,
+                            )
+                cv.notify()
 
     def _batches(self) -> Iterator[list[tuple[str, bytes]]]:
         """What the inbox holds, up to ``BATCH`` samples at a time, taken under one lock."""
@@ -394,6 +472,7 @@ class TwinService:
         ticks = 0
         while not self._stop_ticker.wait(self.status_interval_s):
             self.publish_status()
+            bus.batch_tx_threads()  # a link zenoh opened since: its threads too
             if self.error is not None:
                 return  # said so once (here or in _run); never go on with frozen counters
             ticks += 1
@@ -472,7 +551,17 @@ class TwinService:
         self._queryable = self.session.declare_queryable(self._announce_key, self._on_query)
         # the subscriber before the first ack (see recorder.service): a producer that saw an
         # ack knows its puts reach this subscriber; the callback only fills the inbox
-        self._sub = self.session.declare_subscriber(self.key_expr, self._on_sample)
+        import zenoh
+
+        # zenoh's receive thread hands the obs to a channel that our reader (_take) drains a
+        # burst at a time: one GIL hand-off per burst, not one per sample as a callback costs
+        self._sub = self.session.declare_subscriber(
+            self.key_expr, zenoh.handlers.FifoChannel(TAKE_CHANNEL)
+        )
+        self._reader = threading.Thread(
+            target=self._take, args=(self._sub.handler,), name="hqm-twin-in", daemon=True
+        )
+        self._reader.start()
         # credit for producers at full speed: what the loop handled, what waits in the inbox
         self._ack = AckPublisher(self.session, "twin", backlog=self._inbox.__len__)
         if self.shard:
@@ -481,6 +570,7 @@ class TwinService:
             self._start_shard()
         self.publish_announcement()  # config, seed and version, for the recorders
         self.publish_status()  # a status with nothing received says "I am up"
+        bus.batch_tx_threads()  # zenoh's tx threads batch our puts (again at each status)
         run = self._run_sharded if self.shard else self._run
         self._thread = threading.Thread(target=run, name="hqm-twin", daemon=True)
         self._thread.start()
@@ -494,11 +584,16 @@ class TwinService:
                 done = self._catch_up(self)
                 drive(self._locked, self._resumed_source(done), self._sink, self._acked)
                 return
-            drive_batches(self._locked, self._batches(), self._sink, self._acked)
+            drive_batches(self._locked, self._batches(), self._held_sink, self._acked_batch)
         except BaseException as e:  # reported by status, stop() and the exit status
             self.error = e
             log.exception("twin loop failed")
             self.publish_status()
+
+    def _acked_batch(self, n: int) -> None:
+        """After a batch: its held outputs go out, then it is acknowledged."""
+        self._flush()
+        self._acked(n)
 
     def _acked(self, n: int = 1) -> None:
         self._ack.processed += n
@@ -518,6 +613,9 @@ class TwinService:
         if self._sub is not None:
             self._sub.undeclare()
             self._sub = None
+        if self._reader is not None:
+            self._reader.join(timeout=30)
+            self._reader = None
         with self._cv:
             self._closing = True
             self._cv.notify_all()

@@ -131,3 +131,51 @@ def test_burst_of_bad_input_changes_nothing(clean_run) -> None:
     assert status.accepted == STEPS
     assert status.received == STEPS + n_bad
     assert status.rejected == expected
+
+
+def test_burst_outputs_are_the_in_process_cores_byte_for_byte() -> None:
+    """Many sections' obs in bursts over real zenoh (the reader drains zenoh's channel a
+    burst at a time; the loop puts its outputs FLUSH_OUTPUTS at a time and at each batch's
+    end): every output, with snapshots, in the very order of TwinCore.handle in process."""
+    from hqm_twin.bus import twin_service
+    from hqm_twin.twin.core import TwinCore
+    from hqm_twin.twin.messages import key_of
+
+    n, steps = 40, 70
+    cfg = TwinConfig(seed=5, snapshot_s=20.0)
+    corridor = make_corridor(n, steps, seed=9)
+    sent = [
+        (key_of(s.name, "obs"), s.obs(t, "run-b").encode()) for t in range(steps) for s in corridor
+    ]
+    core = TwinCore(cfg)
+    want = [out for k, p in sent for out in core.handle(k, p)]
+    assert sum(k.endswith("/state") for k, _ in want) >= n  # snapshots are among them
+    listen, connect = loopback_pair()
+    with (
+        zenoh.open(bus.make_config(listen)) as s_twin,
+        zenoh.open(bus.make_config(connect)) as s_io,
+    ):
+        cols = Collector(s_io, "hqm/**")
+        wait_matching(s_twin.declare_publisher("hqm/_twin/status"))
+        svc = TwinService(s_twin, cfg, status_interval_s=3600).start()
+        assert cols.wait(lambda s: any(k.endswith("/status") for k, _ in s), timeout=30)
+        pubs = {
+            k: s_io.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK)
+            for k in {k for k, _ in sent}
+        }
+        for p in pubs.values():
+            wait_matching(p)
+        for k, p in sent:  # as fast as zenoh takes them: bursts far beyond one flush
+            pubs[k].put(p)
+        outputs = ("/pred", "/params", "/policy", "/state")
+        assert cols.wait(
+            lambda s: sum(k.endswith(outputs) for k, _ in s) >= len(want), timeout=120
+        ), "the twin did not answer every obs"
+        summary = svc.stop()
+        got = [(k, p) for k, p in cols.samples if k.endswith(outputs)]
+        cols.close()
+    assert summary["dropped"] == 0 and summary["accepted"] == len(sent)
+    assert summary["published"] == len(want)
+    assert len(got) == len(want)
+    assert got == want  # the same bytes in the same order
+    assert twin_service.FLUSH_OUTPUTS < len(want)
