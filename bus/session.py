@@ -284,10 +284,11 @@ def batch_tx_threads() -> int:
     elsewhere a no-op): woken by a put, such a thread no longer preempts the thread that put
     (it runs when that one blocks, or at the scheduler's next tick, a few ms at most), so the
     puts of a run go out together in one batch instead of one write and two context switches
-    each. On a twin pinned to one core a put then costs ~9 µs of CPU in all instead of ~45
-    (benchmarks/bench_bus.py). Policy only: the same CPU share, the same bytes. Threads zenoh
-    starts later are caught by the next call (the twin calls it at start and every status
-    interval). Returns how many threads it set now."""
+    each. On one core, three puts after each ~150 µs step cost ~45 µs of CPU (both threads)
+    instead of ~145 in a micro-benchmark; benchmarks/bench_bus.py measures the live twin.
+    Policy only: the same CPU share, the same bytes. Threads zenoh starts later are caught by
+    the next call (the twin calls it at start and every status interval). Returns how many
+    threads it set now."""
     setsched = getattr(os, "sched_setscheduler", None)
     batch = getattr(os, "SCHED_BATCH", None)
     if setsched is None or batch is None:

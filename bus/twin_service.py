@@ -14,18 +14,27 @@ recording made in separate terminals replays with ``--verify`` and nothing but t
 Status and announce are the one place a wall clock enters (when to send them), and they are
 never part of replay's comparison.
 
-Never stalling zenoh: samples arrive through a callback that only appends to a bounded inbox
-(``queue_size`` samples); the processing thread drains it. When the inbox is full the sample
-is dropped and counted (``overflow`` in status' ``rejected`` and in the summary; the verb then
-exits 1: its job is to answer every obs): zenoh's receive thread never waits on the twin, so
-zenoh never closes the link ("Unable to push non droppable network message ... Closing
-transport") behind our back. Which obs it dropped goes into the stream: the next status lists
-them as ranges per section (``status.drops``, schema 6, bus/drops.py), and replay skips exactly
-those, so a recording made while the inbox overflowed still verifies byte for byte.
+Never stalling zenoh: zenoh's receive thread hands the obs to a channel (``TAKE_CHANNEL``)
+that the service's reader thread drains a burst at a time into a bounded inbox (``queue_size``
+samples), one lock and one hand-off of the GIL per burst (a Python callback costs one per
+sample); the processing thread drains the inbox. The reader does nothing else, so the channel
+stays near empty (zenoh's own callback path sits behind a channel of 256 the same way; only a
+reader starved of the GIL for the time 4,096 samples take to arrive would make zenoh wait).
+When the inbox is full the sample is dropped and counted (``overflow`` in status'
+``rejected`` and in the summary; the verb then exits 1: its job is to answer every obs):
+zenoh's receive thread never waits on the twin's processing, so zenoh never closes the link
+("Unable to push non droppable network message ... Closing transport") behind our back.
+Which obs it dropped goes into the stream: the next status lists them as ranges per section
+(``status.drops``, schema 6, bus/drops.py), and replay skips exactly those, so a recording
+made while the inbox overflowed still verifies byte for byte.
 Credit: the service acknowledges every sample it has handled on ``hqm-flow/<id>``
 (:class:`~hqm_twin.bus.flow.AckPublisher`), so producers at full speed keep a bounded window
 against it and the inbox does not overflow (bus/flow.py has the protocol). Outputs go out as
-plain session puts: no zenoh publisher is kept per section.
+plain session puts: no zenoh publisher is kept per section. The batched loop puts them
+``FLUSH_OUTPUTS`` at a time and at each batch's end, in order, and zenoh's transmission threads
+run under SCHED_BATCH (:func:`~hqm_twin.bus.session.batch_tx_threads`), so that the puts of a
+run leave in one batch: on a twin pinned to one core each put used to wake zenoh's tx thread,
+which preempted the loop to write that one message (benchmarks/bench_bus.py measures it).
 Overload that degrades (``load`` in status, schema 5): each batch taken from the inbox gets a
 shed level from the lag of its oldest sample (how long it waited in the inbox, wall clock):
 
