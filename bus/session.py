@@ -276,9 +276,6 @@ def linger(seconds: float = LINGER_S) -> None:
     time.sleep(seconds)
 
 
-_BATCHED_TX: set[int] = set()  # thread ids already set to SCHED_BATCH
-
-
 def batch_tx_threads() -> int:
     """Put this process's zenoh transmission threads (``tx-N``) under SCHED_BATCH (Linux;
     elsewhere a no-op): woken by a put, such a thread no longer preempts the thread that put
@@ -300,16 +297,14 @@ def batch_tx_threads() -> int:
         return 0
     for t in tasks:
         tid = int(t.name)
-        if tid in _BATCHED_TX:
-            continue
         try:
             with open(f"/proc/self/task/{tid}/comm") as f:
-                name = f.read().strip()
-            if not name.startswith("tx-"):
+                if not f.read().startswith("tx-"):
+                    continue
+            if os.sched_getscheduler(tid) == batch:
                 continue
             setsched(tid, batch, os.sched_param(0))
         except OSError:  # gone, or not allowed: it stays as it was
             continue
-        _BATCHED_TX.add(tid)
         n += 1
     return n

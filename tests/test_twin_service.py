@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import replace
 
 import pytest
@@ -179,3 +180,27 @@ def test_burst_outputs_are_the_in_process_cores_byte_for_byte() -> None:
     assert len(got) == len(want)
     assert got == want  # the same bytes in the same order
     assert twin_service.FLUSH_OUTPUTS < len(want)
+
+
+@pytest.mark.skipif(not hasattr(os, "SCHED_BATCH"), reason="SCHED_BATCH is Linux's")
+def test_zenoh_tx_threads_run_under_sched_batch() -> None:
+    """The twin puts zenoh's transmission threads under SCHED_BATCH (a put no longer
+    preempts the loop); the other threads keep their policy."""
+    listen, connect = loopback_pair()
+    with (
+        zenoh.open(bus.make_config(listen)) as s_twin,
+        zenoh.open(bus.make_config(connect)) as s_io,
+    ):
+        col = Collector(s_io, "hqm/**")
+        svc = TwinService(s_twin, TwinConfig(), status_interval_s=0.2).start()
+        assert col.wait(lambda s: sum(k.endswith("/status") for k, _ in s) >= 2, timeout=30)
+        policy = {}
+        for t in os.scandir("/proc/self/task"):
+            with open(f"/proc/self/task/{t.name}/comm") as f:
+                policy.setdefault(f.read().strip().startswith("tx-"), set()).add(
+                    os.sched_getscheduler(int(t.name))
+                )
+        svc.stop()
+        col.close()
+    assert policy[True] == {os.SCHED_BATCH}  # zenoh has tx threads, all batched
+    assert os.SCHED_BATCH not in policy[False]
