@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import socket
 import time
 from dataclasses import dataclass, field
@@ -273,3 +274,37 @@ def linger(seconds: float = LINGER_S) -> None:
     import time
 
     time.sleep(seconds)
+
+
+def batch_tx_threads() -> int:
+    """Put this process's zenoh transmission threads (``tx-N``) under SCHED_BATCH (Linux;
+    elsewhere a no-op): woken by a put, such a thread no longer preempts the thread that put
+    (it runs when that one blocks, or at the scheduler's next tick, a few ms at most), so the
+    puts of a run go out together in one batch instead of one write and two context switches
+    each. On one core, three puts after each ~150 µs step cost ~45 µs of CPU (both threads)
+    instead of ~145 in a micro-benchmark; benchmarks/bench_bus.py measures the live twin.
+    Policy only: the same CPU share, the same bytes. Threads zenoh starts later are caught by
+    the next call (the twin calls it at start and every status interval). Returns how many
+    threads it set now."""
+    setsched = getattr(os, "sched_setscheduler", None)
+    batch = getattr(os, "SCHED_BATCH", None)
+    if setsched is None or batch is None:
+        return 0
+    n = 0
+    try:
+        tasks = list(os.scandir("/proc/self/task"))
+    except OSError:
+        return 0
+    for t in tasks:
+        tid = int(t.name)
+        try:
+            with open(f"/proc/self/task/{tid}/comm") as f:
+                if not f.read().startswith("tx-"):
+                    continue
+            if os.sched_getscheduler(tid) == batch:
+                continue
+            setsched(tid, batch, os.sched_param(0))
+        except OSError:  # gone, or not allowed: it stays as it was
+            continue
+        n += 1
+    return n
