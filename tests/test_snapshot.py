@@ -198,22 +198,27 @@ def test_hold_mean_snapshots_resume_too() -> None:
 
 def test_a_state_of_schema_3_still_restores_into_a_schema_4_twin() -> None:
     """An older (full) state, sorted copy of the score rings included, restores into this
-    build; from there on the outputs, schema-4 states included, are those of a twin that
-    never stopped."""
+    build; from there on the outputs are those of the twin that wrote it and never stopped —
+    its states too, in the form it wrote them (a core writes its states as the snapshot it
+    was restored from; every other output is also this build's own)."""
     stream = _stream(1, 300)
     cfg = TwinConfig(decision="guarded")  # a schema-3 twin's (the model decision is new in 5)
     ref = _run(TwinCore(cfg), stream)
     old = TwinCore(cfg)
     old.write_states_as(3)
-    p3 = [p for k, p in _run(old, stream) if k.endswith("/state")][1]
+    old_out = _run(old, stream)
+    p3 = [p for k, p in old_out if k.endswith("/state")][1]
     s3 = decode(p3)
     assert s3.v == 3 and all("ZS" in h for h in s3.forecast["hs"])
     core = TwinCore(cfg)
     core.restore(p3)
     tail = [(k, q) for k, q in stream if decode(q).t > s3.t]
     got = _run(core, tail)
-    want = [(k, q) for k, q in ref if decode(q).t > s3.t]
+    want = [(k, q) for k, q in old_out if decode(q).t > s3.t]
     assert got == want and any(k.endswith("/state") for k, _ in got)
+    assert all(decode(q).v == 3 for k, q in got if k.endswith("/state"))
+    outputs = [(k, q) for k, q in ref if not k.endswith("/state") and decode(q).t > s3.t]
+    assert [(k, q) for k, q in got if not k.endswith("/state")] == outputs
 
 
 def test_a_config_stored_before_a_key_existed_keeps_its_digest() -> None:
