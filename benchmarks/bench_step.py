@@ -12,7 +12,8 @@ states written as before (schema 4, JSON numbers) and as now (schema 7, base64),
 one snapshot at each (build and encode, and its size), µs per obs at each ``--shed`` level
 (no snapshots, from the same warm state; as a ratio to level 0), the parts of the step (the search,
 forecasts, the decision, encoding), and the sections one core could keep at 1 Hz from each
-(10⁶ / µs per obs; the bus and the recorder come on top).
+(10⁶ / µs per obs; the bus and the recorder come on top). The runs go interleaved (each
+takes ``--block`` steps in turn), so their differences hold on a shared machine.
 """
 
 from __future__ import annotations
@@ -35,28 +36,35 @@ def payloads(corridor, t0: int, t1: int) -> list[tuple[str, bytes]]:
 
 
 def per_obs(
-    corridor, warm: int, steps: int, snapshot_s: float, shed: int = 0, state_v: int = 7
-) -> tuple[float, TwinCore]:
-    """CPU µs per obs through ``TwinCore.handle`` at shed level ``shed``, past ``warm`` steps
-    at level 0, states written at schema ``state_v``."""
-    core = TwinCore(TwinConfig(snapshot_s=snapshot_s))
-    core.write_states_as(state_v)
-    for k, p in payloads(corridor, 0, warm):
-        core.handle(k, p)
+    corridor, warm: int, steps: int, runs: list[tuple[float, int, int]], block: int
+) -> tuple[list[float], list[TwinCore]]:
+    """CPU µs per obs through ``TwinCore.handle`` of each run (``snapshot_s``, shed level,
+    states' schema), each on its own core past ``warm`` steps at level 0. The runs go in
+    lockstep, interleaved: each takes the next ``block`` obs in turn, so that a shared
+    machine's load falls on all of them alike (run one after another, a load that changes
+    within seconds moved their difference by tens of µs per obs)."""
+    cores = []
+    for snapshot_s, _, state_v in runs:
+        core = TwinCore(TwinConfig(snapshot_s=snapshot_s))
+        core.write_states_as(state_v)
+        for k, p in payloads(corridor, 0, warm):
+            core.handle(k, p)
+        cores.append(core)
     msgs = payloads(corridor, warm, steps)
-    handle = core.handle
-    if CHUNK:  # the least µs per obs of chunks of CHUNK obs (a shared machine's quiet moments)
-        best = math.inf
-        for i in range(0, len(msgs), CHUNK):
+    took = [0.0] * len(runs)
+    best = [math.inf] * len(runs)  # --chunk: the least µs per obs of a block
+    for i in range(0, len(msgs), block):
+        chunk = msgs[i : i + block]
+        for j, (core, (_, shed, _)) in enumerate(zip(cores, runs, strict=True)):
+            handle = core.handle
             c0 = time.process_time()
-            for k, p in msgs[i : i + CHUNK]:
+            for k, p in chunk:
                 handle(k, p, shed)
-            best = min(best, (time.process_time() - c0) / len(msgs[i : i + CHUNK]))
-        return best * 1e6, core
-    c0 = time.process_time()
-    for k, p in msgs:
-        handle(k, p, shed)
-    return (time.process_time() - c0) / len(msgs) * 1e6, core
+            dt = time.process_time() - c0
+            took[j] += dt
+            best[j] = min(best[j], dt / len(chunk))
+    us = [(b if CHUNK else t / len(msgs)) * 1e6 for t, b in zip(took, best, strict=True)]
+    return us, cores
 
 
 def main() -> int:
@@ -75,15 +83,26 @@ def main() -> int:
         default=0,
         help="report the least µs per obs over chunks of this many obs (0: the whole run)",
     )
+    ap.add_argument(
+        "--block",
+        type=int,
+        default=10,
+        help="steps of all sections each run takes in its turn (without --chunk)",
+    )
     a = ap.parse_args()
     global CHUNK
     CHUNK = a.chunk
     corridor = make_corridor(a.sections, a.steps, seed=11)
-    bare, core = per_obs(corridor, a.warm, a.steps, 0.0)
-    snap4, _ = per_obs(corridor, a.warm, a.steps, 60.0, state_v=4)  # before: JSON numbers
-    snap, _ = per_obs(corridor, a.warm, a.steps, 60.0)
     levels = [int(x) for x in a.shed.split(",") if x.strip()]
-    shed = {lv: per_obs(corridor, a.warm, a.steps, 0.0, lv)[0] for lv in levels}
+    # no snapshots, 60-s snapshots with states as before (v4: JSON numbers) and as now (v7),
+    # and each shed level without snapshots: interleaved, in blocks of --block steps
+    runs = [(0.0, 0, 7), (60.0, 0, 4), (60.0, 0, 7)] + [(0.0, lv, 7) for lv in levels]
+    block = a.chunk or a.block * a.sections
+    us, cores = per_obs(corridor, a.warm, a.steps, runs, block)
+    bare, snap4, snap = us[:3]
+    core = cores[0]
+    shed = dict(zip(levels, us[3:], strict=True))
+    del cores
     st = next(iter(core.sections.values()))
     one: dict[int, tuple[float, float, int]] = {}
     for v in (4, 7, 4, 7):  # interleaved, the least of two
