@@ -760,6 +760,7 @@ def headway_delays(
     J = deltas.shape[0]
     CS = np.zeros((J, n))  # per candidate: its shifted cumulative platoon arrivals
     last_ins = np.empty(J, dtype=np.int64)
+    cend = np.empty(J)  # per candidate: its cumulative platoon arrivals past its last entry
     sim = np.zeros(J, dtype=np.bool_)  # simulated (else: the run of Δ = 0)
     for j in range(J):
         d = deltas[j]
@@ -781,9 +782,12 @@ def headway_delays(
             continue  # nothing re-timed: the run of Δ = 0
         sim[j] = True
         acc = base
-        for u in range(n):
+        # the cumulative sum up to the last platoon's entry; past it every entry is the same
+        # (acc + 0.0 ..., = acc + 0.0 bit for bit), read from cend (not summed to n)
+        for u in range(last_in - s0 + 1):
             acc += cs[u]
             cs[u] = acc
+        cend[j] = acc + 0.0
     # the simulated candidates' runs side by side (independent recurrences, one loop), each
     # through exactly its own operations, each stopping where it empties
     D, DP, C = np.empty(J), np.empty(J), np.empty(J)
@@ -803,9 +807,13 @@ def headway_delays(
         for j in range(J):
             if not active[j]:
                 continue
-            bp_arr = LB[i - lo] if i < s0 else CS[j, i - s0]
+            if i < s0:
+                bp_arr = LB[i - lo]
+            else:
+                bp_arr = CS[j, i - s0] if i <= last_ins[j] else cend[j]
+            bp_ent = CS[j, tau - s0] if tau <= last_ins[j] else cend[j]
             (dj, dpj, cj), _m, _nn = step(
-                (D[j], DP[j], C[j]), (a_arr, bp_arr), (a_ent, CS[j, tau - s0]), th, model
+                (D[j], DP[j], C[j]), (a_arr, bp_arr), (a_ent, bp_ent), th, model
             )
             D[j], DP[j], C[j] = dj, dpj, cj
             total[j] += (a_ent - dj) + l * (b_in - dpj)
