@@ -321,27 +321,31 @@ class TwinService:
         item = (str(sample.key_expr), sample.payload.to_bytes())
         with self._cv:
             if len(self._inbox) >= self.queue_size:
-                self.dropped += 1
-                self._drops.add(*item)  # status.drops: replay skips the same obs
-                if self.dropped == 1:
-                    log.warning(
-                        "inbox full (%d samples): dropping and counting (overflow)",
-                        self.queue_size,
-                    )
+                self._drop(item)
                 return
             self._inbox.append(item)
             self._arrived.append(time.monotonic())
             self._cv.notify()
 
+    def _drop(self, item: tuple[str, bytes]) -> None:
+        """A sample the full inbox has no room for (the lock held): counted, listed in the
+        next status (status.drops: replay skips the same obs), the first one logged."""
+        self.dropped += 1
+        self._drops.add(*item)
+        if self.dropped == 1:
+            log.warning(
+                "inbox full (%d samples): dropping and counting (overflow)", self.queue_size
+            )
+
     def _take(self, handler: Any) -> None:
         """The obs subscriber's reader (its own thread): zenoh's channel drained a burst at a
         time into the inbox, one lock and one wake-up of the loop per burst; what the inbox
-        has no room for is dropped and counted, as :meth:`_on_sample` does. Until the channel
+        has no room for is dropped and counted (:meth:`_drop`). Until the channel
         closes (the subscriber undeclared)."""
         import zenoh
 
         recv, try_recv = handler.recv, handler.try_recv
-        box, arrived, cv, drops = self._inbox, self._arrived, self._cv, self._drops
+        box, arrived, cv = self._inbox, self._arrived, self._cv
         while True:
             try:
                 first = recv()
@@ -364,13 +368,7 @@ class TwinService:
                     box.extend(items[:room])
                     arrived.extend([now] * room)
                     for item in items[room:]:
-                        self.dropped += 1
-                        drops.add(*item)  # status.drops: replay skips the same obs
-                        if self.dropped == 1:
-                            log.warning(
-                                "inbox full (%d samples): dropping and counting (overflow)",
-                                self.queue_size,
-                            )
+                        self._drop(item)
                 cv.notify()
 
     def _batches(self) -> Iterator[list[tuple[str, bytes]]]:

@@ -182,10 +182,13 @@ def test_burst_outputs_are_the_in_process_cores_byte_for_byte() -> None:
     assert twin_service.FLUSH_OUTPUTS < len(want)
 
 
-@pytest.mark.skipif(not hasattr(os, "SCHED_BATCH"), reason="SCHED_BATCH is Linux's")
 def test_zenoh_tx_threads_run_under_sched_batch() -> None:
     """The twin puts zenoh's transmission threads under SCHED_BATCH (a put no longer
-    preempts the loop); the other threads keep their policy."""
+    preempts the loop); the other threads keep their policy. Where there is no SCHED_BATCH
+    (not Linux) it is a no-op that says it set nothing."""
+    if not hasattr(os, "SCHED_BATCH"):
+        assert bus.batch_tx_threads() == 0
+        return
     listen, connect = loopback_pair()
     with (
         zenoh.open(bus.make_config(listen)) as s_twin,
