@@ -23,10 +23,12 @@ Example (all keys; every key but ``section`` has the default shown)::
     lanes_down = 2                # lanes at and after the bottleneck
     length_m = 1028.0             # section length L: entrance to end of the bottleneck
     bottleneck_m = 100.0          # the lanes_down stretch at the end of the section
-    upstream_m = 1500.0           # road before the section (incl. the departure edges);
+    upstream_m = 9500.0           # road before the section (incl. the departure edges);
                                   # 600..50000, or --upstream M. The roadside unit
                                   # (obs.up_eta_*) reaches upstream_m - 200 m (all but
-                                  # the CAV departure edge), at most 64 bins of 5 s
+                                  # the CAV departure edge), at most 64 bins of 5 s:
+                                  # 9500 sees the full 320 s at 100 km/h, 1500 (the
+                                  # first builds' road) 9 bins, 45 s
     downstream_m = 500.0          # road after the section
 
     [demand]
@@ -91,7 +93,7 @@ class Road:
     lanes_down: int = 2
     length_m: float = 1028.0
     bottleneck_m: float = 100.0
-    upstream_m: float = 1500.0
+    upstream_m: float = 9500.0
     downstream_m: float = 500.0
 
 
