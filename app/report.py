@@ -84,6 +84,7 @@ class ReportOptions:
     seeds: tuple[int, ...] = (1, 2, 3)
     duration_s: float | None = None  # None: the scenarios' own (7200 s)
     sweep_duration_s: float | None = None  # None: as duration_s
+    upstream_m: float | None = None  # road.upstream_m of every run and sweep; None: the files'
     deltas: tuple[float, ...] = (0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0)
     replications: int = 8  # moderate-demand sweep
     congested_replications: int | None = None  # stationary sweep (None: as replications)
@@ -276,7 +277,7 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
     """
 
     out = Path(task["out"])
-    sc = load_scenario(task["scenario"])
+    sc = load_scenario(task["scenario"]).with_overrides(upstream_m=task.get("upstream_m"))
     duration = task["duration_s"] if task["duration_s"] is not None else sc.duration_s
     key = _norm(_run_key(sc, duration, task["seed"]))
     key_path = out / "report_key.json"
@@ -297,6 +298,7 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
             RunOptions(
                 scenario=task["scenario"],
                 duration_s=duration,
+                upstream_m=task.get("upstream_m"),
                 seed=task["seed"],
                 out=out,
                 rrd=False,
@@ -442,6 +444,7 @@ def build_report(opts: ReportOptions) -> dict[str, Any]:
             "scenario": scen_path[n],
             "seed": s,
             "duration_s": opts.duration_s,
+            "upstream_m": opts.upstream_m,
             "out": str(out / "runs" / f"{n}-s{s}"),
         }
         for n in names
@@ -482,6 +485,7 @@ def build_report(opts: ReportOptions) -> dict[str, Any]:
                 duration_s=opts.sweep_duration_s
                 if opts.sweep_duration_s is not None
                 else opts.duration_s,
+                upstream_m=opts.upstream_m,
                 drain_s=opts.drain_s,
                 jobs=opts.jobs,
                 out=out / f"sweep-{n}",
@@ -495,6 +499,7 @@ def build_report(opts: ReportOptions) -> dict[str, Any]:
         sweeps[n] = {
             "scenario": n,
             "duration_s": res["duration_s"],
+            "upstream_m": res["upstream_m"],
             "replications": res["replications"],
             "seeds": res["seeds"],
             "deltas_s": res["deltas_s"],
@@ -527,6 +532,7 @@ def build_report(opts: ReportOptions) -> dict[str, Any]:
             "seeds": list(opts.seeds),
             "duration_s": opts.duration_s,
             "sweep_duration_s": opts.sweep_duration_s,
+            "upstream_m": opts.upstream_m,
             "deltas_s": list(opts.deltas),
             "replications": opts.replications,
             "congested_replications": opts.congested_replications,
@@ -534,7 +540,9 @@ def build_report(opts: ReportOptions) -> dict[str, Any]:
             "drain_s": opts.drain_s,
             "jobs": opts.jobs,
         },
-        "scenarios": {n: _scenario_info(load_scenario(scen_path[n])) for n in names},
+        "scenarios": {
+            n: _scenario_info(load_scenario(scen_path[n]), opts.upstream_m) for n in names
+        },
         "aggregate": agg,
         "sweeps": sweeps,
         "figures": figs,
@@ -556,11 +564,13 @@ def build_report(opts: ReportOptions) -> dict[str, Any]:
     return results
 
 
-def _scenario_info(sc: Any) -> dict[str, Any]:
+def _scenario_info(sc: Any, upstream_m: float | None = None) -> dict[str, Any]:
+    sc = sc.with_overrides(upstream_m=upstream_m)
     return {
         "source": sc.source,
         "lanes": f"{sc.road.lanes_up}->{sc.road.lanes_down}",
         "length_m": sc.road.length_m,
+        "upstream_m": sc.road.upstream_m,
         "total_veh_per_h": sc.demand.total_veh_per_h,
         "cav_veh_per_h": sc.demand.cav_veh_per_h,
         "platoon_size": sc.demand.platoon_size,
@@ -680,6 +690,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="simulated s of demand per sweep run (default: as --duration)",
     )
     parser.add_argument(
+        "--upstream",
+        type=float,
+        default=None,
+        metavar="M",
+        help="road.upstream_m of every run and sweep [m] (default: the scenarios' own)",
+    )
+    parser.add_argument(
         "--deltas", default="0:10:1", help="sweep headways: start:stop:step or a,b,c (0:10:1)"
     )
     parser.add_argument(
@@ -738,6 +755,7 @@ def main(args: argparse.Namespace) -> int:
         seeds=seeds,
         duration_s=args.duration,
         sweep_duration_s=args.sweep_duration,
+        upstream_m=args.upstream,
         deltas=deltas,
         replications=args.replications,
         congested_replications=args.congested_replications,

@@ -498,6 +498,19 @@ METHOD = """\
 """
 
 
+def _roads(results: dict[str, Any]) -> str:
+    """ ", road before the section 9500 m" (per scenario where they differ; "" if unknown)."""
+    ups = {n: sc.get("upstream_m") for n, sc in results.get("scenarios", {}).items()}
+    vals = sorted({u for u in ups.values() if u is not None})
+    if not vals:
+        return ""
+    if len(vals) == 1 and None not in ups.values():
+        return f", road before the section (`road.upstream_m`) {vals[0]:g} m"
+    return ", road before the section (`road.upstream_m`) " + ", ".join(
+        f"{n} {u:g} m" for n, u in ups.items() if u is not None
+    )
+
+
 def render(results: dict[str, Any]) -> str:
     opts = results["options"]
     comp = results["compute"]
@@ -508,7 +521,7 @@ def render(results: dict[str, Any]) -> str:
         "# hqm-twin — reproducing the hybrid queuing model paper on SUMO",
         "",
         f"Made by `{results['command'] or 'hqm report'}` on {results['created_utc']} UTC. "
-        f"Runs: seeds {', '.join(map(str, seeds))}, duration {dur}; sweeps: Δ ∈ "
+        f"Runs: seeds {', '.join(map(str, seeds))}, duration {dur}{_roads(results)}; sweeps: Δ ∈ "
         f"{{{', '.join(f'{d:g}' for d in opts['deltas_s'])}}} s, replications "
         + ", ".join(f"{n} {sw['replications']}" for n, sw in results.get("sweeps", {}).items())
         + ", demand "

@@ -331,6 +331,7 @@ class SweepOptions:
     replications: int = 8
     seed: int = 1  # replication r uses seed + r
     duration_s: float | None = None
+    upstream_m: float | None = None  # road.upstream_m override (--upstream); None: the file's
     drain_s: float = 1800.0
     jobs: int = 2
     out: Path = Path("runs/sweep")
@@ -363,9 +364,9 @@ def run_sweep(
 ) -> dict[str, Any]:
     """Run (or resume) the sweep; writes ``sweep.csv``, ``sweep.json``; returns the JSON."""
     t_start = time.monotonic()
-    sc = load_scenario(opts.scenario)
-    if opts.duration_s is not None:
-        sc = sc.with_overrides(duration_s=opts.duration_s)
+    sc = load_scenario(opts.scenario).with_overrides(
+        duration_s=opts.duration_s, upstream_m=opts.upstream_m
+    )
     if opts.replications < 1:
         raise ValueError("replications must be >= 1")
     out = Path(opts.out)
@@ -411,6 +412,7 @@ def run_sweep(
         "scenario": sc.name,
         "scenario_source": sc.source,
         "scenario_fingerprint": fp,
+        "upstream_m": sc.road.upstream_m,
         "demand": {
             "total_veh_per_h": sc.demand.total_veh_per_h,
             "human_veh_per_h": sc.demand.human_veh_per_h,
@@ -507,6 +509,12 @@ class _Bar:
 # --------------------------------------------------------------------------- CLI
 
 
+def _road(res: dict[str, Any]) -> str:
+    """The road's approach as the table title says it ("" for a sweep.json without it)."""
+    up = res.get("upstream_m")
+    return f"{up:g} m upstream, " if up is not None else ""
+
+
 def print_result(res: dict[str, Any]) -> None:
     from rich.console import Console
     from rich.table import Table
@@ -515,6 +523,7 @@ def print_result(res: dict[str, Any]) -> None:
     opt = st["optimum"]
     t = Table(
         title=f"hqm sweep — {res['scenario']}, {res['duration_s']:.0f} s, "
+        f"{_road(res)}"
         f"{res['replications']} replications (CRN), trip delay of all vehicles"
     )
     for c in ("Δ [s]", "mean [s]", "±95 %", f"− Δ={st['reference_delta_s']:g} [s]", "±95 %"):
@@ -555,7 +564,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         seed_default=1,
         seed_help="first seed; replication r uses seed + r (default 1)",
         headway=False,
-        upstream=False,
     )
     parser.add_argument(
         "--deltas",
@@ -590,6 +598,7 @@ def main(args: argparse.Namespace) -> int:
         replications=args.replications,
         seed=args.seed,
         duration_s=args.duration,
+        upstream_m=args.upstream,
         drain_s=args.drain,
         jobs=args.jobs,
         out=out,

@@ -4,9 +4,11 @@
 Per file: its state (``complete``; ``recovered`` when it has no footer and was read by the
 crash-tolerant scan, with what the cut cost; ``damaged`` when a record inside it is corrupt),
 size, library, compression (chunks, compressed and uncompressed bytes), the simulated time
-range (first and last step t, dt, and that as h:mm:ss), the wall-clock span of its log times,
-messages per channel with their schema, encoding and t range, the metadata records and the
-attachments. Every chunk is read (CRC checked), so ``complete`` means every message reads back.
+range (first and last step t, dt, and that as h:mm:ss), the testbed's road (from the
+scenario config of ``hqm.run``: road.upstream_m, section length, lanes), the wall-clock span
+of its log times, messages per channel with their schema, encoding and t range, the metadata
+records and the attachments. Every chunk is read (CRC checked), so ``complete`` means every
+message reads back.
 
 ``--json`` prints the same as one JSON object per file (a list), for scripts and CI. Exit 0
 when every file reads (complete or recovered), 1 when one is damaged or unreadable, 2 when one
@@ -123,11 +125,22 @@ def inspect(path: str | Path) -> dict[str, Any]:
             "duration_s": rc.duration_s,
         },
         "channels": dict(sorted(channels.items())),
+        "road": _road(rec.metadata),
         "metadata": rec.metadata,
         "attachments": [
             {"name": n, "media_type": mt, "bytes": len(d)} for n, mt, d in rec.attachments
         ],
     }
+
+
+def _road(metadata: dict[str, dict[str, str]]) -> dict[str, Any] | None:
+    """The testbed's road (``[road]`` of the scenario) from ``hqm.run``'s scenario_config,
+    None when the recording has none (a synthetic corridor, a bare ``hqm record``)."""
+    try:
+        road = json.loads(metadata["hqm.run"]["scenario_config"])["road"]
+    except (KeyError, TypeError, ValueError):
+        return None
+    return road if isinstance(road, dict) else None
 
 
 def _bytes(n: int) -> str:
@@ -208,6 +221,18 @@ def render(info: dict[str, Any]) -> str:
         row("sim time", txt)
     else:
         row("sim time", "—")
+    road = info.get("road")
+    if road:
+
+        def g(k: str) -> str:
+            v = road.get(k)
+            return f"{v:g}" if isinstance(v, int | float) else "?"
+
+        row(
+            "road",
+            f"{g('upstream_m')} m before the section (road.upstream_m), section "
+            f"{g('length_m')} m, lanes {g('lanes_up')}->{g('lanes_down')}",
+        )
     lt = info["log_time"]
     row(
         "wall time",

@@ -57,8 +57,11 @@ def test_info_on_a_complete_file(files) -> None:
     assert "hqm/stationary/obs" in out and "hqm.obs [json]" in out
     assert "zstd:" in out and "chunks" in out
     assert "hqm.twin:" in out and "scenario/stationary.toml  application/toml" in out
+    # the road the golden run drove (the 1.5-km road), from hqm.run's scenario config
+    assert "road:         1500 m before the section (road.upstream_m), section 1028 m" in out
     info = json.loads(hqm("info", "--json", str(files["complete"])).stdout)[0]
     assert info["state"] == "complete" and info["messages"] == 722
+    assert info["road"]["upstream_m"] == 1500.0
     assert info["channels"]["hqm/stationary/pred"]["messages"] == 180
 
 
