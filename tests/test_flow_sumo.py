@@ -51,9 +51,9 @@ def test_paced_sumo_publish_into_twin_and_recorder_delivers_all(tmp_path: Path) 
         _wait_line(rec, "recording")
         pub_json = tmp_path / "pub.json"
         pub = subprocess.run(
-            [*HQM, "publish", "--scenario", "stationary", "--duration", str(STEPS),
-             "--connect", ep, "--flow-window", "32", "--no-progress", "--no-control",
-             "--summary-json", str(pub_json)],
+            [*HQM, "publish", "--scenario", "stationary", "--upstream", "1500",
+             "--duration", str(STEPS), "--connect", ep, "--flow-window", "32", "--no-progress",
+             "--no-control", "--summary-json", str(pub_json)],
             capture_output=True, text=True, timeout=300, env=env,
         )  # fmt: skip
     finally:

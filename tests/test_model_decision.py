@@ -203,6 +203,7 @@ def test_closed_loop_recording_with_the_model_decision_replays_byte_for_byte(
     s = run(
         RunOptions(
             scenario="stationary",
+            upstream_m=1500,
             duration_s=420,
             seed=5,
             out=tmp_path,

@@ -72,7 +72,9 @@ def test_four_process_recording_verifies_with_no_flags(tmp_path: Path) -> None:
             a = decode(announced[0], expected="announce")
             assert a.seed == 3 and json.loads(a.config)["trainer"]["objective"] == "J1"
             preds = Collector(s, "hqm/*/pred")
-            pub = start("publish", "--duration", str(STEPS), "--no-progress", *connect)
+            pub = start(
+                "publish", "--upstream", "1500", "--duration", str(STEPS), "--no-progress", *connect
+            )
             _, err_pub = pub.communicate(timeout=300)
             assert pub.returncode == 0, err_pub
             assert preds.wait(lambda xs: len(xs) >= STEPS, timeout=120), len(preds.samples)

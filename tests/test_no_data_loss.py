@@ -80,7 +80,8 @@ def test_a_failed_run_leaves_the_folder_as_it_was(tmp_path: Path) -> None:
     before = snapshot(out)
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     # no display: spawning the viewer fails after the recorder has started
-    p = hqm("run", "--duration", "20", "--viewer", "--force", "--out", str(out), env=env)
+    args = ("run", "--upstream", "1500", "--duration", "20", "--viewer", "--force", "--out")
+    p = hqm(*args, str(out), env=env)
     assert p.returncode != 0
     assert "display" in p.stderr, p.stderr
     assert snapshot(out) == before
@@ -99,7 +100,8 @@ def test_concurrent_runs_and_a_stray_publisher_stay_apart(tmp_path: Path) -> Non
     try:
         runs = []
         for seed in (1, 2):
-            cmd = [*HQM, "run", "--duration", "60", "--no-rrd", "--quiet", "--seed", str(seed),
+            cmd = [*HQM, "run", "--upstream", "1500", "--duration", "60", "--no-rrd", "--quiet",
+                   "--seed", str(seed),
                    "--out", str(tmp_path / f"r{seed}")]  # fmt: skip
             runs.append(
                 subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

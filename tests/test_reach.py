@@ -15,10 +15,13 @@ import pytest
 from hqm_twin.bus import session as bus
 from hqm_twin.publishers.network import SRC_M
 from hqm_twin.publishers.scenario import (
+    SCENARIO_DIR,
     UPSTREAM_MAX_M,
     ScenarioError,
     add_scenario_args,
     load_scenario,
+    parse_scenario,
+    shipped,
 )
 from hqm_twin.publishers.testbed import UP_BIN_S, Testbed
 from hqm_twin.replay.reader import open_recording
@@ -32,11 +35,11 @@ def _bins(upstream_m: float, v_kmh: float = 100.0) -> int:
 
 def test_upstream_override_is_validated_and_recorded() -> None:
     sc = load_scenario("stationary")
-    long = sc.with_overrides(upstream_m=9500)
-    assert long.road.upstream_m == 9500.0 and sc.road.upstream_m == 1500.0
-    assert dict(long.overrides) == {"road.upstream_m": 9500.0}
-    assert long.to_dict()["road"]["upstream_m"] == 9500.0
-    assert long.with_overrides(seed=3).road.upstream_m == 9500.0  # kept by later overrides
+    short = sc.with_overrides(upstream_m=1500)
+    assert short.road.upstream_m == 1500.0 and sc.road.upstream_m == 9500.0
+    assert dict(short.overrides) == {"road.upstream_m": 1500.0}
+    assert short.to_dict()["road"]["upstream_m"] == 1500.0
+    assert short.with_overrides(seed=3).road.upstream_m == 1500.0  # kept by later overrides
     for bad, why in ((599.0, ">= 600"), (UPSTREAM_MAX_M + 1, "<= 50000"), (float("inf"), "finite")):
         with pytest.raises(ScenarioError, match=why) as e:
             sc.with_overrides(upstream_m=bad)
@@ -50,8 +53,8 @@ def test_upstream_override_is_validated_and_recorded() -> None:
 
 def test_a_long_approach_is_driven_and_seen_to_its_end() -> None:
     """3 km upstream: SUMO's approach edge is 2.6 km, every obs has the bins 2.8 km reach at
-    100 km/h (20, not the default 9), and humans inserted at t = 0 are seen far out (ETA
-    beyond the default 45 s) long before any reaches the section."""
+    100 km/h (20, not the 1.5-km road's 9), and humans inserted at t = 0 are seen far out
+    (ETA beyond that road's 45 s) long before any reaches the section."""
     sc = load_scenario("stationary").with_overrides(duration_s=40, upstream_m=3000)
     k = _bins(3000)
     assert k == 20 > _bins(1500) == 9
@@ -62,6 +65,25 @@ def test_a_long_approach_is_driven_and_seen_to_its_end() -> None:
     assert sum(o.a for o in obs) == 0  # nothing has reached the section yet
     far = [sum(o.up_eta_a[9:]) + sum(o.up_eta_b[9:]) for o in obs]
     assert far[-1] >= 20  # ~40 s of 3730 veh/h of humans, all beyond the default reach
+
+
+def test_the_shipped_default_road_reaches_300_s() -> None:
+    """Every shipped scenario (and a file without the key) drives 9.5 km before the section,
+    and the roadside unit then publishes the full MAX_UP_BINS = 64 bins of 5 s (320 s):
+    9.3 km at 100 km/h (the shipped files' top speed) need 335 s."""
+    files = [*shipped(), *sorted(str(p) for p in (SCENARIO_DIR / "more").glob("*.toml"))]
+    assert len(files) >= 5
+    for name in files:
+        assert load_scenario(name).road.upstream_m == 9500.0, name
+    assert parse_scenario('section = "x"\n').road.upstream_m == 9500.0
+    assert _bins(9500) == MAX_UP_BINS == 64
+    sc = load_scenario("stationary").with_overrides(duration_s=2)
+    assert sc.overrides == (("duration_s", 2.0),)  # the road is the file's own
+    with Testbed(sc) as tb:
+        assert libsumo.lane.getLength("approach_0") == pytest.approx(9500 - 2 * SRC_M)
+        obs = list(tb)
+    assert [(len(o.up_eta_a), len(o.up_eta_b)) for o in obs] == [(64, 64)] * 2
+    assert decode(obs[-1].encode()) == obs[-1]
 
 
 def test_the_reach_is_capped_at_the_message_limit() -> None:

@@ -96,6 +96,8 @@ def test_killed_run_replays_what_it_holds(tmp_path: Path) -> None:
         [
             *HQM,
             "run",
+            "--upstream",
+            "1500",
             "--duration",
             "600",
             "--realtime",

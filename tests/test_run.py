@@ -31,6 +31,7 @@ def short_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
     s = run(
         RunOptions(
             scenario="stationary",
+            upstream_m=1500,
             duration_s=DURATION,
             seed=2,
             out=out,
@@ -197,6 +198,7 @@ def _loop_run(tmp_path: Path, close_loop: bool, decision: str, duration_s: float
         RunOptions(
             trainer=replace(TrainerConfig(), **trainer),
             scenario="stationary",
+            upstream_m=1500,
             duration_s=duration_s,
             seed=4,
             out=tmp_path,

@@ -40,6 +40,7 @@ def test_client_mode_through_router_gives_the_same_stream(tmp_path: Path) -> Non
         via = run(
             RunOptions(
                 scenario="stationary",
+                upstream_m=1500,
                 duration_s=120,
                 seed=3,
                 out=tmp_path / "router",
@@ -54,6 +55,7 @@ def test_client_mode_through_router_gives_the_same_stream(tmp_path: Path) -> Non
     peer = run(
         RunOptions(
             scenario="stationary",
+            upstream_m=1500,
             duration_s=120,
             seed=3,
             out=tmp_path / "peer",

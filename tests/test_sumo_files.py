@@ -30,8 +30,8 @@ def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     scen.write_text('section = "stationary"\n[cav]\nplatoons = "soft"\n[sim]\nstep_s = 0.5\n')
     out = base / "run"
     p = subprocess.run(
-        [*HQM, "run", "--scenario", str(scen), "--duration", "240", "--tripinfo", "--no-rrd",
-         "--quiet", "--out", str(out)],
+        [*HQM, "run", "--scenario", str(scen), "--upstream", "1500", "--duration", "240",
+         "--tripinfo", "--no-rrd", "--quiet", "--out", str(out)],
         capture_output=True,
         text=True,
         timeout=300,

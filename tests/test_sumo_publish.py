@@ -44,7 +44,7 @@ def _drain(q: queue.Queue[bytes], count: int) -> list[bytes]:
 
 def test_every_step_once_in_order_and_same_seed_same_bytes(sessions: tuple[Any, Any]) -> None:
     pub_s, sub_s = sessions
-    sc = load_scenario("stationary").with_overrides(duration_s=120)
+    sc = load_scenario("stationary").with_overrides(upstream_m=1500, duration_s=120)
     sub, q = _collect(sub_s, key_of(sc.section, "obs"))
     streams = []
     for _ in range(2):
@@ -73,7 +73,7 @@ def test_control_sets_the_headway_and_malformed_control_is_rejected(
     sessions: tuple[Any, Any],
 ) -> None:
     pub_s, sub_s = sessions
-    sc = load_scenario("stationary").with_overrides(duration_s=300)
+    sc = load_scenario("stationary").with_overrides(upstream_m=1500, duration_s=300)
     key_obs, key_ctl = key_of(sc.section, "obs"), key_of(sc.section, "control")
     ctl_pub = sub_s.declare_publisher(key_ctl)
     got: queue.Queue[bytes] = queue.Queue()
@@ -118,7 +118,7 @@ def test_control_sets_the_headway_and_malformed_control_is_rejected(
 
 def test_stop_event_ends_the_run_early(sessions: tuple[Any, Any]) -> None:
     pub_s, _ = sessions
-    sc = load_scenario("nonstationary").with_overrides(duration_s=600)
+    sc = load_scenario("nonstationary").with_overrides(upstream_m=1500, duration_s=600)
     stop = threading.Event()
     stop.set()
     s = publish(pub_s, sc, progress=False, stop_event=stop, wait_subscribers_s=0)

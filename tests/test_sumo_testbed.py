@@ -51,7 +51,7 @@ def _e3_file(tmp_path: Path, sc: Scenario) -> Path:
 def test_counts_conserve_match_sumo_e3_and_platoons_are_whole(name: str, tmp_path: Path) -> None:
     import libsumo
 
-    sc = load_scenario(name).with_overrides(duration_s=DURATION_S)
+    sc = load_scenario(name).with_overrides(upstream_m=1500, duration_s=DURATION_S)
     l = sc.demand.platoon_size
     e3 = _e3_file(tmp_path, sc)
     cum_a = cum_b = 0
@@ -100,7 +100,9 @@ def test_counts_conserve_match_sumo_e3_and_platoons_are_whole(name: str, tmp_pat
 
 
 def _gaps(headway_s: float) -> tuple[np.ndarray, dict]:
-    sc = load_scenario("stationary").with_overrides(duration_s=DURATION_S, headway_s=headway_s)
+    sc = load_scenario("stationary").with_overrides(
+        upstream_m=1500, duration_s=DURATION_S, headway_s=headway_s
+    )
     with Testbed(sc) as tb:
         for obs in tb:
             assert obs.headway_s == headway_s
@@ -127,7 +129,9 @@ def test_headway_regulation_keeps_platoons_apart_at_the_bottleneck() -> None:
 def _trips_obs_gaps(tmp_path: Path, headway_s: float) -> tuple[list, list, np.ndarray]:
     """A 5-min stationary run: SUMO's tripinfo lines, the obs (headway field cleared) and
     the platoon gaps at the lane drop."""
-    sc = load_scenario("stationary").with_overrides(duration_s=300.0, headway_s=headway_s)
+    sc = load_scenario("stationary").with_overrides(
+        upstream_m=1500, duration_s=300.0, headway_s=headway_s
+    )
     folder = tmp_path / f"d{headway_s:g}"
     with Testbed(sc, files_dir=folder, tripinfo=True) as tb:
         obs = [dataclasses.replace(o, headway_s=0.0).encode() for o in tb]
@@ -164,7 +168,7 @@ def _platoon_gaps(tb: Testbed) -> dict[int, tuple[float, float]]:
 
 def test_headway_switched_on_live_regulates_the_platoons_still_upstream() -> None:
     delta, switch_s = 20.0, 200.0
-    sc = load_scenario("stationary").with_overrides(duration_s=DURATION_S)
+    sc = load_scenario("stationary").with_overrides(upstream_m=1500, duration_s=DURATION_S)
     with Testbed(sc) as tb:
         for _ in tb:
             pass
@@ -186,7 +190,7 @@ def test_headway_switched_on_live_regulates_the_platoons_still_upstream() -> Non
 
 
 def test_set_headway_and_one_simulation_at_a_time() -> None:
-    sc = load_scenario("stationary").with_overrides(duration_s=3)
+    sc = load_scenario("stationary").with_overrides(upstream_m=1500, duration_s=3)
     with Testbed(sc, run_id="custom") as tb:
         with pytest.raises(RuntimeError, match="already running"), Testbed(sc):
             pass
@@ -212,7 +216,7 @@ def test_the_sumocfg_is_written_beside_the_run_and_its_failure_is_raised(
     libsumo was closed (the next run can start)."""
     import libsumo
 
-    sc = load_scenario("stationary").with_overrides(duration_s=3)
+    sc = load_scenario("stationary").with_overrides(upstream_m=1500, duration_s=3)
     with Testbed(sc, files_dir=tmp_path / "ok") as tb:
         list(tb)
     cfg = (tmp_path / "ok" / "sumo.sumocfg").read_text()
@@ -238,6 +242,7 @@ def test_other_lane_counts_lengths_platoon_sizes_and_steps(tmp_path: Path, dt_s:
     p.write_text(
         'section = "wide"\nduration_s = 300\nseed = 3\n'
         "[road]\nlanes_up = 4\nlanes_down = 2\nlength_m = 700\nbottleneck_m = 80\n"
+        "upstream_m = 1500\n"
         "[demand]\ntotal_veh_per_h = 4000\ncav_share = 0.3\nplatoon_size = 4\n"
         f"[sim]\ndt_s = {dt_s}\n"
     )
@@ -265,9 +270,9 @@ def test_other_lane_counts_lengths_platoon_sizes_and_steps(tmp_path: Path, dt_s:
 
 def test_a_shorter_run_is_the_beginning_of_a_longer_one() -> None:
     sc = load_scenario("stationary")
-    with Testbed(sc.with_overrides(duration_s=240)) as tb:
+    with Testbed(sc.with_overrides(upstream_m=1500, duration_s=240)) as tb:
         long = [o.encode() for o in tb]
-    with Testbed(sc.with_overrides(duration_s=150)) as tb:
+    with Testbed(sc.with_overrides(upstream_m=1500, duration_s=150)) as tb:
         short = [o.encode() for o in tb]
     assert len(short) == 150 and short == long[:150]
     assert any(b'"b":10' in o for o in long[:150])  # platoons arrived in the prefix
@@ -275,7 +280,9 @@ def test_a_shorter_run_is_the_beginning_of_a_longer_one() -> None:
 
 def _hard_run(tmp_path: Path, headway_s: float, duration_s: float = 300.0) -> tuple:
     """A short stationary run with SUMO's lane-change output; per-step formations."""
-    sc = load_scenario("stationary").with_overrides(duration_s=duration_s, headway_s=headway_s)
+    sc = load_scenario("stationary").with_overrides(
+        upstream_m=1500, duration_s=duration_s, headway_s=headway_s
+    )
     assert sc.platoons.hard and sc.step_s == 0.1
     lc = tmp_path / "lanechanges.xml"
     forms = []

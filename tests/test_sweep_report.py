@@ -116,6 +116,7 @@ def tiny(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict, ReportOp
         out=out,
         seeds=(1,),
         duration_s=DURATION,
+        upstream_m=1500,  # the 1.5-km road: 150 s of traffic reach the section
         deltas=DELTAS,
         replications=2,
         jobs=2,
@@ -139,6 +140,13 @@ def test_every_file_is_written(tiny) -> None:
         for name in ("run.mcap", "summary.json", "paper.mcap", "paper.summary.json",
                      "paper_windowed.mcap", "paper_windowed.summary.json"):  # fmt: skip
             assert (d / name).stat().st_size > 0, (sc, name)
+
+
+def test_the_road_is_shown_with_the_scenarios(tiny) -> None:
+    out, res, _ = tiny
+    assert {sc["upstream_m"] for sc in res["scenarios"].values()} == {1500.0}
+    assert all(sw["upstream_m"] == 1500.0 for sw in res["sweeps"].values())
+    assert "road before the section (`road.upstream_m`) 1500 m" in (out / "REPORT.md").read_text()
 
 
 def test_figures_are_valid_pngs(tiny) -> None:
@@ -312,9 +320,11 @@ def test_hqm_sweep_cli(tmp_path: Path) -> None:
     from hqm_twin.cli import main
 
     args = ["--duration", "60", "--deltas", "0,3", "--replications", "1", "--jobs", "1"]
+    args += ["--upstream", "1500"]
     rc = main(["sweep", "--scenario", "stationary", *args, "--quiet", "--out", str(tmp_path)])
     assert rc == 0
     data = json.loads((tmp_path / "sweep.json").read_text())
+    assert data["upstream_m"] == 1500.0  # the road is shown with the scenario
     assert [r["delta_s"] for r in data["runs"]] == [0.0, 3.0]
     assert data["stats"]["optimum"]["delta_s"] in (0.0, 3.0)
     assert main(["sweep", "--deltas", "x", "--out", str(tmp_path)]) == 2
@@ -337,7 +347,7 @@ def test_platoons_section_from_runs_already_made(tiny, tmp_path: Path) -> None:
     for kind, loop in (("free", False), ("loop", True)):
         ep, d = f"tcp/127.0.0.1:{bus.free_port()}", runs / "cl" / f"{kind}-s1"
         hqm_run(
-            RunOptions(scenario="stationary", duration_s=120, seed=1, out=d,
+            RunOptions(scenario="stationary", upstream_m=1500, duration_s=120, seed=1, out=d,
                        progress=False, rrd=False, close_loop=loop, tripinfo=True,
                        bus=bus.BusOptions(listen=(ep,)))
         )  # fmt: skip

@@ -102,7 +102,7 @@ def test_testbed_announces_the_arrivals_that_then_come() -> None:
     """Every obs carries the roadside unit's bins (as many as 1300 m at 100 km/h reach), and
     the vehicles it places within 20 s of the entrance at t are those that enter in the next
     20 s (within 10 % over the run, and step by step correlated)."""
-    sc = load_scenario("stationary").with_overrides(duration_s=200)
+    sc = load_scenario("stationary").with_overrides(upstream_m=1500, duration_s=200)
     with Testbed(sc) as tb:
         obs = list(tb)
     k = int(1300 / (100 / 3.6) / UP_BIN_S)
@@ -139,7 +139,7 @@ def _up_eta_reference(tb: Testbed, v_free_ms: float) -> tuple[tuple[int, ...], t
 def test_testbed_up_eta_is_the_reference_bin_for_bin() -> None:
     """Every step of a hard-platoon run: the obs' up_eta_* equal the plain per-vehicle
     computation on the same SUMO state, and some bins are full (it is not all zeros)."""
-    sc = load_scenario("stationary").with_overrides(duration_s=150)
+    sc = load_scenario("stationary").with_overrides(upstream_m=1500, duration_s=150)
     seen = 0
     with Testbed(sc) as tb:
         for _ in range(sc.steps):

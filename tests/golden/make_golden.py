@@ -2,8 +2,9 @@
 
     .venv/bin/python tests/golden/make_golden.py
 
-Runs ``hqm run --scenario stationary --duration 180 --seed 1`` into this folder (run.mcap,
-summary.json; no .rrd), then writes twin_outputs.jsonl: every pred/params/policy payload of
+Runs ``hqm run --scenario stationary --upstream 1500 --duration 180 --seed 1`` (the 1.5-km
+road of the first builds, not today's default) into this folder (run.mcap, summary.json; no
+.rrd), then writes twin_outputs.jsonl: every pred/params/policy payload of
 the recording, one JSON line each: {"topic", "index", "payload"}. Only regenerate when the
 model or trainer code changes on purpose — the golden exists to catch unintended changes.
 """
@@ -36,7 +37,13 @@ def main() -> None:
     shutil.rmtree(tmp, ignore_errors=True)
     run(
         RunOptions(
-            scenario="stationary", duration_s=180, seed=1, out=tmp, rrd=False, progress=False
+            scenario="stationary",
+            upstream_m=1500,  # the 1.5-km road the golden obs were made on
+            duration_s=180,
+            seed=1,
+            out=tmp,
+            rrd=False,
+            progress=False,
         )
     )
     shutil.move(tmp / "run.mcap", HERE / "run.mcap")
