@@ -47,6 +47,13 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--scenario", default="stationary")
     p.add_argument("--duration", type=float, default=3600.0)
+    p.add_argument(
+        "--upstream",
+        type=float,
+        default=None,
+        metavar="M",
+        help="road.upstream_m [m] (default: the scenario's)",
+    )
     p.add_argument("--repeat", type=int, default=3)
     a = p.parse_args()
     ep = f"tcp/127.0.0.1:{free_port()}"
@@ -70,8 +77,9 @@ def main() -> int:
                 for w in (2048, 0) if i % 2 == 0 else (0, 2048):
                     js = Path(d) / f"pub-{i}-{w}.json"
                     ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+                    up = ["--upstream", repr(a.upstream)] if a.upstream is not None else []
                     r = subprocess.run(
-                        [*HQM, "publish", "--scenario", a.scenario, "--duration",
+                        [*HQM, "publish", "--scenario", a.scenario, *up, "--duration",
                          repr(a.duration), "--connect", ep, "--flow-window", str(w),
                          "--no-progress", "--no-control", "--no-summary",
                          "--summary-json", str(js)],
@@ -101,7 +109,8 @@ def main() -> int:
                 proc.send_signal(signal.SIGINT)
                 proc.wait(timeout=120)
     paced, unpaced = statistics.median(walls[2048]), statistics.median(walls[0])
-    print(f"scenario {a.scenario}, {a.duration:.0f} s simulated, {a.repeat} repeat(s)")
+    road = f"road.upstream_m {a.upstream:g} m" if a.upstream is not None else "the file's road"
+    print(f"scenario {a.scenario}, {road}, {a.duration:.0f} s simulated, {a.repeat} repeat(s)")
     print(f"hqm publish, paced (window 2048) : {paced:8.2f} s")
     print(f"hqm publish, unpaced (window 0)  : {unpaced:8.2f} s")
     print(f"ratio paced / unpaced            : {paced / unpaced:8.3f}")

@@ -39,18 +39,28 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--scenario", default="stationary")
     p.add_argument("--duration", type=float, default=None)
+    p.add_argument(
+        "--upstream",
+        type=float,
+        default=None,
+        metavar="M",
+        help="road.upstream_m [m] (default: the scenario's)",
+    )
     p.add_argument("--delta", type=float, default=4.5)
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--drain", type=float, default=1800.0)
     p.add_argument("--jobs", type=int, default=2)
     a = p.parse_args()
-    sc = load_scenario(a.scenario)
+    sc = load_scenario(a.scenario).with_overrides(upstream_m=a.upstream)
     if a.duration is not None:
         sc = sc.with_overrides(duration_s=a.duration)
     bare(sc.with_overrides(duration_s=30.0), a.delta, a.seed)  # build and cache the net
     bw, bc = bare(sc, a.delta, a.seed)
     sw, scpu, r = sweep_run(sc, a.delta, a.seed, a.drain)
-    print(f"scenario {sc.name}, {sc.duration_s:.0f} s, Δ = {a.delta:g} s, seed {a.seed}")
+    print(
+        f"scenario {sc.name}, {sc.duration_s:.0f} s, road.upstream_m {sc.road.upstream_m:g} m, "
+        f"Δ = {a.delta:g} s, seed {a.seed}"
+    )
     print(f"bare testbed : wall {bw:7.1f} s  cpu {bc:7.1f} s")
     print(
         f"sweep run    : wall {sw:7.1f} s  cpu {scpu:7.1f} s  (simulated {r['simulated_s']:.0f} s"

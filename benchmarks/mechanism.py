@@ -39,13 +39,22 @@ def main() -> None:
     ap.add_argument("--scenario", default="stationary")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--duration", type=float, default=None)
+    ap.add_argument(
+        "--upstream",
+        type=float,
+        default=None,
+        metavar="M",
+        help="road.upstream_m [m] (default: the scenario's)",
+    )
     ap.add_argument("--out", required=True)
     ap.add_argument("--cluster-s", type=float, default=10.0)
     ap.add_argument("--warm-s", type=float, default=300.0)
     a = ap.parse_args()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    sc = load_scenario(a.scenario).with_overrides(seed=a.seed, duration_s=a.duration)
+    sc = load_scenario(a.scenario).with_overrides(
+        seed=a.seed, duration_s=a.duration, upstream_m=a.upstream
+    )
     e1 = out / "e1i.xml"
     add = out / "det.add.xml"
     add.write_text(

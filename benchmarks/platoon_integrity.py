@@ -28,9 +28,16 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--duration", type=float, default=None)
     ap.add_argument("--headway", type=float, default=None)
+    ap.add_argument(
+        "--upstream",
+        type=float,
+        default=None,
+        metavar="M",
+        help="road.upstream_m [m] (default: the scenario's)",
+    )
     a = ap.parse_args()
     sc = load_scenario(a.scenario).with_overrides(
-        seed=a.seed, duration_s=a.duration, headway_s=a.headway
+        seed=a.seed, duration_s=a.duration, headway_s=a.headway, upstream_m=a.upstream
     )
     fail: Counter[str] = Counter()
     n = ok = 0
@@ -57,6 +64,7 @@ def main() -> None:
         json.dumps(
             {
                 "scenario": sc.section,
+                "upstream_m": sc.road.upstream_m,
                 "seed": sc.seed,
                 "headway_s": sc.headway_s,
                 "eligible_steps": n,

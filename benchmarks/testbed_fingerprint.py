@@ -1,17 +1,20 @@
 """Fingerprints of the SUMO testbed's output, to compare two commits byte for byte.
 
     .venv/bin/python benchmarks/testbed_fingerprint.py > after.txt   # on each commit, then diff
+    .venv/bin/python benchmarks/testbed_fingerprint.py --upstream 1500   # the 1.5-km road
 
 For each case (stationary and nonstationary at 900 s, with and without a binding headway,
 the low-demand scenario, a 2-s publish step on a 4-lane road, a headway switched on live) it
 runs the testbed and prints the sha256 of the concatenated encoded obs (plus, every 100
 steps, the vehicles on the section and the platoon formation), of the outcomes, and of the
 platoons and the summary. A change to the per-step collection must leave every line (but
-the CPU seconds) unchanged.
+the CPU seconds) unchanged. ``--upstream M`` sets road.upstream_m in every case (default:
+each file's; the fingerprints of commits before the 9.5-km default are ``--upstream 1500``'s).
 """
 
 from __future__ import annotations
 
+import argparse
 import hashlib
 import json
 import sys
@@ -54,8 +57,10 @@ def cases(tmp: Path) -> list[tuple[str, dict[str, Any], int | None]]:
     ]
 
 
-def fingerprint(name: str, overrides: dict[str, Any], switch_at: int | None) -> str:
-    sc = load_scenario(name).with_overrides(**overrides)
+def fingerprint(
+    name: str, overrides: dict[str, Any], switch_at: int | None, upstream_m: float | None = None
+) -> str:
+    sc = load_scenario(name).with_overrides(**overrides, upstream_m=upstream_m)
     h = hashlib.sha256()
     n = 0
     c0 = time.process_time()
@@ -79,9 +84,18 @@ def fingerprint(name: str, overrides: dict[str, Any], switch_at: int | None) -> 
 
 
 def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument(
+        "--upstream",
+        type=float,
+        default=None,
+        metavar="M",
+        help="road.upstream_m [m] (default: the scenario's)",
+    )
+    a = p.parse_args()
     with tempfile.TemporaryDirectory() as d:
         for case in cases(Path(d)):
-            print(fingerprint(*case), flush=True)
+            print(fingerprint(*case, upstream_m=a.upstream), flush=True)
     return 0
 
 
