@@ -40,8 +40,9 @@ inference (ACI, Gibbs & Candès 2021) on each side, made safe for the H-step fee
 
 ``hqm_ewa_up`` (the same module, another M_H): the HQM run-forward takes, for the first E
 steps, the arrivals a roadside unit on the approach announces at t (:func:`known_arrivals`:
-vehicles upstream by distance / own speed, binned; E = the stretch its bins cover, ~45 s on
-the testbed), and the EWMA rates only beyond. Without such obs it is ``hqm_ewa`` exactly.
+vehicles upstream by distance / own speed, binned; E = the stretch its bins cover, 320 s on
+the testbed's shipped 9.5-km road, 45 s on the 1.5-km one), and the EWMA rates only beyond.
+Without such obs it is ``hqm_ewa`` exactly.
 
 Per-step cost: O(K) per horizon for the experts, O(log n) + one shift of the sorted scores;
 memory: rings of H issued experts / intervals per horizon and the score rings. Flat in t.
