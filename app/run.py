@@ -17,6 +17,7 @@ writes into a hidden folder beside ``--out`` and moves its files in only when it
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 import logging
@@ -574,6 +575,8 @@ def _run(
     summary["run_id"] = run_id
     summary["steps"] = n_obs
     summary["complete"] = complete
+    # the road SUMO drove: its upstream_m is the roadside unit's reach (obs.up_eta_*)
+    summary["road"] = dataclasses.asdict(scen.road)
     summary["publisher"] = pub_summary
     summary["twin"] = twin_summary
     summary["recorder"] = {
@@ -739,7 +742,8 @@ def print_summary(s: dict[str, Any]) -> None:
 
     console = Console() if sys.stdout.isatty() else Console(width=120)
     t = Table(
-        title=f"hqm run — {s['scenario']}, seed {s['seed']}, {s['duration_s']:,.0f} simulated s",
+        title=f"hqm run — {s['scenario']}, seed {s['seed']}, {s['duration_s']:,.0f} simulated s"
+        + (f", {road['upstream_m']:,.0f} m before the section" if (road := s.get("road")) else ""),
         title_justify="left",
         show_header=False,
     )

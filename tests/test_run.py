@@ -47,6 +47,8 @@ def test_summary_has_every_field_with_sane_values(short_run) -> None:
     on_disk = json.loads((out / "summary.json").read_text())
     assert on_disk["scenario"] == "stationary" and on_disk["seed"] == 2
     assert on_disk["duration_s"] == DURATION
+    # the road SUMO drove (pinned to 1.5 km here; the shipped default is 9.5 km)
+    assert on_disk["road"]["upstream_m"] == 1500.0 and on_disk["road"]["lanes_up"] == 3
     e = on_disk["error"]
     for k in (
         "whole_run",
