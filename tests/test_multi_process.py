@@ -64,7 +64,9 @@ def test_four_process_recording_verifies_with_no_flags(tmp_path: Path) -> None:
     try:
         rec = start("record", "--out", str(out), "--quiet", *listen)
         assert "recording" in rec.stderr.readline()
-        twin = start("twin", "--config", "paper", "--seed", "3", *connect)
+        # never shed: on a loaded machine the twin's lag would reach level 4, which defers
+        # its snapshots (SNAPSHOT_DEFER) and makes the state count below the load's
+        twin = start("twin", "--config", "paper", "--seed", "3", "--shed-lag", "off", *connect)
         view = start("view", "--live", "--save", str(tmp_path / "live.rrd"), *connect)
         with zenoh.open(bus.make_config(bus.BusOptions(connect=(f"tcp/127.0.0.1:{port}",)))) as s:
             announced = _announced(s)
