@@ -75,7 +75,7 @@ from typing import Any
 
 from hqm_twin.publishers import demand as demand_mod
 from hqm_twin.publishers import sumo_files
-from hqm_twin.publishers.network import DROP_NODE, SRC_M, build_network
+from hqm_twin.publishers.network import DROP_NODE, ROUTE_CAV, SRC_M, build_network
 from hqm_twin.publishers.scenario import Scenario
 from hqm_twin.twin.messages import MAX_UP_BINS, Obs
 
@@ -202,17 +202,54 @@ def _sub_step_calls(libsumo: Any) -> tuple[Any, ...]:
     return tuple(getattr(raw, n, wrapper) for n, wrapper in names)
 
 
-def _vehicle_calls(libsumo: Any) -> tuple[Any, Any]:
-    """(driving distance, speed) of a vehicle, bound once (the SWIG functions if there)."""
+def _vehicle_calls(libsumo: Any) -> tuple[Any, Any, Any]:
+    """(driving distance, speed, lane position) of a vehicle, bound once (the SWIG functions
+    if there)."""
     raw = getattr(libsumo, "_libsumo", None)
     dist = getattr(raw, "vehicle_getDrivingDistance", None)
     speed = getattr(raw, "vehicle_getSpeed", None)
-    if dist is None or speed is None:
+    pos = getattr(raw, "vehicle_getLanePosition", None)
+    if dist is None or speed is None or pos is None:
         return (
             lambda vid, edge, pos, lane=0: libsumo.vehicle.getDrivingDistance(vid, edge, pos, lane),
             libsumo.vehicle.getSpeed,
+            libsumo.vehicle.getLanePosition,
         )
-    return dist, speed
+    return dist, speed, pos
+
+
+def _route_terms(libsumo: Any, route: Sequence[str], to_edge: str) -> dict[str, tuple[float, ...]]:
+    """Per normal edge of ``route`` before ``to_edge``: the lengths SUMO adds, in its order, to
+    the driving distance of a vehicle on it to the start of ``to_edge``.
+
+    ``vehicle.getDrivingDistance(vid, to_edge, 0.0)`` of a vehicle at lane position ``p`` of a
+    normal edge is SUMO's ``MSRoute::getDistanceBetween``: ``d = -p``, then, edge by edge up
+    to ``to_edge``, ``d += edge length`` (its first lane's) and ``d += the internal (junction)
+    lengths to the next edge`` (``MSEdge::getInternalFollowingLengthTo``: ``0.0 +`` each
+    internal edge's length), then ``d += 0.0`` (the position on ``to_edge``: no change, d > 0
+    here). The same additions in the same order give the same double; tests/test_up_eta.py
+    checks it against SUMO's call at every vehicle and step of a run."""
+    lane_len, links, edge_of = (
+        libsumo.lane.getLength,
+        libsumo.lane.getLinks,
+        libsumo.lane.getEdgeID,
+    )
+    out: dict[str, tuple[float, ...]] = {}
+    stop = list(route).index(to_edge)
+    for i in range(stop):
+        terms: list[float] = []
+        for e, nxt in itertools.pairwise(route[i : stop + 1]):
+            terms.append(lane_len(f"{e}_0"))
+            internal, lane = 0.0, f"{e}_0"
+            while True:  # the connection's via (internal) lanes, up to nxt
+                via = next((lk[4] for lk in links(lane) if edge_of(lk[0]) == nxt), "")
+                if not via:
+                    break
+                internal += lane_len(via)
+                lane = via
+            terms.append(internal)
+        out[route[i]] = tuple(terms)
+    return out
 
 
 class Testbed:
@@ -342,6 +379,10 @@ class Testbed:
         self._substeps = sc.substeps
         self._sub_calls = _sub_step_calls(libsumo)
         self._up_calls = _vehicle_calls(libsumo)
+        # the roadside unit's arithmetic distances (see _up_eta): the terms of each normal
+        # edge before sec (one route holds them all); None = SUMO's call (junction lanes)
+        terms = _route_terms(libsumo, ROUTE_CAV, "sec")
+        self._up_plan = tuple((e, terms.get(e)) for e in self._up_edges)
 
     def close(self) -> None:
         if self._started and not self._closed:
@@ -465,23 +506,45 @@ class Testbed:
     def _up_eta(self, v_free_ms: float) -> dict[str, Any]:
         """obs.up_eta_*: the vehicles upstream of the section now, by distance / own speed.
 
-        Two libsumo calls per upstream vehicle (its driving distance to ``sec``, its speed),
-        bound once; the arithmetic is exactly ``floor(d / max(v, UP_MIN_SPEED_MS) / UP_BIN_S)``
-        (``max(v, m)`` is ``m if v < m else v``, NaN included)."""
+        The arithmetic is exactly ``floor(d / max(v, UP_MIN_SPEED_MS) / UP_BIN_S)`` (``max(v,
+        m)`` is ``m if v < m else v``, NaN included), ``d`` the driving distance to ``sec``.
+        On the normal edges (where nearly every vehicle is) ``d`` is SUMO's own sum from the
+        vehicle's lane position (:func:`_route_terms`: the same double as
+        ``vehicle.getDrivingDistance(vid, "sec", 0.0)``, about half its cost); on a junction's
+        internal lanes (0.1 m, rarely anyone at a step's end) it is SUMO's call. So two
+        libsumo calls per upstream vehicle (lane position or distance, speed), bound once."""
         k = min(MAX_UP_BINS, math.floor(self._up_reach_m / max(v_free_ms, 1e-9) / UP_BIN_S))
         ca, cb = [0] * k, [0] * k
-        dist, speed = self._up_calls
+        dist, speed, lane_pos = self._up_calls
         ids, isfinite, floor = self._sub_calls[5], math.isfinite, math.floor
         v_min, bin_s = UP_MIN_SPEED_MS, UP_BIN_S
-        for e in self._up_edges:
-            for vid in ids(e):
-                d = dist(vid, "sec", 0.0, 0)
-                if not (d >= 0.0 and isfinite(d)):  # not on its way into sec (cannot be)
-                    continue
-                v = speed(vid)
-                j = floor(d / (v_min if v < v_min else v) / bin_s)
-                if j < k:
-                    (cb if vid[0] == "p" else ca)[j] += 1
+        for e, terms in self._up_plan:
+            vids = ids(e)
+            if not vids:
+                continue
+            if terms is None:  # a junction's internal lane: SUMO's driving distance
+                for vid in vids:
+                    d = dist(vid, "sec", 0.0, 0)
+                    if not (d >= 0.0 and isfinite(d)):  # not on its way into sec (cannot be)
+                        continue
+                    v = speed(vid)
+                    j = floor(d / (v_min if v < v_min else v) / bin_s)
+                    if j < k:
+                        (cb if vid[0] == "p" else ca)[j] += 1
+            elif len(terms) == 2:  # the approach: -p + its length + the junction's, inline
+                t0, t1 = terms
+                for vid, p, v in zip(vids, map(lane_pos, vids), map(speed, vids), strict=True):
+                    j = floor((-p + t0 + t1) / (v_min if v < v_min else v) / bin_s)
+                    if j < k:
+                        (cb if vid[0] == "p" else ca)[j] += 1
+            else:
+                for vid, p, v in zip(vids, map(lane_pos, vids), map(speed, vids), strict=True):
+                    d = -p
+                    for x in terms:
+                        d += x
+                    j = floor(d / (v_min if v < v_min else v) / bin_s)
+                    if j < k:
+                        (cb if vid[0] == "p" else ca)[j] += 1
         return {"up_eta_bin_s": UP_BIN_S, "up_eta_a": tuple(ca), "up_eta_b": tuple(cb)}
 
     def _count(self, now: float, in_bneck: list[str]) -> tuple[int, int]:

@@ -138,16 +138,35 @@ def _up_eta_reference(tb: Testbed, v_free_ms: float) -> tuple[tuple[int, ...], t
 
 def test_testbed_up_eta_is_the_reference_bin_for_bin() -> None:
     """Every step of a hard-platoon run: the obs' up_eta_* equal the plain per-vehicle
-    computation on the same SUMO state, and some bins are full (it is not all zeros)."""
-    sc = load_scenario("stationary").with_overrides(duration_s=150)
+    computation on the same SUMO state (SUMO's ``getDrivingDistance`` for every vehicle), and
+    some bins are full (it is not all zeros). And the testbed's arithmetic distance (its lane
+    position and the route's lengths, :func:`~hqm_twin.publishers.testbed._route_terms`) is
+    SUMO's double, bit for bit, for every vehicle on every normal edge of the approach."""
+    sc = load_scenario("stationary").with_overrides(duration_s=300)
     seen = 0
+    checked: dict[str, int] = {}
     with Testbed(sc) as tb:
+        terms = dict(tb._up_plan)
+        assert set(terms) == set(tb._up_edges)
+        assert {e for e, t in terms.items() if t is not None} == {"cav_src", "hum_src", "approach"}
         for _ in range(sc.steps):
             o = tb.step()
             ref = _up_eta_reference(tb, sc.speed_kmh(o.t * sc.dt_s) / 3.6)
             assert (o.up_eta_a, o.up_eta_b) == ref, o.t
             seen += sum(ref[0]) + sum(ref[1])
+            for e, t in terms.items():
+                for vid in libsumo.edge.getLastStepVehicleIDs(e):
+                    if t is None:
+                        checked[e] = checked.get(e, 0) + 1
+                        continue
+                    d = -libsumo.vehicle.getLanePosition(vid)
+                    for x in t:
+                        d += x
+                    sumo = libsumo.vehicle.getDrivingDistance(vid, "sec", 0.0)
+                    assert d.hex() == sumo.hex(), (o.t, vid, e, d, sumo)
+                    checked[e] = checked.get(e, 0) + 1
     assert seen > 1000
+    assert min(checked.get(e, 0) for e in ("cav_src", "hum_src", "approach")) > 100, checked
 
 
 # --------------------------------------------------------------------------- the forecast
