@@ -105,6 +105,9 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--scenario", default="stationary")
     p.add_argument("--duration", type=float, default=None, help="simulated s (default: file)")
+    p.add_argument(
+        "--upstream", type=float, default=None, help="road.upstream_m [m] (default: the file's)"
+    )
     p.add_argument("--repeat", type=int, default=3, help="interleaved runs per side")
     p.add_argument("--placement", choices=[*PLACEMENTS, "both"], default="both")
     p.add_argument(
@@ -113,7 +116,9 @@ def main() -> int:
         help="a subscriber that does not acknowledge (the measurement before issue 14)",
     )
     args = p.parse_args()
-    sc = load_scenario(args.scenario).with_overrides(duration_s=args.duration)
+    sc = load_scenario(args.scenario).with_overrides(
+        duration_s=args.duration, upstream_m=args.upstream
+    )
     placements = PLACEMENTS if args.placement == "both" else (args.placement,)
     build_network(sc.road, sc.speed_kmh(0) / 3.6)
     bare(sc.with_overrides(duration_s=10))  # warm-up: libsumo's first start loads more
@@ -131,7 +136,10 @@ def main() -> int:
     def low(side: str, key: str) -> float:
         return min(r[key] for r in runs[side])
 
-    print(f"scenario {sc.section}: {sc.steps} steps of {sc.dt_s} s ({sc.substeps} SUMO steps each)")
+    print(
+        f"scenario {sc.section}: {sc.steps} steps of {sc.dt_s} s ({sc.substeps} SUMO steps each), "
+        f"upstream {sc.road.upstream_m:g} m"
+    )
     for side in runs:
         walls = ", ".join(f"{r['wall']:.2f}" for r in runs[side])
         print(

@@ -47,11 +47,14 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--scenario", default="stationary")
     p.add_argument("--duration", type=float, default=None)
+    p.add_argument(
+        "--upstream", type=float, default=None, help="road.upstream_m [m] (default: the file's)"
+    )
     p.add_argument("--repeat", type=int, default=1)
     p.add_argument("--no-rrd", action="store_true")
     p.add_argument("--unpaced", action="store_true", help="also run with --flow-window 0")
     a = p.parse_args()
-    sc = load_scenario(a.scenario)
+    sc = load_scenario(a.scenario).with_overrides(upstream_m=a.upstream)
     if a.duration:
         sc = sc.with_overrides(duration_s=a.duration)
     bares: list[float] = []
@@ -72,6 +75,7 @@ def main() -> int:
                     RunOptions(
                         scenario=a.scenario,
                         duration_s=sc.duration_s,
+                        upstream_m=a.upstream,
                         out=Path(d),
                         rrd=not a.no_rrd,
                         progress=False,
@@ -90,7 +94,10 @@ def main() -> int:
             assert all(s["checks"].values()), s["checks"]
             assert s["publisher"]["flow"]["paced"] == (w > 0), s["publisher"]["flow"]
     b, r = statistics.median(bares), statistics.median(runs[DEFAULT_WINDOW])
-    print(f"scenario {sc.name}, {sc.duration_s:.0f} s simulated, {a.repeat} repeat(s)")
+    print(
+        f"scenario {sc.name}, {sc.duration_s:.0f} s simulated, upstream "
+        f"{sc.road.upstream_m:g} m, {a.repeat} repeat(s)"
+    )
     print(f"bare libsumo stepping : {b:8.2f} s")
     print(f"hqm run (whole job)   : {r:8.2f} s   (credit-paced, window {DEFAULT_WINDOW})")
     print(f"ratio run / bare      : {r / b:8.3f}   (target <= 1.3)")

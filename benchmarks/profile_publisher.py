@@ -9,18 +9,26 @@ around its pieces: SUMO's ``simulationStep`` (the sub-step call bound in ``start
 roadside unit (``_up_eta``), the section count (``_count``), the headway controller
 (``_regulate``), the obs encode, and the rest of ``step()`` (the per-sub-step lists, the
 step's tail: pending insertions, halting, mean speed, the Obs). The wrappers add ~0.1 µs a
-call. Printed: µs per publish step and the share of the whole.
+call. Printed: µs per publish step and the share of the whole. With ``--bare`` the same
+scenario is also stepped bare (bench_publisher.py's ``bare``: ``simulationStep`` only), before
+and after, and its main-thread CPU per step is printed next to SUMO's inside the testbed (does
+SUMO itself step slower under our calls?).
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from collections import defaultdict
+from pathlib import Path
 from typing import Any
 
 from hqm_twin.publishers.scenario import load_scenario
 from hqm_twin.publishers.testbed import Testbed
+
+sys.path.insert(0, str(Path(__file__).parent))
+from bench_publisher import bare
 
 ns = time.perf_counter_ns
 
@@ -58,8 +66,9 @@ def _untimed_ids(tb: Testbed, edge_ids: Any, fn: Any) -> Any:
     return wrapper
 
 
-def profile(scenario: str, duration: float | None, upstream: float | None) -> None:
+def profile(scenario: str, duration: float | None, upstream: float | None, with_bare: bool) -> None:
     sc = load_scenario(scenario).with_overrides(duration_s=duration, upstream_m=upstream)
+    bare_s = [bare(sc)["main"]] if with_bare else []
     buckets: dict[str, int] = defaultdict(int)
     up_vehicles = 0
     with Testbed(sc) as tb:
@@ -91,6 +100,8 @@ def profile(scenario: str, duration: float | None, upstream: float | None) -> No
             t_all += t2 - t0
             up_vehicles += sum(len(ids(e)) for e in tb._up_edges)
         steps = tb.t
+    if with_bare:
+        bare_s.append(bare(sc)["main"])
     ours = t_all - buckets["SUMO simulationStep"]
     buckets["rest (Python of step())"] = t_all - sum(buckets.values())
     print(
@@ -102,6 +113,13 @@ def profile(scenario: str, duration: float | None, upstream: float | None) -> No
         print(f"{name:32s} {v / steps / 1e3:10.1f} {v / t_all:7.1%}")
     print(f"{'all (main thread)':32s} {t_all / steps / 1e3:10.1f} {1:7.1%}")
     print(f"{'ours (all - SUMO)':32s} {ours / steps / 1e3:10.1f} {ours / t_all:7.1%}")
+    if bare_s:
+        b = min(bare_s) / steps * 1e6
+        print(
+            f"bare libsumo stepping, main-thread cpu: {b:.1f} µs/step (best of "
+            f"{', '.join(f'{x / steps * 1e6:.1f}' for x in bare_s)}; start and close included); "
+            f"SUMO in the testbed / bare {buckets['SUMO simulationStep'] / steps / 1e3 / b:.3f}"
+        )
 
 
 def main() -> int:
@@ -109,8 +127,9 @@ def main() -> int:
     p.add_argument("--scenario", default="stationary")
     p.add_argument("--duration", type=float, default=None, help="simulated s (default: file)")
     p.add_argument("--upstream", type=float, default=None, help="road.upstream_m [m]")
+    p.add_argument("--bare", action="store_true", help="also step it bare, before and after")
     a = p.parse_args()
-    profile(a.scenario, a.duration, a.upstream)
+    profile(a.scenario, a.duration, a.upstream, a.bare)
     return 0
 
 
