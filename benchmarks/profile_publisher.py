@@ -5,14 +5,17 @@
 
 Runs :class:`~hqm_twin.publishers.testbed.Testbed` the way ``publish`` does (one ``step()``
 and one ``obs.encode()`` per publish step, no zenoh) with ``time.perf_counter_ns`` buckets
-around its pieces: SUMO's ``simulationStep`` (the sub-step call bound in ``start()``), the
-roadside unit (``_up_eta``), the section count (``_count``), the headway controller
-(``_regulate``), the obs encode, and the rest of ``step()`` (the per-sub-step lists, the
-step's tail: pending insertions, halting, mean speed, the Obs). The wrappers add ~0.1 µs a
-call. Printed: µs per publish step and the share of the whole. With ``--bare`` the same
-scenario is also stepped bare (bench_publisher.py's ``bare``: ``simulationStep`` only), before
-and after, and its main-thread CPU per step is printed next to SUMO's inside the testbed (does
-SUMO itself step slower under our calls?).
+(wall time, ~0.05 µs a reading on a quiet machine; the thread's CPU clock costs a system
+call, too much per piece) around its pieces: SUMO's ``simulationStep`` (the sub-step call
+bound in ``start()``), the roadside unit (``_up_eta``), the section count (``_count``), the
+headway controller (``_regulate``), the obs encode, the per-sub-step lists and the step's
+tail calls (pending insertions, halting, mean speed), and the rest of ``step()`` (its Python,
+the Obs). The wrappers add ~0.1 µs a call. Printed: µs per publish step and the share of the
+whole, and the main thread's CPU per step (its clock read only before and after the loop),
+split by those shares. With ``--bare`` the same scenario is also stepped bare
+(bench_publisher.py's ``bare``: ``simulationStep`` only), before and after, and its CPU per
+step is printed next to SUMO's share inside the testbed (does SUMO itself step slower under
+our calls?).
 """
 
 from __future__ import annotations
@@ -90,6 +93,7 @@ def profile(scenario: str, duration: float | None, upstream: float | None, with_
             setattr(tb, name, _untimed_ids(tb, edge_ids, timed))
         ids = tb._sub_calls[5]
         t_all = 0
+        cpu0 = time.thread_time()
         while not tb.done:
             t0 = ns()
             obs = tb.step()
@@ -100,6 +104,7 @@ def profile(scenario: str, duration: float | None, upstream: float | None, with_
             t_all += t2 - t0
             up_vehicles += sum(len(ids(e)) for e in tb._up_edges)
         steps = tb.t
+        cpu_step_us = (time.thread_time() - cpu0) / steps * 1e6
     if with_bare:
         bare_s.append(bare(sc)["main"])
     ours = t_all - buckets["SUMO simulationStep"]
@@ -113,12 +118,20 @@ def profile(scenario: str, duration: float | None, upstream: float | None, with_
         print(f"{name:32s} {v / steps / 1e3:10.1f} {v / t_all:7.1%}")
     print(f"{'all (main thread)':32s} {t_all / steps / 1e3:10.1f} {1:7.1%}")
     print(f"{'ours (all - SUMO)':32s} {ours / steps / 1e3:10.1f} {ours / t_all:7.1%}")
+    sumo_share = buckets["SUMO simulationStep"] / t_all
+    print(
+        f"main-thread cpu {cpu_step_us:.1f} µs/step (the buckets are wall time: on a loaded "
+        f"machine read their shares); SUMO's share of it {sumo_share * cpu_step_us:.1f} µs, "
+        f"ours {(1 - sumo_share) * cpu_step_us:.1f} µs"
+    )
     if bare_s:
         b = min(bare_s) / steps * 1e6
         print(
             f"bare libsumo stepping, main-thread cpu: {b:.1f} µs/step (best of "
             f"{', '.join(f'{x / steps * 1e6:.1f}' for x in bare_s)}; start and close included); "
-            f"SUMO in the testbed / bare {buckets['SUMO simulationStep'] / steps / 1e3 / b:.3f}"
+            f"SUMO in the testbed (its share of the cpu) / bare "
+            f"{sumo_share * cpu_step_us / b:.3f}, "
+            f"the testbed's main thread / bare {cpu_step_us / b:.3f}"
         )
 
 
