@@ -134,7 +134,10 @@ def main() -> int:
     def low(side: str, key: str) -> float:
         return min(r[key] for r in runs[side])
 
-    print(f"scenario {sc.section}: {sc.steps} steps of {sc.dt_s} s ({sc.substeps} SUMO steps each)")
+    print(
+        f"scenario {sc.section}: {sc.steps} steps of {sc.dt_s} s ({sc.substeps} SUMO steps each), "
+        f"upstream {sc.road.upstream_m:g} m"
+    )
     for side in runs:
         walls = ", ".join(f"{r['wall']:.2f}" for r in runs[side])
         print(
