@@ -46,6 +46,56 @@ def rss_mb(pid: int) -> float:
     return float("nan")
 
 
+RSS_EVERY_S = 5.0  # the RSS sampling period (s)
+
+
+def rss_summary(
+    t_s: list[float],
+    mb: list[float],
+    base_mb: float,
+    n: int,
+    run_s: float | None,
+    snapshot_s: float | None,
+) -> dict:
+    """The twins' RSS per section: at the end, at each whole minute sampled (kB per section,
+    all of it / n and above the RSS before the first obs / n), and its growth while the
+    sections run past their first snapshot: the least-squares slope over the samples from
+    ``snapshot_s`` + 30 s to the end of the run (``run_s``, the publishing time), in kB per
+    section per minute, and the mean of its first minute against that of its last."""
+    out: dict = {"n": n, "base_mb": round(base_mb, 1)}
+    if not mb:
+        return out
+    out["end_kb_per_section"] = round(mb[-1] / n * 1024, 1)
+    out["end_kb_per_section_above_base"] = round((mb[-1] - base_mb) / n * 1024, 1)
+    t, y = np.asarray(t_s), np.asarray(mb)
+    at = {}
+    for m in range(1, int((run_s or t[-1]) // 60) + 1):
+        i = int(np.argmin(np.abs(t - 60 * m)))
+        if abs(t[i] - 60 * m) <= RSS_EVERY_S:
+            at[str(m)] = [
+                round(float(y[i]) / n * 1024, 1),
+                round(float(y[i] - base_mb) / n * 1024, 1),
+            ]
+    out["kb_per_section_at_min"] = at  # minute -> [all / n, above base / n]
+    if run_s is None:
+        return out
+    t_from = (snapshot_s if snapshot_s is not None else 60.0) + 30.0
+    w = (t >= t_from) & (t <= run_s)
+    out["slope_from_s"] = t_from
+    out["slope_samples"] = int(w.sum())
+    if w.sum() >= 3:
+        slope = float(np.polyfit(t[w], y[w], 1)[0])  # MB/s
+        out["slope_kb_per_section_per_min"] = round(slope * 1024 * 60 / n, 3)
+        out["slope_mb_per_min"] = round(slope * 60, 3)
+    first = w & (t < t_from + 60)
+    last = w & (t > run_s - 60)
+    if first.any() and last.any() and run_s - t_from >= 120:
+        a, b = float(y[first].mean()), float(y[last].mean())
+        out["first_min_mb"], out["last_min_mb"] = round(a, 1), round(b, 1)
+        out["first_to_last_min_kb_per_section"] = round((b - a) / n * 1024, 2)
+    return out
+
+
 def latency(n: int, rate_hz: float) -> None:
     ep = f"tcp/127.0.0.1:{bus.free_port()}"
     with (
@@ -158,6 +208,9 @@ def sections(
         procs.append(_proc([*args, *key, *snap, *twin_args], (1 + k) % ncpu, twin_python))
     rss: list[float] = []
     rss_all: list[list[float]] = [[] for _ in procs]
+    rss_rec: list[float] = []  # the recorder's, at the same samples
+    rss_t: list[float] = []  # monotonic time of each sample (s from the first put below)
+    rss_base: list[float] = []  # the twins' RSS before the first obs
     try:
         corridor = make_corridor(n, duration, seed=11)
         if twins > 1:
@@ -175,12 +228,18 @@ def sections(
             time.sleep(0.5)
             stop = threading.Event()
 
+            rss_base.extend(rss_mb(p.pid) for p in procs)
+            t_mono: list[float] = []  # the first put's (set just below, before any sample)
+
             def sample_rss() -> None:
-                while not stop.wait(5):
+                while not stop.wait(RSS_EVERY_S):
                     for k, p in enumerate(procs):
                         rss_all[k].append(rss_mb(p.pid))
                     rss.append(sum(r[-1] for r in rss_all))
+                    rss_rec.append(rss_mb(recorder.pid))
+                    rss_t.append(time.monotonic() - t_mono[0])
 
+            t_mono.append(time.monotonic())
             th = threading.Thread(target=sample_rss, daemon=True)
             th.start()
             cpu0 = [cpu_s(p.pid) for p in procs]
@@ -263,6 +322,14 @@ def sections(
                 else None
             ),
             "load": loads,
+            # the RSS series: when each sample was taken (s from the first put), the
+            # recorder's, the twins' before the first obs, and its per-section summary
+            "rss_t_s": [round(x, 1) for x in rss_t],
+            "rss_mb_recorder": [round(r, 1) for r in rss_rec],
+            "rss_base_mb": round(sum(rss_base), 1),
+            "rss_summary": rss_summary(
+                rss_t, rss, sum(rss_base), n, duration / rate if rate else None, snapshot_s
+            ),
         }
         if verify:
             v = subprocess.run(
@@ -363,6 +430,17 @@ def main() -> int:
         print(
             f"steps answered within 1 s: {100 * r['within_1s']:.1f} %; p99 lag per minute:",
             r["lag_by_minute_p99_s"],
+        )
+        sm = r["rss_summary"]
+        print(
+            f"RSS per section (all / n; above the {sm['base_mb']} MB before the first obs / n) "
+            f"at minute: {sm.get('kb_per_section_at_min')} kB; end "
+            f"{sm.get('end_kb_per_section')} / {sm.get('end_kb_per_section_above_base')} kB; "
+            f"growth from {sm.get('slope_from_s')} s on: "
+            f"{sm.get('slope_kb_per_section_per_min')} kB/section/min (slope over "
+            f"{sm.get('slope_samples')} samples), first -> last minute "
+            f"{sm.get('first_to_last_min_kb_per_section')} kB/section; recorder RSS last "
+            f"{r['rss_mb_recorder'][-1] if r['rss_mb_recorder'] else '?'} MB"
         )
         kept = r["lost"] == 0 and r["lag_p99_s"] < 1.0
         print("real time kept" if kept else "NOT kept in real time (p99 lag >= 1 s or losses)")
