@@ -8,6 +8,7 @@ converted to seconds. When F ≤ b no finite headway clears the bottleneck: the 
 
 from __future__ import annotations
 
+from array import array
 from collections import deque
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
@@ -117,25 +118,36 @@ class ThetaWindow:
     """(t, F, γ) of a section's last :data:`THETA_WINDOW_S` (what its decisions read), with
     the window's extremes of F and γ kept as it slides (four monotone deques), so that
     :meth:`push` gives :func:`theta_change` of the window bit for bit (the same max and min
-    values) in O(1) amortised instead of a pass over the ~600 entries per step."""
+    values) in O(1) amortised instead of a pass over the ~600 entries per step.
 
-    __slots__ = ("_fmax", "_fmin", "_gmax", "_gmin", "hist")
+    The entries are kept in three typed arrays (int64 t, float64 F and γ: the same values,
+    as ints and floats again when read) from ``_h`` on, the entries before it dropped and
+    compacted away when they are half of the arrays: ~24 bytes an entry (~7 kB for a full
+    window at 1 s) where a deque of (int, float, float) tuples took ~150 (~45 kB)."""
+
+    __slots__ = ("_f", "_fmax", "_fmin", "_g", "_gmax", "_gmin", "_h", "_t")
 
     def __init__(self) -> None:
-        self.hist: deque[tuple[int, float, float]] = deque()
+        self._t = array("q")
+        self._f = array("d")
+        self._g = array("d")
+        self._h = 0  # the oldest entry kept
         self._fmax: deque[tuple[int, float]] = deque()
         self._fmin: deque[tuple[int, float]] = deque()
         self._gmax: deque[tuple[int, float]] = deque()
         self._gmin: deque[tuple[int, float]] = deque()
 
     def __len__(self) -> int:
-        return len(self.hist)
+        return len(self._t) - self._h
 
     def __iter__(self) -> Iterator[tuple[int, float, float]]:
-        return iter(self.hist)
+        h = self._h
+        return zip(self._t[h:], self._f[h:], self._g[h:], strict=True)
 
     def _add(self, t: int, f: float, g: float) -> None:
-        self.hist.append((t, f, g))
+        self._t.append(t)
+        self._f.append(f)
+        self._g.append(g)
         q = self._fmax
         while q and q[-1][1] <= f:
             q.pop()
@@ -162,10 +174,15 @@ class ThetaWindow:
         """Add the step at t, drop what fell out of the window (the oldest kept is the last
         one at least a window old); returns (the span it covers [s], theta_change)."""
         self._add(t, f, g)
-        h = self.hist
-        while len(h) > 1 and (t - h[1][0]) * dt_s >= THETA_WINDOW_S:
-            h.popleft()
-        t0 = h[0][0]
+        ts, i = self._t, self._h
+        last = len(ts) - 1
+        while i < last and (t - ts[i + 1]) * dt_s >= THETA_WINDOW_S:
+            i += 1
+        if i >= 64 and 2 * i >= len(ts):  # the dropped entries are half: compact
+            del ts[:i], self._f[:i], self._g[:i]
+            i = 0
+        self._h = i
+        t0 = ts[i]
         fmax, fmin, gmax, gmin = self._fmax, self._fmin, self._gmax, self._gmin
         while fmax[0][0] < t0:
             fmax.popleft()
