@@ -89,8 +89,39 @@ def _written(a: np.ndarray) -> int:
     return int(pages.any(axis=1).sum()) * 4096 + raw.size % 4096
 
 
-def table(core: TwinCore, held: dict[str, bytes]) -> list[tuple[str, float, float]]:
-    """(piece, kB allocated, kB written) per section, averaged over the sections."""
+_PAGE = 4096
+_libc = None
+
+
+def _resident(a: np.ndarray) -> int:
+    """Bytes of the array's buffer in resident pages (mincore(2)): what of it the RSS holds,
+    written or not (a calloc that reuses freed heap memory zeroes it, and so touches it)."""
+    import ctypes
+
+    global _libc
+    base = a if a.base is None else a.base
+    if not isinstance(base, np.ndarray) or base.nbytes < _PAGE:
+        return a.nbytes
+    if _libc is None:
+        _libc = ctypes.CDLL("libc.so.6", use_errno=True)
+    addr = base.ctypes.data
+    start = addr // _PAGE * _PAGE
+    end = addr + base.nbytes
+    npages = (end - start + _PAGE - 1) // _PAGE
+    vec = (ctypes.c_ubyte * npages)()
+    if _libc.mincore(ctypes.c_void_p(start), ctypes.c_size_t(end - start), vec) != 0:
+        return -1
+    res = np.frombuffer(vec, np.uint8) & 1
+    # the first and last pages only count for the part of them the array holds
+    b = res.astype(np.float64) * _PAGE
+    b[0] *= (min(end, start + _PAGE) - addr) / _PAGE
+    if npages > 1:
+        b[-1] *= (end - (start + (npages - 1) * _PAGE)) / _PAGE
+    return int(b.sum())
+
+
+def table(core: TwinCore, held: dict[str, bytes]) -> list[tuple[str, float, float, float]]:
+    """(piece, kB allocated, kB written, kB resident) per section, averaged over them."""
     rows: dict[str, list[float]] = {}
     n = len(core.sections)
     seen_bufs: set[int] = set()
@@ -104,12 +135,13 @@ def table(core: TwinCore, held: dict[str, bytes]) -> list[tuple[str, float, floa
                 continue
             seen_bufs.add(id(base))
             key = _group(name)
-            r = rows.setdefault(key, [0.0, 0.0])
+            r = rows.setdefault(key, [0.0, 0.0, 0.0])
             nb = base.nbytes if isinstance(base, np.ndarray) else a.nbytes
             r[0] += nb / 1024
             r[1] += _written(a) / 1024
+            r[2] += _resident(a) / 1024
         key = "decision theta window (its entries and extremes' deques)"
-        r = rows.setdefault(key, [0.0, 0.0])
+        r = rows.setdefault(key, [0.0, 0.0, 0.0])
         seen: set[int] = set()
         w = st.theta_hist
         b = sum(_deep_py(getattr(w, q), seen) for q in w.__slots__ if not q.startswith("_h"))
@@ -117,11 +149,13 @@ def table(core: TwinCore, held: dict[str, bytes]) -> list[tuple[str, float, floa
             b += _deep_py(w.hist, seen)
         r[0] += b / 1024
         r[1] += b / 1024
-    r = rows.setdefault("held snapshot (latest state bytes)", [0.0, 0.0])
+        r[2] += b / 1024
+    r = rows.setdefault("held snapshot (latest state bytes)", [0.0, 0.0, 0.0])
     for v in held.values():
         r[0] += len(v) / 1024
         r[1] += len(v) / 1024
-    return sorted(((k, a / n, w / n) for k, (a, w) in rows.items()), key=lambda x: -x[1])
+        r[2] += len(v) / 1024
+    return sorted(((k, a / n, w / n, m / n) for k, (a, w, m) in rows.items()), key=lambda x: -x[1])
 
 
 def _group(name: str) -> str:
@@ -229,7 +263,9 @@ def ab(a: argparse.Namespace) -> int:
         d = ra["series"][-1][1] - rb["series"][-1][1]
         print(f"  difference at step {a.steps}: {d:+.1f} kB per section")
         for name, r in res.items():
-            print(f"  {name}: " + "; ".join(f"{k} {w:.1f}" for k, _, w in r["table"] if w >= 0.5))
+            print(
+                f"  {name}: " + "; ".join(f"{k} {m:.1f}" for k, _, _, m in r["table"] if m >= 0.5)
+            )
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return 0
@@ -266,15 +302,16 @@ def main() -> int:
     )
     if r["trimmed"] is not None:
         print(f"  after gc + malloc_trim(0): {r['trimmed']:.0f} kB per section")
-    print(f"{'piece (per section)':58s} {'alloc kB':>9s} {'written kB':>10s}")
-    tot_a = tot_w = 0.0
-    for k, al, w in r["table"]:
+    print(f"{'piece (per section)':58s} {'alloc kB':>9s} {'written kB':>10s} {'resident kB':>11s}")
+    tot_a = tot_w = tot_m = 0.0
+    for k, al, w, m in r["table"]:
         if al < 0.05:
             continue
-        print(f"{k:58s} {al:9.1f} {w:10.1f}")
+        print(f"{k:58s} {al:9.1f} {w:10.1f} {m:11.1f}")
         tot_a += al
         tot_w += w
-    print(f"{'total':58s} {tot_a:9.1f} {tot_w:10.1f}")
+        tot_m += m
+    print(f"{'total':58s} {tot_a:9.1f} {tot_w:10.1f} {tot_m:11.1f}")
     for kb, cnt, tb in r.get("trace", []):
         print(
             f"  tracemalloc {kb:+8.2f} kB {cnt:+8.1f} blocks per section:",

@@ -122,6 +122,9 @@ def test_theta_window_is_the_full_pass_bit_for_bit(dt_s: float) -> None:
         assert change == theta_change(hist)
         assert decide_with(hp, change, span, 10, 100.0) == decide(hp, hist, span, 10, 100.0)
         assert list(w) == list(ref)
+        assert all(type(x) is int for x, _, _ in w)  # t read back as it went in
+        # the dropped entries are compacted away: the arrays stay within twice the window
+        assert len(w._t) <= max(2 * len(ref), len(ref) + 64)
         if i == 1700:  # a restore: the window rebuilt from its entries
             w = ThetaWindow()
             w.extend(ref)
