@@ -36,6 +36,10 @@ forecast and of persistence and their ratio (not dominated by the few near-empty
 fractions weigh most), the median width of the 90 % interval, the sd of the arrivals per
 minute (how bunched the traffic comes) and the share of pairs with y(t+H) < 10.
 
+With ``--parts N``, a third table: the same pairs cut by issue time into N equal spans, per span
+the forecast's ratio to persistence and the coverage of the 90 % interval (does it hold as the
+non-stationary regime drifts?).
+
 Nothing here is published or used by the twin; it only reads obs and pred.
 """
 
@@ -75,6 +79,7 @@ def load(path: Path, warmup_s: float = WARMUP_S) -> tuple[dict, dict[str, np.nda
     O: dict[int, tuple] = {}
     P: dict[int, tuple] = {}
     Wd: dict[int, tuple] = {}  # the 90 % interval's width per horizon
+    LH: dict[int, tuple] = {}  # its bounds per horizon: (lo..., hi...)
     for kind, data in msgs:
         if kind == "obs":
             o = decode(data, expected="obs")
@@ -85,12 +90,14 @@ def load(path: Path, warmup_s: float = WARMUP_S) -> tuple[dict, dict[str, np.nda
             assert isinstance(p, Pred)
             P[p.t] = tuple(p.forecast_total)
             Wd[p.t] = tuple(h - lo for lo, h in zip(p.forecast_lo, p.forecast_hi, strict=True))
+            LH[p.t] = (*p.forecast_lo, *p.forecast_hi)
     ts = sorted(O)
     if ts != list(range(ts[0], ts[0] + len(ts))) or set(P) != set(O):
         raise SystemExit(f"{path}: obs/pred with gaps: the bounds need every step")
     o = np.array([O[t] for t in ts], float)
     d = dict(a=o[:, 0], b=o[:, 1], y=o[:, 2], trav=o[:, 3], pub=np.array([P[t] for t in ts]))
     d["width"] = np.array([Wd[t] for t in ts]).reshape(len(ts), -1)  # none in a v1 pred
+    d["lohi"] = np.array([LH[t] for t in ts]).reshape(len(ts), -1)
     return summary, d
 
 
@@ -109,6 +116,24 @@ def absolute(d: dict[str, np.ndarray], H: int, k: int, warm: int) -> str:
         f"{ef.mean():.1f} veh | {ep.mean():.1f} veh | {ef.sum() / ep.sum():.2f} | {wmed} "
         f"| {per_min.std():.1f} | {100 * np.mean(tg < 10):.1f} % |"
     )
+
+
+def by_part(d: dict[str, np.ndarray], H: int, k: int, warm: int, parts: int) -> str:
+    """The ``--parts N`` cells of one recording and horizon: the summary's pairs (issued at t
+    past the warm-up, y(t+H) > 0) cut by issue time into N equal spans; per span the forecast's
+    ratio to persistence and the 90 % interval's coverage (as the regime drifts)."""
+    y, pub, lohi = d["y"], d["pub"], d["lohi"]
+    t = np.arange(warm, len(y) - H)
+    t = t[y[t + H] > 0]
+    tg = y[t + H]
+    nh = lohi.shape[1] // 2
+    cells = []
+    for part in np.array_split(np.arange(len(t)), parts):
+        tt, g = t[part], tg[part]
+        ratio = np.mean(np.abs(pub[tt, k] - g) / g) / np.mean(np.abs(y[tt] - g) / g)
+        cov = np.mean((lohi[tt, k] <= g) & (g <= lohi[tt, nh + k])) if nh > k else np.nan
+        cells.append(f"{ratio:.2f} / {100 * cov:.1f} %")
+    return " | ".join(cells)
 
 
 def bounds(d: dict[str, np.ndarray], H: int, k: int, warm: int) -> dict[str, float]:
@@ -163,7 +188,9 @@ def level_known(y: np.ndarray, t: np.ndarray, H: int) -> float:
     return min(float(np.mean(np.abs(c * lvl - tgt) / tgt)) for c in np.arange(0.5, 1.2001, 0.01))
 
 
-def main(paths: list[str], warmup_s: float = WARMUP_S, abs_table: bool = False) -> None:
+def main(
+    paths: list[str], warmup_s: float = WARMUP_S, abs_table: bool = False, parts: int = 0
+) -> None:
     head = (
         "| run | H | forecast | persistence | gain | recent mean | hindcast | coverage | width "
         "| floor (entry) | floor (sojourn) | fit (past) | fit (+ future arrivals) "
@@ -172,6 +199,7 @@ def main(paths: list[str], warmup_s: float = WARMUP_S, abs_table: bool = False) 
     print(head)
     print("|" + "---|" * (head.count("|") - 1))
     rows: list[str] = []
+    part_rows: list[str] = []
     for p in paths:
         path = Path(p)
         mcap = path / "run.mcap" if path.is_dir() else path
@@ -198,6 +226,9 @@ def main(paths: list[str], warmup_s: float = WARMUP_S, abs_table: bool = False) 
                 flush=True,
             )
             rows.append(f"| {name} | {h} s | " + absolute(d, h, k, round(warmup_s)))
+            if parts:
+                cells = by_part(d, h, k, round(warmup_s), parts)
+                part_rows.append(f"| {name} | {h} s | {cells} |")
     if abs_table:
         print()
         print(
@@ -206,6 +237,15 @@ def main(paths: list[str], warmup_s: float = WARMUP_S, abs_table: bool = False) 
         )
         print("|---|---|---|---|---|---|---|---|")
         print("\n".join(rows))
+    if parts:
+        print()
+        print(
+            "| run | H | "
+            + " | ".join(f"part {i + 1}: ratio / coverage" for i in range(parts))
+            + " |"
+        )
+        print("|---|---|" + "---|" * parts)
+        print("\n".join(part_rows))
 
 
 if __name__ == "__main__":
@@ -213,5 +253,12 @@ if __name__ == "__main__":
     ap.add_argument("paths", nargs="*", default=["runs/stationary-s1"])
     ap.add_argument("--warmup", type=float, default=WARMUP_S, metavar="S")
     ap.add_argument("--abs", action="store_true", help="also the table in vehicles")
+    ap.add_argument(
+        "--parts",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also the ratio to persistence and the coverage in N equal spans of issue time",
+    )
     a = ap.parse_args()
-    main(a.paths, a.warmup, a.abs)
+    main(a.paths, a.warmup, a.abs, a.parts)
