@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from hqm_twin import report_platoons_md
+from hqm_twin import report_builds, report_platoons_md
 from hqm_twin.replay.reader import open_recording
 from hqm_twin.replay.summary import clean_json, summarize
 from hqm_twin.twin.errors import UsageError
@@ -42,8 +42,7 @@ from scipy import stats
 
 BEGIN = "<!-- platoons: begin (hqm report --platoons) -->"
 END = "<!-- platoons: end -->"
-NOTE_BEGIN = "<!-- builds: begin -->"
-NOTE_END = "<!-- builds: end -->"
+NOTE_BEGIN, NOTE_END = report_builds.NOTE_BEGIN, report_builds.NOTE_END
 WARM_S = 400.0
 SWEEPS = ("stationary", "low")
 CL_DIRS = {"stationary": "cl", "low": "cl_low"}  # closed-loop pairs per sweep demand
@@ -235,21 +234,8 @@ def theta(d: Path) -> dict[str, dict[str, dict[int, dict[str, Any]]]]:
 
 
 def _with_builds_note(md: str, created: str) -> str:
-    """Say at the top which parts of REPORT.md come from which build (replaced each call)."""
-    if NOTE_BEGIN in md and NOTE_END in md:
-        md = md[: md.index(NOTE_BEGIN)] + md[md.index(NOTE_END) + len(NOTE_END) + 1 :]
-    head, sep, rest = md.partition("\n")
-    if not head.startswith("# ") or md.startswith(BEGIN):
-        return md
-    note = (
-        f"{NOTE_BEGIN}\n> **Two builds in this file.** Everything above the section *Hard "
-        "platoons (issue 11) — this build* is from the build and the `hqm report` command named "
-        "in the next paragraph, whatever its platoons then were; that section (figures "
-        f"`platoons_*.png`, numbers `platoons.json`) was made on {created} UTC by `hqm report "
-        "--platoons` from the hard-platoon runs it lists.\n"
-        f"{NOTE_END}\n"
-    )
-    return head + sep + note + rest
+    """Say at the top which parts of REPORT.md come from which build (this line replaced)."""
+    return report_builds.with_builds_note(md, "platoons", report_builds.platoons_line(created))
 
 
 def build(runs_dir: Path, out: Path) -> dict[str, Any]:
