@@ -32,20 +32,19 @@ import json
 import math
 import sys
 import time
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from hqm_twin import report_figures, report_md, report_platoons
+from hqm_twin import report_figures, report_forecast, report_md, report_platoons
 from hqm_twin.bus import session as bus
 from hqm_twin.publishers import demand
 from hqm_twin.publishers.scenario import SCENARIO_DIR, load_scenario
-from hqm_twin.replay.reader import open_recording
 from hqm_twin.replay.summary import clean_json
 from hqm_twin.replay.verb import what_if
 from hqm_twin.report_md import print_table
+from hqm_twin.report_series import extract_series, mean_sd
 from hqm_twin.run import RunOptions, run
 from hqm_twin.sweep import (
     SweepOptions,
@@ -58,7 +57,6 @@ from hqm_twin.sweep import (
 )
 from hqm_twin.twin.core import TwinConfig
 from hqm_twin.twin.errors import UsageError
-from hqm_twin.twin.messages import Obs, Params, Policy, Pred, decode
 from hqm_twin.twin.trainer import TrainerConfig
 
 MAIN_SCENARIOS = ("stationary", "nonstationary")
@@ -119,60 +117,6 @@ def _run_key(scenario: Any, duration_s: float, seed: int) -> dict[str, Any]:
         "duration_s": duration_s,
         "seed": seed,
         "defaults": TrainerConfig().to_dict(),
-    }
-
-
-def extract_series(mcap: Path) -> dict[str, np.ndarray]:
-    """Time series of one recording: observed and predicted totals, θ path, nominal T, Δ*."""
-
-    obs_t, obs_tot, nom_T = [], [], []
-    pred_t, pred_hat, pred_tot = [], [], []
-    fc: dict[str, list[float]] = {}  # fc_<H>, lo_<H>, hi_<H>: the published forecast at t
-    par_t, T, F, g, rho = [], [], [], [], []
-    pol_t, dstar = [], []
-    for m in open_recording(mcap).messages():
-        if m.kind not in ("obs", "pred", "params", "policy"):
-            continue
-        msg = decode(m.data, expected=m.kind)
-        if isinstance(msg, Obs):
-            obs_t.append(msg.t)
-            obs_tot.append(msg.m + msg.n)
-            nom_T.append(msg.nominal_T_s)
-        elif isinstance(msg, Pred):
-            pred_t.append(msg.t)
-            pred_hat.append(msg.m_hat + msg.n_hat)
-            pred_tot.append(msg.m + msg.n)
-            for k, h in enumerate(msg.forecast_h_s):
-                fc.setdefault(f"fc_{h}", []).append(msg.forecast_total[k])
-                lo = msg.forecast_lo[k] if msg.forecast_lo else math.nan
-                hi = msg.forecast_hi[k] if msg.forecast_hi else math.nan
-                fc.setdefault(f"lo_{h}", []).append(lo)
-                fc.setdefault(f"hi_{h}", []).append(hi)
-        elif isinstance(msg, Params):
-            par_t.append(msg.t)
-            T.append(msg.T_s)
-            F.append(msg.F_veh_per_h)
-            g.append(msg.gamma)
-            rho.append(msg.rho)
-        elif isinstance(msg, Policy):
-            pol_t.append(msg.t)
-            dstar.append(math.nan if msg.delta_star_s is None else msg.delta_star_s)
-    f = np.asarray
-    return {
-        "obs_t": f(obs_t, dtype=np.int64),
-        "obs_total": f(obs_tot, dtype=float),
-        "nominal_T_s": f(nom_T, dtype=float),
-        "pred_t": f(pred_t, dtype=np.int64),
-        "pred_total_hat": f(pred_hat, dtype=float),
-        "pred_total": f(pred_tot, dtype=float),
-        "params_t": f(par_t, dtype=np.int64),
-        "T_s": f(T, dtype=float),
-        "F_veh_per_h": f(F, dtype=float),
-        "gamma": f(g, dtype=float),
-        "rho": f(rho, dtype=float),
-        "policy_t": f(pol_t, dtype=np.int64),
-        "delta_star_s": f(dstar, dtype=float),
-        **{k: f(v, dtype=float) for k, v in fc.items() if len(v) == len(pred_t)},
     }
 
 
@@ -353,20 +297,6 @@ def _pool_map(fn: Any, tasks: list[dict[str, Any]], jobs: int, progress: Any = N
 
 
 # --------------------------------------------------------------------------- aggregation
-
-
-def mean_sd(xs: Sequence[float | None]) -> dict[str, Any]:
-    v = [float(x) for x in xs if x is not None and math.isfinite(float(x))]
-    if not v:
-        return {"mean": None, "sd": None, "min": None, "max": None, "n": 0}
-    a = np.asarray(v)
-    return {
-        "mean": float(a.mean()),
-        "sd": float(a.std(ddof=1)) if a.size > 1 else 0.0,
-        "min": float(a.min()),
-        "max": float(a.max()),
-        "n": int(a.size),
-    }
 
 
 ERROR_KEYS = (
@@ -729,12 +659,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "(sweep-*/, soft/sweep-*/, cl/, mech/, theta/: see hqm_twin.report_platoons); "
         "replaces that section of OUT/REPORT.md and leaves the rest as it is",
     )
+    parser.add_argument(
+        "--forecast",
+        default=None,
+        metavar="RUNS",
+        help="only the forecast section (issue 12), from the free runs RUNS/<scenario>-s<N>/ "
+        "already made (hqm run --out: summary.json, run.mcap; closed-loop runs are skipped: "
+        "see hqm_twin.report_forecast); writes OUT/forecast.png, OUT/forecast.json and "
+        "replaces that section of OUT/REPORT.md, leaving the rest as it is",
+    )
 
 
 def main(args: argparse.Namespace) -> int:
     import logging
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    if args.platoons is not None and args.forecast is not None:
+        raise UsageError("--forecast and --platoons: one section per call")
     if args.platoons is not None:
         res = report_platoons.build(Path(args.platoons), Path(args.out))
         cl = res["closed_loop"]
@@ -744,6 +685,16 @@ def main(args: argparse.Namespace) -> int:
             + f"; closed loop {len(cl['rows']) if cl else 0} seeds; figures "
             + ", ".join(res["figures"].values())
         )
+        return 0
+    if args.forecast is not None:
+        fres = report_forecast.build(Path(args.forecast), Path(args.out))
+        print(
+            f"forecast section of {Path(args.out) / 'REPORT.md'} from {args.forecast}: "
+            + ", ".join(r["name"] for r in fres["runs"])
+            + (f"; skipped {', '.join(s['dir'] for s in fres['skipped'])}" if fres["skipped"]
+               else "")
+            + f"; figure {fres['figure']}, numbers forecast.json ({fres['wall_s']:.0f} s)"
+        )  # fmt: skip
         return 0
     seeds = parse_seeds(args.seeds)
     deltas = parse_deltas(args.deltas)

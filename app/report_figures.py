@@ -65,16 +65,26 @@ def counts_figure(path: Path, runs: list[dict[str, Any]], names: list[str]) -> N
 
 
 def forecast_figure(path: Path, runs: list[dict[str, Any]], names: list[str]) -> None:
-    plt = _plt()
     first = {n: min((r for r in runs if r["scenario"] == n), key=lambda r: r["seed"])
              for n in names if any(r["scenario"] == n for r in runs)}  # fmt: skip
+    forecast_panels(
+        path,
+        [(f"{n}, seed {r['seed']}", _series(r, "defaults"), r["defaults"]["error"])
+         for n, r in first.items()],
+    )  # fmt: skip
+
+
+def forecast_panels(
+    path: Path, rows: list[tuple[str, dict[str, np.ndarray], dict[str, Any]]]
+) -> None:
+    """One row per (title, series of :func:`report.extract_series`, summary error), one column
+    per horizon: the forecast issued H s before, drawn at the time it is for, with its band."""
+    plt = _plt()
     hs = (60, 300)
     fig, axes = plt.subplots(
-        len(first), len(hs), figsize=(12, 2.6 * len(first)), squeeze=False, sharex=True
+        len(rows), len(hs), figsize=(12, 2.6 * len(rows)), squeeze=False, sharex=True
     )
-    for row, (n, r) in zip(axes, first.items(), strict=True):
-        d = _series(r, "defaults")
-        e = r["defaults"]["error"]
+    for row, (name, d, e) in zip(axes, rows, strict=True):
         for ax, h in zip(row, hs, strict=True):
             ax.plot(d["pred_t"] / 60.0, d["pred_total"], color="0.35", lw=0.7, label="SUMO m+n")
             if f"fc_{h}" in d:
@@ -89,7 +99,7 @@ def forecast_figure(path: Path, runs: list[dict[str, Any]], names: list[str]) ->
                         label=f"forecast issued {h} s before")  # fmt: skip
             fc, pers = e.get(f"forecast_{h}s"), e.get(f"persistence_{h}s")
             cov = e.get(f"coverage_{h}s")
-            title = f"{n}, seed {r['seed']}, {h} s ahead"
+            title = f"{name}, {h} s ahead"
             if fc is not None and pers is not None:
                 title += f": error {100 * fc:.1f} % (persistence {100 * pers:.1f} %)"
             if cov is not None:
