@@ -121,7 +121,7 @@ def discover(runs_dir: Path) -> tuple[list[Path], list[dict[str, str]]]:
         elif not (d / "run.mcap").is_file():
             skipped.append({"dir": d.name, "why": "no run.mcap"})
         elif _is_closed_loop(open_recording(d / "run.mcap").metadata):
-            skipped.append({"dir": d.name, "why": "closed loop (--close-loop)"})
+            skipped.append({"dir": d.name, "why": "closed loop: --close-loop"})
         else:
             s = json.loads((d / "summary.json").read_text())
             key = (s.get("scenario"), s.get("seed"))
@@ -309,7 +309,7 @@ def section(res: dict[str, Any]) -> str:
             covs.append(f"{h} s {_pct(c['mean'])} ({_yn(c['holds'])}, {c['seeds_holding']}/{k})")
         ups = ", ".join(f"{u:,.0f} m" for u in a["upstream_m"]) or "road unknown"
         lines.append(
-            f"- {n} ({ups}; seeds {', '.join(map(str, a['seeds']))}): "
+            f"- {n} ({ups}; seed{'s' if k > 1 else ''} {', '.join(map(str, a['seeds']))}): "
             + "; ".join(parts)
             + "; coverage of the 90 % interval "
             + ", ".join(covs)
