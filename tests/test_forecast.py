@@ -4,8 +4,10 @@ before it (schema 1, forecast ``hold_mean``) still decoding and replaying as the
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -160,3 +162,84 @@ def test_old_recording_replays_with_the_old_forecast() -> None:
     assert preds and all(p.v == 1 and p.forecast_lo == () for p in preds)
     assert verify(GOLDEN).identical
     assert TwinConfig().trainer.forecast_method == "hqm_ewa_up"  # what a new twin publishes
+
+
+def _filling(seed: int = 5, empty: int = 335, N: int = 2400):
+    """A section empty for the first ``empty`` steps (the 9.5-km road filling), then filled
+    over 60 s to ~80 vehicles, Poisson around an AR(1) level; the "model" the current rate
+    plus noise (0 while nothing has arrived)."""
+    rng = np.random.default_rng(seed)
+    lam = np.zeros(N)
+    x = 0.0
+    for k in range(empty, N):
+        x = 0.99 * x + rng.normal(0, 1.0)
+        lam[k] = max(1.0, 80 * min(1.0, (k - empty + 1) / 60) + 3 * x)
+    y = rng.poisson(lam).astype(float)
+    y[:empty] = 0.0
+    M = lam + rng.normal(0, 4, N) * (lam > 0)
+    return y, [M, M]
+
+
+# sha256 of the (forecast, lo, hi) float64 bits of ForecastConfig() on _filling(), by the build
+# before score_warm (main at 9f28922, where ForecastConfig() kept scores from score_from_s on)
+_FILLING_OLD_SHA = "4f0b56719a709f474f84a2c0cf70446bc346d388aa7ffb70db10258afeb7391b"
+
+
+def test_scores_of_a_filling_section_are_not_kept() -> None:
+    """While the section fills, ŷ(s) is persistence of (nearly) nothing and y(s+H) the full
+    section: z ≈ y/1. score_warm (default 1: the experts scored on ≥ H resolved issues, i.e.
+    the section non-empty for H) keeps none of those scores, and the 300-s band in the
+    minutes after it turns conformal stays below 150 veh (~80 inside); score_warm = 0 (a
+    stored config without the knob) keeps them and its band is ~10 times wider (median ~880
+    veh) — the bytes the build before the knob published."""
+    y, M = _filling()
+    new, old = fc.ForecastConfig(), fc.ForecastConfig(score_warm=0.0)
+    assert new.score_warm == 1.0
+    _, lo1, hi1 = _run(y, M, new)
+    f0, lo0, hi0 = _run(y, M, old)
+    raw = b"".join(np.ascontiguousarray(a).tobytes() for a in (f0, lo0, hi0))
+    assert hashlib.sha256(raw).hexdigest() == _FILLING_OLD_SHA  # the old bytes, unchanged
+    k = 1  # H = 300
+    t = np.arange(1000, 1800)  # the band conformal (≥ 300 scores) in both
+    w1, w0 = (hi1 - lo1)[t, k], (hi0 - lo0)[t, k]
+    assert w1.max() <= 150, w1.max()  # ~80 vehicles inside: Poisson sd ~9, the AR level ±10
+    assert np.median(w0) >= 5 * np.median(w1), (np.median(w0), np.median(w1))  # old: ~880
+    # the warm rule's first kept issue: H losses known, i.e. H steps with y > 0 at t ≥ H
+    st = fc.new_state(new)
+    for j in range(700):
+        fc.observe_inflow(st, new, 1.0, 0)
+        fc.step(st, new, float(y[j]), (float(M[0][j]), float(M[1][j])))
+    hs = st.hs[1]
+    assert hs.nz == 0  # issues from 635 on resolve from 935 on
+    kept = [s for s in range(400, 700) if hs.VALID[s % 300, 1]]
+    n_loss = np.cumsum((np.arange(len(y)) >= 300) & (y > 0))
+    assert kept and min(kept) == int(np.argmax(n_loss >= 300)) >= 335 + 299
+
+
+def test_a_config_stored_before_score_warm_keeps_every_score() -> None:
+    """A recording made before ``forecast_score_warm`` stores a trainer config without it: read
+    back, it is 0 (scores from score_from_s on, the old bytes); a new twin uses 1; on a stream
+    whose section is empty at first the two publish different bands, the stored-without-key
+    config those of an explicit 0."""
+    d = TwinConfig(seed=3).to_dict()
+    assert d["trainer"]["forecast_score_warm"] == 1.0
+    del d["trainer"]["forecast_score_warm"]
+    back = TwinConfig.from_dict(json.loads(json.dumps(d)))
+    assert back.trainer.forecast_score_warm == 0.0
+    y, _ = _filling(N=1300)
+    n = y.astype(int)
+    zeros = np.zeros(len(y), dtype=int)
+    a = np.diff(np.concatenate(([0], n))).clip(0)
+    obs = _obs_stream(a, zeros, n, zeros)
+
+    def preds(cfg: TwinConfig) -> list[bytes]:
+        core = TwinCore(cfg)
+        out = []
+        for o in obs:
+            out += [p for k, p in core.handle("hqm/s/obs", o.encode()) if k.endswith("/pred")]
+        return out
+
+    zero = TwinConfig(seed=3, trainer=replace(TwinConfig().trainer, forecast_score_warm=0.0))
+    got = preds(back)
+    assert got == preds(zero)
+    assert got != preds(TwinConfig(seed=3))

@@ -201,15 +201,17 @@ class TwinConfig:
         """From ``to_dict`` (a recording's ``hqm.twin`` metadata, an announce). A stored trainer
         config without ``forecast_method`` was written before it existed: that twin published
         the ``hold_mean`` forecast, and replaying its recording must reproduce it; one without
-        ``decision`` applied the closed-form Δ* (``closed_form``). A config stored before
-        snapshots existed has no ``snapshot_s`` (off), one stored before snapshot phases no
-        ``snapshot_phase`` (all on the period boundary)."""
+        ``decision`` applied the closed-form Δ* (``closed_form``), one without
+        ``forecast_score_warm`` kept every conformal score from ``score_from_s`` on (0). A
+        config stored before snapshots existed has no ``snapshot_s`` (off), one stored before
+        snapshot phases no ``snapshot_phase`` (all on the period boundary)."""
         stored = d
         d = dict(d)
         d.setdefault("decision", "closed_form")  # absent = the behaviour before it existed
         trd = dict(d.pop("trainer", {}))
         trd.setdefault("forecast_method", "hold_mean")
         trd.setdefault("T_free_band", 0.0)  # absent: T searched in T_min_s..T_max_s only
+        trd.setdefault("forecast_score_warm", 0.0)  # absent: scores kept from score_from_s on
         tr = TrainerConfig.from_dict(trd)
         d.setdefault("snapshot_s", 0.0)
         d.setdefault("snapshot_phase", "boundary")

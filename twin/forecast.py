@@ -27,8 +27,11 @@ Point forecast — exponentially weighted aggregation (EWA) of a fixed grid of b
 Interval — split-conformal quantiles of past normalised errors with adaptive conformal
 inference (ACI, Gibbs & Candès 2021) on each side, made safe for the H-step feedback delay:
   score  z(s) = (y(s+H) − ŷ_H(s)) / sqrt(ŷ_H(s) + 1)  (known at s+H), kept for issues
-  s·dt ≥ ``score_from_s`` in a ring of the last ``score_window`` scores (and a sorted copy of
-  it, so a quantile is one read: O(log n) search plus one memmove per step, no partition);
+  s·dt ≥ ``score_from_s`` at which the experts had been scored on ≥ ``score_warm``·H resolved
+  issues (wsum ≥ 1 − g^(score_warm·H − ½); losses are counted only where y > 0, so the section
+  had been non-empty for that many steps and ŷ(s) was a learnt forecast, not the persistence
+  of a section still filling), in a ring of the last ``score_window`` scores (and a sorted copy
+  of it, so a quantile is one read: O(log n) search plus one memmove per step, no partition);
   side levels  a_hi, a_lo  start at α/2 and move when the interval issued at s = t−H resolves:
   a_hi ← a_hi + γ (α/2 − 1{y(t) > hi_H(s)}),  a_lo likewise with 1{y(t) < lo_H(s)},
   γ = ``aci_gain`` / H (no clipping of the levels themselves; gain ∝ 1/H keeps the delayed
@@ -74,6 +77,9 @@ class ForecastConfig:
     aci_gain: float = 0.2  # γ = aci_gain / H
     score_window: int = 7200  # scores kept for the conformal quantiles
     score_from_s: float = 200.0  # scores from issues before this are not kept (road filling)
+    # and only from issues at which the experts had been scored on >= score_warm·H resolved
+    # issues (the section non-empty that long: the forecast a learnt one); 0 = off
+    score_warm: float = 1.0
     min_scores: int = 30
     min_scores_per_H: float = 1.0  # and at least this many horizons' worth of scores
     fallback_rel: float = 0.5
@@ -474,10 +480,12 @@ def _horizon_step(
     sc: np.ndarray,
 ) -> tuple[float, float, float, int]:
     """One horizon's step (see the module docstring). ``par``: g_e, beta, alpha, aci_gain,
-    score_from_s, dt_s, n_min, fallback_rel; ``sc`` (in/out): wsum, a_lo, a_hi, nz.
-    Returns (forecast, lo, hi, nz)."""
+    score_from_s, dt_s, n_min, fallback_rel, w_warm (the loss normaliser wsum an issue's score
+    needs to be kept: 1 − g_e^(score_warm·H − ½), 0 when off); ``sc`` (in/out): wsum, a_lo,
+    a_hi, nz. Returns (forecast, lo, hi, nz)."""
     g_e, beta, alpha, aci_gain = par[0], par[1], par[2], par[3]
     score_from_s, dt_s, n_min, fallback_rel = par[4], par[5], int(par[6]), par[7]
+    w_warm = par[8]
     wsum, a_lo, a_hi, nz = sc[0], sc[1], sc[2], int(sc[3])
     H = PRED.shape[0]
     K = W.shape[0]
@@ -522,7 +530,7 @@ def _horizon_step(
     LO[j] = lo
     HI[j] = hi if n >= n_min else np.inf
     VALID[j, 0] = True
-    VALID[j, 1] = t * dt_s >= score_from_s
+    VALID[j, 1] = t * dt_s >= score_from_s and wsum >= w_warm
     sc[0], sc[1], sc[2], sc[3] = wsum, a_lo, a_hi, nz
     return pred, lo, hi, nz
 
@@ -750,10 +758,14 @@ def persist(st: ForecastState, cfg: ForecastConfig, y: float) -> tuple[tuple[flo
 @functools.cache
 def _params(cfg: ForecastConfig, H: int) -> np.ndarray:
     n_min = max(cfg.min_scores, round(cfg.min_scores_per_H * H))
+    g_e = math.exp(-cfg.dt_s / cfg.tau_ewa_s)
+    # wsum after n losses is 1 − g_e^n (up to rounding, far below the half step's margin)
+    n_warm = cfg.score_warm * H - 0.5
+    w_warm = 1.0 - g_e**n_warm if n_warm > 0 else 0.0
     p = np.array(
         [
-            math.exp(-cfg.dt_s / cfg.tau_ewa_s), cfg.beta, cfg.alpha, cfg.aci_gain,
-            cfg.score_from_s, cfg.dt_s, float(n_min), cfg.fallback_rel,
+            g_e, cfg.beta, cfg.alpha, cfg.aci_gain,
+            cfg.score_from_s, cfg.dt_s, float(n_min), cfg.fallback_rel, w_warm,
         ]
     )  # fmt: skip
     p.flags.writeable = False

@@ -88,6 +88,7 @@ _RANGES: dict[str, tuple[float, bool, float, bool, bool]] = {
     "forecast_inflow_s": (0, True, 86400, False, False),
     "b_window_s": (0, True, 86400, False, False),
     "T_free_band": (0, False, 1, True, False),
+    "forecast_score_warm": (0, False, 100, False, False),
 }
 
 
@@ -134,6 +135,13 @@ class TrainerConfig:
     # band read from each step's obs alone. 0 = off (T_min_s..T_max_s only): what a stored
     # config without this key (recordings made before it) replays as.
     T_free_band: float = 0.85
+    # the conformal interval (twin/forecast.py ``score_warm``): a score is kept only for an issue
+    # at which the experts had already been scored on forecast_score_warm·H resolved issues, i.e.
+    # the section had been non-empty that long and the forecast was a learnt one (not the
+    # persistence of a section still filling: on the 9.5-km road those scores, z ≈ 10-80, held
+    # the 300-s band at 600-2,000 veh for minutes 18-37). 0 = off (score_from_s only): what a
+    # stored config without this key (recordings made before it) replays as.
+    forecast_score_warm: float = 1.0
 
     def __post_init__(self) -> None:
         """One validation for every knob (from code, a TOML file or ``--set``): the type, a
@@ -358,7 +366,11 @@ class Trainer:
                 "the step is too short for this config"
             )
         self.ring = _Ring(size)
-        self.fc_cfg = forecast.ForecastConfig(horizons_s=tuple(config.horizons_s), dt_s=self.dt_s)
+        self.fc_cfg = forecast.ForecastConfig(
+            horizons_s=tuple(config.horizons_s),
+            dt_s=self.dt_s,
+            score_warm=float(config.forecast_score_warm),
+        )
         self.fc_state = forecast.new_state(self.fc_cfg)
         n_path = self.fc_cfg.path_steps() if config.forecast_method in EWA_METHODS else self.H_max
         self._fc_out = np.empty(max(1, n_path))
