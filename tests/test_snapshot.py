@@ -139,7 +139,7 @@ def test_snapshot_carries_the_forecast_state() -> None:
     """hqm_ewa: the forecast's EWMAs, rings, ACI levels and sorted score ring are state (its
     future pred payloads depend on them): a snapshot holds them as ForecastState.to_dict()."""
     core = TwinCore()
-    out = _run(core, _stream(1, 700))
+    out = _run(core, _stream(1, 1000))  # 300-s scores from issues ≥ 599 on: resolved from 899
     p = [p for k, p in out if k.endswith("/state")][-1]
     s = decode(p)
     assert isinstance(s, State)
