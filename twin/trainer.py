@@ -138,9 +138,9 @@ class TrainerConfig:
     # the conformal interval (twin/forecast.py ``score_warm``): a score is kept only for an issue
     # at which the experts had already been scored on forecast_score_warm·H resolved issues, i.e.
     # the section had been non-empty that long and the forecast was a learnt one (not the
-    # persistence of a section still filling: on the 9.5-km road those scores, z ≈ 10-80, held
-    # the 300-s band at 600-2,000 veh for minutes 18-37). 0 = off (score_from_s only): what a
-    # stored config without this key (recordings made before it) replays as.
+    # persistence of a section still filling: on the 9.5-km road those scores, up to z = 142,
+    # held the 300-s band at 1,600-2,000 veh over 840-1,320 s). 0 = off (score_from_s only):
+    # what a stored config without this key (recordings made before it) replays as.
     forecast_score_warm: float = 1.0
 
     def __post_init__(self) -> None:
