@@ -20,6 +20,7 @@ held per section as the live twin holds them (``TwinService._latest_state``). Re
 from __future__ import annotations
 
 import argparse
+import ctypes
 import gc
 import json
 import os
@@ -27,6 +28,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import tracemalloc
 from collections.abc import Iterable
@@ -43,6 +45,36 @@ def rss_kb() -> int:
         if line.startswith("VmRSS:"):
             return int(line.split()[1])
     return -1
+
+
+class _Mallinfo2(ctypes.Structure):
+    _fields_ = [
+        (f, ctypes.c_size_t)
+        for f in (
+            "arena",
+            "ordblks",
+            "smblks",
+            "hblks",
+            "hblkhd",
+            "usmblks",
+            "fsmblks",
+            "uordblks",
+            "fordblks",
+            "keepcost",
+        )
+    ]
+
+
+def malloc_kb() -> tuple[float, float, float]:
+    """glibc's mallinfo2 over all arenas: (in use, free in the heaps, mmapped) in kB; the
+    free part is what fragmentation holds (malloc_trim gives its whole pages back)."""
+    try:
+        f = ctypes.CDLL("libc.so.6").mallinfo2
+    except (OSError, AttributeError):
+        return (-1.0, -1.0, -1.0)
+    f.restype = _Mallinfo2
+    m = f()
+    return (m.uordblks / 1024, m.fordblks / 1024, m.hblkhd / 1024)
 
 
 def _deep_py(obj: object, seen: set[int]) -> int:
@@ -96,8 +128,6 @@ _libc = None
 def _resident(a: np.ndarray) -> int:
     """Bytes of the array's buffer in resident pages (mincore(2)): what of it the RSS holds,
     written or not (a calloc that reuses freed heap memory zeroes it, and so touches it)."""
-    import ctypes
-
     global _libc
     base = a if a.base is None else a.base
     if not isinstance(base, np.ndarray) or base.nbytes < _PAGE:
@@ -138,8 +168,10 @@ def table(core: TwinCore, held: dict[str, bytes]) -> list[tuple[str, float, floa
             r = rows.setdefault(key, [0.0, 0.0, 0.0])
             nb = base.nbytes if isinstance(base, np.ndarray) else a.nbytes
             r[0] += nb / 1024
-            r[1] += _written(a) / 1024
+            # resident first: _written reads the whole buffer, which maps every untouched
+            # page (to the kernel's zero page: not in the RSS, but "resident" to mincore)
             r[2] += _resident(a) / 1024
+            r[1] += _written(a) / 1024
         key = "decision theta window (its entries and extremes' deques)"
         r = rows.setdefault(key, [0.0, 0.0, 0.0])
         seen: set[int] = set()
@@ -166,7 +198,23 @@ def _group(name: str) -> str:
     return name.replace("trainer.fc_state.", "forecast ").replace("trainer.", "trainer ")
 
 
-def run(n: int, steps: int, every: int, trace: bool, snapshot_s: float) -> dict:
+def run(n: int, steps: int, every: int, trace: bool, snapshot_s: float, thread: bool) -> dict:
+    """``thread``: in a thread of its own, as ``hqm twin``'s loop runs (bus/twin_service.py):
+    glibc gives a second thread an arena of its own (64-MB heaps grown in place), whose fresh
+    pages a calloc does not touch, where the main thread's heap reuses (and zeroes) freed
+    memory: which pages are resident differs."""
+    if not thread:
+        return _run(n, steps, every, trace, snapshot_s)
+    out: list[dict] = []
+    th = threading.Thread(
+        target=lambda: out.append(_run(n, steps, every, trace, snapshot_s)), name="hqm-twin"
+    )
+    th.start()
+    th.join()
+    return out[0]
+
+
+def _run(n: int, steps: int, every: int, trace: bool, snapshot_s: float) -> dict:
     corridor = make_corridor(n + 1, steps, seed=11)
     core = TwinCore(TwinConfig(snapshot_s=snapshot_s))
     held: dict[str, bytes] = {}
@@ -183,7 +231,9 @@ def run(n: int, steps: int, every: int, trace: bool, snapshot_s: float) -> dict:
     held.clear()
     gc.collect()
     base = rss_kb()
+    m0 = malloc_kb()
     series: list[tuple[int, float]] = []
+    heap: list[tuple[int, float, float, float]] = []  # (step, in use, free, mmapped) kB/section
     snap0 = None
     t0 = time.perf_counter()
     for t in range(steps):
@@ -194,18 +244,19 @@ def run(n: int, steps: int, every: int, trace: bool, snapshot_s: float) -> dict:
             snap0 = tracemalloc.take_snapshot()
         if (t + 1) % every == 0 or t + 1 == steps:
             series.append((t + 1, (rss_kb() - base) / n))
+            m = malloc_kb()
+            heap.append((t + 1, *((x - x0) / n for x, x0 in zip(m, m0, strict=True))))
     wall = time.perf_counter() - t0
     gc.collect()
     trimmed = None
     try:  # what of it is memory freed but kept by the C allocator (glibc's malloc_trim)
-        import ctypes
-
         ctypes.CDLL("libc.so.6").malloc_trim(0)
         trimmed = (rss_kb() - base) / n
     except (OSError, AttributeError):
         pass
     out = {"n": n, "steps": steps, "base_mb": base / 1024, "series": series, "wall_s": wall}
     out["trimmed"] = trimmed
+    out["heap"] = heap
     out["table"] = table(core, held)
     if trace and snap0 is not None:
         gc.collect()
@@ -241,6 +292,7 @@ def ab(a: argparse.Namespace) -> int:
         pkg = _tree_of(a.before, tmp)
         args = ["--n", str(a.n), "--steps", str(a.steps), "--every", str(a.every)]
         args += ["--snapshot-s", repr(a.snapshot_s)]
+        args += ["--thread"] if a.thread else []
         res = {}
         for name, env in (
             (a.before, dict(os.environ, PYTHONPATH=str(pkg))),
@@ -279,6 +331,9 @@ def main() -> int:
     p.add_argument("--snapshot-s", type=float, default=60.0)
     p.add_argument("--tracemalloc", action="store_true")
     p.add_argument(
+        "--thread", action="store_true", help="run the core in a thread, as hqm twin does"
+    )
+    p.add_argument(
         "--before",
         default=None,
         metavar="REV",
@@ -289,7 +344,7 @@ def main() -> int:
     a = p.parse_args()
     if a.before:
         return ab(a)
-    r = run(a.n, a.steps, a.every, a.tracemalloc, a.snapshot_s)
+    r = run(a.n, a.steps, a.every, a.tracemalloc, a.snapshot_s, a.thread)
     if a.json:
         Path(a.json).write_text(json.dumps(r))
         return 0
@@ -302,6 +357,10 @@ def main() -> int:
     )
     if r["trimmed"] is not None:
         print(f"  after gc + malloc_trim(0): {r['trimmed']:.0f} kB per section")
+    print(
+        "malloc in use / free in its heaps / mmapped above the start, kB per section, at step:",
+        ", ".join(f"{t}: {u:.0f}/{f:.0f}/{mm:.0f}" for t, u, f, mm in r["heap"]),
+    )
     print(f"{'piece (per section)':58s} {'alloc kB':>9s} {'written kB':>10s} {'resident kB':>11s}")
     tot_a = tot_w = tot_m = 0.0
     for k, al, w, m in r["table"]:
