@@ -12,6 +12,7 @@ and access control are configured.
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import os
 import socket
@@ -274,6 +275,31 @@ def linger(seconds: float = LINGER_S) -> None:
     import time
 
     time.sleep(seconds)
+
+
+_TRIM: Any = None  # glibc's malloc_trim once looked up (False: there is none)
+
+
+def release_free_heap() -> bool:
+    """Give the whole free pages inside the C allocator's heaps back to the OS (glibc's
+    ``malloc_trim(0)``; elsewhere a no-op, False). A twin frees and reallocates its snapshots'
+    bytes (a section's latest ``state``, 100-300 kB, replaced every snapshot period and a
+    little larger each time until its windows are full); glibc keeps the holes resident, and
+    returns only the top of a heap by itself. Trimming touches no live allocation: the same
+    bytes, the RSS without the free pages (benchmarks/bench_section_mem.py: ~25 kB per
+    section at 10 min; ~1 ms per 200 MB of heap). Returns whether it trimmed."""
+    global _TRIM
+    if _TRIM is None:
+        try:
+            _TRIM = ctypes.CDLL("libc.so.6").malloc_trim
+            _TRIM.argtypes = [ctypes.c_size_t]
+            _TRIM.restype = ctypes.c_int
+        except (OSError, AttributeError):
+            _TRIM = False
+    if _TRIM is False:
+        return False
+    _TRIM(0)
+    return True
 
 
 def batch_tx_threads() -> int:

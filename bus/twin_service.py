@@ -124,6 +124,10 @@ SHED_LAG_S = (0.2, 0.5, 1.0, 1.5)  # level 0 below 0.2 s, 1 below 0.5, 2 below 1
 # ``hqm twin`` sheds at SHED_LAG_S by default; a TwinService built in code (``hqm run``'s twin,
 # the tests) does not unless asked: its outputs then never depend on the machine's load
 SHED_OFF = (math.inf,) * 4
+# The status ticker gives the C heap's free pages back this often (bus.release_free_heap): a
+# twin's freed snapshots leave ~25 kB per section of them resident after 10 min (glibc keeps
+# them); a trim costs ~1 ms per 200 MB of heap, the outputs are the same bytes.
+TRIM_EVERY_S = 10.0
 
 
 def check_shed_lag(bounds: tuple[float, ...]) -> tuple[float, ...]:
@@ -482,9 +486,13 @@ class TwinService:
 
     def _tick_loop(self) -> None:
         ticks = 0
+        next_trim = time.monotonic() + TRIM_EVERY_S
         while not self._stop_ticker.wait(self.status_interval_s):
             self.publish_status()
             bus.batch_tx_threads()  # a link zenoh opened since: its threads too
+            if time.monotonic() >= next_trim:  # the freed snapshots' pages (bus.session)
+                bus.release_free_heap()
+                next_trim = time.monotonic() + TRIM_EVERY_S
             if self.error is not None:
                 return  # said so once (here or in _run); never go on with frozen counters
             ticks += 1
