@@ -4,7 +4,7 @@ _kernel.headway_delays), against an independent cell-by-cell reference."""
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import astuple, replace
 from pathlib import Path
 
 import numpy as np
@@ -23,9 +23,14 @@ from hqm_twin.twin.policy import (
     UNSURE_MOVING,
     UNSURE_NO_SPARE,
     UNSURE_WARMUP,
+    Decision,
     HeadwayPolicy,
     ModelChoice,
     decide_model,
+    decide_model_values,
+    decide_model_with,
+    decide_values,
+    decide_with,
     delta_star,
     model_choice,
 )
@@ -152,6 +157,60 @@ def test_keeps_zero_when_unsure_and_says_why() -> None:
     dec = decide_model(hp, steady, 600.0, incomplete, 8, 80.0)
     assert dec.applied_s == 0.0 and dec.code == MODEL_NO_GAIN and "did not empty" in dec.reason
     assert decide_model(hp, steady, 600.0, clear, 8, 80.0).applied_s == 5.0
+
+
+def test_model_choice_takes_the_first_least_delay_as_the_keyed_min() -> None:
+    """The candidate is min(range(J), key=lambda i: (delay[i], i)) exactly: ties (the
+    smaller Δ), -0.0 against 0.0, and NaNs (first or later, one object or many)."""
+    rng = np.random.default_rng(7)
+    nan = float("nan")
+    cases = [
+        (1.0, 1.0, 1.0),
+        (3.0, 1.0, 2.0, 1.0),
+        (0.0, -0.0, 0.0),
+        (-0.0, 0.0),
+        (nan, 1.0, 0.5),
+        (2.0, nan, 1.0, nan, 1.0),
+        (2.0, float("nan"), float("nan"), 2.0),
+        (nan, nan),
+    ]
+    for _ in range(300):
+        x = rng.integers(0, 4, size=int(rng.integers(1, 14))).astype(float).tolist()
+        x = [nan if v == 3.0 and rng.random() < 0.3 else v for v in x]
+        cases.append(tuple(x))
+    for d in cases:
+        deltas = tuple(float(i) for i in range(len(d)))
+        mc = model_choice(deltas, d, (True,) * len(d), 10.0, 60.0, 1.0)
+        j = min(range(len(d)), key=lambda i: (d[i], i))
+        assert mc.best_s == deltas[j], d
+
+
+def test_decision_values_are_the_decisions_fields() -> None:
+    """decide_values / decide_model_values: the first six fields of the Decision that
+    decide_with / decide_model_with return (what twin/core.py writes), on every branch."""
+    hps = [delta_star(8, 1.3, F, 1200.0), delta_star(8, 1.3, F, 5200.0), delta_star(8, 6, F, 0)]
+    choices = [
+        ModelChoice(5.0, 3.0, 0.1, True),
+        ModelChoice(5.0, 3.0, 0.1, False),
+        ModelChoice(5.0, 0.01, 0.1, True),
+        ModelChoice(0.0, 0.0, 0.1, True),
+    ]
+    for hp in hps:
+        for change in (None, 0.0, 0.01, 0.2):
+            for span in (100.0, 300.0, 600.0):
+                for v in (30.0, 100.0):
+                    d = decide_with(hp, change, span, 8, v)
+                    got = decide_values(hp, change, span, 8, v)
+                    assert got == astuple(d)[:6] and Decision(*got) == d
+                    for mc in choices:
+                        d = decide_model_with(hp, change, span, mc, 8, v)
+                        got = decide_model_values(hp, change, span, mc, 8, v)
+                        assert got == astuple(d)[:6]
+                        assert (d.model_best_s, d.model_gain_s, d.model_margin_s) == (
+                            mc.best_s,
+                            mc.gain_s,
+                            mc.margin_s,
+                        )
 
 
 def test_model_choice_rejects_a_grid_without_zero() -> None:

@@ -622,6 +622,9 @@ def search(
     one = (T, rho, F * fscale, l / g)
     cost_and_verified(one, model, hist, s0, t, state, wpow, best, vcols, Hs, dt_s, ver)
     evals, moves = 1, 0
+    if max_iter <= 0 or best[0] <= 0.0:  # θ held (shed levels 2-4), or a cost of 0: no move,
+        theta[0], theta[1], theta[2], theta[3] = T, rho, F, g  # no draw, no candidate buffers
+        return moves, evals
     Ts = np.empty(K, dtype=np.int64)
     rhos, Fs, gs = np.empty(K), np.empty(K), np.empty(K)
     Fk, pk = np.empty(K), np.empty(K)

@@ -98,10 +98,11 @@ from hqm_twin.twin.messages import (
 from hqm_twin.twin.policy import (
     MODEL_DRAIN_S,
     MODEL_GRID_S,
+    HeadwayPolicy,
     ModelChoice,
     ThetaWindow,
-    decide_model_with,
-    decide_with,
+    decide_model_values,
+    decide_values,
     delta_star,
     model_choice,
     unsure,
@@ -247,6 +248,10 @@ class Section:
     # the model decision's last verdict since the section's last snapshot (None: none yet),
     # what shed level 4 applies instead of running the model again (TwinCore._train)
     model_held: ModelChoice | None = None
+    # the section's last delta_star and its arguments (a pure function: held θ, mostly the
+    # same b; a cache only, not in its state)
+    hp_of: tuple[Any, ...] = ()
+    hp: HeadwayPolicy | None = None
 
 
 @dataclass(frozen=True)
@@ -611,7 +616,11 @@ class TwinCore:
                 r.shed,
             ),
         )
-        hp = delta_star(obs.l, gamma, F, r.b_veh_per_h)
+        hp_of = (obs.l, gamma, F, r.b_veh_per_h)
+        hp = st.hp
+        if hp is None or hp_of != st.hp_of:  # (equal arguments: the same HeadwayPolicy)
+            hp = st.hp = delta_star(obs.l, gamma, F, r.b_veh_per_h)
+            st.hp_of = hp_of
         applied = hp.delta_star_s
         decision = self.cfg.decision
         if decision in ("guarded", "model"):
@@ -632,25 +641,26 @@ class TwinCore:
                         pr.window_s,
                         pr.rms_error_veh,
                     )
-                dec = decide_model_with(hp, change, span_s, mc, obs.l, obs.v_free_kmh)
-                model: tuple[Any, ...] = (
+                # decide_model_with's Decision, its fields as they are written (no dataclass)
+                applied, _, code, why, change, passing = decide_model_values(
+                    hp, change, span_s, mc, obs.l, obs.v_free_kmh
+                )
+                extra: tuple[Any, ...] = (
+                    applied,
+                    code,
+                    why,
+                    change,
+                    passing,
                     "model",
-                    dec.model_best_s,
-                    dec.model_gain_s,
-                    dec.model_margin_s,
+                    mc.best_s,
+                    mc.gain_s,
+                    mc.margin_s,
                 )
             else:
-                dec = decide_with(hp, change, span_s, obs.l, obs.v_free_kmh)
-                model = _NO_MODEL
-            applied = dec.applied_s
-            extra: tuple[Any, ...] = (
-                dec.applied_s,
-                dec.code,
-                dec.reason,
-                dec.theta_change,
-                dec.string_pass_s,
-                *model,
-            )
+                applied, _, code, why, change, passing = decide_values(
+                    hp, change, span_s, obs.l, obs.v_free_kmh
+                )
+                extra = (applied, code, why, change, passing, *_NO_MODEL)
         else:
             extra = _NO_DECISION
         policy = encode_values_head(

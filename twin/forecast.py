@@ -581,7 +581,8 @@ def _persist_all(
     res: np.ndarray,
 ) -> None:
     """:func:`persist`'s loop over the horizons in one call, on the packed rings of
-    :class:`_Packed` (horizon h: ``Hn[h]`` steps, rows off[h]:off[h+1]); res[h] = (y, lo, hi).
+    :class:`_Packed` (horizon h: ``Hn[h]`` steps, rows off[h]:off[h+1]); res[:, h] = (y, lo,
+    hi) (one row per output: its ``tolist`` is the three tuples' values).
     Python's ``max``/``min`` written out as they choose (the first argument unless the second
     is strictly beyond it), so every value is persist's, bit for bit."""
     for h in range(Hn.shape[0]):
@@ -601,7 +602,7 @@ def _persist_all(
         PREDf[j], LOf[j] = y, lo
         VALIDf[j, 0] = False
         VALIDf[j, 1] = False
-        res[h, 0], res[h, 1], res[h, 2] = y, lo, hi
+        res[0, h], res[1, h], res[2, h] = y, lo, hi
 
 
 def _no_pack() -> None:
@@ -639,6 +640,7 @@ class _Packed:
         self.Ms = np.empty(len(hs))
         self.scs = np.empty((len(hs), 4))
         self.res = np.empty((len(hs), 3))
+        self.pres = np.empty((3, len(hs)))  # (persist's: its outputs by rows)
         if not ok:  # a state of other shapes (from a dict): per horizon (step_each)
             return
         nh, n = len(hs), sum(Hs)
@@ -655,6 +657,7 @@ class _Packed:
             h.L, h.EX, h.PRED, h.LO, h.HI = L2[i], EXf[a:b], PREDf[a:b], LOf[a:b], HIf[a:b]
             h.VALID, h.Z, h.ZS = VALIDf[a:b], Z2[i], ZS2[i]
         self.views = tuple((h.L, h.EX, h.Z) for h in hs)
+        self.persist_bufs = self.bufs[2:6]  # PREDf, LOf, HIf, VALIDf (_persist_all's)
 
     def valid(self, st: ForecastState, cfg: ForecastConfig) -> bool:
         hs = st.hs
@@ -732,10 +735,9 @@ def persist(st: ForecastState, cfg: ForecastConfig, y: float) -> tuple[tuple[flo
     y = max(0.0, float(y))
     pk = _packed(st, cfg) if st.hs else None
     if pk is not None and pk.ok and pk.persist_ok:
-        PREDf, LOf, HIf, VALIDf = pk.bufs[2:6]
-        _persist_all(t, y, cfg.fallback_rel, pk.Hn, pk.off, PREDf, LOf, HIf, VALIDf, pk.res)
-        r = pk.res
-        return (y,) * len(st.hs), tuple(r[:, 1].tolist()), tuple(r[:, 2].tolist())
+        _persist_all(t, y, cfg.fallback_rel, pk.Hn, pk.off, *pk.persist_bufs, pk.pres)
+        _, lo, hi = pk.pres.tolist()
+        return (y,) * len(lo), tuple(lo), tuple(hi)
     fc, lo_out, hi_out = [], [], []
     for hs in st.hs:
         j, i = t % hs.H, (t - 1) % hs.H  # i: the last one issued (full or persistence)

@@ -173,8 +173,25 @@ class ThetaWindow:
     def push(self, t: int, f: float, g: float, dt_s: float) -> tuple[float, float]:
         """Add the step at t, drop what fell out of the window (the oldest kept is the last
         one at least a window old); returns (the span it covers [s], theta_change)."""
-        self._add(t, f, g)
-        ts, i = self._t, self._h
+        ts = self._t
+        ts.append(t)  # _add, written out (one entry a step: its call and loads are a share)
+        self._f.append(f)
+        self._g.append(g)
+        fmax, fmin, gmax, gmin = self._fmax, self._fmin, self._gmax, self._gmin
+        tf, tg = (t, f), (t, g)
+        while fmax and fmax[-1][1] <= f:
+            fmax.pop()
+        fmax.append(tf)
+        while fmin and fmin[-1][1] >= f:
+            fmin.pop()
+        fmin.append(tf)
+        while gmax and gmax[-1][1] <= g:
+            gmax.pop()
+        gmax.append(tg)
+        while gmin and gmin[-1][1] >= g:
+            gmin.pop()
+        gmin.append(tg)
+        i = self._h
         last = len(ts) - 1
         while i < last and (t - ts[i + 1]) * dt_s >= THETA_WINDOW_S:
             i += 1
@@ -183,7 +200,6 @@ class ThetaWindow:
             i = 0
         self._h = i
         t0 = ts[i]
-        fmax, fmin, gmax, gmin = self._fmax, self._fmin, self._gmax, self._gmin
         while fmax[0][0] < t0:
             fmax.popleft()
         while fmin[0][0] < t0:
@@ -192,8 +208,8 @@ class ThetaWindow:
             gmax.popleft()
         while gmin[0][0] < t0:
             gmin.popleft()
-        df = max(self._fmax[0][1] - f, f - self._fmin[0][1]) / f
-        dg = max(self._gmax[0][1] - g, g - self._gmin[0][1]) / g
+        df = max(fmax[0][1] - f, f - fmin[0][1]) / f
+        dg = max(gmax[0][1] - g, g - gmin[0][1]) / g
         return (t - t0) * dt_s, max(df, dg)
 
 
@@ -232,41 +248,43 @@ def decide_with(
 ) -> Decision:
     """:func:`decide` from the window's :func:`theta_change` (None: no history), as
     :meth:`ThetaWindow.push` gives it."""
+    return Decision(*decide_values(hp, change, history_s, l, v_free_kmh))
+
+
+DecisionValues = tuple[float, float | None, str, str, float | None, float]
+
+
+def decide_values(
+    hp: HeadwayPolicy,
+    change: float | None,
+    history_s: float,
+    l: int,
+    v_free_kmh: float,
+) -> DecisionValues:
+    """:func:`decide_with`'s :class:`Decision` as the tuple of its first six fields
+    (applied_s, closed_form_s, code, reason, theta_change, string_pass_s): what the twin
+    writes, without the frozen dataclass made at every step (twin/core.py)."""
     passing = string_passing_s(l, v_free_kmh)
     if not hp.finite:
-        return Decision(0.0, None, UNSURE_NO_SPARE, hp.reason, change, passing)
+        return 0.0, None, UNSURE_NO_SPARE, hp.reason, change, passing
     assert hp.delta_star_s is not None
     ds = hp.delta_star_s
     if history_s < THETA_WINDOW_S or change is None:
-        return Decision(
-            0.0,
-            ds,
-            UNSURE_WARMUP,
-            f"theta seen for {history_s:.0f} s < {THETA_WINDOW_S:.0f} s: keeping 0",
-            change,
-            passing,
-        )
+        why = f"theta seen for {history_s:.0f} s < {THETA_WINDOW_S:.0f} s: keeping 0"
+        return 0.0, ds, UNSURE_WARMUP, why, change, passing
     if change > THETA_MAX_REL_CHANGE:
-        return Decision(
-            0.0,
-            ds,
-            UNSURE_MOVING,
+        why = (
             f"F or gamma moved {change:.1%} in {THETA_WINDOW_S:.0f} s "
-            f"(> {THETA_MAX_REL_CHANGE:.0%}): keeping 0",
-            change,
-            passing,
+            f"(> {THETA_MAX_REL_CHANGE:.0%}): keeping 0"
         )
+        return 0.0, ds, UNSURE_MOVING, why, change, passing
     if ds < passing:
-        return Decision(
-            0.0,
-            ds,
-            BELOW_STRING,
+        why = (
             f"Delta* {ds:.1f} s is below the platoon's own passing time {passing:.1f} s: "
-            "it would separate nothing; keeping 0",
-            change,
-            passing,
+            "it would separate nothing; keeping 0"
         )
-    return Decision(ds, ds, SURE, "", change, passing)
+        return 0.0, ds, BELOW_STRING, why, change, passing
+    return ds, ds, SURE, "", change, passing
 
 
 # ------------------------------------------------------------------------------ by the model
@@ -306,7 +324,11 @@ def model_choice(
     predicted saving against Δ = 0 and the margin it must clear. ``deltas_s[0]`` must be 0."""
     if not deltas_s or deltas_s[0] != 0.0 or len(delay_veh_s) != len(deltas_s):
         raise ValueError("model_choice needs the candidates from Δ = 0 with one delay each")
-    j = min(range(len(deltas_s)), key=lambda i: (delay_veh_s[i], i))
+    # the first least delay: min(range(J), key=lambda i: (delay_veh_s[i], i)) moves on to i
+    # only when delay_veh_s[i] < the best so far (equal delays: the smaller i; a NaN: never),
+    # as the builtin min does, and the first item equal to (or, a NaN, the same object as)
+    # the one it keeps is that one
+    j = delay_veh_s.index(min(delay_veh_s))
     n = max(vehicles, 1.0)
     gain = (delay_veh_s[0] - delay_veh_s[j]) / n
     margin = rms_error_veh * window_s / n
@@ -336,36 +358,47 @@ def decide_model_with(
 ) -> Decision:
     """:func:`decide_model` from the window's :func:`theta_change` (None: no history), as
     :func:`decide_with` is to :func:`decide`."""
+    return Decision(
+        *decide_model_values(hp, change, history_s, choice, l, v_free_kmh),
+        choice.best_s,
+        choice.gain_s,
+        choice.margin_s,
+    )
+
+
+def decide_model_values(
+    hp: HeadwayPolicy,
+    change: float | None,
+    history_s: float,
+    choice: ModelChoice,
+    l: int,
+    v_free_kmh: float,
+) -> DecisionValues:
+    """:func:`decide_model_with`'s :class:`Decision` as the tuple of its first six fields
+    (its model fields are ``choice``'s best_s, gain_s, margin_s), as :func:`decide_values`."""
     passing = string_passing_s(l, v_free_kmh)
     ds = hp.delta_star_s
-    model = {
-        "model_best_s": choice.best_s,
-        "model_gain_s": choice.gain_s,
-        "model_margin_s": choice.margin_s,
-    }
     if not hp.finite:
-        return Decision(0.0, None, UNSURE_NO_SPARE, hp.reason, change, passing, **model)
+        return 0.0, None, UNSURE_NO_SPARE, hp.reason, change, passing
     if history_s < THETA_WINDOW_S or change is None:
         why = f"theta seen for {history_s:.0f} s < {THETA_WINDOW_S:.0f} s: keeping 0"
-        return Decision(0.0, ds, UNSURE_WARMUP, why, change, passing, **model)
+        return 0.0, ds, UNSURE_WARMUP, why, change, passing
     if change > THETA_MAX_REL_CHANGE:
         why = (
             f"F or gamma moved {change:.1%} in {THETA_WINDOW_S:.0f} s "
             f"(> {THETA_MAX_REL_CHANGE:.0%}): keeping 0"
         )
-        return Decision(0.0, ds, UNSURE_MOVING, why, change, passing, **model)
-    if choice.best_s > 0 and choice.complete and choice.gain_s > choice.margin_s:
+        return 0.0, ds, UNSURE_MOVING, why, change, passing
+    best, gain, margin = choice.best_s, choice.gain_s, choice.margin_s
+    if best > 0 and choice.complete and gain > margin:
         why = (
-            f"the model predicts {choice.gain_s:.2f} s/veh less delay at {choice.best_s:g} s "
-            f"than at 0 (margin {choice.margin_s:.2f} s/veh)"
+            f"the model predicts {gain:.2f} s/veh less delay at {best:g} s "
+            f"than at 0 (margin {margin:.2f} s/veh)"
         )
-        return Decision(choice.best_s, ds, MODEL_GAIN, why, change, passing, **model)
-    if choice.best_s > 0:
+        return best, ds, MODEL_GAIN, why, change, passing
+    if best > 0:
         what = "its predicted run did not empty" if not choice.complete else "below the margin"
-        why = (
-            f"best {choice.best_s:g} s saves {choice.gain_s:.3f} s/veh, {what} "
-            f"({choice.margin_s:.2f} s/veh): keeping 0"
-        )
+        why = f"best {best:g} s saves {gain:.3f} s/veh, {what} ({margin:.2f} s/veh): keeping 0"
     else:
         why = "the model predicts no saving from any headway > 0: keeping 0"
-    return Decision(0.0, ds, MODEL_NO_GAIN, why, change, passing, **model)
+    return 0.0, ds, MODEL_NO_GAIN, why, change, passing

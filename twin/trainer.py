@@ -509,7 +509,11 @@ class Trainer:
         cfg = self.cfg
         if b % self.l:
             raise ValueError(f"b={b} is not whole platoons of l={self.l}")
-        self._free_band(nominal_T_s)
+        if nominal_T_s == self._band_of:  # _free_band's common case, written out: the band
+            lo, hi = self._band  # of the last L/v_free (only ever set with T_free_band > 0)
+            self.T = int(min(max(self.T, lo), hi))
+        else:
+            self._free_band(nominal_T_s)
         self.t += 1
         t = self.t
         if cfg.mode == "exact" and t >= self.ring.size:
@@ -531,7 +535,9 @@ class Trainer:
         T = int(Tf)
         self.T, self.rho, self.F, self.gamma = T, rho, F, gamma
         cost, _, _, _, mh, nh = self._best.tolist()
-        fc = self._forecasts(a, b // self.l, m + n, up) if shed < 4 else self._persist(m + n)
+        fc, lo, hi = (
+            self._forecasts(a, b // self.l, m + n, up) if shed < 4 else self._persist(m + n)
+        )
         return StepResult(
             Theta(T * self.dt_s, rho, F, gamma),
             T,
@@ -540,9 +546,9 @@ class Trainer:
             nh,
             moves,
             evals,
-            fc["forecast_total"],
-            fc["forecast_lo"],
-            fc["forecast_hi"],
+            fc,
+            lo,
+            hi,
             # computed by the search's call (_kernel.cost_and_verified)
             tuple(self._ver.tolist())
             if t >= self.H_max
@@ -589,18 +595,17 @@ class Trainer:
 
     def _forecasts(
         self, a: float, platoons: int, y: float, up: forecast.Upstream | None = None
-    ) -> dict[str, tuple[float, ...]]:
+    ) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
         """The published forecast of m+n at t+H per horizon, issued at t (forecast_total) and,
         for ``hqm_ewa``/``hqm_ewa_up``, its 90 % interval (forecast_lo, forecast_hi): see
-        twin/forecast.py."""
+        twin/forecast.py. Returns (forecast_total, forecast_lo, forecast_hi)."""
         if not self.H:
-            return {"forecast_total": (), "forecast_lo": (), "forecast_hi": ()}
+            return (), (), ()
         if self.cfg.forecast_method == "hold_mean":
             arrived, n = self._last("A", self.n_fc)
             got, _ = self._last("BP", self.n_fc)
             path = self._run_forward(arrived / n, got / n)
-            fc = tuple(float(path[h - 1]) for h in self.H)
-            return {"forecast_total": fc, "forecast_lo": (), "forecast_hi": ()}
+            return tuple(float(path[h - 1]) for h in self.H), (), ()
         fs, fcfg = self.fc_state, self.fc_cfg
         forecast.observe_inflow(fs, fcfg, a, platoons)
         rates = forecast.inflow_rates(fs)
@@ -621,21 +626,16 @@ class Trainer:
             means = tuple(self._fc_means.tolist())
         else:
             means = forecast.path_means(fcfg, self._run_forward(*rates, known=known))
-        fc, lo, hi = forecast.step(fs, fcfg, y, means)
-        return {"forecast_total": fc, "forecast_lo": lo, "forecast_hi": hi}
+        return forecast.step(fs, fcfg, y, means)
 
-    def _persist(self, y: float) -> dict[str, tuple[float, ...]]:
-        """Shed level 4's forecast: persistence (forecast.persist), nothing learnt."""
+    def _persist(self, y: float) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
+        """Shed level 4's forecast: persistence (forecast.persist), nothing learnt. Returns
+        (forecast_total, forecast_lo, forecast_hi), as :meth:`_forecasts`."""
         if not self.H:
-            return {"forecast_total": (), "forecast_lo": (), "forecast_hi": ()}
+            return (), (), ()
         if self.cfg.forecast_method == "hold_mean":
-            return {
-                "forecast_total": (float(y),) * len(self.H),
-                "forecast_lo": (),
-                "forecast_hi": (),
-            }
-        fc, lo, hi = forecast.persist(self.fc_state, self.fc_cfg, y)
-        return {"forecast_total": fc, "forecast_lo": lo, "forecast_hi": hi}
+            return (float(y),) * len(self.H), (), ()
+        return forecast.persist(self.fc_state, self.fc_cfg, y)
 
     def _run_forward(
         self, a_bar: float, b_bar: float, known: tuple[np.ndarray, np.ndarray] | None = None
