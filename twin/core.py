@@ -631,16 +631,9 @@ class TwinCore:
                 # level 4 its last verdict is held (the section's last consult since its
                 # last snapshot, which a replay from that snapshot also has), else it is run
                 mc = st.model_held if shed == 4 else None
-                if mc is None:
-                    pr = tr.headway_delays(MODEL_GRID_S, MODEL_DRAIN_S)
-                    mc = st.model_held = model_choice(
-                        pr.deltas_s,
-                        pr.delay_veh_s,
-                        pr.emptied,
-                        pr.vehicles,
-                        pr.window_s,
-                        pr.rms_error_veh,
-                    )
+                if mc is None:  # (tr.headway_delays' fields, without the dataclass)
+                    pr = tr.headway_values(MODEL_GRID_S, MODEL_DRAIN_S)
+                    mc = st.model_held = model_choice(*pr)
                 # decide_model_with's Decision, its fields as they are written (no dataclass)
                 applied, _, code, why, change, passing = decide_model_values(
                     hp, change, span_s, mc, obs.l, obs.v_free_kmh

@@ -671,27 +671,39 @@ class Trainer:
         """The learned HQM's predicted delay over the trainer's window under each candidate
         platoon headway (``_kernel.headway_delays``: the window's platoon arrivals re-timed by
         Δ, then a drain of at most ``drain_s``), with θ*(t) from the state before the window."""
+        return HeadwayPrediction(*self.headway_values(deltas_s, drain_s))
+
+    def headway_values(
+        self, deltas_s: np.ndarray, drain_s: float
+    ) -> tuple[tuple[float, ...], tuple[float, ...], tuple[bool, ...], float, float, float]:
+        """:meth:`headway_delays`'s fields in their order, as a tuple (the twin's decision
+        hands them to policy.model_choice as they are)."""
         t = self.t
         s0 = max(0, t - self.W + 1)
-        th = (self.T, self.rho, self.F * self.dt_s / 3600.0, self.l / self.gamma)
+        dt_s = self.dt_s
+        th = (self.T, self.rho, self.F * dt_s / 3600.0, self.l / self.gamma)
         if deltas_s is not self._hw_key:  # the steps, the out buffer: once per tuple of Δs
             self._hw = (
-                np.asarray(deltas_s, dtype=np.float64) / self.dt_s,
+                np.asarray(deltas_s, dtype=np.float64) / dt_s,
                 np.empty((len(deltas_s), 2)),
                 tuple(float(x) for x in deltas_s),
             )
             self._hw_key = deltas_s if isinstance(deltas_s, tuple) else None
         steps, out, deltas = self._hw
-        drain = max(1, round(drain_s / self.dt_s)) + self.T
+        drain = max(1, round(drain_s / dt_s)) + self.T
         _kernel.headway_delays(
             th, self._model_traj, self._hist(), s0, t, self._state_before(s0), steps, drain, out
         )
-        c = self.ring.cols
-        A, BP = c["A"], c["BP"]
-        prev = self._i(s0 - 1) if s0 > 0 else -1
-        vehicles = float(A[self._i(t)] - (A[prev] if prev >= 0 else 0.0)) + self.l * float(
-            BP[self._i(t)] - (BP[prev] if prev >= 0 else 0.0)
-        )
+        # (the ring's values read as Python floats: the same subtractions as on float64s)
+        rows, R = self.ring.rows, self.ring.size
+        it = t % R
+        if s0 > 0:
+            prev = (s0 - 1) % R
+            arrived = rows.item(0, it) - rows.item(0, prev)
+            platoons = rows.item(1, it) - rows.item(1, prev)
+        else:
+            arrived, platoons = rows.item(0, it) - 0.0, rows.item(1, it) - 0.0
+        vehicles = float(arrived) + self.l * float(platoons)
         # the model's own error on the window: RMS of (m̂ + n̂ − m − n) from the cost
         # (J1: a mean already; J2: the discounted sum over the window's weights)
         cost = float(self._best[0]) if t >= 0 else 0.0
@@ -702,13 +714,14 @@ class Trainer:
         else:
             weight = 1.0
         rms = math.sqrt(max(0.0, cost) / weight) if weight > 0 else 0.0
-        return HeadwayPrediction(
-            deltas_s=deltas,
-            delay_veh_s=tuple([x * self.dt_s for x in out[:, 0].tolist()]),
-            emptied=tuple([x > 0.5 for x in out[:, 1].tolist()]),
-            vehicles=vehicles,
-            window_s=n * self.dt_s,
-            rms_error_veh=rms,
+        delay, emptied = out.T.tolist()
+        return (
+            deltas,
+            tuple([x * dt_s for x in delay]),
+            tuple([x > 0.5 for x in emptied]),
+            vehicles,
+            n * dt_s,
+            rms,
         )
 
     def exact_cost(self, theta: Theta) -> float:
