@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import pickle
+from dataclasses import FrozenInstanceError, astuple, replace
+
 import numpy as np
 import pytest
 from hqm_twin.twin.hqm import (
@@ -13,6 +16,7 @@ from hqm_twin.twin.hqm import (
     simulate_cells,
     simulate_many,
     step_cells,
+    theta_of,
 )
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -146,6 +150,19 @@ def test_theta_steps() -> None:
     assert Theta(31.0, 0.9, 4000.0, 3.0).T_steps(1.0) == 31
     assert Theta(31.0, 0.9, 4000.0, 3.0).T_steps(0.5) == 62
     assert Theta(0.2, 0.9, 4000.0, 3.0).T_steps(1.0) == 1  # never below one cell
+
+
+def test_theta_of_is_the_dataclass() -> None:
+    """theta_of makes the instance Theta(...) makes: equal, the same hash, repr and fields
+    in the same order, still frozen, pickled and replaced alike."""
+    for x in [(31.0, 0.9, 4000.0, 3.0), (2.0, 0.05, 720.0, 1.0), (7.0, -0.0, 1e5, 6)]:
+        a, b = theta_of(*x), Theta(*x)
+        assert type(a) is Theta and a == b and hash(a) == hash(b) and repr(a) == repr(b)
+        assert list(vars(a).items()) == list(vars(b).items()) and a.as_tuple() == x
+        assert astuple(a) == astuple(b) and pickle.loads(pickle.dumps(a)) == b
+        assert replace(a, rho=0.5) == replace(b, rho=0.5)
+        with pytest.raises(FrozenInstanceError):
+            a.rho = 1.0  # type: ignore[misc]
 
 
 # ----------------------------------------------------------------------------- properties

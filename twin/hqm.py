@@ -67,6 +67,19 @@ class Theta:
         return (self.T_s, self.rho, self.F_veh_per_h, self.gamma)
 
 
+_new = object.__new__
+_set = object.__setattr__
+
+
+def theta_of(T_s: float, rho: float, F_veh_per_h: float, gamma: float) -> Theta:
+    """``Theta(T_s, rho, F_veh_per_h, gamma)``, the same instance (the same ``__dict__``, in
+    the fields' order) made with one ``object.__setattr__`` instead of the frozen
+    dataclass's one per field: the trainer makes one at every step."""
+    th = _new(Theta)
+    _set(th, "__dict__", {"T_s": T_s, "rho": rho, "F_veh_per_h": F_veh_per_h, "gamma": gamma})
+    return th
+
+
 # The paper's θ values, written down here only: the trainer's default θ₀, the viewer's
 # reference lines, the report's table, the tests and benchmarks import them.
 NOMINAL = Theta(37.0, 0.5, 3600.0, 2.0)  # the paper's nominal values

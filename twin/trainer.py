@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 from hqm_twin.twin import _kernel, forecast
-from hqm_twin.twin.hqm import NOMINAL, RULES, Theta, rule_code
+from hqm_twin.twin.hqm import NOMINAL, RULES, Theta, rule_code, theta_of
 from hqm_twin.twin.messages import DT_MIN_S
 
 # Overload shedding (the live twin picks a level per batch, bus/twin_service.py; the level
@@ -539,7 +539,7 @@ class Trainer:
             self._forecasts(a, b // self.l, m + n, up) if shed < 4 else self._persist(m + n)
         )
         return StepResult(
-            Theta(T * self.dt_s, rho, F, gamma),
+            theta_of(T * self.dt_s, rho, F, gamma),
             T,
             cost,
             mh,
