@@ -557,14 +557,15 @@ def _step_all(
 ) -> None:
     """:func:`_horizon_step` for every horizon h in one call, on the packed arrays of
     :class:`_Packed` (horizon h: row h of L2, Z2, ZS2; rows off[h]:off[h+1] of the others),
-    ``pars[h]`` its ``par``, ``scs[h]`` its ``sc``; res[h] = (forecast, lo, hi)."""
+    ``pars[h]`` its ``par``, ``scs[h]`` its ``sc``; res[:, h] = (forecast, lo, hi) (one row
+    per output: its ``tolist`` is the three tuples' values)."""
     for h in range(Ms.shape[0]):
         a, b = off[h], off[h + 1]
         pred, lo, hi, _ = _horizon_step(
             t, y, Ms[h], level, W, pars[h], L2[h], EXf[a:b], PREDf[a:b], LOf[a:b], HIf[a:b],
             VALIDf[a:b], Z2[h], ZS2[h], scs[h],
         )  # fmt: skip
-        res[h, 0], res[h, 1], res[h, 2] = pred, lo, hi
+        res[0, h], res[1, h], res[2, h] = pred, lo, hi
 
 
 @njit(cache=True, nogil=True)
@@ -639,8 +640,7 @@ class _Packed:
         self.persist_ok = all(h.H == H > 0 for h, H in zip(hs, Hs, strict=True))
         self.Ms = np.empty(len(hs))
         self.scs = np.empty((len(hs), 4))
-        self.res = np.empty((len(hs), 3))
-        self.pres = np.empty((3, len(hs)))  # (persist's: its outputs by rows)
+        self.res = np.empty((3, len(hs)))  # (forecast, lo, hi) of each horizon, by rows
         if not ok:  # a state of other shapes (from a dict): per horizon (step_each)
             return
         nh, n = len(hs), sum(Hs)
@@ -716,12 +716,13 @@ def step(
                 t, float(y), Ms[i], level, pk.W, pk.pars[i], h.L, h.EX, h.PRED, h.LO, h.HI,
                 h.VALID, h.Z, h.ZS, sc[i],
             )  # fmt: skip
-            pk.res[i, 0], pk.res[i, 1], pk.res[i, 2] = p, lo, hi
-    for i, h in enumerate(hs):
-        h.wsum, h.a_lo, h.a_hi = float(sc[i, 0]), float(sc[i, 1]), float(sc[i, 2])
-        h.nz = int(sc[i, 3])
-    r = pk.res
-    return tuple(r[:, 0].tolist()), tuple(r[:, 1].tolist()), tuple(r[:, 2].tolist())
+            pk.res[0, i], pk.res[1, i], pk.res[2, i] = p, lo, hi
+    # (the rows read once as Python floats: float(sc[i, k]) each)
+    for h, (wsum, a_lo, a_hi, nz) in zip(hs, sc.tolist(), strict=True):
+        h.wsum, h.a_lo, h.a_hi = wsum, a_lo, a_hi
+        h.nz = int(nz)
+    fc, lo, hi = pk.res.tolist()
+    return tuple(fc), tuple(lo), tuple(hi)
 
 
 def persist(st: ForecastState, cfg: ForecastConfig, y: float) -> tuple[tuple[float, ...], ...]:
@@ -735,8 +736,8 @@ def persist(st: ForecastState, cfg: ForecastConfig, y: float) -> tuple[tuple[flo
     y = max(0.0, float(y))
     pk = _packed(st, cfg) if st.hs else None
     if pk is not None and pk.ok and pk.persist_ok:
-        _persist_all(t, y, cfg.fallback_rel, pk.Hn, pk.off, *pk.persist_bufs, pk.pres)
-        _, lo, hi = pk.pres.tolist()
+        _persist_all(t, y, cfg.fallback_rel, pk.Hn, pk.off, *pk.persist_bufs, pk.res)
+        _, lo, hi = pk.res.tolist()
         return (y,) * len(lo), tuple(lo), tuple(hi)
     fc, lo_out, hi_out = [], [], []
     for hs in st.hs:
