@@ -557,14 +557,15 @@ def _step_all(
 ) -> None:
     """:func:`_horizon_step` for every horizon h in one call, on the packed arrays of
     :class:`_Packed` (horizon h: row h of L2, Z2, ZS2; rows off[h]:off[h+1] of the others),
-    ``pars[h]`` its ``par``, ``scs[h]`` its ``sc``; res[h] = (forecast, lo, hi)."""
+    ``pars[h]`` its ``par``, ``scs[h]`` its ``sc``; res[:, h] = (forecast, lo, hi) (one row
+    per output: its ``tolist`` is the three tuples' values)."""
     for h in range(Ms.shape[0]):
         a, b = off[h], off[h + 1]
         pred, lo, hi, _ = _horizon_step(
             t, y, Ms[h], level, W, pars[h], L2[h], EXf[a:b], PREDf[a:b], LOf[a:b], HIf[a:b],
             VALIDf[a:b], Z2[h], ZS2[h], scs[h],
         )  # fmt: skip
-        res[h, 0], res[h, 1], res[h, 2] = pred, lo, hi
+        res[0, h], res[1, h], res[2, h] = pred, lo, hi
 
 
 @njit(cache=True, nogil=True)
@@ -581,7 +582,8 @@ def _persist_all(
     res: np.ndarray,
 ) -> None:
     """:func:`persist`'s loop over the horizons in one call, on the packed rings of
-    :class:`_Packed` (horizon h: ``Hn[h]`` steps, rows off[h]:off[h+1]); res[h] = (y, lo, hi).
+    :class:`_Packed` (horizon h: ``Hn[h]`` steps, rows off[h]:off[h+1]); res[:, h] = (y, lo,
+    hi) (one row per output: its ``tolist`` is the three tuples' values).
     Python's ``max``/``min`` written out as they choose (the first argument unless the second
     is strictly beyond it), so every value is persist's, bit for bit."""
     for h in range(Hn.shape[0]):
@@ -601,7 +603,7 @@ def _persist_all(
         PREDf[j], LOf[j] = y, lo
         VALIDf[j, 0] = False
         VALIDf[j, 1] = False
-        res[h, 0], res[h, 1], res[h, 2] = y, lo, hi
+        res[0, h], res[1, h], res[2, h] = y, lo, hi
 
 
 def _no_pack() -> None:
@@ -638,7 +640,7 @@ class _Packed:
         self.persist_ok = all(h.H == H > 0 for h, H in zip(hs, Hs, strict=True))
         self.Ms = np.empty(len(hs))
         self.scs = np.empty((len(hs), 4))
-        self.res = np.empty((len(hs), 3))
+        self.res = np.empty((3, len(hs)))  # (forecast, lo, hi) of each horizon, by rows
         if not ok:  # a state of other shapes (from a dict): per horizon (step_each)
             return
         nh, n = len(hs), sum(Hs)
@@ -655,6 +657,7 @@ class _Packed:
             h.L, h.EX, h.PRED, h.LO, h.HI = L2[i], EXf[a:b], PREDf[a:b], LOf[a:b], HIf[a:b]
             h.VALID, h.Z, h.ZS = VALIDf[a:b], Z2[i], ZS2[i]
         self.views = tuple((h.L, h.EX, h.Z) for h in hs)
+        self.persist_bufs = self.bufs[2:6]  # PREDf, LOf, HIf, VALIDf (_persist_all's)
 
     def valid(self, st: ForecastState, cfg: ForecastConfig) -> bool:
         hs = st.hs
@@ -713,12 +716,13 @@ def step(
                 t, float(y), Ms[i], level, pk.W, pk.pars[i], h.L, h.EX, h.PRED, h.LO, h.HI,
                 h.VALID, h.Z, h.ZS, sc[i],
             )  # fmt: skip
-            pk.res[i, 0], pk.res[i, 1], pk.res[i, 2] = p, lo, hi
-    for i, h in enumerate(hs):
-        h.wsum, h.a_lo, h.a_hi = float(sc[i, 0]), float(sc[i, 1]), float(sc[i, 2])
-        h.nz = int(sc[i, 3])
-    r = pk.res
-    return tuple(r[:, 0].tolist()), tuple(r[:, 1].tolist()), tuple(r[:, 2].tolist())
+            pk.res[0, i], pk.res[1, i], pk.res[2, i] = p, lo, hi
+    # (the rows read once as Python floats: float(sc[i, k]) each)
+    for h, (wsum, a_lo, a_hi, nz) in zip(hs, sc.tolist(), strict=True):
+        h.wsum, h.a_lo, h.a_hi = wsum, a_lo, a_hi
+        h.nz = int(nz)
+    fc, lo, hi = pk.res.tolist()
+    return tuple(fc), tuple(lo), tuple(hi)
 
 
 def persist(st: ForecastState, cfg: ForecastConfig, y: float) -> tuple[tuple[float, ...], ...]:
@@ -732,10 +736,9 @@ def persist(st: ForecastState, cfg: ForecastConfig, y: float) -> tuple[tuple[flo
     y = max(0.0, float(y))
     pk = _packed(st, cfg) if st.hs else None
     if pk is not None and pk.ok and pk.persist_ok:
-        PREDf, LOf, HIf, VALIDf = pk.bufs[2:6]
-        _persist_all(t, y, cfg.fallback_rel, pk.Hn, pk.off, PREDf, LOf, HIf, VALIDf, pk.res)
-        r = pk.res
-        return (y,) * len(st.hs), tuple(r[:, 1].tolist()), tuple(r[:, 2].tolist())
+        _persist_all(t, y, cfg.fallback_rel, pk.Hn, pk.off, *pk.persist_bufs, pk.res)
+        _, lo, hi = pk.res.tolist()
+        return (y,) * len(lo), tuple(lo), tuple(hi)
     fc, lo_out, hi_out = [], [], []
     for hs in st.hs:
         j, i = t % hs.H, (t - 1) % hs.H  # i: the last one issued (full or persistence)

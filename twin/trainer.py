@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 from hqm_twin.twin import _kernel, forecast
-from hqm_twin.twin.hqm import NOMINAL, RULES, Theta, rule_code
+from hqm_twin.twin.hqm import NOMINAL, RULES, Theta, rule_code, theta_of
 from hqm_twin.twin.messages import DT_MIN_S
 
 # Overload shedding (the live twin picks a level per batch, bus/twin_service.py; the level
@@ -509,7 +509,11 @@ class Trainer:
         cfg = self.cfg
         if b % self.l:
             raise ValueError(f"b={b} is not whole platoons of l={self.l}")
-        self._free_band(nominal_T_s)
+        if nominal_T_s == self._band_of:  # _free_band's common case, written out: the band
+            lo, hi = self._band  # of the last L/v_free (only ever set with T_free_band > 0)
+            self.T = int(min(max(self.T, lo), hi))
+        else:
+            self._free_band(nominal_T_s)
         self.t += 1
         t = self.t
         if cfg.mode == "exact" and t >= self.ring.size:
@@ -531,18 +535,20 @@ class Trainer:
         T = int(Tf)
         self.T, self.rho, self.F, self.gamma = T, rho, F, gamma
         cost, _, _, _, mh, nh = self._best.tolist()
-        fc = self._forecasts(a, b // self.l, m + n, up) if shed < 4 else self._persist(m + n)
+        fc, lo, hi = (
+            self._forecasts(a, b // self.l, m + n, up) if shed < 4 else self._persist(m + n)
+        )
         return StepResult(
-            Theta(T * self.dt_s, rho, F, gamma),
+            theta_of(T * self.dt_s, rho, F, gamma),
             T,
             cost,
             mh,
             nh,
             moves,
             evals,
-            fc["forecast_total"],
-            fc["forecast_lo"],
-            fc["forecast_hi"],
+            fc,
+            lo,
+            hi,
             # computed by the search's call (_kernel.cost_and_verified)
             tuple(self._ver.tolist())
             if t >= self.H_max
@@ -589,18 +595,17 @@ class Trainer:
 
     def _forecasts(
         self, a: float, platoons: int, y: float, up: forecast.Upstream | None = None
-    ) -> dict[str, tuple[float, ...]]:
+    ) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
         """The published forecast of m+n at t+H per horizon, issued at t (forecast_total) and,
         for ``hqm_ewa``/``hqm_ewa_up``, its 90 % interval (forecast_lo, forecast_hi): see
-        twin/forecast.py."""
+        twin/forecast.py. Returns (forecast_total, forecast_lo, forecast_hi)."""
         if not self.H:
-            return {"forecast_total": (), "forecast_lo": (), "forecast_hi": ()}
+            return (), (), ()
         if self.cfg.forecast_method == "hold_mean":
             arrived, n = self._last("A", self.n_fc)
             got, _ = self._last("BP", self.n_fc)
             path = self._run_forward(arrived / n, got / n)
-            fc = tuple(float(path[h - 1]) for h in self.H)
-            return {"forecast_total": fc, "forecast_lo": (), "forecast_hi": ()}
+            return tuple(float(path[h - 1]) for h in self.H), (), ()
         fs, fcfg = self.fc_state, self.fc_cfg
         forecast.observe_inflow(fs, fcfg, a, platoons)
         rates = forecast.inflow_rates(fs)
@@ -621,21 +626,16 @@ class Trainer:
             means = tuple(self._fc_means.tolist())
         else:
             means = forecast.path_means(fcfg, self._run_forward(*rates, known=known))
-        fc, lo, hi = forecast.step(fs, fcfg, y, means)
-        return {"forecast_total": fc, "forecast_lo": lo, "forecast_hi": hi}
+        return forecast.step(fs, fcfg, y, means)
 
-    def _persist(self, y: float) -> dict[str, tuple[float, ...]]:
-        """Shed level 4's forecast: persistence (forecast.persist), nothing learnt."""
+    def _persist(self, y: float) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
+        """Shed level 4's forecast: persistence (forecast.persist), nothing learnt. Returns
+        (forecast_total, forecast_lo, forecast_hi), as :meth:`_forecasts`."""
         if not self.H:
-            return {"forecast_total": (), "forecast_lo": (), "forecast_hi": ()}
+            return (), (), ()
         if self.cfg.forecast_method == "hold_mean":
-            return {
-                "forecast_total": (float(y),) * len(self.H),
-                "forecast_lo": (),
-                "forecast_hi": (),
-            }
-        fc, lo, hi = forecast.persist(self.fc_state, self.fc_cfg, y)
-        return {"forecast_total": fc, "forecast_lo": lo, "forecast_hi": hi}
+            return (float(y),) * len(self.H), (), ()
+        return forecast.persist(self.fc_state, self.fc_cfg, y)
 
     def _run_forward(
         self, a_bar: float, b_bar: float, known: tuple[np.ndarray, np.ndarray] | None = None
@@ -671,27 +671,39 @@ class Trainer:
         """The learned HQM's predicted delay over the trainer's window under each candidate
         platoon headway (``_kernel.headway_delays``: the window's platoon arrivals re-timed by
         Δ, then a drain of at most ``drain_s``), with θ*(t) from the state before the window."""
+        return HeadwayPrediction(*self.headway_values(deltas_s, drain_s))
+
+    def headway_values(
+        self, deltas_s: np.ndarray, drain_s: float
+    ) -> tuple[tuple[float, ...], tuple[float, ...], tuple[bool, ...], float, float, float]:
+        """:meth:`headway_delays`'s fields in their order, as a tuple (the twin's decision
+        hands them to policy.model_choice as they are)."""
         t = self.t
         s0 = max(0, t - self.W + 1)
-        th = (self.T, self.rho, self.F * self.dt_s / 3600.0, self.l / self.gamma)
+        dt_s = self.dt_s
+        th = (self.T, self.rho, self.F * dt_s / 3600.0, self.l / self.gamma)
         if deltas_s is not self._hw_key:  # the steps, the out buffer: once per tuple of Δs
             self._hw = (
-                np.asarray(deltas_s, dtype=np.float64) / self.dt_s,
+                np.asarray(deltas_s, dtype=np.float64) / dt_s,
                 np.empty((len(deltas_s), 2)),
                 tuple(float(x) for x in deltas_s),
             )
             self._hw_key = deltas_s if isinstance(deltas_s, tuple) else None
         steps, out, deltas = self._hw
-        drain = max(1, round(drain_s / self.dt_s)) + self.T
+        drain = max(1, round(drain_s / dt_s)) + self.T
         _kernel.headway_delays(
             th, self._model_traj, self._hist(), s0, t, self._state_before(s0), steps, drain, out
         )
-        c = self.ring.cols
-        A, BP = c["A"], c["BP"]
-        prev = self._i(s0 - 1) if s0 > 0 else -1
-        vehicles = float(A[self._i(t)] - (A[prev] if prev >= 0 else 0.0)) + self.l * float(
-            BP[self._i(t)] - (BP[prev] if prev >= 0 else 0.0)
-        )
+        # (the ring's values read as Python floats: the same subtractions as on float64s)
+        rows, R = self.ring.rows, self.ring.size
+        it = t % R
+        if s0 > 0:
+            prev = (s0 - 1) % R
+            arrived = rows.item(0, it) - rows.item(0, prev)
+            platoons = rows.item(1, it) - rows.item(1, prev)
+        else:
+            arrived, platoons = rows.item(0, it) - 0.0, rows.item(1, it) - 0.0
+        vehicles = float(arrived) + self.l * float(platoons)
         # the model's own error on the window: RMS of (m̂ + n̂ − m − n) from the cost
         # (J1: a mean already; J2: the discounted sum over the window's weights)
         cost = float(self._best[0]) if t >= 0 else 0.0
@@ -702,13 +714,14 @@ class Trainer:
         else:
             weight = 1.0
         rms = math.sqrt(max(0.0, cost) / weight) if weight > 0 else 0.0
-        return HeadwayPrediction(
-            deltas_s=deltas,
-            delay_veh_s=tuple([x * self.dt_s for x in out[:, 0].tolist()]),
-            emptied=tuple([x > 0.5 for x in out[:, 1].tolist()]),
-            vehicles=vehicles,
-            window_s=n * self.dt_s,
-            rms_error_veh=rms,
+        delay, emptied = out.T.tolist()
+        return (
+            deltas,
+            tuple([x * dt_s for x in delay]),
+            tuple([x > 0.5 for x in emptied]),
+            vehicles,
+            n * dt_s,
+            rms,
         )
 
     def exact_cost(self, theta: Theta) -> float:
