@@ -1394,6 +1394,160 @@ def _build(cls: type[Message], kwargs: dict[str, Any], v: int) -> Message:
     return o
 
 
+# ------------------------------------------------------------- the obs as publishers write it
+# A fast path of :func:`decode` for the exact text an :class:`Obs` encodes to (Obs.encode, as
+# every publisher writes it): the fields in their order, no space, no escape, plain ASCII
+# strings, the float fields as float text, the counts' lists of small ints; with or without the
+# roadside unit. One regular expression over the bytes takes the values apart, and the same
+# checks as the general path's (the fields' bounds, whole platoons, one bin per bin) take
+# them; anything else (another shape, any value it declines) goes the general way, which
+# answers with exactly the message or the MessageError it always did. Its answer is the
+# general path's, the same values of the same types (tests/test_decode_fast.py).
+_FAST_INT = rb"(0|[1-9][0-9]{0,15})"  # a JSON integer >= 0 (json: int)
+# a float's text as float.__repr__ writes a finite one >= 0 (json: float, its fraction or
+# exponent makes it one); an integer's text for a "num" field (json: int) goes the general way
+_FAST_FLOAT = rb"((?:0|[1-9][0-9]{0,16})(?:\.[0-9]{1,17}(?:e[-+][0-9]{1,3})?|e[-+][0-9]{1,3}))"
+_FAST_TABLE = 1024  # the entries of a counts' list read by table: 0 .. 1023 (else the general)
+
+
+def _fast_source(kind: str, names: tuple[str, ...]) -> tuple[bytes, list[str], dict[str, Any]]:
+    """The regular expression of a ``kind`` payload holding exactly ``names`` (after v and
+    type, in spec order), the lines that take its groups (``g0`` = v, then one per field) to
+    checked values ``x<i>`` (``return None`` for any value the general path may answer
+    otherwise), and their namespace."""
+    specs = {f.name: f for f in _ALL_SPECS[kind]}
+    rx = [rb'\{"v":([0-9]),"type":' + _ESC(kind).encode()]
+    ns: dict[str, Any] = {"NI": -math.inf, "PI": math.inf}
+    lines: list[str] = []
+    for i, name in enumerate(names):
+        f, g, x = specs[name], f"g{i + 1}", f"x{i}"
+        rx.append(("," + _ESC(name) + ":").encode())
+        lo = -math.inf if f.minimum is None else f.minimum
+        xlo = -math.inf if f.exclusive_minimum is None else f.exclusive_minimum
+        ns[f"lo{i}"], ns[f"xlo{i}"] = lo, xlo
+        if f.kind == "int":
+            ns[f"hi{i}"] = MAX_SAFE_INT if f.maximum is None else f.maximum
+            rx.append(_FAST_INT)
+            lines += [
+                f"    {x} = int({g})",
+                f"    if not (lo{i} <= {x} <= hi{i} and {x} > xlo{i}):",
+            ]
+        elif f.kind == "num":
+            ns[f"hi{i}"] = math.inf if f.maximum is None else f.maximum
+            rx.append(_FAST_FLOAT)
+            lines += [
+                f"    {x} = float({g})",
+                f"    if not (lo{i} <= {x} <= hi{i} and {x} > xlo{i} and NI < {x} < PI):",
+            ]
+        elif f.kind in ("str", "section"):
+            if f.kind == "section":  # SECTION_RE's characters: a string json takes as it is
+                pat = SECTION_RE.pattern
+                assert pat[0] == "^" and pat[-1] == "$" and "\\\\" not in pat, pat
+                body = pat[1:-1].encode()
+                assert f.max_len >= 64, f.max_len
+            else:  # printable ASCII but '"' and '\\' (no escape), at most max_len of them
+                body = rb"[ !#-\[\]-~]{0,%d}" % f.max_len
+            rx.append(b'"(' + body + b')"')
+            ns[f"enum{i}"] = f.enum
+            lines.append(f"    {x} = {g}.decode('ascii')")
+            lines.append(f"    if enum{i} is not None and {x} not in enum{i}:")
+        elif f.kind == "ints" and f.max_items is not None:
+            assert f.minimum is not None and f.maximum is not None
+            width = f.max_items * (len(str(int(f.maximum))) + 1)
+            rx.append(rb"\[([0-9,]{0,%d})\]" % width)
+            top = min(int(f.maximum), _FAST_TABLE - 1)
+            table = {str(k).encode(): k for k in range(max(0, math.ceil(f.minimum)), top + 1)}
+            ns[f"tab{i}"] = table.__getitem__
+            ns[f"n{i}"] = f.max_items
+            # every entry the canonical text of an int in bounds (a key of the table), else
+            # KeyError (the caller's try): the general path
+            lines.append(f"    {x} = tuple(map(tab{i}, {g}.split(b','))) if {g} else ()")
+            lines.append(f"    if len({x}) > n{i}:")
+        else:  # pragma: no cover - a kind the obs has not
+            raise AssertionError(f.kind)
+        lines.append("        return None")
+    return b"".join(rx), lines, ns
+
+
+@functools.cache
+def _obs_fast() -> Any:
+    """The compiled fast path of :func:`decode` for an obs (see above): the Obs of a payload
+    as Obs.encode writes it, or None (then the general path decides)."""
+    kind, cls = "obs", Obs
+    names = tuple(f.name for f in _ALL_SPECS[kind][2:])
+    base = tuple(n for n in names if n not in OBS_UP_ETA)
+    assert names == base + OBS_UP_ETA, names
+    rx, lines, ns = _fast_source(kind, names)
+    # the roadside unit's three fields come all or none: its group is optional
+    cut = rx.index(("," + _ESC(OBS_UP_ETA[0]) + ":").encode())
+    rx = rx[:cut] + b"(?:" + rx[cut:] + b")?" + rb"\}"
+    k_unit = next(i for i, line in enumerate(lines) if line.startswith(f"    x{len(base)} ="))
+    values, factories = _defaults(cls)
+    assert not factories and "v" in values
+
+    def versions(have: tuple[str, ...]) -> frozenset[int]:
+        return frozenset(
+            v for v in READ_VERSIONS if v >= _since(kind) and _plan(kind, v)[0].issuperset(have)
+        )
+
+    def build(have: tuple[str, ...]) -> str:
+        # the instance's __dict__ in the order _build fills it: the defaults (fields order),
+        # then the fields given, in spec order; v last (already in place)
+        order = list(values) + [n for n in have if n not in values]
+        pos = {n: i for i, n in enumerate(names)}
+        items = []
+        for n in order:
+            if n == "v":
+                items.append("'v': v")
+            elif n in have:
+                items.append(f"{n!r}: x{pos[n]}")
+            else:
+                ns[f"d_{n}"] = values[n]
+                items.append(f"{n!r}: d_{n}")
+        return "SET(o, '__dict__', {" + ", ".join(items) + "})"
+
+    i_b, i_l = names.index("b"), names.index("l")
+    i_ua, i_ub = names.index("up_eta_a"), names.index("up_eta_b")
+    ns.update(
+        RX=re.compile(rx).fullmatch,
+        V_BASE=versions(base),
+        V_UNIT=versions(names),
+        NEW=object.__new__,
+        SET=object.__setattr__,
+        CLS=cls,
+    )
+    groups = ", ".join(f"g{i}" for i in range(len(names) + 1))
+    src = [
+        "def _fast(p):",
+        "    m = RX(p)",
+        "    if m is None:",
+        "        return None",
+        f"    ({groups}) = m.groups()",
+        "    v = int(g0)",
+        *lines[:k_unit],
+        f"    if x{i_b} % x{i_l}:",
+        "        return None",
+        "    o = NEW(CLS)",
+        f"    if g{len(base) + 1} is None:",
+        "        if v not in V_BASE:",
+        "            return None",
+        "        " + build(base),
+        "        return o",
+        "    if v not in V_UNIT:",
+        "        return None",
+        "    try:",
+        *["    " + line for line in lines[k_unit:]],
+        "    except KeyError:",
+        "        return None",
+        f"    if len(x{i_ua}) != len(x{i_ub}):",
+        "        return None",
+        "    " + build(names),
+        "    return o",
+    ]
+    exec("\n".join(src) + "\n", ns)  # built from our own field specs only
+    return ns["_fast"]
+
+
 # NaN/Infinity literals become floats here so that the field checks reject them naming the
 # field (a payload must never carry them; Python's json accepts them). One decoder for all.
 _DECODER = json.JSONDecoder(parse_constant=float)
@@ -1401,6 +1555,15 @@ _DECODER = json.JSONDecoder(parse_constant=float)
 
 def decode(payload: bytes | bytearray | memoryview | str, expected: str | None = None) -> Message:
     """Decode and validate one payload. Raises :class:`MessageError` naming field and reason."""
+    if type(payload) is bytes and (expected is None or expected == "obs"):
+        m = _obs_fast()(payload)  # an obs as the publishers write it, else None
+        if m is not None:
+            return m  # type: ignore[no-any-return]
+    return _decode(payload, expected)
+
+
+def _decode(payload: bytes | bytearray | memoryview | str, expected: str | None = None) -> Message:
+    """:func:`decode` the general way: any payload, and the error of any bad one."""
     try:
         if isinstance(payload, str):
             text = payload
