@@ -17,7 +17,16 @@ import json
 import pytest
 from hqm_twin.publishers.synthetic import make_corridor
 from hqm_twin.twin import messages as M
-from hqm_twin.twin.messages import MAX_UP_BINS, READ_VERSIONS, MessageError, Obs, decode
+from hqm_twin.twin.core import TwinConfig, TwinCore
+from hqm_twin.twin.messages import (
+    MAX_UP_BINS,
+    READ_VERSIONS,
+    MessageError,
+    Obs,
+    decode,
+    decode_obs,
+    parse_key,
+)
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -36,6 +45,8 @@ def _same(payload, expected="obs") -> tuple:
     fast = _outcome(decode, payload, expected)
     general = _outcome(M._decode, payload, expected)
     assert fast == general, (payload, fast, general)
+    if expected == "obs":  # the twin's call
+        assert _outcome(lambda p, _: decode_obs(p), payload, expected) == general, payload
     return fast
 
 
@@ -286,3 +297,41 @@ def test_every_version_agrees(v: int) -> None:
     _same(_encode(d))
     d.update(up_eta_bin_s=5.0, up_eta_a=[1, 2], up_eta_b=[0, 0])
     _same(_encode(d))
+
+
+class _Key(str):
+    """A key that is a str but not exactly one (not remembered, parsed each time)."""
+
+
+def test_the_twins_remembered_obs_keys_change_nothing() -> None:
+    """TwinCore remembers parse_key's answer per obs key: the same outputs, rejections and
+    counters as a twin that parses every key afresh, and at most 2 x max_sections keys."""
+    corridor = make_corridor(3, 3000, seed=4)
+    stream: list[tuple[str, bytes]] = []
+    for t in range(40):
+        for s in corridor:
+            p = s.obs(t, "r1").encode()
+            stream.append((f"hqm/{s.name}/obs", p))
+            if t % 7 == 0:
+                stream += [
+                    (f"hqm/{s.name}/pred", p),  # another kind: bad_key
+                    (f"other/{s.name}/obs", p),  # another prefix: bad_key
+                    (f"hqm/{s.name}x/obs", p),  # key_mismatch
+                    (f"hqm/junk{t}/obs", p),  # key_mismatch, a new key each time
+                    (_Key(f"hqm/{s.name}/obs"), p),  # duplicate
+                    (f"hqm/{s.name}/obs", p[:-1]),  # not JSON
+                ]
+    cfg = TwinConfig(max_sections=4, snapshot_s=0)
+    remembered, afresh = TwinCore(cfg), TwinCore(cfg)
+    for key, p in stream:
+        a = remembered.handle(key, p)
+        afresh._obs_keys.clear()
+        b = afresh.handle(key, p)
+        assert a == b, key
+        assert len(remembered._obs_keys) <= 2 * cfg.max_sections
+        for k, section in remembered._obs_keys.items():
+            assert (section, "obs") == parse_key(k, cfg.prefix)
+    assert remembered.rejected == afresh.rejected
+    assert {"bad_key", "key_mismatch", "duplicate", "not_json"} <= set(remembered.rejected)
+    assert remembered.accepted == afresh.accepted == 120
+    assert remembered.events == afresh.events

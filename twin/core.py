@@ -90,6 +90,7 @@ from hqm_twin.twin.messages import (
     State,
     Status,
     decode,
+    decode_obs,
     encode_head,
     encode_values_head,
     key_of,
@@ -330,6 +331,7 @@ class TwinCore:
         self._horizons = tuple(self.cfg.trainer.horizons_s)  # pred.forecast_h_s
         self._keys: dict[str, tuple[str, str, str]] = {}  # section -> its output keys
         self._phase: dict[str, float] = {}  # section -> its snapshot phase [s] (_period)
+        self._obs_keys: dict[str, str] = {}  # an obs key (a str) -> its section (parse_key)
 
     # ------------------------------------------------------------------ bookkeeping
     def _log_once(self, reason: str, key: str, seq: Any, detail: str) -> None:
@@ -425,20 +427,29 @@ class TwinCore:
         return out
 
     def _handle(self, key: str, payload: bytes, shed: int = 0) -> list[tuple[str, bytes]]:
-        parsed = parse_key(key, self.cfg.prefix)
-        if parsed is None or parsed[1] != "obs":
-            return self._reject("bad_key", key, None, "expected <prefix>/<section>/obs")
+        # parse_key's answer for an obs key seen before (a str: its answer depends on the key
+        # and the config's prefix only), else parse_key's
+        section = self._obs_keys.get(key) if type(key) is str else None
+        if section is None:
+            parsed = parse_key(key, self.cfg.prefix)
+            if parsed is None or parsed[1] != "obs":
+                return self._reject("bad_key", key, None, "expected <prefix>/<section>/obs")
+            section = parsed[0]
+            if type(key) is str:
+                if len(self._obs_keys) >= 2 * self.cfg.max_sections:  # bounded: junk keys too
+                    self._obs_keys.clear()
+                self._obs_keys[key] = section
         try:
-            obs = decode(payload, expected="obs")
+            obs = decode_obs(payload)
         except MessageError as e:
             return self._reject(e.code, key, None, str(e))
         assert isinstance(obs, Obs)
-        if obs.section != parsed[0]:
+        if obs.section != section:
             return self._reject("key_mismatch", key, obs.seq, f"payload section {obs.section!r}")
         self.clock += 1  # the stream clock: every well-formed obs, served or not
         if self.cfg.idle_rounds and self.clock >= self._next_sweep:
             self._sweep_idle()
-        st = self.sections.get(obs.section)
+        st = self.sections.get(section)
         if st is None:
             if len(self.sections) >= self.cfg.max_sections:
                 return self._reject(
@@ -486,24 +497,24 @@ class TwinCore:
             except ValueError as e:
                 return self._reject("range", key, obs.seq, str(e))
             self._event("restart")
+        seq, t, last_seq, last_t = obs.seq, obs.t, st.last_seq, st.last_t
         if obs.l != st.l or obs.dt_s != st.dt_s:
-            return self._reject("inconsistent", key, obs.seq, "l or dt_s changed within a run")
-        if obs.seq == st.last_seq:
-            return self._reject("duplicate", key, obs.seq, "seq already seen")
-        if obs.seq < st.last_seq or obs.t <= st.last_t:
-            return self._reject(
-                "out_of_order", key, obs.seq, f"after seq {st.last_seq}, t {st.last_t}"
-            )
-        if obs.seq > st.last_seq + 1:
-            self._event("seq_gap", obs.seq - st.last_seq - 1)
-        gap = obs.t - st.last_t - 1
+            return self._reject("inconsistent", key, seq, "l or dt_s changed within a run")
+        if seq == last_seq:
+            return self._reject("duplicate", key, seq, "seq already seen")
+        if seq < last_seq or t <= last_t:
+            return self._reject("out_of_order", key, seq, f"after seq {last_seq}, t {last_t}")
+        if seq > last_seq + 1:
+            self._event("seq_gap", seq - last_seq - 1)
+        gap = t - last_t - 1
         if gap > 0:  # filled at level 3 under shedding 1-3 (the obs' own may be 1 or 2), 4 at 4
             self._fill_gap(st, gap, _free_T(obs), 4 if shed == 4 else 3 if shed else 0)
-        st.last_seq, st.last_t, st.last_total = obs.seq, obs.t, obs.m + obs.n
+        st.last_seq, st.last_t, st.last_total = seq, t, obs.m + obs.n
         st.accepted += 1
         self.accepted += 1
         st.last_clock = self.clock
-        self.last_t = max(self.last_t, obs.t)
+        if t > self.last_t:  # max(self.last_t, t)
+            self.last_t = t
         return self._train(st, obs, shed)
 
     def _sweep_idle(self) -> None:

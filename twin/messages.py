@@ -1562,6 +1562,16 @@ def decode(payload: bytes | bytearray | memoryview | str, expected: str | None =
     return _decode(payload, expected)
 
 
+def decode_obs(payload: bytes | bytearray | memoryview | str) -> Message:
+    """``decode(payload, expected="obs")``: the same Obs, or the same MessageError (the
+    twin's hot path: one per obs)."""
+    if type(payload) is bytes:
+        m = _obs_fast()(payload)  # an obs as the publishers write it, else None
+        if m is not None:
+            return m  # type: ignore[no-any-return]
+    return _decode(payload, "obs")
+
+
 def _decode(payload: bytes | bytearray | memoryview | str, expected: str | None = None) -> Message:
     """:func:`decode` the general way: any payload, and the error of any bad one."""
     try:
