@@ -149,6 +149,14 @@ def test_edge_payloads_agree() -> None:
         for expected in ("obs", None, "pred"):
             _same(c, expected)
     assert isinstance(M._obs_fast()(enc(base)), Obs)  # 1023: the table's last entry
+    at_bounds = {"dt_s": (0.1, 60.0), "a": (0, 10_000), "l": (1, 100), "seq": (0, 2**53)}
+    at_bounds |= {"v_free_kmh": (300.0,), "L_m": (1e5,), "headway_s": (0.0, 600.0)}
+    at_bounds |= {"up_eta_bin_s": (60.0,)}
+    for k, xs in at_bounds.items():  # a value at its field's bound: still the fast path's
+        for x in xs:
+            d = dict(base, **{k: x}, b=0)
+            assert isinstance(M._obs_fast()(enc(d)), Obs), (k, x)
+            assert _same(enc(d))[4] == M._decode(enc(d))
     for big in ([1024, 0, 0, 0], [0, 0, 10_000, 0]):  # beyond the table: the general path's
         assert M._obs_fast()(enc(dict(base, up_eta_b=big))) is None
         assert _same(enc(dict(base, up_eta_b=big)))[0] == "ok"

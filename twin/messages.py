@@ -1422,22 +1422,26 @@ def _fast_source(kind: str, names: tuple[str, ...]) -> tuple[bytes, list[str], d
     for i, name in enumerate(names):
         f, g, x = specs[name], f"g{i + 1}", f"x{i}"
         rx.append(("," + _ESC(name) + ":").encode())
-        lo = -math.inf if f.minimum is None else f.minimum
-        xlo = -math.inf if f.exclusive_minimum is None else f.exclusive_minimum
-        ns[f"lo{i}"], ns[f"xlo{i}"] = lo, xlo
-        if f.kind == "int":
-            ns[f"hi{i}"] = MAX_SAFE_INT if f.maximum is None else f.maximum
-            rx.append(_FAST_INT)
+        if f.kind in ("int", "num"):
+            num = f.kind == "num"
+            rx.append(_FAST_FLOAT if num else _FAST_INT)
+            # the general path's bounds (_taker): those the spec has; an int at most 2**53
+            # when it has no maximum, a number finite (no NaN: float() of these digits)
+            hi = f.maximum if f.maximum is not None else math.inf if num else MAX_SAFE_INT
+            test = []
+            if f.minimum is not None:
+                ns[f"lo{i}"] = f.minimum
+                test.append(f"lo{i} <= {x}")
+            if f.exclusive_minimum is not None:
+                ns[f"xlo{i}"] = f.exclusive_minimum
+                test.append(f"{x} > xlo{i}")
+            if num and f.minimum is None and f.exclusive_minimum is None:
+                test.append(f"NI < {x}")
+            ns[f"hi{i}"] = hi
+            test.append(f"{x} {'<' if hi == math.inf else '<='} hi{i}")
             lines += [
-                f"    {x} = int({g})",
-                f"    if not (lo{i} <= {x} <= hi{i} and {x} > xlo{i}):",
-            ]
-        elif f.kind == "num":
-            ns[f"hi{i}"] = math.inf if f.maximum is None else f.maximum
-            rx.append(_FAST_FLOAT)
-            lines += [
-                f"    {x} = float({g})",
-                f"    if not (lo{i} <= {x} <= hi{i} and {x} > xlo{i} and NI < {x} < PI):",
+                f"    {x} = {'float' if num else 'int'}({g})",
+                f"    if not ({' and '.join(test)}):",
             ]
         elif f.kind in ("str", "section"):
             if f.kind == "section":  # SECTION_RE's characters: a string json takes as it is
@@ -1448,9 +1452,11 @@ def _fast_source(kind: str, names: tuple[str, ...]) -> tuple[bytes, list[str], d
             else:  # printable ASCII but '"' and '\\' (no escape), at most max_len of them
                 body = rb"[ !#-\[\]-~]{0,%d}" % f.max_len
             rx.append(b'"(' + body + b')"')
-            ns[f"enum{i}"] = f.enum
             lines.append(f"    {x} = {g}.decode('ascii')")
-            lines.append(f"    if enum{i} is not None and {x} not in enum{i}:")
+            if f.enum is None:
+                continue
+            ns[f"enum{i}"] = f.enum
+            lines.append(f"    if {x} not in enum{i}:")
         elif f.kind == "ints" and f.max_items is not None:
             assert f.minimum is not None and f.maximum is not None
             width = f.max_items * (len(str(int(f.maximum))) + 1)
