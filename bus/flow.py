@@ -68,6 +68,7 @@ class AckPublisher:
         interval_s: float = 0.02,
         heartbeat_s: float = 0.2,
         backlog: Callable[[], int] | None = None,
+        poked: bool = False,
     ) -> None:
         self.id = consumer_id(role)
         self.role = role
@@ -80,6 +81,14 @@ class AckPublisher:
         self._interval = interval_s
         self._heartbeat = heartbeat_s
         self._stop = threading.Event()
+        # poked: the consumer calls poke() whenever processed, dropped or its backlog moves,
+        # so that an idle thread sleeps until then (or its next heartbeat) instead of waking
+        # every interval_s to find nothing moved: a timed wake-up costs ~50 µs of CPU here
+        # (a VM), 50 a second ~2.5 ms/s. The acks say the same; after an idle spell the first
+        # one leaves at the poke instead of up to interval_s later.
+        self._poked = poked
+        self._idle = False
+        self._wake = threading.Event()
         self._put()  # at once: a producer waiting for consumers need not wait a heartbeat
         self._thread = threading.Thread(target=self._loop, name=f"hqm-ack-{role}", daemon=True)
         self._thread.start()
@@ -97,18 +106,40 @@ class AckPublisher:
             d["closing"] = True
         self._pub.put(json.dumps(d, separators=(",", ":")).encode())
 
+    def poke(self) -> None:
+        """(``poked``) processed, dropped or the backlog moved: an idle thread wakes now."""
+        if self._idle:
+            self._idle = False
+            self._wake.set()
+
+    def _now(self) -> tuple[int, int, int]:
+        return (self.processed, self.dropped, self._backlog() if self._backlog else 0)
+
     def _loop(self) -> None:
         last = time.monotonic()
         while not self._stop.wait(self._interval):
-            now = time.monotonic()
-            cur = (self.processed, self.dropped, self._backlog() if self._backlog else 0)
-            if cur != self._sent or now - last >= self._heartbeat:
-                self._sent = cur
-                last = now
-                self._put()
+            while True:
+                now = time.monotonic()
+                cur = self._now()
+                if cur != self._sent or now - last >= self._heartbeat:
+                    self._sent = cur
+                    last = now
+                    self._put()
+                    break
+                if not self._poked:
+                    break
+                # idle: nothing moved for interval_s; sleep until a poke or the heartbeat
+                self._wake.clear()
+                self._idle = True
+                if self._now() == self._sent:  # (a poke before _idle was set: seen here)
+                    self._wake.wait(last + self._heartbeat - now)
+                self._idle = False
+                if self._stop.is_set():
+                    return
 
     def close(self) -> None:
         self._stop.set()
+        self._wake.set()
         self._thread.join(timeout=5)
         self._put(closing=True)
         self._pub.undeclare()

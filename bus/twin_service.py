@@ -166,6 +166,18 @@ def _block() -> Any:
     return zenoh.CongestionControl.BLOCK
 
 
+def _key_expr_type() -> Any:
+    import zenoh
+
+    return zenoh.KeyExpr
+
+
+# output keys kept as zenoh KeyExpr objects (a put through one skips parsing and checking the
+# key's string each time: ~0.3 µs of ~3 in a run of puts, putbench); at most this many per
+# section served (pred, params, policy, control, state: 5), then the cache starts afresh
+KEYEXPRS_PER_SECTION = 8
+
+
 class _Locked:
     """The core as drive() sees it: handle() under the service's lock (status reads it)."""
 
@@ -228,6 +240,10 @@ class TwinService:
         self._latest_state: dict[str, bytes] = {}
         self._state_queryable: Any = None
         self._block = _block()
+        # output key -> its zenoh KeyExpr (client-side objects: nothing declared in zenoh, so
+        # nothing per section lives there), bounded (KEYEXPRS_PER_SECTION)
+        self._key_exprs: dict[str, Any] = {}
+        self._key_expr_type = _key_expr_type()
         self._ack: AckPublisher | None = None
         self.dropped = 0  # samples refused because the inbox was full (overflow)
         self._drops = DropLog()  # which obs, as ranges, until a status reports them (drops)
@@ -270,9 +286,10 @@ class TwinService:
             self._latest_state[key] = payload
         # A plain session put: no declared publisher per section, so nothing per section
         # lives in zenoh (sections come and go; zenoh 1.10 mis-routes samples once a session
-        # has declared and undeclared ~65k publishers). It costs ~0.5 µs more than a
-        # declared publisher's put.
-        self.session.put(key, payload, congestion_control=self._block)
+        # has declared and undeclared ~65k publishers). It costs ~1 µs more than a declared
+        # publisher's put; through a cached KeyExpr (:meth:`_key_expr`) ~0.3 µs less than
+        # with the key's string.
+        self.session.put(self._key_expr(key), payload, congestion_control=self._block)
         self.published += 1
         if self.core.retired:
             # no per-section zenoh resources to release; a retired section's latest snapshot
@@ -280,6 +297,15 @@ class TwinService:
             for name in self.core.retired:
                 self._latest_state.pop(key_of(name, "state", self.core.cfg.prefix), None)
             self.core.retired.clear()
+
+    def _key_expr(self, key: str) -> Any:
+        """The zenoh KeyExpr of an output key, made once (bounded: KEYEXPRS_PER_SECTION)."""
+        ke = self._key_exprs.get(key)
+        if ke is None:
+            if len(self._key_exprs) >= KEYEXPRS_PER_SECTION * self.core.cfg.max_sections:
+                self._key_exprs.clear()
+            ke = self._key_exprs[key] = self._key_expr_type(key)
+        return ke
 
     def _held_sink(self, key: str, payload: bytes) -> None:
         """The batched loop's sink: outputs are held and put ``FLUSH_OUTPUTS`` at a time (and
@@ -295,10 +321,12 @@ class TwinService:
         if not out:
             return
         put, block, latest = self.session.put, self._block, self._latest_state
+        kes, key_expr = self._key_exprs, self._key_expr
         for key, payload in out:
             if key.endswith("/state"):  # before the put: whoever saw it can query it
                 latest[key] = payload
-            put(key, payload, congestion_control=block)
+            ke = kes.get(key)
+            put(key_expr(key) if ke is None else ke, payload, congestion_control=block)
         self.published += len(out)
         out.clear()
         if self.core.retired:
@@ -322,10 +350,11 @@ class TwinService:
         with self._cv:
             if len(self._inbox) >= self.queue_size:
                 self._drop(item)
-                return
-            self._inbox.append(item)
-            self._arrived.append(time.monotonic())
-            self._cv.notify()
+            else:
+                self._inbox.append(item)
+                self._arrived.append(time.monotonic())
+                self._cv.notify()
+        self._ack.poke()  # its backlog (or dropped) moved
 
     def _drop(self, item: tuple[str, bytes]) -> None:
         """A sample the full inbox has no room for (the lock held): counted, listed in the
@@ -346,6 +375,7 @@ class TwinService:
 
         recv, try_recv = handler.recv, handler.try_recv
         box, arrived, cv = self._inbox, self._arrived, self._cv
+        ack = self._ack
         while True:
             try:
                 first = recv()
@@ -370,6 +400,7 @@ class TwinService:
                     for item in items[room:]:
                         self._drop(item)
                 cv.notify()
+            ack.poke()  # its backlog (or dropped) moved
 
     def _batches(self) -> Iterator[list[tuple[str, bytes]]]:
         """What the inbox holds, up to ``BATCH`` samples at a time, taken under one lock."""
@@ -386,6 +417,7 @@ class TwinService:
                 for _ in range(k):
                     arr.popleft()
                 backlog = len(box)
+            self._ack.poke()  # its backlog moved
             # the level for this batch (drive_batches handles it before asking for the next)
             self.level = shed_level(lag, self.shed_lag_s)
             self.batches[self.level] += 1
@@ -507,6 +539,7 @@ class TwinService:
             self._pending.extend(self._inbox)
             self._inbox.clear()
             self._arrived.clear()
+        self._ack.poke()
         return n
 
     def first_pending_seq(self) -> dict[str, tuple[str, int]]:
@@ -570,12 +603,13 @@ class TwinService:
         self._sub = self.session.declare_subscriber(
             self.key_expr, zenoh.handlers.FifoChannel(TAKE_CHANNEL)
         )
+        # credit for producers at full speed: what the loop handled, what waits in the inbox
+        # (the reader pokes it; what arrives before the reader starts waits in the channel)
+        self._ack = AckPublisher(self.session, "twin", backlog=self._inbox.__len__, poked=True)
         self._reader = threading.Thread(
             target=self._take, args=(self._sub.handler,), name="hqm-twin-in", daemon=True
         )
         self._reader.start()
-        # credit for producers at full speed: what the loop handled, what waits in the inbox
-        self._ack = AckPublisher(self.session, "twin", backlog=self._inbox.__len__)
         if self.shard:
             if catch_up is not None:
                 raise UsageError("--shard takes over from the other twins: no --resume with it")
@@ -608,8 +642,10 @@ class TwinService:
         self._acked(n)
 
     def _acked(self, n: int = 1) -> None:
-        self._ack.processed += n
-        self._ack.dropped = self.dropped
+        ack = self._ack
+        ack.processed += n
+        ack.dropped = self.dropped
+        ack.poke()
 
     @property
     def failed(self) -> bool:
@@ -719,6 +755,7 @@ class TwinService:
             self._inbox.append((self.MEMBERS_ITEM, json.dumps(sorted(self._members)).encode()))
             self._arrived.append(time.monotonic())
             self._cv.notify()
+        self._ack.poke()
 
     def _shard_source(self) -> Iterator[tuple[str, bytes]]:
         """The inbox, with an empty item when idle (the router's handoff timeouts)."""
