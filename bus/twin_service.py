@@ -110,9 +110,11 @@ ANNOUNCE_EVERY = 10  # status intervals between two announcements (also at start
 BATCH = 256  # samples drained from the inbox and handled per lock (and per acknowledgement)
 # The batched loop puts its outputs this many at a time (and at the end of each batch): a put
 # right after a step costs the worker ~18 µs of CPU (zenoh's transmission thread is woken for
-# each), one of a run of puts ~3 µs (benchmarks/bench_bus.py). 24 outputs are 8 obs: at most a
-# few ms before a batch's first outputs leave; the same bytes in the same order.
-FLUSH_OUTPUTS = 24
+# each), one of a run of puts ~3 µs (benchmarks/bench_bus.py). Each run still wakes zenoh's tx
+# thread once (~50 µs of CPU on this VM: at 24 outputs, 62 wake-ups a second for 500 obs/s;
+# schedstat of the live twin), so 96 outputs, 32 obs: at most ~3 ms (level 4) to ~7 ms (level
+# 0, ~210 µs an obs) before a batch's first outputs leave; the same bytes in the same order.
+FLUSH_OUTPUTS = 96
 # The obs subscriber's channel (zenoh's receive thread -> our reader, bus: _take) and the most
 # samples the reader takes from it per lock. The reader only moves samples into the inbox (or
 # drops and counts them), so the channel stays near empty; zenoh's own callback path holds a
