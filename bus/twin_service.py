@@ -289,9 +289,11 @@ class TwinService:
         # A plain session put: no declared publisher per section, so nothing per section
         # lives in zenoh (sections come and go; zenoh 1.10 mis-routes samples once a session
         # has declared and undeclared ~65k publishers). It costs ~1 µs more than a declared
-        # publisher's put; through a cached KeyExpr (:meth:`_key_expr`) ~0.3 µs less than
-        # with the key's string.
-        self.session.put(self._key_expr(key), payload, congestion_control=self._block)
+        # publisher's put. (The batched loop's _flush puts through cached KeyExprs; this
+        # sink, of --shard and --resume, keeps the string: with a KeyExpr here
+        # tests/test_shards.py's join did not hand the new twin its sections in time, 3 of 3
+        # runs, a cause not found.)
+        self.session.put(key, payload, congestion_control=self._block)
         self.published += 1
         if self.core.retired:
             # no per-section zenoh resources to release; a retired section's latest snapshot

@@ -6,6 +6,7 @@ twin drops, counts it in its summary and exits 1 — never in silence, never sta
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import signal
@@ -105,3 +106,51 @@ def test_wait_consumers_expect_waits_for_that_many_and_no_more() -> None:
             for a in acks:
                 a.close()
             gate.close()
+
+
+def test_poked_ack_publisher_heartbeats_while_idle_and_reports_what_moved() -> None:
+    """``poked`` (the twin's): idle, the ack thread sleeps until a poke or its heartbeat —
+    heartbeats still come, a poked change goes out, an unpoked one at the next heartbeat at
+    the latest, and closing says so; a producer's gate sees the consumer's counts."""
+    ep = f"tcp/127.0.0.1:{bus.free_port()}"
+    with (
+        bus.open_session(bus.BusOptions(listen=(ep,))) as s_cons,
+        bus.open_session(bus.BusOptions(connect=(ep,))) as s_pub,
+    ):
+        seen: list[dict] = []
+        cv = threading.Condition()
+
+        def on_ack(sample) -> None:
+            with cv:
+                seen.append(json.loads(sample.payload.to_bytes()))
+                cv.notify_all()
+
+        sub = s_pub.declare_subscriber("hqm-flow/*", on_ack)
+        gate = CreditGate(s_pub, window=8)
+        box: list[int] = []
+        ack = AckPublisher(s_cons, "twin", backlog=box.__len__, poked=True)
+        try:
+            with cv:  # idle from the start: heartbeats (every 0.2 s) still come
+                assert cv.wait_for(lambda: len(seen) >= 4, timeout=30), seen
+            ack.processed = 5
+            ack.poke()
+            with cv:
+                assert cv.wait_for(lambda: any(d["processed"] == 5 for d in seen), timeout=30)
+            box.append(1)  # moved without a poke: reported by the next heartbeat
+            with cv:
+                assert cv.wait_for(lambda: any(d["backlog"] == 1 for d in seen), timeout=30)
+            ack.processed, ack.dropped = 9, 2
+            ack.poke()
+            with cv:
+                assert cv.wait_for(
+                    lambda: any((d["processed"], d["dropped"]) == (9, 2) for d in seen),
+                    timeout=30,
+                )
+            assert gate.wait_consumers(10.0, expect=1) == 1
+        finally:
+            ack.close()
+        with cv:
+            assert cv.wait_for(lambda: any(d.get("closing") for d in seen), timeout=30)
+        assert all(d["consumer"] == ack.id and d["role"] == "twin" for d in seen)
+        sub.undeclare()
+        gate.close()
