@@ -90,7 +90,14 @@ from hqm_twin.bus.drops import DropLog
 from hqm_twin.bus.flow import AckPublisher
 from hqm_twin.bus.shards import TRACKED, ShardRouter, member_key, shard_prefix
 from hqm_twin.twin.config_file import load_trainer_config
-from hqm_twin.twin.core import SNAPSHOT_PHASES, TwinConfig, TwinCore, drive, drive_batches
+from hqm_twin.twin.core import (
+    SNAPSHOT_PHASES,
+    TwinConfig,
+    TwinCore,
+    drive,
+    drive_batches,
+    warm_kernels,
+)
 from hqm_twin.twin.errors import HqmError, UsageError
 from hqm_twin.twin.messages import (
     DROPS_VERSION,
@@ -599,6 +606,8 @@ class TwinService:
         (it restores sections and re-handles recorded obs while live ones are buffered)."""
         self._catch_up = catch_up
         prefix = self.core.cfg.prefix
+        # the kernels loaded before the subscriber: not as a lag spike on the first obs
+        warm_kernels(self.core.cfg)
         self._state_queryable = self.session.declare_queryable(
             key_of("*", "state", prefix), self._answer_state
         )

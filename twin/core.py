@@ -841,6 +841,31 @@ class TwinCore:
         return st
 
 
+WARM_STEPS = 100  # the warm-up's steps per shed level (past the first consult of the model)
+
+
+def warm_kernels(cfg: TwinConfig) -> None:
+    """Load every compiled kernel a twin with ``cfg`` calls (numba's import and its on-disk
+    cache, ~0.6 s at the first obs of a fresh process, and each kernel's first call later on),
+    on a throwaway core fed a made-up section at every shed level, so that a live twin pays it
+    before it subscribes and not as a lag spike on its first obs. Nothing of it is kept: the
+    throwaway core's sections, RNGs and outputs go with it; the kernels are pure functions."""
+    core = TwinCore(replace(cfg, idle_rounds=0, snapshot_s=min(cfg.snapshot_s, 30.0)))
+    rng = np.random.default_rng(0)
+    l, key, run_id = 10, key_of("warm-up", "obs", cfg.prefix), "warm-up"
+    q = 0
+    steps = WARM_STEPS * len(SHED_LEVELS)
+    a = rng.poisson(0.8, steps)
+    b = np.where(rng.random(steps) < 0.03, l, 0)
+    for t in range(steps):
+        q = max(0, q + int(a[t]) - 1)
+        obs = Obs(
+            run_id=run_id, section="warm-up", seq=t, t=t, dt_s=1.0, a=int(a[t]), b=int(b[t]),
+            m=q, n=0, l=l, v_free_kmh=100.0, L_m=1000.0,
+        )  # fmt: skip
+        core.handle(key, obs.encode(), SHED_LEVELS[t // WARM_STEPS])
+
+
 class Handler(Protocol):
     """What drive() needs: a TwinCore, or a wrapper of one (the live service locks it)."""
 
