@@ -21,6 +21,8 @@ from hqm_twin.twin.core import TwinConfig, TwinCore
 from hqm_twin.twin.messages import (
     _ENCODER,
     READ_VERSIONS,
+    SHED_VERSION,
+    STICKY_FIELDS,
     Control,
     Obs,
     Params,
@@ -33,6 +35,7 @@ from hqm_twin.twin.messages import (
     encode_values,
     encode_values_head,
     key_of,
+    new_memo,
 )
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -127,9 +130,9 @@ def test_layouts_policy_and_params(values, applied, method, shed):
         assert _fast(Params, v, pvals) == _reference(Params, v, pvals)
 
 
-def _fast_head(cls: type, v: int, values: tuple) -> bytes | type:
+def _fast_head(cls: type, v: int, values: tuple, memo: list | None = None) -> bytes | type:
     try:
-        return encode_values_head(cls, v, encode_head(values[:6]), values)
+        return encode_values_head(cls, v, encode_head(values[:6]), values, memo)
     except (ValueError, TypeError) as e:
         return type(e)
 
@@ -154,6 +157,138 @@ def test_head_written_once_gives_the_same_bytes(case, applied, method, shed):
         vals[names.index("shed")] = shed
     for v in READ_VERSIONS:
         assert _fast_head(cls, v, tuple(vals)) == _fast(cls, v, tuple(vals)), (cls.KIND, v)
+
+
+# values a section's memo must never confuse: equal but of another sign (0.0, -0.0), equal
+# but of another type (1, True, numpy), the smallest and largest floats, NaN and infinities
+EDGE = (
+    0.0,
+    -0.0,
+    1.0,
+    1,
+    True,
+    False,
+    np.float64(1.0),
+    np.float64(-0.0),
+    5e-324,
+    -5e-324,
+    2.2250738585072014e-308,
+    1e16,
+    1e-7,
+    1.7976931348623157e308,
+    -1.5,
+    math.inf,
+    -math.inf,
+    math.nan,
+    0.1,
+    0.30000000000000004,
+    584.4756987727735,
+    None,
+)
+
+
+# a few values a section's repeating floats are drawn from: equal ones apart from their sign
+# or type, or any of EDGE and the wide floats
+POOLS = st.one_of(
+    st.sampled_from(
+        [
+            [0.0, -0.0],
+            [-0.0, 0.0, 1.0],
+            [1.0, 1],
+            [1.0, True, 2.5],
+            [np.float64(1.0), 1.0],
+            [np.float64(-0.0), 0.0, -0.0],
+            [math.nan, 2.5],
+            [math.inf, 1.7976931348623157e308, -math.inf],
+        ]
+    ),
+    st.lists(st.one_of(st.sampled_from(EDGE), floats, ints), min_size=1, max_size=3),
+)
+
+
+def _output(cls: type, pool: list):
+    """The values of an output, its repeating floats (STICKY_FIELDS) drawn from ``pool`` (a
+    few values), so that one section's outputs repeat them, in every layout."""
+    names = _value_names(cls)
+    sticky = st.sampled_from(pool)
+    fields = tuple(sticky if n in STICKY_FIELDS else _field(n, cls) for n in names)
+
+    def layout(vals, applied, method, shed):
+        vals = list(vals)
+        if cls is Policy:
+            vals[names.index("applied_s")] = applied
+            vals[names.index("method")] = method
+        if cls is Params:
+            vals[names.index("shed")] = shed
+        return cls, tuple(vals)
+
+    return st.builds(
+        layout,
+        st.tuples(*fields),
+        st.one_of(st.none(), sticky),  # applied_s (None: a policy without the decision)
+        st.sampled_from(["", "model"]),
+        st.sampled_from([0, 1, 4]),
+    )
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    POOLS.flatmap(
+        lambda pool: st.lists(
+            st.sampled_from((Pred, Params, Policy)).flatmap(lambda c: _output(c, pool)),
+            min_size=1,
+            max_size=12,
+        )
+    ),
+    st.sampled_from([1, 2, 3, 5]),
+)
+def test_section_memo_gives_the_message_bytes(outputs, version):
+    """A section's outputs in turn through one memo (its floats' texts kept from one output to
+    the next), at the versions a twin writes (and params at SHED_VERSION): every payload is
+    ``Message(...).encode()``'s and json's bytes, or their error, whatever the memo holds."""
+    memo = new_memo()
+    for cls, values in outputs:
+        v = SHED_VERSION if cls is Params and values[-1] else version
+        assert _fast_head(cls, v, values, memo) == _reference(cls, v, values), (cls.KIND, v)
+
+
+def test_section_memo_keeps_sign_and_type_apart():
+    """Equal values of another sign or type after a kept one: each written as itself."""
+    memo = new_memo()
+    names = _value_names(Params)
+    base = list(_values_params())
+    for x in (2.5, 2.5, 1.0, 1, True, np.float64(1.0), 1.0, 0.0, -0.0, -0.0, 0.0, -1.0, 1.0):
+        vals = list(base)
+        for name in ("T_s", "gamma", "rho"):
+            vals[names.index(name)] = x
+        out = _fast_head(Params, 5, tuple(vals), memo)
+        assert out == _reference(Params, 5, tuple(vals)), x
+    vals = list(base)
+    vals[names.index("rho")] = math.nan  # after the memo held values: still json's error
+    assert _fast_head(Params, 5, tuple(vals), memo) is ValueError
+
+
+def _values_params() -> tuple:
+    return (
+        "r1",
+        "s",
+        0,
+        1,
+        1.0,
+        0,
+        27.0,
+        27,
+        0.25,
+        3912.25,
+        1.5,
+        0.5,
+        0,
+        1,
+        "J2",
+        "fast",
+        "paper",
+        4,
+    )
 
 
 def test_twin_outputs_are_the_dataclass_bytes():

@@ -94,6 +94,7 @@ from hqm_twin.twin.messages import (
     encode_head,
     encode_values_head,
     key_of,
+    new_memo,
     parse_key,
 )
 from hqm_twin.twin.policy import (
@@ -272,11 +273,6 @@ _NO_DECISION = (None, "", "", None, None, "", None, None, None)
 _NO_MODEL = ("", None, None, None)
 
 
-def _pos(x: float) -> float:
-    """``max(0.0, x)``, as the outputs clip: x when above 0, else 0.0 (also for -0.0, NaN)."""
-    return x if x > 0.0 else 0.0
-
-
 def _free_T(obs: Obs) -> float | None:
     """L/v_free(t) of an obs [s], None at v_free = 0 (the trainer's ``T_free_band`` input)."""
     return obs.nominal_T_s if obs.v_free_kmh > 0 else None
@@ -334,7 +330,8 @@ class TwinCore:
         self.shed_counts: Counter[int] = Counter()  # obs trained per shed level applied
         self._next_sweep = 0
         self._horizons = tuple(self.cfg.trainer.horizons_s)  # pred.forecast_h_s
-        self._keys: dict[str, tuple[str, str, str]] = {}  # section -> its output keys
+        # section -> its output keys and its output floats' memo (messages.new_memo)
+        self._keys: dict[str, tuple[Any, ...]] = {}
         self._phase: dict[str, float] = {}  # section -> its snapshot phase [s] (_period)
         self._obs_keys: dict[str, str] = {}  # an obs key (a str) -> its section (parse_key)
 
@@ -572,12 +569,24 @@ class TwinCore:
         seq = st.out_seq
         st.out_seq += 1
         v, run_id, obs_seq = self.out_version, obs.run_id, obs.seq
-        cost = _pos(r.cost)
+        # the outputs clip at 0: x when above 0, else 0.0 (also for -0.0 and NaN), inline
+        cost, mh, nh = r.cost, r.m_hat, r.n_hat
+        cost = cost if cost > 0.0 else 0.0
         tcfg = self.cfg.trainer
         # the three outputs written straight from their values (messages.encode_values: the
         # bytes of Pred(...).encode() etc., without the dataclasses), in their fields' order;
         # the six fields they open with written once (messages.encode_head)
         head = encode_head((run_id, section, seq, t, dt_s, obs_seq))
+        keys = self._keys.get(section)  # its output keys and its floats' memo, made once
+        if keys is None:
+            p = self.cfg.prefix
+            keys = self._keys[section] = (
+                *(key_of(section, k, p) for k in ("pred", "params", "policy")),
+                new_memo(),
+            )
+            if len(self._keys) > 2 * self.cfg.max_sections:
+                self._keys.clear()
+        memo = keys[3]
         pred = encode_values_head(
             Pred,
             v,
@@ -589,8 +598,8 @@ class TwinCore:
                 t,
                 dt_s,
                 obs_seq,
-                _pos(r.m_hat),
-                _pos(r.n_hat),
+                mh if mh > 0.0 else 0.0,
+                nh if nh > 0.0 else 0.0,
                 m,
                 n,
                 err,
@@ -601,6 +610,7 @@ class TwinCore:
                 tuple([x if x > 0.0 else 0.0 for x in r.forecast_lo]),
                 tuple([x if x > 0.0 else 0.0 for x in r.forecast_hi]),
             ),
+            memo,
         )
         params = encode_values_head(
             Params,
@@ -626,6 +636,7 @@ class TwinCore:
                 tcfg.rule,
                 r.shed,
             ),
+            memo,
         )
         hp_of = (obs.l, gamma, F, r.b_veh_per_h)
         hp = st.hp
@@ -687,15 +698,8 @@ class TwinCore:
                 obs.l,
                 *extra,
             ),
+            memo,
         )
-        keys = self._keys.get(section)
-        if keys is None:
-            p = self.cfg.prefix
-            keys = self._keys[section] = tuple(
-                key_of(section, k, p) for k in ("pred", "params", "policy")
-            )
-            if len(self._keys) > 2 * self.cfg.max_sections:  # (a section's keys, made once)
-                self._keys.clear()
         out = [(keys[0], pred), (keys[1], params), (keys[2], policy)]
         if self.cfg.close_loop and applied is not None:
             common = {"v": v, "run_id": run_id, "section": section, "seq": seq, "t": t}

@@ -756,11 +756,12 @@ def _layout(
 # itself. The bytes are those of ``_ENCODER.encode(msg.to_dict())``, byte for byte
 # (tests/test_encode_fast.py); the twin's outputs skip the dataclass too (core._train).
 _ESC = json.encoder.encode_basestring_ascii  # the C escaper when built, as _ENCODER uses
+# (``repr`` of an exact float or int is ``float.__repr__`` / ``int.__repr__``, as json writes
+# them, without the slot wrapper's call: the writers call it only after ``type(x) is ...``)
 _WRITER_NS = {
     "E": _ESC,
     "J": _ENCODER.encode,
-    "IR": int.__repr__,
-    "FR": float.__repr__,
+    "R": repr,
     "NI": -math.inf,
     "PI": math.inf,
 }
@@ -793,31 +794,100 @@ def _floats(x: Any) -> str:
         except TypeError:  # an entry that is not a float (None, an int ...)
             return _ENCODER.encode(x)
         if "n" not in s:  # the repr of a finite float has no n (nan, inf: json raises)
-            return "[" + s + "]"
+            return f"[{s}]"
     return _ENCODER.encode(x)
 
 
-def _value_text(kind: str, x: str) -> str:
+_INTS_LAST: tuple[Any, str] = ((), "[]")  # the last tuple of ints written, and its text
+
+
+def _ints(x: Any) -> str:
+    """A tuple of ints as ``_ENCODER`` writes it (anything else: through ``_ENCODER``); the
+    text of the last all-int tuple is kept by identity (a twin writes its horizons each obs:
+    the same tuple, and a tuple of ints never changes)."""
+    global _INTS_LAST
+    last = _INTS_LAST  # (one read: a pair replaced as a whole, never half)
+    if x is last[0]:
+        return last[1]
+    if type(x) is not tuple:
+        return _ENCODER.encode(x)
+    s = "[" + ",".join([repr(e) if type(e) is int else _ENCODER.encode(e) for e in x]) + "]"
+    if all(type(e) is int for e in x):
+        _INTS_LAST = (x, s)
+    return s
+
+
+# The text of the twin's float fields whose value mostly repeats from one output of a section
+# to its next (θ and what follows from it, held between the search's moves and at shed levels
+# 2-4; n_hat while the CAVs on the section stay; F and gamma, in params and policy, and cost,
+# in pred and params, within one obs): a section's memo (:func:`new_memo`, one per section,
+# kept by its caller) holds per field its last (value, text): ``repr`` of a float is the
+# costliest part of writing it (~0.5 µs for 17 digits). Only finite non-zero exact floats are
+# kept (0.0 == -0.0 but their texts differ; equal non-zero floats have one repr), so a value
+# equal to the one kept has its text. The bytes are the same either way.
+STICKY_FIELDS = (
+    "n_hat",
+    "cost",
+    "T_s",
+    "rho",
+    "F_veh_per_h",
+    "gamma",
+    "delta_star_s",
+    "b_veh_per_h",
+    "applied_s",
+    "theta_change",
+    "string_pass_s",
+    "model_best_s",
+    "model_gain_s",
+)
+_SLOT = {n: i for i, n in enumerate(STICKY_FIELDS)}
+
+
+def new_memo() -> list[tuple[Any, str]]:
+    """An empty memo of a section's repeating float fields, for :func:`encode_values_head`."""
+    return [(None, "")] * len(STICKY_FIELDS)
+
+
+def _sticky(x: float, m: list[tuple[Any, str]], k: int) -> str:
+    """The text of exact float ``x`` not in memo ``m`` at ``k`` (kept there when finite and
+    not 0, as one pair: a reader never sees half of it)."""
+    if -math.inf < x < math.inf:
+        s = repr(x)
+        if x:
+            m[k] = (x, s)
+        return s
+    return _ENCODER.encode(x)  # NaN, ±inf: json's ValueError
+
+
+def _value_text(kind: str, x: str, slot: int | None = None) -> str:
     """The expression (in a compiled writer) of the JSON text of value ``x`` of field kind
-    ``kind``: a fast path for the exact types the kind expects, ``_ENCODER`` for the rest."""
+    ``kind``: a fast path for the exact types the kind expects, ``_ENCODER`` for the rest.
+    ``slot``: a float field whose value mostly repeats from one output of a section to its
+    next: its text is taken from the section's memo ``m`` when the value is the one it holds
+    at ``slot`` (:func:`_sticky`). The expressions use no ``'`` and no backslash (they go into
+    an f-string)."""
     if kind == "int":
-        return f"(IR({x}) if type({x}) is int else J({x}))"
-    if kind == "num":
-        return f"(FR({x}) if type({x}) is float and NI < {x} < PI else J({x}))"
-    if kind == "num?":
-        fast = f"FR({x}) if type({x}) is float and NI < {x} < PI"
-        return f"({fast} else 'null' if {x} is None else J({x}))"
+        return f"(R({x}) if type({x}) is int else J({x}))"
+    if kind in ("num", "num?"):
+        if slot is not None:  # (p: the memo's pair, read once)
+            fast = (
+                f"(p[1] if {x} == (p := m[{slot}])[0] else S({x}, m, {slot})) if type({x}) is float"
+            )
+        else:
+            fast = f"R({x}) if type({x}) is float and NI < {x} < PI"
+        if kind == "num":
+            return f"({fast} else J({x}))"
+        return f'({fast} else "null" if {x} is None else J({x}))'
     if kind in ("str", "section"):
         return f"(E({x}) if type({x}) is str else J({x}))"
     if kind == "bool":  # (True and False are json's true and false; anything else: json's)
-        return f"('true' if {x} is True else 'false' if {x} is False else J({x}))"
+        return f'("true" if {x} is True else "false" if {x} is False else J({x}))'
     if kind in ("nums", "nums?"):
         return f"FL({x})"
     if kind in ("cols64", "fc64"):
         return f"T64({x})"
     if kind == "ints":
-        el = "(IR(e) if type(e) is int else J(e))"
-        return f"('[' + ','.join([{el} for e in {x}]) + ']' if type({x}) is tuple else J({x}))"
+        return f"IN({x})"
     return f"J({x})"
 
 
@@ -842,6 +912,23 @@ def _flag_index(cls: type) -> tuple[int, int, int]:
     return -1, -1, -1
 
 
+def _writer(name: str, args: str, n: int, parts: list[tuple[bool, str]], **ns: Any) -> Any:
+    """A writer compiled from ``parts`` (literal text, or an expression of ``_value_text``):
+    ``def name(args)`` unpacking the ``n`` values ``x`` into x0, x1 ... and returning one
+    f-string of the parts, in order (the expressions evaluated left to right, as a join of
+    them would). Built from our own field names and kinds only."""
+    text = []
+    for literal, part in parts:
+        if "'" in part or "\\" in part or "\n" in part:
+            raise AssertionError(f"not for an f-string: {part!r}")
+        text.append(part.replace("{", "{{").replace("}", "}}") if literal else "{" + part + "}")
+    names = "".join(f"x{i}, " for i in range(n))
+    src = f"def {name}({args}):\n    ({names}) = x\n    return f'{''.join(text)}'\n"
+    env = dict(_WRITER_NS, FL=_floats, T64=_text64, IN=_ints, S=_sticky, **ns)
+    exec(src, env)  # a writer built from our own field names and kinds only
+    return env[name]
+
+
 @functools.cache
 def _enc_plan(cls: type, v: int, bare: bool, no_model: bool) -> tuple[Any, tuple[Any, ...]]:
     """A writer of the payload from the values (a str), per :func:`_layout`, and (name,
@@ -850,17 +937,13 @@ def _enc_plan(cls: type, v: int, bare: bool, no_model: bool) -> tuple[Any, tuple
     pos = {n: i for i, n in enumerate(_value_names(cls))}
     kind = cls.KIND  # type: ignore[attr-defined]
     spec = {f.name: f.kind for f in _specs_at(kind, v)}
-    head = "{" + '"v":' + _ENCODER.encode(v) + ',"type":' + _ESC(kind)
-    parts = [repr(head)]
+    parts = [(True, "{" + '"v":' + _ENCODER.encode(v) + ',"type":' + _ESC(kind))]
     for n in emit:
-        parts.append(repr("," + _ESC(n) + ":"))
-        parts.append(_value_text(spec.get(n, ""), f"x{pos[n]}"))
-    parts.append("'}'")
-    names = "".join(f"x{i}, " for i in range(len(pos)))
-    src = f"def _write(x):\n    ({names}) = x\n    return ''.join(({', '.join(parts)},))\n"
-    ns = dict(_WRITER_NS, FL=_floats, T64=_text64)
-    exec(src, ns)  # a writer built from our own field names and kinds only
-    return ns["_write"], tuple((n, pos[n]) for n in left_out)
+        parts.append((True, "," + _ESC(n) + ":"))
+        parts.append((False, _value_text(spec.get(n, ""), f"x{pos[n]}")))
+    parts.append((True, "}"))
+    write = _writer("_write", "x", len(pos), parts)
+    return write, tuple((n, pos[n]) for n in left_out)
 
 
 def encode_values(cls: type[Message], v: int, values: tuple[Any, ...]) -> bytes:
@@ -902,26 +985,23 @@ def _head_kinds() -> tuple[str, ...]:
 def _head_writer() -> Any:
     parts = []
     for i, (n, kind) in enumerate(zip(OUTPUT_HEAD, _head_kinds(), strict=True)):
-        parts.append(repr("," + _ESC(n) + ":"))
-        parts.append(_value_text(kind, f"x{i}"))
-    names = "".join(f"x{i}, " for i in range(len(OUTPUT_HEAD)))
-    src = f"def _head(x):\n    ({names}) = x\n    return ''.join(({', '.join(parts)},))\n"
-    ns = dict(_WRITER_NS, FL=_floats)
-    exec(src, ns)  # a writer built from our own field names and kinds only
-    return ns["_head"]
+        parts.append((True, "," + _ESC(n) + ":"))
+        parts.append((False, _value_text(kind, f"x{i}")))
+    return _writer("_head", "x", len(OUTPUT_HEAD), parts)
 
 
 def encode_head(values: tuple[Any, ...]) -> str:
     """The text of the outputs' first fields (``OUTPUT_HEAD``: run_id, section, seq, t, dt_s,
     obs_seq) as every output's writer puts it, for :func:`encode_values_head`. Raises as
     :func:`encode_values` would for a value of these fields json refuses."""
-    return _head_writer()(values)  # type: ignore[no-any-return]
+    return _head_write(values)  # type: ignore[no-any-return]
 
 
 @functools.cache
 def _enc_plan_head(cls: type, v: int, bare: bool, no_model: bool) -> Any:
     """:func:`_enc_plan`'s writer taking the head's text (the first six fields written) and
-    the values, or None for a layout that does not open with ``OUTPUT_HEAD`` of the same kinds."""
+    the values, or None for a layout that does not open with ``OUTPUT_HEAD`` of the same kinds.
+    Its floats of :data:`STICKY_FIELDS` are written through the memo ``m`` it takes."""
     emit, _ = _layout(cls, v, bare, no_model)
     pos = {n: i for i, n in enumerate(_value_names(cls))}
     kind = cls.KIND  # type: ignore[attr-defined]
@@ -931,25 +1011,37 @@ def _enc_plan_head(cls: type, v: int, bare: bool, no_model: bool) -> Any:
         return None
     if any(pos[n] != i for i, n in enumerate(OUTPUT_HEAD)):
         return None
-    head = "{" + '"v":' + _ENCODER.encode(v) + ',"type":' + _ESC(kind)
-    parts = [repr(head), "h"]
+    parts = [(True, "{" + '"v":' + _ENCODER.encode(v) + ',"type":' + _ESC(kind)), (False, "h")]
     for n in emit[k:]:
-        parts.append(repr("," + _ESC(n) + ":"))
-        parts.append(_value_text(spec.get(n, ""), f"x{pos[n]}"))
-    parts.append("'}'")
-    names = "".join(f"x{i}, " for i in range(len(pos)))
-    src = f"def _write(h, x):\n    ({names}) = x\n    return ''.join(({', '.join(parts)},))\n"
-    ns = dict(_WRITER_NS, FL=_floats)
-    exec(src, ns)  # a writer built from our own field names and kinds only
-    return ns["_write"]
+        parts.append((True, "," + _ESC(n) + ":"))
+        parts.append((False, _value_text(spec.get(n, ""), f"x{pos[n]}", _SLOT.get(n))))
+    parts.append((True, "}"))
+    return _writer("_write", "h, x, m", len(pos), parts)
 
 
-def encode_values_head(cls: type[Message], v: int, head: str, values: tuple[Any, ...]) -> bytes:
+# (cls, v, bare, no_model) -> (_enc_plan_head's writer, _enc_plan's fields left out): one
+# dict look-up per output instead of two cached calls
+_HEAD_PLANS: dict[tuple[Any, ...], tuple[Any, tuple[Any, ...]]] = {}
+_FLAGS: dict[type, tuple[int, int, int]] = {}  # cls -> _flag_index(cls)
+
+
+def encode_values_head(
+    cls: type[Message],
+    v: int,
+    head: str,
+    values: tuple[Any, ...],
+    memo: list[tuple[Any, str]] | None = None,
+) -> bytes:
     """:func:`encode_values` (the same bytes, the same ValueError for a field the version does
-    not have) with the head's text made already: ``head`` = ``encode_head(values[:6])``."""
+    not have) with the head's text made already: ``head`` = ``encode_head(values[:6])``;
+    ``memo``: the section's (:func:`new_memo`), which the texts of its repeating floats are
+    taken from and kept in (None: a new one)."""
     if type(v) is not int:
         return encode_values(cls, v, values)
-    which, i_bare, i_model = _flag_index(cls)
+    flags = _FLAGS.get(cls)
+    if flags is None:
+        flags = _FLAGS[cls] = _flag_index(cls)
+    which, i_bare, i_model = flags
     if which == 0:
         bare, no_model = values[i_bare] is None, not values[i_model]
     elif which == 2:
@@ -958,13 +1050,17 @@ def encode_values_head(cls: type[Message], v: int, head: str, values: tuple[Any,
         bare = no_model = False
     else:  # an obs (no output of the twin's)
         return encode_values(cls, v, values)
-    write = _enc_plan_head(cls, v, bare, no_model)
+    at = (cls, v, bare, no_model)
+    plan = _HEAD_PLANS.get(at)
+    if plan is None:
+        plan = _HEAD_PLANS[at] = (_enc_plan_head(*at), _enc_plan(*at)[1])
+    write, left_out = plan
     if write is None:
         return encode_values(cls, v, values)
-    for name, i in _enc_plan(cls, v, bare, no_model)[1]:
+    for name, i in left_out:
         if values[i]:
             raise ValueError(f"{cls.KIND}.{name}: not in schema version {v}")
-    return write(head, values).encode()  # type: ignore[no-any-return]
+    return write(head, values, new_memo() if memo is None else memo).encode()  # type: ignore[no-any-return]
 
 
 @dataclass(frozen=True)
@@ -1797,3 +1893,6 @@ def parse_key(key: str, prefix: str | None = None) -> tuple[str, str] | None:
     if prefix is not None and parts[0] != prefix:
         return None
     return parts[1], parts[2]
+
+
+_head_write = _head_writer()  # encode_head's writer (its specs are all defined by now)
