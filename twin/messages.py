@@ -839,6 +839,7 @@ STICKY_FIELDS = (
     "string_pass_s",
     "model_best_s",
     "model_gain_s",
+    "model_margin_s",  # (a new value at each obs at level 0, held at 4 with the verdict)
 )
 _SLOT = {n: i for i, n in enumerate(STICKY_FIELDS)}
 
