@@ -293,8 +293,10 @@ class TwinCore:
         config: TwinConfig | None = None,
         *,
         on_reject: Callable[[str, str, Any, str], None] | None = None,
+        quiet: bool = False,
     ) -> None:
         self.cfg = config or TwinConfig()
+        self._quiet = quiet  # no log lines (warm_kernels' throwaway core)
         self.sections: dict[str, Section] = {}
         self.received = 0
         self.accepted = 0
@@ -355,7 +357,8 @@ class TwinCore:
     def _event(self, name: str, count: int = 1) -> None:
         if name not in self._logged:
             self._logged.add(name)
-            log.info("stream event %s [logged once per kind]", name)
+            if not self._quiet:
+                log.info("stream event %s [logged once per kind]", name)
         self.events[name] += count
 
     def _new_section(self, obs: Obs, theta0: tuple[float, ...] | None = None) -> Section:
@@ -854,18 +857,20 @@ def warm_kernels(cfg: TwinConfig) -> None:
     on a throwaway core fed a made-up section at every shed level, so that a live twin pays it
     before it subscribes and not as a lag spike on its first obs. Nothing of it is kept: the
     throwaway core's sections, RNGs and outputs go with it; the kernels are pure functions."""
-    core = TwinCore(replace(cfg, idle_rounds=0, snapshot_s=min(cfg.snapshot_s, 30.0)))
-    rng = np.random.default_rng(0)
+    core = TwinCore(
+        replace(cfg, idle_rounds=0, snapshot_s=min(cfg.snapshot_s, 30.0)),
+        on_reject=lambda *_: None,
+        quiet=True,
+    )
     l, key, run_id = 10, key_of("warm-up", "obs", cfg.prefix), "warm-up"
     q = 0
-    steps = WARM_STEPS * len(SHED_LEVELS)
-    a = rng.poisson(0.8, steps)
-    b = np.where(rng.random(steps) < 0.03, l, 0)
-    for t in range(steps):
-        q = max(0, q + int(a[t]) - 1)
+    for t in range(WARM_STEPS * len(SHED_LEVELS)):
+        a = (t * 37) % 3  # 0, 1, 2: one vehicle a step on average, a platoon every 29 s
+        b = l if t % 29 == 0 else 0
+        q = max(0, q + a - 1)
         obs = Obs(
-            run_id=run_id, section="warm-up", seq=t, t=t, dt_s=1.0, a=int(a[t]), b=int(b[t]),
-            m=q, n=0, l=l, v_free_kmh=100.0, L_m=1000.0,
+            run_id=run_id, section="warm-up", seq=t, t=t, dt_s=1.0, a=a, b=b, m=q, n=0, l=l,
+            v_free_kmh=100.0, L_m=1000.0,
         )  # fmt: skip
         core.handle(key, obs.encode(), SHED_LEVELS[t // WARM_STEPS])
 
