@@ -243,6 +243,7 @@ def sections(
             th = threading.Thread(target=sample_rss, daemon=True)
             th.start()
             cpu0 = [cpu_s(p.pid) for p in procs]
+            rec0, pub0 = cpu_s(recorder.pid), time.process_time()
             t0_ns = time.time_ns()
             cpu_warm: list[float] = []
             if warm_s and rate:  # the twins' CPU as step warm_s goes out (1/rate s per step)
@@ -263,6 +264,8 @@ def sections(
                 last = size
             stop.set()
             cpu1 = [cpu_s(p.pid) for p in procs]
+            rec1, pub1 = cpu_s(recorder.pid), time.process_time()
+            t1_ns = time.time_ns()
         recorder.send_signal(signal.SIGINT)
         recorder.wait(600)  # at 5,000+ sections its backlog of states takes > 60 s
         for p in procs:  # their last status (with the obs per shed level) goes out at stop
@@ -299,6 +302,11 @@ def sections(
             # each twin's CPU over the run (its bus work included) per obs it served: the
             # capacity figure a loaded machine distorts least (10^6 / µs = sections per core)
             "twin_cpu_s": [round(b - a, 2) for a, b in zip(cpu0, cpu1, strict=True)],
+            # where the rest of the 2 cores went over the same span: the recorder's CPU and
+            # this process's (the synthetic publisher, its zenoh threads, the RSS sampler)
+            "recorder_cpu_s": round(rec1 - rec0, 2),
+            "publisher_cpu_s": round(pub1 - pub0, 2),
+            "span_s": round((t1_ns - t0_ns) / 1e9, 1),
             "twin_cpu_us_per_obs": [
                 round((b - a) / (n * duration / twins) * 1e6, 1)
                 for a, b in zip(cpu0, cpu1, strict=True)
@@ -385,6 +393,13 @@ def main() -> int:
         metavar="PYTHON",
         help="sections: run the twins with this interpreter (another checkout's .venv/bin/python)",
     )
+    p.add_argument(
+        "--shed-lag",
+        default=None,
+        metavar="A,B,C,D",
+        help="sections: the twins' --shed-lag (default: hqm twin's own)",
+    )
+    p.add_argument("--inbox", type=int, default=None, help="sections: the twins' --inbox (samples)")
     p.add_argument("--rate", type=float, default=100.0, help="latency: obs per second")
     p.add_argument(
         "--realtime",
@@ -407,6 +422,8 @@ def main() -> int:
             snapshot_phase=a.snapshot_phase,
             twin_python=a.twin_python,
             warm_s=min(10, a.duration // 2),
+            twin_args=(() if a.shed_lag is None else ("--shed-lag", a.shed_lag))
+            + (() if a.inbox is None else ("--inbox", str(a.inbox))),
         )
         rss = r["rss_mb"]
         if a.json:
@@ -426,6 +443,11 @@ def main() -> int:
             ", ".join(f"{1e6 / x:.0f}" for x in r["twin_cpu_us_per_obs"] if x > 0),
             f"(per pred recorded: {r['twin_cpu_us_per_answered']:.0f} us; "
             f"past the first {min(10, a.duration // 2)} s: {r['twin_cpu_us_per_pred_warm']} us)",
+        )
+        print(
+            f"CPU s over the {r['span_s']} s from the first put until the recording stopped "
+            f"growing: twins {r['twin_cpu_s']}, recorder {r['recorder_cpu_s']}, publisher "
+            f"(this process) {r['publisher_cpu_s']}"
         )
         print(
             f"steps answered within 1 s: {100 * r['within_1s']:.1f} %; p99 lag per minute:",
