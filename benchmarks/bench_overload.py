@@ -67,6 +67,7 @@ def _line(name: str, r: dict, offered: float, capacity: float) -> str:
         f"obs {r['obs']}, preds {r['preds']} (answered {r['preds'] / max(1, r['obs']):.4f}), "
         f"lost {r['lost']}; twin lag max {load.get('lag_max_s', float('nan')):.2f} s, backlog "
         f"max {load.get('backlog_max', '?')}; obs per shed level {per}; "
+        f"recorder rc {r.get('recorder_rc')} (1: the recording itself lost samples); "
         f"verify rc {v.get('rc')} ({v.get('line', '')})"
     )
 

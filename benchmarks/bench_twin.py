@@ -267,7 +267,8 @@ def sections(
             rec1, pub1 = cpu_s(recorder.pid), time.process_time()
             t1_ns = time.time_ns()
         recorder.send_signal(signal.SIGINT)
-        recorder.wait(600)  # at 5,000+ sections its backlog of states takes > 60 s
+        # at 5,000+ sections its backlog of states takes > 60 s; exit 1: it lost samples
+        recorder_rc = recorder.wait(600)
         for p in procs:  # their last status (with the obs per shed level) goes out at stop
             p.send_signal(signal.SIGINT)
         for p in procs:
@@ -305,6 +306,7 @@ def sections(
             # where the rest of the 2 cores went over the same span: the recorder's CPU and
             # this process's (the synthetic publisher, its zenoh threads, the RSS sampler)
             "recorder_cpu_s": round(rec1 - rec0, 2),
+            "recorder_rc": recorder_rc,  # hqm record exits 1 when it lost any sample
             "publisher_cpu_s": round(pub1 - pub0, 2),
             "span_s": round((t1_ns - t0_ns) / 1e9, 1),
             "twin_cpu_us_per_obs": [
@@ -447,7 +449,8 @@ def main() -> int:
         print(
             f"CPU s over the {r['span_s']} s from the first put until the recording stopped "
             f"growing: twins {r['twin_cpu_s']}, recorder {r['recorder_cpu_s']}, publisher "
-            f"(this process) {r['publisher_cpu_s']}"
+            f"(this process) {r['publisher_cpu_s']}; recorder exit status {r['recorder_rc']} "
+            "(1: it lost samples)"
         )
         print(
             f"steps answered within 1 s: {100 * r['within_1s']:.1f} %; p99 lag per minute:",
